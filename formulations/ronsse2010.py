@@ -1,0 +1,307 @@
+r"""The ball-bouncing formulation of Ronsse, Wei & Sternad (2010), J Neurophysiol 103:2482-2493.
+
+Contents
+--------
+PARAMETERS
+    Table 2, with units and the paper's rationale.
+GRAVITY_CONDITIONS, TABLE1_PERIODS
+    Table 1: the seven gravities and their nominal steady-state periods.
+HUMAN_DATA
+    Table 3: mean and SD of the height error HE and of the period T per condition.
+QUALITATIVE_RESULTS
+    The results RESULTS states in words or single numbers (AP, RA, AC-1, V/HE, the ablation).
+OPTIONS
+    The paper's ambiguities (design notes section 6) as named options with their defaults.
+build
+    A :class:`~ocbounce.problem.CycleProblem` for one cycle.
+
+The ambiguities and the defaults chosen
+---------------------------------------
+``energy_cost="per_step"``
+    :math:`w_{energy} = 2\cdot10^{-5}` reproduces the paper's racket kinematics only as a weight
+    per 2-ms step (a sum of :math:`u^2` over steps), i.e. a continuous-time weight of
+    :math:`w_{energy}/\Delta t` with :math:`\Delta t` = ``paper_dt``. ``"integral"`` reads it as
+    the continuous weight of Eq 7.
+``rest_cost="integral"``
+    :math:`w_{rest} = 0.012\sqrt{g}` multiplies :math:`\int (r-r_0)^2 dt` as Eq 7 writes it (the
+    text: "integrated over the cycle with duration T"). ``"per_step"`` reads it per 2-ms step.
+``default_drop=0.6``
+    Table 1's periods imply an apex-to-impact drop of about 0.6 m (Eq 5), not the 0.8 m of the
+    text; the default ball state of :func:`build` is the steady state for this drop.
+``signal_noise_scaling="per_step"``, ``internal_noise_scale="std"``,
+``internal_noise_redraw="step"``
+    See :class:`~ocbounce.problem.NoiseReadings`: Eq 10 as written (no sqrt(dt)); n_pos and n_vel
+    as standard deviations; the Eq 12 noise redrawn every time step.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ocbounce import ball as ballmod
+from ocbounce.errors import ProblemError
+from ocbounce.problem import (
+    REQUIRED_PARAMETERS,
+    CycleProblem,
+    NoiseReadings,
+    Symbols,
+    paper_cost_terms,
+)
+
+__all__ = [
+    "Parameter",
+    "PARAMETERS",
+    "GRAVITY_CONDITIONS",
+    "TABLE1_PERIODS",
+    "HUMAN_DATA",
+    "QUALITATIVE_RESULTS",
+    "OPTIONS",
+    "gravity_value",
+    "w_rest",
+    "steady_state",
+    "build",
+    "human_data",
+]
+
+REFERENCE = ("Ronsse R, Wei K, Sternad D (2010) Optimal control of a hybrid rhythmic-discrete "
+             "task: the bouncing ball revisited. J Neurophysiol 103:2482-2493.")
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """A model parameter of Table 2."""
+
+    value: float
+    unit: str
+    symbol: str
+    rationale: str = ""
+
+
+PARAMETERS: Mapping[str, Parameter] = {
+    "restitution": Parameter(0.6, "1", "alpha", "coefficient of restitution"),
+    "target_apex": Parameter(0.8, "m", "b*_apex", "target apex height"),
+    "rest_position": Parameter(0.04, "m", "r0", "zero position of the racket"),
+    "inertia": Parameter(0.05, "N m^-1 s^2", "I", "from de Rugy et al. (2003)"),
+    "damping": Parameter(0.25, "N m^-1 s", "gamma", "from de Rugy et al. (2003)"),
+    "impact_damping_factor": Parameter(10.0, "1", "", "gamma = 2.5 to match the brake at impact"),
+    "impact_duration": Parameter(0.030, "s", "", "the brake pulse lasts 30 ms"),
+    "time_constant": Parameter(0.050, "s", "tau", "from Liu and Todorov (2007)"),
+    "w_rest_coefficient": Parameter(0.012, "s^-1/2 (per sqrt(m/s^2))", "",
+                                    "w_rest = 0.012 sqrt(g_i), to reproduce Fig 7"),
+    "w_energy": Parameter(2e-5, "N^-2 per step", "w_energy", "to reproduce Fig 7"),
+    "w_position": Parameter(1.0, "m^-2", "", "Eq 7, term 1 (unit weight)"),
+    "w_velocity": Parameter(1.0, "s^2 m^-2", "", "Eq 7, term 2 (unit weight)"),
+    "signal_noise": Parameter(1.3, "1", "c", "to reproduce the racket velocity SD (Fig 10)"),
+    "n_pos": Parameter(0.03, "m", "n_pos", "racket position variability at impact"),
+    "n_vel": Parameter(0.08, "m/s", "n_vel", "racket velocity variability at impact (Fig 10)"),
+    "paper_dt": Parameter(0.002, "s", "dt", "the 2-ms time step of the discretization"),
+    "lowest_impact_height": Parameter(0.0, "m", "", "ground of the virtual workspace"),
+}
+"""Table 2 (plus the fixed quantities of METHODS), with units."""
+
+GRAVITY_CONDITIONS: Mapping[str, float] = {
+    "g1": 0.61, "g2": 0.80, "g3": 1.09, "g4": 1.57, "g5": 2.45, "g6": 4.36, "g7": 9.81,
+}
+"""Table 1: gravity acting on the ball (m/s^2)."""
+
+TABLE1_PERIODS: Mapping[str, float] = {
+    "g1": 2.800, "g2": 2.450, "g3": 2.100, "g4": 1.750, "g5": 1.400, "g6": 1.050, "g7": 0.700,
+}
+"""Table 1: approximate steady-state cycle periods (s)."""
+
+HUMAN_DATA: Mapping[str, Mapping[str, float]] = {
+    c: dict(gravity=GRAVITY_CONDITIONS[c], mean_he_mm=he, sd_he_mm=sdhe, mean_period_ms=t,
+            sd_period_ms=sdt)
+    for c, he, sdhe, t, sdt in [
+        ("g1", 32, 141, 3094, 281), ("g2", 31, 123, 2647, 232), ("g3", 27, 100, 2254, 164),
+        ("g4", 18, 84, 1856, 115), ("g5", 21, 75, 1467, 85), ("g6", 6, 55, 1067, 49),
+        ("g7", 12, 43, 714, 24),
+    ]
+}
+"""Table 3: human means and SDs of HE (mm) and T (ms) per gravity condition."""
+
+QUALITATIVE_RESULTS: Mapping[str, Any] = {
+    "vhe_gain_g7": -0.84,  # human V/HE slope at g7, 1/s (RESULTS)
+    "vhe_gain_range_wei2008": (-0.85, -0.75),
+    "vhe_gain_trend": "|V/HE| increases with g (model close to Eq 13)",
+    "ac1": "close to zero at every gravity (not significant except g6, g7)",
+    "ap_pct_g7_min": 90.0,  # activity period > 90 % of the cycle at g7
+    "ap_pct_g1_approx": 50.0,  # drops to about 50 % at g1
+    "ra_ratio_g7_g1_approx": 2.0,  # RA almost twice as high at g7 as at g1
+    "cv_period_g7": 0.03,
+    "cv_period_g1": 0.09,
+    "ablation_sd_he_increase": 0.30,  # SDs of HE about 30 % higher without feedback
+    "ablation_sd_he_mm": {"g1": 200.0, "g7": 50.0},
+    "ablation_ac1_range": (0.60, 0.66),
+}
+"""Results stated in the text of RESULTS (no numbers are given for Figs 6-10 otherwise)."""
+
+OPTIONS: Mapping[str, tuple[Any, tuple[Any, ...], str]] = {
+    "energy_cost": ("per_step", ("per_step", "integral"),
+                    "w_energy is a weight per paper_dt step (sum of u^2) or of the integral"),
+    "rest_cost": ("integral", ("integral", "per_step"),
+                  "w_rest multiplies the integral of (r - r0)^2 or a per-step sum"),
+    "signal_noise_scaling": ("per_step", ("per_step", "brownian"),
+                             "Eq 10 noise per step as written, or as a Brownian increment"),
+    "internal_noise_scale": ("std", ("std", "variance"),
+                             "n_pos, n_vel of Eq 12 are standard deviations or variances"),
+    "internal_noise_redraw": ("step", ("step", "cycle"),
+                              "Eq 12 noise redrawn every time step or once per cycle"),
+    "default_drop": (0.6, (), "apex-to-impact drop of the default ball state (m); Table 1 "
+                              "implies 0.6, the text says 0.8"),
+}
+"""Named options: ``name -> (default, allowed values, meaning)``."""
+
+_SYMBOLS: Symbols | None = None
+
+
+def _symbols() -> Symbols:
+    # One set of symbols serves every build, so problems share expressions and a backend that
+    # compiled one statement can re-solve another with new numbers.
+    global _SYMBOLS
+    if _SYMBOLS is None:
+        names = [*REQUIRED_PARAMETERS, "w_position", "w_velocity", "w_rest", "w_energy",
+                 "energy_weight_step", "rest_weight_step"]
+        _SYMBOLS = Symbols(names)
+    return _SYMBOLS
+
+
+def gravity_value(gravity: float | str) -> float:
+    """A gravity in m/s^2 from a number or a condition name (``"g1"`` .. ``"g7"``)."""
+    if isinstance(gravity, str):
+        if gravity in GRAVITY_CONDITIONS:
+            return GRAVITY_CONDITIONS[gravity]
+        try:
+            return float(gravity)
+        except ValueError:
+            raise ProblemError("gravity", gravity, "must be a number or one of "
+                               f"{', '.join(GRAVITY_CONDITIONS)}") from None
+    return float(gravity)
+
+
+def w_rest(gravity: float, coefficient: float = 0.012) -> float:
+    r"""Table 2's rest weight, :math:`w_{rest} = 0.012\sqrt{g_i}`."""
+    return coefficient * math.sqrt(gravity)
+
+
+def steady_state(gravity: float, drop: float = 0.6, restitution: float = 0.6,
+                 target_apex: float = 0.8) -> dict[str, float]:
+    """Ball and racket state just after a steady-state impact (Eqs 2, 4-6).
+
+    Returns
+    -------
+    dict
+        ``ball_position = target_apex - drop``, ``ball_velocity = sqrt(2 g drop)`` (Eq 2),
+        ``racket_velocity`` from Eq 6 at steady state, ``period`` from Eq 5.
+    """
+    b = target_apex - drop
+    v = math.sqrt(2.0 * gravity * drop)
+    rv = ballmod.desired_racket_velocity(b, -v, gravity, restitution, target_apex)
+    return dict(ball_position=b, ball_velocity=v, racket_position=b,
+                racket_velocity=float(rv), period=float(ballmod.steady_period(gravity, drop)))
+
+
+def build(
+    gravity: float | str = 9.81,
+    ball: tuple[float, float] | None = None,
+    racket: tuple[float, float, float] | None = None,
+    *,
+    energy_cost: str = "per_step",
+    rest_cost: str = "integral",
+    signal_noise_scaling: str = "per_step",
+    internal_noise_scale: str = "std",
+    internal_noise_redraw: str = "step",
+    default_drop: float = 0.6,
+    impact_time_bounds: tuple[float, float] | None = None,
+    **overrides: float,
+) -> CycleProblem:
+    """The cycle that starts right after an impact, with the paper's parameters.
+
+    Parameters
+    ----------
+    gravity
+        m/s^2, or a condition name ``"g1"`` .. ``"g7"`` (Table 1).
+    ball
+        ``(b, b_dot)``: ball position and velocity just after the last impact. Default: the
+        steady state for ``default_drop`` (``b = 0.8 - 0.6 = 0.2`` m, ``b_dot = sqrt(2 g 0.6)``).
+    racket
+        ``(r, r_dot, f)`` at the start of the cycle. Default: at the ball, with the steady-state
+        impact velocity of Eq 6 and zero force.
+    energy_cost, rest_cost, signal_noise_scaling, internal_noise_scale, internal_noise_redraw,
+    default_drop
+        The paper's ambiguities; see :data:`OPTIONS` and the module docstring.
+    impact_time_bounds
+        Optional bounds on the impact time (s).
+    **overrides
+        Any parameter by name (those of :data:`PARAMETERS`, ``w_rest``, ...), e.g.
+        ``signal_noise=0.0``.
+
+    Returns
+    -------
+    CycleProblem
+    """
+    for name, value in (("energy_cost", energy_cost), ("rest_cost", rest_cost)):
+        allowed = OPTIONS[name][1]
+        if value not in allowed:
+            raise ProblemError(name, value, f"must be one of {allowed}")
+    known = {*PARAMETERS, *REQUIRED_PARAMETERS, "w_rest", "energy_weight_step",
+             "rest_weight_step"}
+    unknown = sorted(set(overrides) - known)
+    if unknown:
+        raise ProblemError("overrides", unknown, "are not parameters of ronsse2010",
+                           f"known parameters: {', '.join(sorted(known))}")
+    g = gravity_value(gravity)
+    if not (isinstance(g, float) and math.isfinite(g) and g > 0):
+        raise ProblemError("gravity", gravity, "must be > 0 (m/s^2)")
+    values: dict[str, float] = {k: p.value for k, p in PARAMETERS.items()}
+    values["gravity"] = g
+    values.update({k: v for k, v in overrides.items() if k in PARAMETERS})
+    ss = steady_state(g, default_drop, values["restitution"], values["target_apex"])
+    if ball is None:
+        ball = (ss["ball_position"], ss["ball_velocity"])
+    if racket is None:
+        racket = (ball[0], ss["racket_velocity"], 0.0)
+    if len(ball) != 2:
+        raise ProblemError("ball", ball, "must be (position, velocity)")
+    if len(racket) != 3:
+        raise ProblemError("racket", racket, "must be (position, velocity, force)")
+    values.update(ball_position=ball[0], ball_velocity=ball[1], racket_position=racket[0],
+                  racket_velocity=racket[1], racket_force=racket[2])
+    dt = values["paper_dt"]
+    values["w_rest"] = w_rest(g, values.pop("w_rest_coefficient"))
+    values["energy_weight_step"] = dt if energy_cost == "per_step" else 1.0
+    values["rest_weight_step"] = dt if rest_cost == "per_step" else 1.0
+    values.update(overrides)
+    values.pop("w_rest_coefficient", None)
+    sym = _symbols()
+    terms = paper_cost_terms(
+        sym,
+        energy_weight=sym["w_energy"] / sym["energy_weight_step"],
+        rest_weight=sym["w_rest"] / sym["rest_weight_step"],
+    )
+    noise = NoiseReadings(signal_noise_scaling, internal_noise_scale, internal_noise_redraw)
+    units = {k: p.unit for k, p in PARAMETERS.items()}
+    units.update(gravity="m/s^2", ball_position="m", ball_velocity="m/s", racket_position="m",
+                 racket_velocity="m/s", racket_force="N", w_rest="m^-2 s^-1")
+    options = dict(formulation="ronsse2010", energy_cost=energy_cost, rest_cost=rest_cost,
+                   signal_noise_scaling=signal_noise_scaling,
+                   internal_noise_scale=internal_noise_scale,
+                   internal_noise_redraw=internal_noise_redraw, default_drop=default_drop)
+    cond = next((c for c, v in GRAVITY_CONDITIONS.items() if np.isclose(v, g)), None)
+    return CycleProblem(
+        symbols=sym, parameters=values, cost_terms=terms, noise=noise,
+        impact_time_bounds=impact_time_bounds, units=units, options=options,
+        name=f"ronsse2010 {cond or f'g={g:g}'}",
+    )
+
+
+def human_data():
+    """Table 3 as a :class:`pandas.DataFrame` indexed by condition."""
+    import pandas as pd
+
+    return pd.DataFrame.from_dict(HUMAN_DATA, orient="index").rename_axis("condition")

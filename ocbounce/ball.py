@@ -1,0 +1,393 @@
+r"""Ball flight, the impact law and the passive stability of the ball-racket map.
+
+Every function names the equation of Ronsse, Wei & Sternad (2010) that it implements. Heights
+are in metres (upwards), velocities in m/s, gravity ``g`` is the magnitude in m/s^2 (> 0), and
+``restitution`` is the coefficient :math:`\alpha` of Eq 3.
+
+The closed forms accept floats, NumPy arrays, or CasADi expressions (the symbolic cycle problem
+uses the same functions, so each equation lives in exactly one place). Numeric inputs are
+validated; symbolic ones are not.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import _validate as V
+from .errors import ProblemError
+
+__all__ = [
+    "flight",
+    "apex",
+    "apex_time",
+    "impact",
+    "period_from_velocity",
+    "steady_period",
+    "steady_drop",
+    "desired_racket_velocity",
+    "vhe_gain_optimal",
+    "time_at_height",
+    "impact_map",
+    "impact_map_jacobian",
+    "PeriodOneFixedPoint",
+    "period_one_fixed_point",
+    "passive_stability_bounds",
+]
+
+
+def _sqrt(x: Any) -> Any:
+    if V.is_symbolic(x):
+        import casadi as ca
+
+        return ca.sqrt(x)
+    return np.sqrt(x)
+
+
+def _check(g: Any = None, restitution: Any = None, **finite: Any) -> None:
+    if V.is_symbolic(g, restitution, *finite.values()):
+        return
+    if g is not None:
+        V.gravity(g)
+    if restitution is not None:
+        V.restitution(restitution)
+    for name, value in finite.items():
+        V.finite(name, value)
+
+
+def flight(t: Any, position: Any, velocity: Any, g: Any) -> tuple[Any, Any]:
+    r"""Ballistic flight between impacts (Eq 1).
+
+    .. math:: b(t) = b_k + \dot b_k t - \tfrac12 g t^2,\qquad \dot b(t) = \dot b_k - g t
+
+    Parameters
+    ----------
+    t
+        Time since the impact (s).
+    position, velocity
+        Ball position ``b_k`` (m) and velocity ``\dot b_k`` (m/s) just after the impact.
+    g
+        Gravity (m/s^2, > 0).
+
+    Returns
+    -------
+    (b, b_dot)
+        Ball position and velocity at ``t``.
+    """
+    _check(g=g, t=t, position=position, velocity=velocity)
+    return position + velocity * t - 0.5 * g * t * t, velocity - g * t
+
+
+def apex_time(velocity: Any, g: Any) -> Any:
+    r"""Time from the impact to the apex, :math:`t_{apex} = \dot b_k / g` (text after Eq 1)."""
+    _check(g=g, velocity=velocity)
+    return velocity / g
+
+
+def apex(position: Any, velocity: Any, g: Any) -> Any:
+    r"""Apex height of the flight that follows an impact (Eq 2).
+
+    .. math:: b_{apex,k} = b_k + \dot b_k^2 / (2g)
+
+    Valid for an upward velocity ``velocity >= 0``; for a ball already falling the highest point
+    of the remaining flight is ``position`` itself, which this formula does not return.
+    """
+    _check(g=g, position=position, velocity=velocity)
+    return position + velocity * velocity / (2.0 * g)
+
+
+def impact(velocity_before: Any, racket_velocity: Any, restitution: Any) -> Any:
+    r"""The impact law (Eq 3): ball velocity just after an impact.
+
+    .. math:: \dot b_k = -\alpha \dot b_k^- + (1+\alpha) \dot r_k
+
+    Parameters
+    ----------
+    velocity_before
+        Ball velocity just before the impact, :math:`\dot b_k^-` (m/s, negative when falling).
+    racket_velocity
+        Racket velocity at the impact, :math:`\dot r_k` (m/s).
+    restitution
+        Coefficient of restitution :math:`\alpha \in [0, 1]`.
+    """
+    _check(restitution=restitution, velocity_before=velocity_before,
+           racket_velocity=racket_velocity)
+    return -restitution * velocity_before + (1.0 + restitution) * racket_velocity
+
+
+def period_from_velocity(velocity: Any, g: Any) -> Any:
+    r"""Steady-state impact-to-impact period from the ball's release velocity (Eq 4).
+
+    .. math:: T = 2 \dot b^* / g
+    """
+    _check(g=g, velocity=velocity)
+    return 2.0 * velocity / g
+
+
+def steady_period(g: Any, drop: Any) -> Any:
+    r"""Steady-state period for an apex-to-impact drop :math:`\Delta b` (Eq 5).
+
+    .. math:: T = \sqrt{\tfrac{8}{g}\,(b^*_{apex} - b^*)}
+
+    Parameters
+    ----------
+    g
+        Gravity (m/s^2, > 0).
+    drop
+        :math:`b^*_{apex} - b^*` (m, > 0).
+    """
+    _check(g=g, drop=drop)
+    if not V.is_symbolic(drop):
+        V.positive("drop", drop)
+    return _sqrt(8.0 * drop / g)
+
+
+def steady_drop(g: Any, period: Any) -> Any:
+    r"""Apex-to-impact drop implied by a steady period: Eq 5 solved for :math:`\Delta b`."""
+    _check(g=g, period=period)
+    return g * period * period / 8.0
+
+
+def desired_racket_velocity(
+    position: Any, velocity_before: Any, g: Any, restitution: Any, target_apex: Any
+) -> Any:
+    r"""Racket velocity at impact that sends the ball to the target apex (Eq 6).
+
+    .. math::
+        \dot r_{des,k} = \frac{\alpha \dot b_k^- + \sqrt{2 g (b^*_{apex} - b_k)}}{1 + \alpha}
+
+    Parameters
+    ----------
+    position
+        Ball (= racket) position at the impact, :math:`b_k` (m); must not exceed ``target_apex``.
+    velocity_before
+        Ball velocity just before the impact, :math:`\dot b_k^-` (m/s).
+    g, restitution, target_apex
+        Gravity, coefficient of restitution, target apex height :math:`b^*_{apex}` (m).
+    """
+    _check(g=g, restitution=restitution, position=position, velocity_before=velocity_before,
+           target_apex=target_apex)
+    if not V.is_symbolic(position, target_apex):
+        if np.any(np.asarray(position, dtype=float) > np.asarray(target_apex, dtype=float)):
+            raise ProblemError(
+                "target_apex", target_apex,
+                f"must be at or above the impact position {position!r}",
+                "the ball cannot be sent up to a target below the impact (Eq 6)",
+            )
+    return (restitution * velocity_before + _sqrt(2.0 * g * (target_apex - position))) / (
+        1.0 + restitution
+    )
+
+
+def vhe_gain_optimal(g: Any, restitution: Any, drop: Any) -> Any:
+    r"""Optimal velocity-height (V/HE) gain that cancels a height error in one impact (Eq 13).
+
+    .. math:: V/HE_{optimal} = \frac{-\alpha}{2(1+\alpha)} \sqrt{\frac{2g}{\Delta b}}
+
+    Parameters
+    ----------
+    g, restitution
+        Gravity and coefficient of restitution.
+    drop
+        :math:`\Delta b`, distance between the target apex and the mean impact position (m).
+
+    Returns
+    -------
+    float
+        d(racket velocity at impact k+1) / d(HE in cycle k), in (m/s)/m = 1/s.
+    """
+    _check(g=g, restitution=restitution, drop=drop)
+    if not V.is_symbolic(drop):
+        V.positive("drop", drop)
+    return -restitution / (2.0 * (1.0 + restitution)) * _sqrt(2.0 * g / drop)
+
+
+def time_at_height(
+    position: float, velocity: float, g: float, height: float, branch: str = "descending"
+) -> float:
+    """Time after the impact at which the ball of Eq 1 passes ``height``.
+
+    Parameters
+    ----------
+    position, velocity
+        Ball state just after the impact.
+    g
+        Gravity.
+    height
+        Height to reach (m).
+    branch
+        ``"descending"`` (the later root) or ``"ascending"`` (the earlier root).
+
+    Returns
+    -------
+    float
+        The time (s), or ``nan`` if the flight never reaches ``height`` on that branch
+        (for ``"ascending"``, also when the root lies in the past).
+    """
+    _check(g=g, position=position, velocity=velocity, height=height)
+    if branch not in ("descending", "ascending"):
+        raise ValueError(f"branch must be 'descending' or 'ascending', not {branch!r}")
+    disc = velocity * velocity + 2.0 * g * (position - height)
+    if disc < 0:
+        return float("nan")
+    root = np.sqrt(disc)
+    t = (velocity + root) / g if branch == "descending" else (velocity - root) / g
+    return float(t) if t >= 0 else float("nan")
+
+
+# --------------------------------------------------------------------------------------------
+# Passive dynamic stability of the period-1 ball-racket impact map
+# --------------------------------------------------------------------------------------------
+
+
+def impact_map(
+    phase: float,
+    velocity: float,
+    *,
+    period: float,
+    racket_velocity: float,
+    racket_acceleration: float,
+    g: float,
+    restitution: float,
+) -> tuple[float, float]:
+    r"""One step of the ball-racket impact map with a periodic racket (Eqs 1 and 3).
+
+    The racket repeats with ``period`` and is described near its impact phase by its local
+    Taylor expansion :math:`r(kT+\delta) = \dot r^*\delta + \tfrac12 \ddot r^*\delta^2`
+    (the position offset is irrelevant to the map). The state of the map is the impact's phase
+    offset :math:`\delta_k = t_k - kT` and the ball velocity just after it, :math:`v_k`. The next
+    impact solves :math:`r(\delta_k) + v_k\tau - \tfrac12 g\tau^2 = r(\delta_{k+1})` with
+    :math:`\tau = T + \delta_{k+1} - \delta_k` (Eq 1), and Eq 3 gives
+    :math:`v_{k+1} = -\alpha(v_k - g\tau) + (1+\alpha)\dot r(\delta_{k+1})`.
+
+    Returns
+    -------
+    (phase, velocity)
+        :math:`(\delta_{k+1}, v_{k+1})`.
+    """
+    _check(g=g, restitution=restitution, phase=phase, velocity=velocity, period=period,
+           racket_velocity=racket_velocity, racket_acceleration=racket_acceleration)
+    T, rv, ra = period, racket_velocity, racket_acceleration
+
+    def r(d: float) -> float:
+        return rv * d + 0.5 * ra * d * d
+
+    # quadratic in s = delta_{k+1}:  r(dk) + v (T + s - dk) - g/2 (T + s - dk)^2 - r(s) = 0
+    h = T - phase
+    a2 = -0.5 * g - 0.5 * ra
+    a1 = velocity - g * h - rv
+    a0 = r(phase) + velocity * h - 0.5 * g * h * h
+    if abs(a2) < 1e-300:  # pragma: no cover - degenerate (g = -racket acceleration)
+        roots = np.array([-a0 / a1])
+    else:
+        roots = np.roots([a2, a1, a0])
+    roots = roots[np.isreal(roots)].real
+    roots = roots[T + roots - phase > 0]
+    if roots.size == 0:
+        raise ProblemError("velocity", velocity, "the ball never returns to the racket")
+    s = float(roots[np.argmin(np.abs(roots))])
+    tau = T + s - phase
+    v_next = -restitution * (velocity - g * tau) + (1.0 + restitution) * (rv + ra * s)
+    return s, float(v_next)
+
+
+def impact_map_jacobian(racket_acceleration: float, g: float, restitution: float) -> NDArray:
+    r"""Jacobian of :func:`impact_map` at its period-1 fixed point, in closed form.
+
+    Linearizing the map about :math:`\delta = 0`, :math:`v^* = gT/2` with the racket velocity
+    of Eq 6 at steady state gives
+
+    .. math::
+        J = \begin{pmatrix} 1 & (1+\alpha)/g \\
+            (1+\alpha)\ddot r^* & \alpha^2 + (1+\alpha)^2 \ddot r^*/g \end{pmatrix},
+
+    with :math:`\det J = \alpha^2` and :math:`\operatorname{tr} J = 1 + \alpha^2 +
+    (1+\alpha)^2\ddot r^*/g`; it does not depend on the period.
+    """
+    _check(g=g, restitution=restitution, racket_acceleration=racket_acceleration)
+    a, ra = restitution, racket_acceleration
+    return np.array(
+        [[1.0, (1.0 + a) / g], [(1.0 + a) * ra, a * a + (1.0 + a) ** 2 * ra / g]]
+    )
+
+
+def passive_stability_bounds(g: float, restitution: float) -> tuple[float, float]:
+    r"""Racket accelerations at impact for which the period-1 pattern is passively stable.
+
+    The eigenvalues of :func:`impact_map_jacobian` lie inside the unit circle iff
+
+    .. math:: -\frac{2g(1+\alpha^2)}{(1+\alpha)^2} < \ddot r^* < 0.
+
+    Returns
+    -------
+    (lower, upper)
+        The open interval of stable racket accelerations (m/s^2).
+    """
+    _check(g=g, restitution=restitution)
+    a = restitution
+    return -2.0 * g * (1.0 + a * a) / (1.0 + a) ** 2, 0.0
+
+
+@dataclass(frozen=True)
+class PeriodOneFixedPoint:
+    """The period-1 fixed point of the impact map and its linear stability.
+
+    Attributes
+    ----------
+    period
+        Impact-to-impact period ``T`` (s).
+    ball_velocity
+        Ball velocity just after each impact, ``v* = gT/2`` (Eq 4).
+    racket_velocity
+        Racket velocity at impact, ``v* (1-a)/(1+a)`` (Eq 6 at steady state).
+    racket_acceleration
+        Racket acceleration at impact (m/s^2), the parameter of the analysis.
+    jacobian
+        2x2 Jacobian of the map in (phase, velocity).
+    eigenvalues
+        Its eigenvalues.
+    stable
+        True when every eigenvalue has modulus < 1.
+    """
+
+    period: float
+    ball_velocity: float
+    racket_velocity: float
+    racket_acceleration: float
+    jacobian: NDArray
+    eigenvalues: NDArray
+    stable: bool
+
+
+def period_one_fixed_point(
+    period: float, racket_acceleration: float, g: float, restitution: float
+) -> PeriodOneFixedPoint:
+    """Period-1 fixed point of :func:`impact_map` for a racket acceleration at impact.
+
+    Parameters
+    ----------
+    period
+        The period ``T`` (s, > 0).
+    racket_acceleration
+        Racket acceleration at the impact (m/s^2).
+    g, restitution
+        Gravity and coefficient of restitution.
+    """
+    _check(g=g, restitution=restitution, racket_acceleration=racket_acceleration)
+    V.positive("period", period)
+    v = float(g * period / 2.0)
+    rv = v * (1.0 - restitution) / (1.0 + restitution)
+    J = impact_map_jacobian(racket_acceleration, g, restitution)
+    eig = np.linalg.eigvals(J)
+    return PeriodOneFixedPoint(
+        period=float(period),
+        ball_velocity=v,
+        racket_velocity=rv,
+        racket_acceleration=float(racket_acceleration),
+        jacobian=J,
+        eigenvalues=eig,
+        stable=bool(np.all(np.abs(eig) < 1.0)),
+    )

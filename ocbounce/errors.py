@@ -1,0 +1,66 @@
+"""The exception hierarchy of ocbounce.
+
+Every error a user can meet derives from :class:`OcbounceError`; each message says what was
+wrong and what to do about it.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+__all__ = [
+    "OcbounceError",
+    "ProblemError",
+    "BackendNotFound",
+    "BackendUnavailable",
+    "UnsupportedProblem",
+    "SolverFailed",
+]
+
+
+class OcbounceError(Exception):
+    """Base class of every error raised by ocbounce."""
+
+
+class ProblemError(OcbounceError, ValueError):
+    """A problem statement or a physical input is invalid.
+
+    Parameters
+    ----------
+    parameter
+        Name of the offending parameter.
+    value
+        Its value.
+    requirement
+        What the value must satisfy, e.g. ``"must be > 0"``.
+    hint
+        Optional advice on what to do.
+    """
+
+    def __init__(self, parameter: str, value: Any, requirement: str, hint: str | None = None):
+        self.parameter = parameter
+        self.value = value
+        self.requirement = requirement
+        msg = f"invalid {parameter}={value!r}: {requirement}"
+        if hint:
+            msg += f" ({hint})"
+        super().__init__(msg)
+
+
+class BackendNotFound(OcbounceError, KeyError):
+    """No backend is registered under the requested name."""
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return str(self.args[0]) if self.args else ""
+
+
+class BackendUnavailable(OcbounceError, ImportError):
+    """A registered backend cannot run because a dependency is missing."""
+
+
+class UnsupportedProblem(OcbounceError):
+    """A backend cannot solve this problem statement (the message names the reason)."""
+
+
+class SolverFailed(OcbounceError, RuntimeError):
+    """A numerical solver failed in a way that cannot be reported as a result status."""

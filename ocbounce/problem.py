@@ -1,0 +1,682 @@
+r"""The symbolic statement of one cycle of the hybrid ball-bouncing problem.
+
+A :class:`CycleProblem` states, once and in CasADi symbols, everything a backend needs to
+plan the racket movement from one impact to the next (Ronsse, Wei & Sternad 2010):
+
+* the racket plant, Eqs 8-9, in two phases: an *impact phase* (damping multiplied by
+  ``impact_damping_factor`` for ``impact_duration`` seconds after the impact) then a free phase;
+* the ball flight after the last impact (Eq 1) and the impact target
+  :math:`x_{des}(T) = (r_{des}, \dot r_{des})` as a symbolic function of the free impact time
+  ``T`` (Eqs 1 and 6);
+* the cost of Eq 7 as a tuple of named :class:`CostTerm` objects that a user can extend;
+* the noise model (signal-dependent noise of Eqs 9-10 and internal target noise of Eq 12);
+* optional :class:`Constraint` objects (bounds, no early contact).
+
+Numeric values are bound by parameter name (:attr:`CycleProblem.parameters`); a problem is
+immutable, and ``with_*`` methods return modified copies that share the symbolic expressions.
+Construction validates every value and raises :class:`~ocbounce.errors.ProblemError` naming the
+parameter and its value.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import casadi as ca
+import numpy as np
+from numpy.typing import NDArray
+
+from . import _validate as V
+from . import ball as ballmod
+from .errors import ProblemError
+
+__all__ = [
+    "STATE_NAMES",
+    "TARGET_NAMES",
+    "REQUIRED_PARAMETERS",
+    "Symbols",
+    "CostTerm",
+    "Constraint",
+    "NoiseReadings",
+    "CycleProblem",
+    "racket_dynamics",
+    "paper_cost_terms",
+    "no_early_contact",
+    "bound",
+]
+
+STATE_NAMES: tuple[str, ...] = ("r", "r_dot", "f")
+"""Racket state: position (m), velocity (m/s), muscle force (N) — Eqs 8-9."""
+
+TARGET_NAMES: tuple[str, ...] = ("r_des", "r_dot_des")
+"""Impact target: racket position and velocity to reach at the next impact (Eq 6)."""
+
+REQUIRED_PARAMETERS: dict[str, str] = {
+    "gravity": "gravity acting on the ball, g (m/s^2)",
+    "restitution": "coefficient of restitution, alpha (Eq 3)",
+    "target_apex": "target apex height b*_apex (m)",
+    "rest_position": "racket rest position r0 (m)",
+    "inertia": "arm + racket inertia I (Eq 8)",
+    "damping": "arm + racket damping gamma (Eq 8)",
+    "impact_damping_factor": "damping multiplier during the impact phase",
+    "impact_duration": "duration of the impact phase (s)",
+    "time_constant": "muscle time constant tau (s, Eq 9)",
+    "signal_noise": "signal-dependent noise strength c (Eqs 9-10)",
+    "n_pos": "internal noise on the desired impact position (Eq 12)",
+    "n_vel": "internal noise on the desired impact velocity (Eq 12)",
+    "ball_position": "ball position just after the last impact, b_k (m)",
+    "ball_velocity": "ball velocity just after the last impact (m/s)",
+    "racket_position": "racket position at the start of the cycle (m)",
+    "racket_velocity": "racket velocity at the start of the cycle (m/s)",
+    "racket_force": "muscle force at the start of the cycle (N)",
+    "lowest_impact_height": "lowest admissible impact height (m)",
+}
+
+_POSITIVE = ("gravity", "inertia", "time_constant")
+_NONNEGATIVE = ("damping", "impact_damping_factor", "impact_duration", "signal_noise",
+                "n_pos", "n_vel")
+
+
+class Symbols:
+    """The CasADi symbols a problem statement is written in.
+
+    Attributes
+    ----------
+    x
+        Racket state ``[r, r_dot, f]`` (3x1 SX).
+    u
+        Control input (1x1 SX), the neural command of Eq 9.
+    t
+        Time since the start of the cycle (the last impact), s.
+    T
+        Free impact time (cycle duration), s.
+    target
+        ``[r_des, r_dot_des]`` (2x1 SX), the impact target.
+    p
+        Column of every parameter symbol, in :attr:`names` order.
+    names
+        Parameter names.
+    """
+
+    def __init__(self, parameter_names: Iterable[str]):
+        self.x = ca.SX.sym("x", 3)
+        self.u = ca.SX.sym("u", 1)
+        self.t = ca.SX.sym("t")
+        self.T = ca.SX.sym("T")
+        self.target = ca.SX.sym("target", 2)
+        self.names: tuple[str, ...] = tuple(dict.fromkeys(parameter_names))
+        self._p = {n: ca.SX.sym(n) for n in self.names}
+        self.p = ca.vertcat(*self._p.values()) if self._p else ca.SX(0, 1)
+
+    def extended(self, names: Iterable[str]) -> Symbols:
+        """A copy that also holds ``names`` as parameters (existing symbols are shared)."""
+        new = object.__new__(Symbols)
+        new.x, new.u, new.t, new.T, new.target = self.x, self.u, self.t, self.T, self.target
+        new._p = dict(self._p)
+        for n in names:
+            if n not in new._p:
+                new._p[n] = ca.SX.sym(n)
+        new.names = tuple(new._p)
+        new.p = ca.vertcat(*new._p.values())
+        return new
+
+    # convenient names from the paper
+    @property
+    def r(self) -> ca.SX:
+        return self.x[0]
+
+    @property
+    def r_dot(self) -> ca.SX:
+        return self.x[1]
+
+    @property
+    def f(self) -> ca.SX:
+        return self.x[2]
+
+    @property
+    def r_des(self) -> ca.SX:
+        return self.target[0]
+
+    @property
+    def r_dot_des(self) -> ca.SX:
+        return self.target[1]
+
+    def __getitem__(self, name: str) -> ca.SX:
+        if name in self._p:
+            return self._p[name]
+        for attr in ("r", "r_dot", "f", "u", "t", "T", "r_des", "r_dot_des"):
+            if name == attr:
+                return getattr(self, attr)
+        raise KeyError(f"no symbol named {name!r}; parameters are {', '.join(self.names)}")
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._p
+
+    def ball(self) -> tuple[ca.SX, ca.SX]:
+        """Ball position and velocity at time ``t`` of the cycle (Eq 1), symbolically."""
+        return ballmod.flight(self.t, self["ball_position"], self["ball_velocity"],
+                              self["gravity"])
+
+
+@dataclass(frozen=True)
+class CostTerm:
+    r"""One named term of the cycle cost (Eq 7 and its extensions).
+
+    Parameters
+    ----------
+    name
+        Unique name, e.g. ``"terminal_position"`` or ``"energy"``.
+    kind
+        ``"terminal"`` (evaluated at the impact, in ``x``, ``target``, parameters) or
+        ``"running"`` (integrated over the cycle, :math:`\int_0^T \ell\,dt`, in ``x``, ``u``,
+        ``t``, ``target``, parameters).
+    expr
+        The scalar CasADi expression, *without* the weight.
+    weight
+        A parameter name, a number, or a CasADi expression in the parameters.
+    description
+        One line for reports.
+    """
+
+    name: str
+    kind: Literal["terminal", "running"]
+    expr: ca.SX
+    weight: str | float | ca.SX = 1.0
+    description: str = ""
+
+    def weight_expr(self, sym: Symbols) -> ca.SX:
+        """The weight as a CasADi expression in the parameters."""
+        if isinstance(self.weight, str):
+            return sym[self.weight]
+        return ca.SX(self.weight) if not isinstance(self.weight, ca.SX) else self.weight
+
+    def weighted(self, sym: Symbols) -> ca.SX:
+        """``weight * expr``."""
+        return self.weight_expr(sym) * self.expr
+
+
+@dataclass(frozen=True)
+class Constraint:
+    """An optional constraint on the cycle (honoured by the backends that support constraints).
+
+    Parameters
+    ----------
+    name
+        Unique name.
+    expr
+        Scalar CasADi expression in ``x``, ``u``, ``t``, ``T``, ``target`` and parameters.
+    lower, upper
+        Bounds, ``lower <= expr <= upper`` (use ``-inf``/``inf`` for one-sided constraints).
+    kind
+        ``"path"``: enforced at every time of the cycle with ``t >= start``;
+        ``"terminal"``: at the impact.
+    start
+        For path constraints, the time after the last impact from which the constraint holds
+        (s), or ``"impact_phase"`` for the end of the impact phase (no early contact starts
+        there, when ball and racket have separated).
+    description
+        One line for reports.
+    """
+
+    name: str
+    expr: ca.SX
+    lower: float = -math.inf
+    upper: float = math.inf
+    kind: Literal["path", "terminal"] = "path"
+    start: float | Literal["impact_phase"] = 0.0
+    description: str = ""
+
+
+@dataclass(frozen=True)
+class NoiseReadings:
+    """How the paper's noise parameters are read (design notes section 6).
+
+    Parameters
+    ----------
+    signal_noise_scaling
+        ``"per_step"`` (default): Eq 10 as written, ``x+ = A x + B (u + c u eps)`` with
+        ``eps ~ N(0, 1)`` per time step, no ``sqrt(dt)``; ``"brownian"``: Eq 9 read as a
+        Brownian increment, the input noise of one step having variance ``(c u)^2 / dt``.
+    internal_noise_scale
+        ``"std"`` (default): ``n_pos`` and ``n_vel`` of Eq 12 are standard deviations;
+        ``"variance"``: they are the variances the equation writes.
+    internal_noise_redraw
+        ``"step"`` (default): the internal target noise of Eq 12 is redrawn every time step
+        (eta_t); ``"cycle"``: drawn once per cycle.
+    """
+
+    signal_noise_scaling: Literal["per_step", "brownian"] = "per_step"
+    internal_noise_scale: Literal["std", "variance"] = "std"
+    internal_noise_redraw: Literal["step", "cycle"] = "step"
+
+    def __post_init__(self) -> None:
+        for f, allowed in (("signal_noise_scaling", ("per_step", "brownian")),
+                           ("internal_noise_scale", ("std", "variance")),
+                           ("internal_noise_redraw", ("step", "cycle"))):
+            v = getattr(self, f)
+            if v not in allowed:
+                raise ProblemError(f, v, f"must be one of {allowed}")
+
+    def internal_std(self, n_pos: float, n_vel: float) -> tuple[float, float]:
+        """Standard deviations of the Eq 12 noise on ``(r_des, r_dot_des)``."""
+        if self.internal_noise_scale == "std":
+            return float(n_pos), float(n_vel)
+        return math.sqrt(n_pos), math.sqrt(n_vel)
+
+
+# --------------------------------------------------------------------------------------------
+# Standard pieces of the statement
+# --------------------------------------------------------------------------------------------
+
+
+def racket_dynamics(sym: Symbols, phase: Literal["impact", "free"]) -> ca.SX:
+    r"""Right-hand side of the racket plant, Eqs 8-9, for one phase.
+
+    .. math::
+        I\ddot r + \gamma_{phase}\dot r = f,\qquad \tau\dot f + f = u,
+
+    with :math:`\gamma_{impact} = \gamma \cdot` ``impact_damping_factor`` during the impact
+    phase (Table 2: 0.25 x 10 = 2.5 N m^-1 s). The signal-dependent noise of Eq 9 enters
+    through the same channel as ``u`` (see :attr:`CycleProblem.signal_noise`).
+    """
+    r_dot, f, u = sym.r_dot, sym.f, sym.u[0]
+    gamma = sym["damping"]
+    if phase == "impact":
+        gamma = gamma * sym["impact_damping_factor"]
+    elif phase != "free":
+        raise ValueError(f"phase must be 'impact' or 'free', not {phase!r}")
+    return ca.vertcat(r_dot, (f - gamma * r_dot) / sym["inertia"], (u - f) / sym["time_constant"])
+
+
+def impact_target(sym: Symbols) -> ca.SX:
+    r"""The impact target as a function of the impact time ``T`` (Eqs 1 and 6).
+
+    .. math::
+        r_{des}(T) = b(T),\qquad
+        \dot r_{des}(T) = \frac{\alpha\dot b^-(T) + \sqrt{2g(b^*_{apex} - b(T))}}{1+\alpha}
+    """
+    g, a = sym["gravity"], sym["restitution"]
+    b, b_dot = ballmod.flight(sym.T, sym["ball_position"], sym["ball_velocity"], g)
+    r_dot_des = ballmod.desired_racket_velocity(b, b_dot, g, a, sym["target_apex"])
+    return ca.vertcat(b, r_dot_des)
+
+
+def paper_cost_terms(sym: Symbols, energy_weight: str | ca.SX = "w_energy",
+                     rest_weight: str | ca.SX = "w_rest") -> tuple[CostTerm, ...]:
+    r"""The four terms of Eq 7.
+
+    .. math::
+        Q = \|r(T) - r_{des}\|^2 + \|\dot r(T) - \dot r_{des}\|^2
+            + w_{rest}\int_0^T \|r - r_0\|^2 dt + w_{energy}\int_0^T \|u\|^2 dt
+
+    The weights are continuous-time weights; how the paper's per-step values map onto them is
+    the formulation's choice (see :mod:`formulations.ronsse2010`).
+    """
+    return (
+        CostTerm("terminal_position", "terminal", (sym.r - sym.r_des) ** 2, "w_position",
+                 "squared racket position error at impact (Eq 7, term 1)"),
+        CostTerm("terminal_velocity", "terminal", (sym.r_dot - sym.r_dot_des) ** 2,
+                 "w_velocity", "squared racket velocity error at impact (Eq 7, term 2)"),
+        CostTerm("rest", "running", (sym.r - sym["rest_position"]) ** 2, rest_weight,
+                 "excursion from the rest position r0 (Eq 7, term 3)"),
+        CostTerm("energy", "running", sym.u[0] ** 2, energy_weight,
+                 "control effort (Eq 7, term 4)"),
+    )
+
+
+def no_early_contact(sym: Symbols, margin: float = 0.0, start: str | float = "impact_phase",
+                     name: str = "no_early_contact") -> Constraint:
+    """The hybrid constraint ``r(t) <= b(t) - margin`` before the impact.
+
+    Parameters
+    ----------
+    sym
+        The problem's symbols.
+    margin
+        Clearance between racket and ball (m, >= 0).
+    start
+        Time after the last impact from which it holds; ``"impact_phase"`` (default) means the
+        end of the impact phase, when ball and racket have separated.
+    """
+    V.nonnegative("margin", margin)
+    b, _ = sym.ball()
+    start_val = start if start == "impact_phase" else V.as_float("start", start)
+    return Constraint(name, sym.r - b, upper=-margin, kind="path", start=start_val,
+                      description=f"racket stays {margin:g} m below the ball before impact")
+
+
+def bound(sym: Symbols, variable: str, lower: float = -math.inf, upper: float = math.inf,
+          name: str | None = None) -> Constraint:
+    """A bound on a state or input along the cycle, e.g. ``bound(sym, "f", -5, 5)``."""
+    return Constraint(name or f"{variable}_bounds", sym[variable], lower=lower, upper=upper,
+                      kind="path", description=f"{lower:g} <= {variable} <= {upper:g}")
+
+
+# --------------------------------------------------------------------------------------------
+# The problem
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class CycleProblem:
+    r"""One cycle of the hybrid problem, from the last impact to the next (free) impact.
+
+    Build one with :func:`formulations.ronsse2010.build`; construct directly only to state a
+    different task. All fields are validated at construction.
+
+    Parameters
+    ----------
+    symbols
+        The :class:`Symbols` every expression is written in.
+    parameters
+        Numeric value of every parameter, by name (must cover :data:`REQUIRED_PARAMETERS`
+        and every parameter a term uses).
+    cost_terms
+        The named cost terms (Eq 7 and extensions).
+    constraints
+        Optional constraints (backends without constraint support refuse a problem with any).
+    noise
+        How the noise parameters are read.
+    impact_time_bounds
+        Optional user bounds ``(lower, upper)`` on ``T`` (s), intersected with the admissible
+        range (see :meth:`admissible_impact_times`).
+    units, options
+        Units of the parameters and the formulation's named options (recorded in reports).
+    name
+        A label, e.g. ``"ronsse2010 g7"``.
+
+    Notes
+    -----
+    Expressions available to a user who extends the problem: ``problem.symbols.r``,
+    ``.r_dot``, ``.f``, ``.u``, ``.t``, ``.T``, ``.r_des``, ``.r_dot_des`` and
+    ``problem.symbols["<parameter>"]``.
+    """
+
+    symbols: Symbols
+    parameters: Mapping[str, float]
+    cost_terms: tuple[CostTerm, ...]
+    constraints: tuple[Constraint, ...] = ()
+    noise: NoiseReadings = field(default_factory=NoiseReadings)
+    impact_time_bounds: tuple[float, float] | None = None
+    units: Mapping[str, str] = field(default_factory=dict)
+    options: Mapping[str, Any] = field(default_factory=dict)
+    name: str = "cycle"
+
+    # ---------------------------------------------------------------- construction
+    def __post_init__(self) -> None:
+        params = {}
+        for k, v in dict(self.parameters).items():
+            params[k] = V.as_float(k, v)
+        object.__setattr__(self, "parameters", params)
+        object.__setattr__(self, "cost_terms", tuple(self.cost_terms))
+        object.__setattr__(self, "constraints", tuple(self.constraints))
+        missing = [k for k in self.symbols.names if k not in params]
+        if missing:
+            raise ProblemError("parameters", sorted(missing), "have no value",
+                               "pass a value for each parameter symbol")
+        unknown = [k for k in params if k not in self.symbols]
+        if unknown:
+            sym = self.symbols.extended(unknown)
+            object.__setattr__(self, "symbols", sym)
+        req = [k for k in REQUIRED_PARAMETERS if k not in params]
+        if req:
+            raise ProblemError("parameters", req, "are required",
+                               "; ".join(f"{k}: {REQUIRED_PARAMETERS[k]}" for k in req))
+        self._validate_values()
+        self._validate_terms()
+        self._validate_constraints()
+        self.admissible_impact_times()  # raises if empty
+
+    def _validate_values(self) -> None:
+        p = self.parameters
+        V.gravity(p["gravity"])
+        V.restitution(p["restitution"])
+        for k in _POSITIVE:
+            V.positive(k, p[k])
+        for k in _NONNEGATIVE:
+            V.nonnegative(k, p[k])
+        apex = p["target_apex"]
+        if not apex > p["racket_position"]:
+            raise ProblemError("target_apex", apex,
+                               f"must be above the racket (racket_position="
+                               f"{p['racket_position']!r})",
+                               "the ball must be sent up to a target above the impact")
+        if p["racket_position"] > p["ball_position"] + 1e-9:
+            raise ProblemError("racket_position", p["racket_position"],
+                               f"must not be above the ball (ball_position={p['ball_position']})")
+        if not p["lowest_impact_height"] < apex:
+            raise ProblemError("lowest_impact_height", p["lowest_impact_height"],
+                               f"must be below target_apex={apex}")
+        if self.impact_time_bounds is not None:
+            lo, hi = (V.as_float("impact_time_bounds", v) for v in self.impact_time_bounds)
+            if not lo < hi:
+                raise ProblemError("impact_time_bounds", self.impact_time_bounds,
+                                   "must be an increasing pair (lower, upper)")
+            if hi <= p["impact_duration"]:
+                raise ProblemError(
+                    "impact_time_bounds", self.impact_time_bounds,
+                    f"must end after the impact phase (impact_duration={p['impact_duration']} s)",
+                    "a cycle cannot be shorter than the impact phase",
+                )
+
+    def _allowed(self, kind: str) -> list[ca.SX]:
+        s = self.symbols
+        base = [s.x, s.t, s.T, s.target, s.p]
+        return base if kind == "terminal" else base + [s.u]
+
+    def _validate_terms(self) -> None:
+        names = [t.name for t in self.cost_terms]
+        dup = {n for n in names if names.count(n) > 1}
+        if dup:
+            raise ProblemError("cost_terms", sorted(dup), "names must be unique")
+        for term in self.cost_terms:
+            if term.kind not in ("terminal", "running"):
+                raise ProblemError(f"cost term {term.name!r} kind", term.kind,
+                                   "must be 'terminal' or 'running'")
+            expr = ca.SX(term.expr)
+            if expr.shape != (1, 1):
+                raise ProblemError(f"cost term {term.name!r}", expr.shape, "must be scalar")
+            if term.kind == "terminal" and ca.depends_on(expr, self.symbols.u):
+                raise ProblemError(f"cost term {term.name!r}", "depends on u",
+                                   "a terminal term is a function of the impact state only")
+            if isinstance(term.weight, str) and term.weight not in self.parameters:
+                raise ProblemError(f"cost term {term.name!r} weight", term.weight,
+                                   "names no parameter", "add it to the parameters")
+            self._check_free_symbols(f"cost term {term.name!r}", expr, "running")
+            w = self.evaluate(term.weight_expr(self.symbols))
+            if not (np.isfinite(w) and w >= 0):
+                raise ProblemError(f"weight of cost term {term.name!r}", w, "must be >= 0")
+
+    def _validate_constraints(self) -> None:
+        names = [c.name for c in self.constraints]
+        if len(set(names)) != len(names):
+            raise ProblemError("constraints", names, "names must be unique")
+        for c in self.constraints:
+            self._check_free_symbols(f"constraint {c.name!r}", ca.SX(c.expr), "running")
+            if not c.lower <= c.upper:
+                raise ProblemError(f"constraint {c.name!r} bounds", (c.lower, c.upper),
+                                   "lower must not exceed upper")
+            if c.kind not in ("path", "terminal"):
+                raise ProblemError(f"constraint {c.name!r} kind", c.kind,
+                                   "must be 'path' or 'terminal'")
+
+    def _check_free_symbols(self, what: str, expr: ca.SX, kind: str) -> None:
+        allowed = ca.vertcat(*[ca.vec(a) for a in self._allowed(kind)])
+        allowed_names = {allowed[i].name() for i in range(allowed.numel())}
+        stray = [s.name() for s in ca.symvar(expr) if s.name() not in allowed_names]
+        if stray:
+            raise ProblemError(what, stray, "uses symbols that are not part of the problem",
+                               "build expressions from problem.symbols")
+
+    # ---------------------------------------------------------------- numeric access
+    @property
+    def p(self) -> NDArray:
+        """Parameter values in :attr:`Symbols.names` order."""
+        return np.array([self.parameters[n] for n in self.symbols.names], dtype=float)
+
+    def __getitem__(self, name: str) -> float:
+        return self.parameters[name]
+
+    def evaluate(self, expr: ca.SX, **values: Any) -> Any:
+        """Evaluate an expression with the parameters bound; ``values`` binds other symbols
+        by name (``x``, ``u``, ``t``, ``T``, ``target``). Returns a float or an array."""
+        s = self.symbols
+        ins = [s.x, s.u, s.t, s.T, s.target, s.p]
+        f = ca.Function("eval", ins, [ca.SX(expr)], {"allow_free": True})
+        args = [values.get("x", np.zeros(3)), values.get("u", 0.0), values.get("t", 0.0),
+                values.get("T", 0.0), values.get("target", np.zeros(2)), self.p]
+        out = np.array(f(*args), dtype=float)
+        return float(out.squeeze()) if out.size == 1 else out.squeeze()
+
+    @property
+    def initial_state(self) -> NDArray:
+        """Racket state ``[r, r_dot, f]`` at the start of the cycle."""
+        p = self.parameters
+        return np.array([p["racket_position"], p["racket_velocity"], p["racket_force"]])
+
+    @property
+    def impact_duration(self) -> float:
+        """Duration of the impact phase (s)."""
+        return self.parameters["impact_duration"]
+
+    def ball_at(self, t: Any) -> tuple[NDArray, NDArray]:
+        """Ball position and velocity at times ``t`` after the last impact (Eq 1)."""
+        p = self.parameters
+        b, bd = ballmod.flight(np.asarray(t, dtype=float), p["ball_position"],
+                               p["ball_velocity"], p["gravity"])
+        return b, bd
+
+    def target_at(self, T: Any) -> NDArray:
+        """Impact target ``[r_des, r_dot_des]`` for impact times ``T`` (Eqs 1 and 6).
+
+        Returns an array of shape ``(2,)`` for scalar ``T`` or ``(2, len(T))``.
+        """
+        p = self.parameters
+        T = np.asarray(T, dtype=float)
+        b, bd = self.ball_at(T)
+        apex = p["target_apex"]
+        if np.any(b > apex + 1e-9 * (1.0 + abs(apex))):
+            raise ProblemError("T", T, "gives an impact above the target apex",
+                               "use admissible_impact_times()")
+        # round-off at the admissible bound may put b a few ulps above the apex
+        rd = ballmod.desired_racket_velocity(np.minimum(b, apex), bd, p["gravity"],
+                                             p["restitution"], apex)
+        return np.stack([b, rd])
+
+    def admissible_impact_times(self) -> tuple[float, float]:
+        """The range of impact times ``T`` the free-time search may use.
+
+        The *admissible range* is the ball's descending branch (after its apex, so the racket
+        never meets a rising ball — that short-``T`` spurious minimum of the cost is excluded),
+        below the target apex (Eq 6 needs ``b(T) <= b*_apex``), after the impact phase, and
+        above ``lowest_impact_height``; intersected with :attr:`impact_time_bounds`.
+
+        Raises
+        ------
+        ProblemError
+            If the range is empty.
+        """
+        p = self.parameters
+        g, b0, v0 = p["gravity"], p["ball_position"], p["ball_velocity"]
+        lo = max(v0 / g, 0.0, p["impact_duration"])
+        t_apex_target = ballmod.time_at_height(b0, v0, g, p["target_apex"], "descending")
+        if not math.isnan(t_apex_target):
+            lo = max(lo, t_apex_target)
+        hi = ballmod.time_at_height(b0, v0, g, p["lowest_impact_height"], "descending")
+        if math.isnan(hi):
+            hi = 0.0
+        if self.impact_time_bounds is not None:
+            lo = max(lo, float(self.impact_time_bounds[0]))
+            hi = min(hi, float(self.impact_time_bounds[1]))
+        if not hi > lo:
+            raise ProblemError(
+                "impact_time_bounds" if self.impact_time_bounds else "ball state",
+                self.impact_time_bounds or (b0, v0),
+                f"leave no admissible impact time (descending branch gives [{lo:.4g}, "
+                f"{hi:.4g}] s)",
+                "check the ball state, lowest_impact_height and impact_time_bounds",
+            )
+        return float(lo), float(hi)
+
+    # ---------------------------------------------------------------- symbolic access
+    def dynamics(self, phase: Literal["impact", "free"]) -> ca.SX:
+        """Right-hand side of the racket plant in ``phase`` (Eqs 8-9)."""
+        return racket_dynamics(self.symbols, phase)
+
+    @property
+    def signal_noise(self) -> ca.SX:
+        """Amplitude of the signal-dependent noise added to ``u`` (Eq 9): ``c * u``."""
+        return self.symbols["signal_noise"] * self.symbols.u[0]
+
+    @property
+    def target(self) -> ca.SX:
+        """``[r_des(T), r_dot_des(T)]`` in the symbols ``T`` and parameters (Eqs 1 and 6)."""
+        return impact_target(self.symbols)
+
+    def constraint_start(self, constraint: Constraint) -> float:
+        """The time (s) from which a path constraint holds, with ``"impact_phase"`` resolved."""
+        if constraint.start == "impact_phase":
+            return self.impact_duration
+        return float(constraint.start)
+
+    def term(self, name: str) -> CostTerm:
+        """The cost term called ``name``."""
+        for t in self.cost_terms:
+            if t.name == name:
+                return t
+        raise KeyError(f"no cost term {name!r}; terms are "
+                       f"{', '.join(t.name for t in self.cost_terms)}")
+
+    def terms(self, kind: str) -> tuple[CostTerm, ...]:
+        """The cost terms of one kind (``"terminal"`` or ``"running"``)."""
+        return tuple(t for t in self.cost_terms if t.kind == kind)
+
+    # ---------------------------------------------------------------- modified copies
+    def replace(self, **changes: Any) -> CycleProblem:
+        """A copy with dataclass fields replaced (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    def with_parameters(self, **values: float) -> CycleProblem:
+        """A copy with parameter values replaced or added, e.g. ``with_parameters(gravity=1.57)``.
+
+        The symbolic expressions are shared, so a backend that compiled the statement can
+        re-solve without rebuilding.
+        """
+        return self.replace(parameters={**self.parameters, **values})
+
+    def with_cost_term(self, term: CostTerm, **parameters: float) -> CycleProblem:
+        """A copy with ``term`` appended (``parameters`` adds the values it needs)."""
+        if any(t.name == term.name for t in self.cost_terms):
+            raise ProblemError("cost term", term.name, "already exists",
+                               "use with_weight() or without_cost_term() first")
+        return self.replace(cost_terms=(*self.cost_terms, term),
+                            parameters={**self.parameters, **parameters})
+
+    def without_cost_term(self, name: str) -> CycleProblem:
+        """A copy without the term called ``name``."""
+        self.term(name)
+        return self.replace(cost_terms=tuple(t for t in self.cost_terms if t.name != name))
+
+    def with_weight(self, name: str, weight: str | float | ca.SX) -> CycleProblem:
+        """A copy in which the term ``name`` has a new weight."""
+        self.term(name)
+        return self.replace(cost_terms=tuple(
+            dataclasses.replace(t, weight=weight) if t.name == name else t
+            for t in self.cost_terms))
+
+    def with_constraint(self, constraint: Constraint) -> CycleProblem:
+        """A copy with ``constraint`` added."""
+        return self.replace(constraints=(*self.constraints, constraint))
+
+    def with_impact_time_bounds(self, lower: float, upper: float) -> CycleProblem:
+        """A copy whose free-time search is restricted to ``[lower, upper]`` (s)."""
+        return self.replace(impact_time_bounds=(lower, upper))
+
+    def __repr__(self) -> str:
+        terms = ", ".join(t.name for t in self.cost_terms)
+        return (f"CycleProblem({self.name!r}, g={self.parameters['gravity']:g}, "
+                f"terms=[{terms}], constraints={len(self.constraints)})")
