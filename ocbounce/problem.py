@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -388,6 +388,9 @@ class CycleProblem:
         Units of the parameters and the formulation's named options (recorded in reports).
     name
         A label, e.g. ``"ronsse2010 g7"``.
+    plant
+        ``plant(symbols, phase) -> SX`` gives the right-hand side of the racket state in
+        ``phase`` (``"impact"`` or ``"free"``); default :func:`racket_dynamics` (Eqs 8-9).
 
     Notes
     -----
@@ -405,6 +408,7 @@ class CycleProblem:
     units: Mapping[str, str] = field(default_factory=dict)
     options: Mapping[str, Any] = field(default_factory=dict)
     name: str = "cycle"
+    plant: Callable[[Symbols, str], ca.SX] = racket_dynamics
 
     # ---------------------------------------------------------------- construction
     def __post_init__(self) -> None:
@@ -429,6 +433,8 @@ class CycleProblem:
         self._validate_values()
         self._validate_terms()
         self._validate_constraints()
+        for phase in ("impact", "free"):
+            self._check_free_symbols(f"plant ({phase} phase)", self.dynamics(phase), "running")
         self.admissible_impact_times()  # raises if empty
 
     def _validate_values(self) -> None:
@@ -604,8 +610,11 @@ class CycleProblem:
 
     # ---------------------------------------------------------------- symbolic access
     def dynamics(self, phase: Literal["impact", "free"]) -> ca.SX:
-        """Right-hand side of the racket plant in ``phase`` (Eqs 8-9)."""
-        return racket_dynamics(self.symbols, phase)
+        """Right-hand side of the racket plant in ``phase`` (Eqs 8-9 by default)."""
+        rhs = ca.SX(self.plant(self.symbols, phase))
+        if rhs.shape != (3, 1):
+            raise ProblemError("plant", rhs.shape, "must return a 3x1 right-hand side")
+        return rhs
 
     @property
     def signal_noise(self) -> ca.SX:

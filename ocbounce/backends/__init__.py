@@ -1,0 +1,22 @@
+"""Solver backends. Importing this package registers the built-in ones (``lqg`` first)."""
+
+from .base import (
+    Backend,
+    available_backends,
+    get_backend,
+    make_options,
+    register_backend,
+    registered_backends,
+)
+from .lqg import LQGBackend, LQGOptions
+
+__all__ = [
+    "Backend",
+    "register_backend",
+    "available_backends",
+    "registered_backends",
+    "get_backend",
+    "make_options",
+    "LQGBackend",
+    "LQGOptions",
+]

@@ -1,0 +1,544 @@
+r"""The ``lqg`` backend: finite-horizon LQG with signal-dependent noise and an exact free-time scan.
+
+The plant and the quadratic cost are derived from the symbolic statement
+(:func:`ocbounce.discretize.linear_quadratic`), discretized by zero-order hold on a grid of
+``dt`` (2 ms by default, as in the paper), and solved by the Riccati recursion of Todorov (2005)
+for control-multiplicative noise with a fully observed racket state (Eqs 10-11):
+
+.. math::
+    z_{t+1} = A z_t + B(u_t + c\,u_t\varepsilon_t),\quad
+    H_t = R + (1 + c^2) B^\top S_{t+1} B,\quad
+    L_t = H_t^{-1}(B^\top S_{t+1} A + N^\top),
+
+    S_t = Q + A^\top S_{t+1} A - (B^\top S_{t+1} A + N^\top)^\top L_t,\qquad u_t = -L_t z_t.
+
+**Free time.** The target enters as constant states and the plant is time-invariant after the
+impact phase, so the cost-to-go with *j* free steps remaining, :math:`S^{(j)}`, is the same for
+every horizon. One backward sweep gives :math:`S^{(j)}` for all *j*; the cost of the horizon
+:math:`T_N = N\,dt` is then :math:`Q(T_N) = z_0(T_N)^\top S_0^{(N)} z_0(T_N)`, where
+:math:`S_0^{(N)}` applies the ``impact_duration/dt`` impact-phase steps to
+:math:`S^{(N - n_{imp})}` and :math:`z_0(T_N)` holds the target of Eqs 1 and 6 for that
+impact time. Every grid horizon of the admissible range is evaluated and the global minimum
+taken (the paper's outer loop, done exactly); optional sub-grid refinement inserts one partial
+step of length :math:`\delta \in (0, dt)` right after the impact phase, which makes
+:math:`Q(T)` continuous in ``T``, and minimizes it with Brent's method between the grid
+neighbours of the minimum.
+
+**Expected cost.** With no additive noise, the expected cost of the optimal policy is
+:math:`z_0^\top S_0 z_0`. Optimal costs are ~1e-4 to 1e-6 while the entries of
+:math:`z_0 z_0^\top` are ~1e-2, so this quadratic form cancels digits; the reported
+:attr:`CycleSolution.cost` is instead the sum of the expected stage costs along the trajectory
+(exact policy evaluation, every term non-negative), and the quadratic form is kept in
+``extras["quadratic_form_cost"]`` as a check.
+"""
+
+from __future__ import annotations
+
+import math
+import time as _time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import minimize_scalar
+
+from ..discretize import (
+    AUGMENTED_STATE_NAMES,
+    N_Z,
+    DiscreteStep,
+    LinearQuadraticModel,
+    discretize,
+    impact_steps,
+    linear_quadratic,
+)
+from ..errors import ProblemError, UnsupportedProblem
+from ..problem import CycleProblem
+from ..solution import CycleSolution, Status
+from .base import Backend, register_backend
+
+__all__ = [
+    "LQGOptions",
+    "LQGBackend",
+    "riccati_step",
+    "backward_sweep",
+    "PolicyEvaluation",
+    "evaluate_policy",
+    "monte_carlo_cost",
+    "CycleGrid",
+]
+
+
+@dataclass(frozen=True)
+class LQGOptions:
+    """Options of the ``lqg`` backend.
+
+    Parameters
+    ----------
+    dt
+        Time step (s) of the zero-order-hold grid; must divide ``impact_duration``.
+    cost_discretization
+        ``"per_step"`` (default, the paper's method: each running term sampled at the step
+        start, times dt) or ``"exact"`` (integrated exactly over each step, Van Loan).
+    signal_noise
+        Include the signal-dependent noise (``c`` of Eq 10) in the recursion (default True);
+        False gives the deterministic finite-horizon LQR.
+    refine
+        Refine ``T*`` below the grid (default True).
+    refine_tol
+        Absolute tolerance of the refinement (s).
+    impact_time
+        Solve for this fixed impact time (s) instead of searching; with ``refine=False`` it is
+        rounded to the grid.
+    """
+
+    dt: float = 0.002
+    cost_discretization: Literal["per_step", "exact"] = "per_step"
+    signal_noise: bool = True
+    refine: bool = True
+    refine_tol: float = 1e-7
+    impact_time: float | None = None
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
+            raise ProblemError("dt", self.dt, "must be a positive, finite time step (s)")
+        if self.cost_discretization not in ("per_step", "exact"):
+            raise ProblemError("cost_discretization", self.cost_discretization,
+                               "must be 'per_step' or 'exact'")
+        if not (self.refine_tol > 0):
+            raise ProblemError("refine_tol", self.refine_tol, "must be > 0")
+        if self.impact_time is not None and not (
+                math.isfinite(self.impact_time) and self.impact_time > 0):
+            raise ProblemError("impact_time", self.impact_time, "must be a positive time (s)")
+
+
+# --------------------------------------------------------------------------------------------
+# Riccati recursion and policy evaluation (plain functions, reused by tests and benchmarks)
+# --------------------------------------------------------------------------------------------
+
+
+def riccati_step(S: NDArray, step: DiscreteStep) -> tuple[NDArray, NDArray, NDArray]:
+    """One backward step of the signal-dependent-noise Riccati recursion (Eqs 10-11).
+
+    Parameters
+    ----------
+    S
+        Cost-to-go ``S_{t+1}``, shape ``(..., 6, 6)`` (batched over leading axes).
+    step
+        The discrete step ``t``.
+
+    Returns
+    -------
+    (S_t, L_t, H_t)
+        ``S_t`` ``(..., 6, 6)``, the gain ``L_t`` ``(..., 1, 6)`` with ``u_t = -L_t z_t``, and
+        the curvature ``H_t`` ``(..., 1, 1)``.
+    """
+    A, B, W = step.A, step.B, step.W
+    Q, N, R = W[:N_Z, :N_Z], W[:N_Z, N_Z:], W[N_Z:, N_Z:]
+    SA = S @ A
+    SB = S @ B
+    H = R + (1.0 + step.kappa) * (B.T @ SB)
+    G = B.T @ SA + N.T
+    L = G / H if H.shape[-1] == 1 else np.linalg.solve(H, G)
+    S_prev = Q + A.T @ SA - np.swapaxes(G, -1, -2) @ L
+    S_prev = 0.5 * (S_prev + np.swapaxes(S_prev, -1, -2))
+    return S_prev, L, H
+
+
+def backward_sweep(step: DiscreteStep, S_terminal: NDArray, n: int) -> tuple[NDArray, NDArray]:
+    """``n`` backward steps of a time-invariant step from ``S_terminal``.
+
+    Returns
+    -------
+    (S, L)
+        ``S[j]`` is the cost-to-go with ``j`` steps remaining (``S[0] = S_terminal``), shape
+        ``(n+1, 6, 6)``; ``L[j]`` is the gain applied when ``j+1`` steps remain, ``(n, 1, 6)``.
+    """
+    S = np.empty((n + 1, N_Z, N_Z))
+    L = np.empty((n, 1, N_Z))
+    S[0] = S_terminal
+    for j in range(n):
+        S[j + 1], L[j], H = riccati_step(S[j], step)
+        if not H[0, 0] > 0:
+            raise _Singular(f"the Riccati curvature H={H[0, 0]:.3g} is not positive "
+                            f"{j + 1} steps before the impact (is the energy weight zero?)")
+    return S, L
+
+
+class _Singular(ArithmeticError):
+    pass
+
+
+@dataclass(frozen=True)
+class PolicyEvaluation:
+    """Exact first and second moments of a linear policy on a cycle, and its expected cost.
+
+    Attributes
+    ----------
+    mean
+        Mean augmented state, ``(n+1, 6)``.
+    cov
+        Covariance of the augmented state, ``(n+1, 6, 6)``.
+    inputs
+        Mean input, ``(n,)``.
+    expected_terms, nominal_terms
+        Expected cost and cost of the mean (noise-free) trajectory, by term.
+    """
+
+    mean: NDArray
+    cov: NDArray
+    inputs: NDArray
+    expected_terms: Mapping[str, float]
+    nominal_terms: Mapping[str, float]
+
+    @property
+    def expected_cost(self) -> float:
+        return float(sum(self.expected_terms.values()))
+
+    @property
+    def nominal_cost(self) -> float:
+        return float(sum(self.nominal_terms.values()))
+
+
+def evaluate_policy(
+    steps: Sequence[DiscreteStep],
+    gains: NDArray,
+    z0: NDArray,
+    terminal_terms: Mapping[str, NDArray],
+    estimate_cov: NDArray | None = None,
+) -> PolicyEvaluation:
+    r"""Exact policy evaluation of ``u_t = -L_t (z_t + e_t)`` by moment propagation.
+
+    .. math::
+        m_{t+1} = (A - BL)m_t,\quad
+        P_{t+1} = (A-BL)P_t(A-BL)^\top + BL\Sigma_eL^\top B^\top
+                  + \kappa\,B B^\top\,\mathbb E[u_t^2]
+
+    with :math:`\mathbb E[u_t^2] = L(P_t + m_tm_t^\top)L^\top + L\Sigma_eL^\top`. Each expected
+    stage cost is :math:`\operatorname{tr}(K^\top W K (P_t + m_tm_t^\top)) +
+    \operatorname{tr}(W_{uu} L\Sigma_e L^\top)` with :math:`K = [I; -L]`.
+
+    Parameters
+    ----------
+    steps
+        The cycle's discrete steps.
+    gains
+        ``(n, 1, 6)`` gains.
+    z0
+        Initial augmented state (deterministic).
+    terminal_terms
+        6x6 terminal weight of each terminal term.
+    estimate_cov
+        Optional 6x6 covariance of a state-estimate error ``e_t``, redrawn every step (the
+        internal target noise of Eq 12 acts on the target entries).
+    """
+    n = len(steps)
+    m = np.empty((n + 1, N_Z))
+    P = np.zeros((n + 1, N_Z, N_Z))
+    m[0] = z0
+    Se = np.zeros((N_Z, N_Z)) if estimate_cov is None else np.asarray(estimate_cov, float)
+    G = np.asarray(gains, float).reshape(n, 1, N_Z)
+    LSeL = np.einsum("tij,jk,tlk->t", G, Se, G)  # (n,)
+    for t, st in enumerate(steps):
+        L = G[t]
+        BL = st.B @ L
+        Acl = st.A - BL
+        Eu2 = (L @ (P[t] + np.outer(m[t], m[t])) @ L.T).item() + LSeL[t]
+        m[t + 1] = Acl @ m[t]
+        Pn = Acl @ P[t] @ Acl.T + BL @ Se @ BL.T + (st.kappa * Eu2) * (st.B @ st.B.T)
+        P[t + 1] = 0.5 * (Pn + Pn.T)
+    u = -np.einsum("tij,tj->t", G, m[:n])
+    # stage costs, vectorized over t:  [z; u] = K z - [0; L e],  K = [I; -L]
+    K = np.concatenate([np.broadcast_to(np.eye(N_Z), (n, N_Z, N_Z)), -G], axis=1)
+    M2 = P[:n] + np.einsum("ti,tj->tij", m[:n], m[:n])
+    zu = np.einsum("tij,tj->ti", K, m[:n])
+    names = list(steps[0].W_terms) if n else []
+    exp: dict[str, float] = {}
+    nom: dict[str, float] = {}
+    for k in names:
+        W = np.stack([st.W_terms[k] for st in steps])
+        KWK = np.einsum("tai,tab,tbj->tij", K, W, K)
+        nom[k] = float(np.einsum("ti,tij,tj->", zu, W, zu))
+        exp[k] = float(np.einsum("tij,tij->", KWK, M2) + np.dot(W[:, N_Z, N_Z], LSeL))
+    for k, Wf in terminal_terms.items():
+        nom[k] = float(m[n] @ Wf @ m[n])
+        exp[k] = nom[k] + float(np.sum(Wf * P[n]))
+    return PolicyEvaluation(mean=m, cov=P, inputs=u, expected_terms=exp, nominal_terms=nom)
+
+
+def monte_carlo_cost(
+    steps: Sequence[DiscreteStep],
+    gains: NDArray,
+    z0: NDArray,
+    terminal: NDArray,
+    n_samples: int,
+    rng: np.random.Generator | int | None = None,
+    estimate_cov: NDArray | None = None,
+) -> NDArray:
+    """Realized costs of ``n_samples`` noisy runs of the policy (Eq 10 noise), vectorized.
+
+    Returns
+    -------
+    ndarray
+        ``(n_samples,)`` costs; their mean estimates :func:`evaluate_policy`'s expected cost.
+    """
+    rng = np.random.default_rng(rng)
+    z = np.tile(np.asarray(z0, float), (n_samples, 1))
+    J = np.zeros(n_samples)
+    chol = None if estimate_cov is None else np.linalg.cholesky(
+        np.asarray(estimate_cov) + 1e-300 * np.eye(N_Z))
+    for t, st in enumerate(steps):
+        zhat = z if chol is None else z + rng.standard_normal(z.shape) @ chol.T
+        u = -(zhat @ gains[t].T)  # (n, 1)
+        zu = np.hstack([z, u])
+        J += np.einsum("ni,ij,nj->n", zu, st.W, zu)
+        eps = rng.standard_normal((n_samples, 1))
+        z = z @ st.A.T + (u + math.sqrt(st.kappa) * u * eps) @ st.B.T
+    J += np.einsum("ni,ij,nj->n", z, terminal, z)
+    return J
+
+
+# --------------------------------------------------------------------------------------------
+# The cycle on the grid
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CycleGrid:
+    """The discretized cycle: the impact-phase and free-phase steps on the grid.
+
+    Built by :meth:`LQGBackend.grid`; exposed so that other code (tests, benchmarks, the
+    simulation) works on exactly the backend's matrices.
+    """
+
+    model: LinearQuadraticModel
+    dt: float
+    n_impact: int
+    impact: DiscreteStep
+    free: DiscreteStep
+    cost_discretization: str
+    noise_scaling: str
+    include_noise: bool
+
+    def partial(self, h: float) -> DiscreteStep:
+        """A free-phase step of duration ``h`` (for sub-grid horizons)."""
+        return discretize(self.model, "free", h, cost=self.cost_discretization,
+                          noise_scaling=self.noise_scaling, dt=self.dt,
+                          include_noise=self.include_noise)
+
+    def steps(self, n_steps: int, partial: float = 0.0) -> list[DiscreteStep]:
+        """The step list of a horizon: impact phase, optional partial step, free steps."""
+        n_free = n_steps - self.n_impact
+        if n_free < 0:
+            raise ProblemError("horizon", n_steps * self.dt, "is shorter than the impact phase")
+        out = [self.impact] * self.n_impact
+        if partial > 0:
+            out.append(self.partial(partial))
+        return out + [self.free] * n_free
+
+
+def _split(T: float, dt: float, n_imp: int) -> tuple[int, float]:
+    """Impact time -> (whole grid steps, partial step) with the partial step after the impact
+    phase."""
+    n = (T - n_imp * dt) / dt
+    j = int(math.floor(n + 1e-9))
+    delta = T - (n_imp + j) * dt
+    if delta < 1e-12 * max(1.0, T):
+        delta = 0.0
+    return n_imp + j, delta
+
+
+@register_backend
+class LQGBackend(Backend):
+    """Finite-horizon LQG with signal-dependent noise (Todorov 2005) and an exact scan of T."""
+
+    name = "lqg"
+    requires = ("numpy", "scipy", "casadi")
+    Options = LQGOptions
+    description = ("finite-horizon LQG, signal-dependent noise, one Riccati sweep for every "
+                   "impact time on the grid")
+
+    def unsupported_reason(self, problem: CycleProblem, options: Any = None) -> str | None:
+        if problem.constraints:
+            names = ", ".join(c.name for c in problem.constraints)
+            return (f"it cannot honour constraints ({names}); use the 'osqp' or 'collocation' "
+                    "backend, or drop the constraints")
+        try:
+            linear_quadratic(problem)
+        except UnsupportedProblem as e:
+            return str(e)
+        return None
+
+    # ------------------------------------------------------------------ building blocks
+    def grid(self, problem: CycleProblem, options: LQGOptions | None = None) -> CycleGrid:
+        """Derive and discretize the problem on the backend's grid."""
+        o = options or LQGOptions()
+        model = linear_quadratic(problem)
+        n_imp = impact_steps(problem, o.dt)
+        kw = dict(cost=o.cost_discretization, noise_scaling=problem.noise.signal_noise_scaling,
+                  dt=o.dt, include_noise=o.signal_noise)
+        return CycleGrid(model=model, dt=o.dt, n_impact=n_imp,
+                         impact=discretize(model, "impact", o.dt, **kw),
+                         free=discretize(model, "free", o.dt, **kw),
+                         cost_discretization=o.cost_discretization,
+                         noise_scaling=problem.noise.signal_noise_scaling,
+                         include_noise=o.signal_noise)
+
+    @staticmethod
+    def initial_state(problem: CycleProblem, T: Any) -> NDArray:
+        """Augmented initial states ``[x0, target(T), 1]`` for impact times ``T``."""
+        T = np.atleast_1d(np.asarray(T, dtype=float))
+        tg = problem.target_at(T).reshape(2, -1)
+        z = np.empty((T.size, N_Z))
+        z[:, :3] = problem.initial_state
+        z[:, 3:5] = tg.T
+        z[:, 5] = 1.0
+        return z
+
+    # ------------------------------------------------------------------ solve
+    def _solve(self, problem: CycleProblem, o: LQGOptions, warm_start: Any) -> CycleSolution:
+        t0 = _time.perf_counter()
+        try:
+            grid = self.grid(problem, o)
+        except ProblemError:
+            raise
+        setup = _time.perf_counter() - t0
+        t1 = _time.perf_counter()
+        try:
+            sol = self._scan_and_evaluate(problem, o, grid)
+        except _Singular as e:
+            return self._failed(problem, str(e), setup, _time.perf_counter() - t1)
+        solve = _time.perf_counter() - t1
+        return _replace_times(sol, setup, solve)
+
+    def _failed(self, problem: CycleProblem, msg: str, setup: float,
+                solve: float) -> CycleSolution:
+        nan = float("nan")
+        return CycleSolution(
+            backend=self.name, status=Status.FAILED, message=msg, impact_time=nan, cost=nan,
+            cost_terms={t.name: nan for t in problem.cost_terms}, time=np.zeros(0),
+            states=np.zeros((3, 0)), inputs=np.zeros((1, 0)), setup_time=setup,
+            solve_time=solve, problem_name=problem.name)
+
+    def _scan_and_evaluate(self, problem: CycleProblem, o: LQGOptions,
+                           grid: CycleGrid) -> CycleSolution:
+        dt, n_imp = grid.dt, grid.n_impact
+        Wf = grid.model.terminal_total
+        lo, hi = problem.admissible_impact_times()
+        if o.impact_time is not None:
+            if o.impact_time <= problem.impact_duration:
+                raise ProblemError("impact_time", o.impact_time,
+                                   f"must be longer than the impact phase "
+                                   f"({problem.impact_duration} s)")
+            lo = hi = float(o.impact_time)
+            if not o.refine:
+                lo = hi = round(o.impact_time / dt) * dt
+        N_lo = max(int(math.ceil(lo / dt - 1e-9)), n_imp)
+        N_hi = int(math.floor(hi / dt + 1e-9))
+        fixed = o.impact_time is not None
+        if N_hi < N_lo and not (fixed and o.refine):
+            raise ProblemError("dt", dt, f"leaves no grid horizon in the admissible impact "
+                               f"times [{lo:.6g}, {hi:.6g}] s", "use a smaller dt")
+        # one sweep of the free phase serves every horizon
+        J = max(N_hi, N_lo) - n_imp + 1
+        S_free, L_free = backward_sweep(grid.free, Wf, J)
+        # the impact phase, batched over every horizon
+        S0 = S_free.copy()
+        for _ in range(n_imp):
+            S0, _, H = riccati_step(S0, grid.impact)
+            if not np.all(H > 0):
+                raise _Singular("the Riccati curvature is not positive in the impact phase")
+        Ns = np.arange(N_lo, N_hi + 1)
+        Ts = Ns * dt
+        if fixed:
+            q_grid = np.zeros(0)
+        else:
+            Z = self.initial_state(problem, Ts)
+            q_grid = np.einsum("ni,nij,nj->n", Z, S0[Ns - n_imp], Z)
+            if not np.all(np.isfinite(q_grid)):
+                raise _Singular("the cost-to-go is not finite on the grid")
+
+        def q_of(T: float) -> float:
+            N, delta = _split(T, dt, n_imp)
+            S = S_free[N - n_imp]
+            if delta > 0:
+                S, _, _ = riccati_step(S, grid.partial(delta))
+            for _ in range(n_imp):
+                S, _, _ = riccati_step(S, grid.impact)
+            z = self.initial_state(problem, T)[0]
+            return float(z @ S @ z)
+
+        on_bound = False
+        if fixed:
+            T_star = lo
+            k = None
+        else:
+            k = int(np.argmin(q_grid))
+            T_star = float(Ts[k])
+            on_bound = k in (0, len(Ts) - 1)
+            if o.refine:
+                a = max(Ts[k] - dt if k > 0 else lo, lo)
+                b = min(Ts[k] + dt if k < len(Ts) - 1 else hi, hi)
+                if b > a:
+                    res = minimize_scalar(q_of, bounds=(a, b), method="bounded",
+                                          options={"xatol": o.refine_tol})
+                    if res.success and res.fun <= q_grid[k]:
+                        T_star = float(res.x)
+                        on_bound = on_bound and (abs(T_star - a) < 2 * o.refine_tol
+                                                 or abs(T_star - b) < 2 * o.refine_tol)
+        # the optimal horizon: its steps and gains
+        N, delta = _split(T_star, dt, n_imp) if o.refine or fixed else (int(Ns[k]), 0.0)
+        n_free = N - n_imp
+        steps = grid.steps(N, delta)
+        gains = np.empty((len(steps), 1, N_Z))
+        # free steps use the sweep's gains: the free step at position i (of n_free) has
+        # n_free - i steps remaining
+        if n_free:
+            gains[len(steps) - n_free:] = L_free[:n_free][::-1]
+        S = S_free[n_free]
+        head = steps[: len(steps) - n_free]
+        for i in range(len(head) - 1, -1, -1):
+            S, gains[i], _ = riccati_step(S, head[i])
+        z0 = self.initial_state(problem, T_star)[0]
+        q_form = float(z0 @ S @ z0)
+        ev = evaluate_policy(steps, gains, z0, grid.model.terminal)
+        h = np.array([s.h for s in steps])
+        time = np.concatenate([[0.0], np.cumsum(h)])
+        cost = ev.expected_cost
+        ok = np.isfinite(cost) and np.all(np.isfinite(ev.mean))
+        status = Status.OPTIMAL if ok else Status.FAILED
+        msg = status.value
+        if on_bound:
+            msg += ("; the minimum lies on the bound of the admissible impact times "
+                    f"[{lo:.6g}, {hi:.6g}] s")
+        extras: dict[str, Any] = {
+            "gains": gains[:, 0, :],
+            "gain_labels": AUGMENTED_STATE_NAMES,
+            "target": z0[3:5].copy(),
+            "impact_times": Ts if not fixed else np.array([T_star]),
+            "cost_curve": q_grid if not fixed else np.array([q_form]),
+            "grid_impact_time": float(Ts[k]) if k is not None else float("nan"),
+            "admissible_impact_times": (lo, hi),
+            "on_bound": on_bound,
+            "quadratic_form_cost": q_form,
+            "nominal_cost": ev.nominal_cost,
+            "nominal_cost_terms": {k: ev.nominal_terms[k] for k in order},
+            "state_covariance": ev.cov[:, :3, :3],
+            "step_durations": h,
+            "dt": dt,
+            "n_impact_steps": n_imp,
+            "cost_discretization": o.cost_discretization,
+            "signal_noise_gain": grid.model.signal_noise_gain if o.signal_noise else 0.0,
+        }
+        order = [t.name for t in problem.cost_terms]
+        return CycleSolution(
+            backend=self.name, status=status, message=msg, impact_time=T_star, cost=cost,
+            cost_terms={k: ev.expected_terms[k] for k in order}, time=time, states=ev.mean[:, :3].T.copy(),
+            inputs=ev.inputs[None, :], extras=extras, problem_name=problem.name)
+
+
+def _replace_times(sol: CycleSolution, setup: float, solve: float) -> CycleSolution:
+    import dataclasses
+
+    return dataclasses.replace(sol, setup_time=setup, solve_time=solve)

@@ -1,0 +1,329 @@
+r"""Linear-quadratic data of a cycle problem and its zero-order-hold discretization.
+
+Shared by the grid backends (``lqg`` and ``osqp``), so that their differences are the solvers',
+never the data's.
+
+The *augmented state* is
+
+.. math:: z = [r, \dot r, f, r_{des}, \dot r_{des}, 1]^\top,
+
+the impact target entering as constant states (so one Riccati sweep serves every horizon) and
+the constant 1 carrying every affine term exactly (the rest position :math:`r_0` of Eq 7, an
+affine plant). A stage cost is :math:`[z; u]^\top W [z; u]` and the terminal cost
+:math:`z^\top W_f z`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Literal
+
+import casadi as ca
+import numpy as np
+import scipy.linalg as sla
+from numpy.typing import NDArray
+
+from .errors import ProblemError, UnsupportedProblem
+from .problem import CycleProblem
+
+__all__ = [
+    "AUGMENTED_STATE_NAMES",
+    "N_Z",
+    "LinearQuadraticModel",
+    "DiscreteStep",
+    "linear_quadratic",
+    "zoh",
+    "integrated_cost",
+    "discretize",
+    "impact_steps",
+]
+
+AUGMENTED_STATE_NAMES: tuple[str, ...] = ("r", "r_dot", "f", "r_des", "r_dot_des", "1")
+N_Z = 6
+_PHASES = ("impact", "free")
+
+
+@dataclass(frozen=True)
+class LinearQuadraticModel:
+    """The continuous-time linear-quadratic content of a :class:`CycleProblem`.
+
+    Attributes
+    ----------
+    A, B
+        ``phase -> (6x6, 6x1)`` continuous-time matrices on the augmented state.
+    running
+        ``term name -> 7x7`` weighted continuous-time stage weight on ``[z; u]``.
+    terminal
+        ``term name -> 6x6`` weighted terminal weight on ``z``.
+    signal_noise_gain
+        ``c`` such that the noise added to ``u`` is ``c * u * eps`` (Eqs 9-10).
+    """
+
+    A: Mapping[str, NDArray]
+    B: Mapping[str, NDArray]
+    running: Mapping[str, NDArray]
+    terminal: Mapping[str, NDArray]
+    signal_noise_gain: float
+
+    @property
+    def running_total(self) -> NDArray:
+        return sum(self.running.values(), np.zeros((N_Z + 1, N_Z + 1)))
+
+    @property
+    def terminal_total(self) -> NDArray:
+        return sum(self.terminal.values(), np.zeros((N_Z, N_Z)))
+
+
+# Compiled CasADi functions p -> matrices, one per symbolic statement (plant + terms), so a new
+# cycle with new numbers only evaluates them. The values keep the expressions alive, so the
+# ids in the key cannot be reused while the entry exists.
+_CACHE: dict[tuple, tuple[ca.Function, tuple[str, ...], tuple[str, ...], object]] = {}
+
+
+def _statement_key(problem: CycleProblem) -> tuple:
+    terms = tuple((t.name, t.kind, id(t.expr),
+                   t.weight if isinstance(t.weight, (str, float, int)) else id(t.weight))
+                  for t in problem.cost_terms)
+    return (id(problem.symbols), id(problem.plant), terms)
+
+
+def _quadratic_check(name: str, expr: ca.SX, v: ca.SX, forbidden: ca.SX) -> None:
+    if ca.depends_on(expr, forbidden):
+        raise UnsupportedProblem(
+            f"{name} depends on the time t or the impact time T explicitly; a time-varying "
+            "term breaks the single Riccati sweep. Express it through r_des/r_dot_des or use "
+            "the collocation backend.")
+    H = ca.hessian(expr, v)[0]
+    if ca.depends_on(H, v):
+        raise UnsupportedProblem(
+            f"{name} is not quadratic in the state and input (its Hessian varies); the LQ "
+            "backends need quadratic terms. Use the collocation backend for smooth "
+            "non-quadratic terms.")
+
+
+def _compile(problem: CycleProblem):
+    key = _statement_key(problem)
+    hit = _CACHE.get(key)
+    if hit is not None:
+        return hit
+    s = problem.symbols
+    w = ca.vertcat(s.x, s.target)  # 5 physical entries of z
+    v = ca.vertcat(w, s.u)  # 6
+    tT = ca.vertcat(s.t, s.T)
+    outs: list[ca.SX] = []
+
+    def lifted(expr: ca.SX, vars_: ca.SX, order: list[int]) -> ca.SX:
+        # expr = 1/2 v'Hv + g'v + c  ->  [v;1]' M [v;1] with M in the requested order
+        H = ca.hessian(expr, vars_)[0]
+        g = ca.substitute(ca.gradient(expr, vars_), vars_, ca.DM.zeros(vars_.shape))
+        c = ca.substitute(expr, vars_, ca.DM.zeros(vars_.shape))
+        n = vars_.numel()
+        M = ca.SX.zeros(n + 1, n + 1)
+        M[:n, :n] = 0.5 * ca.substitute(H, vars_, ca.DM.zeros(vars_.shape))
+        M[:n, n] = 0.5 * g
+        M[n, :n] = 0.5 * g.T
+        M[n, n] = c
+        return M[order, order]
+
+    # plant, per phase
+    for phase in _PHASES:
+        rhs = problem.dynamics(phase)
+        xu = ca.vertcat(s.x, s.u)
+        if ca.depends_on(rhs, tT) or ca.depends_on(rhs, s.target):
+            raise UnsupportedProblem(
+                f"the {phase}-phase plant depends on t, T or the target; the LQ backends need "
+                "a time-invariant linear plant.")
+        J = ca.jacobian(rhs, xu)
+        if ca.depends_on(J, xu):
+            raise UnsupportedProblem(
+                f"the {phase}-phase plant is non-linear in the racket state or input; the LQ "
+                "backends (lqg, osqp) need linear dynamics. Use the collocation backend.")
+        a0 = ca.substitute(rhs, xu, ca.DM.zeros(xu.shape))
+        A = ca.SX.zeros(N_Z, N_Z)
+        A[:3, :3] = J[:, :3]
+        A[:3, 5] = a0
+        B = ca.SX.zeros(N_Z, 1)
+        B[:3, 0] = J[:, 3]
+        outs += [A, B]
+    # order of [z; u] = (x0 x1 x2 t0 t1 one u) from v = (x0 x1 x2 t0 t1 u) + one
+    running_names, terminal_names = [], []
+    for term in problem.cost_terms:
+        e = term.weighted(s)
+        label = f"cost term {term.name!r}"
+        if term.kind == "running":
+            _quadratic_check(label, e, v, tT)
+            outs.append(lifted(e, v, [0, 1, 2, 3, 4, 6, 5]))
+            running_names.append(term.name)
+        else:
+            _quadratic_check(label, e, w, tT)
+            outs.append(lifted(e, w, [0, 1, 2, 3, 4, 5]))
+            terminal_names.append(term.name)
+    # signal-dependent noise: c * u, linear in u, independent of the state
+    sn = problem.signal_noise
+    if ca.depends_on(sn, ca.vertcat(s.x, s.target, tT)) or ca.depends_on(
+            ca.jacobian(sn, s.u), s.u):
+        raise UnsupportedProblem(
+            "the signal-dependent noise is not of the form c * u (Todorov 2005); lqg supports "
+            "control-multiplicative noise only.")
+    outs.append(ca.jacobian(sn, s.u))
+    fn = ca.Function("lq_data", [s.p], outs)
+    entry = (fn, tuple(running_names), tuple(terminal_names), problem.cost_terms)
+    if len(_CACHE) > 64:
+        _CACHE.clear()
+    _CACHE[key] = entry
+    return entry
+
+
+def linear_quadratic(problem: CycleProblem) -> LinearQuadraticModel:
+    """Derive the linear plant and quadratic cost from the symbolic statement.
+
+    Jacobians of the plant and Hessians of every cost term are taken with CasADi; a plant that
+    is not linear, or a term that is not quadratic (or depends on ``t``/``T`` explicitly), is
+    refused with :class:`~ocbounce.errors.UnsupportedProblem` naming it.
+    """
+    fn, running_names, terminal_names, _ = _compile(problem)
+    vals = [np.array(o, dtype=float) for o in fn(problem.p)]
+    A = {"impact": vals[0], "free": vals[2]}
+    B = {"impact": vals[1], "free": vals[3]}
+    k = 4
+    running, terminal = {}, {}
+    for term in problem.cost_terms:
+        M = 0.5 * (vals[k] + vals[k].T)
+        (running if term.kind == "running" else terminal)[term.name] = M
+        k += 1
+    c = float(vals[k].squeeze())
+    for name, M in {**running, **terminal}.items():
+        if not np.all(np.isfinite(M)):
+            raise ProblemError(f"cost term {name!r}", "non-finite coefficients",
+                               "check its parameters")
+        if np.min(np.linalg.eigvalsh(M)) < -1e-12 * max(1.0, np.abs(M).max()):
+            raise UnsupportedProblem(
+                f"cost term {name!r} is not convex (its quadratic form is indefinite); the LQ "
+                "backends need positive semidefinite terms.")
+    return LinearQuadraticModel(A=A, B=B, running=running, terminal=terminal,
+                                signal_noise_gain=c)
+
+
+def zoh(A: NDArray, B: NDArray, h: float) -> tuple[NDArray, NDArray]:
+    """Exact zero-order-hold discretization: ``(expm(A h), int_0^h expm(A s) ds B)``."""
+    n, m = B.shape
+    M = np.zeros((n + m, n + m))
+    M[:n, :n] = A
+    M[:n, n:] = B
+    E = sla.expm(M * h)
+    return E[:n, :n], E[:n, n:]
+
+
+def integrated_cost(A: NDArray, B: NDArray, W: NDArray, h: float) -> NDArray:
+    r"""Stage weight of the running cost integrated exactly over one ZOH step (Van Loan 1978).
+
+    .. math:: W_d = \int_0^h e^{F^\top s} W e^{F s} ds,\qquad
+        F = \begin{pmatrix} A & B \\ 0 & 0 \end{pmatrix}
+
+    so that :math:`[z_t; u_t]^\top W_d [z_t; u_t] = \int_0^h \ell(z(s), u_t) ds` exactly.
+    """
+    n, m = B.shape
+    k = n + m
+    F = np.zeros((k, k))
+    F[:n, :n] = A
+    F[:n, n:] = B
+    M = np.zeros((2 * k, 2 * k))
+    M[:k, :k] = -F.T
+    M[:k, k:] = W
+    M[k:, k:] = F
+    E = sla.expm(M * h)
+    Wd = E[k:, k:].T @ E[:k, k:]
+    return 0.5 * (Wd + Wd.T)
+
+
+@dataclass(frozen=True)
+class DiscreteStep:
+    """One discrete step of the cycle: ``z+ = A z + B (u + sqrt(kappa) u eps)``.
+
+    Attributes
+    ----------
+    A, B
+        6x6 and 6x1 ZOH matrices.
+    W
+        Total 7x7 stage weight on ``[z; u]``.
+    W_terms
+        Stage weight of each running term.
+    kappa
+        Variance factor of the signal-dependent noise in this step (``c^2`` for a full step
+        under the per-step reading of Eq 10).
+    h
+        Step duration (s).
+    """
+
+    A: NDArray
+    B: NDArray
+    W: NDArray
+    W_terms: Mapping[str, NDArray]
+    kappa: float
+    h: float
+
+
+def discretize(
+    model: LinearQuadraticModel,
+    phase: str,
+    h: float,
+    *,
+    cost: Literal["per_step", "exact"] = "per_step",
+    noise_scaling: Literal["per_step", "brownian"] = "per_step",
+    dt: float | None = None,
+    include_noise: bool = True,
+) -> DiscreteStep:
+    r"""Discretize one phase over a step of duration ``h``.
+
+    Parameters
+    ----------
+    model
+        From :func:`linear_quadratic`.
+    phase
+        ``"impact"`` or ``"free"``.
+    h
+        Step duration (s).
+    cost
+        ``"per_step"``: the running cost sampled at the step start, :math:`\ell(z_t,u_t)\,h`
+        (the paper's per-step sum); ``"exact"``: integrated over the step (Van Loan).
+    noise_scaling
+        ``"per_step"``: Eq 10 as written, variance ``c^2 u^2`` per step of the grid, scaled by
+        ``h/dt`` for a partial step; ``"brownian"``: a Brownian increment held over the step,
+        variance ``c^2 u^2 / h``.
+    dt
+        The grid step the per-step reading refers to (default ``h``).
+    include_noise
+        False sets ``kappa = 0`` (deterministic LQR).
+    """
+    if not (np.isfinite(h) and h > 0):
+        raise ProblemError("dt", h, "must be a positive, finite step (s)")
+    A, B = zoh(model.A[phase], model.B[phase], h)
+    if cost == "per_step":
+        W_terms = {k: W * h for k, W in model.running.items()}
+    elif cost == "exact":
+        W_terms = {k: integrated_cost(model.A[phase], model.B[phase], W, h)
+                   for k, W in model.running.items()}
+    else:
+        raise ProblemError("cost_discretization", cost, "must be 'per_step' or 'exact'")
+    W = sum(W_terms.values(), np.zeros((N_Z + 1, N_Z + 1)))
+    c2 = model.signal_noise_gain ** 2 if include_noise else 0.0
+    if noise_scaling == "per_step":
+        kappa = c2 * h / (dt or h)
+    elif noise_scaling == "brownian":
+        kappa = c2 / h
+    else:
+        raise ProblemError("signal_noise_scaling", noise_scaling,
+                           "must be 'per_step' or 'brownian'")
+    return DiscreteStep(A=A, B=B, W=W, W_terms=W_terms, kappa=kappa, h=h)
+
+
+def impact_steps(problem: CycleProblem, dt: float) -> int:
+    """Number of grid steps in the impact phase; ``impact_duration`` must be a multiple of
+    ``dt``."""
+    n = problem.impact_duration / dt
+    k = int(round(n))
+    if abs(n - k) > 1e-9 * max(1.0, n):
+        raise ProblemError("dt", dt, f"must divide impact_duration={problem.impact_duration} s "
+                           "into whole steps", "e.g. dt = 0.002, 0.001, 0.0025 or 0.005")
+    return k
