@@ -512,6 +512,7 @@ class LQGBackend(Backend):
         if on_bound:
             msg += ("; the minimum lies on the bound of the admissible impact times "
                     f"[{lo:.6g}, {hi:.6g}] s")
+        order = [t.name for t in problem.cost_terms]
         extras: dict[str, Any] = {
             "gains": gains[:, 0, :],
             "gain_labels": AUGMENTED_STATE_NAMES,
@@ -531,10 +532,10 @@ class LQGBackend(Backend):
             "cost_discretization": o.cost_discretization,
             "signal_noise_gain": grid.model.signal_noise_gain if o.signal_noise else 0.0,
         }
-        order = [t.name for t in problem.cost_terms]
         return CycleSolution(
             backend=self.name, status=status, message=msg, impact_time=T_star, cost=cost,
-            cost_terms={k: ev.expected_terms[k] for k in order}, time=time, states=ev.mean[:, :3].T.copy(),
+            cost_terms={k: ev.expected_terms[k] for k in order}, time=time,
+            states=ev.mean[:, :3].T.copy(),
             inputs=ev.inputs[None, :], extras=extras, problem_name=problem.name)
 
 
