@@ -140,7 +140,8 @@ def riccati_step(S: NDArray, step: DiscreteStep) -> tuple[NDArray, NDArray, NDAr
     SB = S @ B
     H = R + (1.0 + step.kappa) * (B.T @ SB)
     G = B.T @ SA + N.T
-    L = G / H if H.shape[-1] == 1 else np.linalg.solve(H, G)
+    with np.errstate(divide="ignore", invalid="ignore"):  # callers check H > 0
+        L = G / H if H.shape[-1] == 1 else np.linalg.solve(H, G)
     S_prev = Q + A.T @ SA - np.swapaxes(G, -1, -2) @ L
     S_prev = 0.5 * (S_prev + np.swapaxes(S_prev, -1, -2))
     return S_prev, L, H

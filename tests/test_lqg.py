@@ -1,0 +1,357 @@
+"""The lqg backend against independent computations.
+
+Tolerances: the scan and a separate recursion do the same floating-point work in a different
+order (relative 1e-10); brute-force least squares and the Riccati recursion agree to the
+conditioning of the stacked problem (~1e-9 in cost); Monte Carlo to 4 standard errors.
+"""
+
+import casadi as ca
+import control
+import numpy as np
+import pytest
+
+import ocbounce
+from formulations import ronsse2010 as R
+from ocbounce.backends.lqg import (
+    LQGBackend,
+    LQGOptions,
+    evaluate_policy,
+    monte_carlo_cost,
+    riccati_step,
+)
+from ocbounce.discretize import integrated_cost, linear_quadratic, zoh
+from ocbounce.errors import BackendNotFound, ProblemError, UnsupportedProblem
+from ocbounce.problem import CostTerm, bound
+from ocbounce.solution import Status
+
+CONDITIONS = ["g1", "g4", "g7"]
+
+
+def separate_recursion(grid, N, delta=0.0):
+    """S_0 of one horizon by its own backward recursion (how the paper's outer loop works)."""
+    steps = grid.steps(N, delta)
+    S = grid.model.terminal_total
+    gains = []
+    for st in reversed(steps):
+        S, L, _ = riccati_step(S, st)
+        gains.append(L)
+    return S, np.array(gains[::-1]), steps
+
+
+@pytest.mark.parametrize("cond", CONDITIONS)
+@pytest.mark.parametrize("cost", ["per_step", "exact"])
+def test_single_sweep_equals_separate_recursions(cond, cost):
+    p = R.build(cond)
+    be = LQGBackend()
+    sol = be.solve(p, cost_discretization=cost, refine=False)
+    grid = be.grid(p, LQGOptions(cost_discretization=cost))
+    Ts, q = sol.extras["impact_times"], sol.extras["cost_curve"]
+    idx = np.unique(np.r_[0, np.arange(0, len(Ts), max(1, len(Ts) // 12)), len(Ts) - 1])
+    for i in idx:
+        N = int(round(Ts[i] / grid.dt))
+        S, _, _ = separate_recursion(grid, N)
+        z = be.initial_state(p, Ts[i])[0]
+        assert z @ S @ z == pytest.approx(q[i], rel=1e-10)
+
+
+def test_free_time_takes_the_global_minimum_on_the_descending_branch(problem_g7):
+    sol = ocbounce.solve(problem_g7, "lqg", refine=False)
+    Ts, q = sol.extras["impact_times"], sol.extras["cost_curve"]
+    lo, hi = problem_g7.admissible_impact_times()
+    assert Ts[0] >= lo - 1e-12 and Ts[-1] <= hi + 1e-12
+    assert sol.impact_time == Ts[np.argmin(q)]
+    assert not sol.extras["on_bound"]
+    # near the steady-state period of Eq 5 (0.70 s at g7 for a 0.6 m drop)
+    assert 0.6 < sol.impact_time < 0.8
+    # refinement lowers the cost and stays within one grid step
+    ref = ocbounce.solve(problem_g7, "lqg", refine=True)
+    assert abs(ref.impact_time - sol.impact_time) <= 0.002
+    assert ref.extras["quadratic_form_cost"] <= sol.extras["quadratic_form_cost"]
+
+
+def test_the_rising_branch_holds_a_spurious_short_T_minimum(problem_g7):
+    # Q(T) on the rising branch (hitting the rising ball) has its own minimum; the admissible
+    # range of the free-time search excludes it.
+    be = LQGBackend()
+    apex = problem_g7["ball_velocity"] / problem_g7["gravity"]
+    Ts = np.arange(0.032, apex, 0.006)
+    q = np.array([be.solve(problem_g7, impact_time=T, refine=False).extras[
+        "quadratic_form_cost"] for T in Ts])
+    local_min = np.flatnonzero((q[1:-1] < q[:-2]) & (q[1:-1] < q[2:])) + 1
+    assert local_min.size >= 1, "expected a local minimum on the rising branch"
+    assert Ts[local_min[0]] < apex
+    sol = ocbounce.solve(problem_g7, "lqg")
+    assert sol.impact_time > apex
+
+
+def test_refined_cost_is_continuous_across_grid_points(problem_g4):
+    be = LQGBackend()
+    T = 1.8
+    q = [be.solve(problem_g4, impact_time=t).extras["quadratic_form_cost"]
+         for t in (T - 1e-9, T, T + 1e-9)]
+    assert q[0] == pytest.approx(q[1], rel=1e-7) and q[2] == pytest.approx(q[1], rel=1e-7)
+
+
+@pytest.fixture(scope="module")
+def problem_g4():
+    return R.build("g4")
+
+
+@pytest.mark.parametrize("cond", ["g4", "g7"])
+def test_c_zero_is_the_finite_horizon_lqr_of_brute_force_least_squares(cond):
+    p = R.build(cond, signal_noise=0.0)
+    be = LQGBackend()
+    sol = be.solve(p, refine=False)
+    grid = be.grid(p)
+    N = len(sol.inputs[0])
+    steps = grid.steps(N)
+    z0 = be.initial_state(p, sol.impact_time)[0]
+    # stack Z = Phi z0 + Gamma U and minimise the quadratic cost in U directly
+    nz = 6
+    Phi = np.zeros(((N + 1) * nz, nz))
+    Gam = np.zeros(((N + 1) * nz, N))
+    Phi[:nz] = np.eye(nz)
+    for t, st in enumerate(steps):
+        Phi[(t + 1) * nz:(t + 2) * nz] = st.A @ Phi[t * nz:(t + 1) * nz]
+        Gam[(t + 1) * nz:(t + 2) * nz] = st.A @ Gam[t * nz:(t + 1) * nz]
+        Gam[(t + 1) * nz:(t + 2) * nz, t] += st.B[:, 0]
+    Hs = np.zeros((N, N))
+    gs = np.zeros(N)
+    c0 = 0.0
+    for t, st in enumerate(steps):
+        Zt, Gt = Phi[t * nz:(t + 1) * nz] @ z0, Gam[t * nz:(t + 1) * nz]
+        E = np.zeros((nz + 1, N))
+        E[:nz] = Gt
+        E[nz, t] = 1.0
+        e0 = np.r_[Zt, 0.0]
+        Hs += E.T @ st.W @ E
+        gs += E.T @ st.W @ e0
+        c0 += e0 @ st.W @ e0
+    Wf = grid.model.terminal_total
+    ZN, GN = Phi[N * nz:] @ z0, Gam[N * nz:]
+    Hs += GN.T @ Wf @ GN
+    gs += GN.T @ Wf @ ZN
+    c0 += ZN @ Wf @ ZN
+    U = np.linalg.solve(Hs, -gs)
+    J = U @ Hs @ U + 2 * gs @ U + c0
+    assert sol.cost == pytest.approx(J, rel=1e-9)
+    np.testing.assert_allclose(sol.inputs[0], U, rtol=0, atol=1e-7 * np.abs(U).max())
+    assert sol.extras["nominal_cost"] == pytest.approx(sol.cost, rel=1e-12)  # no noise
+
+
+@pytest.mark.parametrize("cost", ["per_step", "exact"])
+def test_long_horizon_gains_tend_to_dlqr(cost):
+    # Far from the impact only the rest and energy terms act; on the racket states the gain
+    # tends to the infinite-horizon dlqr gain of the free-phase plant, the target gains to 0,
+    # and the constant-state gain to the offset -K r0 (Eq 7's r0 handled exactly).
+    p = R.build("g1", signal_noise=0.0, ball=(0.1, 6.0))
+    be = LQGBackend()
+    grid = be.grid(p, LQGOptions(cost_discretization=cost, signal_noise=False))
+    S = grid.model.terminal_total
+    for _ in range(6000):
+        S, L, _ = riccati_step(S, grid.free)
+    st = grid.free
+    Q, N, Rr = st.W[:3, :3], st.W[:3, 6:], st.W[6:, 6:]
+    K, _, _ = control.dlqr(st.A[:3, :3], st.B[:3], Q, Rr, N)
+    np.testing.assert_allclose(L[0, :3], K[0], rtol=1e-8)
+    assert np.abs(L[0, 3:5]).max() < 1e-8 * np.abs(K).max()
+    assert L[0, 5] == pytest.approx(-K[0, 0] * p["rest_position"], rel=1e-7)
+
+
+def test_zoh_matrices_match_control_c2d(problem_g7):
+    model = linear_quadratic(problem_g7)
+    for phase in ("impact", "free"):
+        A, B = model.A[phase][:3, :3], model.B[phase][:3]
+        sysd = control.c2d(control.ss(A, B, np.eye(3), np.zeros((3, 1))), 0.002, "zoh")
+        Ad, Bd = zoh(A, B, 0.002)
+        np.testing.assert_allclose(Ad, sysd.A, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(Bd, sysd.B, rtol=1e-12, atol=1e-16)
+
+
+def test_van_loan_cost_equals_fine_quadrature(problem_g7):
+    model = linear_quadratic(problem_g7)
+    A, B = model.A["free"], model.B["free"]
+    W = model.running_total
+    h = 0.002
+    Wd = integrated_cost(A, B, W, h)
+    rng = np.random.default_rng(0)
+    z, u = rng.standard_normal(6), rng.standard_normal()
+    z[5] = 1.0
+    # composite Simpson over 2000 sub-intervals of the exact ZOH trajectory
+    s = np.linspace(0, h, 2001)
+    vals = []
+    for si in s:
+        As, Bs = zoh(A, B, si) if si > 0 else (np.eye(6), np.zeros((6, 1)))
+        zs = As @ z + Bs[:, 0] * u
+        zu = np.r_[zs, u]
+        vals.append(zu @ W @ zu)
+    vals = np.array(vals)
+    simpson = h / 6000 * (vals[0] + vals[-1] + 4 * vals[1:-1:2].sum() + 2 * vals[2:-1:2].sum())
+    zu0 = np.r_[z, u]
+    assert zu0 @ Wd @ zu0 == pytest.approx(simpson, rel=1e-10)
+
+
+@pytest.mark.parametrize("cond", CONDITIONS)
+def test_expected_cost_quadratic_form_equals_policy_evaluation(cond):
+    sol = ocbounce.solve(R.build(cond))
+    # both are exact; they differ by round-off: the quadratic form cancels ~3 digits
+    assert sol.extras["quadratic_form_cost"] == pytest.approx(sol.cost, rel=1e-11)
+    assert sum(sol.cost_terms.values()) == pytest.approx(sol.cost, rel=1e-14)
+    assert sol.cost > sol.extras["nominal_cost"]  # the noise costs something
+
+
+def test_expected_cost_matches_monte_carlo(problem_g7):
+    be = LQGBackend()
+    sol = be.solve(problem_g7, refine=False)
+    grid = be.grid(problem_g7)
+    N = len(sol.inputs[0])
+    steps = grid.steps(N)
+    gains = sol.extras["gains"][:, None, :]
+    z0 = be.initial_state(problem_g7, sol.impact_time)[0]
+    J = monte_carlo_cost(steps, gains, z0, grid.model.terminal_total, 20000, rng=42)
+    se = J.std(ddof=1) / np.sqrt(J.size)
+    assert abs(J.mean() - sol.cost) < 4 * se
+    # the noise part is resolved, not just the deterministic part
+    assert (sol.cost - sol.extras["nominal_cost"]) > 10 * se
+
+
+def test_policy_evaluation_with_estimate_noise_matches_monte_carlo(problem_g7):
+    be = LQGBackend()
+    sol = be.solve(problem_g7, refine=False)
+    grid = be.grid(problem_g7)
+    steps = grid.steps(len(sol.inputs[0]))
+    gains = sol.extras["gains"][:, None, :]
+    z0 = be.initial_state(problem_g7, sol.impact_time)[0]
+    Se = np.zeros((6, 6))
+    Se[3, 3], Se[4, 4] = 0.03**2, 0.08**2  # Eq 12, n_pos and n_vel as SDs
+    ev = evaluate_policy(steps, gains, z0, grid.model.terminal, estimate_cov=Se)
+    J = monte_carlo_cost(steps, gains, z0, grid.model.terminal_total, 20000, rng=7,
+                         estimate_cov=Se)
+    se = J.std(ddof=1) / np.sqrt(J.size)
+    assert abs(J.mean() - ev.expected_cost) < 4 * se
+    assert ev.expected_cost > sol.cost
+
+
+@pytest.mark.parametrize("scale", [1e-3, 1e-2, 1e-1])
+def test_perturbing_the_gains_raises_the_expected_cost(problem_g7, scale):
+    be = LQGBackend()
+    sol = be.solve(problem_g7, refine=False)
+    grid = be.grid(problem_g7)
+    steps = grid.steps(len(sol.inputs[0]))
+    gains = sol.extras["gains"][:, None, :]
+    z0 = be.initial_state(problem_g7, sol.impact_time)[0]
+    base = evaluate_policy(steps, gains, z0, grid.model.terminal).expected_cost
+    assert base == pytest.approx(sol.cost, rel=1e-12)
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        d = rng.standard_normal(gains.shape) * scale * np.abs(gains).mean(axis=0)
+        pert = evaluate_policy(steps, gains + d, z0, grid.model.terminal).expected_cost
+        assert pert > base
+
+
+def test_lqg_solution_fields(problem_g7):
+    sol = ocbounce.solve(problem_g7)
+    n_t = len(sol.time)
+    assert sol.states.shape == (3, n_t) and sol.inputs.shape == (1, n_t - 1)
+    assert sol.time[0] == 0 and sol.time[-1] == pytest.approx(sol.impact_time, abs=1e-12)
+    assert sol.extras["gains"].shape == (n_t - 1, 6)
+    assert sol.success and sol.status is Status.OPTIMAL
+    np.testing.assert_allclose(sol.states[:, 0], problem_g7.initial_state)
+    # the racket arrives near the target (the terminal terms trade off against effort)
+    tgt = sol.extras["target"]
+    assert abs(sol.impact_state[0] - tgt[0]) < 5e-3 and abs(sol.impact_state[1] - tgt[1]) < 5e-3
+    assert set(sol.summary()) >= {"backend", "status", "impact_time", "cost", "cost_terms"}
+    df = sol.to_dataframe()
+    assert list(df.columns) == ["time", "r", "r_dot", "f", "u"] and len(df) == n_t
+
+
+# ------------------------------------------------------------------ refusals and bad input
+
+
+def test_lqg_refuses_constraints(problem_g7):
+    p = problem_g7.with_constraint(bound(problem_g7.symbols, "f", -1, 1))
+    with pytest.raises(UnsupportedProblem, match="constraints.*f_bounds"):
+        ocbounce.solve(p, "lqg")
+
+
+def test_lqg_refuses_a_non_quadratic_term_naming_it(problem_g7):
+    s = problem_g7.symbols
+    p = problem_g7.with_cost_term(CostTerm("effort4", "running", s.u[0] ** 4, 1.0))
+    with pytest.raises(UnsupportedProblem, match="'effort4' is not quadratic"):
+        ocbounce.solve(p, "lqg")
+    assert "effort4" in LQGBackend().unsupported_reason(p)
+
+
+def test_lqg_refuses_a_time_varying_term(problem_g7):
+    s = problem_g7.symbols
+    p = problem_g7.with_cost_term(CostTerm("late", "running", s.t * s.u[0] ** 2, 1.0))
+    with pytest.raises(UnsupportedProblem, match="'late' depends on the time"):
+        ocbounce.solve(p, "lqg")
+
+
+def test_lqg_refuses_a_nonlinear_plant(problem_g7):
+    from ocbounce.problem import racket_dynamics
+
+    def stiff(sym, phase):
+        return racket_dynamics(sym, phase) + ca.vertcat(0, -sym.r ** 3, 0)
+
+    p = problem_g7.replace(plant=stiff)
+    with pytest.raises(UnsupportedProblem, match="non-linear"):
+        ocbounce.solve(p, "lqg")
+
+
+def test_lqg_accepts_a_quadratic_extension_with_a_cross_term(problem_g7):
+    s = problem_g7.symbols
+    rate = (s.u[0] - s.f) / s["time_constant"]
+    p = problem_g7.with_cost_term(CostTerm("force_rate", "running", rate**2, "w_fr"),
+                                  w_fr=1e-6)
+    sol = ocbounce.solve(p, "lqg")
+    base = ocbounce.solve(problem_g7, "lqg")
+    assert sol.success and sol.cost_terms["force_rate"] > 0
+    assert sol.cost > base.cost
+
+
+def test_unknown_option_and_backend():
+    p = R.build()
+    with pytest.raises(TypeError, match="unknown option.*'dtt'.*valid options"):
+        ocbounce.solve(p, "lqg", dtt=0.001)
+    with pytest.raises(BackendNotFound, match="no backend named 'nope'.*lqg"):
+        ocbounce.solve(p, "nope")
+    assert "lqg" in ocbounce.available_backends()
+
+
+@pytest.mark.parametrize("dt", [0.004, 0.007, -0.002, float("nan")])
+def test_dt_that_does_not_divide_the_impact_phase_is_refused(dt):
+    with pytest.raises(ProblemError, match="dt"):
+        ocbounce.solve(R.build(), "lqg", dt=dt)
+
+
+def test_a_singular_problem_returns_a_failed_status():
+    p = R.build(w_energy=0.0, w_rest=0.0, w_position=0.0, w_velocity=0.0)
+    sol = ocbounce.solve(p, "lqg")
+    assert sol.status is Status.FAILED and not sol.success
+    assert np.isnan(sol.cost) and "curvature" in sol.message
+
+
+def test_fixed_impact_time_shorter_than_the_impact_phase_is_refused():
+    with pytest.raises(ProblemError, match="impact phase"):
+        ocbounce.solve(R.build(), "lqg", impact_time=0.02)
+
+
+@pytest.mark.parametrize("cost, order", [("exact", 2), ("per_step", 1)])
+def test_grid_refinement_converges_at_the_order_of_the_cost_rule(cost, order):
+    # Against a dt = 0.25 ms reference: the exactly integrated cost converges at second order
+    # in dt (ZOH input), the per-step (rectangle) rule at first order; halving dt divides the
+    # errors in T* and in the cost by ~2**order. Measured: exact 4.26 (T*) and 4.20 (cost),
+    # per-step 1.93 and 2.05.
+    p = R.build("g7", signal_noise=0.0)
+    ref = ocbounce.solve(p, "lqg", dt=0.00025, cost_discretization="exact")
+    err = {}
+    for dt in (0.002, 0.001):
+        s = ocbounce.solve(p, "lqg", dt=dt, cost_discretization=cost)
+        err[dt] = (abs(s.impact_time - ref.impact_time), abs(s.cost / ref.cost - 1))
+    for i in range(2):
+        ratio = err[0.002][i] / err[0.001][i]
+        assert 2**order * 0.85 < ratio < 2**order * 1.2, (i, ratio)
+    if cost == "exact":  # at the paper's 2 ms the exact rule is already within 2 us
+        assert err[0.002][0] < 2e-6 and err[0.002][1] < 3e-5
