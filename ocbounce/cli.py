@@ -1,0 +1,113 @@
+"""The ``ocbounce`` command line: thin commands over the public API."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import click
+
+from . import available_backends, registered_backends, solve
+from .backends import get_backend
+from .errors import OcbounceError
+
+
+def _parse_value(text: str) -> Any:
+    low = text.lower()
+    if low in ("true", "false"):
+        return low == "true"
+    if low in ("none", "null"):
+        return None
+    try:
+        return int(text)
+    except ValueError:
+        pass
+    try:
+        return float(text)
+    except ValueError:
+        return text
+
+
+def _key_values(pairs: tuple[str, ...], what: str) -> dict[str, Any]:
+    out = {}
+    for item in pairs:
+        if "=" not in item:
+            raise click.BadParameter(f"expected NAME=VALUE, got {item!r}", param_hint=what)
+        k, v = item.split("=", 1)
+        out[k.strip().replace("-", "_")] = _parse_value(v.strip())
+    return out
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="ocbounce")
+def main() -> None:
+    """Optimal control of the ball-bouncing task (Ronsse, Wei & Sternad 2010).
+
+    \b
+    Solve one cycle:        ocbounce solve --backend lqg --gravity 9.81
+    List the backends:      ocbounce backends
+    Each command has --help.
+    """
+
+
+@main.command("backends")
+def backends_cmd() -> None:
+    """List the registered solver backends and whether each can run here."""
+    avail = set(available_backends())
+    for name in registered_backends():
+        be = get_backend(name)
+        state = "available" if name in avail else f"missing {', '.join(be.missing())}"
+        click.echo(f"{name:12s} {state:12s} {be.description}")
+
+
+@main.command("solve")
+@click.option("--backend", "-b", default="lqg", show_default=True,
+              help="Solver backend (see `ocbounce backends`).")
+@click.option("--gravity", "-g", default="9.81", show_default=True,
+              help="Gravity in m/s^2, or a condition name g1..g7 (Table 1).")
+@click.option("--param", "-p", "params", multiple=True, metavar="NAME=VALUE",
+              help="Override a formulation parameter, e.g. -p signal_noise=0 (repeatable).")
+@click.option("--option", "-o", "options", multiple=True, metavar="NAME=VALUE",
+              help="Backend option, e.g. -o dt=0.001 -o cost_discretization=exact.")
+@click.option("--json", "as_json", is_flag=True,
+              help="Print one JSON object: backend, status, impact_time, cost, cost_terms.")
+@click.option("--trajectory", type=click.Path(dir_okay=False, path_type=Path),
+              help="Also write the optimal trajectory (time, r, r_dot, f, u) to this CSV.")
+def solve_cmd(backend: str, gravity: str, params: tuple[str, ...], options: tuple[str, ...],
+              as_json: bool, trajectory: Path | None) -> None:
+    """Solve one cycle of the ball-bouncing problem and report T* and the cost.
+
+    The cycle starts right after a steady-state impact of the paper's formulation
+    (formulations.ronsse2010.build); the backend chooses the impact time T* that minimizes the
+    cost of Eq 7.
+    """
+    from formulations import ronsse2010
+
+    try:
+        problem = ronsse2010.build(gravity, **_key_values(params, "--param"))
+        sol = solve(problem, backend, **_key_values(options, "--option"))
+    except (OcbounceError, TypeError) as e:
+        raise click.ClickException(str(e)) from e
+    if trajectory is not None:
+        sol.to_dataframe().to_csv(trajectory, index=False)
+    if as_json:
+        s = sol.summary()
+        click.echo(json.dumps({k: s[k] for k in ("backend", "status", "impact_time", "cost",
+                                                  "cost_terms", "success", "message")}))
+    else:
+        click.echo(f"problem      {problem.name}")
+        click.echo(f"backend      {sol.backend}")
+        click.echo(f"status       {sol.status.name.lower()}: {sol.message}")
+        click.echo(f"impact time  {sol.impact_time * 1e3:.3f} ms")
+        click.echo(f"cost         {sol.cost:.6e}")
+        for k, v in sol.cost_terms.items():
+            click.echo(f"  {k:22s} {v:.6e}")
+        click.echo(f"setup/solve  {sol.setup_time * 1e3:.1f} ms / {sol.solve_time * 1e3:.1f} ms")
+    if not sol.success:
+        sys.exit(2)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()
