@@ -9,6 +9,8 @@ import casadi as ca
 import control
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as hst
 
 import ocbounce
 from formulations import ronsse2010 as R
@@ -355,3 +357,26 @@ def test_grid_refinement_converges_at_the_order_of_the_cost_rule(cost, order):
         assert 2**order * 0.85 < ratio < 2**order * 1.2, (i, ratio)
     if cost == "exact":  # at the paper's 2 ms the exact rule is already within 2 us
         assert err[0.002][0] < 2e-6 and err[0.002][1] < 3e-5
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(g=hst.floats(0.5, 15.0), b=hst.floats(0.0, 0.5), v=hst.floats(-1.0, 5.0),
+       c=hst.floats(0.0, 2.0), rv=hst.floats(-1.0, 1.0))
+def test_no_nan_or_inf_leaks_from_a_valid_problem(g, b, v, c, rv):
+    try:
+        p = R.build(gravity=g, ball=(b, v), racket=(b, rv, 0.0), signal_noise=c)
+    except ProblemError as e:
+        assert "admissible" in str(e)
+        return
+    lo, hi = p.admissible_impact_times()
+    if hi - lo < 0.004:  # no grid horizon: a clear error, never a number
+        with pytest.raises(ProblemError, match="no grid horizon"):
+            ocbounce.solve(p, "lqg")
+        return
+    sol = ocbounce.solve(p, "lqg")
+    if sol.success:
+        assert np.isfinite(sol.cost) and np.all(np.isfinite(sol.states))
+        assert lo - 1e-9 <= sol.impact_time <= hi + 1e-9
+        assert all(np.isfinite(v) and v >= 0 for v in sol.cost_terms.values())
+    else:
+        assert np.isnan(sol.cost)
