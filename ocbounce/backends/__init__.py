@@ -8,6 +8,7 @@ from .base import (
     register_backend,
     registered_backends,
 )
+from .collocation import CollocationBackend, CollocationOptions  # noqa: I001 (order = preference)
 from .lqg import LQGBackend, LQGOptions
 
 __all__ = [
@@ -19,4 +20,6 @@ __all__ = [
     "make_options",
     "LQGBackend",
     "LQGOptions",
+    "CollocationBackend",
+    "CollocationOptions",
 ]

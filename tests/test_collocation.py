@@ -1,0 +1,182 @@
+"""The collocation backend: agreement with lqg, mesh convergence, initialization, statuses.
+
+Agreement (c = 0, the same continuous cost): lqg with the exactly integrated cost solves the
+ZOH-input version of the continuous problem, which at dt = 2 ms is within ~1.2 us (T*) and
+2e-5 (relative cost) of the continuous optimum (see test_lqg's convergence test); the
+collocation solution at its default mesh is within ~1e-7 s and 1e-6 of it.
+"""
+
+import numpy as np
+import pytest
+
+import ocbounce
+from formulations import ronsse2010 as R
+from ocbounce.backends.collocation import (
+    IPOPT_STATUS,
+    CollocationBackend,
+    collocation_coefficients,
+    quadrature_weights,
+)
+from ocbounce.errors import ProblemError, UnsupportedProblem
+from ocbounce.problem import CostTerm, bound, no_early_contact
+from ocbounce.solution import Status
+
+CONDITIONS = ["g1", "g4", "g7"]
+
+
+@pytest.fixture(scope="module")
+def backend():
+    return CollocationBackend()  # one instance: the NLPs are built once per mesh
+
+
+@pytest.mark.parametrize("cond", CONDITIONS)
+def test_agrees_with_the_lqg_scan(cond, backend):
+    p = R.build(cond, signal_noise=0.0)
+    grid = ocbounce.solve(p, "lqg", cost_discretization="exact", refine=False)
+    ref = ocbounce.solve(p, "lqg", cost_discretization="exact")
+    col = backend.solve(p)
+    assert col.status is Status.OPTIMAL, col.message
+    assert abs(col.impact_time - grid.impact_time) <= 0.002  # one grid step
+    assert abs(col.impact_time - ref.impact_time) <= 1e-4  # the refined T*: 0.1 ms
+    assert col.cost == pytest.approx(ref.cost, rel=5e-3)
+    # measured: |dT| ~1.2-1.4 us and |dJ/J| < 2e-5 -- the ZOH error of lqg at 2 ms
+    assert abs(col.impact_time - ref.impact_time) < 5e-6
+    assert col.cost == pytest.approx(ref.cost, rel=5e-5)
+    for k in col.cost_terms:
+        assert col.cost_terms[k] == pytest.approx(ref.cost_terms[k], rel=2e-3, abs=1e-9)
+    # trajectories at the collocation nodes, against lqg on a 0.5 ms grid (ZOH error ~1e-6)
+    fine = ocbounce.solve(p, "lqg", cost_discretization="exact", dt=0.0005)
+    xl = np.vstack([np.interp(col.time, fine.time, fine.states[i]) for i in range(3)])
+    dev = np.abs(col.states - xl).max(axis=1)
+    assert np.all(dev < [2e-6, 1e-5, 1e-5]), dev  # m, m/s, N
+
+
+@pytest.mark.parametrize("degree, steps", [(2, (0.01, 0.005, 0.0025)), (3, (0.01, 0.005))])
+def test_mesh_refinement_converges_at_order_2d_minus_1(degree, steps, backend):
+    # Radau collocation of degree d converges at order 2d - 1; halving the step divides the
+    # errors in T* and the cost by ~2**(2d-1) (measured: d=2 7.7-7.9, d=3 31).
+    p = R.build("g7", signal_noise=0.0)
+    ref = backend.solve(p, degree=4, step=0.0025)
+    errs = []
+    for h in steps:
+        s = backend.solve(p, degree=degree, step=h)
+        errs.append((abs(s.impact_time - ref.impact_time), abs(s.cost / ref.cost - 1)))
+    expected = 2 ** (2 * degree - 1)
+    for a, b in zip(errs[:-1], errs[1:], strict=True):
+        for i in range(2):
+            assert 0.65 * expected < a[i] / b[i] < 1.35 * expected, (a, b)
+
+
+@pytest.mark.parametrize("factor", [0.6, 0.8, 1.0, 1.2, 1.5])
+@pytest.mark.parametrize("cond", ["g1", "g7"])
+def test_default_bounds_reach_the_physical_minimum_from_any_guess(cond, factor, backend):
+    p = R.build(cond, signal_noise=0.0)
+    T_ss = R.steady_state(p["gravity"])["period"]
+    ref = backend.solve(p)
+    s = backend.solve(p, impact_time_guess=factor * T_ss)
+    assert s.success and s.impact_time == pytest.approx(ref.impact_time, abs=1e-7)
+    assert s.extras["iterations"] <= 30
+
+
+def test_wide_bounds_can_end_in_the_spurious_short_T_minimum(backend):
+    # with the rising branch admitted, an early guess converges to hitting the rising ball:
+    # the reason the default bounds are the descending branch
+    p = R.build("g7", signal_noise=0.0)
+    hi = p.admissible_impact_times()[1]
+    s = backend.solve(p, impact_time_guess=0.04, impact_time_bounds=(0.035, hi))
+    good = backend.solve(p)
+    assert s.impact_time < p["ball_velocity"] / p["gravity"]  # before the apex
+    assert s.cost > 10 * good.cost
+
+
+def test_warm_start_from_lqg_and_from_a_previous_cycle(backend):
+    p = R.build("g4", signal_noise=0.0)
+    cold = backend.solve(p)
+    lq = ocbounce.solve(p, "lqg", cost_discretization="exact")
+    w = backend.solve(p, warm_start=lq)
+    assert w.impact_time == pytest.approx(cold.impact_time, abs=1e-8)
+    p2 = p.with_parameters(ball_velocity=p["ball_velocity"] * 1.01)
+    w2 = backend.solve(p2, warm_start=cold)  # same mesh: primal and dual warm start
+    c2 = backend.solve(p2)
+    assert w2.impact_time == pytest.approx(c2.impact_time, abs=1e-8)
+    assert not c2.extras["built"]  # re-solved with new numbers, no rebuild
+
+
+def test_any_smooth_term_is_accepted(backend):
+    p = R.build("g7", signal_noise=0.0)
+    s = p.symbols
+    q = p.with_cost_term(CostTerm("effort4", "running", s.u[0] ** 4, "w4"), w4=1e-2)
+    with pytest.raises(UnsupportedProblem, match="effort4"):
+        ocbounce.solve(q, "lqg")
+    sol = backend.solve(q)
+    base = backend.solve(p)
+    assert sol.success and sol.cost_terms["effort4"] > 0
+    assert sol.cost > base.cost
+    # a local optimum in T: re-solving at fixed T* +- 5 ms costs more
+    for dT in (-0.005, 0.005):
+        T = sol.impact_time + dT
+        f = backend.solve(q, impact_time_bounds=(T - 1e-9, T + 1e-9), impact_time_guess=T)
+        assert f.cost > sol.cost
+
+
+def test_path_constraints_are_honoured(backend):
+    p = R.build("g7", signal_noise=0.0)
+    base = backend.solve(p)
+    fmax = 0.8 * np.abs(base.states[2]).max()
+    q = p.with_constraint(bound(p.symbols, "f", -fmax, fmax))
+    sol = backend.solve(q)
+    assert sol.success
+    assert np.abs(sol.extras["collocation_states"][2]).max() <= fmax * (1 + 1e-6)
+    assert sol.cost > base.cost
+    nc = p.with_constraint(no_early_contact(p.symbols, margin=0.0))
+    s2 = backend.solve(nc)
+    assert s2.success
+    t = s2.extras["collocation_time"]
+    b, _ = nc.ball_at(t)
+    mask = (t >= nc.impact_duration) & (t < s2.impact_time - 1e-9)
+    assert np.all(s2.extras["collocation_states"][0][mask] <= b[mask] + 1e-7)
+
+
+def test_statuses_are_mapped_and_failures_are_not_silent(backend):
+    p = R.build("g7", signal_noise=0.0)
+    s = backend.solve(p, max_iter=1)
+    assert s.status is Status.MAX_ITER and not s.success
+    assert "Maximum_Iterations_Exceeded" in s.message
+    # infeasible: the force must stay in an interval that cannot move the racket to the ball
+    q = p.with_constraint(bound(p.symbols, "f", 5.0, 6.0))
+    s = backend.solve(q)
+    assert not s.success and s.status in (Status.INFEASIBLE, Status.FAILED, Status.MAX_ITER)
+    assert "IPOPT" in s.message
+    assert IPOPT_STATUS["Solve_Succeeded"] is Status.OPTIMAL
+
+
+def test_noise_is_refused_unless_ignored(backend):
+    p = R.build("g7")
+    with pytest.raises(UnsupportedProblem, match="ignore_noise=True"):
+        backend.solve(p)
+    assert backend.solve(p, ignore_noise=True).success
+
+
+def test_bad_bounds_and_options_give_clear_errors(backend):
+    p = R.build("g7", signal_noise=0.0)
+    with pytest.raises(ProblemError, match="impact_time_bounds"):
+        backend.solve(p, impact_time_bounds=(0.0, 0.02))
+    with pytest.raises(ProblemError, match="degree"):
+        backend.solve(p, degree=0)
+    with pytest.raises(TypeError, match="unknown option"):
+        backend.solve(p, degre=3)
+
+
+def test_collocation_coefficients_integrate_and_differentiate_polynomials():
+    for scheme in ("radau", "legendre"):
+        for d in (1, 2, 3, 4):
+            tau, C, D, B = collocation_coefficients(d, scheme)
+            for k in range(d + 1):  # degree <= d: exact derivative and end value
+                vals = tau**k
+                assert vals @ D == pytest.approx(1.0)
+                np.testing.assert_allclose(vals @ C, k * tau ** max(k - 1, 0) * (k > 0),
+                                           atol=1e-10)
+            w = quadrature_weights(tau[1:])
+            exact_deg = 2 * d - 2 if scheme == "radau" else 2 * d - 1
+            for k in range(exact_deg + 1):
+                assert w @ tau[1:] ** k == pytest.approx(1 / (k + 1), rel=1e-12)
