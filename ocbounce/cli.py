@@ -20,6 +20,8 @@ def _parse_value(text: str) -> Any:
         return low == "true"
     if low in ("none", "null"):
         return None
+    if "," in text:
+        return tuple(_parse_value(t.strip()) for t in text.split(",") if t.strip())
     try:
         return int(text)
     except ValueError:

@@ -45,3 +45,15 @@ def test_help_and_backends():
     assert r.exit_code == 0 and "--backend" in r.output and "--json" in r.output
     r = CliRunner().invoke(main, ["backends"])
     assert r.exit_code == 0 and "lqg" in r.output and "available" in r.output
+
+
+def test_solve_with_the_collocation_backend():
+    r = CliRunner().invoke(main, ["solve", "--backend", "collocation", "-g", "9.81"])
+    assert r.exit_code != 0 and "ignore_noise" in r.output  # deterministic: refuses noise
+    r = CliRunner().invoke(main, ["solve", "--backend", "collocation", "-g", "9.81", "--json",
+                                  "-o", "ignore_noise=true", "-o",
+                                  "impact_time_bounds=0.4,0.75"])
+    assert r.exit_code == 0, r.output
+    out = json.loads(r.output)
+    assert out["backend"] == "collocation" and out["status"] == "optimal"
+    assert 0.6 < out["impact_time"] < 0.75

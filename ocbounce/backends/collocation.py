@@ -297,8 +297,21 @@ class _Transcription:
         ip = {"tol": o.tol, "max_iter": o.max_iter, "print_level": 0, "sb": "yes",
               "mu_strategy": "adaptive"}
         ip.update(dict(o.ipopt_options))
+        self._ipopt_user = dict(o.ipopt_options)
         self.solver = ca.nlpsol("colloc", "ipopt", nlp, {"ipopt": ip, "print_time": False})
+        self._nlp, self._ipopt = nlp, ip
+        self._warm_solver = None
         self.terms_fn = ca.Function("terms", [wv, p], [*run, *term_vals])
+
+    def warm_solver(self) -> ca.Function:
+        """The same NLP with IPOPT's primal-dual warm start (built on first use)."""
+        if self._warm_solver is None:
+            ip = {**self._ipopt, "warm_start_init_point": "yes", "mu_init": 1e-6,
+                  "warm_start_bound_push": 1e-9, "warm_start_mult_bound_push": 1e-9}
+            ip.update(self._ipopt_user)
+            self._warm_solver = ca.nlpsol("colloc_warm", "ipopt", self._nlp,
+                                          {"ipopt": ip, "print_time": False})
+        return self._warm_solver
 
     # time of interval starts and collocation points for a given T
     def times(self, T: float) -> tuple[NDArray, NDArray]:
@@ -483,18 +496,20 @@ class CollocationBackend(Backend):
             J0 = float(sum(np.array(tr.terms_fn(x0, pv), float).ravel()))
             scale = 1.0 / J0 if np.isfinite(J0) and J0 > 1e-12 else 1.0
         args = dict(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, p=np.r_[pv, scale])
+        solver = tr.solver
         if same_mesh and "nlp_lam_g" in warm_start.extras:
             args["lam_x0"] = warm_start.extras["nlp_lam_x"]
             args["lam_g0"] = warm_start.extras["nlp_lam_g"]
+            solver = tr.warm_solver()
         setup = _time.perf_counter() - t_setup
         t_solve = _time.perf_counter()
         try:
-            res = tr.solver(**args)
+            res = solver(**args)
         except RuntimeError as e:  # a hard failure inside IPOPT / CasADi
             return self._failed(problem, f"IPOPT raised: {e}", setup,
                                 _time.perf_counter() - t_solve)
         solve = _time.perf_counter() - t_solve
-        stats = tr.solver.stats()
+        stats = solver.stats()
         ret = str(stats.get("return_status", "unknown"))
         status = IPOPT_STATUS.get(ret, Status.FAILED)
         w = np.array(res["x"], float).ravel()
