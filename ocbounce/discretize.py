@@ -15,6 +15,7 @@ affine plant). A stage cost is :math:`[z; u]^\top W [z; u]` and the terminal cos
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Literal
@@ -37,6 +38,11 @@ __all__ = [
     "integrated_cost",
     "discretize",
     "impact_steps",
+    "CycleGrid",
+    "cycle_grid",
+    "split_horizon",
+    "augmented_initial_state",
+    "trajectory_cost_terms",
 ]
 
 AUGMENTED_STATE_NAMES: tuple[str, ...] = ("r", "r_dot", "f", "r_des", "r_dot_des", "1")
@@ -327,3 +333,101 @@ def impact_steps(problem: CycleProblem, dt: float) -> int:
         raise ProblemError("dt", dt, f"must divide impact_duration={problem.impact_duration} s "
                            "into whole steps", "e.g. dt = 0.002, 0.001, 0.0025 or 0.005")
     return k
+
+
+@dataclass(frozen=True)
+class CycleGrid:
+    """The discretized cycle: the impact-phase and free-phase steps on the grid.
+
+    Built by :func:`cycle_grid`; shared by the grid backends, so ``lqg`` and ``osqp`` (and the
+    tests, benchmarks and simulation) work on exactly the same matrices.
+    """
+
+    model: LinearQuadraticModel
+    dt: float
+    n_impact: int
+    impact: DiscreteStep
+    free: DiscreteStep
+    cost_discretization: str
+    noise_scaling: str
+    include_noise: bool
+
+    def partial(self, h: float) -> DiscreteStep:
+        """A free-phase step of duration ``h`` (for sub-grid horizons)."""
+        return discretize(self.model, "free", h, cost=self.cost_discretization,
+                          noise_scaling=self.noise_scaling, dt=self.dt,
+                          include_noise=self.include_noise)
+
+    def steps(self, n_steps: int, partial: float = 0.0) -> list[DiscreteStep]:
+        """The step list of a horizon: impact phase, optional partial step, free steps."""
+        n_free = n_steps - self.n_impact
+        if n_free < 0:
+            raise ProblemError("horizon", n_steps * self.dt, "is shorter than the impact phase")
+        out = [self.impact] * self.n_impact
+        if partial > 0:
+            out.append(self.partial(partial))
+        return out + [self.free] * n_free
+
+
+
+def cycle_grid(problem: CycleProblem, dt: float, *,
+               cost: Literal["per_step", "exact"] = "per_step",
+               include_noise: bool = True) -> CycleGrid:
+    """Derive the linear-quadratic data of ``problem`` and discretize both phases on ``dt``."""
+    model = linear_quadratic(problem)
+    n_imp = impact_steps(problem, dt)
+    kw = dict(cost=cost, noise_scaling=problem.noise.signal_noise_scaling, dt=dt,
+              include_noise=include_noise)
+    return CycleGrid(model=model, dt=dt, n_impact=n_imp,
+                     impact=discretize(model, "impact", dt, **kw),
+                     free=discretize(model, "free", dt, **kw),
+                     cost_discretization=cost,
+                     noise_scaling=problem.noise.signal_noise_scaling,
+                     include_noise=include_noise)
+
+
+def split_horizon(T: float, dt: float, n_impact: int) -> tuple[int, float]:
+    """Impact time -> (whole grid steps, partial step), the partial step placed right after the
+    impact phase."""
+    n = (T - n_impact * dt) / dt
+    j = int(math.floor(n + 1e-9))
+    delta = T - (n_impact + j) * dt
+    if delta < 1e-12 * max(1.0, T):
+        delta = 0.0
+    return n_impact + j, delta
+
+
+def augmented_initial_state(problem: CycleProblem, T) -> NDArray:
+    """Augmented initial states ``[x0, target(T), 1]`` for impact times ``T``, ``(n_T, 6)``."""
+    T = np.atleast_1d(np.asarray(T, dtype=float))
+    tg = problem.target_at(T).reshape(2, -1)
+    z = np.empty((T.size, N_Z))
+    z[:, :3] = problem.initial_state
+    z[:, 3:5] = tg.T
+    z[:, 5] = 1.0
+    return z
+
+
+def trajectory_cost_terms(steps, z: NDArray, u: NDArray,
+                          terminal_terms: Mapping[str, NDArray]) -> dict[str, float]:
+    """Cost by term of a deterministic trajectory on the grid.
+
+    Parameters
+    ----------
+    steps
+        The horizon's :class:`DiscreteStep` list (length ``n``).
+    z
+        Augmented states, ``(n + 1, 6)``.
+    u
+        Inputs, ``(n,)``.
+    terminal_terms
+        6x6 weight of each terminal term.
+    """
+    zu = np.hstack([z[:-1], np.asarray(u, float).reshape(-1, 1)])
+    out: dict[str, float] = {}
+    for k in (steps[0].W_terms if len(steps) else {}):
+        W = np.stack([st.W_terms[k] for st in steps])
+        out[k] = float(np.einsum("ti,tij,tj->", zu, W, zu))
+    for k, Wf in terminal_terms.items():
+        out[k] = float(z[-1] @ Wf @ z[-1])
+    return out

@@ -47,11 +47,12 @@ from scipy.optimize import minimize_scalar
 from ..discretize import (
     AUGMENTED_STATE_NAMES,
     N_Z,
+    CycleGrid,
     DiscreteStep,
-    LinearQuadraticModel,
-    discretize,
-    impact_steps,
+    augmented_initial_state,
+    cycle_grid,
     linear_quadratic,
+    split_horizon,
 )
 from ..errors import ProblemError, UnsupportedProblem
 from ..problem import CycleProblem
@@ -66,7 +67,6 @@ __all__ = [
     "PolicyEvaluation",
     "evaluate_policy",
     "monte_carlo_cost",
-    "CycleGrid",
 ]
 
 
@@ -305,51 +305,6 @@ def monte_carlo_cost(
 # --------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class CycleGrid:
-    """The discretized cycle: the impact-phase and free-phase steps on the grid.
-
-    Built by :meth:`LQGBackend.grid`; exposed so that other code (tests, benchmarks, the
-    simulation) works on exactly the backend's matrices.
-    """
-
-    model: LinearQuadraticModel
-    dt: float
-    n_impact: int
-    impact: DiscreteStep
-    free: DiscreteStep
-    cost_discretization: str
-    noise_scaling: str
-    include_noise: bool
-
-    def partial(self, h: float) -> DiscreteStep:
-        """A free-phase step of duration ``h`` (for sub-grid horizons)."""
-        return discretize(self.model, "free", h, cost=self.cost_discretization,
-                          noise_scaling=self.noise_scaling, dt=self.dt,
-                          include_noise=self.include_noise)
-
-    def steps(self, n_steps: int, partial: float = 0.0) -> list[DiscreteStep]:
-        """The step list of a horizon: impact phase, optional partial step, free steps."""
-        n_free = n_steps - self.n_impact
-        if n_free < 0:
-            raise ProblemError("horizon", n_steps * self.dt, "is shorter than the impact phase")
-        out = [self.impact] * self.n_impact
-        if partial > 0:
-            out.append(self.partial(partial))
-        return out + [self.free] * n_free
-
-
-def _split(T: float, dt: float, n_imp: int) -> tuple[int, float]:
-    """Impact time -> (whole grid steps, partial step) with the partial step after the impact
-    phase."""
-    n = (T - n_imp * dt) / dt
-    j = int(math.floor(n + 1e-9))
-    delta = T - (n_imp + j) * dt
-    if delta < 1e-12 * max(1.0, T):
-        delta = 0.0
-    return n_imp + j, delta
-
-
 @register_backend
 class LQGBackend(Backend):
     """Finite-horizon LQG with signal-dependent noise (Todorov 2005) and an exact scan of T."""
@@ -375,27 +330,13 @@ class LQGBackend(Backend):
     def grid(self, problem: CycleProblem, options: LQGOptions | None = None) -> CycleGrid:
         """Derive and discretize the problem on the backend's grid."""
         o = options or LQGOptions()
-        model = linear_quadratic(problem)
-        n_imp = impact_steps(problem, o.dt)
-        kw = dict(cost=o.cost_discretization, noise_scaling=problem.noise.signal_noise_scaling,
-                  dt=o.dt, include_noise=o.signal_noise)
-        return CycleGrid(model=model, dt=o.dt, n_impact=n_imp,
-                         impact=discretize(model, "impact", o.dt, **kw),
-                         free=discretize(model, "free", o.dt, **kw),
-                         cost_discretization=o.cost_discretization,
-                         noise_scaling=problem.noise.signal_noise_scaling,
-                         include_noise=o.signal_noise)
+        return cycle_grid(problem, o.dt, cost=o.cost_discretization,
+                          include_noise=o.signal_noise)
 
     @staticmethod
     def initial_state(problem: CycleProblem, T: Any) -> NDArray:
         """Augmented initial states ``[x0, target(T), 1]`` for impact times ``T``."""
-        T = np.atleast_1d(np.asarray(T, dtype=float))
-        tg = problem.target_at(T).reshape(2, -1)
-        z = np.empty((T.size, N_Z))
-        z[:, :3] = problem.initial_state
-        z[:, 3:5] = tg.T
-        z[:, 5] = 1.0
-        return z
+        return augmented_initial_state(problem, T)
 
     # ------------------------------------------------------------------ solve
     def _solve(self, problem: CycleProblem, o: LQGOptions, warm_start: Any) -> CycleSolution:
@@ -461,7 +402,7 @@ class LQGBackend(Backend):
                 raise _Singular("the cost-to-go is not finite on the grid")
 
         def q_of(T: float) -> float:
-            N, delta = _split(T, dt, n_imp)
+            N, delta = split_horizon(T, dt, n_imp)
             S = S_free[N - n_imp]
             if delta > 0:
                 S, _, _ = riccati_step(S, grid.partial(delta))
@@ -489,7 +430,7 @@ class LQGBackend(Backend):
                         on_bound = on_bound and (abs(T_star - a) < 2 * o.refine_tol
                                                  or abs(T_star - b) < 2 * o.refine_tol)
         # the optimal horizon: its steps and gains
-        N, delta = _split(T_star, dt, n_imp) if o.refine or fixed else (int(Ns[k]), 0.0)
+        N, delta = split_horizon(T_star, dt, n_imp) if o.refine or fixed else (int(Ns[k]), 0.0)
         n_free = N - n_imp
         steps = grid.steps(N, delta)
         gains = np.empty((len(steps), 1, N_Z))
