@@ -8,8 +8,13 @@ from .base import (
     register_backend,
     registered_backends,
 )
-from .collocation import CollocationBackend, CollocationOptions  # noqa: I001 (order = preference)
+
+# isort: off
+# import order = registry order = preference
 from .lqg import LQGBackend, LQGOptions
+from .collocation import CollocationBackend, CollocationOptions
+from .osqp import OSQPBackend, OSQPOptions, ShrinkingHorizonMPC
+# isort: on
 
 __all__ = [
     "Backend",
@@ -22,4 +27,7 @@ __all__ = [
     "LQGOptions",
     "CollocationBackend",
     "CollocationOptions",
+    "OSQPBackend",
+    "OSQPOptions",
+    "ShrinkingHorizonMPC",
 ]

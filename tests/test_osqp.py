@@ -1,0 +1,189 @@
+"""The osqp backend: an independent cvxpy model, agreement with lqg, constraints, MPC.
+
+Tolerances: unconstrained, c = 0, same grid and horizon, osqp and lqg solve the same LQ problem;
+with eps = 1e-10 they agree to ~1e-11 (measured), tested at 1e-8 (the issue asks 1e-6).
+"""
+
+import cvxpy as cp
+import numpy as np
+import pytest
+
+import ocbounce
+from formulations import ronsse2010 as R
+from ocbounce.backends.lqg import LQGBackend
+from ocbounce.backends.osqp import OSQPBackend, OSQPOptions, ShrinkingHorizonMPC, build_cycle_qp
+from ocbounce.discretize import cycle_grid
+from ocbounce.errors import UnsupportedProblem
+from ocbounce.problem import Constraint, bound, no_early_contact
+from ocbounce.reference import cvxpy_cycle_qp
+from ocbounce.solution import Status
+
+
+@pytest.mark.parametrize("cond", ["g4", "g7"])
+def test_matrices_and_solution_agree_with_an_independent_cvxpy_model(cond):
+    p = R.build(cond, signal_noise=0.0)
+    grid = cycle_grid(p, 0.002, include_noise=False)
+    N = int(round(0.95 * R.steady_state(p["gravity"])["period"] / 0.002))
+    qp = build_cycle_qp(p, grid, N)
+    prob, X, U = cvxpy_cycle_qp(p, grid, N)
+    # the matrices: objective and constraint residuals at random points
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        v = rng.standard_normal(qp.q.size)
+        Xv, Uv = qp.split(v)
+        X.value, U.value = Xv.T, Uv
+        assert qp.objective(v) == pytest.approx(prob.objective.value, rel=1e-12)
+        r = qp.A @ v
+        eq = np.concatenate([np.ravel(k.expr.value, order="C") for k in prob.constraints[1:]])
+        ours = (r - qp.l)[3:]  # dynamics rows
+        np.testing.assert_allclose(np.sort(np.abs(ours)), np.sort(np.abs(eq)), rtol=1e-10,
+                                   atol=1e-12)
+    # the solution: cvxpy + Clarabel against our OSQP solve
+    prob.solve(solver=cp.CLARABEL)
+    sol = OSQPBackend().solve(p, impact_time=N * 0.002, ignore_noise=True)
+    assert sol.cost == pytest.approx(prob.value, rel=1e-7)
+    np.testing.assert_allclose(sol.states, X.value.T, atol=1e-6)
+    np.testing.assert_allclose(sol.inputs[0], U.value, atol=1e-5 * np.abs(U.value).max())
+
+
+@pytest.mark.parametrize("cond", ["g1", "g4", "g7"])
+@pytest.mark.parametrize("cost", ["per_step", "exact"])
+def test_unconstrained_equals_lqg_on_the_same_grid(cond, cost):
+    p = R.build(cond, signal_noise=0.0)
+    lq = ocbounce.solve(p, "lqg", refine=False, cost_discretization=cost)
+    qp = ocbounce.solve(p, "osqp", cost_discretization=cost)
+    assert qp.status is Status.OPTIMAL
+    assert qp.impact_time == pytest.approx(lq.impact_time, abs=1e-12)  # same grid T*
+    assert qp.cost == pytest.approx(lq.cost, rel=1e-8)
+    scale = np.abs(lq.states).max(axis=1, keepdims=True)
+    assert np.all(np.abs(qp.states - lq.states) <= 1e-8 * scale)
+    np.testing.assert_allclose(qp.inputs, lq.inputs, atol=1e-8 * np.abs(lq.inputs).max())
+    for k, v in lq.cost_terms.items():
+        assert qp.cost_terms[k] == pytest.approx(v, rel=1e-6, abs=1e-14)
+
+
+def test_coarse_to_fine_search_equals_the_exhaustive_search():
+    p = R.build("g7", signal_noise=0.0)
+    a = ocbounce.solve(p, "osqp")
+    b = ocbounce.solve(p, "osqp", search="exhaustive")
+    assert a.impact_time == b.impact_time and a.cost == pytest.approx(b.cost, rel=1e-9)
+    assert a.extras["n_qp"] < b.extras["n_qp"] / 3
+    # exhaustive evaluates every grid horizon of the admissible range: the lqg scan's curve
+    lq = ocbounce.solve(p, "lqg", refine=False)
+    np.testing.assert_allclose(b.extras["impact_times"], lq.extras["impact_times"])
+    np.testing.assert_allclose(b.extras["cost_curve"], lq.extras["cost_curve"], rtol=1e-7)
+
+
+def test_force_bound_is_honoured_and_costs_something():
+    p = R.build("g7", signal_noise=0.0)
+    free = ocbounce.solve(p, "osqp")
+    fmax = 0.8 * np.abs(free.states[2]).max()
+    q = p.with_constraint(bound(p.symbols, "f", -fmax, fmax))
+    with pytest.raises(UnsupportedProblem, match="constraints"):
+        ocbounce.solve(q, "lqg")
+    sol = ocbounce.solve(q, "osqp")
+    assert sol.success
+    assert np.abs(sol.states[2]).max() <= fmax * (1 + 1e-7)
+    assert sol.cost > free.cost
+    assert np.abs(sol.extras["constraint_duals"]["f_bounds"]).max() > 0
+    # and it agrees with collocation's constrained optimum in T* to within a grid step
+    col = ocbounce.solve(q, "collocation")
+    assert abs(col.impact_time - sol.impact_time) < 0.004
+
+
+def test_no_early_contact_is_inactive_at_the_paper_optimum_and_enforced_when_tight():
+    p = R.build("g7", signal_noise=0.0)
+    free = ocbounce.solve(p, "osqp")
+    t = free.time
+    b, _ = p.ball_at(t)
+    before = (t >= p.impact_duration) & (t < free.impact_time - 1e-12)
+    # the unconstrained optimum stays below the ball (measured: by >= 8.9 mm at g7)
+    assert np.all(free.states[0][before] < b[before])
+    nc = p.with_constraint(no_early_contact(p.symbols, margin=0.0))
+    s0 = ocbounce.solve(nc, "osqp")
+    assert s0.cost == pytest.approx(free.cost, rel=1e-7)
+    # a 2 cm clearance is active: it is honoured and costs more
+    nc2 = p.with_constraint(no_early_contact(p.symbols, margin=0.02))
+    s2 = ocbounce.solve(nc2, "osqp")
+    assert s2.success and s2.cost > free.cost
+    t2 = s2.time
+    b2, _ = nc2.ball_at(t2)
+    m2 = (t2 >= nc2.impact_duration) & (t2 < s2.impact_time - 1e-12)
+    assert np.all(s2.states[0][m2] <= b2[m2] - 0.02 + 1e-7)
+
+
+def test_infeasible_constraints_give_an_infeasible_status_not_an_exception():
+    p = R.build("g7", signal_noise=0.0)
+    q = p.with_constraint(bound(p.symbols, "f", 5.0, 6.0))  # f(0) = 0 is outside
+    sol = ocbounce.solve(q, "osqp", impact_time=0.7)
+    assert sol.status is Status.INFEASIBLE and not sol.success
+    assert "infeasible" in sol.message and np.isnan(sol.cost)
+
+
+def test_iteration_limit_is_reported():
+    p = R.build("g7", signal_noise=0.0)
+    sol = ocbounce.solve(p, "osqp", impact_time=0.7, max_iter=3)
+    assert sol.status is Status.MAX_ITER and not sol.success
+
+
+def test_refusals():
+    p = R.build("g7")
+    with pytest.raises(UnsupportedProblem, match="ignore_noise=True"):
+        ocbounce.solve(p, "osqp")
+    q = R.build("g7", signal_noise=0.0)
+    s = q.symbols
+    bad = q.with_constraint(Constraint("round", s.r**2 + s.r_dot**2, upper=4.0))
+    with pytest.raises(UnsupportedProblem, match="'round' is not affine"):
+        ocbounce.solve(bad, "osqp")
+
+
+def test_mpc_without_disturbance_reproduces_the_plan():
+    p = R.build("g7", signal_noise=0.0)
+    sol = ocbounce.solve(p, "osqp")
+    mpc = ShrinkingHorizonMPC(p, sol.impact_time, resolve_every=25)
+    grid = cycle_grid(p, 0.002, include_noise=False)
+    steps = grid.steps(mpc.n_steps)
+    z = np.r_[p.initial_state, sol.extras["target"], 1.0]
+    us = []
+    for k, st in enumerate(steps):
+        u = mpc.control(k, z[:3])
+        us.append(u)
+        z = st.A @ z + st.B[:, 0] * u
+    np.testing.assert_allclose(us, sol.inputs[0], atol=1e-8 * np.abs(sol.inputs).max())
+    assert len(mpc.iterations) == 1 + (mpc.n_steps - 1) // 25
+
+
+def test_mpc_after_a_disturbance_equals_the_riccati_feedback():
+    # From a disturbed state at step k, the shrinking-horizon QP is the tail LQ problem whose
+    # solution is the time-varying LQR feedback u_k = -L_k z_k (c = 0).
+    p = R.build("g4", signal_noise=0.0)
+    lq = LQGBackend().solve(p, refine=False)
+    mpc = ShrinkingHorizonMPC(p, lq.impact_time, resolve_every=1)
+    steps = cycle_grid(p, 0.002, include_noise=False).steps(mpc.n_steps)
+    L = lq.extras["gains"]
+    c = np.r_[lq.extras["target"], 1.0]
+    z = np.r_[p.initial_state, c[:2], 1.0]
+    rng = np.random.default_rng(5)
+    for k, st in enumerate(steps[:200]):
+        if k in (20, 80, 150):
+            z[:3] += rng.standard_normal(3) * [0.01, 0.05, 0.05]
+        u = mpc.control(k, z[:3])
+        assert u == pytest.approx(-(L[k] @ z), abs=1e-7 * max(1.0, abs(u)))
+        z = st.A @ z + st.B[:, 0] * u
+
+
+def test_warm_started_mpc_needs_no_more_iterations_than_cold():
+    p = R.build("g7", signal_noise=0.0)
+    T = ocbounce.solve(p, "osqp").impact_time
+    runs = {}
+    for warm in (True, False):
+        mpc = ShrinkingHorizonMPC(p, T, OSQPOptions(ignore_noise=True), resolve_every=10,
+                                  warm=warm)
+        steps = cycle_grid(p, 0.002, include_noise=False).steps(mpc.n_steps)
+        z = np.r_[p.initial_state, p.target_at(T), 1.0]
+        rng = np.random.default_rng(0)
+        for k, st in enumerate(steps):
+            u = mpc.control(k, z[:3])
+            z = st.A @ z + st.B[:, 0] * u * (1 + 0.3 * rng.standard_normal())
+        runs[warm] = np.mean(mpc.iterations[1:])
+    assert runs[True] <= runs[False]
