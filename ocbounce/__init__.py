@@ -45,8 +45,19 @@ def solve(problem: CycleProblem, backend: str | Backend | type[Backend] = "lqg",
     return get_backend(backend).solve(problem, warm_start=warm_start, **options)
 
 
+def simulate(*args, **kwargs):
+    """Simulate the two-layer controller over many impacts.
+
+    See :func:`ocbounce.simulation.simulate` (imported on first use: it compiles its loop).
+    """
+    from .simulation import simulate as _simulate
+
+    return _simulate(*args, **kwargs)
+
+
 __all__ = [
     "solve",
+    "simulate",
     "available_backends",
     "registered_backends",
     "get_backend",

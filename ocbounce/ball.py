@@ -29,6 +29,7 @@ __all__ = [
     "steady_period",
     "steady_drop",
     "desired_racket_velocity",
+    "impact_target",
     "vhe_gain_optimal",
     "time_at_height",
     "impact_map",
@@ -180,6 +181,39 @@ def desired_racket_velocity(
     return (restitution * velocity_before + _sqrt(2.0 * g * (target_apex - position))) / (
         1.0 + restitution
     )
+
+
+def impact_target(T: Any, position: Any, velocity: Any, g: Any, restitution: Any,
+                  target_apex: Any) -> tuple[Any, Any]:
+    r"""The racket state to reach at an impact ``T`` after the last one (Eqs 1 and 6).
+
+    .. math::
+        r_{des}(T) = b(T),\qquad
+        \dot r_{des}(T) = \frac{\alpha\dot b^-(T) + \sqrt{2g(b^*_{apex} - b(T))}}{1+\alpha}
+
+    Parameters
+    ----------
+    T
+        Impact time(s) after the last impact (s).
+    position, velocity
+        Ball state just after the last impact.
+    g, restitution, target_apex
+        Gravity, coefficient of restitution, target apex height.
+
+    Returns
+    -------
+    (r_des, r_dot_des)
+    """
+    b, b_dot = flight(T, position, velocity, g)
+    if not V.is_symbolic(T, position, velocity, g, target_apex):
+        apex_ = np.asarray(target_apex, dtype=float)
+        if np.any(np.asarray(b) > apex_ + 1e-9 * (1.0 + np.abs(apex_))):
+            raise ProblemError("T", T, "gives an impact above the target apex",
+                               "use the admissible impact times (descending branch)")
+        b_eq6 = np.minimum(b, apex_)  # round-off at the admissible bound
+    else:
+        b_eq6 = b
+    return b, desired_racket_velocity(b_eq6, b_dot, g, restitution, target_apex)
 
 
 def vhe_gain_optimal(g: Any, restitution: Any, drop: Any) -> Any:

@@ -47,6 +47,7 @@ __all__ = [
     "paper_cost_terms",
     "no_early_contact",
     "bound",
+    "admissible_range",
 ]
 
 STATE_NAMES: tuple[str, ...] = ("r", "r_dot", "f")
@@ -299,9 +300,8 @@ def impact_target(sym: Symbols) -> ca.SX:
         r_{des}(T) = b(T),\qquad
         \dot r_{des}(T) = \frac{\alpha\dot b^-(T) + \sqrt{2g(b^*_{apex} - b(T))}}{1+\alpha}
     """
-    g, a = sym["gravity"], sym["restitution"]
-    b, b_dot = ballmod.flight(sym.T, sym["ball_position"], sym["ball_velocity"], g)
-    r_dot_des = ballmod.desired_racket_velocity(b, b_dot, g, a, sym["target_apex"])
+    b, r_dot_des = ballmod.impact_target(sym.T, sym["ball_position"], sym["ball_velocity"],
+                                         sym["gravity"], sym["restitution"], sym["target_apex"])
     return ca.vertcat(b, r_dot_des)
 
 
@@ -354,6 +354,38 @@ def bound(sym: Symbols, variable: str, lower: float = -math.inf, upper: float = 
     """A bound on a state or input along the cycle, e.g. ``bound(sym, "f", -5, 5)``."""
     return Constraint(name or f"{variable}_bounds", sym[variable], lower=lower, upper=upper,
                       kind="path", description=f"{lower:g} <= {variable} <= {upper:g}")
+
+
+def admissible_range(ball_position: float, ball_velocity: float, gravity: float,
+                     target_apex: float, lowest_impact_height: float, min_time: float = 0.0,
+                     bounds: tuple[float, float] | None = None) -> tuple[float, float]:
+    """Admissible impact times of a ball flight (Eq 1): the descending branch, below the target
+    apex, above ``lowest_impact_height``, not before ``min_time``, within ``bounds``.
+
+    Raises
+    ------
+    ProblemError
+        If the range is empty.
+    """
+    g, b0, v0 = gravity, ball_position, ball_velocity
+    lo = max(v0 / g, 0.0, min_time)
+    t_apex_target = ballmod.time_at_height(b0, v0, g, target_apex, "descending")
+    if not math.isnan(t_apex_target):
+        lo = max(lo, t_apex_target)
+    hi = ballmod.time_at_height(b0, v0, g, lowest_impact_height, "descending")
+    if math.isnan(hi):
+        hi = 0.0
+    if bounds is not None:
+        lo = max(lo, float(bounds[0]))
+        hi = min(hi, float(bounds[1]))
+    if not hi > lo:
+        raise ProblemError(
+            "impact_time_bounds" if bounds else "ball state", bounds or (b0, v0),
+            f"leave no admissible impact time (descending branch gives [{lo:.4g}, "
+            f"{hi:.4g}] s)",
+            "check the ball state, lowest_impact_height and impact_time_bounds",
+        )
+    return float(lo), float(hi)
 
 
 # --------------------------------------------------------------------------------------------
@@ -562,15 +594,9 @@ class CycleProblem:
         Returns an array of shape ``(2,)`` for scalar ``T`` or ``(2, len(T))``.
         """
         p = self.parameters
-        T = np.asarray(T, dtype=float)
-        b, bd = self.ball_at(T)
-        apex = p["target_apex"]
-        if np.any(b > apex + 1e-9 * (1.0 + abs(apex))):
-            raise ProblemError("T", T, "gives an impact above the target apex",
-                               "use admissible_impact_times()")
-        # round-off at the admissible bound may put b a few ulps above the apex
-        rd = ballmod.desired_racket_velocity(np.minimum(b, apex), bd, p["gravity"],
-                                             p["restitution"], apex)
+        b, rd = ballmod.impact_target(np.asarray(T, dtype=float), p["ball_position"],
+                                      p["ball_velocity"], p["gravity"], p["restitution"],
+                                      p["target_apex"])
         return np.stack([b, rd])
 
     def admissible_impact_times(self) -> tuple[float, float]:
@@ -587,26 +613,9 @@ class CycleProblem:
             If the range is empty.
         """
         p = self.parameters
-        g, b0, v0 = p["gravity"], p["ball_position"], p["ball_velocity"]
-        lo = max(v0 / g, 0.0, p["impact_duration"])
-        t_apex_target = ballmod.time_at_height(b0, v0, g, p["target_apex"], "descending")
-        if not math.isnan(t_apex_target):
-            lo = max(lo, t_apex_target)
-        hi = ballmod.time_at_height(b0, v0, g, p["lowest_impact_height"], "descending")
-        if math.isnan(hi):
-            hi = 0.0
-        if self.impact_time_bounds is not None:
-            lo = max(lo, float(self.impact_time_bounds[0]))
-            hi = min(hi, float(self.impact_time_bounds[1]))
-        if not hi > lo:
-            raise ProblemError(
-                "impact_time_bounds" if self.impact_time_bounds else "ball state",
-                self.impact_time_bounds or (b0, v0),
-                f"leave no admissible impact time (descending branch gives [{lo:.4g}, "
-                f"{hi:.4g}] s)",
-                "check the ball state, lowest_impact_height and impact_time_bounds",
-            )
-        return float(lo), float(hi)
+        return admissible_range(p["ball_position"], p["ball_velocity"], p["gravity"],
+                                p["target_apex"], p["lowest_impact_height"],
+                                p["impact_duration"], self.impact_time_bounds)
 
     # ---------------------------------------------------------------- symbolic access
     def dynamics(self, phase: Literal["impact", "free"]) -> ca.SX:

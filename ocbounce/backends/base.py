@@ -11,8 +11,12 @@ from __future__ import annotations
 import abc
 import dataclasses
 import importlib.util
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from typing import Any, ClassVar
+
+import numpy as np
+from numpy.typing import NDArray
 
 from ..errors import BackendNotFound, BackendUnavailable, UnsupportedProblem
 from ..problem import CycleProblem
@@ -20,12 +24,82 @@ from ..solution import CycleSolution
 
 __all__ = [
     "Backend",
+    "Plan",
+    "Controller",
     "register_backend",
     "available_backends",
     "registered_backends",
     "get_backend",
     "make_options",
 ]
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The continuous layer's plan for one cycle, as a closed-loop policy on the grid.
+
+    Attributes
+    ----------
+    n_steps
+        Planned horizon (grid steps); the planned impact time is ``n_steps * dt``.
+    impact_time
+        Planned impact time after the cycle start (s).
+    target
+        ``[r_des, r_dot_des]`` to reach at the impact.
+    dt
+        Grid step (s).
+    gains
+        For a linear policy: ``(n_steps, 6)`` gains with ``u_k = -gains[k] @ [x, target, 1]``
+        (Eq 11), which a compiled simulation loop can run; ``None`` otherwise.
+    policy
+        For any other policy: ``policy(k, x, target_estimate) -> u``.
+    """
+
+    n_steps: int
+    impact_time: float
+    target: NDArray
+    dt: float
+    gains: NDArray | None = None
+    policy: Callable[[int, NDArray, NDArray], float] | None = None
+
+    def control(self, k: int, x: NDArray, target_estimate: NDArray | None = None) -> float:
+        """The input at step ``k`` for the measured racket state ``x``."""
+        tgt = self.target if target_estimate is None else target_estimate
+        if self.gains is not None:
+            return float(-(self.gains[k, :3] @ x + self.gains[k, 3:5] @ tgt + self.gains[k, 5]))
+        assert self.policy is not None
+        return float(self.policy(k, np.asarray(x, float), np.asarray(tgt, float)))
+
+
+class Controller(abc.ABC):
+    """A closed-loop controller of the cycles of one problem (both layers' planning part).
+
+    Built once per problem statement and parameter values (:meth:`Backend.controller`); each
+    :meth:`plan` call plans one cycle from the current ball and racket states.
+    """
+
+    dt: float
+
+    @abc.abstractmethod
+    def plan(self, ball_position: float, ball_velocity: float, racket_state: NDArray, *,
+             after_impact: bool = True, impact_time: float | None = None,
+             target: NDArray | None = None) -> Plan:
+        """Plan the cycle.
+
+        Parameters
+        ----------
+        ball_position, ball_velocity
+            Ball state now (just after the impact when ``after_impact``).
+        racket_state
+            ``[r, r_dot, f]`` now.
+        after_impact
+            The cycle starts with the impact phase (False for a re-plan during the flight).
+        impact_time
+            Impose the impact time (s) instead of choosing it.
+        target
+            Impose the impact target ``[r_des, r_dot_des]`` instead of Eq 6 (e.g. the open-loop
+            ablation with a constant desired impact state).
+        """
 
 
 class Backend(abc.ABC):
@@ -90,6 +164,18 @@ class Backend(abc.ABC):
             raise UnsupportedProblem(f"backend {self.name!r} cannot solve {problem.name!r}: "
                                      f"{reason}")
         return self._solve(problem, opts, warm_start)
+
+    def controller(self, problem: CycleProblem, options: Any = None,
+                   **kwargs: Any) -> Controller:
+        """A closed-loop :class:`Controller` for repeated cycles of ``problem``.
+
+        Raises
+        ------
+        UnsupportedProblem
+            If this backend provides no closed-loop controller.
+        """
+        raise UnsupportedProblem(f"backend {self.name!r} provides no closed-loop controller; "
+                                 "use 'lqg' or 'osqp'")
 
     def __repr__(self) -> str:
         return f"<{type(self).__name__} {self.name!r}>"

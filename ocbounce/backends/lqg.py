@@ -44,6 +44,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import minimize_scalar
 
+from .. import ball as ballmod
 from ..discretize import (
     AUGMENTED_STATE_NAMES,
     N_Z,
@@ -55,9 +56,9 @@ from ..discretize import (
     split_horizon,
 )
 from ..errors import ProblemError, UnsupportedProblem
-from ..problem import CycleProblem
+from ..problem import CycleProblem, admissible_range
 from ..solution import CycleSolution, Status
-from .base import Backend, register_backend
+from .base import Backend, Controller, Plan, make_options, register_backend
 
 __all__ = [
     "LQGOptions",
@@ -67,6 +68,7 @@ __all__ = [
     "PolicyEvaluation",
     "evaluate_policy",
     "monte_carlo_cost",
+    "LQGController",
 ]
 
 
@@ -326,6 +328,21 @@ class LQGBackend(Backend):
             return str(e)
         return None
 
+    def controller(self, problem: CycleProblem, options: Any = None,
+                   **kwargs: Any) -> LQGController:
+        """The closed-loop LQG controller of repeated cycles (the paper's two-layer model).
+
+        The Riccati sweep does not depend on the ball or racket state, so it is computed once
+        here and every :meth:`LQGController.plan` only evaluates ``Q(T)`` for the new initial
+        state (a quadratic form per candidate horizon) and slices the gains.
+        """
+        o = make_options(LQGOptions, options, kwargs)
+        reason = self.unsupported_reason(problem, o)
+        if reason:
+            raise UnsupportedProblem(f"backend {self.name!r} cannot control {problem.name!r}: "
+                                     f"{reason}")
+        return LQGController(problem, o)
+
     # ------------------------------------------------------------------ building blocks
     def grid(self, problem: CycleProblem, options: LQGOptions | None = None) -> CycleGrid:
         """Derive and discretize the problem on the backend's grid."""
@@ -485,3 +502,88 @@ def _replace_times(sol: CycleSolution, setup: float, solve: float) -> CycleSolut
     import dataclasses
 
     return dataclasses.replace(sol, setup_time=setup, solve_time=solve)
+
+
+class LQGController(Controller):
+    """The paper's two-layer controller with the LQG continuous layer, for repeated cycles.
+
+    The discrete layer chooses the impact time as the global minimum of ``Q(T)`` over the grid
+    horizons of the admissible range (Eqs 1, 6, 7) and the continuous layer applies the gains
+    ``L_t`` of that horizon (Eq 11). The Riccati sweep (free phase) and the impact-phase steps
+    of every horizon are computed once, at construction, and extended when a longer horizon is
+    needed.
+
+    Parameters
+    ----------
+    problem
+        The cycle statement (its ball and racket state are only a starting point; each plan
+        passes the current ones).
+    options
+        :class:`LQGOptions` (``refine`` and ``impact_time`` are not used: plans are on the grid).
+    """
+
+    def __init__(self, problem: CycleProblem, options: LQGOptions | None = None):
+        o = options or LQGOptions()
+        self.problem, self.options = problem, o
+        self.grid = cycle_grid(problem, o.dt, cost=o.cost_discretization,
+                               include_noise=o.signal_noise)
+        self.dt = o.dt
+        p = problem.parameters
+        self._phys = (p["gravity"], p["restitution"], p["target_apex"],
+                      p["lowest_impact_height"], p["impact_duration"])
+        self._J = 0
+        lo, hi = problem.admissible_impact_times()
+        self._extend(int(math.ceil(1.5 * hi / o.dt)) + 1)
+
+    def _extend(self, J: int) -> None:
+        if J <= self._J:
+            return
+        g = self.grid
+        S_free, L_free = backward_sweep(g.free, g.model.terminal_total, J)
+        n = g.n_impact
+        L_imp = np.empty((n, J + 1, N_Z))
+        S = S_free.copy()
+        for i in range(n - 1, -1, -1):
+            S, L, H = riccati_step(S, g.impact)
+            if not np.all(H > 0):
+                raise _Singular("the Riccati curvature is not positive in the impact phase")
+            L_imp[i] = L[:, 0, :]
+        self._S_free, self._L_free = S_free, L_free[:, 0, :]
+        self._S_imp, self._L_imp = S, L_imp
+        self._J = J
+
+    def plan(self, ball_position: float, ball_velocity: float, racket_state: NDArray, *,
+             after_impact: bool = True, impact_time: float | None = None,
+             target: NDArray | None = None) -> Plan:
+        g, a, apex, floor, t_imp = self._phys
+        dt = self.dt
+        n_imp = self.grid.n_impact if after_impact else 0
+        if impact_time is not None:
+            Ns = np.array([max(int(round(impact_time / dt)), n_imp + 1)])
+        else:
+            lo, hi = admissible_range(ball_position, ball_velocity, g, apex, floor,
+                                      t_imp if after_impact else dt)
+            N_lo = max(int(math.ceil(lo / dt - 1e-9)), n_imp + 1)
+            N_hi = int(math.floor(hi / dt + 1e-9))
+            if N_hi < N_lo:
+                raise ProblemError("ball state", (ball_position, ball_velocity),
+                                   "leaves no grid horizon to plan an impact")
+            Ns = np.arange(N_lo, N_hi + 1)
+        self._extend(int(Ns[-1]) + 1)
+        T = Ns * dt
+        Z = np.empty((Ns.size, N_Z))
+        Z[:, :3] = racket_state
+        if target is None:
+            Z[:, 3], Z[:, 4] = ballmod.impact_target(T, ball_position, ball_velocity, g, a, apex)
+        else:
+            Z[:, 3:5] = target
+        Z[:, 5] = 1.0
+        S0 = self._S_imp[Ns - n_imp] if after_impact else self._S_free[Ns]
+        q = np.einsum("ni,nij,nj->n", Z, S0, Z)
+        k = int(np.argmin(q))
+        N = int(Ns[k])
+        j = N - n_imp
+        free = self._L_free[:j][::-1]
+        gains = np.concatenate([self._L_imp[:, j, :], free]) if after_impact else free
+        return Plan(n_steps=N, impact_time=N * dt, target=Z[k, 3:5].copy(), dt=dt,
+                    gains=np.ascontiguousarray(gains))

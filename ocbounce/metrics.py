@@ -1,0 +1,212 @@
+r"""The paper's measures (Ronsse, Wei & Sternad 2010, METHODS "Dependent variables"), on arrays.
+
+Every function takes plain arrays, so it applies to model output and to a user's recorded data
+alike. Conventions: impact ``k`` happens at ``impact_times[k]``; the *cycle* ``k`` is the
+flight that follows it; the height error of cycle ``k`` is its apex minus the target height.
+
+========================  =================================================================
+``height_error``          HE = apex - target (signed)
+``periods``               T = interval between successive impacts
+``racket_amplitude``      RA = max - min racket position within a cycle
+``activity_period``       AP = % of the cycle with |racket velocity| > 5 % of its peak
+``vhe_gain``              V/HE = slope of the racket velocity at impact k+1 on HE_k
+``lag1_autocorrelation``  AC-1 of the HE sequence
+``time_normalized``       500 equally time-spaced samples between successive impacts
+``rescale_velocity``      velocity profiles brought to a common scale across gravities
+``sd_profile``            SD across cycles of time-normalized profiles (Figs 7, 10)
+========================  =================================================================
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .errors import ProblemError
+
+__all__ = [
+    "height_error",
+    "periods",
+    "racket_amplitude",
+    "activity_period",
+    "vhe_gain",
+    "lag1_autocorrelation",
+    "time_normalized",
+    "rescale_velocity",
+    "sd_profile",
+    "summarize",
+]
+
+
+def _arr(name: str, x: ArrayLike) -> NDArray:
+    a = np.asarray(x, dtype=float)
+    if a.ndim != 1:
+        raise ProblemError(name, a.shape, "must be a one-dimensional array")
+    return a
+
+
+def height_error(apex: ArrayLike, target: float) -> NDArray:
+    """HE: signed difference between the apex of each cycle and the target height (m)."""
+    return _arr("apex", apex) - float(target)
+
+
+def periods(impact_times: ArrayLike) -> NDArray:
+    """T: the intervals between successive impacts (s); one fewer than the impacts."""
+    t = _arr("impact_times", impact_times)
+    if np.any(np.diff(t) <= 0):
+        raise ProblemError("impact_times", "not increasing", "must be strictly increasing")
+    return np.diff(t)
+
+
+def _cycles(time: NDArray, impact_times: NDArray):
+    """Index ranges of the samples of each complete cycle (between successive impacts)."""
+    edges = np.searchsorted(time, impact_times)
+    for k in range(edges.size - 1):
+        a, b = edges[k], edges[k + 1]
+        if b - a >= 2:
+            yield a, b, impact_times[k + 1]
+
+
+def racket_amplitude(time: ArrayLike, position: ArrayLike, impact_times: ArrayLike) -> NDArray:
+    """RA: highest minus lowest racket position within each cycle (m)."""
+    t, r, ti = _arr("time", time), _arr("position", position), _arr("impact_times",
+                                                                     impact_times)
+    return np.array([r[a:b].max() - r[a:b].min() for a, b, _ in _cycles(t, ti)])
+
+
+def activity_period(time: ArrayLike, velocity: ArrayLike, impact_times: ArrayLike,
+                    threshold: float = 0.05) -> NDArray:
+    """AP: percentage of each cycle during which |racket velocity| exceeds ``threshold`` (5 %)
+    of its peak in that cycle (time-weighted on the samples)."""
+    t, v, ti = _arr("time", time), _arr("velocity", velocity), _arr("impact_times",
+                                                                     impact_times)
+    out = []
+    for a, b, t_end in _cycles(t, ti):
+        w = np.abs(v[a:b])
+        dur = np.diff(np.r_[t[a:b], t_end])  # each sample holds until the next
+        active = w > threshold * w.max()
+        out.append(100.0 * dur[active].sum() / dur.sum())
+    return np.array(out)
+
+
+def vhe_gain(height_errors: ArrayLike, racket_velocity_at_next_impact: ArrayLike) -> float:
+    """V/HE: least-squares slope of the racket velocity at impact ``k+1`` on ``HE_k`` (1/s).
+
+    Parameters
+    ----------
+    height_errors
+        ``HE_k`` for cycles ``k = 0..n-1``.
+    racket_velocity_at_next_impact
+        Racket velocity at the impact that ends each cycle, same length.
+    """
+    he = _arr("height_errors", height_errors)
+    rv = _arr("racket_velocity_at_next_impact", racket_velocity_at_next_impact)
+    if he.size != rv.size or he.size < 3:
+        raise ProblemError("height_errors", he.size, "needs >= 3 values, as many as velocities")
+    x = he - he.mean()
+    return float(np.dot(x, rv - rv.mean()) / np.dot(x, x))
+
+
+def lag1_autocorrelation(x: ArrayLike) -> float:
+    """AC-1: the correlation coefficient between successive values of a sequence."""
+    a = _arr("x", x)
+    if a.size < 3:
+        raise ProblemError("x", a.size, "needs >= 3 values")
+    return float(np.corrcoef(a[:-1], a[1:])[0, 1])
+
+
+def time_normalized(time: ArrayLike, signal: ArrayLike, impact_times: ArrayLike,
+                    n: int = 500) -> NDArray:
+    """Each cycle resampled at ``n`` equally time-spaced samples between its two impacts.
+
+    Returns
+    -------
+    ndarray
+        ``(n_cycles, n)``; sample ``j`` of a cycle lies at ``t_k + j (t_{k+1} - t_k)/(n-1)``
+        (linear interpolation of the signal).
+    """
+    t, y, ti = _arr("time", time), _arr("signal", signal), _arr("impact_times", impact_times)
+    rows = []
+    for k in range(ti.size - 1):
+        if ti[k] < t[0] or ti[k + 1] > t[-1]:
+            continue
+        rows.append(np.interp(np.linspace(ti[k], ti[k + 1], n), t, y))
+    return np.array(rows).reshape(-1, n)
+
+
+def rescale_velocity(velocity: ArrayLike, gravity: float, reference: float = 9.81,
+                     mode: Literal["gravity", "period", "peak"] = "gravity") -> NDArray:
+    r"""Velocity profiles brought to a common scale across gravity conditions (Figs 7, 10).
+
+    The paper rescales the velocity traces "by the factor :math:`g_i/g_7` such that the
+    velocity peaks are the same"; multiplying slower conditions by :math:`g_i/g_7 < 1` cannot
+    equalize the peaks, so the factor is read as a division:
+
+    ``"gravity"`` (default)
+        :math:`v \cdot g_7/g_i`;
+    ``"period"``
+        :math:`v \cdot T_i/T_7 = v\sqrt{g_7/g_i}` (velocity per normalized time, Eq 5);
+    ``"peak"``
+        :math:`v / \max|v|` (each profile to a unit peak).
+    """
+    v = np.asarray(velocity, dtype=float)
+    if not gravity > 0:
+        raise ProblemError("gravity", gravity, "must be > 0")
+    if mode == "gravity":
+        return v * reference / gravity
+    if mode == "period":
+        return v * np.sqrt(reference / gravity)
+    if mode == "peak":
+        m = np.max(np.abs(v))
+        return v / m if m > 0 else v
+    raise ProblemError("mode", mode, "must be 'gravity', 'period' or 'peak'")
+
+
+def sd_profile(profiles: ArrayLike) -> NDArray:
+    """SD across cycles of time-normalized profiles, per time bin (Fig 10)."""
+    P = np.asarray(profiles, dtype=float)
+    if P.ndim != 2 or P.shape[0] < 2:
+        raise ProblemError("profiles", P.shape, "must be (n_cycles >= 2, n_bins)")
+    return P.std(axis=0, ddof=1)
+
+
+def summarize(trial: Any, drop_first: int = 6) -> dict[str, float]:
+    """The paper's measures of a simulated :class:`~ocbounce.simulation.Trial`.
+
+    The first ``drop_first`` impacts are discarded (the paper drops 6 of 846). Returns the
+    columns of ``summary.csv``: ``mean_he_mm, sd_he_mm, mean_period_ms, sd_period_ms,
+    vhe_gain, vhe_gain_eq13, ac1, ra_cm, ap_pct`` (+ ``n_impacts``, ``mean_impact_height``).
+    """
+    from .ball import vhe_gain_optimal
+
+    d = trial.impacts.iloc[drop_first:]
+    if len(d) < 4:
+        raise ProblemError("trial", len(trial.impacts), f"has too few impacts after dropping "
+                           f"{drop_first}")
+    he = d["height_error"].to_numpy()
+    T = periods(d["time"].to_numpy())
+    rv = d["racket_velocity"].to_numpy()
+    p = trial.parameters
+    drop = p["target_apex"] - float(d["ball_position"].mean())
+    out = dict(
+        n_impacts=len(d),
+        mean_he_mm=1e3 * he.mean(),
+        sd_he_mm=1e3 * he.std(ddof=1),
+        mean_period_ms=1e3 * T.mean(),
+        sd_period_ms=1e3 * T.std(ddof=1),
+        vhe_gain=vhe_gain(he[:-1], rv[1:]),
+        vhe_gain_eq13=float(vhe_gain_optimal(trial.gravity, p["restitution"], drop)),
+        ac1=lag1_autocorrelation(he),
+        mean_impact_height=float(d["ball_position"].mean()),
+    )
+    s = trial.series
+    if len(s):
+        ti = d["time"].to_numpy()
+        t = s["time"].to_numpy()
+        out["ra_cm"] = 100.0 * float(np.mean(racket_amplitude(t, s["r"].to_numpy(), ti)))
+        out["ap_pct"] = float(np.mean(activity_period(t, s["r_dot"].to_numpy(), ti)))
+    else:
+        out["ra_cm"] = out["ap_pct"] = float("nan")
+    return out
