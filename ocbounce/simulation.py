@@ -50,7 +50,7 @@ except ImportError:  # pragma: no cover
             return f
         return wrap(args[0]) if args and callable(args[0]) else wrap
 
-__all__ = ["Trial", "simulate", "SimulationOptions"]
+__all__ = ["Trial", "simulate", "SimulationOptions", "steady_impact_target"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -121,6 +121,27 @@ def _run_cycle(Ai, Bi, Af, Bf, n_imp, gains, target, eta, eps, sqrt_kappa, x0, b
         x[:] = xn
         out_x[k + 1, :] = x
     return -1, 0.0, 0.0
+
+
+def steady_impact_target(problem: CycleProblem, controller: str = "lqg",
+                         controller_options: Mapping[str, Any] | None = None,
+                         impacts: int = 25) -> NDArray:
+    """The impact state of the noiseless full model's period-1 pattern: ``[b*, r_dot*]``.
+
+    ``b*`` is the impact height the deterministic closed loop settles at; ``r_dot*`` is Eq 6 at
+    steady state for that height (the open-loop ablation's constant desired impact state).
+    """
+    quiet = problem.with_parameters(signal_noise=0.0, n_pos=0.0, n_vel=0.0)
+    tr = simulate(quiet, impacts=impacts, seed=0, controller=controller, record_series=False,
+                  controller_options=controller_options)
+    if tr.status != "completed":
+        raise ProblemError("steady state", tr.message, "the noiseless model did not settle")
+    p = problem.parameters
+    b_star = float(tr.impacts["ball_position"].iloc[-5:].mean())
+    drop = p["target_apex"] - b_star
+    rd = ballmod.desired_racket_velocity(b_star, -math.sqrt(2 * p["gravity"] * drop),
+                                         p["gravity"], p["restitution"], p["target_apex"])
+    return np.array([b_star, float(rd)])
 
 
 def _run_cycle_policy(Ai, Bi, Af, Bf, n_imp, plan: Plan, eta, eps, sqrt_kappa, x0, b0, v0,
@@ -326,9 +347,10 @@ def simulate(
         ``"osqp"`` (shrinking-horizon MPC; deterministic planning, Python loop).
     feedback
         ``"full"``: the target follows the ball (Eq 6); ``"open_loop"``: the ablation of RESULTS
-        — a constant desired impact position and velocity (``open_loop_target``, default the
-        steady state of Eq 6 for the formulation's ``default_drop``), the impact planned when
-        the ball reaches that position, so the V/HE gain is forced to zero.
+        — a constant desired impact position and velocity (``open_loop_target``, default
+        :func:`steady_impact_target`: the noiseless full model's steady impact height and the
+        steady-state velocity of Eq 6 there), the impact planned when the ball reaches that
+        position, so the V/HE gain is forced to zero.
     replan
         What to do when a planned horizon ends before contact: ``"horizon_end"`` (default)
         re-plan from the current state, without an impact phase; ``"hold"`` keep applying the
@@ -388,12 +410,7 @@ def simulate(
         if opts.open_loop_target is not None:
             fixed_target = np.asarray(opts.open_loop_target, float)
         else:
-            drop = float(problem.options.get("default_drop", 0.6))
-            b_star = apex - drop
-            rd_star = ballmod.desired_racket_velocity(b_star, -math.sqrt(2 * g * drop), g,
-                                                      alpha, apex)
-            fixed_target = np.array([b_star, float(rd_star)])
-
+            fixed_target = steady_impact_target(problem, controller, c_opts)
     # the start: ball dropped from rest, racket at rest at r0
     t_now = 0.0
     b, v = float(opts.drop_height), 0.0
@@ -416,11 +433,11 @@ def simulate(
             # ---- discrete layer: plan the cycle
             try:
                 if fixed_target is not None:
+                    # the impact planned when the ball reaches the fixed height (at least one
+                    # step ahead); if it is already below it, the impact time is free
                     T_arr = ballmod.time_at_height(b, v, g, fixed_target[0], "descending")
-                    if not np.isfinite(T_arr) or T_arr <= dt:
-                        raise ProblemError("ball state", (b, v),
-                                           "never reaches the fixed impact height")
-                    plan = ctrl.plan(b, v, x, after_impact=after_impact, impact_time=T_arr,
+                    plan = ctrl.plan(b, v, x, after_impact=after_impact,
+                                     impact_time=T_arr if np.isfinite(T_arr) else None,
                                      target=fixed_target)
                 else:
                     plan = ctrl.plan(b, v, x, after_impact=after_impact)

@@ -56,7 +56,7 @@ from ..discretize import (
 from ..errors import ProblemError
 from ..problem import CycleProblem
 from ..solution import CycleSolution, Status
-from .base import Backend, register_backend
+from .base import Backend, Controller, Plan, make_options, register_backend
 
 __all__ = ["OSQPOptions", "OSQPBackend", "CycleQP", "build_cycle_qp", "ShrinkingHorizonMPC",
            "osqp_status"]
@@ -84,6 +84,8 @@ class OSQPOptions:
         Factor on ``P`` and ``q`` inside OSQP; default: ``1 / max|P|``.
     ignore_noise
         Solve the deterministic problem although the statement has signal-dependent noise.
+    mpc_resolve_every
+        For the closed-loop controller: re-solve the MPC every this many steps.
     settings
         Further OSQP settings, passed through.
     """
@@ -99,11 +101,15 @@ class OSQPOptions:
     polishing: bool = False
     objective_scale: float | None = None
     ignore_noise: bool = False
+    mpc_resolve_every: int = 10
     settings: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
             raise ProblemError("dt", self.dt, "must be a positive, finite time step (s)")
+        if not (isinstance(self.mpc_resolve_every, int) and self.mpc_resolve_every >= 1):
+            raise ProblemError("mpc_resolve_every", self.mpc_resolve_every,
+                               "must be a positive integer")
         if self.search not in ("coarse_to_fine", "exhaustive"):
             raise ProblemError("search", self.search, "must be 'coarse_to_fine' or 'exhaustive'")
         if not (isinstance(self.stride, int) and self.stride >= 1):
@@ -369,6 +375,18 @@ class OSQPBackend(Backend):
                     "use the collocation backend for non-linear constraints")
         return None
 
+    def controller(self, problem: CycleProblem, options: Any = None,
+                   **kwargs: Any) -> OSQPController:
+        """A closed-loop controller: free-time QP plan, then shrinking-horizon MPC."""
+        from ..errors import UnsupportedProblem
+
+        o = make_options(OSQPOptions, options, kwargs)
+        reason = self.unsupported_reason(problem, o)
+        if reason:
+            raise UnsupportedProblem(f"backend {self.name!r} cannot control {problem.name!r}: "
+                                     f"{reason}")
+        return OSQPController(problem, o, self)
+
     @staticmethod
     def settings(o: OSQPOptions, qp: CycleQP) -> tuple[float, dict[str, Any]]:
         """Objective scale and OSQP settings for a QP."""
@@ -376,8 +394,12 @@ class OSQPBackend(Backend):
         if scale is None:
             m = float(np.abs(qp.P.data).max()) if qp.P.nnz else 1.0
             scale = 1.0 / m if m > 0 else 1.0
+        # The cycle cost is a sum of PSD terms, bounded below, so the QP is never dual
+        # infeasible; with the tiny curvature of the energy term, OSQP's default certificate
+        # tolerance (1e-4) was seen to report a false dual infeasibility: it is disabled.
         st = dict(eps_abs=o.eps_abs, eps_rel=o.eps_rel, max_iter=o.max_iter,
-                  polishing=o.polishing, verbose=False, check_termination=5)
+                  polishing=o.polishing, verbose=False, check_termination=5,
+                  eps_dual_inf=1e-15)
         st.update(dict(o.settings))
         return scale, st
 
@@ -610,3 +632,39 @@ class ShrinkingHorizonMPC:
             xw[3 * k: 3 * k + 3] = x
             self._m.warm_start(x=xw, y=y)
         self._solve()
+
+
+class OSQPController(Controller):
+    """Closed-loop control of repeated cycles with OSQP: the discrete layer plans the impact
+    time by the backend's free-time QP search from the current ball and racket state, and the
+    continuous layer is a :class:`ShrinkingHorizonMPC` to that impact, re-solved every
+    ``mpc_resolve_every`` steps from the measured racket state. The MPC uses the planned
+    target (the internal target noise of Eq 12 does not enter it)."""
+
+    def __init__(self, problem: CycleProblem, options: OSQPOptions, backend: OSQPBackend):
+        self.problem, self.options, self.backend = problem, options, backend
+        self.dt = options.dt
+
+    def plan(self, ball_position: float, ball_velocity: float, racket_state: NDArray, *,
+             after_impact: bool = True, impact_time: float | None = None,
+             target: NDArray | None = None) -> Plan:
+        from ..errors import UnsupportedProblem
+
+        if target is not None:
+            raise UnsupportedProblem("the osqp controller plans with the target of Eq 6; an "
+                                     "imposed target (open-loop ablation) needs 'lqg'")
+        x = np.asarray(racket_state, float)
+        prob = self.problem.with_parameters(
+            ball_position=ball_position, ball_velocity=ball_velocity,
+            racket_position=min(x[0], ball_position), racket_velocity=x[1], racket_force=x[2],
+            impact_duration=self.problem.impact_duration if after_impact else 0.0)
+        o = self.options
+        if impact_time is None:
+            sol = self.backend.solve(prob, o)
+            if not sol.success:
+                raise ProblemError("plan", sol.status.name, sol.message)
+            impact_time = sol.impact_time
+        mpc = ShrinkingHorizonMPC(prob, impact_time, o, resolve_every=o.mpc_resolve_every)
+        return Plan(n_steps=mpc.n_steps, impact_time=mpc.n_steps * o.dt,
+                    target=mpc.qp.c[:2].copy(), dt=o.dt,
+                    policy=lambda k, x, tgt: mpc.control(k, x))

@@ -1,0 +1,91 @@
+"""The paper's measures on synthetic signals with known answers."""
+
+import numpy as np
+import pytest
+
+from ocbounce import metrics as M
+from ocbounce.errors import ProblemError
+
+
+def cycles(period=0.7, n=5, fs=2000.0):
+    ti = period * np.arange(n + 1)
+    t = np.arange(0, ti[-1] + 1e-12, 1 / fs)
+    return t, ti
+
+
+def test_height_error_and_periods():
+    np.testing.assert_allclose(M.height_error([0.81, 0.79], 0.8), [0.01, -0.01])
+    np.testing.assert_allclose(M.periods([0.0, 0.7, 1.45, 2.1]), [0.7, 0.75, 0.65])
+    with pytest.raises(ProblemError, match="increasing"):
+        M.periods([0.0, 0.7, 0.7])
+
+
+def test_racket_amplitude_of_a_sinusoid():
+    t, ti = cycles()
+    r = 0.1 + 0.05 * np.cos(2 * np.pi * t / 0.7)
+    ra = M.racket_amplitude(t, r, ti)
+    assert ra.shape == (5,)
+    np.testing.assert_allclose(ra, 0.1, rtol=1e-4)
+
+
+def test_activity_period_with_a_known_dwell():
+    # velocity a half-sine over the first 40 % of each cycle, zero (dwell) after: the share
+    # above 5 % of the peak is 0.4 (1 - 2 asin(0.05)/pi)
+    t, ti = cycles(period=2.0, n=4, fs=20000.0)
+    ph = (t % 2.0) / 2.0
+    v = np.where(ph < 0.4, np.sin(np.pi * ph / 0.4), 0.0)
+    ap = M.activity_period(t, v, ti)
+    expected = 100 * 0.4 * (1 - 2 * np.arcsin(0.05) / np.pi)
+    np.testing.assert_allclose(ap, expected, rtol=2e-3)
+    # a pure sinusoid is active except near its zero crossings
+    v2 = np.sin(2 * np.pi * t / 2.0)
+    expected2 = 100 * (1 - 2 * np.arcsin(0.05) / np.pi)
+    np.testing.assert_allclose(M.activity_period(t, v2, ti), expected2, rtol=2e-3)
+
+
+def test_vhe_gain_is_the_regression_slope():
+    rng = np.random.default_rng(0)
+    he = rng.normal(0, 0.05, 500)
+    assert M.vhe_gain(he, 0.9 - 0.84 * he) == pytest.approx(-0.84, rel=1e-12)
+    noisy = 0.9 - 0.84 * he + rng.normal(0, 0.01, 500)
+    se = 0.01 / (he.std() * np.sqrt(500))
+    assert abs(M.vhe_gain(he, noisy) + 0.84) < 4 * se
+    with pytest.raises(ProblemError):
+        M.vhe_gain([0.1, 0.2], [1.0, 2.0])
+
+
+def test_lag1_autocorrelation():
+    x = np.array([1.0, 2.0, 1.5, 3.0, 2.0, 2.5])
+    assert M.lag1_autocorrelation(x) == pytest.approx(np.corrcoef(x[:-1], x[1:])[0, 1])
+    rng = np.random.default_rng(1)
+    e = rng.standard_normal(20000)
+    ar = np.zeros_like(e)
+    for k in range(1, e.size):
+        ar[k] = 0.6 * ar[k - 1] + e[k]
+    assert M.lag1_autocorrelation(ar) == pytest.approx(0.6, abs=0.02)  # ~4 SE
+    assert abs(M.lag1_autocorrelation(e)) < 0.03
+
+
+def test_time_normalized_profiles_and_their_sd():
+    ti = np.array([0.0, 0.5, 1.3, 2.0])
+    t = np.linspace(0, 2.0, 4001)
+    # within cycle k: (k + 1) sin^2(pi s), s the normalized time (continuous at impacts)
+    y = np.zeros_like(t)
+    for k in range(3):
+        m = (t >= ti[k]) & (t <= ti[k + 1])
+        y[m] = (k + 1) * np.sin(np.pi * (t[m] - ti[k]) / (ti[k + 1] - ti[k])) ** 2
+    P = M.time_normalized(t, y, ti, n=500)
+    assert P.shape == (3, 500)
+    shape = np.sin(np.pi * np.linspace(0, 1, 500)) ** 2
+    for k in range(3):
+        np.testing.assert_allclose(P[k], (k + 1) * shape, atol=1e-4)
+    np.testing.assert_allclose(M.sd_profile(P), shape, atol=1e-4)  # SD of {1, 2, 3} = 1
+
+
+def test_rescale_velocity_modes():
+    v = np.array([0.0, 0.5, -1.0])
+    np.testing.assert_allclose(M.rescale_velocity(v, 0.61), v * 9.81 / 0.61)
+    np.testing.assert_allclose(M.rescale_velocity(v, 2.45, mode="period"), v * 2.0, rtol=1e-3)
+    np.testing.assert_allclose(M.rescale_velocity(v, 2.45, mode="peak"), v)
+    with pytest.raises(ProblemError, match="mode"):
+        M.rescale_velocity(v, 1.0, mode="bogus")

@@ -1,0 +1,122 @@
+"""The hybrid simulation: reproducibility, the impact event, the hooks, the controllers."""
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import ocbounce
+from ocbounce import ball
+from ocbounce.simulation import Trial, simulate
+
+QUIET = dict(signal_noise=0.0, n_pos=0.0, n_vel=0.0)
+
+
+def test_same_seed_same_trial_and_generators_are_accepted():
+    a = simulate(gravity="g7", impacts=30, seed=11)
+    b = simulate(gravity="g7", impacts=30, seed=11)
+    c = simulate(gravity="g7", impacts=30, seed=12)
+    pd.testing.assert_frame_equal(a.impacts, b.impacts)
+    assert not np.allclose(a.impacts["time"], c.impacts["time"])
+    d = simulate(gravity="g7", impacts=30, seed=np.random.default_rng(11))
+    pd.testing.assert_frame_equal(a.impacts, d.impacts)
+    e = simulate(gravity="g7", impacts=5, seed=np.random.SeedSequence(4).spawn(2)[1])
+    assert e.status == "completed"
+
+
+def test_impacts_obey_eq3_and_eq2_and_ball_meets_racket():
+    tr = simulate(gravity="g4", impacts=40, seed=2)
+    d = tr.impacts
+    a = tr.parameters["restitution"]
+    np.testing.assert_allclose(d.ball_velocity_after,
+                               -a * d.ball_velocity_before + (1 + a) * d.racket_velocity,
+                               rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(d.apex, ball.apex(d.ball_position, d.ball_velocity_after,
+                                                 tr.gravity), rtol=1e-12)
+    np.testing.assert_allclose(d.height_error, d.apex - tr.parameters["target_apex"])
+    # the impact is located inside the step: the exact racket position there is the ball's
+    # (Hermite interpolation error ~ dt^4 r'''' , measured < 1e-8 m)
+    assert np.abs(d.racket_position - d.ball_position).max() < 1e-7
+    assert np.all(d.ball_velocity_before < 0) and np.all(d.ball_velocity_after > 0)
+    assert np.all(np.diff(d.time) > 0)
+    np.testing.assert_allclose(d.period.iloc[1:], np.diff(d.time))
+
+
+def test_without_noise_the_cycle_converges_to_a_period_one_fixed_point():
+    tr = simulate(gravity="g7", impacts=30, seed=0, **QUIET)
+    d = tr.impacts.iloc[10:]
+    assert d.period.std() < 2e-6
+    assert np.abs(d.height_error).max() < 1e-3  # the ball goes to the target (to 1 mm)
+    # the period is near Table 3 (714 ms) and Eq 5 for the mean impact height
+    T = d.period.mean()
+    assert T == pytest.approx(0.714, rel=0.03)
+    drop = tr.parameters["target_apex"] - d.ball_position.mean()
+    assert T == pytest.approx(ball.steady_period(tr.gravity, drop), rel=2e-3)
+
+
+def test_lqg_and_osqp_mpc_controllers_agree_without_noise():
+    kw = dict(gravity="g7", impacts=6, seed=3, **QUIET)
+    a = simulate(**kw)
+    b = simulate(controller="osqp", **kw)
+    cols = ["time", "ball_velocity_after", "racket_velocity", "racket_force"]
+    np.testing.assert_allclose(a.impacts[cols], b.impacts[cols], atol=1e-8)
+
+
+def test_a_perturbation_is_corrected_within_one_cycle():
+    base = simulate(gravity="g7", impacts=12, seed=0, **QUIET)
+    tr = simulate(gravity="g7", impacts=12, seed=0, perturbations={6: 0.3}, **QUIET)
+    he, he0 = tr.impacts.height_error.to_numpy(), base.impacts.height_error.to_numpy()
+    np.testing.assert_allclose(he[:6], he0[:6])
+    v = base.impacts.ball_velocity_after.iloc[6]
+    expected = ((v + 0.3) ** 2 - v**2) / (2 * tr.gravity)  # Eq 2
+    assert he[6] - he0[6] == pytest.approx(expected, rel=1e-9)
+    assert abs(he[7]) < 5e-3  # the discrete layer re-plans: the next apex is back on target
+
+
+def test_on_impact_hook_and_a_lost_ball_give_a_status_not_an_exception():
+    def hook(k, b, v):
+        return (b, -1.0) if k == 3 else (b, v)  # send the ball down after impact 3
+
+    tr = simulate(gravity="g7", impacts=20, seed=0, on_impact=hook)
+    assert tr.status == "ball_lost" and len(tr.impacts) == 4
+    assert "after 4 impacts" in tr.message
+
+
+def test_open_loop_ablation_forces_the_vhe_gain_to_zero():
+    full = simulate(gravity="g7", impacts=300, seed=5)
+    abl = simulate(gravity="g7", impacts=300, seed=5, feedback="open_loop")
+    mf, ma = full.metrics(), abl.metrics()
+    assert abs(ma["vhe_gain"]) < 0.15 * abs(mf["vhe_gain_eq13"])
+    assert ma["ac1"] > mf["ac1"] + 0.3
+    assert ma["sd_he_mm"] > mf["sd_he_mm"]
+    np.testing.assert_allclose(abl.impacts.target_velocity, abl.impacts.target_velocity[0])
+
+
+def test_save_and_load_round_trip(tmp_path):
+    tr = simulate(gravity="g6", impacts=10, seed=1)
+    tr.save(tmp_path / "trial")
+    back = Trial.load(tmp_path / "trial")
+    pd.testing.assert_frame_equal(tr.impacts, back.impacts, check_dtype=False)
+    pd.testing.assert_frame_equal(tr.series, back.series, check_dtype=False)
+    assert back.gravity == tr.gravity and back.seed == 1
+    assert back.metrics()["sd_he_mm"] == pytest.approx(tr.metrics()["sd_he_mm"])
+
+
+def test_series_and_progress_bar():
+    tr = simulate(gravity="g7", impacts=5, seed=1, progress=True)
+    s = tr.series
+    assert list(s.columns) == ["time", "r", "r_dot", "f", "u", "ball"]
+    assert np.all(np.diff(s.time) > 0)
+    assert np.all(s.ball >= s.r - 1e-9)  # the racket never passes through the ball
+    assert tr.steps == len(s)
+    assert simulate(gravity="g7", impacts=5, seed=1, record_series=False).series.empty
+
+
+def test_bad_options_raise():
+    with pytest.raises(ocbounce.ProblemError, match="impacts"):
+        simulate(impacts=0)
+    with pytest.raises(ocbounce.ProblemError, match="feedback"):
+        simulate(impacts=3, feedback="none")
+    with pytest.raises(ocbounce.BackendNotFound):
+        simulate(impacts=3, controller="nope")
+    with pytest.raises(ocbounce.UnsupportedProblem, match="closed-loop"):
+        simulate(impacts=3, controller="collocation")
