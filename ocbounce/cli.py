@@ -49,6 +49,8 @@ def main() -> None:
 
     \b
     Solve one cycle:        ocbounce solve --backend lqg --gravity 9.81
+    Simulate a trial:       ocbounce simulate --gravity g7 --impacts 846 --out trial/
+    Reproduce the paper:    ocbounce reproduce --out results/
     List the backends:      ocbounce backends
     Each command has --help.
     """
@@ -109,6 +111,87 @@ def solve_cmd(backend: str, gravity: str, params: tuple[str, ...], options: tupl
         click.echo(f"setup/solve  {sol.setup_time * 1e3:.1f} ms / {sol.solve_time * 1e3:.1f} ms")
     if not sol.success:
         sys.exit(2)
+
+
+@main.command("simulate")
+@click.option("--gravity", "-g", default="9.81", show_default=True,
+              help="Gravity in m/s^2, or a condition name g1..g7.")
+@click.option("--impacts", "-n", default=846, show_default=True, type=int,
+              help="Number of impacts to simulate.")
+@click.option("--seed", default=0, show_default=True, type=int, help="Random seed.")
+@click.option("--controller", default="lqg", show_default=True,
+              help="Backend whose closed-loop controller plans the cycles (lqg or osqp).")
+@click.option("--feedback", type=click.Choice(["full", "open_loop"]), default="full",
+              show_default=True, help="open_loop: the paper's ablation (V/HE forced to 0).")
+@click.option("--param", "-p", "params", multiple=True, metavar="NAME=VALUE",
+              help="Override a formulation parameter (repeatable).")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Write impacts.csv, series.npz, trial.json and metrics.json here.")
+@click.option("--json", "as_json", is_flag=True, help="Print the metrics as JSON.")
+def simulate_cmd(gravity: str, impacts: int, seed: int, controller: str, feedback: str,
+                 params: tuple[str, ...], out: Path | None, as_json: bool) -> None:
+    """Simulate the two-layer controller bouncing the ball and report the paper's measures.
+
+    The trial starts with the ball dropped from 0.8 m and the racket at rest; the first 6
+    impacts are left out of the measures, as in the paper.
+    """
+    from .simulation import simulate
+
+    try:
+        tr = simulate("ronsse2010", gravity=gravity, impacts=impacts, seed=seed,
+                      controller=controller, feedback=feedback,
+                      **_key_values(params, "--param"))
+    except (OcbounceError, TypeError) as e:
+        raise click.ClickException(str(e)) from e
+    m = tr.metrics() if len(tr.impacts) > 9 else {}
+    if out is not None:
+        tr.save(out)
+        (out / "metrics.json").write_text(json.dumps(m, indent=2))
+    if as_json:
+        click.echo(json.dumps({"status": tr.status, "message": tr.message, **m}))
+    else:
+        click.echo(f"status        {tr.status} {tr.message}")
+        click.echo(f"impacts       {len(tr.impacts)}   steps {tr.steps:,}   "
+                   f"{tr.steps_per_second:,.0f} steps/s")
+        for k, v in m.items():
+            click.echo(f"  {k:20s} {v:.4g}")
+    if tr.status != "completed":
+        sys.exit(2)
+
+
+@main.command("reproduce")
+@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Folder for summary.csv, ablation.csv, comparison.csv, figures, report.md.")
+@click.option("--gravity", "-g", default="all", show_default=True,
+              help="all, or comma-separated conditions/values, e.g. g1,g7.")
+@click.option("--impacts", "-n", default=846, show_default=True, type=int,
+              help="Impacts per condition (the paper: 846; the first 6 are dropped).")
+@click.option("--seed", default=2010, show_default=True, type=int, help="Root random seed.")
+@click.option("--jobs", "-j", default=None, type=int,
+              help="Worker processes (default: the number of cores).")
+@click.option("--no-ablation", is_flag=True, help="Skip the open-loop ablation.")
+@click.option("--param", "-p", "params", multiple=True, metavar="NAME=VALUE",
+              help="Override a formulation parameter or option (repeatable).")
+def reproduce_cmd(out: Path, gravity: str, impacts: int, seed: int, jobs: int | None,
+                  no_ablation: bool, params: tuple[str, ...]) -> None:
+    """Reproduce Table 3 and Figs 5-10 of Ronsse, Wei & Sternad (2010), beside the human data.
+
+    Runs every gravity condition in parallel processes and writes the tables, the figures and a
+    Markdown report stating the options that produced the numbers and which fidelity targets
+    are met.
+    """
+    from .reproduce import reproduce
+
+    try:
+        rep = reproduce(out, gravity=gravity, impacts=impacts, seed=seed, n_jobs=jobs,
+                        ablation=not no_ablation, **_key_values(params, "--param"))
+    except (OcbounceError, TypeError, ValueError) as e:
+        raise click.ClickException(str(e)) from e
+    click.echo(rep.summary.to_string(index=False, float_format=lambda v: f"{v:.4g}"))
+    click.echo("")
+    for k, (ok, msg) in rep.checks.items():
+        click.echo(f"[{'ok' if ok else '--'}] {k:13s} {msg}")
+    click.echo(f"\nwrote {out / 'report.md'} ({rep.wall_time:.1f} s)")
 
 
 if __name__ == "__main__":  # pragma: no cover

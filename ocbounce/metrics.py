@@ -137,17 +137,18 @@ def time_normalized(time: ArrayLike, signal: ArrayLike, impact_times: ArrayLike,
 
 
 def rescale_velocity(velocity: ArrayLike, gravity: float, reference: float = 9.81,
-                     mode: Literal["gravity", "period", "peak"] = "gravity") -> NDArray:
+                     mode: Literal["gravity", "period", "peak"] = "period") -> NDArray:
     r"""Velocity profiles brought to a common scale across gravity conditions (Figs 7, 10).
 
     The paper rescales the velocity traces "by the factor :math:`g_i/g_7` such that the
     velocity peaks are the same"; multiplying slower conditions by :math:`g_i/g_7 < 1` cannot
-    equalize the peaks, so the factor is read as a division:
+    equalize the peaks. The default reads it as the velocity per normalized time, which is what
+    the time normalization implies and what brings the peaks closest together:
 
-    ``"gravity"`` (default)
-        :math:`v \cdot g_7/g_i`;
-    ``"period"``
-        :math:`v \cdot T_i/T_7 = v\sqrt{g_7/g_i}` (velocity per normalized time, Eq 5);
+    ``"period"`` (default)
+        :math:`v \cdot T_i/T_7 = v\sqrt{g_7/g_i}` (Eq 5);
+    ``"gravity"``
+        :math:`v \cdot g_7/g_i` (the paper's factor read as a division);
     ``"peak"``
         :math:`v / \max|v|` (each profile to a unit peak).
     """

@@ -84,7 +84,8 @@ def test_time_normalized_profiles_and_their_sd():
 
 def test_rescale_velocity_modes():
     v = np.array([0.0, 0.5, -1.0])
-    np.testing.assert_allclose(M.rescale_velocity(v, 0.61), v * 9.81 / 0.61)
+    np.testing.assert_allclose(M.rescale_velocity(v, 0.61, mode="gravity"), v * 9.81 / 0.61)
+    np.testing.assert_allclose(M.rescale_velocity(v, 0.61), v * np.sqrt(9.81 / 0.61))
     np.testing.assert_allclose(M.rescale_velocity(v, 2.45, mode="period"), v * 2.0, rtol=1e-3)
     np.testing.assert_allclose(M.rescale_velocity(v, 2.45, mode="peak"), v)
     with pytest.raises(ProblemError, match="mode"):

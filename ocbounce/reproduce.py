@@ -1,0 +1,378 @@
+"""Reproduce the paper's results: Table 3 and Figs 5-10, model beside the human data.
+
+:func:`reproduce` simulates every gravity condition (846 impacts, the first 6 dropped, as in
+the paper) with the full model and with the open-loop ablation (constant desired impact state,
+V/HE forced to zero), in parallel processes, and writes into a folder:
+
+``summary.csv``
+    One row per gravity: ``gravity, mean_he_mm, sd_he_mm, mean_period_ms, sd_period_ms,
+    vhe_gain, vhe_gain_eq13, ac1, ra_cm, ap_pct``.
+``comparison.csv``
+    The same beside Table 3 (human means and SDs) with the relative differences.
+``ablation.csv``
+    The open-loop ablation per gravity, beside the full model.
+``fig5_sd_he.png`` .. ``fig10_sd_velocity.png``
+    Figures like Figs 5-10 (human data drawn wherever the paper gives numbers).
+``report.md``
+    The tables, the fidelity checks, the options that produced the numbers, and timings.
+
+Workers receive plain data (formulation name, gravity, options, seed) and rebuild the CasADi
+objects themselves.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time as _time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+__all__ = ["reproduce", "Reproduction", "FIDELITY_TARGETS", "run_condition"]
+
+SUMMARY_COLUMNS = ["gravity", "mean_he_mm", "sd_he_mm", "mean_period_ms", "sd_period_ms",
+                   "vhe_gain", "vhe_gain_eq13", "ac1", "ra_cm", "ap_pct"]
+
+FIDELITY_TARGETS = {
+    "mean_period": "mean T within 3 % of Table 3 at every condition",
+    "sd_he": "SD HE within 25 % of the human SD at g1-g5, and rising as g falls",
+    "vhe": "V/HE within 15 % of Eq 13",
+    "ac1": "|AC-1| < 0.1 everywhere",
+    "ap": "AP >= 90 % at g7 and <= 60 % at g1",
+    "ra": "RA(g7)/RA(g1) in [1.5, 2.5]",
+    "ablation_sd": "ablation: SD HE 15-45 % above the full model",
+    "ablation_ac1": "ablation: AC-1 in [0.5, 0.75]",
+}
+
+
+def run_condition(formulation: str, gravity: float, impacts: int, seed_entropy: Any,
+                  spawn_key: Sequence[int], build_options: Mapping[str, Any],
+                  drop_first: int = 6, feedback: str = "full",
+                  open_loop_target: tuple[float, float] | None = None,
+                  n_bins: int = 500) -> dict[str, Any]:
+    """Simulate one gravity condition and reduce it to plain data (runs in a worker).
+
+    Returns the metrics, the mean and SD time-normalized profiles of the racket position and
+    rescaled velocity (Figs 7, 10), the gains of the steady cycle (Fig 9), and timings.
+    """
+    import importlib
+
+    from . import metrics as M
+    from .simulation import simulate
+
+    form = importlib.import_module(f"formulations.{formulation}")
+    problem = form.build(gravity=gravity, **build_options)
+    seed = np.random.SeedSequence(seed_entropy, spawn_key=tuple(spawn_key))
+    tr = simulate(problem, impacts=impacts, seed=seed, feedback=feedback,
+                  open_loop_target=open_loop_target, progress=False)
+    out: dict[str, Any] = {"gravity": gravity, "feedback": feedback, "status": tr.status,
+                           "message": tr.message, "steps": tr.steps, "wall_time": tr.wall_time,
+                           "impacts": len(tr.impacts)}
+    if len(tr.impacts) <= drop_first + 3:
+        return out
+    out["metrics"] = tr.metrics(drop_first=drop_first)
+    d = tr.impacts.iloc[drop_first:]
+    ti = d["time"].to_numpy()
+    s = tr.series
+    t = s["time"].to_numpy()
+    pos = M.time_normalized(t, s["r"].to_numpy(), ti, n_bins)
+    vel = M.time_normalized(t, M.rescale_velocity(s["r_dot"].to_numpy(), gravity), ti, n_bins)
+    out["profiles"] = {"position_mean": pos.mean(0), "velocity_mean": vel.mean(0),
+                       "position_sd": M.sd_profile(pos), "velocity_sd": M.sd_profile(vel)}
+    out["mean_impact_height"] = float(d["ball_position"].mean())
+    out["steady_target"] = None
+    if feedback == "full":
+        # Fig 9: the gains of the noiseless steady cycle, time-normalized
+        from . import solve
+
+        b = out["mean_impact_height"]
+        steady = form.build(gravity=gravity, ball=(b, math.sqrt(
+            2 * gravity * (problem["target_apex"] - b))), **build_options)
+        sol = solve(steady, "lqg", refine=False)
+        L = sol.extras["gains"]
+        tt = np.linspace(0, 1, L.shape[0])
+        grid = np.linspace(0, 1, n_bins)
+        out["gains"] = np.stack([np.interp(grid, tt, L[:, i]) for i in range(L.shape[1])])
+    return out
+
+
+@dataclass
+class Reproduction:
+    """What :func:`reproduce` produced."""
+
+    summary: pd.DataFrame
+    comparison: pd.DataFrame
+    ablation: pd.DataFrame
+    checks: dict[str, tuple[bool, str]]
+    out: Path
+    figures: list[Path] = field(default_factory=list)
+    runs: list[dict[str, Any]] = field(default_factory=list)
+    wall_time: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        """True when every fidelity target is met."""
+        return all(v[0] for v in self.checks.values())
+
+
+def _conditions(gravity: Any, conditions: Mapping[str, float]) -> list[tuple[str, float]]:
+    if gravity is None or gravity == "all":
+        return list(conditions.items())
+    items = gravity if isinstance(gravity, (list, tuple)) else str(gravity).split(",")
+    out = []
+    for g in items:
+        g = str(g).strip()
+        if g in conditions:
+            out.append((g, conditions[g]))
+        else:
+            v = float(g)
+            name = next((c for c, x in conditions.items() if np.isclose(x, v)), f"g={v:g}")
+            out.append((name, v))
+    return out
+
+
+def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop_first: int = 6,
+              seed: int = 2010, n_jobs: int | None = None, progress: bool | None = None,
+              ablation: bool = True, figures: bool = True, formulation: str = "ronsse2010",
+              **build_options: Any) -> Reproduction:
+    """Reproduce Table 3 and Figs 5-10 and write them into ``out``.
+
+    Parameters
+    ----------
+    out
+        Output folder (created).
+    gravity
+        ``"all"`` (the seven conditions of Table 1), a condition name, a number, or a list.
+    impacts
+        Impacts per condition (the paper: 846).
+    drop_first
+        Impacts discarded at the start (the paper: 6).
+    seed
+        Root seed; condition ``i`` uses ``SeedSequence(seed).spawn(...)[i]``.
+    n_jobs
+        Worker processes (default: the number of cores, at most the number of runs).
+    progress
+        Show a progress bar over the runs (default: when stderr is a terminal).
+    ablation
+        Also run the open-loop ablation.
+    figures
+        Write the figures.
+    formulation, **build_options
+        The formulation module and its ``build`` options (parameters, ambiguous readings).
+    """
+    import importlib
+    import os
+
+    from joblib import Parallel, delayed
+
+    form = importlib.import_module(f"formulations.{formulation}")
+    conds = _conditions(gravity, form.GRAVITY_CONDITIONS)
+    outdir = Path(out)
+    outdir.mkdir(parents=True, exist_ok=True)
+    root = np.random.SeedSequence(seed)
+    children = root.spawn(2 * len(conds))
+    t0 = _time.perf_counter()
+    n_jobs = n_jobs or min(os.cpu_count() or 1, len(conds))
+
+    def jobs(feedback, targets=None):
+        for i, (_, g) in enumerate(conds):
+            ch = children[i + (len(conds) if feedback == "open_loop" else 0)]
+            yield delayed(run_condition)(formulation, g, impacts, root.entropy, ch.spawn_key,
+                                         build_options, drop_first, feedback,
+                                         None if targets is None else targets[i])
+
+    show = progress if progress is not None else _tty()
+    full = _run(Parallel(n_jobs=n_jobs, return_as="generator"), jobs("full"), len(conds),
+                show, "full model")
+    runs = list(full)
+    abl_runs: list[dict[str, Any]] = []
+    if ablation:
+        targets = []
+        for r in runs:
+            b = r.get("mean_impact_height")
+            if b is None:
+                targets.append(None)
+                continue
+            p = form.build(gravity=r["gravity"], **build_options)
+            from .ball import desired_racket_velocity
+
+            drop = p["target_apex"] - b
+            targets.append((b, float(desired_racket_velocity(
+                b, -math.sqrt(2 * r["gravity"] * drop), r["gravity"], p["restitution"],
+                p["target_apex"]))))
+        abl_runs = list(_run(Parallel(n_jobs=n_jobs, return_as="generator"),
+                             jobs("open_loop", targets), len(conds), show, "ablation"))
+    wall = _time.perf_counter() - t0
+    rep = _tables(conds, runs, abl_runs, form, outdir)
+    rep.wall_time = wall
+    rep.runs = runs + abl_runs
+    if figures:
+        from . import figures as F
+
+        rep.figures = F.reproduction_figures(conds, runs, form, outdir)
+    _report(rep, conds, form, build_options, impacts, drop_first, seed, outdir)
+    return rep
+
+
+def _tty() -> bool:
+    import sys
+
+    return bool(getattr(sys.stderr, "isatty", lambda: False)())
+
+
+def _run(parallel, jobs, total, show, desc):
+    results = parallel(jobs)
+    if not show:
+        yield from results
+        return
+    from tqdm.auto import tqdm
+
+    yield from tqdm(results, total=total, desc=desc, unit="condition")
+
+
+def _tables(conds, runs, abl_runs, form, outdir: Path) -> Reproduction:
+    rows, comp, abl = [], [], []
+    for (name, g), r in zip(conds, runs, strict=True):
+        m = r.get("metrics")
+        if m is None:
+            rows.append({"gravity": g, **{c: np.nan for c in SUMMARY_COLUMNS[1:]}})
+            continue
+        rows.append({"gravity": g, **{c: m[c] for c in SUMMARY_COLUMNS[1:]}})
+        h = getattr(form, "HUMAN_DATA", {}).get(name)
+        row = {"condition": name, "gravity": g, "model_mean_period_ms": m["mean_period_ms"],
+               "model_sd_he_mm": m["sd_he_mm"], "model_mean_he_mm": m["mean_he_mm"],
+               "model_sd_period_ms": m["sd_period_ms"]}
+        if h:
+            row.update(human_mean_period_ms=h["mean_period_ms"], human_sd_he_mm=h["sd_he_mm"],
+                       human_mean_he_mm=h["mean_he_mm"], human_sd_period_ms=h["sd_period_ms"],
+                       period_rel_diff=m["mean_period_ms"] / h["mean_period_ms"] - 1,
+                       sd_he_rel_diff=m["sd_he_mm"] / h["sd_he_mm"] - 1,
+                       sd_period_rel_diff=m["sd_period_ms"] / h["sd_period_ms"] - 1)
+        comp.append(row)
+    for (_name, g), r, a in zip(conds, runs, abl_runs or [{}] * len(conds), strict=True):
+        if "metrics" not in a or "metrics" not in r:
+            continue
+        abl.append({"gravity": g, "sd_he_mm": a["metrics"]["sd_he_mm"],
+                    "ac1": a["metrics"]["ac1"], "vhe_gain": a["metrics"]["vhe_gain"],
+                    "mean_period_ms": a["metrics"]["mean_period_ms"],
+                    "full_sd_he_mm": r["metrics"]["sd_he_mm"], "full_ac1": r["metrics"]["ac1"],
+                    "sd_he_increase_pct": 100 * (a["metrics"]["sd_he_mm"]
+                                                 / r["metrics"]["sd_he_mm"] - 1)})
+    summary = pd.DataFrame(rows, columns=SUMMARY_COLUMNS)
+    comparison = pd.DataFrame(comp)
+    ablation = pd.DataFrame(abl)
+    summary.to_csv(outdir / "summary.csv", index=False)
+    comparison.to_csv(outdir / "comparison.csv", index=False)
+    if len(ablation):
+        ablation.to_csv(outdir / "ablation.csv", index=False)
+    checks = _checks(conds, summary, comparison, ablation)
+    return Reproduction(summary=summary, comparison=comparison, ablation=ablation,
+                        checks=checks, out=outdir)
+
+
+def _checks(conds, summary, comparison, ablation) -> dict[str, tuple[bool, str]]:
+    names = [c for c, _ in conds]
+    s = summary.set_index(pd.Index(names))
+    c = comparison.set_index("condition") if len(comparison) else comparison
+    out: dict[str, tuple[bool, str]] = {}
+    if "period_rel_diff" in c:
+        worst = c["period_rel_diff"].abs()
+        out["mean_period"] = (bool((worst <= 0.03).all()),
+                              f"max |rel diff| {100 * worst.max():.1f} % ({worst.idxmax()})")
+    sub = [n for n in ("g1", "g2", "g3", "g4", "g5") if n in c.index]
+    if sub and "sd_he_rel_diff" in c:
+        d = c.loc[sub, "sd_he_rel_diff"].abs()
+        order = s.sort_values("gravity")["sd_he_mm"].to_numpy()
+        rising = bool(np.all(np.diff(order) < 0)) if len(order) > 1 else True
+        out["sd_he"] = (bool((d <= 0.25).all() and rising),
+                        f"max |rel diff| at g1-g5 {100 * d.max():.1f} % ({d.idxmax()}); "
+                        f"{'rises' if rising else 'does not rise monotonically'} as g falls")
+    rel = (s["vhe_gain"] / s["vhe_gain_eq13"] - 1).abs()
+    out["vhe"] = (bool((rel <= 0.15).all()), f"max |rel diff| {100 * rel.max():.1f} % "
+                  f"({rel.idxmax()})")
+    out["ac1"] = (bool((s["ac1"].abs() < 0.1).all()),
+                  f"max |AC-1| {s['ac1'].abs().max():.3f} ({s['ac1'].abs().idxmax()})")
+    if "g7" in s.index and "g1" in s.index:
+        ap7, ap1 = s.loc["g7", "ap_pct"], s.loc["g1", "ap_pct"]
+        out["ap"] = (bool(ap7 >= 90 and ap1 <= 60), f"AP g7 {ap7:.1f} %, g1 {ap1:.1f} %")
+        ratio = s.loc["g7", "ra_cm"] / s.loc["g1", "ra_cm"]
+        out["ra"] = (bool(1.5 <= ratio <= 2.5), f"RA(g7)/RA(g1) = {ratio:.2f}")
+    if len(ablation):
+        inc = ablation["sd_he_increase_pct"]
+        out["ablation_sd"] = (bool(((inc >= 15) & (inc <= 45)).all()),
+                              f"SD HE +{inc.min():.0f} % to +{inc.max():.0f} %")
+        a1 = ablation["ac1"]
+        out["ablation_ac1"] = (bool(((a1 >= 0.5) & (a1 <= 0.75)).all()),
+                               f"AC-1 {a1.min():.2f} to {a1.max():.2f}")
+    return out
+
+
+def _md_table(df: pd.DataFrame, floatfmt: str = ".4g") -> str:
+    cols = list(df.columns)
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for _, r in df.iterrows():
+        cells = []
+        for v in r:
+            if isinstance(v, (float, np.floating)):
+                cells.append("" if not np.isfinite(v) else format(v, floatfmt))
+            else:
+                cells.append(str(v))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _report(rep: Reproduction, conds, form, build_options, impacts, drop_first, seed,
+            outdir: Path) -> None:
+    steps = sum(r.get("steps", 0) for r in rep.runs)
+    cpu = sum(r.get("wall_time", 0.0) for r in rep.runs)
+    n_imp = sum(r.get("impacts", 0) for r in rep.runs)
+    p = form.build(gravity=conds[0][1], **build_options)
+    lines = [
+        "# Reproduction of Ronsse, Wei & Sternad (2010)",
+        "",
+        f"{len(conds)} gravity condition(s) x {impacts} impacts (first {drop_first} dropped), "
+        f"root seed {seed}.",
+        "",
+        "## Options that produced these numbers",
+        "",
+        "| option | value |",
+        "|---|---|",
+    ]
+    for k, v in p.options.items():
+        lines.append(f"| {k} | {v} |")
+    for k, v in build_options.items():
+        lines.append(f"| {k} (override) | {v} |")
+    lines += ["| controller | lqg (dt = 2 ms, per-step cost rule, grid plans) |",
+              "| re-plan rule | horizon_end |", ""]
+    lines += ["## Table 3: model beside the human data", "",
+              _md_table(rep.comparison.round(4)) if len(rep.comparison) else "(no runs)", "",
+              "## Summary (summary.csv)", "", _md_table(rep.summary), ""]
+    if len(rep.ablation):
+        lines += ["## Open-loop ablation (ablation.csv)", "",
+                  "Constant desired impact state (the full model's mean impact height and the "
+                  "steady-state velocity of Eq 6), V/HE forced to zero. The paper: SDs of HE "
+                  "about 30 % higher (200 mm at g1 to 50 mm at g7), AC-1 0.60-0.66.", "",
+                  _md_table(rep.ablation), ""]
+    lines += ["## Fidelity checks", "", "| target | met | measured |", "|---|---|---|"]
+    for k, (ok, msg) in rep.checks.items():
+        lines.append(f"| {FIDELITY_TARGETS.get(k, k)} | {'yes' if ok else 'NO'} | {msg} |")
+    lines += ["", "## Timings", "",
+              f"{steps:,} simulated 2-ms steps, {n_imp:,} impacts; wall time {rep.wall_time:.1f}"
+              f" s; in the workers {cpu:.1f} s: {steps / cpu if cpu else float('nan'):,.0f} "
+              f"steps/s and {n_imp / cpu if cpu else float('nan'):,.0f} impacts/s per process.",
+              "", "## Figures", ""]
+    for f in rep.figures:
+        lines.append(f"![{f.stem}]({f.name})")
+    statuses = [f"{r['gravity']:g} ({r['feedback']}): {r['status']} {r['message']}"
+                for r in rep.runs if r.get("status") != "completed"]
+    if statuses:
+        lines += ["", "## Runs that did not complete", ""] + [f"- {s}" for s in statuses]
+    (outdir / "report.md").write_text("\n".join(lines) + "\n")
+    (outdir / "checks.json").write_text(json.dumps(
+        {k: {"met": ok, "measured": msg, "target": FIDELITY_TARGETS.get(k, k)}
+         for k, (ok, msg) in rep.checks.items()}, indent=2))
