@@ -21,6 +21,10 @@ def is_symbolic(*values: Any) -> bool:
 
 def finite(name: str, value: Any) -> None:
     """Raise :class:`ProblemError` unless ``value`` is a finite number (or array of them)."""
+    if type(value) is float or type(value) is int:  # fast path for scalars
+        if not math.isfinite(value):
+            raise ProblemError(name, value, "must be a finite number")
+        return
     arr = np.asarray(value, dtype=float) if not isinstance(value, bool) else np.asarray(value)
     if arr.dtype.kind not in "fiu" or not np.all(np.isfinite(arr)):
         raise ProblemError(name, value, "must be a finite number")
@@ -39,6 +43,13 @@ def nonnegative(name: str, value: Any) -> None:
 
 
 def gravity(value: Any) -> None:
+    if type(value) is float or type(value) is int:
+        if not (math.isfinite(value) and value > 0):
+            raise ProblemError(
+                "gravity", value, "must be > 0 (m/s^2, acting downwards)",
+                "give the magnitude, e.g. 9.81; the sign convention is fixed by Eq 1",
+            )
+        return
     finite("gravity", value)
     if not np.all(np.asarray(value, dtype=float) > 0):
         raise ProblemError(
@@ -48,6 +59,10 @@ def gravity(value: Any) -> None:
 
 
 def restitution(value: Any) -> None:
+    if type(value) is float or type(value) is int:
+        if not (math.isfinite(value) and 0 <= value <= 1):
+            raise ProblemError("restitution", value, "must lie in [0, 1]")
+        return
     finite("restitution", value)
     v = np.asarray(value, dtype=float)
     if not np.all((v >= 0) & (v <= 1)):
