@@ -41,10 +41,14 @@ class ProblemError(OcbounceError, ValueError):
         self.parameter = parameter
         self.value = value
         self.requirement = requirement
+        self.hint = hint
         msg = f"invalid {parameter}={value!r}: {requirement}"
         if hint:
             msg += f" ({hint})"
         super().__init__(msg)
+
+    def __reduce__(self):  # picklable across worker processes
+        return (type(self), (self.parameter, self.value, self.requirement, self.hint))
 
 
 class BackendNotFound(OcbounceError, KeyError):

@@ -198,7 +198,9 @@ def summarize(trial: Any, drop_first: int = 6) -> dict[str, float]:
         mean_period_ms=1e3 * T.mean(),
         sd_period_ms=1e3 * T.std(ddof=1),
         vhe_gain=vhe_gain(he[:-1], rv[1:]),
-        vhe_gain_eq13=float(vhe_gain_optimal(trial.gravity, p["restitution"], drop)),
+        # Eq 13 needs the mean impact below the target apex (a degenerate trial may not be)
+        vhe_gain_eq13=float(vhe_gain_optimal(trial.gravity, p["restitution"], drop))
+        if drop > 0 else float("nan"),
         ac1=lag1_autocorrelation(he),
         mean_impact_height=float(d["ball_position"].mean()),
     )

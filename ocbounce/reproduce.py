@@ -86,7 +86,7 @@ def run_condition(formulation: str, gravity: float, impacts: int, seed_entropy: 
                        "position_sd": M.sd_profile(pos), "velocity_sd": M.sd_profile(vel)}
     out["mean_impact_height"] = float(d["ball_position"].mean())
     out["steady_target"] = None
-    if feedback == "full":
+    if feedback == "full" and out["mean_impact_height"] < problem["target_apex"]:
         # Fig 9: the gains of the noiseless steady cycle, time-normalized
         from . import solve
 
@@ -195,10 +195,10 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
         targets = []
         for r in runs:
             b = r.get("mean_impact_height")
-            if b is None:
-                targets.append(None)
-                continue
             p = form.build(gravity=r["gravity"], **build_options)
+            if b is None or not b < p["target_apex"]:
+                targets.append(None)  # the noiseless steady state (simulate's default)
+                continue
             from .ball import desired_racket_velocity
 
             drop = p["target_apex"] - b
@@ -348,7 +348,7 @@ def _report(rep: Reproduction, conds, form, build_options, impacts, drop_first, 
     for k, v in build_options.items():
         lines.append(f"| {k} (override) | {v} |")
     lines += ["| controller | lqg (dt = 2 ms, per-step cost rule, grid plans) |",
-              "| re-plan rule | horizon_end |", ""]
+              "| re-plan rule | horizon_end, impact within 50 ms |", ""]
     lines += ["## Table 3: model beside the human data", "",
               _md_table(rep.comparison.round(4)) if len(rep.comparison) else "(no runs)", "",
               "## Summary (summary.csv)", "", _md_table(rep.summary), ""]

@@ -11,9 +11,12 @@ The loop, per cycle (METHODS, "In summary, the simulations were performed as fol
    ZOH state at that instant); Eq 3 with the actual racket velocity gives the new ball state;
    the damping is multiplied by ``impact_damping_factor`` for ``impact_duration`` after the
    *actual* impact (the next cycle's impact phase);
-4. the next cycle starts at the impact. If a planned horizon ends before contact the layer
-   re-plans from the current state (``replan="horizon_end"``, default) or keeps the last gain
-   (``replan="hold"``).
+4. the next cycle starts at the impact. If a planned horizon ends before contact (the terminal
+   cost trades a sub-millimetre shortfall against effort, so the contact often falls a step
+   after the plan), the layer re-plans from the current state without an impact phase, the
+   impact time restricted to ``replan_window`` (``replan="horizon_end"``, default; an
+   unrestricted re-plan was seen to pick a far, low impact and lose the ball once in ~30
+   trials), or keeps the last gain until contact (``replan="hold"``).
 
 The inner loop over time steps is compiled with numba for linear policies (the ``lqg``
 controller); other policies (the ``osqp`` MPC) run the same loop in Python.
@@ -178,6 +181,7 @@ class SimulationOptions:
     controller: str = "lqg"
     feedback: Literal["full", "open_loop"] = "full"
     replan: Literal["horizon_end", "hold"] = "horizon_end"
+    replan_window: float | None = 0.05
     drop_height: float = 0.8
     open_loop_target: tuple[float, float] | None = None
     perturbations: Mapping[int, float] = field(default_factory=dict)
@@ -319,6 +323,7 @@ def simulate(
     controller: str = "lqg",
     feedback: Literal["full", "open_loop"] = "full",
     replan: Literal["horizon_end", "hold"] = "horizon_end",
+    replan_window: float | None = 0.05,
     drop_height: float = 0.8,
     open_loop_target: tuple[float, float] | None = None,
     perturbations: Mapping[int, float] | None = None,
@@ -353,8 +358,12 @@ def simulate(
         position, so the V/HE gain is forced to zero.
     replan
         What to do when a planned horizon ends before contact: ``"horizon_end"`` (default)
-        re-plan from the current state, without an impact phase; ``"hold"`` keep applying the
-        last gain until contact.
+        re-plan from the current state, without an impact phase, with the impact time chosen
+        within ``replan_window``; ``"hold"`` keep applying the last gain until contact
+        (linear-policy plans; other policies re-plan).
+    replan_window
+        Upper bound (s) on the impact time of a re-plan during the flight (default 50 ms: the
+        contact is imminent); ``None`` lets it range over the whole descending branch.
     drop_height
         The trial starts with the ball dropped from rest at this height (m; the paper: 0.8) and
         the racket at rest at its rest position.
@@ -378,7 +387,8 @@ def simulate(
     Trial
     """
     opts = SimulationOptions(impacts=impacts, controller=controller, feedback=feedback,
-                             replan=replan, drop_height=drop_height,
+                             replan=replan, replan_window=replan_window,
+                             drop_height=drop_height,
                              open_loop_target=open_loop_target,
                              perturbations=dict(perturbations or {}),
                              record_series=record_series,
@@ -439,8 +449,11 @@ def simulate(
                     plan = ctrl.plan(b, v, x, after_impact=after_impact,
                                      impact_time=T_arr if np.isfinite(T_arr) else None,
                                      target=fixed_target)
-                else:
+                elif replans == 0 or opts.replan_window is None:
                     plan = ctrl.plan(b, v, x, after_impact=after_impact)
+                else:  # a re-plan during the flight: the contact is imminent
+                    plan = ctrl.plan(b, v, x, after_impact=False,
+                                     impact_time_bounds=(0.0, opts.replan_window))
             except OcbounceError as e:
                 status, message = "ball_lost", f"after {len(rows)} impacts: {e}"
                 break
@@ -529,8 +542,9 @@ def simulate(
         "replans"])
     series = _series(series_chunks) if opts.record_series else pd.DataFrame()
     return Trial(impacts=impacts_df, series=series, gravity=g, seed=_seed_repr(seed),
-                 options={**{k: getattr(opts, k) for k in ("impacts", "controller", "feedback",
-                                                            "replan", "drop_height")},
+                 options={**{k: getattr(opts, k) for k in (
+                     "impacts", "controller", "feedback", "replan", "replan_window",
+                     "drop_height")},
                           "perturbations": dict(opts.perturbations),
                           "controller_options": dict(opts.controller_options),
                           "formulation_options": dict(problem.options),

@@ -192,3 +192,11 @@ def test_valid_problems_give_finite_targets(g, a, b, v, apex):
     assert 0 <= lo < hi
     tg = p.target_at(np.linspace(lo, hi, 25))
     assert np.all(np.isfinite(tg))
+
+
+def test_errors_survive_pickling_across_processes():
+    import pickle
+
+    e = ProblemError("gravity", -1.0, "must be > 0", "give the magnitude")
+    f = pickle.loads(pickle.dumps(e))
+    assert type(f) is ProblemError and str(f) == str(e) and f.parameter == "gravity"

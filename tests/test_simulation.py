@@ -54,7 +54,8 @@ def test_without_noise_the_cycle_converges_to_a_period_one_fixed_point():
 
 
 def test_lqg_and_osqp_mpc_controllers_agree_without_noise():
-    kw = dict(gravity="g7", impacts=6, seed=3, **QUIET)
+    # the MPC plans re-plan when their horizon ends before contact: the same rule for both
+    kw = dict(gravity="g7", impacts=6, seed=3, replan="horizon_end", **QUIET)
     a = simulate(**kw)
     b = simulate(controller="osqp", **kw)
     cols = ["time", "ball_velocity_after", "racket_velocity", "racket_force"]

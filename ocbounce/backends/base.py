@@ -83,7 +83,8 @@ class Controller(abc.ABC):
     @abc.abstractmethod
     def plan(self, ball_position: float, ball_velocity: float, racket_state: NDArray, *,
              after_impact: bool = True, impact_time: float | None = None,
-             target: NDArray | None = None) -> Plan:
+             target: NDArray | None = None,
+             impact_time_bounds: tuple[float, float] | None = None) -> Plan:
         """Plan the cycle.
 
         Parameters
@@ -99,6 +100,8 @@ class Controller(abc.ABC):
         target
             Impose the impact target ``[r_des, r_dot_des]`` instead of Eq 6 (e.g. the open-loop
             ablation with a constant desired impact state).
+        impact_time_bounds
+            Restrict the impact time to this range (s from now), within the admissible range.
         """
 
 

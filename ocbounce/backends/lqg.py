@@ -554,7 +554,8 @@ class LQGController(Controller):
 
     def plan(self, ball_position: float, ball_velocity: float, racket_state: NDArray, *,
              after_impact: bool = True, impact_time: float | None = None,
-             target: NDArray | None = None) -> Plan:
+             target: NDArray | None = None,
+             impact_time_bounds: tuple[float, float] | None = None) -> Plan:
         g, a, apex, floor, t_imp = self._phys
         dt = self.dt
         n_imp = self.grid.n_impact if after_impact else 0
@@ -562,7 +563,7 @@ class LQGController(Controller):
             Ns = np.array([max(int(round(impact_time / dt)), n_imp + 1)])
         else:
             lo, hi = admissible_range(ball_position, ball_velocity, g, apex, floor,
-                                      t_imp if after_impact else dt)
+                                      t_imp if after_impact else dt, impact_time_bounds)
             N_lo = max(int(math.ceil(lo / dt - 1e-9)), n_imp + 1)
             N_hi = int(math.floor(hi / dt + 1e-9))
             if N_hi < N_lo:

@@ -647,7 +647,8 @@ class OSQPController(Controller):
 
     def plan(self, ball_position: float, ball_velocity: float, racket_state: NDArray, *,
              after_impact: bool = True, impact_time: float | None = None,
-             target: NDArray | None = None) -> Plan:
+             target: NDArray | None = None,
+             impact_time_bounds: tuple[float, float] | None = None) -> Plan:
         from ..errors import UnsupportedProblem
 
         if target is not None:
@@ -658,6 +659,8 @@ class OSQPController(Controller):
             ball_position=ball_position, ball_velocity=ball_velocity,
             racket_position=min(x[0], ball_position), racket_velocity=x[1], racket_force=x[2],
             impact_duration=self.problem.impact_duration if after_impact else 0.0)
+        if impact_time_bounds is not None:
+            prob = prob.with_impact_time_bounds(*impact_time_bounds)
         o = self.options
         if impact_time is None:
             sol = self.backend.solve(prob, o)

@@ -1,0 +1,1 @@
+"""Scripted studies; run each as ``python -m comparisons.<name> --out DIR``."""
