@@ -153,7 +153,8 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
     drop_first
         Impacts discarded at the start (the paper: 6).
     seed
-        Root seed; condition ``i`` uses ``SeedSequence(seed).spawn(...)[i]``.
+        Root seed; condition ``i`` uses ``SeedSequence(seed).spawn(n)[i]``, for the full model
+        and its ablation alike (common random numbers).
     n_jobs
         Worker processes (default: the number of cores, at most the number of runs).
     progress
@@ -175,13 +176,15 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
     outdir = Path(out)
     outdir.mkdir(parents=True, exist_ok=True)
     root = np.random.SeedSequence(seed)
-    children = root.spawn(2 * len(conds))
+    # one stream per condition, shared by the full model and its ablation (common random
+    # numbers: their difference is the feedback's, not the noise draw's)
+    children = root.spawn(len(conds))
     t0 = _time.perf_counter()
     n_jobs = n_jobs or min(os.cpu_count() or 1, len(conds))
 
     def jobs(feedback, targets=None):
         for i, (_, g) in enumerate(conds):
-            ch = children[i + (len(conds) if feedback == "open_loop" else 0)]
+            ch = children[i]
             yield delayed(run_condition)(formulation, g, impacts, root.entropy, ch.spawn_key,
                                          build_options, drop_first, feedback,
                                          None if targets is None else targets[i])
