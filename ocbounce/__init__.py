@@ -55,7 +55,15 @@ def simulate(*args, **kwargs):
     return _simulate(*args, **kwargs)
 
 
+def compare(problem, backends=None, **kwargs):
+    """Solve with several backends and check that they agree (see :mod:`ocbounce.comparison`)."""
+    from .comparison import compare as _compare
+
+    return _compare(problem, backends, **kwargs)
+
+
 __all__ = [
+    "compare",
     "solve",
     "simulate",
     "available_backends",

@@ -113,6 +113,68 @@ def solve_cmd(backend: str, gravity: str, params: tuple[str, ...], options: tupl
         sys.exit(2)
 
 
+@main.command("compare")
+@click.option("--gravity", "-g", default="9.81", show_default=True,
+              help="all, or comma-separated conditions/values (g1..g7 or m/s^2).")
+@click.option("--backends", "-b", default=None,
+              help="Comma-separated backends (default: every registered one).")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Write report.md, report.html, report.json and PNG figures here.")
+@click.option("--param", "-p", "params", multiple=True, metavar="NAME=VALUE",
+              help="Override a formulation parameter (repeatable).")
+@click.option("--json", "as_json", is_flag=True, help="Print the agreement table as JSON.")
+def compare_cmd(gravity: str, backends: str | None, out: Path | None,
+                params: tuple[str, ...], as_json: bool) -> None:
+    """Solve the cycle with several backends and check that they agree.
+
+    Every pair is judged against tolerances that reflect its discretizations (see
+    ocbounce.comparison). Exits with status 1 when any pair disagrees or a backend fails.
+    The comparison uses the deterministic cycle (signal_noise = 0).
+    """
+    from formulations import ronsse2010
+
+    from .comparison import compare, write_report
+    from .reproduce import _conditions
+
+    names = [b.strip() for b in backends.split(",")] if backends else None
+    conds = _conditions(gravity, ronsse2010.GRAVITY_CONDITIONS)
+    results = []
+    from tqdm.auto import tqdm
+
+    for cname, g in tqdm(conds, desc="compare", disable=len(conds) < 2 or as_json):
+        try:
+            comp = compare(ronsse2010.build(g, **_key_values(params, "--param")), names)
+        except (OcbounceError, TypeError) as e:
+            raise click.ClickException(str(e)) from e
+        results.append((cname, comp))
+        if out is not None:
+            write_report(comp, out, stem=f"report_{cname}" if len(conds) > 1 else "report")
+    if out is not None and len(conds) > 1:
+        lines = ["# Backend comparison, all conditions", ""]
+        for cname, comp in results:
+            lines.append(f"- [{cname}](report_{cname}.md): "
+                         f"{'agree' if comp.ok else 'DISAGREE'}")
+        (out / "report.md").write_text("\n".join(lines) + "\n")
+        (out / "report.html").write_text(
+            "<!doctype html><html><body><h1>Backend comparison</h1><ul>" + "".join(
+                f"<li><a href='report_{c}.html'>{c}</a>: {'agree' if k.ok else 'DISAGREE'}"
+                "</li>" for c, k in results) + "</ul></body></html>\n")
+    if as_json:
+        click.echo(json.dumps({c: k.to_dict() for c, k in results}))
+    else:
+        for cname, comp in results:
+            click.echo(f"{cname}: {'all pairs agree' if comp.ok else 'DISAGREEMENT'}")
+            if len(comp.pairs):
+                click.echo(comp.pairs[["pair", "dT_s", "dcost_rel", "ok", "failed"]]
+                           .to_string(index=False))
+            for k, v in comp.refusals.items():
+                click.echo(f"  not run: {k}: {v}")
+            for k, v in comp.failures.items():
+                click.echo(f"  failed: {k}: {v}")
+    if not all(c.ok for _, c in results):
+        sys.exit(1)
+
+
 @main.command("simulate")
 @click.option("--gravity", "-g", default="9.81", show_default=True,
               help="Gravity in m/s^2, or a condition name g1..g7.")

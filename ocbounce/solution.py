@@ -85,6 +85,27 @@ class CycleSolution:
         """Racket state ``[r, r_dot, f]`` at the planned impact."""
         return np.asarray(self.states)[:, -1]
 
+    def sample(self, t: Any) -> tuple[NDArray, NDArray]:
+        """States and inputs at times ``t`` (s since the cycle start), for comparisons.
+
+        Grid solutions: states interpolated linearly between samples (exact at the grid
+        points), inputs held over each step. Collocation solutions (``extras`` with
+        ``collocation_tau``): the collocation polynomials of each interval, for states and
+        inputs.
+
+        Returns
+        -------
+        (states, inputs)
+            ``(3, n)`` and ``(n,)``.
+        """
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        ex = self.extras
+        if "collocation_tau" in ex:
+            return _sample_collocation(self, t)
+        X = np.vstack([np.interp(t, self.time, self.states[i]) for i in range(3)])
+        k = np.clip(np.searchsorted(self.time, t, side="right") - 1, 0, self.inputs.shape[1] - 1)
+        return X, np.asarray(self.inputs)[0, k]
+
     def summary(self) -> dict[str, Any]:
         """A JSON-serializable summary (the ``--json`` output of the CLI)."""
         return {
@@ -124,3 +145,38 @@ class CycleSolution:
 def _num(x: float) -> float | None:
     x = float(x)
     return x if np.isfinite(x) else None
+
+
+def _lagrange_basis(nodes: NDArray, x: NDArray) -> NDArray:
+    """``B[j, i]`` = value at ``x[i]`` of the Lagrange basis polynomial ``j`` of ``nodes``."""
+    B = np.ones((len(nodes), len(x)))
+    for j in range(len(nodes)):
+        for m in range(len(nodes)):
+            if m != j:
+                B[j] *= (x - nodes[m]) / (nodes[j] - nodes[m])
+    return B
+
+
+def _sample_collocation(sol: CycleSolution, t: NDArray) -> tuple[NDArray, NDArray]:
+    ex = sol.extras
+    tau = np.asarray(ex["collocation_tau"])  # [0, tau_1 .. tau_d]
+    d = tau.size - 1
+    starts = np.asarray(sol.time)
+    Xs = np.asarray(sol.states)
+    Xc = np.asarray(ex["collocation_states"]).reshape(3, -1, d)
+    Uc = np.asarray(ex["collocation_inputs"]).reshape(-1, d)
+    k = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, starts.size - 2)
+    h = starts[k + 1] - starts[k]
+    s = (t - starts[k]) / h
+    X = np.empty((3, t.size))
+    U = np.empty(t.size)
+    for kk in np.unique(k):
+        m = k == kk
+        Bx = _lagrange_basis(tau, s[m])  # (d+1, n)
+        pts = np.column_stack([Xs[:, kk], Xc[:, kk, :]])  # (3, d+1)
+        X[:, m] = pts @ Bx
+        if Uc.shape[1] > 1 and np.ptp(Uc[kk]) > 0:
+            U[m] = Uc[kk] @ _lagrange_basis(tau[1:], s[m])
+        else:
+            U[m] = Uc[kk, 0]
+    return X, U

@@ -541,6 +541,7 @@ class CollocationBackend(Backend):
             "impact_time_bounds": (lo, hi),
             "on_bound": on_bound,
             "target": problem.target_at(T) if np.isfinite(T) else np.full(2, np.nan),
+            "collocation_tau": tr.tau.copy(),
             "collocation_time": colloc.ravel(),
             "collocation_states": Xc.reshape(3, -1),
             "collocation_inputs": Uc.reshape(1, -1),
