@@ -219,6 +219,8 @@ class Constraint:
         For path constraints, the time after the last impact from which the constraint holds
         (s), or ``"impact_phase"`` for the end of the impact phase (no early contact starts
         there, when ball and racket have separated).
+    end
+        For path constraints, the constraint holds until ``T - end`` (s before the impact).
     description
         One line for reports.
     """
@@ -229,6 +231,7 @@ class Constraint:
     upper: float = math.inf
     kind: Literal["path", "terminal"] = "path"
     start: float | Literal["impact_phase"] = 0.0
+    end: float = 0.0
     description: str = ""
 
 
@@ -329,7 +332,7 @@ def paper_cost_terms(sym: Symbols, energy_weight: str | ca.SX = "w_energy",
 
 
 def no_early_contact(sym: Symbols, margin: float = 0.0, start: str | float = "impact_phase",
-                     name: str = "no_early_contact") -> Constraint:
+                     end: float | None = None, name: str = "no_early_contact") -> Constraint:
     """The hybrid constraint ``r(t) <= b(t) - margin`` before the impact.
 
     Parameters
@@ -341,12 +344,25 @@ def no_early_contact(sym: Symbols, margin: float = 0.0, start: str | float = "im
     start
         Time after the last impact from which it holds; ``"impact_phase"`` (default) means the
         end of the impact phase, when ball and racket have separated.
+    end
+        It holds until ``T - end``. Required (> 0) with a clearance: a margin > 0 up to the
+        impact contradicts the contact at ``T`` (the racket would have to jump the margin in
+        an instant), so the answer would depend on where a backend samples the constraint.
+        Default 0 for ``margin = 0``.
     """
     V.nonnegative("margin", margin)
+    if end is None:
+        if margin > 0:
+            raise ProblemError("end", end, "must be given (> 0) with a clearance margin > 0",
+                               "e.g. end=0.03: the clearance holds until 30 ms before impact")
+        end = 0.0
+    V.nonnegative("end", end)
     b, _ = sym.ball()
     start_val = start if start == "impact_phase" else V.as_float("start", start)
     return Constraint(name, sym.r - b, upper=-margin, kind="path", start=start_val,
-                      description=f"racket stays {margin:g} m below the ball before impact")
+                      end=float(end),
+                      description=f"racket stays {margin:g} m below the ball until "
+                                  f"{end:g} s before impact")
 
 
 def bound(sym: Symbols, variable: str, lower: float = -math.inf, upper: float = math.inf,
@@ -541,6 +557,7 @@ class CycleProblem:
             if c.kind not in ("path", "terminal"):
                 raise ProblemError(f"constraint {c.name!r} kind", c.kind,
                                    "must be 'path' or 'terminal'")
+            V.nonnegative(f"constraint {c.name!r} end", c.end)
 
     def _check_free_symbols(self, what: str, expr: ca.SX, kind: str) -> None:
         allowed = ca.vertcat(*[ca.vec(a) for a in self._allowed(kind)])

@@ -102,14 +102,21 @@ def test_no_early_contact_is_inactive_at_the_paper_optimum_and_enforced_when_tig
     nc = p.with_constraint(no_early_contact(p.symbols, margin=0.0))
     s0 = ocbounce.solve(nc, "osqp")
     assert s0.cost == pytest.approx(free.cost, rel=1e-7)
-    # a 2 cm clearance is active: it is honoured and costs more
-    nc2 = p.with_constraint(no_early_contact(p.symbols, margin=0.02))
-    s2 = ocbounce.solve(nc2, "osqp")
-    assert s2.success and s2.cost > free.cost
+    # a 5 cm clearance until 10 ms before the impact is active: honoured, costs more, and
+    # the continuous-time statement gives the same T* as collocation (within a grid step)
+    nc2 = p.with_constraint(no_early_contact(p.symbols, margin=0.05, end=0.01))
+    free_exact = ocbounce.solve(p, "osqp", cost_discretization="exact")
+    s2 = ocbounce.solve(nc2, "osqp", cost_discretization="exact")
+    assert s2.success and s2.cost > free_exact.cost * (1 + 1e-3)
     t2 = s2.time
     b2, _ = nc2.ball_at(t2)
-    m2 = (t2 >= nc2.impact_duration) & (t2 < s2.impact_time - 1e-12)
-    assert np.all(s2.states[0][m2] <= b2[m2] - 0.02 + 1e-7)
+    m2 = (t2 >= nc2.impact_duration) & (t2 <= s2.impact_time - 0.01 + 1e-12)
+    assert np.all(s2.states[0][m2] <= b2[m2] - 0.05 + 1e-7)
+    col = ocbounce.solve(nc2, "collocation")
+    assert abs(col.impact_time - s2.impact_time) <= 0.002 + 1e-4
+    assert col.cost == pytest.approx(s2.cost, rel=2e-2)
+    with pytest.raises(ocbounce.ProblemError, match="end"):
+        no_early_contact(p.symbols, margin=0.02)
 
 
 def test_infeasible_constraints_give_an_infeasible_status_not_an_exception():

@@ -162,6 +162,15 @@ def collocation_coefficients(degree: int, scheme: str) -> tuple[NDArray, NDArray
     return tau, C, D, B
 
 
+def _lagrange_sym(nodes: NDArray, r: int, x: Any) -> Any:
+    """The ``r``-th Lagrange basis polynomial of ``nodes`` at ``x`` (numeric or symbolic)."""
+    out = 1.0
+    for m in range(len(nodes)):
+        if m != r:
+            out = out * (x - nodes[m]) / (nodes[r] - nodes[m])
+    return out
+
+
 def quadrature_weights(nodes: NDArray) -> NDArray:
     """Interpolatory quadrature weights on [0, 1] for ``nodes`` (integrals of their Lagrange
     basis): Gauss-Legendre or Gauss-Radau weights for the collocation points."""
@@ -221,6 +230,7 @@ class _Transcription:
         # path-constraint rows: (row, interval, fraction of the interval, constraint), so that
         # rows before a constraint's start time can be relaxed at solve time
         self.path_rows: list[tuple[int, int, float, Any]] = []
+        self.end_rows: list[tuple[int, int, Any]] = []
         run = [0] * len(running)
         w.append(T)
         X = ca.SX.sym("X0", 3)
@@ -265,6 +275,20 @@ class _Transcription:
                 if c.kind == "path" and k > 0:
                     self.path_rows.append((len(lbg), k, 0.0, c))
                     g.append(fn(X, U[0, 0], t0, T, tgt, p))
+                    lbg.append(c.lower)
+                    ubg.append(c.upper)
+            for c, fn in cons:
+                # a window that ends at T - end: the constraint at exactly that instant, on
+                # the interval's polynomials (only the row of the interval holding it is kept)
+                if c.kind == "path" and c.end > 0 and not impact:
+                    theta = (T - c.end - t0) / h
+                    xs = sum(_lagrange_sym(tau, r, theta) * pts[r] for r in range(d + 1))
+                    if nu == d:
+                        us = sum(_lagrange_sym(tau[1:], r, theta) * U[0, r] for r in range(d))
+                    else:
+                        us = U[0, 0]
+                    self.end_rows.append((len(lbg), k, c))
+                    g.append(fn(xs, us, T - c.end, T, tgt, p))
                     lbg.append(c.lower)
                     ubg.append(c.upper)
             X_end = sum(D[r] * pts[r] for r in range(d + 1))
@@ -487,7 +511,7 @@ class CollocationBackend(Backend):
         lbx[0], ubx[0] = lo, hi
         lbx[1:4] = ubx[1:4] = problem.initial_state
         x0[1:4] = problem.initial_state
-        # path constraints with a start time: relax them where t < start at the guess's mesh
+        # path constraints hold on [start, T - end]: rows outside are relaxed
         lbg, ubg = self._constraint_bounds(tr, problem, T0)
         pv = problem.p
         if o.objective_scale is not None:
@@ -505,6 +529,17 @@ class CollocationBackend(Backend):
         t_solve = _time.perf_counter()
         try:
             res = solver(**args)
+            # path constraints that start or end at times moving with T: their rows were
+            # chosen at the guess; re-solve until the rows match the solution's T
+            for _ in range(3):
+                lbg2, ubg2 = self._constraint_bounds(tr, problem, float(res["x"][0]))
+                if np.array_equal(np.isinf(lbg2), np.isinf(args["lbg"])) and \
+                        np.array_equal(np.isinf(ubg2), np.isinf(args["ubg"])):
+                    break
+                args.update(x0=res["x"], lbg=lbg2, ubg=ubg2, lam_x0=res["lam_x"],
+                            lam_g0=res["lam_g"])
+                lbg, ubg = lbg2, ubg2
+                res = solver(**args)
         except RuntimeError as e:  # a hard failure inside IPOPT / CasADi
             return self._failed(problem, f"IPOPT raised: {e}", setup,
                                 _time.perf_counter() - t_solve)
@@ -562,7 +597,12 @@ class CollocationBackend(Backend):
         starts, _ = tr.times(T)
         h = np.diff(starts)
         for row, k, frac, c in tr.path_rows:
-            if starts[k] + frac * h[k] < problem.constraint_start(c) - 1e-12:
+            t = starts[k] + frac * h[k]
+            if t < problem.constraint_start(c) - 1e-12 or t > T - c.end + 1e-12:
+                lbg[row], ubg[row] = -np.inf, np.inf
+        for row, k, c in tr.end_rows:
+            te = T - c.end
+            if not (starts[k] <= te < starts[k] + h[k]) or te < problem.constraint_start(c):
                 lbg[row], ubg[row] = -np.inf, np.inf
         return lbg, ubg
 

@@ -75,9 +75,11 @@ class OSQPOptions:
     impact_time
         Solve for this fixed impact time (rounded to the grid) instead of searching.
     search
-        ``"coarse_to_fine"`` (default) or ``"exhaustive"``.
+        ``"coarse_to_fine"`` (default): every ``max(stride, n/20)``-th of the ``n`` grid
+        horizons, then around the best one with strides shrinking fivefold down to every
+        horizon (global on the coarse grid; ~40-60 QPs); ``"exhaustive"``: every horizon.
     stride
-        Coarse stride of the search (grid steps).
+        Smallest coarse stride (grid steps).
     eps_abs, eps_rel, max_iter, polishing
         OSQP settings (see the module docstring for why these defaults).
     objective_scale
@@ -290,7 +292,7 @@ def build_cycle_qp(problem: CycleProblem, grid: CycleGrid, n_steps: int,
             Js, e0s = J.reshape(1, 4), e0.reshape(1)
         else:
             start = problem.constraint_start(con)
-            ks = np.flatnonzero(t_grid >= start - 1e-12)
+            ks = np.flatnonzero((t_grid >= start - 1e-12) & (t_grid <= T - con.end + 1e-12))
             if ks.size == 0:
                 continue
             F = fn.map(ks.size)
@@ -463,14 +465,20 @@ class OSQPBackend(Backend):
             for N in Ns:
                 run(int(N))
         else:
-            coarse = list(Ns[:: o.stride]) + ([int(Ns[-1])] if (len(Ns) - 1) % o.stride else [])
-            for N in coarse:
-                run(int(N))
-            best = min((r.objective if r.status.success else np.inf, N)
-                       for N, r in results.items())[1]
-            for N in range(max(int(Ns[0]), best - o.stride + 1),
-                           min(int(Ns[-1]), best + o.stride - 1) + 1):
+            # coarse to fine, see OSQPOptions.search
+            lo_N, hi_N = int(Ns[0]), int(Ns[-1])
+            step = max(o.stride, int(math.ceil((hi_N - lo_N) / 20)))
+            for N in list(range(lo_N, hi_N + 1, step)) + [hi_N]:
                 run(N)
+            while True:
+                best = min((r.objective if r.status.success else np.inf, N)
+                           for N, r in results.items())[1]
+                if step == 1:
+                    break
+                window, step = step, max(1, step // 5)
+                for N in range(max(lo_N, best - window + 1), min(hi_N, best + window - 1) + 1,
+                               step):
+                    run(N)
         evaluated = np.array(sorted(results))
         curve = np.array([results[N].objective if results[N].status.success else np.nan
                           for N in evaluated])
