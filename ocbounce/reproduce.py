@@ -278,6 +278,12 @@ def _tables(conds, runs, abl_runs, form, outdir: Path) -> Reproduction:
                         checks=checks, out=outdir)
 
 
+def _worst(x: pd.Series) -> tuple[float, str]:
+    """Largest value and its label (NaN, "none" when there is no data)."""
+    x = x.dropna()
+    return (float(x.max()), str(x.idxmax())) if len(x) else (float("nan"), "no data")
+
+
 def _checks(conds, summary, comparison, ablation) -> dict[str, tuple[bool, str]]:
     names = [c for c, _ in conds]
     s = summary.set_index(pd.Index(names))
@@ -285,21 +291,22 @@ def _checks(conds, summary, comparison, ablation) -> dict[str, tuple[bool, str]]
     out: dict[str, tuple[bool, str]] = {}
     if "period_rel_diff" in c:
         worst = c["period_rel_diff"].abs()
-        out["mean_period"] = (bool((worst <= 0.03).all()),
-                              f"max |rel diff| {100 * worst.max():.1f} % ({worst.idxmax()})")
+        w, at = _worst(worst)
+        out["mean_period"] = (bool((worst <= 0.03).all()), f"max |rel diff| {100 * w:.1f} % ({at})")
     sub = [n for n in ("g1", "g2", "g3", "g4", "g5") if n in c.index]
     if sub and "sd_he_rel_diff" in c:
         d = c.loc[sub, "sd_he_rel_diff"].abs()
         order = s.sort_values("gravity")["sd_he_mm"].to_numpy()
         rising = bool(np.all(np.diff(order) < 0)) if len(order) > 1 else True
+        w, at = _worst(d)
         out["sd_he"] = (bool((d <= 0.25).all() and rising),
-                        f"max |rel diff| at g1-g5 {100 * d.max():.1f} % ({d.idxmax()}); "
+                        f"max |rel diff| at g1-g5 {100 * w:.1f} % ({at}); "
                         f"{'rises' if rising else 'does not rise monotonically'} as g falls")
     rel = (s["vhe_gain"] / s["vhe_gain_eq13"] - 1).abs()
-    out["vhe"] = (bool((rel <= 0.15).all()), f"max |rel diff| {100 * rel.max():.1f} % "
-                  f"({rel.idxmax()})")
-    out["ac1"] = (bool((s["ac1"].abs() < 0.1).all()),
-                  f"max |AC-1| {s['ac1'].abs().max():.3f} ({s['ac1'].abs().idxmax()})")
+    w, at = _worst(rel)
+    out["vhe"] = (bool((rel <= 0.15).all()), f"max |rel diff| {100 * w:.1f} % ({at})")
+    w, at = _worst(s["ac1"].abs())
+    out["ac1"] = (bool((s["ac1"].abs() < 0.1).all()), f"max |AC-1| {w:.3f} ({at})")
     if "g7" in s.index and "g1" in s.index:
         ap7, ap1 = s.loc["g7", "ap_pct"], s.loc["g1", "ap_pct"]
         out["ap"] = (bool(ap7 >= 90 and ap1 <= 60), f"AP g7 {ap7:.1f} %, g1 {ap1:.1f} %")

@@ -1,0 +1,37 @@
+"""The scripted studies in comparisons/ run end to end (small settings; outputs not committed)."""
+
+import pandas as pd
+
+from comparisons import all_conditions, ambiguity_study, constraints, noise_level, refinement
+
+
+def test_all_conditions_study(tmp_path):
+    df, pf = all_conditions.study(tmp_path, ["g7"])
+    assert pf.ok.all() and set(df.backend) == {"lqg", "collocation", "osqp"}
+    assert (tmp_path / "agreement.md").is_file() and (tmp_path / "compare_g7.png").is_file()
+
+
+def test_refinement_study(tmp_path):
+    df = refinement.study(tmp_path, "g7", dts=(0.002, 0.001), steps=(0.02, 0.01))
+    exact = df[(df.backend == "lqg") & (df.cost_rule == "exact")]
+    assert abs(exact.dT_us).iloc[-1] < abs(exact.dT_us).iloc[0]  # converges
+    assert (tmp_path / "refinement.png").is_file()
+
+
+def test_constraints_study(tmp_path):
+    df = constraints.study(tmp_path, ["g7"])
+    nc0 = df[(df.constraint == "no_early_contact") & (df.value == 0.0)].iloc[0]
+    assert nc0.unconstrained_violation < 0  # the paper's optimum never touches the ball early
+    assert (df.osqp_status == "optimal").all() and (df.collocation_status == "optimal").all()
+
+
+def test_noise_level_study(tmp_path):
+    df = noise_level.study(tmp_path, ("g7",), (0.0, 1.3))
+    assert df.noise_cost.iloc[0] < 1e-12 < df.noise_cost.iloc[1]
+    assert df.peak_L5.iloc[1] < df.peak_L5.iloc[0]  # noise lowers the late gains (Fig 9)
+
+
+def test_ambiguity_study(tmp_path):
+    df = ambiguity_study.study(tmp_path, impacts=30, gravity="g7", n_jobs=1)
+    assert list(df.reading) == [r for r, _ in ambiguity_study.READINGS]
+    assert pd.read_csv(tmp_path / "ambiguity.csv").shape[0] == len(ambiguity_study.READINGS)
