@@ -44,8 +44,6 @@ NDArray = np.ndarray
 
 __all__ = ["Tolerance", "Comparison", "compare", "DEFAULT_OPTIONS"]
 
-GRID_BACKENDS = ("lqg", "osqp")
-
 DEFAULT_OPTIONS: Mapping[str, Mapping[str, Any]] = {
     "lqg": {"cost_discretization": "exact"},
     "osqp": {"cost_discretization": "exact"},
@@ -79,13 +77,18 @@ class Tolerance:
     same_horizon: float | None = None
 
 
-def default_tolerance(a: str, b: str, dt: float = 0.002) -> Tolerance:
-    """The tolerance of a pair, from their discretizations (see the module docstring)."""
-    grid = [n in GRID_BACKENDS for n in (a, b)]
-    if all(grid):
+def default_tolerance(sa: CycleSolution, sb: CycleSolution) -> Tolerance:
+    """The tolerance of a pair, from their discretizations (see the module docstring).
+
+    A solution on a ZOH grid carries ``extras["dt"]``; one whose impact time can only be a
+    grid time carries ``extras["grid_only"] = True``.
+    """
+    dt = float(sa.extras.get("dt", sb.extras.get("dt", 0.002)))
+    grid_only = bool(sa.extras.get("grid_only") or sb.extras.get("grid_only"))
+    if "dt" in sa.extras and "dt" in sb.extras:
         return Tolerance(impact_time=dt * (1 + 1e-9), cost=5e-4, states=(1e-3, 5e-3, 2e-3),
                          inputs=5e-2, same_horizon=1e-6)
-    t = 1e-4 + (dt if ("osqp" in (a, b)) else 0.0)
+    t = 1e-4 + (dt if grid_only else 0.0)
     return Tolerance(impact_time=t, cost=5e-3, states=(1e-3, 5e-3, 2e-3), inputs=5e-2)
 
 
@@ -287,7 +290,7 @@ def _pair(problem: CycleProblem, a: str, sa: CycleSolution, b: str, sb: CycleSol
     # measures the solvers, not the different targets of different impact times.
     ra, rb, horizon = sa, sb, "own T*"
     if abs(row["dT_s"]) > 1e-6 or tol.same_horizon is not None:
-        grid_only = b if "grid_impact_time" in sb.extras and b == "osqp" else a
+        grid_only = b if sb.extras.get("grid_only") else a
         T = (sb if grid_only == b else sa).impact_time
         other = a if grid_only == b else b
         re = _fixed_horizon(backends[other], problem, T, options.get(other, {}))
@@ -384,7 +387,7 @@ def compare(problem: CycleProblem, backends: Iterable[str | Backend] | None = No
         elif isinstance(tolerance, Mapping) and ((a, b) in tolerance or (b, a) in tolerance):
             tol = tolerance.get((a, b)) or tolerance[(b, a)]
         else:
-            tol = default_tolerance(a, b, float(opts.get("lqg", {}).get("dt", 0.002)))
+            tol = default_tolerance(sols[a], sols[b])
         rows.append(_pair(prob, a, sols[a], b, sols[b], tol, insts, opts))
     return Comparison(problem=prob, solutions=sols, refusals=refusals,
                       pairs=pd.DataFrame(rows), failures=failures)

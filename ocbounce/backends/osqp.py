@@ -518,6 +518,7 @@ class OSQPBackend(Backend):
             "on_bound": on_bound,
             "admissible_impact_times": (lo, hi),
             "dt": dt,
+            "grid_only": True,
         }
         return CycleSolution(
             backend=self.name, status=r.status, message=msg, impact_time=T, cost=cost,

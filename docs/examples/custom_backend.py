@@ -1,0 +1,94 @@
+"""Plug in a custom backend: dense least squares on the lqg grid, checked against the rest.
+
+A backend declares its name, the modules it needs, a typed options dataclass, and why it
+refuses a statement; `register_backend` makes it available to `solve` and `compare`.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+import ocbounce
+from formulations import ronsse2010
+from ocbounce.backends import Backend, register_backend
+from ocbounce.discretize import augmented_initial_state, cycle_grid, trajectory_cost_terms
+from ocbounce.solution import CycleSolution, Status
+
+
+@dataclass(frozen=True)
+class DenseOptions:
+    dt: float = 0.002
+    cost_discretization: str = "exact"
+    impact_time: float | None = None
+
+
+@register_backend
+class DenseLeastSquares(Backend):
+    """Fixed-horizon LQ problems solved by dense linear algebra, scanning every grid T."""
+
+    name = "dense"
+    requires = ("numpy",)
+    Options = DenseOptions
+    description = "dense least squares on the lqg grid (an example backend)"
+
+    def unsupported_reason(self, problem, options=None):
+        if problem.constraints:
+            return "it solves unconstrained problems only"
+        return None
+
+    def _solve_horizon(self, problem, grid, N):
+        steps = grid.steps(N)
+        z0 = augmented_initial_state(problem, N * grid.dt)[0]
+        # z_t = Phi_t z0 + G_t U, stacked; cost = sum [z;u]'W[z;u] + z_N' Wf z_N
+        Phi, G = [np.eye(6)], [np.zeros((6, N))]
+        for t, st in enumerate(steps):
+            Gt = st.A @ G[-1]
+            Gt[:, t] += st.B[:, 0]
+            Phi.append(st.A @ Phi[-1])
+            G.append(Gt)
+        H, g = np.zeros((N, N)), np.zeros(N)
+        for t, st in enumerate(steps):
+            E = np.vstack([G[t], np.eye(N)[t]])
+            e0 = np.r_[Phi[t] @ z0, 0.0]
+            H += E.T @ st.W @ E
+            g += E.T @ st.W @ e0
+        Wf = grid.model.terminal_total
+        H += G[N].T @ Wf @ G[N]
+        g += G[N].T @ Wf @ (Phi[N] @ z0)
+        U = np.linalg.solve(H, -g)
+        Z = np.array([Phi[t] @ z0 + G[t] @ U for t in range(N + 1)])
+        return U, Z, steps
+
+    def _solve(self, problem, o, warm_start):
+        grid = cycle_grid(problem, o.dt, cost=o.cost_discretization, include_noise=False)
+        lo, hi = problem.admissible_impact_times()
+        N_lo, N_hi = int(np.ceil(lo / o.dt)), int(hi / o.dt)
+        results = {}
+
+        def cost(N):
+            if N not in results:
+                U, Z, steps = self._solve_horizon(problem, grid, N)
+                terms = trajectory_cost_terms(steps, Z, U, grid.model.terminal)
+                results[N] = (sum(terms.values()), N, U, Z, terms)
+            return results[N][0]
+
+        if o.impact_time:
+            cost(round(o.impact_time / o.dt))
+        else:  # every 10th grid horizon, then every horizon around the best one
+            best = min(range(N_lo, N_hi + 1, 10), key=cost)
+            min(range(max(N_lo, best - 9), min(N_hi, best + 9) + 1), key=cost)
+        J, N, U, Z, terms = min(results.values(), key=lambda r: r[0])
+        return CycleSolution(backend=self.name, status=Status.OPTIMAL, message="solved",
+                             impact_time=N * o.dt, cost=J, cost_terms=terms,
+                             time=o.dt * np.arange(N + 1), states=Z[:, :3].T,
+                             inputs=U[None, :], extras={"dt": o.dt, "grid_only": True})
+
+
+problem = ronsse2010.build(gravity="g7", signal_noise=0.0)
+print(ocbounce.available_backends())
+sol = ocbounce.solve(problem, "dense")
+print(sol)
+# same grid and horizon as lqg and osqp: the comparison checks them to solver precision
+comparison = ocbounce.compare(problem, ["lqg", "osqp", "dense"])
+print(comparison.pairs[["pair", "dT_s", "dcost_rel", "same_horizon_rel", "ok"]])
+assert comparison.ok

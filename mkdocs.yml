@@ -1,0 +1,46 @@
+site_name: ocbounce
+site_description: Optimal control of hybrid rhythmic-discrete tasks - the bouncing ball of Ronsse, Wei & Sternad (2010)
+repo_url: ""
+theme:
+  name: material
+  features:
+    - content.code.copy
+nav:
+  - Getting started: index.md
+  - The model: model.md
+  - Backends: backends.md
+  - Extending the cost function: extending.md
+  - Reproducing the paper: reproduction.md
+  - API reference: api.md
+markdown_extensions:
+  - admonition
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.arithmatex:
+      generic: true
+  - pymdownx.highlight
+  - pymdownx.superfences
+  - pymdownx.snippets:
+      base_path: ["."]
+      check_paths: true
+plugins:
+  - search
+  - mkdocstrings:
+      default_handler: python
+      handlers:
+        python:
+          paths: ["."]
+          options:
+            docstring_style: numpy
+            docstring_options:
+              warn_unknown_params: false
+              warn_missing_types: false
+            show_source: false
+            show_root_heading: true
+            members_order: source
+            filters: ["!^_"]
+validation:
+  links:
+    not_found: warn
+    anchors: warn
