@@ -370,7 +370,8 @@ def _report(rep: Reproduction, conds, form, build_options, impacts, drop_first, 
                   _md_table(rep.ablation), ""]
     lines += ["## Fidelity checks", "", "| target | met | measured |", "|---|---|---|"]
     for k, (ok, msg) in rep.checks.items():
-        lines.append(f"| {FIDELITY_TARGETS.get(k, k)} | {'yes' if ok else 'NO'} | {msg} |")
+        target = FIDELITY_TARGETS.get(k, k).replace("|", "\\|")
+        lines.append(f"| {target} | {'yes' if ok else 'NO'} | {msg.replace('|', chr(92) + '|')} |")
     lines += ["", "## Timings", "",
               f"{steps:,} simulated 2-ms steps, {n_imp:,} impacts; wall time {rep.wall_time:.1f}"
               f" s; in the workers {cpu:.1f} s: {steps / cpu if cpu else float('nan'):,.0f} "
