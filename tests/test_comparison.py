@@ -52,7 +52,7 @@ def test_all_backends_agree_and_the_report_is_complete(g4, tmp_path):
 
 
 @pytest.mark.parametrize("kw, failed", [(dict(dT=0.003), "T"), (dict(cost=0.02), "cost"),
-                                        (dict(dr=0.002), "states")])
+                                        (dict(dr=0.002), "states|same_horizon")])
 def test_a_wrong_backend_is_flagged(g4, kw, failed):
     comp = compare(g4, ["lqg", PerturbedLQG(**kw), "collocation"],
                    options={"perturbed": {"cost_discretization": "exact"}})

@@ -105,10 +105,12 @@ def test_terms_with_foreign_symbols_or_u_at_impact_are_refused():
 
 def test_constraints_are_stated_symbolically():
     p = R.build()
-    q = p.with_constraint(no_early_contact(p.symbols, margin=0.01)).with_constraint(
+    q = p.with_constraint(no_early_contact(p.symbols, margin=0.01, end=0.02)).with_constraint(
         bound(p.symbols, "f", -2, 2))
     c = q.constraints[0]
-    assert q.constraint_start(c) == pytest.approx(0.03)
+    assert q.constraint_start(c) == pytest.approx(0.03) and c.end == 0.02
+    with pytest.raises(ProblemError, match="end"):
+        no_early_contact(p.symbols, margin=0.01)  # a clearance up to the impact
     # r - b(t): at t=0.1 with r=0.2
     val = q.evaluate(c.expr, x=np.array([0.2, 0, 0]), t=0.1)
     b, _ = q.ball_at(0.1)
