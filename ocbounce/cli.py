@@ -175,6 +175,63 @@ def compare_cmd(gravity: str, backends: str | None, out: Path | None,
         sys.exit(1)
 
 
+@main.command("sweep")
+@click.argument("config", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Folder for runs.csv (resumed if present), summary.csv, report.md, figures.")
+@click.option("--scheduler", default=None, metavar="ADDRESS",
+              help="Run on this dask.distributed scheduler (default: local processes).")
+@click.option("--jobs", "-j", default=None, type=int, help="Local worker processes.")
+def sweep_cmd(config: Path, out: Path, scheduler: str | None, jobs: int | None) -> None:
+    """Run a parameter sweep described by CONFIG (TOML), streaming one row per run.
+
+    \b
+    Example CONFIG:
+        design = "grid"
+        gravities = ["g1", "g7"]
+        replicates = 3
+        impacts = 846
+        [parameters]
+        n_vel = [0.04, 0.08, 0.12]
+
+    An interrupted sweep resumes: runs already in OUT/runs.csv are not redone.
+    """
+    from .sweep import load_spec, sweep
+
+    try:
+        spec = load_spec(config)
+        df = sweep(spec, out, scheduler=scheduler, n_jobs=jobs)
+    except (OcbounceError, TypeError, ValueError) as e:
+        raise click.ClickException(str(e)) from e
+    n_ok = int((df.status == "completed").sum()) if len(df) else 0
+    click.echo(f"{len(df)} runs ({n_ok} completed); wrote {out / 'runs.csv'} and "
+               f"{out / 'report.md'}")
+
+
+@main.command("fit")
+@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Folder for fit.csv (per seed) and fit_summary.csv.")
+@click.option("--parameters", default="n_vel", show_default=True,
+              help="Comma-separated among n_vel, n_pos, signal_noise.")
+@click.option("--seeds", default="0,1,2", show_default=True, help="One fit per seed.")
+@click.option("--impacts", "-n", default=846, show_default=True, type=int)
+@click.option("--gravity", "-g", default="g1,g2,g3,g4,g5,g6,g7", show_default=True)
+def fit_cmd(out: Path, parameters: str, seeds: str, impacts: int, gravity: str) -> None:
+    """Fit the free noise parameters to the human SDs of HE and T (Table 3)."""
+    from .sweep import fit_noise
+
+    try:
+        res = fit_noise(tuple(p.strip() for p in parameters.split(",")),
+                        gravities=tuple(g.strip() for g in gravity.split(",")),
+                        seeds=tuple(int(s) for s in seeds.split(",")), impacts=impacts)
+    except (OcbounceError, TypeError, ValueError) as e:
+        raise click.ClickException(str(e)) from e
+    out.mkdir(parents=True, exist_ok=True)
+    res.fits.to_csv(out / "fit.csv", index=False)
+    res.table.to_csv(out / "fit_summary.csv", index=False)
+    click.echo(res.table.to_string(index=False))
+
+
 @main.command("simulate")
 @click.option("--gravity", "-g", default="9.81", show_default=True,
               help="Gravity in m/s^2, or a condition name g1..g7.")
