@@ -4,18 +4,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
+
+from ocbounce._tables import markdown_table
 
 
 def write_table(df: pd.DataFrame, out: Path, stem: str, title: str, note: str = "") -> None:
     """``{stem}.csv`` and ``{stem}.md`` in ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     df.to_csv(out / f"{stem}.csv", index=False)
-    lines = [f"# {title}", ""] + ([note, ""] if note else [])
-    lines += ["| " + " | ".join(map(str, df.columns)) + " |", "|" + "---|" * len(df.columns)]
-    for _, r in df.iterrows():
-        lines.append("| " + " | ".join(
-            (f"{v:.6g}" if np.isfinite(v) else "") if isinstance(v, (float, np.floating))
-            else str(v) for v in r) + " |")
+    lines = [f"# {title}", ""] + ([note, ""] if note else []) + [markdown_table(df, ".6g")]
     (out / f"{stem}.md").write_text("\n".join(lines) + "\n")

@@ -13,9 +13,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 
+from comparisons._common import write_table
 from ocbounce.reproduce import reproduce
 
 READINGS: list[tuple[str, dict]] = [
@@ -56,21 +56,10 @@ def study(out: Path, impacts: int = 846, gravity: str = "all", seed: int = 2010,
         row["targets met"] = f"{sum(v[0] for v in rep.checks.values())}/{len(rep.checks)}"
         rows.append(row)
     df = pd.DataFrame(rows)
-    out.mkdir(parents=True, exist_ok=True)
-    df.to_csv(out / "ambiguity.csv", index=False)
-    lines = ["# The paper's ambiguous readings", "",
-             f"{impacts} impacts per condition, gravity {gravity}, seed {seed}.", "",
-             "| " + " | ".join(df.columns) + " |", "|" + "---|" * len(df.columns)]
-    for _, r in df.iterrows():
-        lines.append("| " + " | ".join(_fmt(v) for v in r) + " |")
-    (out / "ambiguity.md").write_text("\n".join(lines) + "\n")
+    write_table(df, out, "ambiguity", "The paper's ambiguous readings",
+                f"{impacts} impacts per condition, gravity {gravity}, seed {seed}.")
+
     return df
-
-
-def _fmt(v) -> str:
-    if isinstance(v, (float, np.floating)):
-        return f"{v:.3g}" if np.isfinite(v) else ""
-    return str(v)
 
 
 def _slug(label: str) -> str:

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from ._tables import markdown_table
 from .backends import available_backends, get_backend, registered_backends
 from .backends.base import Backend
 from .errors import OcbounceError
@@ -152,9 +153,9 @@ class Comparison:
         """A Markdown report: per-backend results, the agreement table, refusals."""
         lines = [f"# Backend comparison: {self.problem.name}", "",
                  f"Agreement: **{'all pairs agree' if self.ok else 'DISAGREEMENT'}**", "",
-                 "## Results by backend", "", _md(self.table()), ""]
+                 "## Results by backend", "", markdown_table(self.table()), ""]
         if len(self.pairs):
-            lines += ["## Agreement by pair", "", _md(self.pairs), ""]
+            lines += ["## Agreement by pair", "", markdown_table(self.pairs), ""]
         if self.refusals:
             lines += ["## Not run", ""] + [f"- `{k}`: {v}" for k, v in self.refusals.items()]
             lines.append("")
@@ -226,20 +227,6 @@ class Comparison:
             fig.savefig(path, dpi=130)
             plt.close(fig)
         return fig
-
-
-def _md(df: pd.DataFrame) -> str:
-    cols = list(df.columns)
-    out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    for _, r in df.iterrows():
-        cells = []
-        for v in r:
-            if isinstance(v, (float, np.floating)):
-                cells.append(f"{v:.4g}")
-            else:
-                cells.append(str(v))
-        out.append("| " + " | ".join(cells) + " |")
-    return "\n".join(out)
 
 
 def _fixed_horizon(be: Backend, problem: CycleProblem, T: float,

@@ -33,6 +33,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from ._tables import markdown_table
+
 __all__ = ["reproduce", "Reproduction", "FIDELITY_TARGETS", "run_condition"]
 
 SUMMARY_COLUMNS = ["gravity", "mean_he_mm", "sd_he_mm", "mean_period_ms", "sd_period_ms",
@@ -322,20 +324,6 @@ def _checks(conds, summary, comparison, ablation) -> dict[str, tuple[bool, str]]
     return out
 
 
-def _md_table(df: pd.DataFrame, floatfmt: str = ".4g") -> str:
-    cols = list(df.columns)
-    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    for _, r in df.iterrows():
-        cells = []
-        for v in r:
-            if isinstance(v, (float, np.floating)):
-                cells.append("" if not np.isfinite(v) else format(v, floatfmt))
-            else:
-                cells.append(str(v))
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
-
-
 def _report(rep: Reproduction, conds, form, build_options, impacts, drop_first, seed,
             outdir: Path) -> None:
     steps = sum(r.get("steps", 0) for r in rep.runs)
@@ -360,14 +348,14 @@ def _report(rep: Reproduction, conds, form, build_options, impacts, drop_first, 
     lines += ["| controller | lqg (dt = 2 ms, per-step cost rule, grid plans) |",
               "| re-plan rule | horizon_end, impact within 50 ms |", ""]
     lines += ["## Table 3: model beside the human data", "",
-              _md_table(rep.comparison.round(4)) if len(rep.comparison) else "(no runs)", "",
-              "## Summary (summary.csv)", "", _md_table(rep.summary), ""]
+              markdown_table(rep.comparison.round(4)) if len(rep.comparison) else "(no runs)", "",
+              "## Summary (summary.csv)", "", markdown_table(rep.summary), ""]
     if len(rep.ablation):
         lines += ["## Open-loop ablation (ablation.csv)", "",
                   "Constant desired impact state (the full model's mean impact height and the "
                   "steady-state velocity of Eq 6), V/HE forced to zero. The paper: SDs of HE "
                   "about 30 % higher (200 mm at g1 to 50 mm at g7), AC-1 0.60-0.66.", "",
-                  _md_table(rep.ablation), ""]
+                  markdown_table(rep.ablation), ""]
     lines += ["## Fidelity checks", "", "| target | met | measured |", "|---|---|---|"]
     for k, (ok, msg) in rep.checks.items():
         target = FIDELITY_TARGETS.get(k, k).replace("|", "\\|")

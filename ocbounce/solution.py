@@ -80,6 +80,19 @@ class CycleSolution:
         """True when :attr:`status` is ``OPTIMAL`` or ``INACCURATE``."""
         return self.status.success
 
+    @classmethod
+    def failure(cls, backend: str, problem: Any, status: Status, message: str,
+                setup_time: float = 0.0, solve_time: float = 0.0,
+                extras: Mapping[str, Any] | None = None) -> CycleSolution:
+        """A solution that carries no answer: NaN impact time and cost, empty trajectory, and
+        the reason in ``message`` (never a silent number)."""
+        nan = float("nan")
+        return cls(backend=backend, status=status, message=message, impact_time=nan,
+                   cost=nan, cost_terms={t.name: nan for t in problem.cost_terms},
+                   time=np.zeros(0), states=np.zeros((3, 0)), inputs=np.zeros((1, 0)),
+                   setup_time=setup_time, solve_time=solve_time, extras=dict(extras or {}),
+                   problem_name=problem.name)
+
     @property
     def impact_state(self) -> NDArray:
         """Racket state ``[r, r_dot, f]`` at the planned impact."""

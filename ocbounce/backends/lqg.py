@@ -373,12 +373,7 @@ class LQGBackend(Backend):
 
     def _failed(self, problem: CycleProblem, msg: str, setup: float,
                 solve: float) -> CycleSolution:
-        nan = float("nan")
-        return CycleSolution(
-            backend=self.name, status=Status.FAILED, message=msg, impact_time=nan, cost=nan,
-            cost_terms={t.name: nan for t in problem.cost_terms}, time=np.zeros(0),
-            states=np.zeros((3, 0)), inputs=np.zeros((1, 0)), setup_time=setup,
-            solve_time=solve, problem_name=problem.name)
+        return CycleSolution.failure(self.name, problem, Status.FAILED, msg, setup, solve)
 
     def _scan_and_evaluate(self, problem: CycleProblem, o: LQGOptions,
                            grid: CycleGrid) -> CycleSolution:

@@ -526,13 +526,8 @@ class OSQPBackend(Backend):
             setup_time=setup, solve_time=solve, extras=extras, problem_name=problem.name)
 
     def _no_solution(self, problem, status, msg, setup, solve, impact_times, curve):
-        nan = float("nan")
-        return CycleSolution(
-            backend=self.name, status=status, message=msg, impact_time=nan, cost=nan,
-            cost_terms={t.name: nan for t in problem.cost_terms}, time=np.zeros(0),
-            states=np.zeros((3, 0)), inputs=np.zeros((1, 0)), setup_time=setup,
-            solve_time=solve, problem_name=problem.name,
-            extras={"impact_times": impact_times, "cost_curve": curve})
+        return CycleSolution.failure(self.name, problem, status, msg, setup, solve,
+                                     {"impact_times": impact_times, "cost_curve": curve})
 
 
 # --------------------------------------------------------------------------------------------
