@@ -369,7 +369,9 @@ def test_no_nan_or_inf_leaks_from_a_valid_problem(g, b, v, c, rv):
         assert "admissible" in str(e)
         return
     lo, hi = p.admissible_impact_times()
-    if hi - lo < 0.004:  # no grid horizon: a clear error, never a number
+    n_lo = max(int(np.ceil(lo / 0.002 - 1e-9)), 15)  # 15 steps: the 30-ms impact phase
+    n_hi = int(np.floor(hi / 0.002 + 1e-9))
+    if n_hi < n_lo:  # no grid horizon in the admissible range: a clear error, never a number
         with pytest.raises(ProblemError, match="no grid horizon"):
             ocbounce.solve(p, "lqg")
         return

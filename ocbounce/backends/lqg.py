@@ -358,10 +358,7 @@ class LQGBackend(Backend):
     # ------------------------------------------------------------------ solve
     def _solve(self, problem: CycleProblem, o: LQGOptions, warm_start: Any) -> CycleSolution:
         t0 = _time.perf_counter()
-        try:
-            grid = self.grid(problem, o)
-        except ProblemError:
-            raise
+        grid = self.grid(problem, o)
         setup = _time.perf_counter() - t0
         t1 = _time.perf_counter()
         try:
