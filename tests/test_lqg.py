@@ -202,14 +202,20 @@ def test_expected_cost_quadratic_form_equals_policy_evaluation(cond):
     assert sol.cost > sol.extras["nominal_cost"]  # the noise costs something
 
 
-def test_expected_cost_matches_monte_carlo(problem_g7):
+@pytest.fixture(scope="module")
+def policy_g7():
+    """The optimal grid policy of the g7 cycle: solution, steps, gains, z0, grid."""
+    p = R.build("g7")
     be = LQGBackend()
-    sol = be.solve(problem_g7, refine=False)
-    grid = be.grid(problem_g7)
-    N = len(sol.inputs[0])
-    steps = grid.steps(N)
-    gains = sol.extras["gains"][:, None, :]
-    z0 = be.initial_state(problem_g7, sol.impact_time)[0]
+    sol = be.solve(p, refine=False)
+    grid = be.grid(p)
+    steps = grid.steps(len(sol.inputs[0]))
+    return sol, steps, sol.extras["gains"][:, None, :], be.initial_state(p, sol.impact_time)[0], \
+        grid
+
+
+def test_expected_cost_matches_monte_carlo(policy_g7):
+    sol, steps, gains, z0, grid = policy_g7
     J = monte_carlo_cost(steps, gains, z0, grid.model.terminal_total, 20000, rng=42)
     se = J.std(ddof=1) / np.sqrt(J.size)
     assert abs(J.mean() - sol.cost) < 4 * se
@@ -217,13 +223,8 @@ def test_expected_cost_matches_monte_carlo(problem_g7):
     assert (sol.cost - sol.extras["nominal_cost"]) > 10 * se
 
 
-def test_policy_evaluation_with_estimate_noise_matches_monte_carlo(problem_g7):
-    be = LQGBackend()
-    sol = be.solve(problem_g7, refine=False)
-    grid = be.grid(problem_g7)
-    steps = grid.steps(len(sol.inputs[0]))
-    gains = sol.extras["gains"][:, None, :]
-    z0 = be.initial_state(problem_g7, sol.impact_time)[0]
+def test_policy_evaluation_with_estimate_noise_matches_monte_carlo(policy_g7):
+    sol, steps, gains, z0, grid = policy_g7
     Se = np.zeros((6, 6))
     Se[3, 3], Se[4, 4] = 0.03**2, 0.08**2  # Eq 12, n_pos and n_vel as SDs
     ev = evaluate_policy(steps, gains, z0, grid.model.terminal, estimate_cov=Se)
@@ -235,13 +236,8 @@ def test_policy_evaluation_with_estimate_noise_matches_monte_carlo(problem_g7):
 
 
 @pytest.mark.parametrize("scale", [1e-3, 1e-2, 1e-1])
-def test_perturbing_the_gains_raises_the_expected_cost(problem_g7, scale):
-    be = LQGBackend()
-    sol = be.solve(problem_g7, refine=False)
-    grid = be.grid(problem_g7)
-    steps = grid.steps(len(sol.inputs[0]))
-    gains = sol.extras["gains"][:, None, :]
-    z0 = be.initial_state(problem_g7, sol.impact_time)[0]
+def test_perturbing_the_gains_raises_the_expected_cost(policy_g7, scale):
+    sol, steps, gains, z0, grid = policy_g7
     base = evaluate_policy(steps, gains, z0, grid.model.terminal).expected_cost
     assert base == pytest.approx(sol.cost, rel=1e-12)
     rng = np.random.default_rng(1)

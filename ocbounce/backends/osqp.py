@@ -215,7 +215,7 @@ class _NotAffine(Exception):
 
 
 def build_cycle_qp(problem: CycleProblem, grid: CycleGrid, n_steps: int,
-                   mpc_rows: bool = False) -> CycleQP:
+                   mpc_rows: bool = False, constraint_functions: list | None = None) -> CycleQP:
     """Assemble the QP of a horizon of ``n_steps`` grid steps in CSC form.
 
     Parameters
@@ -227,6 +227,9 @@ def build_cycle_qp(problem: CycleProblem, grid: CycleGrid, n_steps: int,
     mpc_rows
         Add identity rows on ``x_1 .. x_{N-1}`` (free by default) so that the MPC mode can fix
         a measured state by updating bounds.
+    constraint_functions
+        The compiled affine coefficients of the constraints (``_constraint_functions``), to
+        build them once for a search over many horizons.
     """
     N, dt = n_steps, grid.dt
     steps = grid.steps(N)
@@ -282,7 +285,9 @@ def build_cycle_qp(problem: CycleProblem, grid: CycleGrid, n_steps: int,
     blocks["dynamics"] = (3, 3 + 3 * N)
     nrow = 3 + 3 * N
     t_grid = dt * np.arange(N)
-    for con, fn in _constraint_functions(problem):
+    if constraint_functions is None:
+        constraint_functions = _constraint_functions(problem)
+    for con, fn in constraint_functions:
         if con.kind == "terminal":
             J, e0 = (np.array(v, float) for v in fn(T, T, c[:2], problem.p))
             if abs(J[0, 3]) > 0:
@@ -444,6 +449,7 @@ class OSQPBackend(Backend):
         setup = _time.perf_counter() - t0
         t1 = _time.perf_counter()
         results: dict[int, _Solved] = {}
+        cfuns = _constraint_functions(problem)  # compiled once for every horizon
         warm = None
         warm_N = None
         if isinstance(warm_start, CycleSolution) and warm_start.backend == self.name and \
@@ -453,7 +459,7 @@ class OSQPBackend(Backend):
         def run(N: int) -> _Solved:
             nonlocal warm, warm_N
             if N not in results:
-                qp = build_cycle_qp(problem, grid, int(N))
+                qp = build_cycle_qp(problem, grid, int(N), constraint_functions=cfuns)
                 w = _pad(warm, warm_N, int(N)) if warm is not None else None
                 r = self._solve_qp(qp, o, w)
                 results[N] = r
