@@ -455,7 +455,8 @@ def simulate(
                     plan = ctrl.plan(b, v, x, after_impact=False,
                                      impact_time_bounds=(0.0, opts.replan_window))
             except OcbounceError as e:
-                status, message = "ball_lost", f"after {len(rows)} impacts: {e}"
+                status, message = ("ball_lost", f"after {len(rows)} impacts: {e}"
+                                   + _held_at_apex(rows, apex))
                 break
             N = plan.n_steps
             if opts.replan == "hold" and plan.gains is not None:
@@ -500,7 +501,8 @@ def simulate(
                 replans += 1
                 if replans > opts.max_replans:
                     status, message = "ball_lost", (f"after {len(rows)} impacts: {replans} "
-                                                    "re-plans without contact")
+                                                    "re-plans without contact"
+                                                    + _held_at_apex(rows, apex))
                     break
                 continue
             # ---- the impact, inside step k at s seconds
@@ -551,6 +553,25 @@ def simulate(
                           "dt": dt},
                  parameters=dict(p), status=status, message=message, steps=steps,
                  wall_time=wall)
+
+
+def _held_at_apex(rows: list[dict[str, float]], apex: float, last: int = 3) -> str:
+    """A diagnosis to append to a loss message when the impacts crept up to the target apex.
+
+    The collapse METHODS warns of: with too little rest cost the racket rises to meet the ball
+    ever higher until it holds it at the apex (the impacts come faster and faster, the ball
+    barely leaves the racket).
+    """
+    if len(rows) < last:
+        return ""
+    tail = rows[-last:]
+    heights = [r["ball_position"] for r in tail]
+    rising = all(a <= b for a, b in zip(heights[:-1], heights[1:], strict=True))
+    if min(heights) > 0.95 * apex and rising:
+        return ("; the impacts rose to the target apex and the racket ended up holding the "
+                "ball there (the trivial solution of METHODS): the rest weight is too small "
+                "for this energy weight")
+    return ""
 
 
 def _series(chunks) -> pd.DataFrame:

@@ -80,6 +80,7 @@ def test_on_impact_hook_and_a_lost_ball_give_a_status_not_an_exception():
     tr = simulate(gravity="g7", impacts=20, seed=0, on_impact=hook)
     assert tr.status == "ball_lost" and len(tr.impacts) == 4
     assert "after 4 impacts" in tr.message
+    assert "trivial solution" not in tr.message  # a ball sent down is not a collapse
 
 
 def test_open_loop_ablation_forces_the_vhe_gain_to_zero():
@@ -121,3 +122,18 @@ def test_bad_options_raise():
         simulate(impacts=3, controller="nope")
     with pytest.raises(ocbounce.UnsupportedProblem, match="closed-loop"):
         simulate(impacts=3, controller="collocation")
+
+
+def test_the_collapse_to_the_trivial_solution_is_diagnosed():
+    # METHODS: without enough rest cost "the optimization converges to the trivial solution
+    # where the racket is raised until it contacts the ball at the target apex and sticks to
+    # it". With the energy weight raised 2.7x at g7 the noiseless loop does exactly that: the
+    # impacts creep up to the apex, then no contact can be planned. The trial must say so.
+    tr = simulate(gravity="g7", impacts=40, seed=0, record_series=False, w_energy=5.4e-5,
+                  signal_noise=0.0, n_pos=0.0, n_vel=0.0)
+    assert tr.status == "ball_lost"
+    assert "trivial solution" in tr.message
+    assert tr.impacts["ball_position"].iloc[-1] > 0.95 * 0.8
+    # the default weights do not collapse, and a loss for another reason is not misnamed
+    ok = simulate(gravity="g7", impacts=15, seed=0, record_series=False)
+    assert ok.status == "completed" and ok.message == ""
