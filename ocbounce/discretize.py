@@ -327,11 +327,15 @@ def discretize(
 def impact_steps(problem: CycleProblem, dt: float) -> int:
     """Number of grid steps in the impact phase; ``impact_duration`` must be a multiple of
     ``dt``."""
-    n = problem.impact_duration / dt
+    D = problem.impact_duration
+    n = D / dt
     k = int(round(n))
     if abs(n - k) > 1e-9 * max(1.0, n):
-        raise ProblemError("dt", dt, f"must divide impact_duration={problem.impact_duration} s "
-                           "into whole steps", "e.g. dt = 0.002, 0.001, 0.0025 or 0.005")
+        lo, hi = max(int(math.floor(n)), 1), int(math.ceil(n))
+        dts = ", ".join(f"{D / m:.6g}" for m in sorted({lo, hi}))
+        durs = ", ".join(f"{m * dt:.6g}" for m in sorted({lo, hi}))
+        raise ProblemError("dt", dt, f"must divide impact_duration={D:g} s into whole steps",
+                           f"use dt = {dts} s, or an impact_duration of {durs} s")
     return k
 
 

@@ -107,3 +107,26 @@ def test_cli_compare_exits_nonzero_on_disagreement():
         assert r.exit_code == 1 and "DISAGREEMENT" in r.output
     finally:
         base._REGISTRY.pop("shifted")
+
+
+@pytest.mark.parametrize("backend", ["lqg", "collocation", "osqp"])
+def test_a_common_scaling_of_the_weights_scales_the_cost_and_keeps_the_impact_time(backend):
+    # Eq 7 is linear in its four weights (and the signal-dependent noise term of the
+    # recursion scales with them), so multiplying all four by lam multiplies Q(T) by lam and
+    # leaves T* and the trajectory unchanged: an exact property, checked to each backend's own
+    # solver tolerance (lqg: refine_tol 1e-7 s; collocation: IPOPT tol 1e-10 on a
+    # well-scaled NLP; osqp: eps 1e-10 and the same horizon search).
+    lam = 3.7
+    # the deterministic backends solve the noiseless statement; lqg keeps c = 1.3
+    noise = {} if backend == "lqg" else {"signal_noise": 0.0}
+    base = R.build("g7", **noise)
+    scaled = R.build("g7", w_rest_coefficient=0.012 * lam, w_energy=2e-5 * lam,
+                     w_position=lam, w_velocity=lam, **noise)
+    a = ocbounce.solve(base, backend)
+    b = ocbounce.solve(scaled, backend)
+    assert a.success and b.success
+    assert b.impact_time == pytest.approx(a.impact_time, abs=1e-6)
+    assert b.cost == pytest.approx(lam * a.cost, rel=1e-5)
+    t = np.linspace(0.0, a.impact_time, 50)
+    (xa, _), (xb, _) = a.sample(t), b.sample(t)
+    assert np.max(np.abs(xa - xb)) < 1e-5  # m, m/s, N

@@ -2,7 +2,14 @@
 
 import pandas as pd
 
-from comparisons import all_conditions, ambiguity_study, constraints, noise_level, refinement
+from comparisons import (
+    all_conditions,
+    ambiguity_study,
+    constraints,
+    noise_level,
+    period_study,
+    refinement,
+)
 
 
 def test_all_conditions_study(tmp_path):
@@ -35,3 +42,17 @@ def test_ambiguity_study(tmp_path):
     df = ambiguity_study.study(tmp_path, impacts=30, gravity="g7", n_jobs=1)
     assert list(df.reading) == [r for r, _ in ambiguity_study.READINGS]
     assert pd.read_csv(tmp_path / "ambiguity.csv").shape[0] == len(ambiguity_study.READINGS)
+
+
+def test_period_study(tmp_path):
+    p, e = period_study.study(tmp_path, ["g7"], impacts=20)
+    assert list(p.reading[: len(period_study.READINGS)]) == [r for r, _, _ in
+                                                             period_study.READINGS]
+    assert (tmp_path / "periods.md").is_file() and (tmp_path / "elasticities.csv").is_file()
+    el = e.set_index("parameter")["g7"]
+    # T* is invariant to a common scaling of Eq 7's four weights (the cost is homogeneous of
+    # degree 1 in them), so by Euler's theorem their elasticities sum to zero. The central
+    # differences of +-10 % leave an O(h^2) remainder: 5 % of the largest term.
+    weights = ["w_rest_coefficient", "w_energy", "w_position", "w_velocity"]
+    assert abs(el[weights].sum()) < 0.05 * el[weights].abs().max()
+    assert el["w_rest_coefficient"] > 0 > el["w_energy"]  # rest cost lengthens the cycle
