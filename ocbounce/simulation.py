@@ -555,22 +555,22 @@ def simulate(
                  wall_time=wall)
 
 
-def _held_at_apex(rows: list[dict[str, float]], apex: float, last: int = 3) -> str:
+def _held_at_apex(rows: list[dict[str, float]], apex: float, last: int = 2) -> str:
     """A diagnosis to append to a loss message when the impacts crept up to the target apex.
 
     The collapse METHODS warns of: with too little rest cost the racket rises to meet the ball
     ever higher until it holds it at the apex (the impacts come faster and faster, the ball
-    barely leaves the racket).
+    barely leaves the racket): the last impacts all happen near the apex.
     """
     if len(rows) < last:
         return ""
-    tail = rows[-last:]
-    heights = [r["ball_position"] for r in tail]
-    rising = all(a <= b for a, b in zip(heights[:-1], heights[1:], strict=True))
-    if min(heights) > 0.95 * apex and rising:
+    heights = [r["ball_position"] for r in rows[-last:]]
+    if min(heights) > 0.95 * apex:
         return ("; the impacts rose to the target apex and the racket ended up holding the "
-                "ball there (the trivial solution of METHODS): the rest weight is too small "
-                "for this energy weight")
+                "ball there (the trivial solution of METHODS): these parameters have no "
+                "bouncing pattern below the apex (e.g. the rest weight is too small for the "
+                "energy weight, or the gravity is far above the range w_rest = 0.012 sqrt(g) "
+                "was tuned for)")
     return ""
 
 
