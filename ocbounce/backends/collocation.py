@@ -396,7 +396,7 @@ class CollocationBackend(Backend):
             return ("the statement has signal-dependent noise (signal_noise="
                     f"{problem['signal_noise']:g}) and collocation solves the deterministic "
                     "problem; pass ignore_noise=True (CLI: -o ignore_noise=true) or set "
-                    "signal_noise=0")
+                    "signal_noise=0 (CLI: -p signal_noise=0)")
         return None
 
     def _bounds(self, problem: CycleProblem, o: CollocationOptions) -> tuple[float, float]:

@@ -371,7 +371,8 @@ class OSQPBackend(Backend):
         if problem["signal_noise"] > 0 and not o.ignore_noise:
             return ("the statement has signal-dependent noise (signal_noise="
                     f"{problem['signal_noise']:g}) and the QP is deterministic; pass "
-                    "ignore_noise=True (CLI: -o ignore_noise=true) or set signal_noise=0")
+                    "ignore_noise=True (CLI: -o ignore_noise=true) or set "
+                    "signal_noise=0 (CLI: -p signal_noise=0)")
         try:
             linear_quadratic(problem)
             _constraint_functions(problem)
