@@ -262,6 +262,12 @@ def build(
     values["gravity"] = g
     values.update({k: v for k, v in overrides.items() if k in PARAMETERS})
     ss = steady_state(g, default_drop, values["restitution"], values["target_apex"])
+    if ball is None and ss["ball_position"] < values["lowest_impact_height"]:
+        raise ProblemError("default_drop", default_drop,
+                           f"puts the default ball state below the ground (b = target_apex - "
+                           f"default_drop = {ss['ball_position']:g} m)",
+                           "pass ball=(position, velocity) or a default_drop below the "
+                           "target apex")
     if ball is None:
         ball = (ss["ball_position"], ss["ball_velocity"])
     if racket is None:

@@ -505,6 +505,11 @@ class CycleProblem:
         if not p["lowest_impact_height"] < apex:
             raise ProblemError("lowest_impact_height", p["lowest_impact_height"],
                                f"must be below target_apex={apex}")
+        if p["ball_position"] < p["lowest_impact_height"]:
+            raise ProblemError("ball_position", p["ball_position"],
+                               f"is below the lowest impact height (lowest_impact_height="
+                               f"{p['lowest_impact_height']} m)",
+                               "the last impact cannot have happened below the ground")
         if self.impact_time_bounds is not None:
             lo, hi = (V.as_float("impact_time_bounds", v) for v in self.impact_time_bounds)
             if not lo < hi:

@@ -34,6 +34,7 @@ import numpy as np
 import pandas as pd
 
 from ._tables import markdown_table
+from .formulation import load_formulation, trial_problem
 
 __all__ = ["reproduce", "Reproduction", "FIDELITY_TARGETS", "run_condition"]
 
@@ -62,13 +63,11 @@ def run_condition(formulation: str, gravity: float, impacts: int, seed_entropy: 
     Returns the metrics, the mean and SD time-normalized profiles of the racket position and
     rescaled velocity (Figs 7, 10), the gains of the steady cycle (Fig 9), and timings.
     """
-    import importlib
-
     from . import metrics as M
     from .simulation import simulate
 
-    form = importlib.import_module(f"formulations.{formulation}")
-    problem = form.build(gravity=gravity, **build_options)
+    form = load_formulation(formulation)
+    problem = trial_problem(form, dict(build_options, gravity=gravity))
     seed = np.random.SeedSequence(seed_entropy, spawn_key=tuple(spawn_key))
     tr = simulate(problem, impacts=impacts, seed=seed, feedback=feedback,
                   open_loop_target=open_loop_target, progress=False)
@@ -168,12 +167,11 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
     formulation, **build_options
         The formulation module and its ``build`` options (parameters, ambiguous readings).
     """
-    import importlib
     import os
 
     from joblib import Parallel, delayed
 
-    form = importlib.import_module(f"formulations.{formulation}")
+    form = load_formulation(formulation)
     conds = _conditions(gravity, form.GRAVITY_CONDITIONS)
     outdir = Path(out)
     outdir.mkdir(parents=True, exist_ok=True)
@@ -200,7 +198,7 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
         targets = []
         for r in runs:
             b = r.get("mean_impact_height")
-            p = form.build(gravity=r["gravity"], **build_options)
+            p = trial_problem(form, dict(build_options, gravity=r["gravity"]))
             if b is None or not b < p["target_apex"]:
                 targets.append(None)  # the noiseless steady state (simulate's default)
                 continue
@@ -329,7 +327,7 @@ def _report(rep: Reproduction, conds, form, build_options, impacts, drop_first, 
     steps = sum(r.get("steps", 0) for r in rep.runs)
     cpu = sum(r.get("wall_time", 0.0) for r in rep.runs)
     n_imp = sum(r.get("impacts", 0) for r in rep.runs)
-    p = form.build(gravity=conds[0][1], **build_options)
+    p = trial_problem(form, dict(build_options, gravity=conds[0][1]))
     lines = [
         "# Reproduction of Ronsse, Wei & Sternad (2010)",
         "",

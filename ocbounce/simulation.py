@@ -42,6 +42,7 @@ from .backends import get_backend
 from .backends.base import Controller, Plan
 from .discretize import cycle_grid, zoh
 from .errors import OcbounceError, ProblemError
+from .formulation import trial_problem
 from .problem import CycleProblem
 
 try:  # pragma: no cover - exercised when numba is installed (a dependency)
@@ -196,6 +197,12 @@ class SimulationOptions:
             raise ProblemError("feedback", self.feedback, "must be 'full' or 'open_loop'")
         if self.replan not in ("horizon_end", "hold"):
             raise ProblemError("replan", self.replan, "must be 'horizon_end' or 'hold'")
+        if not (isinstance(self.drop_height, (int, float)) and math.isfinite(self.drop_height)):
+            raise ProblemError("drop_height", self.drop_height, "must be a finite height (m)")
+        if self.replan_window is not None and not (
+                isinstance(self.replan_window, (int, float)) and self.replan_window > 0):
+            raise ProblemError("replan_window", self.replan_window,
+                               "must be a positive time (s) or None")
 
 
 @dataclass
@@ -299,19 +306,10 @@ def _problem_from(problem_or_formulation: Any, gravity: Any, build: Mapping[str,
             raise TypeError("pass gravity and formulation options to the formulation's build(),"
                             " not with a CycleProblem")
         return problem_or_formulation
-    form = problem_or_formulation
-    if isinstance(form, str):
-        import importlib
-
-        try:
-            form = importlib.import_module(f"formulations.{form}")
-        except ImportError:
-            raise ProblemError("formulation", problem_or_formulation,
-                               "is not a module of the formulations package") from None
     kw = dict(build)
     if gravity is not None:
         kw["gravity"] = gravity
-    return form.build(**kw)
+    return trial_problem(problem_or_formulation, kw)
 
 
 def simulate(
@@ -394,9 +392,17 @@ def simulate(
                              record_series=record_series,
                              controller_options=dict(controller_options or {}))
     problem = _problem_from(problem_or_formulation, gravity, build_options)
-    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    try:
+        rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    except (TypeError, ValueError):
+        raise ProblemError("seed", seed, "must be None, a non-negative int, a "
+                           "numpy.random.SeedSequence or a numpy.random.Generator") from None
     p = problem.parameters
     g, alpha, apex = p["gravity"], p["restitution"], p["target_apex"]
+    if not opts.drop_height > p["rest_position"]:
+        raise ProblemError("drop_height", opts.drop_height,
+                           f"must be above the racket at rest (rest_position="
+                           f"{p['rest_position']} m)", "the ball is dropped onto the racket")
     backend = get_backend(controller)
     c_opts = dict(opts.controller_options)
     if controller != "lqg":

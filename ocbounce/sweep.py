@@ -37,6 +37,7 @@ import numpy as np
 import pandas as pd
 
 from .errors import ProblemError
+from .formulation import load_formulation
 
 __all__ = ["SweepSpec", "load_spec", "runs_of", "sweep", "fit_noise", "FitResult"]
 
@@ -126,9 +127,7 @@ def _run_id(params: Mapping[str, float], gravity: float, replicate: int) -> str:
 
 def runs_of(spec: SweepSpec) -> list[dict[str, Any]]:
     """The runs of a design, in a deterministic order, each with its seed's spawn key."""
-    import importlib
-
-    form = importlib.import_module(f"formulations.{spec.formulation}")
+    form = load_formulation(spec.formulation)
     gravities = [form.gravity_value(g) if hasattr(form, "gravity_value") else float(g)
                  for g in spec.gravities]
     names = list(spec.parameters)

@@ -202,3 +202,11 @@ def test_errors_survive_pickling_across_processes():
     e = ProblemError("gravity", -1.0, "must be > 0", "give the magnitude")
     f = pickle.loads(pickle.dumps(e))
     assert type(f) is ProblemError and str(f) == str(e) and f.parameter == "gravity"
+
+
+def test_a_ball_state_below_the_ground_raises():
+    with pytest.raises(ProblemError, match="ball_position"):
+        R.build("g7", ball=(-0.1, 2.0), racket=(-0.1, 0.5, 0.0))
+    with pytest.raises(ProblemError, match="default_drop"):
+        R.build("g7", target_apex=0.3)  # default ball state 0.3 - 0.6 m
+    assert R.build("g7", target_apex=0.3, default_drop=0.2)["ball_position"] == pytest.approx(0.1)

@@ -5,6 +5,7 @@ import pandas as pd
 import pytest
 
 import ocbounce
+from formulations import ronsse2010 as R
 from ocbounce import ball
 from ocbounce.simulation import Trial, simulate
 
@@ -122,6 +123,23 @@ def test_bad_options_raise():
         simulate(impacts=3, controller="nope")
     with pytest.raises(ocbounce.UnsupportedProblem, match="closed-loop"):
         simulate(impacts=3, controller="collocation")
+    with pytest.raises(ocbounce.ProblemError, match="seed"):
+        simulate(impacts=3, seed="abc")
+    with pytest.raises(ocbounce.ProblemError, match="drop_height.*rest_position"):
+        simulate(impacts=3, drop_height=0.01)  # below the racket at rest (0.04 m)
+    with pytest.raises(ocbounce.ProblemError, match="replan_window"):
+        simulate(impacts=3, replan_window=-0.1)
+
+
+def test_a_low_target_apex_is_simulated_though_the_default_cycle_state_does_not_fit():
+    # the trial starts from the drop; build()'s default ball state (0.6 m below the target)
+    # would lie below the ground for a 0.5 m target, which matters to solve() but not here
+    with pytest.raises(ocbounce.ProblemError, match="default_drop"):
+        R.build("g4", target_apex=0.5)
+    tr = simulate(gravity="g4", target_apex=0.5, impacts=15, seed=3, record_series=False)
+    assert tr.status == "completed"
+    assert tr.parameters["target_apex"] == 0.5
+    assert abs(tr.impacts["height_error"].iloc[6:].mean()) < 0.05  # apexes around 0.5 m
 
 
 def test_the_collapse_to_the_trivial_solution_is_diagnosed():
