@@ -246,9 +246,11 @@ def fit_cmd(out: Path, parameters: str, seeds: str, impacts: int, gravity: str) 
               help="Override a formulation parameter (repeatable).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Write impacts.csv, series.npz, trial.json and metrics.json here.")
+@click.option("--table", type=click.Choice(["csv", "parquet"]), default="csv",
+              show_default=True, help="Format of the impact table written to --out.")
 @click.option("--json", "as_json", is_flag=True, help="Print the metrics as JSON.")
 def simulate_cmd(gravity: str, impacts: int, seed: int, controller: str, feedback: str,
-                 params: tuple[str, ...], out: Path | None, as_json: bool) -> None:
+                 params: tuple[str, ...], out: Path | None, table: str, as_json: bool) -> None:
     """Simulate the two-layer controller bouncing the ball and report the paper's measures.
 
     The trial starts with the ball dropped from 0.8 m and the racket at rest; the first 6
@@ -264,7 +266,10 @@ def simulate_cmd(gravity: str, impacts: int, seed: int, controller: str, feedbac
         raise click.ClickException(str(e)) from e
     m = tr.metrics() if len(tr.impacts) > 9 else {}
     if out is not None:
-        tr.save(out)
+        try:
+            tr.save(out, table=table)
+        except OcbounceError as e:
+            raise click.ClickException(str(e)) from e
         (out / "metrics.json").write_text(json.dumps(m, indent=2))
     if as_json:
         click.echo(json.dumps({"status": tr.status, "message": tr.message, **m}))

@@ -254,32 +254,111 @@ class Trial:
 
         return summarize(self, drop_first=drop_first)
 
-    def save(self, directory: str | Path) -> Path:
-        """Write ``impacts.csv``, ``series.npz`` and ``trial.json`` into ``directory``."""
+    def save(self, directory: str | Path, table: Literal["csv", "parquet"] = "csv") -> Path:
+        """Write the impact table (``impacts.csv`` or ``impacts.parquet``), ``series.npz`` and
+        ``trial.json`` (what produced it) into ``directory``.
+
+        Parquet needs ``pyarrow`` (``pip install "ocbounce[parquet]"``).
+        """
+        if table not in ("csv", "parquet"):
+            raise ProblemError("table", table, "must be 'csv' or 'parquet'")
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)
-        self.impacts.to_csv(d / "impacts.csv", index=False)
+        if table == "parquet":
+            _need_parquet()
+            self.impacts.to_parquet(d / "impacts.parquet", index=False)
+        else:
+            self.impacts.to_csv(d / "impacts.csv", index=False)
         np.savez_compressed(d / "series.npz", **{c: self.series[c].to_numpy()
                                                  for c in self.series.columns})
-        meta = dict(gravity=self.gravity, seed=_jsonable(self.seed), status=self.status,
+        (d / "trial.json").write_text(json.dumps(self._meta(), indent=2))
+        return d
+
+    def _meta(self) -> dict[str, Any]:
+        return dict(gravity=self.gravity, seed=_jsonable(self.seed), status=self.status,
                     message=self.message, steps=self.steps, wall_time=self.wall_time,
                     options=_jsonable(dict(self.options)),
                     parameters=dict(self.parameters))
-        (d / "trial.json").write_text(json.dumps(meta, indent=2))
-        return d
 
     @classmethod
     def load(cls, directory: str | Path) -> Trial:
-        """Read a trial written by :meth:`save`."""
+        """Read a trial written by :meth:`save` (either table format)."""
         d = Path(directory)
         meta = json.loads((d / "trial.json").read_text())
-        impacts = pd.read_csv(d / "impacts.csv")
+        if (d / "impacts.parquet").is_file():
+            _need_parquet()
+            impacts = pd.read_parquet(d / "impacts.parquet")
+        else:
+            impacts = pd.read_csv(d / "impacts.csv")
         with np.load(d / "series.npz") as z:
             series = pd.DataFrame({k: z[k] for k in z.files})
         return cls(impacts=impacts, series=series, gravity=meta["gravity"], seed=meta["seed"],
                    options=meta["options"], parameters=meta["parameters"],
                    status=meta["status"], message=meta["message"], steps=meta["steps"],
                    wall_time=meta["wall_time"])
+
+    def to_xarray(self):
+        """The trial as an :class:`xarray.Dataset`.
+
+        Two dimensions: ``impact`` (the columns of :attr:`impacts`, with ``time`` renamed
+        ``impact_time``) and ``time`` (the columns of :attr:`series`, if recorded). Every variable
+        carries ``units`` and ``long_name``; the dataset's attributes hold the gravity, seed,
+        status and message, the parameters (``param_<name>``) and the options (as JSON).
+        """
+        import xarray as xr
+
+        imp = self.impacts.set_index("impact").rename(columns={"time": "impact_time"})
+        data = {c: ("impact", imp[c].to_numpy(), _attrs(c)) for c in imp.columns}
+        coords: dict[str, Any] = {"impact": ("impact", imp.index.to_numpy(),
+                                             {"long_name": "impact index"})}
+        if len(self.series):
+            coords["time"] = ("time", self.series["time"].to_numpy(), _attrs("series_time"))
+            for c in self.series.columns:
+                if c != "time":
+                    data[c] = ("time", self.series[c].to_numpy(), _attrs(f"series_{c}"))
+        meta = self._meta()
+        attrs = {"gravity": self.gravity, "seed": json.dumps(meta["seed"]),
+                 "status": self.status, "message": self.message, "steps": self.steps,
+                 "options": json.dumps(meta["options"]),
+                 **{f"param_{k}": float(v) for k, v in self.parameters.items()}}
+        return xr.Dataset(data, coords=coords, attrs=attrs)
+
+
+_VARIABLES = {
+    "impact_time": ("s", "impact time"),
+    "period": ("s", "cycle period T (time since the previous impact)"),
+    "ball_position": ("m", "ball height at impact"),
+    "ball_velocity_before": ("m/s", "ball velocity just before impact"),
+    "ball_velocity_after": ("m/s", "ball velocity just after impact (Eq 3)"),
+    "racket_position": ("m", "racket position at impact"),
+    "racket_velocity": ("m/s", "racket velocity at impact"),
+    "racket_force": ("N", "racket force f at impact"),
+    "planned_time": ("s", "impact time planned by the discrete layer"),
+    "target_position": ("m", "desired racket position at impact r_des"),
+    "target_velocity": ("m/s", "desired racket velocity at impact r_dot_des (Eq 6)"),
+    "apex": ("m", "apex of the following flight (Eq 2)"),
+    "height_error": ("m", "height error HE = apex - target apex"),
+    "replans": ("1", "re-plans during the flight before this impact"),
+    "series_time": ("s", "time"),
+    "series_r": ("m", "racket position r"),
+    "series_r_dot": ("m/s", "racket velocity r_dot"),
+    "series_f": ("N", "racket force f"),
+    "series_u": ("N", "control input u"),
+    "series_ball": ("m", "ball height b"),
+}
+
+
+def _attrs(name: str) -> dict[str, str]:
+    units, long_name = _VARIABLES.get(name, ("", name))
+    return {"units": units, "long_name": long_name}
+
+
+def _need_parquet() -> None:
+    import importlib.util
+
+    if importlib.util.find_spec("pyarrow") is None:
+        raise ProblemError("table", "parquet", "needs pyarrow",
+                           'pip install pyarrow (or "ocbounce[parquet]"), or use table="csv"')
 
 
 def _jsonable(x: Any) -> Any:

@@ -39,7 +39,8 @@ import pandas as pd
 from .errors import ProblemError
 from .formulation import load_formulation
 
-__all__ = ["SweepSpec", "load_spec", "runs_of", "sweep", "fit_noise", "FitResult"]
+__all__ = ["SweepSpec", "load_spec", "runs_of", "sweep", "to_xarray", "fit_noise",
+           "FitResult"]
 
 METRICS = ["mean_he_mm", "sd_he_mm", "mean_period_ms", "sd_period_ms", "vhe_gain",
            "vhe_gain_eq13", "ac1", "ra_cm", "ap_pct"]
@@ -276,6 +277,47 @@ def _engine(todo: list[dict[str, Any]], spec_data: Mapping[str, Any], scheduler:
     finally:
         if not isinstance(scheduler, Client):
             client.close()
+
+
+def to_xarray(runs: pd.DataFrame | str | Path):
+    """The runs of a sweep (the frame :func:`sweep` returns, or its ``runs.csv``) as an
+    :class:`xarray.Dataset` of the paper's measures.
+
+    A grid design becomes one dimension per swept parameter (named without the ``param_``
+    prefix) plus ``gravity`` and ``replicate``; a random design (its parameter sets are not a
+    grid) becomes ``sample x gravity x replicate`` with each parameter as a coordinate along
+    ``sample``. Runs that did not complete are NaN; ``status`` says why.
+    """
+    import xarray  # noqa: F401  (pandas.DataFrame.to_xarray needs it)
+
+    df = pd.read_csv(runs) if isinstance(runs, (str, Path)) else runs.copy()
+    if not len(df):
+        raise ProblemError("runs", "empty", "has no runs to convert")
+    pcols = [c for c in df.columns if c.startswith("param_")]
+    names = {c: c.removeprefix("param_") for c in pcols}
+    df = df.rename(columns=names)
+    params = list(names.values())
+    keep = [c for c in [*METRICS, "status", "wall_time"] if c in df.columns]
+    combos = df[params].drop_duplicates() if params else pd.DataFrame(index=[0])
+    n_grid = int(np.prod([df[p].nunique() for p in params])) if params else 1
+    if len(combos) == n_grid:
+        ds = df.set_index([*params, "gravity", "replicate"])[keep].to_xarray()
+    else:
+        combos = combos.reset_index(drop=True)
+        combos["sample"] = np.arange(len(combos))
+        df = df.merge(combos, on=params)
+        ds = df.set_index(["sample", "gravity", "replicate"])[keep].to_xarray()
+        ds = ds.assign_coords({p: ("sample", combos[p].to_numpy()) for p in params})
+    for m in METRICS:
+        if m in ds:
+            ds[m].attrs.update(units=_METRIC_UNITS.get(m, ""))
+    ds["gravity"].attrs.update(units="m/s^2")
+    return ds
+
+
+_METRIC_UNITS = {"mean_he_mm": "mm", "sd_he_mm": "mm", "mean_period_ms": "ms",
+                 "sd_period_ms": "ms", "vhe_gain": "1/s", "vhe_gain_eq13": "1/s", "ac1": "1",
+                 "ra_cm": "cm", "ap_pct": "%"}
 
 
 def _report(spec: SweepSpec, df: pd.DataFrame, outdir: Path) -> None:

@@ -102,6 +102,25 @@ def test_save_and_load_round_trip(tmp_path):
     pd.testing.assert_frame_equal(tr.series, back.series, check_dtype=False)
     assert back.gravity == tr.gravity and back.seed == 1
     assert back.metrics()["sd_he_mm"] == pytest.approx(tr.metrics()["sd_he_mm"])
+    pytest.importorskip("pyarrow")
+    tr.save(tmp_path / "pq", table="parquet")
+    assert (tmp_path / "pq" / "impacts.parquet").is_file()
+    pd.testing.assert_frame_equal(tr.impacts, Trial.load(tmp_path / "pq").impacts)
+    with pytest.raises(ocbounce.ProblemError, match="table"):
+        tr.save(tmp_path / "x", table="xlsx")
+
+
+def test_a_trial_as_an_xarray_dataset():
+    tr = simulate(gravity="g7", impacts=8, seed=2)
+    ds = tr.to_xarray()
+    assert dict(ds.sizes) == {"impact": 8, "time": len(tr.series)}
+    np.testing.assert_array_equal(ds.impact_time.values, tr.impacts["time"].to_numpy())
+    np.testing.assert_array_equal(ds.r.values, tr.series["r"].to_numpy())
+    assert ds.height_error.attrs["units"] == "m" and ds.attrs["gravity"] == 9.81
+    assert ds.attrs["param_restitution"] == 0.6 and ds.attrs["status"] == "completed"
+    # without a recorded series there is only the impact dimension
+    quick = simulate(gravity="g7", impacts=8, seed=2, record_series=False).to_xarray()
+    assert dict(quick.sizes) == {"impact": 8}
 
 
 def test_series_and_progress_bar():

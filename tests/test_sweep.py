@@ -7,7 +7,15 @@ from click.testing import CliRunner
 
 from ocbounce.cli import main
 from ocbounce.errors import ProblemError
-from ocbounce.sweep import SweepSpec, discrepancy, fit_noise, load_spec, runs_of, sweep
+from ocbounce.sweep import (
+    SweepSpec,
+    discrepancy,
+    fit_noise,
+    load_spec,
+    runs_of,
+    sweep,
+    to_xarray,
+)
 
 SMALL = dict(parameters={"n_vel": [0.04, 0.12]}, gravities=["g7"], replicates=2, impacts=40)
 
@@ -41,6 +49,29 @@ def test_sweep_streams_rows_and_resumes_without_redoing(tmp_path):
     b = again.set_index("run_id").sort_index()
     np.testing.assert_allclose(a.sd_he_mm, b.sd_he_mm)  # same seeds: the same numbers
     assert (tmp_path / "report.md").is_file() and (tmp_path / "n_vel.png").is_file()
+    # the same runs as an xarray grid: n_vel x gravity x replicate
+    ds = to_xarray(tmp_path / "runs.csv")
+    assert dict(ds.sizes) == {"n_vel": 2, "gravity": 1, "replicate": 2}
+    for r in again.itertuples():
+        cell = ds.sd_he_mm.sel(n_vel=r.param_n_vel, gravity=r.gravity, replicate=r.replicate)
+        assert float(cell) == pytest.approx(r.sd_he_mm, rel=1e-12)
+    assert ds.sd_he_mm.attrs["units"] == "mm"
+
+
+def test_to_xarray_keeps_grid_and_random_designs_apart():
+    grid = pd.DataFrame({"param_a": [1, 1, 2, 2], "param_b": [5, 6, 5, 6], "gravity": 9.81,
+                         "replicate": 0, "status": "completed", "sd_he_mm": [1., 2, 3, 4]})
+    ds = to_xarray(grid)
+    assert dict(ds.sizes) == {"a": 2, "b": 2, "gravity": 1, "replicate": 1}
+    assert float(ds.sd_he_mm.sel(a=2, b=5, gravity=9.81, replicate=0)) == 3.0
+    rnd = pd.DataFrame({"param_a": [0.3, 0.7, 0.9], "param_b": [1.1, 1.9, 1.3],
+                        "gravity": 9.81, "replicate": 0, "status": "completed",
+                        "sd_he_mm": [1., 2, 3]})
+    ds = to_xarray(rnd)  # 3 samples, not a 3 x 3 grid of mostly NaN
+    assert dict(ds.sizes) == {"sample": 3, "gravity": 1, "replicate": 1}
+    np.testing.assert_array_equal(ds.a.values, [0.3, 0.7, 0.9])
+    with pytest.raises(ProblemError, match="no runs"):
+        to_xarray(rnd.iloc[:0])
 
 
 def test_dask_local_cluster_gives_the_same_rows(tmp_path):

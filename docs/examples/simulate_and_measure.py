@@ -20,3 +20,9 @@ print("AC-1:", metrics.lag1_autocorrelation(he))
 pert = ocbounce.simulate(gravity="g7", impacts=70, seed=1, perturbations={60: 0.3})
 print("HE around the perturbation (mm):",
       (1e3 * pert.impacts.height_error.iloc[58:64]).round(1).tolist())
+
+# the trial as an xarray Dataset (dims impact and time, units on every variable), and saved
+# to disk (impact table as CSV or parquet; Trial.load reads either back)
+ds = trial.to_xarray()
+print(ds.height_error.attrs, ds.r.sel(time=slice(10.0, 10.01)).values)
+trial.save("results/trial_g7", table="csv")
