@@ -296,8 +296,10 @@ def simulate_cmd(gravity: str, impacts: int, seed: int, controller: str, feedbac
 @click.option("--no-ablation", is_flag=True, help="Skip the open-loop ablation.")
 @click.option("--param", "-p", "params", multiple=True, metavar="NAME=VALUE",
               help="Override a formulation parameter or option (repeatable).")
+@click.option("--figure-format", "figure_formats", default="png", show_default=True,
+              help="Comma-separated figure formats: png, svg, pdf, eps (e.g. png,pdf).")
 def reproduce_cmd(out: Path, gravity: str, impacts: int, seed: int, jobs: int | None,
-                  no_ablation: bool, params: tuple[str, ...]) -> None:
+                  no_ablation: bool, params: tuple[str, ...], figure_formats: str) -> None:
     """Reproduce Table 3 and Figs 5-10 of Ronsse, Wei & Sternad (2010), beside the human data.
 
     Runs every gravity condition in parallel processes and writes the tables, the figures and a
@@ -308,7 +310,9 @@ def reproduce_cmd(out: Path, gravity: str, impacts: int, seed: int, jobs: int | 
 
     try:
         rep = reproduce(out, gravity=gravity, impacts=impacts, seed=seed, n_jobs=jobs,
-                        ablation=not no_ablation, **_key_values(params, "--param"))
+                        ablation=not no_ablation,
+                        figure_formats=[f for f in figure_formats.split(",") if f],
+                        **_key_values(params, "--param"))
     except (OcbounceError, TypeError, ValueError) as e:
         raise click.ClickException(str(e)) from e
     click.echo(rep.summary.to_string(index=False, float_format=lambda v: f"{v:.4g}"))

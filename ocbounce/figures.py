@@ -1,6 +1,7 @@
 """Figures like the paper's Figs 5-10, model beside the human data where the paper gives numbers.
 
-All functions write PNG files (and return their paths); they use matplotlib's Agg backend.
+All functions write each figure in the formats asked for (PNG by default; SVG or PDF for a
+manuscript) and return the paths of the first format; they use matplotlib's Agg backend.
 """
 
 from __future__ import annotations
@@ -26,9 +27,28 @@ def _plt():
     return plt
 
 
+FORMATS = ("png", "svg", "pdf", "eps")
+
+
+def check_formats(formats: Sequence[str]) -> tuple[str, ...]:
+    """Validated figure formats (lower case, without dots)."""
+    from .errors import ProblemError
+
+    out = tuple(str(f).lower().lstrip(".") for f in formats)
+    bad = [f for f in out if f not in FORMATS]
+    if bad or not out:
+        raise ProblemError("figure formats", list(formats), f"must be among {', '.join(FORMATS)}")
+    return out
+
+
 def reproduction_figures(conds: Sequence[tuple[str, float]], runs: Sequence[dict[str, Any]],
-                         form: Any, outdir: Path) -> list[Path]:
-    """Write Figs 5-10 (and the Table 3 periods) for a reproduction; returns the paths."""
+                         form: Any, outdir: Path,
+                         formats: Sequence[str] = ("png",)) -> list[Path]:
+    """Write Figs 5-10 (and the Table 3 periods) for a reproduction.
+
+    Returns the paths in the first of ``formats``; every figure is also written in the others.
+    """
+    formats = check_formats(formats)
     plt = _plt()
     ok = [(c, g, r) for (c, g), r in zip(conds, runs, strict=True) if "metrics" in r]
     if not ok:
@@ -43,11 +63,14 @@ def reproduction_figures(conds: Sequence[tuple[str, float]], runs: Sequence[dict
     colors = [cmap(i / max(1, len(ok) - 1)) for i in range(len(ok))]
 
     def save(fig, name):
-        p = outdir / name
+        stem = Path(name).stem
         fig.tight_layout()
-        fig.savefig(p, dpi=150)
+        for i, fmt in enumerate(formats):
+            p = outdir / f"{stem}.{fmt}"
+            fig.savefig(p, dpi=150)
+            if i == 0:
+                paths.append(p)
         plt.close(fig)
-        paths.append(p)
 
     # Table 3: periods
     fig, ax = plt.subplots(figsize=(5, 3.5))

@@ -139,7 +139,8 @@ def _conditions(gravity: Any, conditions: Mapping[str, float]) -> list[tuple[str
 
 def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop_first: int = 6,
               seed: int = 2010, n_jobs: int | None = None, progress: bool | None = None,
-              ablation: bool = True, figures: bool = True, formulation: str = "ronsse2010",
+              ablation: bool = True, figures: bool = True,
+              figure_formats: Sequence[str] = ("png",), formulation: str = "ronsse2010",
               **build_options: Any) -> Reproduction:
     """Reproduce Table 3 and Figs 5-10 and write them into ``out``.
 
@@ -164,6 +165,9 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
         Also run the open-loop ablation.
     figures
         Write the figures.
+    figure_formats
+        Formats of the figures, e.g. ``("png", "pdf")`` (PNG, SVG, PDF, EPS); the report links
+        the first.
     formulation, **build_options
         The formulation module and its ``build`` options (parameters, ambiguous readings).
     """
@@ -173,6 +177,10 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
 
     form = load_formulation(formulation)
     conds = _conditions(gravity, form.GRAVITY_CONDITIONS)
+    if figures:
+        from .figures import check_formats
+
+        figure_formats = check_formats(figure_formats)  # before hours of simulation
     outdir = Path(out)
     outdir.mkdir(parents=True, exist_ok=True)
     root = np.random.SeedSequence(seed)
@@ -217,7 +225,7 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
     if figures:
         from . import figures as F
 
-        rep.figures = F.reproduction_figures(conds, runs, form, outdir)
+        rep.figures = F.reproduction_figures(conds, runs, form, outdir, figure_formats)
     _report(rep, conds, form, build_options, impacts, drop_first, seed, outdir)
     return rep
 

@@ -72,11 +72,19 @@ def test_comparison_with_table3(full):
 
 def test_cli_reproduce_small_run(tmp_path):
     r = CliRunner().invoke(main, ["reproduce", "--out", str(tmp_path), "--gravity", "g7",
-                                  "--impacts", "60", "--jobs", "1", "--no-ablation"])
+                                  "--impacts", "60", "--jobs", "1", "--no-ablation",
+                                  "--figure-format", "png,pdf"])
     assert r.exit_code == 0, r.output
     s = pd.read_csv(tmp_path / "summary.csv")
     assert len(s) == 1 and s.gravity[0] == 9.81
     assert not (tmp_path / "ablation.csv").exists()
+    for stem in ("fig5_sd_he", "fig8_kinematics", "table3_periods"):
+        assert (tmp_path / f"{stem}.png").is_file() and (tmp_path / f"{stem}.pdf").is_file()
+    assert "fig5_sd_he.png" in (tmp_path / "report.md").read_text()
+    # a format matplotlib would refuse is caught before any simulation runs
+    bad = CliRunner().invoke(main, ["reproduce", "--out", str(tmp_path / "b"), "-g", "g7",
+                                    "--figure-format", "tiff"])
+    assert bad.exit_code != 0 and "figure formats" in bad.output
 
 
 def test_cli_simulate(tmp_path):
