@@ -26,7 +26,14 @@ from the optimum; the defaults here are ``eps_abs = eps_rel = 1e-10`` with the o
 so that the largest entry of ``P`` is 1, which on the paper's cycles converges in ~50-80 ADMM
 iterations to ~1e-12 relative cost of the Riccati solution. Polishing is off by default: on this
 problem it was measured to *degrade* the trajectory (racket states off by ~2e-5 m after polishing
-a 1e-8 solution, against ~1e-9 without).
+a 1e-8 solution, against ~1e-9 without). With an active no-early-contact clearance (5 cm
+until 0.1 s before the impact) a QP needed ~90,000 iterations at g1 and g4 with OSQP's own rho
+adaptation and 26,000-31,000 with rho re-estimated every 25 iterations (``adaptive_rho_interval
+= 25``, the default here), with the same answer (states within 5e-7 of a 1e-12 solve);
+unconstrained and mildly constrained QPs take the same 50-600 iterations either way. A whole
+free-time search under that clearance is not faster (230 s at g4, 310 s at g1, against 224 s
+and 313 s; its warm-started QPs at other horizons do not gain), but it ended ``optimal`` at g4
+where OSQP's own adaptation ended ``inaccurate``.
 
 **MPC.** :class:`ShrinkingHorizonMPC` is a closed-loop controller for the simulation: the
 horizon shrinks to the planned impact and the QP is re-solved every ``resolve_every`` steps
@@ -405,9 +412,12 @@ class OSQPBackend(Backend):
         # The cycle cost is a sum of PSD terms, bounded below, so the QP is never dual
         # infeasible; with the tiny curvature of the energy term, OSQP's default certificate
         # tolerance (1e-4) was seen to report a false dual infeasibility: it is disabled.
+        # rho is re-estimated every 25 iterations (OSQP's automatic interval came out at 50
+        # here): 2.9-3.4x fewer iterations on a QP with an active clearance constraint, the
+        # same count on the others (see the module docstring).
         st = dict(eps_abs=o.eps_abs, eps_rel=o.eps_rel, max_iter=o.max_iter,
                   polishing=o.polishing, verbose=False, check_termination=5,
-                  eps_dual_inf=1e-15)
+                  eps_dual_inf=1e-15, adaptive_rho_interval=25)
         st.update(dict(o.settings))
         return scale, st
 
