@@ -34,6 +34,7 @@ import numpy as np
 import pandas as pd
 
 from ._tables import markdown_table
+from .errors import ProblemError
 from .formulation import load_formulation, trial_problem
 
 __all__ = ["reproduce", "Reproduction", "FIDELITY_TARGETS", "run_condition"]
@@ -131,9 +132,17 @@ def _conditions(gravity: Any, conditions: Mapping[str, float]) -> list[tuple[str
         if g in conditions:
             out.append((g, conditions[g]))
         else:
-            v = float(g)
+            try:
+                v = float(g)
+            except ValueError:
+                v = float("nan")
+            if not (math.isfinite(v) and v > 0):
+                raise ProblemError("gravity", g, "must be 'all', a condition name "
+                                   f"({', '.join(conditions)}) or a positive number (m/s^2)")
             name = next((c for c, x in conditions.items() if np.isclose(x, v)), f"g={v:g}")
             out.append((name, v))
+    if not out:
+        raise ProblemError("gravity", gravity, "selects no condition")
     return out
 
 

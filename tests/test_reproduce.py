@@ -85,6 +85,9 @@ def test_cli_reproduce_small_run(tmp_path):
     bad = CliRunner().invoke(main, ["reproduce", "--out", str(tmp_path / "b"), "-g", "g7",
                                     "--figure-format", "tiff"])
     assert bad.exit_code != 0 and "figure formats" in bad.output
+    for g in ("g9", "-2"):  # an unknown condition or a negative gravity, named
+        bad = CliRunner().invoke(main, ["reproduce", "--out", str(tmp_path / "b"), "-g", g])
+        assert bad.exit_code != 0 and f"gravity='{g}'" in bad.output
 
 
 def test_cli_simulate(tmp_path):
