@@ -35,6 +35,7 @@ from ocbounce.simulation import simulate
 READINGS: list[tuple[str, dict, dict]] = [
     ("defaults", {}, {}),
     ("LQG cost integrated exactly over each step", {}, {"cost_discretization": "exact"}),
+    ("control grid dt = 1 ms (weights per paper_dt step)", {}, {"dt": 0.001}),
     ("no brake after impact (damping x1)", {"impact_damping_factor": 1.0}, {}),
     ("rest weight per step", {"rest_cost": "per_step"}, {}),
     ("energy weight on the integral", {"energy_cost": "integral"}, {}),
