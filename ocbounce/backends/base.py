@@ -184,6 +184,19 @@ class Backend(abc.ABC):
         return f"<{type(self).__name__} {self.name!r}>"
 
 
+def noise_refusal(problem: Any, ignore_noise: bool, solver: str) -> str | None:
+    """Why a deterministic backend refuses a statement with signal-dependent noise (or None).
+
+    ``solver`` completes "... and {solver}", e.g. ``"the QP is deterministic"``.
+    """
+    c = problem["signal_noise"]
+    if c > 0 and not ignore_noise:
+        return (f"the statement has signal-dependent noise (signal_noise={c:g}) and {solver}; "
+                "pass ignore_noise=True (CLI: -o ignore_noise=true) or set signal_noise=0 "
+                "(CLI: -p signal_noise=0)")
+    return None
+
+
 def make_options(cls: type, options: Any, extra: Mapping[str, Any] | None = None) -> Any:
     """An instance of the options dataclass ``cls`` from an instance, a mapping and extras.
 

@@ -39,7 +39,7 @@ from .. import ball as ballmod
 from ..errors import ProblemError
 from ..problem import CycleProblem
 from ..solution import CycleSolution, Status
-from .base import Backend, register_backend
+from .base import Backend, noise_refusal, register_backend
 
 __all__ = ["CollocationOptions", "CollocationBackend", "collocation_coefficients",
            "quadrature_weights", "IPOPT_STATUS"]
@@ -392,12 +392,8 @@ class CollocationBackend(Backend):
 
     def unsupported_reason(self, problem: CycleProblem, options: Any = None) -> str | None:
         o = options if isinstance(options, CollocationOptions) else CollocationOptions()
-        if problem["signal_noise"] > 0 and not o.ignore_noise:
-            return ("the statement has signal-dependent noise (signal_noise="
-                    f"{problem['signal_noise']:g}) and collocation solves the deterministic "
-                    "problem; pass ignore_noise=True (CLI: -o ignore_noise=true) or set "
-                    "signal_noise=0 (CLI: -p signal_noise=0)")
-        return None
+        return noise_refusal(problem, o.ignore_noise,
+                             "collocation solves the deterministic problem")
 
     def _bounds(self, problem: CycleProblem, o: CollocationOptions) -> tuple[float, float]:
         if o.impact_time_bounds is None:

@@ -63,7 +63,7 @@ from ..discretize import (
 from ..errors import ProblemError
 from ..problem import CycleProblem
 from ..solution import CycleSolution, Status
-from .base import Backend, Controller, Plan, make_options, register_backend
+from .base import Backend, Controller, Plan, make_options, noise_refusal, register_backend
 
 __all__ = ["OSQPOptions", "OSQPBackend", "CycleQP", "build_cycle_qp", "ShrinkingHorizonMPC",
            "osqp_status"]
@@ -375,11 +375,9 @@ class OSQPBackend(Backend):
         from ..errors import UnsupportedProblem
 
         o = options if isinstance(options, OSQPOptions) else OSQPOptions()
-        if problem["signal_noise"] > 0 and not o.ignore_noise:
-            return ("the statement has signal-dependent noise (signal_noise="
-                    f"{problem['signal_noise']:g}) and the QP is deterministic; pass "
-                    "ignore_noise=True (CLI: -o ignore_noise=true) or set "
-                    "signal_noise=0 (CLI: -p signal_noise=0)")
+        reason = noise_refusal(problem, o.ignore_noise, "the QP is deterministic")
+        if reason:
+            return reason
         try:
             linear_quadratic(problem)
             _constraint_functions(problem)
