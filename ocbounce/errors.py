@@ -15,6 +15,7 @@ __all__ = [
     "BackendUnavailable",
     "UnsupportedProblem",
     "SolverFailed",
+    "OutputError",
 ]
 
 
@@ -68,3 +69,8 @@ class UnsupportedProblem(OcbounceError):
 
 class SolverFailed(OcbounceError, RuntimeError):
     """A numerical solver failed in a way that cannot be reported as a result status."""
+
+
+class OutputError(OcbounceError, OSError):
+    """An output folder or file cannot be written safely (it holds another run's files, is
+    not writable, or an optional writer dependency is missing); the message says what to do."""
