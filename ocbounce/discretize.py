@@ -43,6 +43,7 @@ __all__ = [
     "split_horizon",
     "augmented_initial_state",
     "trajectory_cost_terms",
+    "psd_factor",
 ]
 
 AUGMENTED_STATE_NAMES: tuple[str, ...] = ("r", "r_dot", "f", "r_des", "r_dot_des", "1")
@@ -412,6 +413,23 @@ def augmented_initial_state(problem: CycleProblem, T) -> NDArray:
     return z
 
 
+def psd_factor(W: NDArray) -> NDArray:
+    r"""A factor :math:`F` with :math:`W = F^\top F` of a positive semidefinite weight.
+
+    A quadratic cost :math:`z^\top W z` evaluated as :math:`\|F z\|^2` does not cancel digits
+    (e.g. a terminal weight of 1e15 on :math:`r - r_{des}`: the form sums terms of 1e14 to
+    give ~1e-4, while :math:`F z` subtracts before it squares). Eigenvalues below 1e-14 of the
+    largest are dropped.
+    """
+    W = np.asarray(W, dtype=float)
+    lam, V = np.linalg.eigh(0.5 * (W + W.T))
+    top = float(lam.max()) if lam.size else 0.0
+    if not top > 0:
+        return np.zeros((0, W.shape[0]))
+    keep = lam > 1e-14 * top
+    return np.sqrt(lam[keep])[:, None] * V[:, keep].T
+
+
 def trajectory_cost_terms(steps, z: NDArray, u: NDArray,
                           terminal_terms: Mapping[str, NDArray]) -> dict[str, float]:
     """Cost by term of a deterministic trajectory on the grid.
@@ -429,9 +447,15 @@ def trajectory_cost_terms(steps, z: NDArray, u: NDArray,
     """
     zu = np.hstack([z[:-1], np.asarray(u, float).reshape(-1, 1)])
     out: dict[str, float] = {}
+    factors: dict[tuple[int, str], NDArray] = {}
     for k in (steps[0].W_terms if len(steps) else {}):
-        W = np.stack([st.W_terms[k] for st in steps])
-        out[k] = float(np.einsum("ti,tij,tj->", zu, W, zu))
+        total = 0.0
+        for t, st in enumerate(steps):
+            F = factors.get((id(st), k))
+            if F is None:
+                F = factors[(id(st), k)] = psd_factor(st.W_terms[k])
+            total += float(np.sum((F @ zu[t]) ** 2))
+        out[k] = total
     for k, Wf in terminal_terms.items():
-        out[k] = float(z[-1] @ Wf @ z[-1])
+        out[k] = float(np.sum((psd_factor(Wf) @ z[-1]) ** 2))
     return out

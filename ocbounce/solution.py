@@ -6,14 +6,93 @@ import enum
 import json
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from .problem import STATE_NAMES
 
-__all__ = ["Status", "CycleSolution"]
+if TYPE_CHECKING:  # pragma: no cover
+    from .problem import CycleProblem
+
+__all__ = ["Status", "CycleSolution", "SolutionCheck", "CheckTolerances"]
+
+
+@dataclass(frozen=True)
+class CheckTolerances:
+    """What a backend guarantees of its own solutions, checked by :meth:`CycleSolution.check`.
+
+    Attributes
+    ----------
+    dynamics
+        Largest defect of the plant (Eqs 8-9) over one sample interval, relative to each
+        state's peak magnitude: the state at the interval end against the plant integrated from
+        its start with the solution's own input.
+    constraints
+        Largest violation of a constraint, relative to ``max(1, |bound|)``.
+    target
+        Largest error of the reported impact target against Eq 6 at the reported T*.
+    """
+
+    dynamics: float = 1e-6
+    constraints: float = 1e-6
+    target: float = 1e-9
+
+
+@dataclass(frozen=True)
+class SolutionCheck:
+    """The residuals of a solution, recomputed from its own trajectory.
+
+    Attributes
+    ----------
+    dynamics
+        Largest relative defect of the plant over a sample interval (see
+        :class:`CheckTolerances`).
+    constraints
+        Worst relative violation of each constraint over every node in its window, the start
+        and the impact instant included (0 when satisfied).
+    target
+        Error of the reported target against Eq 6 at T* (NaN when the solution reports none).
+    admissible
+        T* lies in the range of impact times the backend was asked to search.
+    tolerances
+        The backend's tolerances the residuals were judged against.
+    """
+
+    dynamics: float
+    constraints: Mapping[str, float]
+    target: float
+    admissible: bool
+    tolerances: CheckTolerances
+
+    @property
+    def failures(self) -> list[str]:
+        """What failed, one phrase each (empty when the solution passes)."""
+        tol = self.tolerances
+        out = []
+        if not self.dynamics <= tol.dynamics:
+            out.append(f"dynamics residual {self.dynamics:.3g} > {tol.dynamics:.0e}")
+        for k, v in self.constraints.items():
+            if not v <= tol.constraints:
+                out.append(f"constraint {k!r} violated by {v:.3g} (> {tol.constraints:.0e})")
+        if np.isfinite(self.target) and not self.target <= tol.target:
+            out.append(f"target error {self.target:.3g} > {tol.target:.0e}")
+        if not self.admissible:
+            out.append("T* outside the admissible impact times")
+        return out
+
+    @property
+    def passed(self) -> bool:
+        """True when every residual is within its tolerance."""
+        return not self.failures
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-serializable residuals."""
+        return {"passed": self.passed, "dynamics": _num(self.dynamics),
+                "constraints": {k: _num(v) for k, v in self.constraints.items()},
+                "target": _num(self.target), "admissible": self.admissible,
+                "failures": self.failures}
 
 
 class Status(enum.Enum):
@@ -23,6 +102,11 @@ class Status(enum.Enum):
     INACCURATE = "solved, but not to the requested tolerance"
     INFEASIBLE = "no trajectory satisfies the constraints"
     MAX_ITER = "iteration limit reached; raise max_iter or improve the initial guess"
+    TIME_LIMIT = "wall-time limit reached; raise max_time or simplify the problem"
+    LOCAL_OPTIMUM = ("a local optimum: a better impact time was found (see message), so this "
+                     "answer is not the global one")
+    CHECK_FAILED = ("the solver reported success but the solution fails its own check "
+                    "(see message)")
     FAILED = "the solver failed; see message"
 
     @property
@@ -56,9 +140,33 @@ class CycleSolution:
     setup_time, solve_time
         Wall-clock seconds spent transcribing and solving.
     extras
-        Backend-specific results (gains, Q(T) curve, iterations, duals, ...).
+        Backend-specific results (gains, duals, ...).
     problem_name
         Label of the problem solved.
+    dt
+        Grid step (s) of a grid backend; ``None`` for a continuous-time method.
+    grid_only
+        True when T* can only be a grid time (no sub-grid refinement).
+    refined
+        True when T* was refined below the grid.
+    grid_impact_time
+        The best impact time on the grid (s), for grid backends.
+    target
+        ``[r_des, r_dot_des]`` the solution steers to (Eq 6 at T*).
+    landscape
+        ``(impact_times, costs)``: the cost of each impact time the backend evaluated.
+    on_bound
+        T* lies on a bound of the searched range.
+    impact_time_range
+        The range of impact times searched (s).
+    iterations
+        Solver iterations (``None`` for a direct method).
+    nodes
+        Times (s) at which the backend enforces path constraints, besides ``time``.
+    residuals
+        The :class:`SolutionCheck` computed when the backend returned it.
+    problem
+        The problem solved (not serialized; lets :meth:`check` run without arguments).
     """
 
     backend: str
@@ -74,6 +182,18 @@ class CycleSolution:
     solve_time: float = 0.0
     extras: Mapping[str, Any] = field(default_factory=dict)
     problem_name: str = ""
+    dt: float | None = None
+    grid_only: bool = False
+    refined: bool = False
+    grid_impact_time: float = float("nan")
+    target: NDArray | None = None
+    landscape: tuple[NDArray, NDArray] | None = None
+    on_bound: bool = False
+    impact_time_range: tuple[float, float] | None = None
+    iterations: int | None = None
+    nodes: NDArray | None = None
+    residuals: SolutionCheck | None = None
+    problem: CycleProblem | None = field(default=None, repr=False, compare=False)
 
     @property
     def success(self) -> bool:
@@ -83,15 +203,40 @@ class CycleSolution:
     @classmethod
     def failure(cls, backend: str, problem: Any, status: Status, message: str,
                 setup_time: float = 0.0, solve_time: float = 0.0,
-                extras: Mapping[str, Any] | None = None) -> CycleSolution:
+                extras: Mapping[str, Any] | None = None, **fields: Any) -> CycleSolution:
         """A solution that carries no answer: NaN impact time and cost, empty trajectory, and
-        the reason in ``message`` (never a silent number)."""
+        the reason in ``message`` (never a silent number). ``fields`` sets typed fields such
+        as ``landscape`` (what was evaluated before the failure)."""
         nan = float("nan")
         return cls(backend=backend, status=status, message=message, impact_time=nan,
                    cost=nan, cost_terms={t.name: nan for t in problem.cost_terms},
                    time=np.zeros(0), states=np.zeros((3, 0)), inputs=np.zeros((1, 0)),
                    setup_time=setup_time, solve_time=solve_time, extras=dict(extras or {}),
-                   problem_name=problem.name)
+                   problem_name=problem.name, problem=problem, **fields)
+
+    def check(self, problem: CycleProblem | None = None,
+              tolerances: CheckTolerances | None = None) -> SolutionCheck:
+        """Recompute the residuals of this solution from its own trajectory.
+
+        The plant is integrated over every sample interval from the interval's start with the
+        solution's own input (:meth:`sample`) and compared with the state at its end; every
+        constraint is evaluated at every node in its window, the start and the impact instant
+        included; the reported target is compared with Eq 6 at T*.
+
+        Parameters
+        ----------
+        problem
+            The problem solved (default: the one the backend recorded).
+        tolerances
+            Default: those the backend states for its solutions.
+        """
+        from .verify import check_solution
+
+        prob = problem if problem is not None else self.problem
+        if prob is None:
+            raise ValueError("this solution records no problem: pass check(problem)")
+        tol = tolerances or (self.residuals.tolerances if self.residuals else CheckTolerances())
+        return check_solution(prob, self, tol)
 
     @property
     def impact_state(self) -> NDArray:
@@ -132,6 +277,7 @@ class CycleSolution:
             "setup_time": self.setup_time,
             "solve_time": self.solve_time,
             "problem": self.problem_name,
+            "residuals": self.residuals.summary() if self.residuals is not None else None,
         }
 
     def to_json(self, **kw: Any) -> str:

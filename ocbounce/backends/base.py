@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from ..errors import BackendNotFound, BackendUnavailable, UnsupportedProblem
 from ..problem import CycleProblem
-from ..solution import CycleSolution
+from ..solution import CheckTolerances, CycleSolution, Status
 
 __all__ = [
     "Backend",
@@ -117,6 +117,11 @@ class Backend(abc.ABC):
     Options: ClassVar[type]
     description: ClassVar[str] = ""
 
+    def check_tolerances(self, options: Any) -> CheckTolerances:
+        """The residual tolerances this backend guarantees for its solutions (see
+        :meth:`CycleSolution.check`); a solution outside them is not reported as a success."""
+        return CheckTolerances()
+
     @classmethod
     def is_available(cls) -> bool:
         """True if every module in :attr:`requires` can be imported."""
@@ -166,7 +171,33 @@ class Backend(abc.ABC):
         if reason:
             raise UnsupportedProblem(f"backend {self.name!r} cannot solve {problem.name!r}: "
                                      f"{reason}")
-        return self._solve(problem, opts, warm_start)
+        if warm_start is not None and not isinstance(warm_start, CycleSolution):
+            from ..errors import ProblemError
+
+            raise ProblemError("warm_start", type(warm_start).__name__,
+                               "must be a CycleSolution or None")
+        sol = self._solve(problem, opts, warm_start)
+        return self.certify(problem, sol, opts)
+
+    def certify(self, problem: CycleProblem, sol: CycleSolution, options: Any
+                ) -> CycleSolution:
+        """Attach the problem and the residuals of :meth:`CycleSolution.check` to a solution;
+        a success whose residuals exceed :meth:`check_tolerances` becomes ``CHECK_FAILED``,
+        and a success with a non-finite number becomes ``FAILED``."""
+        sol = dataclasses.replace(sol, problem=problem)
+        if not sol.success:
+            return sol
+        numbers = [sol.impact_time, sol.cost, *sol.cost_terms.values()]
+        if not np.all(np.isfinite(numbers)):
+            return dataclasses.replace(sol, status=Status.FAILED,
+                                       message=f"{sol.message}; a reported number is not finite")
+        chk = sol.check(problem, self.check_tolerances(options))
+        sol = dataclasses.replace(sol, residuals=chk)
+        if not chk.passed:
+            sol = dataclasses.replace(sol, status=Status.CHECK_FAILED,
+                                      message=f"{sol.message}; check failed: "
+                                              + "; ".join(chk.failures))
+        return sol
 
     def controller(self, problem: CycleProblem, options: Any = None,
                    **kwargs: Any) -> Controller:

@@ -36,13 +36,11 @@ from __future__ import annotations
 
 import math
 import time as _time
-from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import minimize_scalar
 
 from .. import ball as ballmod
 from ..discretize import (
@@ -57,8 +55,28 @@ from ..discretize import (
 )
 from ..errors import ProblemError, UnsupportedProblem
 from ..problem import CycleProblem, admissible_range
+from ..riccati import (
+    PolicyEvaluation,
+    RiccatiBreakdown,
+    backward_sweep,
+    evaluate_policy,
+    horizon_costs,
+    impact_phase,
+    monte_carlo_cost,
+    riccati_step,
+)
 from ..solution import CycleSolution, Status
 from .base import Backend, Controller, Plan, make_options, register_backend
+from .common import (
+    check_horizon,
+    check_impact_time,
+    grid_horizons,
+    option_bool,
+    option_choice,
+    option_float,
+)
+
+_Singular = RiccatiBreakdown  # the controller's name for a breakdown
 
 __all__ = [
     "LQGOptions",
@@ -103,203 +121,12 @@ class LQGOptions:
     impact_time: float | None = None
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
-            raise ProblemError("dt", self.dt, "must be a positive, finite time step (s)")
-        if self.cost_discretization not in ("per_step", "exact"):
-            raise ProblemError("cost_discretization", self.cost_discretization,
-                               "must be 'per_step' or 'exact'")
-        if not (self.refine_tol > 0):
-            raise ProblemError("refine_tol", self.refine_tol, "must be > 0")
-        if self.impact_time is not None and not (
-                math.isfinite(self.impact_time) and self.impact_time > 0):
-            raise ProblemError("impact_time", self.impact_time, "must be a positive time (s)")
-
-
-# --------------------------------------------------------------------------------------------
-# Riccati recursion and policy evaluation (plain functions, reused by tests and benchmarks)
-# --------------------------------------------------------------------------------------------
-
-
-def riccati_step(S: NDArray, step: DiscreteStep) -> tuple[NDArray, NDArray, NDArray]:
-    """One backward step of the signal-dependent-noise Riccati recursion (Eqs 10-11).
-
-    Parameters
-    ----------
-    S
-        Cost-to-go ``S_{t+1}``, shape ``(..., 6, 6)`` (batched over leading axes).
-    step
-        The discrete step ``t``.
-
-    Returns
-    -------
-    (S_t, L_t, H_t)
-        ``S_t`` ``(..., 6, 6)``, the gain ``L_t`` ``(..., 1, 6)`` with ``u_t = -L_t z_t``, and
-        the curvature ``H_t`` ``(..., 1, 1)``.
-    """
-    A, B, W = step.A, step.B, step.W
-    Q, N, R = W[:N_Z, :N_Z], W[:N_Z, N_Z:], W[N_Z:, N_Z:]
-    SA = S @ A
-    SB = S @ B
-    H = R + (1.0 + step.kappa) * (B.T @ SB)
-    G = B.T @ SA + N.T
-    with np.errstate(divide="ignore", invalid="ignore"):  # callers check H > 0
-        L = G / H if H.shape[-1] == 1 else np.linalg.solve(H, G)
-    S_prev = Q + A.T @ SA - np.swapaxes(G, -1, -2) @ L
-    S_prev = 0.5 * (S_prev + np.swapaxes(S_prev, -1, -2))
-    return S_prev, L, H
-
-
-def backward_sweep(step: DiscreteStep, S_terminal: NDArray, n: int) -> tuple[NDArray, NDArray]:
-    """``n`` backward steps of a time-invariant step from ``S_terminal``.
-
-    Returns
-    -------
-    (S, L)
-        ``S[j]`` is the cost-to-go with ``j`` steps remaining (``S[0] = S_terminal``), shape
-        ``(n+1, 6, 6)``; ``L[j]`` is the gain applied when ``j+1`` steps remain, ``(n, 1, 6)``.
-    """
-    S = np.empty((n + 1, N_Z, N_Z))
-    L = np.empty((n, 1, N_Z))
-    S[0] = S_terminal
-    for j in range(n):
-        S[j + 1], L[j], H = riccati_step(S[j], step)
-        if not H[0, 0] > 0:
-            raise _Singular(f"the Riccati curvature H={H[0, 0]:.3g} is not positive "
-                            f"{j + 1} steps before the impact (is the energy weight zero?)")
-    return S, L
-
-
-class _Singular(ArithmeticError):
-    pass
-
-
-@dataclass(frozen=True)
-class PolicyEvaluation:
-    """Exact first and second moments of a linear policy on a cycle, and its expected cost.
-
-    Attributes
-    ----------
-    mean
-        Mean augmented state, ``(n+1, 6)``.
-    cov
-        Covariance of the augmented state, ``(n+1, 6, 6)``.
-    inputs
-        Mean input, ``(n,)``.
-    expected_terms, nominal_terms
-        Expected cost and cost of the mean (noise-free) trajectory, by term.
-    """
-
-    mean: NDArray
-    cov: NDArray
-    inputs: NDArray
-    expected_terms: Mapping[str, float]
-    nominal_terms: Mapping[str, float]
-
-    @property
-    def expected_cost(self) -> float:
-        return float(sum(self.expected_terms.values()))
-
-    @property
-    def nominal_cost(self) -> float:
-        return float(sum(self.nominal_terms.values()))
-
-
-def evaluate_policy(
-    steps: Sequence[DiscreteStep],
-    gains: NDArray,
-    z0: NDArray,
-    terminal_terms: Mapping[str, NDArray],
-    estimate_cov: NDArray | None = None,
-) -> PolicyEvaluation:
-    r"""Exact policy evaluation of ``u_t = -L_t (z_t + e_t)`` by moment propagation.
-
-    .. math::
-        m_{t+1} = (A - BL)m_t,\quad
-        P_{t+1} = (A-BL)P_t(A-BL)^\top + BL\Sigma_eL^\top B^\top
-                  + \kappa\,B B^\top\,\mathbb E[u_t^2]
-
-    with :math:`\mathbb E[u_t^2] = L(P_t + m_tm_t^\top)L^\top + L\Sigma_eL^\top`. Each expected
-    stage cost is :math:`\operatorname{tr}(K^\top W K (P_t + m_tm_t^\top)) +
-    \operatorname{tr}(W_{uu} L\Sigma_e L^\top)` with :math:`K = [I; -L]`.
-
-    Parameters
-    ----------
-    steps
-        The cycle's discrete steps.
-    gains
-        ``(n, 1, 6)`` gains.
-    z0
-        Initial augmented state (deterministic).
-    terminal_terms
-        6x6 terminal weight of each terminal term.
-    estimate_cov
-        Optional 6x6 covariance of a state-estimate error ``e_t``, redrawn every step (the
-        internal target noise of Eq 12 acts on the target entries).
-    """
-    n = len(steps)
-    m = np.empty((n + 1, N_Z))
-    P = np.zeros((n + 1, N_Z, N_Z))
-    m[0] = z0
-    Se = np.zeros((N_Z, N_Z)) if estimate_cov is None else np.asarray(estimate_cov, float)
-    G = np.asarray(gains, float).reshape(n, 1, N_Z)
-    LSeL = np.einsum("tij,jk,tlk->t", G, Se, G)  # (n,)
-    for t, st in enumerate(steps):
-        L = G[t]
-        BL = st.B @ L
-        Acl = st.A - BL
-        Eu2 = (L @ (P[t] + np.outer(m[t], m[t])) @ L.T).item() + LSeL[t]
-        m[t + 1] = Acl @ m[t]
-        Pn = Acl @ P[t] @ Acl.T + BL @ Se @ BL.T + (st.kappa * Eu2) * (st.B @ st.B.T)
-        P[t + 1] = 0.5 * (Pn + Pn.T)
-    u = -np.einsum("tij,tj->t", G, m[:n])
-    # stage costs, vectorized over t:  [z; u] = K z - [0; L e],  K = [I; -L]
-    K = np.concatenate([np.broadcast_to(np.eye(N_Z), (n, N_Z, N_Z)), -G], axis=1)
-    M2 = P[:n] + np.einsum("ti,tj->tij", m[:n], m[:n])
-    zu = np.einsum("tij,tj->ti", K, m[:n])
-    names = list(steps[0].W_terms) if n else []
-    exp: dict[str, float] = {}
-    nom: dict[str, float] = {}
-    for k in names:
-        W = np.stack([st.W_terms[k] for st in steps])
-        KWK = np.einsum("tai,tab,tbj->tij", K, W, K)
-        nom[k] = float(np.einsum("ti,tij,tj->", zu, W, zu))
-        exp[k] = float(np.einsum("tij,tij->", KWK, M2) + np.dot(W[:, N_Z, N_Z], LSeL))
-    for k, Wf in terminal_terms.items():
-        nom[k] = float(m[n] @ Wf @ m[n])
-        exp[k] = nom[k] + float(np.sum(Wf * P[n]))
-    return PolicyEvaluation(mean=m, cov=P, inputs=u, expected_terms=exp, nominal_terms=nom)
-
-
-def monte_carlo_cost(
-    steps: Sequence[DiscreteStep],
-    gains: NDArray,
-    z0: NDArray,
-    terminal: NDArray,
-    n_samples: int,
-    rng: np.random.Generator | int | None = None,
-    estimate_cov: NDArray | None = None,
-) -> NDArray:
-    """Realized costs of ``n_samples`` noisy runs of the policy (Eq 10 noise), vectorized.
-
-    Returns
-    -------
-    ndarray
-        ``(n_samples,)`` costs; their mean estimates :func:`evaluate_policy`'s expected cost.
-    """
-    rng = np.random.default_rng(rng)
-    z = np.tile(np.asarray(z0, float), (n_samples, 1))
-    J = np.zeros(n_samples)
-    chol = None if estimate_cov is None else np.linalg.cholesky(
-        np.asarray(estimate_cov) + 1e-300 * np.eye(N_Z))
-    for t, st in enumerate(steps):
-        zhat = z if chol is None else z + rng.standard_normal(z.shape) @ chol.T
-        u = -(zhat @ gains[t].T)  # (n, 1)
-        zu = np.hstack([z, u])
-        J += np.einsum("ni,ij,nj->n", zu, st.W, zu)
-        eps = rng.standard_normal((n_samples, 1))
-        z = z @ st.A.T + (u + math.sqrt(st.kappa) * u * eps) @ st.B.T
-    J += np.einsum("ni,ij,nj->n", z, terminal, z)
-    return J
+        option_float("dt", self.dt, positive=True)
+        option_choice("cost_discretization", self.cost_discretization, ("per_step", "exact"))
+        option_bool("signal_noise", self.signal_noise)
+        option_bool("refine", self.refine)
+        option_float("refine_tol", self.refine_tol, positive=True, maximum=1.0)
+        option_float("impact_time", self.impact_time, positive=True, allow_none=True)
 
 
 # --------------------------------------------------------------------------------------------
@@ -363,7 +190,7 @@ class LQGBackend(Backend):
         t1 = _time.perf_counter()
         try:
             sol = self._scan_and_evaluate(problem, o, grid)
-        except _Singular as e:
+        except RiccatiBreakdown as e:
             return self._failed(problem, str(e), setup, _time.perf_counter() - t1)
         solve = _time.perf_counter() - t1
         return _replace_times(sol, setup, solve)
@@ -377,83 +204,111 @@ class LQGBackend(Backend):
         dt, n_imp = grid.dt, grid.n_impact
         Wf = grid.model.terminal_total
         lo, hi = problem.admissible_impact_times()
-        if o.impact_time is not None:
-            if o.impact_time <= problem.impact_duration:
-                raise ProblemError("impact_time", o.impact_time,
-                                   f"must be longer than the impact phase "
-                                   f"({problem.impact_duration} s)")
-            lo = hi = float(o.impact_time)
-            if not o.refine:
-                lo = hi = round(o.impact_time / dt) * dt
-        N_lo = max(int(math.ceil(lo / dt - 1e-9)), n_imp)
-        N_hi = int(math.floor(hi / dt + 1e-9))
         fixed = o.impact_time is not None
-        if N_hi < N_lo and not (fixed and o.refine):
-            raise ProblemError("dt", dt, f"leaves no grid horizon in the admissible impact "
-                               f"times [{lo:.6g}, {hi:.6g}] s", "use a smaller dt")
-        # one sweep of the free phase serves every horizon
-        J = max(N_hi, N_lo) - n_imp + 1
-        S_free, L_free = backward_sweep(grid.free, Wf, J)
-        # the impact phase, batched over every horizon
-        S0 = S_free.copy()
-        for _ in range(n_imp):
-            S0, _, H = riccati_step(S0, grid.impact)
-            if not np.all(H > 0):
-                raise _Singular("the Riccati curvature is not positive in the impact phase")
-        Ns = np.arange(N_lo, N_hi + 1)
-        Ts = Ns * dt
         if fixed:
-            q_grid = np.zeros(0)
+            T_fix = check_impact_time(problem, o.impact_time)
+            if not o.refine:  # the nearest grid time, itself an allowed impact time
+                N = max(int(round(T_fix / dt)), n_imp + 1)
+                T_fix = check_impact_time(problem, N * dt, "impact_time (on the grid)")
+                T_fix = N * dt
+            N_max = int(math.floor(check_horizon(problem, dt, T_fix) + 1e-9))
         else:
-            Z = self.initial_state(problem, Ts)
-            q_grid = np.einsum("ni,nij,nj->n", Z, S0[Ns - n_imp], Z)
-            if not np.all(np.isfinite(q_grid)):
-                raise _Singular("the cost-to-go is not finite on the grid")
+            Ns = grid_horizons(problem, dt, n_imp, lo, hi)
+            N_max = int(Ns[-1])
+        # one sweep of the free phase serves every horizon
+        S_free, L_free = backward_sweep(grid.free, Wf, N_max - n_imp + 1)
+        scan = None
+        refined = False
+        on_bound = False
+        if fixed:
+            T_star = T_fix
+        else:
+            Z = self.initial_state(problem, Ns * dt)
+            scan = horizon_costs(grid.impact, grid.free, n_imp, S_free, L_free, Ns, Z, Wf)
+            k = scan.best
+            T_star = float(Ns[k] * dt)
+            on_bound = k in (0, len(Ns) - 1)
+            if o.refine:
+                T_star, refined = self._refine(problem, o, grid, S_free, L_free, scan, lo, hi)
+                if refined:
+                    on_bound = on_bound and min(T_star - lo, hi - T_star) < 2 * o.refine_tol
+        return self._evaluate(problem, o, grid, S_free, L_free, T_star, scan, lo, hi, fixed,
+                              refined, on_bound)
+
+    def _refine(self, problem: CycleProblem, o: LQGOptions, grid: CycleGrid, S_free: NDArray,
+                L_free: NDArray, scan: Any, lo: float, hi: float) -> tuple[float, bool]:
+        """Brent's method on the cost of sub-grid horizons between the grid neighbours of the
+        best grid horizon; on the quadratic form where its rounding bound is far below the
+        cost differences there, else on the forward (stable) cost."""
+        from scipy.optimize import minimize_scalar
+
+        dt, n_imp = grid.dt, grid.n_impact
+        Ns, k = scan.horizons, scan.best
+        Ts = Ns * dt
+        a = max(Ts[k] - dt if k > 0 else lo, lo)
+        b = min(Ts[k] + dt if k < len(Ts) - 1 else hi, hi)
+        if not b > a:
+            return float(Ts[k]), False
+        neighbours = [scan.landscape[j] for j in (k - 1, k + 1) if 0 <= j < len(Ts)]
+        spread = max(min(neighbours) - scan.landscape[k], 0.0) if neighbours else 0.0
+        stable = not (scan.form_error[k] <= 1e-3 * spread)
 
         def q_of(T: float) -> float:
             N, delta = split_horizon(T, dt, n_imp)
-            S = S_free[N - n_imp]
+            S = S_free[N - n_imp][None]
             if delta > 0:
                 S, _, _ = riccati_step(S, grid.partial(delta))
-            for _ in range(n_imp):
-                S, _, _ = riccati_step(S, grid.impact)
-            z = self.initial_state(problem, T)[0]
-            return float(z @ S @ z)
+            S0, _ = impact_phase(S, grid.impact, n_imp)
+            z = self.initial_state(problem, T)
+            if not stable:
+                steps = grid.steps(N, delta)
+                gains = self._gains(steps, grid, L_free, N - n_imp, S_free)
+                return float(evaluate_policy(steps, gains, z[0], grid.model.terminal)
+                             .expected_cost)
+            return float(z[0] @ S0[0] @ z[0])
 
-        on_bound = False
-        if fixed:
-            T_star = lo
-            k = None
-        else:
-            k = int(np.argmin(q_grid))
-            T_star = float(Ts[k])
-            on_bound = k in (0, len(Ts) - 1)
-            if o.refine:
-                a = max(Ts[k] - dt if k > 0 else lo, lo)
-                b = min(Ts[k] + dt if k < len(Ts) - 1 else hi, hi)
-                if b > a:
-                    res = minimize_scalar(q_of, bounds=(a, b), method="bounded",
-                                          options={"xatol": o.refine_tol})
-                    if res.success and res.fun <= q_grid[k]:
-                        T_star = float(res.x)
-                        on_bound = on_bound and (abs(T_star - a) < 2 * o.refine_tol
-                                                 or abs(T_star - b) < 2 * o.refine_tol)
-        # the optimal horizon: its steps and gains
-        N, delta = split_horizon(T_star, dt, n_imp) if o.refine or fixed else (int(Ns[k]), 0.0)
-        n_free = N - n_imp
-        steps = grid.steps(N, delta)
+        res = minimize_scalar(q_of, bounds=(a, b), method="bounded",
+                              options={"xatol": o.refine_tol})
+        best_grid = float(scan.landscape[k]) if stable else float(scan.form[k])
+        if res.success and np.isfinite(res.fun) and res.fun <= best_grid:
+            return float(res.x), True
+        return float(Ts[k]), False
+
+    @staticmethod
+    def _gains(steps: list[DiscreteStep], grid: CycleGrid, L_free: NDArray, n_free: int,
+               S_free: NDArray) -> NDArray:
+        """Gains of a horizon: the sweep's for its free steps, a recursion for the rest."""
         gains = np.empty((len(steps), 1, N_Z))
-        # free steps use the sweep's gains: the free step at position i (of n_free) has
-        # n_free - i steps remaining
         if n_free:
             gains[len(steps) - n_free:] = L_free[:n_free][::-1]
         S = S_free[n_free]
         head = steps[: len(steps) - n_free]
         for i in range(len(head) - 1, -1, -1):
-            S, gains[i], _ = riccati_step(S, head[i])
+            S, gains[i], H = riccati_step(S, head[i])
+            if not H[0, 0] > 0:
+                raise RiccatiBreakdown("the Riccati curvature is not positive")
+        return gains
+
+    def _evaluate(self, problem: CycleProblem, o: LQGOptions, grid: CycleGrid,
+                  S_free: NDArray, L_free: NDArray, T_star: float, scan: Any, lo: float,
+                  hi: float, fixed: bool, refined: bool, on_bound: bool) -> CycleSolution:
+        """The policy of the chosen horizon, its exact moments and expected cost."""
+        dt, n_imp = grid.dt, grid.n_impact
+        N, delta = split_horizon(T_star, dt, n_imp)
+        n_free = N - n_imp
+        steps = grid.steps(N, delta)
+        gains = self._gains(steps, grid, L_free, n_free, S_free)
+        S = S_free[n_free]
+        for st in steps[: len(steps) - n_free][::-1]:
+            S, _, _ = riccati_step(S, st)
         z0 = self.initial_state(problem, T_star)[0]
         q_form = float(z0 @ S @ z0)
         ev = evaluate_policy(steps, gains, z0, grid.model.terminal)
+        if scan is not None and refined and ev.expected_cost > scan.landscape[scan.best]:
+            # the refinement must not lose against the best grid horizon on the stable cost
+            return self._evaluate(problem, o, grid, S_free, L_free,
+                                  float(scan.horizons[scan.best] * dt), scan, lo, hi, fixed,
+                                  False, scan.best in (0, len(scan.horizons) - 1))
         h = np.array([s.h for s in steps])
         time = np.concatenate([[0.0], np.cumsum(h)])
         cost = ev.expected_cost
@@ -464,13 +319,18 @@ class LQGBackend(Backend):
             msg += ("; the minimum lies on the bound of the admissible impact times "
                     f"[{lo:.6g}, {hi:.6g}] s")
         order = [t.name for t in problem.cost_terms]
+        if scan is not None:
+            Ts, curve = scan.horizons * dt, scan.landscape
+            grid_T = float(scan.horizons[scan.best] * dt)
+        else:
+            Ts, curve, grid_T = np.array([T_star]), np.array([cost]), float("nan")
         extras: dict[str, Any] = {
             "gains": gains[:, 0, :],
             "gain_labels": AUGMENTED_STATE_NAMES,
             "target": z0[3:5].copy(),
-            "impact_times": Ts if not fixed else np.array([T_star]),
-            "cost_curve": q_grid if not fixed else np.array([q_form]),
-            "grid_impact_time": float(Ts[k]) if k is not None else float("nan"),
+            "impact_times": Ts,
+            "cost_curve": curve,
+            "grid_impact_time": grid_T,
             "admissible_impact_times": (lo, hi),
             "on_bound": on_bound,
             "quadratic_form_cost": q_form,
@@ -487,7 +347,10 @@ class LQGBackend(Backend):
             backend=self.name, status=status, message=msg, impact_time=T_star, cost=cost,
             cost_terms={k: ev.expected_terms[k] for k in order}, time=time,
             states=ev.mean[:, :3].T.copy(),
-            inputs=ev.inputs[None, :], extras=extras, problem_name=problem.name)
+            inputs=ev.inputs[None, :], extras=extras, problem_name=problem.name,
+            dt=dt, grid_only=False, refined=refined, grid_impact_time=grid_T,
+            target=z0[3:5].copy(), landscape=(Ts, curve), on_bound=on_bound,
+            impact_time_range=(lo, hi) if not fixed else (T_star, T_star), problem=problem)
 
 
 def _replace_times(sol: CycleSolution, setup: float, solve: float) -> CycleSolution:
