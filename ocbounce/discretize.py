@@ -447,14 +447,15 @@ def trajectory_cost_terms(steps, z: NDArray, u: NDArray,
     """
     zu = np.hstack([z[:-1], np.asarray(u, float).reshape(-1, 1)])
     out: dict[str, float] = {}
-    factors: dict[tuple[int, str], NDArray] = {}
+    kinds: dict[int, list[int]] = {}
+    for t, st in enumerate(steps):
+        kinds.setdefault(id(st), []).append(t)
+    first = {key: steps[ts[0]] for key, ts in kinds.items()}
     for k in (steps[0].W_terms if len(steps) else {}):
         total = 0.0
-        for t, st in enumerate(steps):
-            F = factors.get((id(st), k))
-            if F is None:
-                F = factors[(id(st), k)] = psd_factor(st.W_terms[k])
-            total += float(np.sum((F @ zu[t]) ** 2))
+        for key, ts in kinds.items():
+            F = psd_factor(first[key].W_terms[k])
+            total += float(np.sum((zu[ts] @ F.T) ** 2))
         out[k] = total
     for k, Wf in terminal_terms.items():
         out[k] = float(np.sum((psd_factor(Wf) @ z[-1]) ** 2))

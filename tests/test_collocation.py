@@ -79,14 +79,35 @@ def test_default_bounds_reach_the_physical_minimum_from_any_guess(cond, factor, 
 
 
 def test_wide_bounds_can_end_in_the_spurious_short_T_minimum(backend):
-    # with the rising branch admitted, an early guess converges to hitting the rising ball:
-    # the reason the default bounds are the descending branch
+    # with the rising branch admitted, an early guess converges to hitting the rising ball
+    # when the local solve is trusted alone (global_search="none") ...
     p = R.build("g7", signal_noise=0.0)
     hi = p.admissible_impact_times()[1]
-    s = backend.solve(p, impact_time_guess=0.04, impact_time_bounds=(0.035, hi))
+    apex_time = p["ball_velocity"] / p["gravity"]
+    s = backend.solve(p, impact_time_guess=0.04, impact_time_bounds=(0.035, hi),
+                      global_search="none")
     good = backend.solve(p)
-    assert s.impact_time < p["ball_velocity"] / p["gravity"]  # before the apex
+    assert s.impact_time < apex_time  # before the apex
     assert s.cost > 10 * good.cost
+    # ... while the default global search sees a ZOH input of the grid beat it (a ZOH input
+    # is admissible, so the local minimum is proven local) and re-solves from there
+    g = backend.solve(p, impact_time_guess=0.04, impact_time_bounds=(0.035, hi))
+    assert g.status is Status.OPTIMAL and g.impact_time > apex_time, g.message
+    assert g.cost == pytest.approx(good.cost, rel=1e-6)
+
+
+def test_a_local_minimum_is_never_reported_optimal(backend, monkeypatch):
+    # when the scan shows an impact time cheaper than anything the NLP reaches, even after
+    # re-solving from it, the answer is LOCAL_OPTIMUM (not a success) and names that time
+    import ocbounce.backends.collocation as C
+
+    p = R.build("g7", signal_noise=0.0)
+    good = backend.solve(p)
+    T_b = 0.5 * sum(p.admissible_impact_times())
+    monkeypatch.setattr(C, "_zoh_scan", lambda prob, lo, hi: (T_b, 0.5 * good.cost))
+    s = backend.solve(p)
+    assert s.status is Status.LOCAL_OPTIMUM and not s.success
+    assert f"{T_b:.6g}" in s.message
 
 
 def test_warm_start_from_lqg_and_from_a_previous_cycle(backend):
@@ -142,12 +163,33 @@ def test_statuses_are_mapped_and_failures_are_not_silent(backend):
     s = backend.solve(p, max_iter=1)
     assert s.status is Status.MAX_ITER and not s.success
     assert "Maximum_Iterations_Exceeded" in s.message
-    # infeasible: the force must stay in an interval that cannot move the racket to the ball
+    # infeasible by construction: the cycle starts with f(0) = 0, outside the bound 5 <= f <= 6
+    # that holds from t = 0 (the start is a node where collocation enforces path constraints)
+    assert p.initial_state[2] == 0.0
     q = p.with_constraint(bound(p.symbols, "f", 5.0, 6.0))
     s = backend.solve(q)
     assert not s.success and s.status in (Status.INFEASIBLE, Status.FAILED, Status.MAX_ITER)
     assert "IPOPT" in s.message
     assert IPOPT_STATUS["Solve_Succeeded"] is Status.OPTIMAL
+
+
+def test_path_constraints_hold_at_the_start_and_the_impact_instant(backend):
+    # at g7 the racket's velocity peaks at the impact (0.876 m/s, from 0.858 m/s at the start):
+    # a bound between the two, from t = 0, binds at the impact instant, which must be a node
+    p = R.build("g7", signal_noise=0.0)
+    free = backend.solve(p)
+    v0, vT = float(p.initial_state[1]), float(free.impact_state[1])
+    assert vT > v0 and vT >= float(free.states[1].max()) - 1e-9  # the premise
+    vmax = 0.5 * (v0 + vT)
+    q = p.with_constraint(bound(p.symbols, "r_dot", -np.inf, vmax))
+    s = backend.solve(q)
+    assert s.status is Status.OPTIMAL, s.message
+    assert s.impact_state[1] <= vmax * (1 + 1e-6)  # IPOPT's feasibility, relative
+    chk = s.check()
+    assert chk.passed and chk.constraints["r_dot_bounds"] <= 1e-6
+    # osqp on its grid holds it at x_N too (the same check, recomputed from its trajectory)
+    o = ocbounce.solve(q, "osqp")
+    assert o.success and o.impact_state[1] <= vmax * (1 + 1e-6), o.message
 
 
 def test_noise_is_refused_unless_ignored(backend):

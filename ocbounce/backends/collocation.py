@@ -38,8 +38,17 @@ from numpy.typing import NDArray
 from .. import ball as ballmod
 from ..errors import ProblemError
 from ..problem import CycleProblem
-from ..solution import CycleSolution, Status
+from ..solution import CheckTolerances, CycleSolution, Status
 from .base import Backend, noise_refusal, register_backend
+from .common import (
+    check_impact_time_bounds,
+    option_bool,
+    option_choice,
+    option_float,
+    option_int,
+    option_interval,
+    option_mapping,
+)
 
 __all__ = ["CollocationOptions", "CollocationBackend", "collocation_coefficients",
            "quadrature_weights", "IPOPT_STATUS"]
@@ -50,8 +59,8 @@ IPOPT_STATUS: Mapping[str, Status] = {
     "Feasible_Point_Found": Status.INACCURATE,
     "Infeasible_Problem_Detected": Status.INFEASIBLE,
     "Maximum_Iterations_Exceeded": Status.MAX_ITER,
-    "Maximum_CpuTime_Exceeded": Status.MAX_ITER,
-    "Maximum_WallTime_Exceeded": Status.MAX_ITER,
+    "Maximum_CpuTime_Exceeded": Status.TIME_LIMIT,
+    "Maximum_WallTime_Exceeded": Status.TIME_LIMIT,
 }
 """IPOPT's return statuses mapped to the package's vocabulary (anything else is ``FAILED``)."""
 
@@ -86,14 +95,29 @@ class CollocationOptions:
         Solve the deterministic problem even if the statement has signal-dependent noise
         (otherwise such a statement is refused).
     objective_scale
-        Factor applied to the objective inside IPOPT (default: the inverse of the initial
-        guess's cost, so the scaled optimum is O(1)).
+        Factor (> 0) applied to the objective inside IPOPT (default: the inverse of the
+        initial guess's cost, so the scaled optimum is O(1)).
     tol
-        IPOPT's ``tol``.
+        IPOPT's ``tol`` (> 0).
     max_iter
-        IPOPT's ``max_iter``.
+        IPOPT's ``max_iter`` (a positive integer).
+    max_time
+        Wall-time limit of one IPOPT solve (s); a solve that reaches it ends ``TIME_LIMIT``.
+    global_search
+        How T* is certified global over the admissible range (a free-time NLP can converge to
+        a local minimum in T): ``"auto"`` (default) uses ``"scan"`` for a linear-quadratic
+        unconstrained statement and ``"coarse"`` otherwise; ``"scan"``: start from, and verify
+        against, the exact cost of every impact time of a 2-ms zero-order-hold grid (the
+        Riccati scan of the deterministic problem): a ZOH input is an admissible continuous
+        input, so a grid cost below the NLP's proves the NLP's minimum is local — the backend
+        then re-solves from that impact time and reports ``LOCAL_OPTIMUM`` if it still loses;
+        ``"coarse"``: fixed-T solves at ``coarse_points`` impact times across the range, the
+        free-time solve started from the best; ``"none"``: a single local solve.
+    coarse_points
+        Impact times of the ``"coarse"`` search.
     ipopt_options
-        Further IPOPT options, passed through (e.g. ``{"print_level": 5}``).
+        Further IPOPT options, passed through (e.g. ``{"print_level": 5}``); unknown names or
+        values of the wrong type are refused.
     """
 
     degree: int = 3
@@ -108,29 +132,54 @@ class CollocationOptions:
     objective_scale: float | None = None
     tol: float = 1e-10
     max_iter: int = 500
+    max_time: float = 60.0
+    global_search: Literal["auto", "scan", "coarse", "none"] = "auto"
+    coarse_points: int = 9
     ipopt_options: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.degree, int) and 1 <= self.degree <= 9):
-            raise ProblemError("degree", self.degree, "must be an integer in 1..9")
-        if self.scheme not in ("radau", "legendre"):
-            raise ProblemError("scheme", self.scheme, "must be 'radau' or 'legendre'")
-        if not (self.step > 0 and math.isfinite(self.step)):
-            raise ProblemError("step", self.step, "must be a positive interval length (s)")
-        if self.n_intervals is not None and not (
-                isinstance(self.n_intervals, int) and self.n_intervals >= 1):
-            raise ProblemError("n_intervals", self.n_intervals, "must be a positive integer")
-        if self.impact_intervals is not None and not (
-                isinstance(self.impact_intervals, int) and self.impact_intervals >= 1):
-            raise ProblemError("impact_intervals", self.impact_intervals,
-                               "must be a positive integer")
-        if self.control not in ("collocated", "constant"):
-            raise ProblemError("control", self.control, "must be 'collocated' or 'constant'")
-        if self.impact_time_bounds is not None:
-            lo, hi = self.impact_time_bounds
-            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
-                raise ProblemError("impact_time_bounds", self.impact_time_bounds,
-                                   "must be a finite increasing pair (s)")
+        option_int("degree", self.degree, minimum=1, maximum=9)
+        option_choice("scheme", self.scheme, ("radau", "legendre"))
+        option_float("step", self.step, positive=True)
+        option_int("n_intervals", self.n_intervals, minimum=1, maximum=MAX_INTERVALS,
+                   allow_none=True)
+        option_int("impact_intervals", self.impact_intervals, minimum=1, maximum=MAX_INTERVALS,
+                   allow_none=True)
+        option_choice("control", self.control, ("collocated", "constant"))
+        option_float("impact_time_guess", self.impact_time_guess, positive=True,
+                      allow_none=True)
+        object.__setattr__(self, "impact_time_bounds",
+                           option_interval("impact_time_bounds", self.impact_time_bounds))
+        option_bool("ignore_noise", self.ignore_noise)
+        option_float("objective_scale", self.objective_scale, positive=True, allow_none=True)
+        option_float("tol", self.tol, positive=True)
+        option_int("max_iter", self.max_iter, minimum=1)
+        option_float("max_time", self.max_time, positive=True)
+        option_choice("global_search", self.global_search, ("auto", "scan", "coarse", "none"))
+        option_int("coarse_points", self.coarse_points, minimum=2, maximum=200)
+        opts = option_mapping("ipopt_options", self.ipopt_options,
+                              forbidden=("tol", "max_iter", "max_wall_time"))
+        object.__setattr__(self, "ipopt_options", opts)
+        if opts:
+            _check_ipopt_options(opts)
+
+
+MAX_INTERVALS = 4000
+"""Most intervals of one phase (a mesh beyond it is refused by name before it is built)."""
+
+
+def _check_ipopt_options(opts: Mapping[str, Any]) -> None:
+    """Refuse IPOPT options IPOPT does not know or whose values have the wrong type, by
+    building a one-variable NLP with them (IPOPT checks its options when it is created)."""
+    x = ca.SX.sym("x")
+    try:
+        ca.nlpsol("probe", "ipopt", {"x": x, "f": x ** 2},
+                  {"ipopt": {"print_level": 0, "sb": "yes", **dict(opts)},
+                   "print_time": False})
+    except RuntimeError as e:
+        last = str(e).strip().splitlines()[-1]
+        raise ProblemError("ipopt_options", dict(opts), f"are not valid IPOPT options ({last})",
+                           "see the IPOPT options reference") from None
 
 
 def collocation_coefficients(degree: int, scheme: str) -> tuple[NDArray, NDArray, NDArray,
@@ -255,6 +304,18 @@ class _Transcription:
             offsets += nu
             pts = [X] + [Xc[:, j] for j in range(d)]
             f = f_imp if impact else f_free
+            def u_at(theta: float, U: ca.SX = U) -> ca.SX:
+                # the interval's input at a fraction theta: its polynomial (or constant)
+                if nu == d:
+                    return sum(_lagrange_sym(tau[1:], r, theta) * U[0, r] for r in range(d))
+                return U[0, 0]
+
+            for c, fn in cons:  # at the interval start (the cycle start and the phase ends)
+                if c.kind == "path":
+                    self.path_rows.append((len(lbg), k, 0.0, c))
+                    g.append(fn(X, u_at(0.0), t0, T, tgt, p))
+                    lbg.append(c.lower)
+                    ubg.append(c.upper)
             for j in range(1, d + 1):
                 xp = sum(C[r, j] * pts[r] for r in range(d + 1))
                 uj = U[0, j - 1] if nu == d else U[0, 0]
@@ -264,19 +325,21 @@ class _Transcription:
                 tj = t0 + tau[j] * h
                 for i, fn in enumerate(running):
                     run[i] = run[i] + B[j] * h * fn(pts[j], uj, tj, T, tgt, p)
-                last_point = (k == n_int - 1) and (j == d) and o.scheme == "radau"
                 for c, fn in cons:
-                    if c.kind == "path" and not last_point:
+                    if c.kind == "path":
                         self.path_rows.append((len(lbg), k, tau[j], c))
                         g.append(fn(pts[j], uj, tj, T, tgt, p))
                         lbg.append(c.lower)
                         ubg.append(c.upper)
-            for c, fn in cons:  # at the interval start
-                if c.kind == "path" and k > 0:
-                    self.path_rows.append((len(lbg), k, 0.0, c))
-                    g.append(fn(X, U[0, 0], t0, T, tgt, p))
-                    lbg.append(c.lower)
-                    ubg.append(c.upper)
+            last = k == n_int - 1
+            if last and not abs(tau[-1] - 1.0) < 1e-12:  # the impact instant, if no node
+                x_end = sum(D[r] * pts[r] for r in range(d + 1))
+                for c, fn in cons:
+                    if c.kind == "path":
+                        self.path_rows.append((len(lbg), k, 1.0, c))
+                        g.append(fn(x_end, u_at(1.0), T, T, tgt, p))
+                        lbg.append(c.lower)
+                        ubg.append(c.upper)
             for c, fn in cons:
                 # a window that ends at T - end: the constraint at exactly that instant, on
                 # the interval's polynomials (only the row of the interval holding it is kept)
@@ -319,7 +382,7 @@ class _Transcription:
         self.lbg, self.ubg = np.array(lbg, float), np.array(ubg, float)
         nlp = {"x": wv, "p": ca.vertcat(p, scale), "f": scale * J, "g": ca.vertcat(*g)}
         ip = {"tol": o.tol, "max_iter": o.max_iter, "print_level": 0, "sb": "yes",
-              "mu_strategy": "adaptive"}
+              "mu_strategy": "adaptive", "max_wall_time": float(o.max_time)}
         ip.update(dict(o.ipopt_options))
         self._ipopt_user = dict(o.ipopt_options)
         self.solver = ca.nlpsol("colloc", "ipopt", nlp, {"ipopt": ip, "print_time": False})
@@ -371,6 +434,40 @@ def _hermite_guess(problem: CycleProblem, T: float, t: NDArray) -> tuple[NDArray
     return np.vstack([r, rd, f]), u
 
 
+def _zoh_scan(problem: CycleProblem, lo: float, hi: float) -> tuple[float, float] | None:
+    """The best impact time of ``[lo, hi]`` on a ~2-ms grid and its cost, for a linear-quadratic
+    statement without constraints (else ``None``): the exact (Van Loan) cost of the optimal
+    zero-order-hold input of every grid horizon, from one Riccati sweep. A ZOH input is an
+    admissible continuous input, so each grid cost bounds the continuous optimum at that
+    impact time from above."""
+    from ..discretize import augmented_initial_state, cycle_grid, linear_quadratic
+    from ..errors import UnsupportedProblem
+    from ..riccati import RiccatiBreakdown, backward_sweep, horizon_costs
+    from .common import MAX_HORIZON_STEPS, grid_horizons
+
+    if problem.constraints:
+        return None
+    try:
+        linear_quadratic(problem)
+    except UnsupportedProblem:
+        return None
+    D = problem.impact_duration
+    dt = D / max(1, math.ceil(D / 0.002 - 1e-9)) if D > 0 else 0.002
+    while hi / dt > MAX_HORIZON_STEPS / 4:
+        dt *= 2  # a coarser grid bounds the optimum all the same
+    try:
+        grid = cycle_grid(problem, dt, cost="exact", include_noise=False)
+        Ns = grid_horizons(problem, dt, grid.n_impact, lo, hi)
+        S_free, L_free = backward_sweep(grid.free, grid.model.terminal_total,
+                                        int(Ns[-1]) - grid.n_impact + 1)
+        hc = horizon_costs(grid.impact, grid.free, grid.n_impact, S_free, L_free, Ns,
+                           augmented_initial_state(problem, Ns * dt),
+                           grid.model.terminal_total)
+    except (ProblemError, RiccatiBreakdown):
+        return None
+    return float(Ns[hc.best] * dt), float(hc.landscape[hc.best])
+
+
 def _interp_solution(sol: CycleSolution, t: NDArray) -> tuple[NDArray, NDArray]:
     """States (linear) and inputs (piecewise constant) of a solution at times ``t``."""
     x = np.vstack([np.interp(t, sol.time, sol.states[i]) for i in range(3)])
@@ -398,12 +495,8 @@ class CollocationBackend(Backend):
     def _bounds(self, problem: CycleProblem, o: CollocationOptions) -> tuple[float, float]:
         if o.impact_time_bounds is None:
             return problem.admissible_impact_times()
-        lo, hi = (float(v) for v in o.impact_time_bounds)
-        lo = max(lo, problem.impact_duration + 1e-6)
-        if not hi > lo:
-            raise ProblemError("impact_time_bounds", o.impact_time_bounds,
-                               f"must end after the impact phase ({problem.impact_duration} s)")
-        return lo, hi
+        lo, hi = check_impact_time_bounds(problem, o.impact_time_bounds)
+        return max(lo, problem.impact_duration + 1e-6), hi
 
     def _transcription(self, problem: CycleProblem, o: CollocationOptions,
                        T_guess: float) -> tuple[_Transcription, bool]:
@@ -421,6 +514,10 @@ class CollocationBackend(Backend):
             wanted = [o.n_intervals]
         else:
             n0 = max(1, int(math.ceil(span / o.step - 1e-9)))
+            if n0 > MAX_INTERVALS:
+                raise ProblemError("step", o.step, f"would need {n0} intervals for a free phase "
+                                   f"of {span:.6g} s; the limit is {MAX_INTERVALS}",
+                                   "use a larger step, or set n_intervals")
             wanted = [n0]
         meshes = self._cache.setdefault(key, {})
         if o.n_intervals is None:
@@ -444,17 +541,76 @@ class CollocationBackend(Backend):
         t_setup = _time.perf_counter()
         lo, hi = self._bounds(problem, o)
         inner = 1e-6 * (hi - lo)
+        mode = o.global_search
+        scan = None
+        if mode in ("auto", "scan"):
+            scan = _zoh_scan(problem, lo, hi)
+            if scan is None and mode == "scan":
+                raise ProblemError("global_search", "scan", "needs a linear-quadratic statement "
+                                   "without constraints", "use global_search='coarse'")
+            if scan is None:
+                mode = "coarse"
+        coarse: tuple[NDArray, NDArray] | None = None
+        guessed = warm_start is not None or o.impact_time_guess is not None
         if warm_start is not None and np.isfinite(warm_start.impact_time):
             T_mesh = float(warm_start.impact_time)
+        elif scan is not None:
+            T_mesh = scan[0]
         else:  # the time the ball falls back to the racket's starting height
             T_mesh = ballmod.time_at_height(problem["ball_position"], problem["ball_velocity"],
                                             problem["gravity"], problem.initial_state[0],
                                             "descending")
             if not np.isfinite(T_mesh):
                 T_mesh = 0.5 * (lo + hi)
+        if mode == "coarse" and not guessed:
+            coarse = self._coarse(problem, o, lo, hi)
+            ok = np.isfinite(coarse[1])
+            if np.any(ok):
+                T_mesh = float(coarse[0][ok][np.argmin(coarse[1][ok])])
         T_mesh = float(np.clip(T_mesh, lo + inner, hi - inner))
         T0 = T_mesh if o.impact_time_guess is None else float(
             np.clip(o.impact_time_guess, lo + inner, hi - inner))
+        sol = self._local(problem, o, warm_start, lo, hi, T0, T_mesh, t_setup)
+        if not sol.success:
+            return sol
+        # global: the best impact time seen elsewhere must not beat the local solve
+        if scan is not None:
+            T_b, J_b = scan
+            rule, seen = 1e-4, "the exact cost of a zero-order-hold input on a 2-ms grid"
+        elif coarse is not None and np.any(np.isfinite(coarse[1])):
+            ok = np.isfinite(coarse[1])
+            k = int(np.argmin(np.where(ok, coarse[1], np.inf)))
+            T_b, J_b = float(coarse[0][k]), float(coarse[1][k])
+            rule, seen = 1e-3, f"fixed-T solves at {len(coarse[0])} impact times"
+        else:
+            return sol
+        if sol.cost > J_b * (1 + rule):
+            retry = self._local(problem, o, None, lo, hi, float(np.clip(T_b, lo + inner,
+                                                                         hi - inner)),
+                                float(np.clip(T_b, lo + inner, hi - inner)),
+                                _time.perf_counter())
+            first = sol
+            if retry.success and retry.cost < first.cost:
+                sol = dataclasses.replace(
+                    retry, setup_time=first.setup_time + retry.setup_time,
+                    solve_time=first.solve_time + retry.solve_time)
+            if sol.cost > J_b * (1 + rule):
+                return dataclasses.replace(
+                    sol, status=Status.LOCAL_OPTIMUM,
+                    message=f"{sol.message}; a local optimum: T = {T_b:.6g} s has cost "
+                            f"{J_b:.6g} < {sol.cost:.6g} by {seen}")
+        if scan is None:
+            sol = dataclasses.replace(sol, message=f"{sol.message}; T* checked against {seen} "
+                                                   "(global over that scan)")
+        else:
+            sol = dataclasses.replace(sol, message=f"{sol.message}; T* certified global by "
+                                                   f"{seen}")
+        return sol
+
+    def _local(self, problem: CycleProblem, o: CollocationOptions,
+               warm_start: CycleSolution | None, lo: float, hi: float, T0: float,
+               T_mesh: float, t_setup: float) -> CycleSolution:
+        """One local free-time solve, re-meshed once if T* moved off the target step."""
         sol = self._solve_on_mesh(problem, o, warm_start, lo, hi, T0, T_mesh, t_setup)
         # honour the target step at the solution: one re-solve on a matching mesh if needed
         n = sol.extras.get("mesh", (0, 0))[1]
@@ -467,9 +623,28 @@ class CollocationBackend(Backend):
             sol = dataclasses.replace(
                 sol, setup_time=first.setup_time + sol.setup_time,
                 solve_time=first.solve_time + sol.solve_time,
+                iterations=(first.iterations or 0) + (sol.iterations or 0),
                 extras={**sol.extras, "iterations": first.extras["iterations"]
                         + sol.extras["iterations"], "remeshed": True})
         return sol
+
+    def _coarse(self, problem: CycleProblem, o: CollocationOptions, lo: float, hi: float
+                ) -> tuple[NDArray, NDArray]:
+        """Fixed-T optima at ``coarse_points`` impact times spread over ``[lo, hi]``, on one
+        mesh (each warm-started from its neighbour)."""
+        Ts = np.linspace(lo, hi, o.coarse_points + 2)[1:-1]
+        span = float(np.median(Ts)) - problem.impact_duration
+        n = o.n_intervals or max(1, int(math.ceil(span / o.step - 1e-9)))
+        o2 = dataclasses.replace(o, n_intervals=min(n, MAX_INTERVALS), global_search="none")
+        J = np.full(Ts.size, np.nan)
+        prev = None
+        for i, T in enumerate(Ts):
+            s = self._solve_on_mesh(problem, o2, prev, float(T), float(T), float(T),
+                                    float(T), _time.perf_counter())
+            if s.success:
+                J[i] = s.cost
+                prev = s
+        return Ts, J
 
     def _solve_on_mesh(self, problem: CycleProblem, o: CollocationOptions,
                        warm_start: CycleSolution | None, lo: float, hi: float, T0: float,
@@ -584,7 +759,9 @@ class CollocationBackend(Backend):
         return CycleSolution(
             backend=self.name, status=status, message=msg, impact_time=T, cost=cost,
             cost_terms=terms, time=starts, states=states, inputs=u_mean[None, :],
-            setup_time=setup, solve_time=solve, extras=extras, problem_name=problem.name)
+            setup_time=setup, solve_time=solve, extras=extras, problem_name=problem.name,
+            target=extras["target"], on_bound=on_bound, impact_time_range=(lo, hi),
+            iterations=extras["iterations"], nodes=colloc.ravel(), problem=problem)
 
     @staticmethod
     def _constraint_bounds(tr: _Transcription, problem: CycleProblem,
@@ -605,3 +782,10 @@ class CollocationBackend(Backend):
     def _failed(self, problem: CycleProblem, msg: str, setup: float,
                 solve: float) -> CycleSolution:
         return CycleSolution.failure(self.name, problem, Status.FAILED, msg, setup, solve)
+
+    def check_tolerances(self, options: Any) -> CheckTolerances:
+        """Collocation's residuals: the plant between the nodes is the collocation
+        polynomial's (error ~1e-9 relative on the default mesh, 2d-1 order), so the dynamics
+        tolerance is 1e-5 of the state's peak; constraints at the nodes to IPOPT's
+        feasibility, ~1e-8."""
+        return CheckTolerances(dynamics=1e-5, constraints=1e-6, target=1e-9)

@@ -16,10 +16,15 @@ statement that is affine in the racket state and input (bounds on the force, inp
 position, and the hybrid no-early-contact constraint :math:`r(t) \le b(t) - margin` before the
 impact, whose right-hand side moves with the ball of Eq 1).
 
-**Free time.** An outer search over the grid horizons of the admissible range (the ball's
-descending branch, as in ``lqg``), each QP warm-started from its neighbour's solution; by default
-every ``stride``-th horizon first, then every horizon between the neighbours of the best one
-(``search="exhaustive"`` evaluates them all).
+**Free time.** A search over the grid horizons of the admissible range (the ball's descending
+branch, as in ``lqg``), each QP warm-started from its nearest solved neighbour. The default,
+``search="bound"``, is a branch and bound that is exact over the grid: the unconstrained optimum
+of a horizon (one Riccati sweep gives it for every horizon, on a stable cost) is a lower bound
+of its constrained QP, so the horizons are solved in increasing order of that bound until the
+next bound is not below the best QP cost found — every horizon left out provably costs more.
+Without constraints the bound is the QP's own optimum and one to three QPs are solved.
+``"coarse_to_fine"`` (every ``stride``-th horizon, then around the best one) and
+``"exhaustive"`` (every horizon) are kept for comparison; they are not certified.
 
 **Settings, measured.** With costs ~1e-4 to 1e-6, OSQP's default tolerances (1e-3) stop far
 from the optimum; the defaults here are ``eps_abs = eps_rel = 1e-10`` with the objective scaled
@@ -57,13 +62,24 @@ from numpy.typing import NDArray
 from ..discretize import (
     CycleGrid,
     DiscreteStep,
+    augmented_initial_state,
     cycle_grid,
     trajectory_cost_terms,
 )
 from ..errors import ProblemError
 from ..problem import CycleProblem
-from ..solution import CycleSolution, Status
+from ..riccati import RiccatiBreakdown, backward_sweep, horizon_costs
+from ..solution import CheckTolerances, CycleSolution, Status
 from .base import Backend, Controller, Plan, make_options, noise_refusal, register_backend
+from .common import (
+    check_impact_time,
+    grid_horizons,
+    option_bool,
+    option_choice,
+    option_float,
+    option_int,
+    option_mapping,
+)
 
 __all__ = ["OSQPOptions", "OSQPBackend", "CycleQP", "build_cycle_qp", "ShrinkingHorizonMPC",
            "osqp_status"]
@@ -82,9 +98,11 @@ class OSQPOptions:
     impact_time
         Solve for this fixed impact time (rounded to the grid) instead of searching.
     search
-        ``"coarse_to_fine"`` (default): every ``max(stride, n/20)``-th of the ``n`` grid
-        horizons, then around the best one with strides shrinking fivefold down to every
-        horizon (global on the coarse grid; ~40-60 QPs); ``"exhaustive"``: every horizon.
+        ``"bound"`` (default): branch and bound over the grid horizons with the unconstrained
+        Riccati optimum as the bound (exact over the grid, see the module docstring);
+        ``"coarse_to_fine"``: every ``max(stride, n/20)``-th of the ``n`` grid horizons, then
+        around the best one with strides shrinking fivefold (~40-60 QPs, not certified);
+        ``"exhaustive"``: every horizon.
     stride
         Smallest coarse stride (grid steps).
     eps_abs, eps_rel, max_iter, polishing
@@ -95,14 +113,17 @@ class OSQPOptions:
         Solve the deterministic problem although the statement has signal-dependent noise.
     mpc_resolve_every
         For the closed-loop controller: re-solve the MPC every this many steps.
+    max_time
+        Wall-time limit of the whole solve (s); a search that reaches it ends ``TIME_LIMIT``.
     settings
-        Further OSQP settings, passed through.
+        Further OSQP settings, passed through (known OSQP setting names only; those set by
+        the options above are refused here).
     """
 
     dt: float = 0.002
     cost_discretization: Literal["per_step", "exact"] = "per_step"
     impact_time: float | None = None
-    search: Literal["coarse_to_fine", "exhaustive"] = "coarse_to_fine"
+    search: Literal["bound", "coarse_to_fine", "exhaustive"] = "bound"
     stride: int = 10
     eps_abs: float = 1e-10
     eps_rel: float = 1e-10
@@ -111,21 +132,38 @@ class OSQPOptions:
     objective_scale: float | None = None
     ignore_noise: bool = False
     mpc_resolve_every: int = 10
+    max_time: float = 60.0
     settings: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
-            raise ProblemError("dt", self.dt, "must be a positive, finite time step (s)")
-        if not (isinstance(self.mpc_resolve_every, int) and self.mpc_resolve_every >= 1):
-            raise ProblemError("mpc_resolve_every", self.mpc_resolve_every,
-                               "must be a positive integer")
-        if self.search not in ("coarse_to_fine", "exhaustive"):
-            raise ProblemError("search", self.search, "must be 'coarse_to_fine' or 'exhaustive'")
-        if not (isinstance(self.stride, int) and self.stride >= 1):
-            raise ProblemError("stride", self.stride, "must be a positive integer")
-        if self.cost_discretization not in ("per_step", "exact"):
-            raise ProblemError("cost_discretization", self.cost_discretization,
-                               "must be 'per_step' or 'exact'")
+        option_float("dt", self.dt, positive=True)
+        option_choice("cost_discretization", self.cost_discretization, ("per_step", "exact"))
+        option_float("impact_time", self.impact_time, positive=True, allow_none=True)
+        option_choice("search", self.search, ("bound", "coarse_to_fine", "exhaustive"))
+        option_int("stride", self.stride, minimum=1)
+        option_float("eps_abs", self.eps_abs, positive=True, maximum=1.0)
+        option_float("eps_rel", self.eps_rel, positive=True, maximum=1.0)
+        option_int("max_iter", self.max_iter, minimum=1)
+        option_bool("polishing", self.polishing)
+        option_float("objective_scale", self.objective_scale, positive=True, allow_none=True)
+        option_bool("ignore_noise", self.ignore_noise)
+        option_int("mpc_resolve_every", self.mpc_resolve_every, minimum=1)
+        option_float("max_time", self.max_time, positive=True)
+        owned = ("eps_abs", "eps_rel", "max_iter", "polishing", "time_limit", "verbose")
+        object.__setattr__(self, "settings", option_mapping(
+            "settings", self.settings, known=OSQP_SETTINGS, forbidden=owned))
+        for k, v in self.settings.items():
+            if isinstance(v, str) and k not in ("linsys_solver", "device"):
+                raise ProblemError(f"settings[{k!r}]", v, "must be a number or a flag")
+
+
+OSQP_SETTINGS = frozenset({
+    "adaptive_rho", "adaptive_rho_fraction", "adaptive_rho_interval", "adaptive_rho_tolerance",
+    "alpha", "cg_max_iter", "cg_precond", "cg_tol_fraction", "cg_tol_reduction",
+    "check_dualgap", "check_termination", "delta", "eps_dual_inf", "eps_prim_inf",
+    "linsys_solver", "polish_refine_iter", "rho", "scaled_termination", "scaling", "sigma",
+    "warm_starting", "eps_abs", "eps_rel", "max_iter", "polishing", "time_limit", "verbose"})
+"""The OSQP 1.x settings ``settings`` may name."""
 
 
 def osqp_status(status_val: int, status: str) -> Status:
@@ -139,7 +177,7 @@ def osqp_status(status_val: int, status: str) -> Status:
         S.OSQP_PRIMAL_INFEASIBLE: Status.INFEASIBLE,
         S.OSQP_PRIMAL_INFEASIBLE_INACCURATE: Status.INFEASIBLE,
         S.OSQP_MAX_ITER_REACHED: Status.MAX_ITER,
-        S.OSQP_TIME_LIMIT_REACHED: Status.MAX_ITER,
+        S.OSQP_TIME_LIMIT_REACHED: Status.TIME_LIMIT,
     }
     try:
         return table.get(S(status_val), Status.FAILED)
@@ -183,6 +221,7 @@ class CycleQP:
     c: NDArray
     rows: dict[str, tuple[int, int]]
     steps: list[DiscreteStep]
+    terminal: Mapping[str, NDArray] = field(default_factory=dict)
 
     @property
     def n_x(self) -> int:
@@ -291,7 +330,6 @@ def build_cycle_qp(problem: CycleProblem, grid: CycleGrid, n_steps: int,
     hi.append(b_t.ravel())
     blocks["dynamics"] = (3, 3 + 3 * N)
     nrow = 3 + 3 * N
-    t_grid = dt * np.arange(N)
     if constraint_functions is None:
         constraint_functions = _constraint_functions(problem)
     for con, fn in constraint_functions:
@@ -304,14 +342,22 @@ def build_cycle_qp(problem: CycleProblem, grid: CycleGrid, n_steps: int,
             Js, e0s = J.reshape(1, 4), e0.reshape(1)
         else:
             start = problem.constraint_start(con)
-            ks = np.flatnonzero((t_grid >= start - 1e-12) & (t_grid <= T - con.end + 1e-12))
+            # every grid time of the window [start, T - end], the impact instant x_N included
+            # (the input has no value there: an input term is held at u_{N-1})
+            t_all = dt * np.arange(N + 1)
+            ks = np.flatnonzero((t_all >= start - 1e-12) & (t_all <= T - con.end + 1e-12))
             if ks.size == 0:
                 continue
             F = fn.map(ks.size)
-            Jm, e0m = F(t_grid[ks], T, np.repeat(c[:2, None], ks.size, 1),
+            Jm, e0m = F(t_all[ks], T, np.repeat(c[:2, None], ks.size, 1),
                         np.repeat(problem.p[:, None], ks.size, 1))
             Js = np.array(Jm, float).reshape(ks.size, 4)  # map concatenates horizontally
             e0s = np.array(e0m, float).ravel()
+            if ks[-1] == N:
+                if Js[-1, 3] != 0:  # u at the impact instant is u_{N-1}'s, already held
+                    ks, Js, e0s = ks[:-1], Js[:-1], e0s[:-1]
+                if ks.size == 0:
+                    continue
         n = ks.size
         rws = nrow + np.arange(n)
         for j in range(4):
@@ -337,7 +383,28 @@ def build_cycle_qp(problem: CycleProblem, grid: CycleGrid, n_steps: int,
     A = sp.coo_matrix((np.concatenate(Av), (np.concatenate(Ar), np.concatenate(Ac))),
                       shape=(nrow, nV)).tocsc()
     return CycleQP(P=P, q=q, A=A, l=np.concatenate(lo), u=np.concatenate(hi), const=const,
-                   n_steps=N, c=c, rows=blocks, steps=steps)
+                   n_steps=N, c=c, rows=blocks, steps=steps, terminal=grid.model.terminal)
+
+
+def _qp_cost(qp: CycleQP, v: NDArray) -> float:
+    """The cost of a QP solution on the stable, factored form (see
+    :func:`ocbounce.discretize.trajectory_cost_terms`), which the free-time search compares."""
+    X, U = qp.split(v)
+    z = np.hstack([X.T, np.repeat(qp.c[None, :], X.shape[1], axis=0)])
+    return float(sum(trajectory_cost_terms(qp.steps, z, U, qp.terminal).values()))
+
+
+def _unconstrained_costs(problem: CycleProblem, grid: CycleGrid, Ns: NDArray) -> NDArray:
+    """The optimal cost of every horizon without the constraints (one Riccati sweep, on the
+    stable cost of :func:`ocbounce.riccati.horizon_costs`): a lower bound of each QP."""
+    S_free, L_free = backward_sweep(grid.free, grid.model.terminal_total,
+                                    int(Ns[-1]) - grid.n_impact + 1)
+    hc = horizon_costs(grid.impact, grid.free, grid.n_impact, S_free, L_free, Ns,
+                       augmented_initial_state(problem, Ns * grid.dt),
+                       grid.model.terminal_total, evaluate_all=False)
+    # where the forms were not trusted, only candidates were evaluated; the others' forms are
+    # upper-bounded by their own error, so use form - error as a safe lower bound there
+    return np.where(hc.evaluated, hc.cost, hc.form - hc.form_error)
 
 
 def _pad(v: NDArray, N_old: int, N_new: int) -> NDArray:
@@ -419,10 +486,13 @@ class OSQPBackend(Backend):
         st.update(dict(o.settings))
         return scale, st
 
-    def _solve_qp(self, qp: CycleQP, o: OSQPOptions, warm: NDArray | None = None) -> _Solved:
+    def _solve_qp(self, qp: CycleQP, o: OSQPOptions, warm: NDArray | None = None,
+                  time_limit: float | None = None) -> _Solved:
         import osqp
 
         scale, st = self.settings(o, qp)
+        if time_limit is not None:
+            st["time_limit"] = max(float(time_limit), 1e-3)
         t0 = _time.perf_counter()
         m = osqp.OSQP()
         m.setup(qp.P * scale, qp.q * scale, qp.A, qp.l, qp.u, **st)
@@ -433,73 +503,104 @@ class OSQPBackend(Backend):
         status = osqp_status(res.info.status_val, res.info.status)
         x = np.array(res.x, float) if status.success else np.full(qp.q.size, np.nan)
         y = np.array(res.y, float) / scale if status.success else None
-        obj = qp.objective(x) if status.success else float("nan")
+        obj = _qp_cost(qp, x) if status.success else float("nan")
         return _Solved(qp, x, y, status, f"OSQP: {res.info.status} after {res.info.iter} "
                        "iterations", int(res.info.iter), obj, elapsed)
 
     def _solve(self, problem: CycleProblem, o: OSQPOptions, warm_start: Any) -> CycleSolution:
         t0 = _time.perf_counter()
+        deadline = t0 + o.max_time
         grid = cycle_grid(problem, o.dt, cost=o.cost_discretization, include_noise=False)
         lo, hi = problem.admissible_impact_times()
         dt, n_imp = grid.dt, grid.n_impact
-        if o.impact_time is not None:
-            if o.impact_time <= problem.impact_duration:
-                raise ProblemError("impact_time", o.impact_time,
-                                   f"must be longer than the impact phase "
-                                   f"({problem.impact_duration} s)")
-            Ns = np.array([int(round(o.impact_time / dt))])
+        fixed = o.impact_time is not None
+        if fixed:
+            T_fix = check_impact_time(problem, o.impact_time)
+            N = max(int(round(T_fix / dt)), n_imp + 1)
+            check_impact_time(problem, N * dt, "impact_time (on the grid)")
+            Ns = grid_horizons(problem, dt, n_imp, N * dt, N * dt)
         else:
-            N_lo = max(int(math.ceil(lo / dt - 1e-9)), n_imp + 1)
-            N_hi = int(math.floor(hi / dt + 1e-9))
-            if N_hi < N_lo:
-                raise ProblemError("dt", dt, f"leaves no grid horizon in the admissible impact "
-                                   f"times [{lo:.6g}, {hi:.6g}] s", "use a smaller dt")
-            Ns = np.arange(N_lo, N_hi + 1)
+            Ns = grid_horizons(problem, dt, n_imp, lo, hi)
         setup = _time.perf_counter() - t0
         t1 = _time.perf_counter()
         results: dict[int, _Solved] = {}
         cfuns = _constraint_functions(problem)  # compiled once for every horizon
-        warm = None
-        warm_N = None
+        warm_pool: dict[int, NDArray] = {}
         if isinstance(warm_start, CycleSolution) and warm_start.backend == self.name and \
                 "qp_x" in warm_start.extras:
-            warm, warm_N = warm_start.extras["qp_x"], warm_start.extras["n_steps"]
+            warm_pool[int(warm_start.extras["n_steps"])] = warm_start.extras["qp_x"]
+        timed_out = False
 
-        def run(N: int) -> _Solved:
-            nonlocal warm, warm_N
+        def run(N: int) -> _Solved | None:
+            nonlocal timed_out
+            N = int(N)
             if N not in results:
-                qp = build_cycle_qp(problem, grid, int(N), constraint_functions=cfuns)
-                w = _pad(warm, warm_N, int(N)) if warm is not None else None
-                r = self._solve_qp(qp, o, w)
+                left = deadline - _time.perf_counter()
+                if left <= 0:
+                    timed_out = True
+                    return None
+                qp = build_cycle_qp(problem, grid, N, constraint_functions=cfuns)
+                near = min(warm_pool, key=lambda M: abs(M - N)) if warm_pool else None
+                w = _pad(warm_pool[near], near, N) if near is not None else None
+                r = self._solve_qp(qp, o, w, time_limit=left)
                 results[N] = r
+                if r.status is Status.TIME_LIMIT:
+                    timed_out = True
                 if r.status.success:
-                    warm, warm_N = r.x, int(N)
+                    warm_pool[N] = r.x
             return results[N]
 
-        if len(Ns) == 1 or o.search == "exhaustive":
+        search, certified, bound_curve = o.search, False, None
+        if search == "bound" and len(Ns) > 1:
+            try:
+                bound_curve = _unconstrained_costs(problem, grid, Ns)
+            except RiccatiBreakdown:
+                search = "coarse_to_fine"  # no bound: the heuristic search, not certified
+        if len(Ns) == 1 or search == "exhaustive":
             for N in Ns:
-                run(int(N))
+                if run(N) is None:
+                    break
+            certified = not timed_out
+        elif search == "bound":
+            # branch and bound: QP(N) >= LB(N); solve in increasing LB until LB >= best
+            order = np.argsort(bound_curve, kind="stable")
+            best = np.inf
+            for i in order:
+                if bound_curve[i] >= best * (1 - 1e-9) - 1e-300:
+                    certified = True
+                    break
+                r = run(Ns[i])
+                if r is None:
+                    break
+                if r.status.success:
+                    best = min(best, r.objective)
+            else:
+                certified = not timed_out
         else:
             # coarse to fine, see OSQPOptions.search
             lo_N, hi_N = int(Ns[0]), int(Ns[-1])
             step = max(o.stride, int(math.ceil((hi_N - lo_N) / 20)))
             for N in list(range(lo_N, hi_N + 1, step)) + [hi_N]:
                 run(N)
-            while True:
-                best = min((r.objective if r.status.success else np.inf, N)
-                           for N, r in results.items())[1]
+            while not timed_out:
+                best_N = min((r.objective if r.status.success else np.inf, N)
+                             for N, r in results.items())[1]
                 if step == 1:
                     break
                 window, step = step, max(1, step // 5)
-                for N in range(max(lo_N, best - window + 1), min(hi_N, best + window - 1) + 1,
-                               step):
+                for N in range(max(lo_N, best_N - window + 1),
+                               min(hi_N, best_N + window - 1) + 1, step):
                     run(N)
-        evaluated = np.array(sorted(results))
+        evaluated = np.array(sorted(results), dtype=int)
         curve = np.array([results[N].objective if results[N].status.success else np.nan
                           for N in evaluated])
         feasible = [N for N in evaluated if results[N].status.success]
         solve = _time.perf_counter() - t1
         if not feasible:
+            if not len(evaluated):
+                return self._no_solution(problem, Status.TIME_LIMIT, "no horizon was solved "
+                                         f"within max_time={o.max_time:g} s", setup, solve,
+                                         evaluated * dt, curve)
             r0 = results[int(evaluated[0])]
             status = r0.status if r0.status is not Status.OPTIMAL else Status.FAILED
             return self._no_solution(problem, status, f"no horizon was solved; {r0.message}",
@@ -513,9 +614,20 @@ class OSQPBackend(Backend):
         terms = {k: terms[k] for k in order}
         cost = float(sum(terms.values()))
         T = N_best * dt
-        on_bound = o.impact_time is None and N_best in (int(Ns[0]), int(Ns[-1]))
+        on_bound = not fixed and N_best in (int(Ns[0]), int(Ns[-1]))
         msg = r.message + (f"; T* lies on the bound of the admissible impact times "
                            f"[{lo:.6g}, {hi:.6g}] s" if on_bound else "")
+        status = r.status
+        if timed_out:
+            status = Status.TIME_LIMIT
+            msg += (f"; the search stopped at max_time={o.max_time:g} s after {len(results)} "
+                    f"QPs (best so far T = {T:.6g} s)")
+        elif len(Ns) > 1 and certified:
+            msg += (f"; T* global over the {len(Ns)} grid horizons"
+                    + (" (every other horizon's unconstrained optimum is higher)"
+                       if search == "bound" else ""))
+        elif len(Ns) > 1:
+            msg += "; T* not certified global (coarse-to-fine search)"
         duals = {name: r.y[a:b] for name, (a, b) in r.qp.rows.items()
                  if name not in ("initial", "dynamics")}
         extras = {
@@ -534,11 +646,22 @@ class OSQPBackend(Backend):
             "admissible_impact_times": (lo, hi),
             "dt": dt,
             "grid_only": True,
+            "certified": certified,
+            "lower_bound_curve": (Ns * dt, bound_curve) if bound_curve is not None else None,
         }
         return CycleSolution(
-            backend=self.name, status=r.status, message=msg, impact_time=T, cost=cost,
+            backend=self.name, status=status, message=msg, impact_time=T, cost=cost,
             cost_terms=terms, time=dt * np.arange(N_best + 1), states=X, inputs=U[None, :],
-            setup_time=setup, solve_time=solve, extras=extras, problem_name=problem.name)
+            setup_time=setup, solve_time=solve, extras=extras, problem_name=problem.name,
+            dt=dt, grid_only=True, grid_impact_time=T, target=r.qp.c[:2].copy(),
+            landscape=(evaluated * dt, curve), on_bound=on_bound,
+            impact_time_range=(lo, hi) if not fixed else (T, T), iterations=r.iterations,
+            problem=problem)
+
+    def check_tolerances(self, options: Any) -> CheckTolerances:
+        """OSQP's residuals: the states satisfy the ZOH dynamics rows to ``eps_abs``-level
+        accuracy (relative 1e-7 allowed), constraints to 1e-6 relative."""
+        return CheckTolerances(dynamics=1e-6, constraints=1e-6, target=1e-9)
 
     def _no_solution(self, problem, status, msg, setup, solve, impact_times, curve):
         return CycleSolution.failure(self.name, problem, status, msg, setup, solve,
