@@ -1,19 +1,44 @@
 """Check that the backends agree, and compare their trajectories, costs and timings.
 
-:func:`compare` runs every available backend that accepts the problem (recording why the
-others refuse), aligns the trajectories on one time grid, and judges every pair against
-tolerances that reflect each discretization:
+:func:`compare` runs every requested backend that is available and accepts the problem
+(recording why the others refuse), aligns the trajectories on one time grid, and judges every
+pair of successful backends against tolerances that reflect each discretization. Its
+:attr:`Comparison.verdict` is one of
 
-* two grid backends (``lqg``, ``osqp``) solve the same LQ problem on the same ZOH grid: at the
-  same horizon their costs, states and inputs must agree to solver precision (1e-6 relative);
-  their optimal T* may differ by up to one grid step (``lqg`` refines below the grid);
+* ``"agree"``: at least two distinct backends succeeded, every pair of them agrees, and no
+  backend that ran failed;
+* ``"disagree"``: a pair disagrees, or a backend that ran did not succeed where others did;
+* ``"inconclusive"``: fewer than two distinct backends succeeded (none or one requested, or
+  all but one refused or failed), so nothing was compared.
+
+:attr:`Comparison.reason` says why, in words. The tolerances (:func:`default_tolerance`) are
+derived from what each solution states about its discretization (:func:`discretization`: the
+ZOH step ``dt``, whether its impact time can only be a grid time, whether it was refined below
+the grid, its Q(T) landscape), never from the backend's name:
+
+* two grid backends on the same ZOH grid (same ``dt``) solve the same LQ problem:
+
+  - at the same horizon their costs, states and inputs must agree to solver precision
+    (1e-6 relative); the backend whose T* is not a grid horizon is re-solved at the other's T*
+    (the strong check);
+  - their T* may differ by up to one grid step;
+  - each cost must be consistent with what the other claims (:func:`cost_claims`): a
+    grid-only backend's cost is the least cost over the grid horizons, G; a refined backend's
+    cost is the least over every impact time, C <= G (its partial step makes Q(T) continuous),
+    and the minimum of its landscape is G. So a grid-only backend's cost lies between the
+    refined backend's cost and the refined backend's best cost on the grid, each to 1e-6
+    relative. (A plain relative tolerance cannot do this: at a refined T* between two grid
+    horizons the costs differ by up to ``Q''(T) dt^2 / 8``, measured up to 8e-4 of the cost
+    on random cycles, while both are right.)
+
 * a grid backend against ``collocation`` (which solves the continuous problem): the ZOH input
   costs O(dt^2) in the cost and shifts T* by O(dt^2) (measured at dt = 2 ms: |dT*| ~1.2 us,
   |dJ|/J ~2e-5, states off by <= 1.4e-4 of their peak; inputs at step midpoints by up to
   2 % of their peak, in the last steps before the impact, where the continuous optimum varies
   fastest, shrinking as O(dt)), so: |dT*| <= 1e-4 s (plus one grid step for a grid-only T*),
   |dJ|/J <= 5e-3, and states within 1e-3 (position), 5e-3 (velocity), 2e-3 (force), inputs
-  within 5e-2, of their peak magnitude.
+  within 5e-2, of their peak magnitude. ``benchmarks/random_cycles.py`` checks these on random
+  valid cycles.
 
 By default the comparison is made on the deterministic problem (``signal_noise = 0``: the
 collocation and QP backends are deterministic) with the running cost integrated exactly on the
@@ -23,9 +48,14 @@ objective.
 
 from __future__ import annotations
 
+import dataclasses
+import enum
 import html
 import itertools
 import json
+import math
+import numbers
+import textwrap
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,21 +65,53 @@ import numpy as np
 import pandas as pd
 
 from ._tables import markdown_table
-from .backends import available_backends, get_backend, registered_backends
-from .backends.base import Backend
-from .errors import OcbounceError
+from .backends import get_backend, registered_backends
+from .backends.base import Backend, make_options
+from .errors import OcbounceError, ProblemError
 from .problem import STATE_NAMES, CycleProblem
 from .solution import CycleSolution
 
 NDArray = np.ndarray
 
-__all__ = ["Tolerance", "Comparison", "compare", "DEFAULT_OPTIONS"]
+__all__ = ["Verdict", "Tolerance", "Discretization", "CostClaims", "Comparison", "compare",
+           "default_tolerance", "discretization", "cost_claims", "DEFAULT_OPTIONS",
+           "SOLVER_PRECISION"]
 
 DEFAULT_OPTIONS: Mapping[str, Mapping[str, Any]] = {
     "lqg": {"cost_discretization": "exact"},
     "osqp": {"cost_discretization": "exact"},
     "collocation": {},
 }
+
+SOLVER_PRECISION = 1e-6
+"""Relative precision to which two grid backends solve the same LQ problem at one horizon."""
+
+STATE_UNITS = ("m", "m/s", "N")
+"""Units of the racket state ``(r, r_dot, f)``; the neural command ``u`` of Eq 9 is in N."""
+
+
+class Verdict(str, enum.Enum):
+    """The outcome of a comparison; the values are the plain strings."""
+
+    AGREE = "agree"
+    """At least two distinct backends succeeded and every pair agrees; none failed."""
+    DISAGREE = "disagree"
+    """A pair disagrees, or a backend that ran did not succeed where others did."""
+    INCONCLUSIVE = "inconclusive"
+    """Fewer than two distinct backends succeeded: nothing was compared."""
+
+    def __str__(self) -> str:
+        return self.value
+
+
+def _is_real(v: Any) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, (bool, np.bool_))
+
+
+def _nonnegative(name: str, v: Any) -> float:
+    if not (_is_real(v) and math.isfinite(float(v)) and float(v) >= 0):
+        raise ProblemError(name, v, "must be a finite number >= 0 (not a bool)")
+    return float(v)
 
 
 @dataclass(frozen=True)
@@ -61,7 +123,8 @@ class Tolerance:
     impact_time
         Absolute |dT*| (s).
     cost
-        Relative |dJ|/J.
+        Relative: |dJ|/J, or, for two backends on the same grid, the relative slack of the
+        cost bounds each solution's claims give the other's (see :func:`cost_claims`).
     states
         Per state (r, r_dot, f), relative to the state's peak magnitude.
     inputs
@@ -69,6 +132,11 @@ class Tolerance:
     same_horizon
         For two grid backends: relative tolerance of cost, states and inputs when both solve
         the same horizon.
+
+    Raises
+    ------
+    ProblemError
+        A tolerance that is not a finite number >= 0 (named ``tolerance.<field>``).
     """
 
     impact_time: float
@@ -77,20 +145,181 @@ class Tolerance:
     inputs: float
     same_horizon: float | None = None
 
+    def __post_init__(self) -> None:
+        for name in ("impact_time", "cost", "inputs"):
+            object.__setattr__(self, name, _nonnegative(f"tolerance.{name}",
+                                                        getattr(self, name)))
+        st = self.states
+        if isinstance(st, (str, bytes)) or not isinstance(st, Iterable) or len(tuple(st)) != 3:
+            raise ProblemError("tolerance.states", st,
+                               "must be three numbers: (r, r_dot, f) relative to their peaks")
+        object.__setattr__(self, "states",
+                           tuple(_nonnegative("tolerance.states", v) for v in tuple(st)))
+        if self.same_horizon is not None:
+            object.__setattr__(self, "same_horizon",
+                               _nonnegative("tolerance.same_horizon", self.same_horizon))
+
+    def describe(self, same_grid: bool) -> str:
+        """The tolerance in one line, as the pair table shows it."""
+        cost = (f"J within each other's bounds +- {self.cost:.0e}" if same_grid
+                else f"J {self.cost:.0e}")
+        rest = (f"same horizon {self.same_horizon:.0e}" if self.same_horizon is not None
+                else f"x {self.states}, u {self.inputs:.0e}")
+        return f"T {self.impact_time:.3g} s, {cost}, {rest}"
+
+
+@dataclass(frozen=True)
+class Discretization:
+    """What a solution states about how it was discretized (read from its typed fields when
+    present, else from its ``extras``).
+
+    Attributes
+    ----------
+    dt
+        The ZOH step (s), or ``None`` for a continuous-time solution.
+    grid_only
+        Its impact time can only be a grid time ``N dt``.
+    refined
+        Its impact time was refined below the grid (its cost is the least over every T, not
+        only the grid horizons).
+    landscape
+        ``(impact_times, costs)``: Q(T) at two or more grid horizons of a free-time search
+        (finite values only), or ``None``.
+    fixed
+        The solution solved one impact time only (its landscape holds a single horizon).
+    """
+
+    dt: float | None
+    grid_only: bool
+    refined: bool
+    landscape: tuple[NDArray, NDArray] | None
+    fixed: bool
+
+    def same_grid(self, other: Discretization) -> bool:
+        """True when both are on the same ZOH grid."""
+        return (self.dt is not None and other.dt is not None
+                and math.isclose(self.dt, other.dt, rel_tol=1e-9))
+
+    def kind(self) -> str:
+        """``"continuous"``, ``"grid"`` or ``"grid, refined T*"``."""
+        if self.dt is None:
+            return "continuous"
+        return "grid, refined T*" if self.refined else "grid"
+
+
+def _field(s: CycleSolution, name: str) -> Any:
+    v = getattr(s, name, None)
+    return s.extras.get(name) if v is None else v
+
+
+def discretization(s: CycleSolution) -> Discretization:
+    """The :class:`Discretization` of a solution.
+
+    Reads ``dt``, ``grid_only``, ``refined`` and ``landscape`` from the solution's attributes
+    when it has them, else ``extras["dt"]``, ``extras["grid_only"]`` and the landscape
+    ``(extras["impact_times"], extras["cost_curve"])``. A solution that does not say whether
+    it was refined counts as refined when it is not grid-only, carries a free-time landscape,
+    and its T* is not a grid time.
+    """
+    dt = _field(s, "dt")
+    dt = float(dt) if _is_real(dt) and math.isfinite(float(dt)) and float(dt) > 0 else None
+    grid_only = bool(getattr(s, "grid_only", False) is True or s.extras.get("grid_only") is True)
+    land = getattr(s, "landscape", None)
+    if land is None and "impact_times" in s.extras and "cost_curve" in s.extras:
+        land = (s.extras["impact_times"], s.extras["cost_curve"])
+    landscape, fixed = None, False
+    if land is not None:
+        Ts, Q = (np.asarray(v, dtype=float).ravel() for v in land)
+        fixed = Ts.size == 1
+        keep = np.isfinite(Ts) & np.isfinite(Q) if Ts.size == Q.size else np.zeros(0, bool)
+        Ts, Q = (Ts[keep], Q[keep]) if keep.size else (Ts[:0], Q[:0])
+        on_grid = dt is not None and bool(np.all(np.abs(Ts / dt - np.round(Ts / dt)) < 1e-6))
+        if Ts.size >= 2 and on_grid:
+            landscape = (Ts, Q)
+    T = float(s.impact_time)
+    off_grid = dt is not None and math.isfinite(T) and abs(T / dt - round(T / dt)) > 1e-6
+    refined = bool(getattr(s, "refined", False) is True
+                   or (not grid_only and landscape is not None and off_grid))
+    return Discretization(dt=dt, grid_only=grid_only, refined=refined and not grid_only,
+                          landscape=landscape, fixed=fixed)
+
+
+@dataclass(frozen=True)
+class CostClaims:
+    """What a solution's cost states about the optimum of its discrete problem, as intervals.
+
+    Attributes
+    ----------
+    grid
+        ``(lo, hi)`` holding G, the least cost over the grid horizons, or ``None``.
+    continuous
+        ``(lo, hi)`` holding C, the least cost over every impact time (C <= G), or ``None``.
+    basis
+        In words, where the intervals come from.
+    """
+
+    grid: tuple[float, float] | None
+    continuous: tuple[float, float] | None
+    basis: str
+
+
+def cost_claims(s: CycleSolution, d: Discretization | None = None) -> CostClaims:
+    """The cost claims of a free-time grid solution (see :class:`CostClaims`).
+
+    * grid-only (T* is the best grid horizon): G = J, and C <= J;
+    * not grid-only, with a landscape: G = min of the landscape; C = J if refined, else C <= J;
+    * refined without a landscape: C = J, and G >= J;
+    * otherwise (continuous, or a fixed impact time): no claims.
+    """
+    d = discretization(s) if d is None else d
+    J = float(s.cost)
+    if d.dt is None or d.fixed or not math.isfinite(J):
+        return CostClaims(None, None, "none")
+    if d.grid_only:
+        return CostClaims((J, J), (-math.inf, J), "grid-only: J is the best grid horizon's")
+    if d.landscape is not None:
+        G = float(np.min(d.landscape[1]))
+        if d.refined:
+            return CostClaims((G, G), (J, J), "refined: J is the least over T, "
+                                              "G the least of its landscape")
+        return CostClaims((G, G), (-math.inf, J), "G the least of its landscape")
+    if d.refined:
+        return CostClaims((J, math.inf), (J, J), "refined: J is the least over T")
+    return CostClaims(None, None, "none")
+
+
+def _claims_gap(ca: CostClaims, cb: CostClaims, scale: float) -> float | None:
+    """How far (relative to ``scale``) the two solutions' intervals miss each other; ``None``
+    when they make no common claim."""
+    gaps = []
+    for ia, ib in ((ca.grid, cb.grid), (ca.continuous, cb.continuous)):
+        if ia is not None and ib is not None:
+            gaps.append(max(ia[0] - ib[1], ib[0] - ia[1], 0.0) / scale)
+    return max(gaps) if gaps else None
+
+
+GRID_PAIR_STATES = (1e-3, 5e-3, 2e-3)
+GRID_COLLOCATION_COST = 5e-3
+GRID_COLLOCATION_TIME = 1e-4
+GRID_COLLOCATION_INPUTS = 5e-2
+
 
 def default_tolerance(sa: CycleSolution, sb: CycleSolution) -> Tolerance:
     """The tolerance of a pair, from their discretizations (see the module docstring).
 
-    A solution on a ZOH grid carries ``extras["dt"]``; one whose impact time can only be a
-    grid time carries ``extras["grid_only"] = True``.
+    Two solutions on the same ZOH grid: T* within one grid step, costs within each other's
+    bounds to :data:`SOLVER_PRECISION`, and the same-horizon check to
+    :data:`SOLVER_PRECISION`. Otherwise the O(dt^2) tolerances of a grid against a
+    continuous solution, with one more grid step on T* when either T* is grid-only.
     """
-    dt = float(sa.extras.get("dt", sb.extras.get("dt", 0.002)))
-    grid_only = bool(sa.extras.get("grid_only") or sb.extras.get("grid_only"))
-    if "dt" in sa.extras and "dt" in sb.extras:
-        return Tolerance(impact_time=dt * (1 + 1e-9), cost=5e-4, states=(1e-3, 5e-3, 2e-3),
-                         inputs=5e-2, same_horizon=1e-6)
-    t = 1e-4 + (dt if grid_only else 0.0)
-    return Tolerance(impact_time=t, cost=5e-3, states=(1e-3, 5e-3, 2e-3), inputs=5e-2)
+    da, db = discretization(sa), discretization(sb)
+    if da.same_grid(db):
+        return Tolerance(impact_time=da.dt * (1 + 1e-9), cost=SOLVER_PRECISION,
+                         states=GRID_PAIR_STATES, inputs=GRID_COLLOCATION_INPUTS,
+                         same_horizon=SOLVER_PRECISION)
+    step = max((d.dt for d in (da, db) if d.grid_only and d.dt is not None), default=0.0)
+    return Tolerance(impact_time=GRID_COLLOCATION_TIME + step, cost=GRID_COLLOCATION_COST,
+                     states=GRID_PAIR_STATES, inputs=GRID_COLLOCATION_INPUTS)
 
 
 @dataclass
@@ -102,13 +331,17 @@ class Comparison:
     problem
         The problem compared (deterministic if so requested).
     solutions
-        ``backend -> CycleSolution``.
+        ``backend -> CycleSolution`` for every backend that ran and returned a solution.
     refusals
         ``backend -> reason`` for backends that are unavailable or refuse the problem.
     pairs
-        One row per pair: differences and whether each is within tolerance.
+        One row per pair of successful backends: ``dT_s`` (s), ``dcost_rel``, the deviations
+        ``d{r,r_dot,f,u}_rel`` relative to their peaks, the horizon they were compared at,
+        ``cost_check`` (``"equal"`` or ``"bounds"``) and ``cost_gap_rel`` (the quantity held
+        to the cost tolerance), ``same_horizon_rel`` for two grid backends, and ``ok``,
+        ``failed`` (the checks that failed) and ``tolerance``.
     failures
-        ``backend -> message`` for backends whose solve did not succeed.
+        ``backend -> message`` for backends that ran but did not succeed.
     """
 
     problem: CycleProblem
@@ -118,42 +351,91 @@ class Comparison:
     failures: dict[str, str] = field(default_factory=dict)
 
     @property
+    def succeeded(self) -> list[str]:
+        """The backends whose solve succeeded (each name once)."""
+        return [n for n, s in self.solutions.items() if s.success]
+
+    @property
+    def verdict(self) -> Verdict:
+        """:attr:`Verdict.AGREE` only when two or more distinct backends succeeded, every pair
+        agrees and no backend that ran failed; :attr:`Verdict.INCONCLUSIVE` when fewer than
+        two succeeded; else :attr:`Verdict.DISAGREE`."""
+        if len(self.succeeded) < 2:
+            return Verdict.INCONCLUSIVE
+        if self.failures or len(self.pairs) == 0 or not bool(self.pairs["ok"].all()):
+            return Verdict.DISAGREE
+        return Verdict.AGREE
+
+    @property
     def ok(self) -> bool:
-        """True when every backend that ran succeeded and every pair agrees."""
-        return not self.failures and bool(len(self.pairs) == 0 or self.pairs["ok"].all())
+        """True only when :attr:`verdict` is ``"agree"``."""
+        return self.verdict is Verdict.AGREE
+
+    @property
+    def reason(self) -> str:
+        """Why the verdict is what it is, in one sentence."""
+        ok = self.succeeded
+        notes = [f"{k} refused: {v}" for k, v in self.refusals.items()]
+        notes += [f"{k} failed: {v}" for k, v in self.failures.items()]
+        v = self.verdict
+        if v is Verdict.INCONCLUSIVE:
+            head = ("no backend was run" if not (ok or notes) else
+                    "no backend succeeded" if not ok else
+                    f"only {ok[0]} succeeded, nothing to compare it with")
+            return "; ".join([head, *notes])
+        if v is Verdict.DISAGREE:
+            bad = self.pairs[~self.pairs["ok"].astype(bool)] if len(self.pairs) else self.pairs
+            parts = [f"{r['pair']} disagree on {r['failed']}" for _, r in bad.iterrows()]
+            parts += [f"{k} failed where {_names(ok)} succeeded: {m}"
+                      for k, m in self.failures.items()]
+            parts += [f"{k} refused: {m}" for k, m in self.refusals.items()]
+            return "; ".join(parts)
+        n = len(self.pairs)
+        agree = "the pair agrees" if n == 1 else f"all {n} pairs agree"
+        head = f"{_names(ok)} succeeded and {agree}"
+        return "; ".join([head, *notes])
 
     def table(self) -> pd.DataFrame:
-        """Per backend: status, T*, cost, cost by term, setup and solve times."""
+        """Per backend: status, discretization, T* (s), cost and cost by term (Eq 7,
+        dimensionless), setup and solve times (s)."""
         rows = []
         for name, s in self.solutions.items():
-            row = {"backend": name, "status": s.status.name.lower(), "impact_time_s":
-                   s.impact_time, "cost": s.cost, "setup_s": s.setup_time,
-                   "solve_s": s.solve_time}
-            row.update({f"cost[{k}]": v for k, v in s.cost_terms.items()})
+            d = discretization(s)
+            row = {"backend": name, "status": s.status.name.lower(),
+                   "discretization": d.kind(), "dt_s": d.dt if d.dt is not None else np.nan,
+                   "impact_time_s": s.impact_time, "cost (dimensionless)": s.cost,
+                   "setup_s": s.setup_time, "solve_s": s.solve_time}
+            row.update({f"cost[{k}] (dimensionless)": v for k, v in s.cost_terms.items()})
             rows.append(row)
         return pd.DataFrame(rows)
 
     def to_dict(self) -> dict[str, Any]:
-        """The agreement table and the per-backend results, JSON-serializable."""
+        """The verdict, its reason, the agreement table and the per-backend results,
+        JSON-serializable."""
         def clean(v):
             if isinstance(v, (np.floating, float)):
                 return float(v) if np.isfinite(v) else None
             if isinstance(v, (np.bool_, bool)):
                 return bool(v)
+            if isinstance(v, np.integer):
+                return int(v)
             return v
 
-        return {"problem": self.problem.name, "ok": self.ok,
+        return {"problem": self.problem.name, "verdict": self.verdict.value,
+                "reason": self.reason, "ok": self.ok,
                 "pairs": [{k: clean(v) for k, v in r.items()}
                           for r in self.pairs.to_dict(orient="records")],
                 "backends": [{k: clean(v) for k, v in r.items()}
                              for r in self.table().to_dict(orient="records")],
-                "refusals": self.refusals, "failures": self.failures}
+                "refusals": dict(self.refusals), "failures": dict(self.failures)}
 
     def to_markdown(self) -> str:
-        """A Markdown report: per-backend results, the agreement table, refusals."""
+        """A Markdown report: the verdict and why, per-backend results, the agreement table,
+        refusals and failures."""
         lines = [f"# Backend comparison: {self.problem.name}", "",
-                 f"Agreement: **{'all pairs agree' if self.ok else 'DISAGREEMENT'}**", "",
-                 "## Results by backend", "", markdown_table(self.table()), ""]
+                 f"Verdict: **{self.verdict.value}**: {self.reason}", ""]
+        if len(self.solutions):
+            lines += ["## Results by backend", "", markdown_table(self.table()), ""]
         if len(self.pairs):
             lines += ["## Agreement by pair", "", markdown_table(self.pairs), ""]
         if self.refusals:
@@ -166,8 +448,10 @@ class Comparison:
     def to_html(self) -> str:
         """The same report as standalone HTML."""
         parts = [f"<h1>Backend comparison: {html.escape(self.problem.name)}</h1>",
-                 f"<p>Agreement: <b>{'all pairs agree' if self.ok else 'DISAGREEMENT'}</b></p>",
-                 "<h2>Results by backend</h2>", self.table().to_html(index=False)]
+                 f"<p>Verdict: <b>{html.escape(self.verdict.value)}</b>: "
+                 f"{html.escape(self.reason)}</p>"]
+        if len(self.solutions):
+            parts += ["<h2>Results by backend</h2>", self.table().to_html(index=False)]
         if len(self.pairs):
             parts += ["<h2>Agreement by pair</h2>", self.pairs.to_html(index=False)]
         if self.refusals:
@@ -182,8 +466,11 @@ class Comparison:
                 "</title></head><body>" + "".join(parts) + "</body></html>\n")
 
     def plot(self, path: str | Path | None = None):
-        """Overlaid r, r_dot, f, u and the Q(T) landscape with each backend's T*.
+        """Overlaid r (m), r_dot (m/s), f (N), u (N), the Q(T) landscape with each backend's
+        T*, and the cost by term of Eq 7 (dimensionless).
 
+        Grid-only backends are drawn as markers at their grid points (their curves would
+        hide under an identical line otherwise), the others as lines of distinct styles.
         Returns the matplotlib figure; saves it when ``path`` is given.
         """
         import matplotlib
@@ -191,61 +478,127 @@ class Comparison:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        fig, axes = plt.subplots(2, 3, figsize=(12, 6))
+        fig, axes = plt.subplots(2, 3, figsize=(13, 7))
         ax = axes.ravel()
-        labels = ["r (m)", "r_dot (m/s)", "f (N)", "u"]
-        styles = itertools.cycle(["-", "--", ":", "-."])
-        for name, s in self.solutions.items():
-            if not s.success:
-                continue
-            st = next(styles)
-            t = np.linspace(0, s.impact_time, 800)
-            X, U = s.sample(t)
+        ok = [(n, s) for n, s in self.solutions.items() if s.success]
+        styles = _styles([(n, discretization(s)) for n, s in ok])
+        for n, s in ok:
+            st = styles[n]
+            if st["grid_only"]:
+                t = np.asarray(s.time, dtype=float)
+                X, U = np.asarray(s.states), np.asarray(s.inputs)[0]
+                kw = dict(st["kw"], markevery=max(1, t.size // 30))
+                tu = t[:-1]
+            else:
+                t = np.linspace(0.0, s.impact_time, 800)
+                X, U = s.sample(t)
+                kw, tu = st["kw"], t
             for i in range(3):
-                ax[i].plot(t, X[i], st, label=name)
-            ax[3].plot(t, U, st, label=name)
+                ax[i].plot(t, X[i], label=n, **kw)
+            ax[3].plot(tu, U, label=n, **kw)
+        labels = [f"{n} ({u})" for n, u in zip(STATE_NAMES, STATE_UNITS, strict=True)]
+        labels.append("u, neural command of Eq 9 (N)")
         for i, lab in enumerate(labels):
             ax[i].set(xlabel="time since impact (s)", ylabel=lab)
-        ax[0].legend()
-        curves = [(n, s) for n, s in self.solutions.items() if "cost_curve" in s.extras
-                  and np.size(s.extras["cost_curve"]) > 1]
-        for n, s in curves:
-            ax[4].plot(s.extras["impact_times"], s.extras["cost_curve"], label=f"Q(T), {n}")
-        for n, s in self.solutions.items():
-            if s.success:
-                ax[4].axvline(s.impact_time, ls=next(styles), color="0.3", lw=1, label=f"T* {n}")
-        ax[4].set(xlabel="impact time T (s)", ylabel="cost", yscale="log",
-                  title="Q(T) landscape")
-        ax[4].legend(fontsize=7)
-        ax[5].axis("off")
-        ax[5].text(0, 1, self.pairs[["pair", "ok"]].to_string(index=False)
-                   if len(self.pairs) else "(one backend)", va="top", family="monospace",
-                   fontsize=8)
-        fig.suptitle(self.problem.name)
-        fig.tight_layout()
+        if ok:
+            ax[0].legend(fontsize=8)
+        self._plot_landscape(ax[4], ok, styles)
+        self._plot_terms(ax[5], ok, styles)
+        fig.suptitle(f"{self.problem.name}: verdict {self.verdict.value}")
+        fig.text(0.01, 0.005, textwrap.fill(self.reason, 180), fontsize=7, va="bottom")
+        fig.tight_layout(rect=(0, 0.04, 1, 0.97))
         if path is not None:
             fig.savefig(path, dpi=130)
             plt.close(fig)
         return fig
 
+    @staticmethod
+    def _plot_landscape(ax, ok, styles) -> None:
+        drawn = False
+        for n, s in ok:
+            land = discretization(s).landscape
+            if land is None:
+                continue
+            st = styles[n]
+            kw = dict(st["kw"], markevery=1) if st["grid_only"] else st["kw"]
+            ax.plot(land[0], land[1], label=f"Q(T), {n}", **kw)
+            drawn = True
+        for n, s in ok:
+            ax.axvline(s.impact_time, color=styles[n]["kw"]["color"], lw=1,
+                       ls=":" if styles[n]["grid_only"] else "--", label=f"T* {n}")
+        if drawn:
+            ax.set_yscale("log")
+        ax.set(xlabel="impact time T (s)", ylabel="Q(T), cost of Eq 7 (dimensionless)",
+               title="Q(T) landscape")
+        if ok:
+            ax.legend(fontsize=7)
+
+    @staticmethod
+    def _plot_terms(ax, ok, styles) -> None:
+        if not ok:
+            ax.axis("off")
+            ax.text(0, 1, "no backend succeeded", va="top", fontsize=9)
+            return
+        terms = list(ok[0][1].cost_terms)
+        y = np.arange(len(terms))
+        h = 0.8 / len(ok)
+        for i, (n, s) in enumerate(ok):
+            v = np.array([s.cost_terms.get(k, np.nan) for k in terms], dtype=float)
+            ax.barh(y + i * h, np.where(v > 0, v, np.nan), height=h,
+                    color=styles[n]["kw"]["color"], label=n)
+        ax.set_yticks(y + 0.4 - h / 2, terms, fontsize=8)
+        ax.set_xscale("log")
+        ax.set(xlabel="cost term of Eq 7 (dimensionless)", title="cost by term")
+        ax.legend(fontsize=7)
+
+
+def _names(names: list[str]) -> str:
+    return names[0] if len(names) == 1 else ", ".join(names[:-1]) + " and " + names[-1]
+
+
+def _styles(items: list[tuple[str, Discretization]]) -> dict[str, dict[str, Any]]:
+    """Plot styles per backend: lines of distinct styles and widths for the others, open
+    markers without a line for grid-only backends."""
+    lines = itertools.cycle([("-", 2.4), ("--", 1.6), ("-.", 1.3), (":", 1.2)])
+    markers = itertools.cycle(["o", "s", "^", "D"])
+    out = {}
+    for i, (n, d) in enumerate(items):
+        color = f"C{i % 10}"
+        if d.grid_only:
+            kw = dict(color=color, ls="none", marker=next(markers), mfc="none", ms=4)
+        else:
+            ls, lw = next(lines)
+            kw = dict(color=color, ls=ls, lw=lw)
+        out[n] = {"grid_only": d.grid_only, "kw": kw}
+    return out
+
 
 def _fixed_horizon(be: Backend, problem: CycleProblem, T: float,
-                   options: Mapping[str, Any]) -> CycleSolution | None:
-    """Re-solve with the impact time fixed to ``T`` (None if the backend cannot fix it)."""
-    import dataclasses
-
-    fields = {f.name for f in dataclasses.fields(be.Options)}
-    o = dict(options)
-    if "impact_time" in fields:
-        o["impact_time"] = T
-    elif "impact_time_bounds" in fields:
-        o.update(impact_time_bounds=(T - 1e-9, T + 1e-9))
-        if "impact_time_guess" in fields:
-            o["impact_time_guess"] = T
-    else:
-        return None
-    sol = be.solve(problem, **o)
-    return sol if sol.success else None
+                   options: Any) -> tuple[CycleSolution | None, str]:
+    """Re-solve with the impact time fixed to ``T``: the solution, or ``None`` and why not."""
+    names = {f.name for f in dataclasses.fields(options)}
+    try:
+        if "impact_time" in names:
+            o = dataclasses.replace(options, impact_time=T)
+        elif "impact_time_bounds" in names:
+            lo, hi = problem.admissible_impact_times()
+            a, b = T - 1e-9, T + 1e-9
+            if b > hi:
+                a, b = hi - 2e-9, hi
+            if a < lo:
+                a, b = lo, lo + 2e-9
+            kw: dict[str, Any] = {"impact_time_bounds": (a, b)}
+            if "impact_time_guess" in names:
+                kw["impact_time_guess"] = T
+            o = dataclasses.replace(options, **kw)
+        else:
+            return None, f"{be.name} cannot fix its impact time"
+        sol = be.solve(problem, o)
+    except OcbounceError as e:
+        return None, f"{be.name} at T = {T:.6g} s: {e}"
+    if not sol.success:
+        return None, f"{be.name} at T = {T:.6g} s: {sol.status.name.lower()}: {sol.message}"
+    return sol, ""
 
 
 def _deviation(sa: CycleSolution, sb: CycleSolution, dt: float) -> tuple[NDArray, float]:
@@ -266,43 +619,139 @@ def _deviation(sa: CycleSolution, sb: CycleSolution, dt: float) -> tuple[NDArray
     return dx, du
 
 
+@dataclass(frozen=True)
+class _Run:
+    """A backend ready to run: the instance and its validated options."""
+
+    backend: Backend
+    options: Any
+
+
 def _pair(problem: CycleProblem, a: str, sa: CycleSolution, b: str, sb: CycleSolution,
-          tol: Tolerance, backends: Mapping[str, Backend],
-          options: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
-    dt = float(sa.extras.get("dt", sb.extras.get("dt", 0.002)))
-    row: dict[str, Any] = {"pair": f"{a} vs {b}", "dT_s": sb.impact_time - sa.impact_time,
-                           "dcost_rel": sb.cost / sa.cost - 1}
+          tol: Tolerance, runs: Mapping[str, _Run]) -> dict[str, Any]:
+    da, db = discretization(sa), discretization(sb)
+    same_grid = da.same_grid(db)
+    dt = da.dt or db.dt or 0.002
+    dT = sb.impact_time - sa.impact_time
+    row: dict[str, Any] = {"pair": f"{a} vs {b}", "dT_s": dT, "dcost_rel": sb.cost / sa.cost - 1}
     # Trajectories are compared at a common horizon: when the T* differ (a grid-only T*
-    # against a refined one), the other backend is re-solved at that T, so the deviation
-    # measures the solvers, not the different targets of different impact times.
-    ra, rb, horizon = sa, sb, "own T*"
-    if abs(row["dT_s"]) > 1e-6 or tol.same_horizon is not None:
-        grid_only = b if sb.extras.get("grid_only") else a
-        T = (sb if grid_only == b else sa).impact_time
-        other = a if grid_only == b else b
-        re = _fixed_horizon(backends[other], problem, T, options.get(other, {}))
+    # against a refined one), the other backend is re-solved at the grid-only T*, so the
+    # deviation measures the solvers, not the different targets of different impact times.
+    ra, rb, horizon, resolved = sa, sb, "own T*", True
+    if abs(dT) > 1e-6 or (tol.same_horizon is not None and abs(dT) > 1e-12):
+        anchor = b if db.grid_only and not da.grid_only else a
+        other = b if anchor == a else a
+        T = (sb if anchor == b else sa).impact_time
+        re, why = _fixed_horizon(runs[other].backend, problem, T, runs[other].options)
         if re is not None:
             ra, rb = (re, sb) if other == a else (sa, re)
             horizon = f"T = {T:.6g} s"
+        else:
+            horizon, resolved = f"own T* (no re-solve: {why})", False
     dx, du = _deviation(ra, rb, dt)
     row.update({f"d{n}_rel": float(v) for n, v in zip(STATE_NAMES, dx, strict=True)})
     row["du_rel"] = du
     row["compared_at"] = horizon
-    ok = {"T": abs(row["dT_s"]) <= tol.impact_time, "cost": abs(row["dcost_rel"]) <= tol.cost}
+    scale = max(abs(sa.cost), abs(sb.cost), 1e-300)
+    gap = (_claims_gap(cost_claims(sa, da), cost_claims(sb, db), scale) if same_grid
+           else None)
+    row["cost_check"] = "bounds" if gap is not None else "equal"
+    row["cost_gap_rel"] = gap if gap is not None else abs(row["dcost_rel"])
+    ok = {"T": abs(dT) <= tol.impact_time, "cost": row["cost_gap_rel"] <= tol.cost}
     if tol.same_horizon is not None:
         # two grid backends at the same horizon: the same LQ problem, to solver precision
         same = max(abs(rb.cost / ra.cost - 1), float(dx.max()), du)
         row["same_horizon_rel"] = same
-        ok["same_horizon"] = same <= tol.same_horizon
+        ok["same_horizon"] = resolved and same <= tol.same_horizon
     else:
         ok["states"] = bool(np.all(dx <= np.array(tol.states)))
         ok["inputs"] = du <= tol.inputs
-    row["ok"] = all(ok.values())
+    row["ok"] = bool(all(ok.values()))
     row["failed"] = ",".join(k for k, v in ok.items() if not v)
-    row["tolerance"] = (f"T {tol.impact_time:.3g} s, J {tol.cost:.0e}, "
-                        + (f"same horizon {tol.same_horizon:.0e}" if tol.same_horizon
-                           else f"x {tol.states}, u {tol.inputs:.0e}"))
+    row["tolerance"] = tol.describe(gap is not None)
     return row
+
+
+def _resolve_backends(backends: Any) -> list[Backend]:
+    """Backend instances for ``backends``, each name once; raises before anything runs."""
+    if backends is None:
+        return [get_backend(n) for n in registered_backends()]
+    single = isinstance(backends, (str, bytes, Backend)) or (
+        isinstance(backends, type) and issubclass(backends, Backend))
+    if single or not isinstance(backends, Iterable) or isinstance(backends, Mapping):
+        hint = f"e.g. backends=[{backends!r}]" if single else None
+        raise ProblemError("backends", backends, "must be a list of backend names, Backend "
+                           "instances or Backend classes", hint)
+    items = list(backends)
+    for b in items:
+        if not (isinstance(b, (str, Backend)) or (isinstance(b, type)
+                                                  and issubclass(b, Backend))):
+            raise ProblemError("backends", b, "each entry must be a backend name, a Backend "
+                               f"instance or a Backend class, not {type(b).__name__}")
+    insts = [get_backend(b) for b in items]  # BackendNotFound names an unknown one
+    names = [be.name for be in insts]
+    dups = sorted({n for n in names if names.count(n) > 1})
+    if dups:
+        raise ProblemError("backends", names, f"names {', '.join(map(repr, dups))} more than "
+                           "once", "a comparison needs distinct backends; list each once")
+    return insts
+
+
+def _check_tolerance(tolerance: Any, names: list[str]) -> None:
+    if tolerance is None or isinstance(tolerance, Tolerance):
+        return
+    if not isinstance(tolerance, Mapping):
+        raise ProblemError("tolerance", tolerance, "must be a Tolerance, a mapping "
+                           "{(backend, backend): Tolerance} or None")
+    for k, v in tolerance.items():
+        if not (isinstance(k, tuple) and len(k) == 2 and all(isinstance(x, str) for x in k)):
+            raise ProblemError("tolerance", k, "keys must be (backend, backend) name pairs")
+        unknown = [x for x in k if x not in names]
+        if unknown:
+            raise ProblemError("tolerance", k, f"names {', '.join(map(repr, unknown))}, not "
+                               f"among the backends compared ({', '.join(names) or 'none'})")
+        if not isinstance(v, Tolerance):
+            raise ProblemError(f"tolerance[{k!r}]", v, "must be a Tolerance")
+
+
+def _pair_tolerance(tolerance: Any, a: str, sa: CycleSolution, b: str,
+                    sb: CycleSolution) -> Tolerance:
+    if isinstance(tolerance, Tolerance):
+        return tolerance
+    if isinstance(tolerance, Mapping):
+        for key in ((a, b), (b, a)):
+            if key in tolerance:
+                return tolerance[key]
+    return default_tolerance(sa, sb)
+
+
+def _options(options: Any, insts: list[Backend]) -> dict[str, Any]:
+    """Validated options per requested backend: :data:`DEFAULT_OPTIONS` with the user's
+    options merged in, as instances of each backend's options dataclass."""
+    names = [be.name for be in insts]
+    if options is None:
+        options = {}
+    if not isinstance(options, Mapping):
+        raise ProblemError("options", options, "must be a mapping backend -> options or None")
+    for k, v in options.items():
+        if not isinstance(k, str) or (k not in names and k not in registered_backends()):
+            raise ProblemError("options", k, "keys must name a backend (compared: "
+                               f"{', '.join(names) or 'none'})")
+        if not (v is None or isinstance(v, Mapping)):
+            raise ProblemError(f"options[{k!r}]", v, "must be a mapping of option names to "
+                               "values, or None")
+    out = {}
+    for be in insts:
+        merged = {**DEFAULT_OPTIONS.get(be.name, {}), **(options.get(be.name) or {})}
+        try:
+            out[be.name] = make_options(be.Options, merged)
+        except ProblemError as e:
+            raise ProblemError(f"options[{be.name!r}][{e.parameter!r}]", e.value,
+                               e.requirement, e.hint) from None
+        except (TypeError, ValueError) as e:
+            raise ProblemError(f"options[{be.name!r}]", dict(options.get(be.name) or {}),
+                               str(e)) from None
+    return out
 
 
 def compare(problem: CycleProblem, backends: Iterable[str | Backend] | None = None, *,
@@ -316,52 +765,62 @@ def compare(problem: CycleProblem, backends: Iterable[str | Backend] | None = No
     problem
         The cycle.
     backends
-        Names or instances (default: every registered backend; unavailable ones are listed in
-        ``refusals``).
+        A list of names, instances or classes, each backend once (default: every registered
+        backend; unavailable ones are listed in ``refusals``).
     tolerance
         One :class:`Tolerance` for every pair, or ``{(a, b): Tolerance}``; default
         :func:`default_tolerance`.
     options
-        ``backend -> options`` (default :data:`DEFAULT_OPTIONS`: exactly integrated cost on the
-        grid).
+        ``backend -> options``, merged over :data:`DEFAULT_OPTIONS` (exactly integrated cost on
+        the grid).
     deterministic
         Compare the deterministic problem (``signal_noise = 0``, default).
 
     Returns
     -------
     Comparison
-    """
-    prob = problem.with_parameters(signal_noise=0.0) if deterministic else problem
-    opts = {**{k: dict(v) for k, v in DEFAULT_OPTIONS.items()},
-            **{k: dict(v) for k, v in (options or {}).items()}}
-    names = list(backends) if backends is not None else registered_backends()
-    avail = set(available_backends())
-    insts: dict[str, Backend] = {}
-    refusals: dict[str, str] = {}
-    for b in names:
-        be = get_backend(b)
-        name = be.name
-        if isinstance(b, str) and name not in avail:
-            refusals[name] = f"not available: needs {', '.join(be.missing())}"
-            continue
-        o = opts.get(name, {})
-        try:
-            from .backends.base import make_options
+        Its :attr:`~Comparison.verdict` is ``"agree"`` only when two or more distinct
+        backends succeeded and agree.
 
-            reason = be.unsupported_reason(prob, make_options(be.Options, o))
-        except (OcbounceError, TypeError) as e:
+    Raises
+    ------
+    BackendNotFound
+        An unknown backend name (before anything is solved).
+    ProblemError
+        ``problem``, ``backends`` (not a list, an entry of the wrong type, a backend listed
+        twice), ``tolerance``, ``options`` (an unknown backend or option, an invalid value)
+        or ``deterministic`` is invalid; raised before anything is solved.
+    """
+    if not isinstance(problem, CycleProblem):
+        raise ProblemError("problem", problem, "must be a CycleProblem")
+    if not isinstance(deterministic, (bool, np.bool_)):
+        raise ProblemError("deterministic", deterministic, "must be True or False")
+    insts = _resolve_backends(backends)
+    names = [be.name for be in insts]
+    _check_tolerance(tolerance, names)
+    opts = _options(options, insts)
+    prob = problem.with_parameters(signal_noise=0.0) if deterministic else problem
+    refusals: dict[str, str] = {}
+    runs: dict[str, _Run] = {}
+    for be in insts:
+        if not be.is_available():
+            refusals[be.name] = f"not available: needs {', '.join(be.missing())}"
+            continue
+        try:
+            reason = be.unsupported_reason(prob, opts[be.name])
+        except OcbounceError as e:
             reason = str(e)
         if reason:
-            refusals[name] = reason
+            refusals[be.name] = reason
             continue
-        insts[name] = be
+        runs[be.name] = _Run(be, opts[be.name])
     sols: dict[str, CycleSolution] = {}
     failures: dict[str, str] = {}
-    for name, be in insts.items():
+    for name, run in runs.items():
         try:
-            s = be.solve(prob, **opts.get(name, {}))
+            s = run.backend.solve(prob, run.options)
         except OcbounceError as e:
-            failures[name] = str(e)
+            failures[name] = f"{type(e).__name__}: {e}"
             continue
         sols[name] = s
         if not s.success:
@@ -369,13 +828,8 @@ def compare(problem: CycleProblem, backends: Iterable[str | Backend] | None = No
     rows = []
     ok_names = [n for n in sols if sols[n].success]
     for a, b in itertools.combinations(ok_names, 2):
-        if isinstance(tolerance, Tolerance):
-            tol = tolerance
-        elif isinstance(tolerance, Mapping) and ((a, b) in tolerance or (b, a) in tolerance):
-            tol = tolerance.get((a, b)) or tolerance[(b, a)]
-        else:
-            tol = default_tolerance(sols[a], sols[b])
-        rows.append(_pair(prob, a, sols[a], b, sols[b], tol, insts, opts))
+        tol = _pair_tolerance(tolerance, a, sols[a], b, sols[b])
+        rows.append(_pair(prob, a, sols[a], b, sols[b], tol, runs))
     return Comparison(problem=prob, solutions=sols, refusals=refusals,
                       pairs=pd.DataFrame(rows), failures=failures)
 
