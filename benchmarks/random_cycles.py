@@ -45,8 +45,11 @@ SPREAD = 0.3
 DROP_FRACTION = 0.75
 NOT_GLOBAL_COST = 1e-3
 """An OPTIMAL cost more than this fraction above the best of all backends is not global."""
+PLAIN_GRID_COST = 5e-4
+"""A plain relative cost tolerance for two grid backends that ignores sub-grid refinement;
+the report counts the agreeing pairs it would have failed."""
 
-PAIR_COLUMNS = ("dT_s", "cost_gap_rel", "dr_rel", "dr_dot_rel", "df_rel", "du_rel",
+PAIR_COLUMNS = ("dT_s", "dcost_rel", "cost_gap_rel", "dr_rel", "dr_dot_rel", "df_rel", "du_rel",
                 "same_horizon_rel")
 
 
@@ -134,7 +137,7 @@ def run_cycle(cycle: Cycle, backends: Sequence[str] | None = None) -> Outcome:
     """Compare the backends on one cycle."""
     t0 = time.perf_counter()
     comp = compare(cycle.build(), list(backends) if backends is not None else None)
-    pairs = [{k: r[k] for k in ("pair", "ok", "failed", *PAIR_COLUMNS) if k in r}
+    pairs = [{k: r[k] for k in ("pair", "ok", "failed", "cost_check", *PAIR_COLUMNS) if k in r}
              for r in comp.pairs.to_dict(orient="records")]
     return Outcome(cycle=cycle, verdict=comp.verdict.value, reason=comp.reason,
                    statuses={n: s.status.name.lower() for n, s in comp.solutions.items()},
@@ -164,6 +167,11 @@ def summary(outcomes: Sequence[Outcome]) -> list[str]:
                 worst.append(f"{c} {max(vals):.3g}")
         if worst:
             lines.append("    largest over agreeing cycles: " + ", ".join(worst))
+        bounded = [r for r in agreeing if r.get("cost_check") == "bounds"]
+        if bounded:
+            wide = sum(abs(r["dcost_rel"]) > PLAIN_GRID_COST for r in bounded)
+            lines.append(f"    cost judged by bounds in {len(bounded)} agreeing cycles; in {wide} "
+                         f"the costs differ by more than {PLAIN_GRID_COST:g} (relative)")
     total = sum(len(r) for r in by_pair.values())
     agree = sum(bool(r["ok"]) for rows in by_pair.values() for r in rows)
     if total:
