@@ -161,9 +161,10 @@ class Tolerance:
             object.__setattr__(self, "same_horizon",
                                _nonnegative("tolerance.same_horizon", self.same_horizon))
 
-    def describe(self, same_grid: bool) -> str:
-        """The tolerance in one line, as the pair table shows it."""
-        cost = (f"J within each other's bounds +- {self.cost:.0e}" if same_grid
+    def describe(self, bounds: bool) -> str:
+        """The tolerance in one line, as the pair table shows it (``bounds``: the costs are
+        judged by their bounds, see :func:`cost_claims`)."""
+        cost = (f"J within each other's bounds +- {self.cost:.0e}" if bounds
                 else f"J {self.cost:.0e}")
         rest = (f"same horizon {self.same_horizon:.0e}" if self.same_horizon is not None
                 else f"x {self.states}, u {self.inputs:.0e}")
@@ -300,6 +301,8 @@ def _claims_gap(ca: CostClaims, cb: CostClaims, scale: float) -> float | None:
     return max(gaps) if gaps else None
 
 
+# the tolerances of the module docstring: states (r, r_dot, f) and inputs relative to their
+# peaks, and the O(dt^2) tolerances of a grid against a continuous solution
 GRID_PAIR_STATES = (1e-3, 5e-3, 2e-3)
 GRID_COLLOCATION_COST = 5e-3
 GRID_COLLOCATION_TIME = 1e-4
@@ -603,6 +606,14 @@ def _fixed_horizon(be: Backend, problem: CycleProblem, T: float,
     return sol, ""
 
 
+def _rel(a: float, b: float) -> float:
+    """``b / a - 1`` (infinite when ``a`` is 0 and ``b`` is not; NaN stays NaN)."""
+    a, b = float(a), float(b)
+    if a == 0.0:
+        return 0.0 if b == 0.0 else math.inf
+    return b / a - 1.0
+
+
 def _deviation(sa: CycleSolution, sb: CycleSolution, dt: float) -> tuple[NDArray, float]:
     """Max state deviations (per state, relative to the peak) and input deviation (relative,
     at step midpoints, where a ZOH input equals the step mean + O(dt^2)); the two solutions
@@ -635,7 +646,7 @@ def _pair(problem: CycleProblem, a: str, sa: CycleSolution, b: str, sb: CycleSol
     same_grid = da.same_grid(db)
     dt = da.dt or db.dt or 0.002
     dT = sb.impact_time - sa.impact_time
-    row: dict[str, Any] = {"pair": f"{a} vs {b}", "dT_s": dT, "dcost_rel": sb.cost / sa.cost - 1}
+    row: dict[str, Any] = {"pair": f"{a} vs {b}", "dT_s": dT, "dcost_rel": _rel(sa.cost, sb.cost)}
     # Trajectories are compared at a common horizon: when the T* differ (a grid-only T*
     # against a refined one), the other backend is re-solved at the grid-only T*, so the
     # deviation measures the solvers, not the different targets of different impact times.
@@ -662,7 +673,7 @@ def _pair(problem: CycleProblem, a: str, sa: CycleSolution, b: str, sb: CycleSol
     ok = {"T": abs(dT) <= tol.impact_time, "cost": row["cost_gap_rel"] <= tol.cost}
     if tol.same_horizon is not None:
         # two grid backends at the same horizon: the same LQ problem, to solver precision
-        same = max(abs(rb.cost / ra.cost - 1), float(dx.max()), du)
+        same = max(abs(_rel(ra.cost, rb.cost)), float(dx.max()), du)
         row["same_horizon_rel"] = same
         ok["same_horizon"] = resolved and same <= tol.same_horizon
     else:
