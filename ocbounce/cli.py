@@ -12,6 +12,7 @@ import click
 from . import available_backends, registered_backends, solve
 from .backends import get_backend
 from .errors import OcbounceError
+from .exitcodes import ExitCode
 
 
 def _parse_value(text: str) -> Any:
@@ -40,6 +41,11 @@ def _key_values(pairs: tuple[str, ...], what: str) -> dict[str, Any]:
         k, v = item.split("=", 1)
         out[k.strip().replace("-", "_")] = _parse_value(v.strip())
     return out
+
+
+_OVERWRITE = click.option(
+    "--overwrite", is_flag=True,
+    help="Replace an existing --out folder whole, even if it holds another run's files.")
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -89,13 +95,17 @@ def solve_cmd(backend: str, gravity: str, params: tuple[str, ...], options: tupl
     """
     from formulations import ronsse2010
 
+    from .outputs import check_writable, write_csv
+
     try:
+        if trajectory is not None:
+            check_writable(trajectory.parent)  # before the solve
         problem = ronsse2010.build(gravity, **_key_values(params, "--param"))
         sol = solve(problem, backend, **_key_values(options, "--option"))
+        if trajectory is not None:
+            write_csv(trajectory, sol.to_dataframe())
     except (OcbounceError, TypeError) as e:
         raise click.ClickException(str(e)) from e
-    if trajectory is not None:
-        sol.to_dataframe().to_csv(trajectory, index=False)
     if as_json:
         s = sol.summary()
         click.echo(json.dumps({k: s[k] for k in ("backend", "status", "impact_time", "cost",
@@ -123,8 +133,9 @@ def solve_cmd(backend: str, gravity: str, params: tuple[str, ...], options: tupl
 @click.option("--param", "-p", "params", multiple=True, metavar="NAME=VALUE",
               help="Override a formulation parameter (repeatable).")
 @click.option("--json", "as_json", is_flag=True, help="Print the agreement table as JSON.")
+@_OVERWRITE
 def compare_cmd(gravity: str, backends: str | None, out: Path | None,
-                params: tuple[str, ...], as_json: bool) -> None:
+                params: tuple[str, ...], as_json: bool, overwrite: bool) -> None:
     """Solve the cycle with several backends and check that they agree.
 
     Every pair is judged against tolerances that reflect its discretizations (see
@@ -134,10 +145,19 @@ def compare_cmd(gravity: str, backends: str | None, out: Path | None,
     from formulations import ronsse2010
 
     from .comparison import compare, write_report
+    from .outputs import OutputFolder, write_text
     from .reproduce import _conditions
 
     names = [b.strip() for b in backends.split(",")] if backends else None
     conds = _conditions(gravity, ronsse2010.GRAVITY_CONDITIONS)
+    folder = None
+    if out is not None:
+        try:  # before the solves
+            folder = OutputFolder(out, "compare", {"gravity": gravity, "backends": backends,
+                                                   "params": list(params)},
+                                  overwrite=overwrite)
+        except OcbounceError as e:
+            raise click.ClickException(str(e)) from e
     results = []
     from tqdm.auto import tqdm
 
@@ -147,18 +167,25 @@ def compare_cmd(gravity: str, backends: str | None, out: Path | None,
         except (OcbounceError, TypeError) as e:
             raise click.ClickException(str(e)) from e
         results.append((cname, comp))
-        if out is not None:
-            write_report(comp, out, stem=f"report_{cname}" if len(conds) > 1 else "report")
-    if out is not None and len(conds) > 1:
-        lines = ["# Backend comparison, all conditions", ""]
-        for cname, comp in results:
-            lines.append(f"- [{cname}](report_{cname}.md): "
-                         f"{'agree' if comp.ok else 'DISAGREE'}")
-        (out / "report.md").write_text("\n".join(lines) + "\n")
-        (out / "report.html").write_text(
-            "<!doctype html><html><body><h1>Backend comparison</h1><ul>" + "".join(
-                f"<li><a href='report_{c}.html'>{c}</a>: {'agree' if k.ok else 'DISAGREE'}"
-                "</li>" for c, k in results) + "</ul></body></html>\n")
+    if folder is not None:
+        try:
+            with folder.write() as stage:
+                for cname, comp in results:
+                    write_report(comp, stage, stem=f"report_{cname}" if len(conds) > 1
+                                 else "report")
+                if len(conds) > 1:
+                    lines = ["# Backend comparison, all conditions", ""]
+                    for cname, comp in results:
+                        lines.append(f"- [{cname}](report_{cname}.md): "
+                                     f"{'agree' if comp.ok else 'DISAGREE'}")
+                    write_text(stage / "report.md", "\n".join(lines) + "\n")
+                    write_text(stage / "report.html", (
+                        "<!doctype html><html><body><h1>Backend comparison</h1><ul>" + "".join(
+                            f"<li><a href='report_{c}.html'>{c}</a>: "
+                            f"{'agree' if k.ok else 'DISAGREE'}</li>" for c, k in results)
+                        + "</ul></body></html>\n"))
+        except OcbounceError as e:
+            raise click.ClickException(str(e)) from e
     if as_json:
         click.echo(json.dumps({c: k.to_dict() for c, k in results}))
     else:
@@ -182,7 +209,9 @@ def compare_cmd(gravity: str, backends: str | None, out: Path | None,
 @click.option("--scheduler", default=None, metavar="ADDRESS",
               help="Run on this dask.distributed scheduler (default: local processes).")
 @click.option("--jobs", "-j", default=None, type=int, help="Local worker processes.")
-def sweep_cmd(config: Path, out: Path, scheduler: str | None, jobs: int | None) -> None:
+@_OVERWRITE
+def sweep_cmd(config: Path, out: Path, scheduler: str | None, jobs: int | None,
+              overwrite: bool) -> None:
     """Run a parameter sweep described by CONFIG (TOML), streaming one row per run.
 
     \b
@@ -194,18 +223,42 @@ def sweep_cmd(config: Path, out: Path, scheduler: str | None, jobs: int | None) 
         [parameters]
         n_vel = [0.04, 0.08, 0.12]
 
-    An interrupted sweep resumes: runs already in OUT/runs.csv are not redone.
+    An interrupted sweep resumes with the same CONFIG and --out: finished runs (one file each
+    in OUT/runs/) are not redone, errored ones are retried. A different CONFIG in the same
+    --out is refused (--overwrite replaces the folder whole). Exits with status 1 when no run
+    completed or some run errored (the first error is printed).
     """
-    from .sweep import load_spec, sweep
+    import warnings
+
+    from .outputs import OutputWarning
+    from .sweep import RETRIED, load_spec, sweep
 
     try:
         spec = load_spec(config)
-        df = sweep(spec, out, scheduler=scheduler, n_jobs=jobs)
+        with warnings.catch_warnings(record=True) as notes:
+            warnings.simplefilter("always", OutputWarning)
+            df = sweep(spec, out, scheduler=scheduler, n_jobs=jobs, overwrite=overwrite)
     except (OcbounceError, TypeError, ValueError) as e:
         raise click.ClickException(str(e)) from e
+    for w in notes:  # a damaged runs.csv or run file, rebuilt or redone: one line each
+        if issubclass(w.category, OutputWarning):
+            click.echo(f"note: {w.message}", err=True)
+        else:
+            warnings.showwarning(w.message, w.category, w.filename, w.lineno)
     n_ok = int((df.status == "completed").sum()) if len(df) else 0
-    click.echo(f"{len(df)} runs ({n_ok} completed); wrote {out / 'runs.csv'} and "
+    click.echo(f"{len(df)} runs ({n_ok} completed; {df.attrs.get('ran', 0)} run now, "
+               f"{df.attrs.get('resumed', 0)} already stored); wrote {out / 'runs.csv'} and "
                f"{out / 'report.md'}")
+    retry = df[df.status.isin(RETRIED)] if len(df) else df
+    if n_ok == 0 or len(retry):
+        bad = retry if len(retry) else df[df.status != "completed"]
+        first = bad.iloc[0] if len(bad) else None
+        why = (f"; first: run {first.run_id} (g={first.gravity:g}): {first.status}: "
+               f"{first.message}" if first is not None else "")
+        click.echo(f"{'no run completed' if n_ok == 0 else f'{len(retry)} run(s) errored'}"
+                   f"{why}" + ("; rerun the same command to retry them" if len(retry) else ""),
+                   err=True)
+        sys.exit(ExitCode.NOT_SUCCESSFUL)
 
 
 @main.command("fit")
@@ -216,19 +269,25 @@ def sweep_cmd(config: Path, out: Path, scheduler: str | None, jobs: int | None) 
 @click.option("--seeds", default="0,1,2", show_default=True, help="One fit per seed.")
 @click.option("--impacts", "-n", default=846, show_default=True, type=int)
 @click.option("--gravity", "-g", default="g1,g2,g3,g4,g5,g6,g7", show_default=True)
-def fit_cmd(out: Path, parameters: str, seeds: str, impacts: int, gravity: str) -> None:
+@_OVERWRITE
+def fit_cmd(out: Path, parameters: str, seeds: str, impacts: int, gravity: str,
+            overwrite: bool) -> None:
     """Fit the free noise parameters to the human SDs of HE and T (Table 3)."""
+    from .outputs import OutputFolder, write_csv
     from .sweep import fit_noise
 
     try:
+        folder = OutputFolder(out, "fit", {"parameters": parameters, "seeds": seeds,
+                                           "impacts": impacts, "gravity": gravity},
+                              seed=seeds, overwrite=overwrite)  # before the fits
         res = fit_noise(tuple(p.strip() for p in parameters.split(",")),
                         gravities=tuple(g.strip() for g in gravity.split(",")),
                         seeds=tuple(int(s) for s in seeds.split(",")), impacts=impacts)
+        with folder.write() as stage:
+            write_csv(stage / "fit.csv", res.fits)
+            write_csv(stage / "fit_summary.csv", res.table)
     except (OcbounceError, TypeError, ValueError) as e:
         raise click.ClickException(str(e)) from e
-    out.mkdir(parents=True, exist_ok=True)
-    res.fits.to_csv(out / "fit.csv", index=False)
-    res.table.to_csv(out / "fit_summary.csv", index=False)
     click.echo(res.table.to_string(index=False))
 
 
@@ -249,28 +308,38 @@ def fit_cmd(out: Path, parameters: str, seeds: str, impacts: int, gravity: str) 
 @click.option("--table", type=click.Choice(["csv", "parquet"]), default="csv",
               show_default=True, help="Format of the impact table written to --out.")
 @click.option("--json", "as_json", is_flag=True, help="Print the metrics as JSON.")
+@_OVERWRITE
 def simulate_cmd(gravity: str, impacts: int, seed: int, controller: str, feedback: str,
-                 params: tuple[str, ...], out: Path | None, table: str, as_json: bool) -> None:
+                 params: tuple[str, ...], out: Path | None, table: str, as_json: bool,
+                 overwrite: bool) -> None:
     """Simulate the two-layer controller bouncing the ball and report the paper's measures.
 
     The trial starts with the ball dropped from 0.8 m and the racket at rest; the first 6
     impacts are left out of the measures, as in the paper.
     """
+    from .outputs import OutputFolder, write_text
     from .simulation import simulate
 
     try:
+        folder = None if out is None else OutputFolder(  # before the simulation
+            out, "simulate", {"gravity": gravity, "impacts": impacts, "seed": seed,
+                              "controller": controller, "feedback": feedback,
+                              "params": list(params), "table": table}, seed=seed,
+            overwrite=overwrite, needs=[("pyarrow", "parquet tables", "pip install pyarrow, "
+                                         "or use --table csv")] if table == "parquet" else [])
         tr = simulate("ronsse2010", gravity=gravity, impacts=impacts, seed=seed,
                       controller=controller, feedback=feedback,
                       **_key_values(params, "--param"))
     except (OcbounceError, TypeError) as e:
         raise click.ClickException(str(e)) from e
     m = tr.metrics() if len(tr.impacts) > 9 else {}
-    if out is not None:
+    if folder is not None:
         try:
-            tr.save(out, table=table)
+            with folder.write() as stage:
+                tr.save(stage, table=table)
+                write_text(stage / "metrics.json", json.dumps(m, indent=2))
         except OcbounceError as e:
             raise click.ClickException(str(e)) from e
-        (out / "metrics.json").write_text(json.dumps(m, indent=2))
     if as_json:
         click.echo(json.dumps({"status": tr.status, "message": tr.message, **m}))
     else:
@@ -298,8 +367,10 @@ def simulate_cmd(gravity: str, impacts: int, seed: int, controller: str, feedbac
               help="Override a formulation parameter or option (repeatable).")
 @click.option("--figure-format", "figure_formats", default="png", show_default=True,
               help="Comma-separated figure formats: png, svg, pdf, eps (e.g. png,pdf).")
+@_OVERWRITE
 def reproduce_cmd(out: Path, gravity: str, impacts: int, seed: int, jobs: int | None,
-                  no_ablation: bool, params: tuple[str, ...], figure_formats: str) -> None:
+                  no_ablation: bool, params: tuple[str, ...], figure_formats: str,
+                  overwrite: bool) -> None:
     """Reproduce Table 3 and Figs 5-10 of Ronsse, Wei & Sternad (2010), beside the human data.
 
     Runs every gravity condition in parallel processes and writes the tables, the figures and a
@@ -312,7 +383,7 @@ def reproduce_cmd(out: Path, gravity: str, impacts: int, seed: int, jobs: int | 
         rep = reproduce(out, gravity=gravity, impacts=impacts, seed=seed, n_jobs=jobs,
                         ablation=not no_ablation,
                         figure_formats=[f for f in figure_formats.split(",") if f],
-                        **_key_values(params, "--param"))
+                        overwrite=overwrite, **_key_values(params, "--param"))
     except (OcbounceError, TypeError, ValueError) as e:
         raise click.ClickException(str(e)) from e
     click.echo(rep.summary.to_string(index=False, float_format=lambda v: f"{v:.4g}"))

@@ -380,13 +380,34 @@ def compare(problem: CycleProblem, backends: Iterable[str | Backend] | None = No
                       pairs=pd.DataFrame(rows), failures=failures)
 
 
-def write_report(comp: Comparison, out: str | Path, stem: str = "report") -> list[Path]:
-    """Write ``{stem}.md``, ``{stem}.html``, ``{stem}.json`` and ``{stem}.png`` into ``out``."""
-    d = Path(out)
-    d.mkdir(parents=True, exist_ok=True)
-    paths = [d / f"{stem}.md", d / f"{stem}.html", d / f"{stem}.json", d / f"{stem}.png"]
-    paths[0].write_text(comp.to_markdown())
-    paths[1].write_text(comp.to_html())
-    paths[2].write_text(json.dumps(comp.to_dict(), indent=2))
-    comp.plot(paths[3])
-    return paths
+def write_report(comp: Comparison, out: Any, stem: str = "report", *,
+                 overwrite: bool = False) -> list[Path]:
+    """Write ``{stem}.md``, ``{stem}.html``, ``{stem}.json`` and ``{stem}.png`` into ``out``.
+
+    ``out`` is written whole (see :mod:`ocbounce.outputs`): the four files and a
+    ``manifest.json`` go to a hidden sibling folder that replaces ``out`` when complete. A
+    folder holding another run's files is refused (:class:`~ocbounce.errors.OutputError`)
+    unless ``overwrite=True``, which replaces it whole; the same report again replaces it.
+    ``out`` may also be an :class:`ocbounce.outputs.Stage`, to write several reports into
+    one run's folder.
+
+    Returns
+    -------
+    list of Path
+        The four files, at their final place.
+    """
+    from .outputs import OutputFolder, Stage, atomic_path, write_text
+
+    if not isinstance(out, Stage):
+        spec = {"problem": comp.problem.name, "backends": [*comp.solutions, *comp.refusals],
+                "stem": stem}
+        with OutputFolder(out, "compare", spec, overwrite=overwrite).write() as stage:
+            write_report(comp, stage, stem)
+        return [Path(out) / f"{stem}.{ext}" for ext in ("md", "html", "json", "png")]
+    d = out.path
+    write_text(d / f"{stem}.md", comp.to_markdown())
+    write_text(d / f"{stem}.html", comp.to_html())
+    write_text(d / f"{stem}.json", json.dumps(comp.to_dict(), indent=2))
+    with atomic_path(d / f"{stem}.png") as tmp:
+        comp.plot(tmp)
+    return [out.final / f"{stem}.{ext}" for ext in ("md", "html", "json", "png")]

@@ -57,16 +57,22 @@ from typing import Any
 
 from .errors import OutputError
 
-__all__ = ["MANIFEST", "OutputFolder", "Stage", "atomic_path", "write_text", "write_bytes",
-           "write_json", "write_csv", "write_figure", "append_line", "check_writable",
-           "require_module", "versions", "canonical", "file_hashes", "write_manifest",
-           "verify_manifest", "read_manifest", "open_store"]
+__all__ = ["MANIFEST", "OutputWarning", "OutputFolder", "Stage", "atomic_path", "write_text",
+           "write_bytes", "write_json", "write_csv", "write_figure", "append_line",
+           "check_writable", "require_module", "versions", "canonical", "file_hashes",
+           "write_manifest", "verify_manifest", "read_manifest", "open_store"]
 
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "ocbounce-manifest/1"
 _DEPENDENCIES = ("numpy", "scipy", "pandas", "casadi", "osqp", "numba", "joblib",
                  "matplotlib", "xarray", "pyarrow", "distributed")
 _TMP_MARK = ".tmp-"
+
+
+class OutputWarning(UserWarning):
+    """Damage found in an output store and repaired (e.g. a sweep's cut ``runs.csv``,
+    rebuilt from its run files); the message says what was found and done."""
+
 _PARTIAL_MARK = ".partial-"
 
 
@@ -96,6 +102,12 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def _io_error(what: str, path: Path, e: OSError) -> OutputError:
     reason = e.strerror or str(e)
     return OutputError(f"cannot write {what} {path}: {reason}; nothing was changed there")
@@ -123,6 +135,13 @@ def atomic_path(path: str | Path, *, durable: bool = True) -> Iterator[Path]:
         yield tmp
         if not tmp.is_file():
             raise OutputError(f"the writer of {dest} wrote nothing; nothing was changed there")
+        # mkstemp makes the file private (0600): give it the mode a plain open() would, or
+        # that of the file it replaces
+        try:
+            mode = dest.stat().st_mode & 0o7777
+        except OSError:
+            mode = 0o666 & ~_umask()
+        os.chmod(tmp, mode)
         if durable:
             _fsync_file(tmp)
         os.replace(tmp, dest)
@@ -277,11 +296,21 @@ def _same(a: Any, b: Any) -> bool:
     return json.dumps(canonical(a), sort_keys=True) == json.dumps(canonical(b), sort_keys=True)
 
 
-def _differences(old: Any, new: Any) -> list[str]:
+def _differences(old: Any, new: Any, prefix: str = "") -> list[str]:
+    """Dotted names of the fields in which two specs differ (``spec`` if not mappings)."""
     old, new = canonical(old), canonical(new)
     if isinstance(old, dict) and isinstance(new, dict):
-        return [k for k in sorted(set(old) | set(new)) if not _same(old.get(k), new.get(k))]
-    return [] if _same(old, new) else ["spec"]
+        out = []
+        for k in sorted(set(old) | set(new)):
+            a, b = old.get(k), new.get(k)
+            if _same(a, b):
+                continue
+            if isinstance(a, dict) and isinstance(b, dict) and k != "parameters":
+                out += _differences(a, b, f"{prefix}{k}.")
+            else:
+                out.append(f"{prefix}{k}")
+        return out
+    return [] if _same(old, new) else [prefix.rstrip(".") or "spec"]
 
 
 def versions() -> dict[str, str]:
@@ -507,6 +536,7 @@ class OutputFolder:
         try:
             parent.mkdir(parents=True, exist_ok=True)
             tmp = Path(tempfile.mkdtemp(prefix=f".{self.path.name}{_PARTIAL_MARK}", dir=parent))
+            os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes it private (0700)
         except OSError as e:
             raise _io_error("output folder", self.path, e) from None
         stage = Stage(path=tmp, final=self.path)
@@ -612,8 +642,9 @@ def open_store(path: str | Path, kind: str, record: Mapping[str, Any], *,
             why = (f"holds files that are not a {kind} store of this version "
                    f"({_some(present)})")
         elif not _same(old, doc):
-            why = (f"holds a {kind} of a different spec (it differs in "
-                   f"{', '.join(_differences(old, doc))}); its results would be mixed with "
+            diff = [d.removeprefix("spec.") for d in _differences(old, doc)]
+            why = (f"holds a {kind} of a different spec (it differs in {', '.join(diff)}; "
+                   "spec.json there says what it was); its results would be mixed with "
                    "this one's")
         else:
             foreign = [n for n in present if not allowed(n)]

@@ -13,8 +13,13 @@ V/HE forced to zero), in parallel processes, and writes into a folder:
     The open-loop ablation per gravity, beside the full model.
 ``fig5_sd_he.png`` .. ``fig10_sd_velocity.png``
     Figures like Figs 5-10 (human data drawn wherever the paper gives numbers).
-``report.md``
+``report.md``, ``checks.json``
     The tables, the fidelity checks, the options that produced the numbers, and timings.
+``manifest.json``
+    The options, seed, versions and every file with its SHA-256.
+
+The folder is replaced whole when the run is complete, never mixed with an earlier run's
+files (see :mod:`ocbounce.outputs`).
 
 Workers receive plain data (formulation name, gravity, options, seed) and rebuild the CasADi
 objects themselves.
@@ -36,6 +41,7 @@ import pandas as pd
 from ._tables import markdown_table
 from .errors import ProblemError
 from .formulation import load_formulation, trial_problem
+from .outputs import OutputFolder, write_csv, write_text
 
 __all__ = ["reproduce", "Reproduction", "FIDELITY_TARGETS", "run_condition"]
 
@@ -150,13 +156,21 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
               seed: int = 2010, n_jobs: int | None = None, progress: bool | None = None,
               ablation: bool = True, figures: bool = True,
               figure_formats: Sequence[str] = ("png",), formulation: str = "ronsse2010",
-              **build_options: Any) -> Reproduction:
+              overwrite: bool = False, **build_options: Any) -> Reproduction:
     """Reproduce Table 3 and Figs 5-10 and write them into ``out``.
+
+    The folder is written whole when every run is done (see :mod:`ocbounce.outputs`): the
+    files go to a hidden sibling folder that replaces ``out`` when complete, with a
+    ``manifest.json`` (the options, seed, versions, every file's SHA-256). A run that fails
+    or is killed leaves ``out`` as it was.
 
     Parameters
     ----------
     out
-        Output folder (created).
+        Output folder (created). A folder holding another run's files (another reproduction,
+        other options, anything else) is refused with
+        :class:`~ocbounce.errors.OutputError` before any simulation; the same reproduction
+        again replaces it whole.
     gravity
         ``"all"`` (the seven conditions of Table 1), a condition name, a number, or a list.
     impacts
@@ -177,6 +191,8 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
     figure_formats
         Formats of the figures, e.g. ``("png", "pdf")`` (PNG, SVG, PDF, EPS); the report links
         the first.
+    overwrite
+        Replace a folder that holds another run's files, whole.
     formulation, **build_options
         The formulation module and its ``build`` options (parameters, ambiguous readings).
     """
@@ -191,7 +207,11 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
 
         figure_formats = check_formats(figure_formats)  # before hours of simulation
     outdir = Path(out)
-    outdir.mkdir(parents=True, exist_ok=True)
+    spec = {"gravity": [[c, g] for c, g in conds], "impacts": impacts,
+            "drop_first": drop_first, "seed": seed, "ablation": ablation, "figures": figures,
+            "figure_formats": list(figure_formats) if figures else [],
+            "formulation": formulation, "build_options": build_options}
+    folder = OutputFolder(outdir, "reproduce", spec, seed=seed, overwrite=overwrite)
     root = np.random.SeedSequence(seed)
     # one stream per condition, shared by the full model and its ablation (common random
     # numbers: their difference is the feedback's, not the noise draw's)
@@ -228,14 +248,17 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
         abl_runs = list(_run(Parallel(n_jobs=n_jobs, return_as="generator"),
                              jobs("open_loop", targets), len(conds), show, "ablation"))
     wall = _time.perf_counter() - t0
-    rep = _tables(conds, runs, abl_runs, form, outdir)
-    rep.wall_time = wall
-    rep.runs = runs + abl_runs
-    if figures:
-        from . import figures as F
+    with folder.write() as stage:
+        rep = _tables(conds, runs, abl_runs, form, stage.path)
+        rep.wall_time = wall
+        rep.runs = runs + abl_runs
+        if figures:
+            from . import figures as F
 
-        rep.figures = F.reproduction_figures(conds, runs, form, outdir, figure_formats)
-    _report(rep, conds, form, build_options, impacts, drop_first, seed, outdir)
+            rep.figures = [outdir / p.name for p in F.reproduction_figures(
+                conds, runs, form, stage.path, figure_formats)]
+        _report(rep, conds, form, build_options, impacts, drop_first, seed, stage.path)
+    rep.out = outdir
     return rep
 
 
@@ -286,10 +309,10 @@ def _tables(conds, runs, abl_runs, form, outdir: Path) -> Reproduction:
     summary = pd.DataFrame(rows, columns=SUMMARY_COLUMNS)
     comparison = pd.DataFrame(comp)
     ablation = pd.DataFrame(abl)
-    summary.to_csv(outdir / "summary.csv", index=False)
-    comparison.to_csv(outdir / "comparison.csv", index=False)
+    write_csv(outdir / "summary.csv", summary)
+    write_csv(outdir / "comparison.csv", comparison)
     if len(ablation):
-        ablation.to_csv(outdir / "ablation.csv", index=False)
+        write_csv(outdir / "ablation.csv", ablation)
     checks = _checks(conds, summary, comparison, ablation)
     return Reproduction(summary=summary, comparison=comparison, ablation=ablation,
                         checks=checks, out=outdir)
@@ -386,7 +409,7 @@ def _report(rep: Reproduction, conds, form, build_options, impacts, drop_first, 
                 for r in rep.runs if r.get("status") != "completed"]
     if statuses:
         lines += ["", "## Runs that did not complete", ""] + [f"- {s}" for s in statuses]
-    (outdir / "report.md").write_text("\n".join(lines) + "\n")
-    (outdir / "checks.json").write_text(json.dumps(
+    write_text(outdir / "report.md", "\n".join(lines) + "\n")
+    write_text(outdir / "checks.json", json.dumps(
         {k: {"met": ok, "measured": msg, "target": FIDELITY_TARGETS.get(k, k)}
          for k, (ok, msg) in rep.checks.items()}, indent=2))

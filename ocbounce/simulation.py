@@ -254,25 +254,49 @@ class Trial:
 
         return summarize(self, drop_first=drop_first)
 
-    def save(self, directory: str | Path, table: Literal["csv", "parquet"] = "csv") -> Path:
-        """Write the impact table (``impacts.csv`` or ``impacts.parquet``), ``series.npz`` and
-        ``trial.json`` (what produced it) into ``directory``.
+    def save(self, directory: Any, table: Literal["csv", "parquet"] = "csv", *,
+             overwrite: bool = False) -> Path:
+        """Write the impact table (``impacts.csv`` or ``impacts.parquet``), ``series.npz``,
+        ``trial.json`` (what produced it) and ``manifest.json`` into ``directory``.
 
+        The folder is written whole or not at all (see :mod:`ocbounce.outputs`): the files go
+        to a hidden sibling folder that replaces ``directory`` when complete. A folder holding
+        another run's files is refused (:class:`~ocbounce.errors.OutputError`) unless
+        ``overwrite=True``, which replaces it whole; the same trial saved again replaces it.
+        ``directory`` may also be an :class:`ocbounce.outputs.Stage` of a larger run.
         Parquet needs ``pyarrow`` (``pip install "ocbounce[parquet]"``).
         """
+        from .outputs import OutputFolder, Stage
+
         if table not in ("csv", "parquet"):
             raise ProblemError("table", table, "must be 'csv' or 'parquet'")
-        d = Path(directory)
-        d.mkdir(parents=True, exist_ok=True)
+        needs = [_PARQUET_NEED] if table == "parquet" else []
+        if isinstance(directory, Stage):
+            if needs:
+                from .outputs import require_module
+
+                require_module(*_PARQUET_NEED)
+            self._write(directory.path, table)
+            return directory.final
+        spec = {**{k: v for k, v in self._meta().items() if k not in _OUTCOME}, "table": table}
+        folder = OutputFolder(directory, "trial", spec, seed=spec["seed"],
+                              overwrite=overwrite, needs=needs)
+        with folder.write() as stage:
+            self._write(stage.path, table)
+        return folder.path
+
+    def _write(self, d: Path, table: str) -> None:
+        from .outputs import atomic_path, write_csv, write_text
+
         if table == "parquet":
-            _need_parquet()
-            self.impacts.to_parquet(d / "impacts.parquet", index=False)
+            with atomic_path(d / "impacts.parquet") as tmp:
+                self.impacts.to_parquet(tmp, index=False)
         else:
-            self.impacts.to_csv(d / "impacts.csv", index=False)
-        np.savez_compressed(d / "series.npz", **{c: self.series[c].to_numpy()
-                                                 for c in self.series.columns})
-        (d / "trial.json").write_text(json.dumps(self._meta(), indent=2))
-        return d
+            write_csv(d / "impacts.csv", self.impacts)
+        with atomic_path(d / "series.npz") as tmp:
+            np.savez_compressed(tmp, **{c: self.series[c].to_numpy()
+                                        for c in self.series.columns})
+        write_text(d / "trial.json", json.dumps(self._meta(), indent=2))
 
     def _meta(self) -> dict[str, Any]:
         return dict(gravity=self.gravity, seed=_jsonable(self.seed), status=self.status,
@@ -282,10 +306,35 @@ class Trial:
 
     @classmethod
     def load(cls, directory: str | Path) -> Trial:
-        """Read a trial written by :meth:`save` (either table format)."""
+        """Read a trial written by :meth:`save` (either table format).
+
+        The files are those its ``manifest.json`` lists, checked against their SHA-256; a
+        folder without a manifest (written by an older version) must hold one impact table.
+
+        Raises
+        ------
+        ProblemError
+            When a file is missing, changed since it was written, or the folder holds two
+            impact tables and no manifest says which is this trial's.
+        """
+        from .outputs import read_manifest, verify_manifest
+
         d = Path(directory)
+        doc = read_manifest(d)
+        if doc is not None:
+            problems = verify_manifest(d, complete=False)
+            if problems:
+                raise ProblemError("directory", str(d), "does not hold the trial its "
+                                   f"manifest lists: {'; '.join(problems)}")
+            tables = [n for n in ("impacts.parquet", "impacts.csv") if n in doc["files"]]
+        else:
+            tables = [n for n in ("impacts.parquet", "impacts.csv") if (d / n).is_file()]
+        if len(tables) != 1 or not (d / "trial.json").is_file():
+            raise ProblemError("directory", str(d), "must hold trial.json, series.npz and one "
+                               f"impact table (found {tables or 'none'}): a folder written by "
+                               "Trial.save", "a folder holding two tables mixes two runs")
         meta = json.loads((d / "trial.json").read_text())
-        if (d / "impacts.parquet").is_file():
+        if tables[0] == "impacts.parquet":
             _need_parquet()
             impacts = pd.read_parquet(d / "impacts.parquet")
         else:
@@ -351,6 +400,11 @@ _VARIABLES = {
 def _attrs(name: str) -> dict[str, str]:
     units, long_name = _VARIABLES.get(name, ("", name))
     return {"units": units, "long_name": long_name}
+
+
+_PARQUET_NEED = ("pyarrow", "parquet tables", 'pip install pyarrow (or "ocbounce[parquet]"), '
+                 'or use table="csv"')
+_OUTCOME = ("status", "message", "steps", "wall_time")  # results, not what produced them
 
 
 def _need_parquet() -> None:

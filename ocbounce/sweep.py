@@ -73,6 +73,7 @@ from .errors import OutputError, ProblemError
 from .formulation import load_formulation, trial_problem
 from .outputs import (
     MANIFEST,
+    OutputWarning,
     append_line,
     canonical,
     open_store,
@@ -541,7 +542,7 @@ def read_runs(path: str | Path) -> pd.DataFrame:
         raise OutputError(f"{p} {'; '.join(problems)}; rerun the sweep with the same spec "
                           "and --out to rebuild it from the store")
     if problems:
-        warnings.warn(f"{p}: dropped partial rows: {'; '.join(problems)}", RuntimeWarning,
+        warnings.warn(f"{p}: dropped partial rows: {'; '.join(problems)}", OutputWarning,
                       stacklevel=2)
     return df
 
@@ -663,13 +664,13 @@ def sweep(spec: SweepSpec, out: str | Path, *, scheduler: str | Any | None = Non
     rows, damaged = _load_store(store, runs, spec_hash, columns)
     if damaged:
         warnings.warn(f"{store}: {len(damaged)} damaged run file(s) dropped and their runs "
-                      f"redone ({_some(damaged)})", RuntimeWarning, stacklevel=2)
+                      f"redone ({_some(damaged)})", OutputWarning, stacklevel=2)
     path = outdir / "runs.csv"
     if path.exists():
         _, problems = _strict_csv(path, columns)
         if problems:
             warnings.warn(f"{path} was damaged ({'; '.join(problems)}); rebuilt from the "
-                          f"{len(rows)} runs in {store}", RuntimeWarning, stacklevel=2)
+                          f"{len(rows)} runs in {store}", OutputWarning, stacklevel=2)
     todo = [r for r in runs if r["run_id"] not in rows or rows[r["run_id"]]["status"] in RETRIED]
     redo = {r["run_id"] for r in todo}
     write_csv(path, _frame({k: v for k, v in rows.items() if k not in redo}, runs, columns))
@@ -702,6 +703,7 @@ def sweep(spec: SweepSpec, out: str | Path, *, scheduler: str | Any | None = Non
         if opened:
             client.close()
     df = _frame(rows, runs, columns)
+    df.attrs.update(ran=len(todo), resumed=len(runs) - len(todo), damaged=len(damaged))
     write_csv(path, df)
     if report and len(df):
         _report(spec, df, outdir, len(runs))
