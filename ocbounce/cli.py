@@ -246,8 +246,8 @@ def sweep_cmd(config: Path, out: Path, scheduler: str | None, jobs: int | None,
         else:
             warnings.showwarning(w.message, w.category, w.filename, w.lineno)
     n_ok = int((df.status == "completed").sum()) if len(df) else 0
-    click.echo(f"{len(df)} runs ({n_ok} completed; {df.attrs.get('ran', 0)} run now, "
-               f"{df.attrs.get('resumed', 0)} already stored); wrote {out / 'runs.csv'} and "
+    click.echo(f"{len(df)} runs ({n_ok} completed); {df.attrs.get('ran', 0)} run now, "
+               f"{df.attrs.get('resumed', 0)} already stored; wrote {out / 'runs.csv'} and "
                f"{out / 'report.md'}")
     retry = df[df.status.isin(RETRIED)] if len(df) else df
     if n_ok == 0 or len(retry):

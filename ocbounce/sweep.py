@@ -411,10 +411,20 @@ def _execute(spec_data: Mapping[str, Any], run: Mapping[str, Any]) -> dict[str, 
 
 
 def _failed(run: Mapping[str, Any], status: str, e: BaseException) -> dict[str, Any]:
-    what = ("a worker process died while this run was in flight (killed, or out of memory)"
-            if status == "worker_died" else "the engine could not run it")
-    return _row(run, status, f"{type(e).__name__}: {what}: {e}; retried when the sweep is "
-                "resumed", float("nan"), {})
+    """The row of a run that the engine lost: ``worker_died`` or ``error``, with the named
+    exception (the long explanations of loky and dask cut to their facts)."""
+    text = _one_line(e)
+    if status == "worker_died":
+        import re
+
+        codes = re.search(r"exit codes of the workers are (\{.*?\})", text)
+        detail = f" (exit codes {codes.group(1)})" if codes else (
+            f" ({text[:160]})" if text and "TerminatedWorker" not in type(e).__name__ else "")
+        what = f"a worker process died while this run was in flight{detail}"
+    else:
+        what = f"the engine could not run it: {text[:300]}"
+    return _row(run, status, f"{type(e).__name__}: {what}; retried when the sweep is resumed",
+                float("nan"), {})
 
 
 def _store_row(store: Path, row: Mapping[str, Any], spec_hash: str) -> None:
@@ -594,7 +604,10 @@ def _connect(scheduler: Any) -> tuple[Any, bool]:
         return scheduler, False
     try:
         return Client(scheduler, timeout=f"{_SCHEDULER_TIMEOUT_S}s"), True
-    except (OSError, TimeoutError, ValueError, TypeError) as e:
+    except (ValueError, TypeError) as e:
+        raise ProblemError("scheduler", scheduler, f"is not a dask scheduler address "
+                           f"({_one_line(e)[:160]})", "e.g. tcp://host:8786") from None
+    except (OSError, TimeoutError) as e:
         raise ProblemError("scheduler", scheduler, f"no dask scheduler answered there within "
                            f"{_SCHEDULER_TIMEOUT_S} s ({type(e).__name__}: "
                            f"{_one_line(e)[:160]})", "start one with `dask scheduler`, or run "
@@ -653,6 +666,17 @@ def sweep(spec: SweepSpec, out: str | Path, *, scheduler: str | Any | None = Non
     _check_scheduler(scheduler)
     outdir = Path(out)
     record = _record(spec)
+    client, opened = _connect(scheduler)
+    try:
+        return _sweep(spec, runs, outdir, record, client, n_jobs, progress, report, overwrite)
+    finally:
+        if opened:
+            client.close()
+
+
+def _sweep(spec: SweepSpec, runs: list[dict[str, Any]], outdir: Path, record: dict[str, Any],
+           client: Any, n_jobs: int | None, progress: bool | None, report: bool,
+           overwrite: bool) -> pd.DataFrame:
     open_store(outdir, "sweep", record, overwrite=overwrite, allowed=_allowed(spec))
     store = outdir / _STORE
     try:
@@ -677,7 +701,6 @@ def sweep(spec: SweepSpec, out: str | Path, *, scheduler: str | Any | None = Non
     spec_data = {"formulation": spec.formulation, "impacts": spec.impacts,
                  "drop_first": spec.drop_first, "feedback": spec.feedback, "seed": spec.seed,
                  "build_options": dict(spec.build_options)}
-    client, opened = _connect(scheduler) if todo else (None, False)
     from .reproduce import _tty
 
     show = progress if progress is not None else _tty()
@@ -700,8 +723,6 @@ def sweep(spec: SweepSpec, out: str | Path, *, scheduler: str | Any | None = Non
     finally:
         if bar is not None:
             bar.close()
-        if opened:
-            client.close()
     df = _frame(rows, runs, columns)
     df.attrs.update(ran=len(todo), resumed=len(runs) - len(todo), damaged=len(damaged))
     write_csv(path, df)

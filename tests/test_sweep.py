@@ -1,12 +1,16 @@
-"""Sweeps: designs, seeds, streaming and resume, the dask engine, fitting to Table 3."""
+"""Sweeps: designs, seeds, streaming and resume, the store, the dask engine, fitting."""
+
+import sys
 
 import numpy as np
 import pandas as pd
 import pytest
 from click.testing import CliRunner
 
+from ocbounce import sweep as S
 from ocbounce.cli import main
 from ocbounce.errors import ProblemError
+from ocbounce.outputs import OutputWarning, verify_manifest
 from ocbounce.sweep import (
     SweepSpec,
     discrepancy,
@@ -40,15 +44,20 @@ def test_sweep_streams_rows_and_resumes_without_redoing(tmp_path):
     # more internal noise, more variable apex (the paper's n_vel effect)
     by = df.groupby("param_n_vel").sd_he_mm.mean()
     assert by[0.12] > by[0.04]
-    # interrupt: drop two finished rows, then resume
+    # interrupted before two runs were stored: their files are absent, runs.csv is cut
     full = pd.read_csv(tmp_path / "runs.csv")
-    full.iloc[:2].to_csv(tmp_path / "runs.csv", index=False)
-    again = sweep(spec, tmp_path, n_jobs=1, progress=False)
-    assert len(again) == 4 and set(again.run_id) == set(full.run_id)
+    for rid in full.run_id[:2]:
+        (tmp_path / "runs" / f"{rid}.json").unlink()
+    (tmp_path / "runs.csv").write_bytes((tmp_path / "runs.csv").read_bytes()[:-25])
+    with pytest.warns(OutputWarning, match="last line is cut"):
+        again = sweep(spec, tmp_path, n_jobs=1, progress=False)
+    assert again.attrs["ran"] == 2 and again.attrs["resumed"] == 2
+    assert len(again) == 4 and list(again.run_id) == list(full.run_id)
     a = full.set_index("run_id").sort_index()
     b = again.set_index("run_id").sort_index()
     np.testing.assert_allclose(a.sd_he_mm, b.sd_he_mm)  # same seeds: the same numbers
     assert (tmp_path / "report.md").is_file() and (tmp_path / "n_vel.png").is_file()
+    assert verify_manifest(tmp_path) == []
     # the same runs as an xarray grid: n_vel x gravity x replicate
     ds = to_xarray(tmp_path / "runs.csv")
     assert dict(ds.sizes) == {"n_vel": 2, "gravity": 1, "replicate": 2}
@@ -127,3 +136,325 @@ def test_cli_sweep_with_a_toml_config(tmp_path):
     bad.write_text("desgn = 'grid'\n[parameters]\nn_vel = [0.08]\n")
     r = CliRunner().invoke(main, ["sweep", str(bad), "--out", str(tmp_path / "b")])
     assert r.exit_code != 0 and "not fields of a sweep" in r.output
+
+
+# --------------------------------------------------------------------------------------------
+# The store: kill and resume, damage, changed specs, failures, validation (fast: the runs are
+# replaced by a stand-in that returns a row at once, in this process with n_jobs=1)
+# --------------------------------------------------------------------------------------------
+
+FAST = dict(parameters={"n_vel": [0.04, 0.08, 0.12]}, gravities=["g7"], replicates=2,
+            impacts=20)
+
+
+class StandIn:
+    """Replaces ``_execute``: records the runs it is given, returns a completed row whose
+    measures identify the run (its spawn key), errors for ``fail(run)``, and raises
+    ``interrupt`` (a kill) at call number ``interrupt_at``."""
+
+    def __init__(self, fail=None, interrupt_at=None, interrupt=KeyboardInterrupt):
+        self.calls: list[str] = []
+        self.fail, self.interrupt_at, self.interrupt = fail, interrupt_at, interrupt
+
+    def __call__(self, spec_data, run):
+        self.calls.append(run["run_id"])
+        if self.interrupt_at is not None and len(self.calls) == self.interrupt_at:
+            raise self.interrupt()
+        if self.fail is not None and self.fail(run):
+            return S._row(run, "error", "ValueError: no\nsuch luck", 0.01, {})
+        k = run["spawn_key"][0]
+        return S._row(run, "completed", "", 0.01,
+                      {m: 10.0 * k + i for i, m in enumerate(S.METRICS)})
+
+
+@pytest.fixture
+def stand_in(monkeypatch):
+    def install(**kw):
+        s = StandIn(**kw)
+        monkeypatch.setattr(S, "_execute", s)
+        return s
+    return install
+
+
+def _run(spec, out, **kw):
+    return sweep(spec, out, n_jobs=1, progress=False, report=False, **kw)
+
+
+def _csv_rows(path):
+    """The data lines of a runs.csv, each checked to have the header's number of fields."""
+    import csv
+
+    lines = path.read_text().splitlines()
+    header = next(csv.reader([lines[0]]))
+    for line in lines[1:]:
+        assert len(next(csv.reader([line]))) == len(header), line
+    return lines[1:]
+
+
+@pytest.mark.parametrize("kill", [KeyboardInterrupt, SystemExit])
+def test_a_killed_sweep_resumes_without_redoing_finished_runs(tmp_path, stand_in, kill):
+    spec = SweepSpec(**FAST)
+    first = stand_in(interrupt_at=4, interrupt=kill)
+    with pytest.raises(kill):
+        _run(spec, tmp_path)
+    assert len(list((tmp_path / "runs").glob("*.json"))) == 3  # the three that finished
+    assert len(_csv_rows(tmp_path / "runs.csv")) == 3  # streamed as they finished
+    again = stand_in()
+    df = _run(spec, tmp_path)
+    assert again.calls == first.calls[3:] + [r["run_id"] for r in runs_of(spec)[4:]]
+    assert len(df) == 6 and (df.status == "completed").all()
+    # the measures are those of each run's own spawn key: nothing was mixed up
+    np.testing.assert_array_equal(df.mean_he_mm, [10.0 * k for k in range(6)])
+    assert len(_csv_rows(tmp_path / "runs.csv")) == 6
+    third = stand_in()
+    _run(spec, tmp_path)
+    assert third.calls == []  # complete: nothing is redone
+
+
+def _cut_last_row(p):
+    p.write_bytes(p.read_bytes()[:-30])
+
+
+def _truncate_a_row(p):
+    lines = p.read_text().splitlines(keepends=True)
+    lines[2] = ",".join(lines[2].split(",")[:5]) + "\n"  # a complete line, fields missing
+    p.write_text("".join(lines))
+
+
+def _garble(p):
+    p.write_bytes(b"\xff\xfe\x00garbage\x00" * 10)
+
+
+@pytest.mark.parametrize("damage, found", [(_cut_last_row, "last line is cut"),
+                                           (_truncate_a_row, "line 3 has 5 of"),
+                                           (_garble, "not UTF-8")])
+def test_a_damaged_runs_csv_is_detected_and_rebuilt_from_the_store(tmp_path, stand_in,
+                                                                    damage, found):
+    spec = SweepSpec(**FAST)
+    stand_in()
+    good = _run(spec, tmp_path)
+    expected = (tmp_path / "runs.csv").read_text()
+    damage(tmp_path / "runs.csv")
+    if damage is not _garble:  # a reader drops the partial row, never glues or keeps it
+        with pytest.warns(OutputWarning, match="partial rows"):
+            part = S.read_runs(tmp_path)
+        assert len(part) == 5 and part.mean_he_mm.notna().all()
+    else:
+        with pytest.raises(S.OutputError, match="not UTF-8"):
+            S.read_runs(tmp_path)
+    again = stand_in()
+    with pytest.warns(OutputWarning, match=found):
+        df = _run(spec, tmp_path)
+    assert again.calls == []  # the store is intact: no run is redone
+    assert (tmp_path / "runs.csv").read_text() == expected
+    pd.testing.assert_frame_equal(df, good)
+
+
+def test_a_damaged_run_file_is_dropped_and_its_run_redone(tmp_path, stand_in):
+    spec = SweepSpec(**FAST)
+    stand_in()
+    _run(spec, tmp_path)
+    victim = runs_of(spec)[2]["run_id"]
+    p = tmp_path / "runs" / f"{victim}.json"
+    p.write_bytes(p.read_bytes()[:40])  # cut mid-file (a disk that lost the end)
+    again = stand_in()
+    with pytest.warns(OutputWarning, match="damaged run file"):
+        df = _run(spec, tmp_path)
+    assert again.calls == [victim] and (df.status == "completed").all()
+
+
+@pytest.mark.parametrize("change", [dict(impacts=21), dict(seed=1), dict(drop_first=5),
+                                    dict(feedback="open_loop"), dict(replicates=3),
+                                    dict(build_options={"signal_noise": 0.0}),
+                                    dict(parameters={"n_vel": [0.04, 0.08]}),
+                                    dict(gravities=["g6"])])
+def test_a_changed_spec_in_the_same_folder_is_refused(tmp_path, stand_in, change):
+    stand_in()
+    _run(SweepSpec(**FAST), tmp_path)
+    before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    calls = stand_in()
+    field = next(iter(change))
+    with pytest.raises(S.OutputError, match=f"differs in {field}.*--overwrite"):
+        _run(SweepSpec(**{**FAST, **change}), tmp_path)
+    assert calls.calls == []
+    assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before
+    df = _run(SweepSpec(**{**FAST, **change}), tmp_path, overwrite=True)  # replaced whole
+    assert len(calls.calls) == len(df) and set(df.run_id) == set(
+        p.stem for p in (tmp_path / "runs").glob("*.json"))
+
+
+def test_the_run_id_hashes_everything_that_determines_a_run():
+    base = runs_of(SweepSpec(**FAST))[0]["run_id"]
+    for change in (dict(impacts=21), dict(seed=1), dict(drop_first=5),
+                   dict(feedback="open_loop"), dict(build_options={"signal_noise": 0.0}),
+                   dict(parameters={"n_vel": [0.04, 0.09]}), dict(replicates=3)):
+        r0 = runs_of(SweepSpec(**{**FAST, **change}))[0]
+        assert r0["params"] == {"n_vel": 0.04} and r0["replicate"] == 0
+        if change != dict(replicates=3) and "parameters" not in change:
+            assert r0["run_id"] != base, change
+    # same parameters, gravity and replicate, but another spawn key: another run
+    other = runs_of(SweepSpec(**{**FAST, "parameters": {"n_vel": [0.08, 0.04, 0.12]}}))
+    moved = next(r for r in other if r["params"] == {"n_vel": 0.04} and r["replicate"] == 0)
+    assert moved["spawn_key"] != [0] and moved["run_id"] != base
+
+
+def test_a_folder_that_is_not_this_sweep_is_refused(tmp_path, stand_in):
+    calls = stand_in()
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "runs.csv").write_text("run_id,status\nabc,completed\n")
+    with pytest.raises(S.OutputError, match="not a sweep store.*--overwrite"):
+        _run(SweepSpec(**FAST), tmp_path / "old")
+    _run(SweepSpec(**FAST), tmp_path / "new")
+    (tmp_path / "new" / "notes.txt").write_text("mine")
+    with pytest.raises(S.OutputError, match="not this sweep's \\(notes.txt\\)"):
+        _run(SweepSpec(**FAST), tmp_path / "new")
+    assert len(calls.calls) == 6
+
+
+def test_errored_runs_are_retried_on_resume(tmp_path, stand_in):
+    spec = SweepSpec(**FAST)
+    bad = runs_of(spec)[1]["run_id"]
+    stand_in(fail=lambda r: r["run_id"] == bad)
+    df = _run(spec, tmp_path)
+    row = df.set_index("run_id").loc[bad]
+    assert row.status == "error" and row.message == "ValueError: no such luck"  # one line
+    again = stand_in()
+    df = _run(spec, tmp_path)
+    assert again.calls == [bad] and (df.status == "completed").all()
+
+
+def test_a_store_that_cannot_be_written_stops_the_sweep_and_keeps_what_was_stored(
+        tmp_path, stand_in, monkeypatch):
+    spec = SweepSpec(**FAST)
+    stand_in()
+    real = S.write_json
+    n = {"writes": 0}
+
+    def full_disk(path, obj, **kw):
+        n["writes"] += 1
+        if n["writes"] == 3:
+            raise S.OutputError(f"cannot write file {path}: No space left on device")
+        return real(path, obj, **kw)
+
+    monkeypatch.setattr(S, "write_json", full_disk)
+    with pytest.raises(S.OutputError, match="No space left.*2 runs stored so far are kept"):
+        _run(spec, tmp_path)
+    monkeypatch.setattr(S, "write_json", real)
+    assert len(list((tmp_path / "runs").glob("*.json"))) == 2
+    assert not list(tmp_path.rglob(".*tmp-*"))  # no partial file left
+    again = stand_in()
+    assert len(_run(spec, tmp_path)) == 6 and len(again.calls) == 4
+
+
+def test_a_sweep_in_which_every_run_fails_exits_not_successful(tmp_path):
+    from ocbounce.exitcodes import ExitCode
+
+    # real runs: a velocity noise this large loses the ball at once, at every replicate
+    cfg = tmp_path / "lost.toml"
+    cfg.write_text('gravities = ["g7"]\nreplicates = 2\nimpacts = 20\n'
+                   "[parameters]\nn_vel = [50.0]\n")
+    r = CliRunner().invoke(main, ["sweep", str(cfg), "--out", str(tmp_path / "o"), "-j", "1"])
+    assert r.exit_code == ExitCode.NOT_SUCCESSFUL, r.output
+    assert "2 runs (0 completed)" in r.output and "no run completed; first: run" in r.output
+    assert "ball_lost" in r.output
+
+
+def test_a_sweep_with_errored_runs_exits_not_successful_and_names_the_first(
+        tmp_path, stand_in):
+    from ocbounce.exitcodes import ExitCode
+
+    cfg = tmp_path / "s.toml"
+    cfg.write_text('gravities = ["g7"]\nreplicates = 2\nimpacts = 20\n'
+                   "[parameters]\nn_vel = [0.04, 0.08, 0.12]\n")
+    stand_in(fail=lambda r: True)
+    r = CliRunner().invoke(main, ["sweep", str(cfg), "--out", str(tmp_path / "o"), "-j", "1"])
+    assert r.exit_code == ExitCode.NOT_SUCCESSFUL, r.output
+    assert "6 runs (0 completed)" in r.output and "ValueError: no such luck" in r.output
+    stand_in()  # the errors are retried: now every run completes
+    r = CliRunner().invoke(main, ["sweep", str(cfg), "--out", str(tmp_path / "o"), "-j", "1"])
+    assert r.exit_code == 0 and "6 runs (6 completed); 6 run now, 0 already stored" in r.output
+
+
+@pytest.mark.parametrize("kw, name", [
+    (dict(parameters={"n_vel": [0.04, 0.08, 0.04]}), "parameters.n_vel"),
+    (dict(parameters={"n_vel": [0.04, float("nan")]}), "parameters.n_vel"),
+    (dict(parameters={"n_vel": [True]}), "parameters.n_vel"),
+    (dict(parameters={"n_vel": "0.04"}), "parameters.n_vel"),
+    (dict(parameters={"c": {"uniform": [2.0, 1.0]}}, design="random"), "parameters.c"),
+    (dict(parameters={"c": {"loguniform": [0.0, 1.0]}}, design="random"), "parameters.c"),
+    (dict(replicates=0), "replicates"), (dict(impacts=True), "impacts"),
+    (dict(seed=-1), "seed"), (dict(feedback="none"), "feedback"),
+    (dict(gravities=[]), "gravities")])
+def test_invalid_specs_are_refused_naming_the_field(kw, name):
+    with pytest.raises(ProblemError) as e:
+        SweepSpec(**{**FAST, **kw})
+    assert e.value.parameter == name
+
+
+@pytest.mark.parametrize("kw, name, says", [
+    (dict(parameters={"n_vell": [0.04]}), "parameters.n_vell", "not a parameter"),
+    (dict(parameters={"n_vel": [0.04, -1.0]}), "parameters.n_vel", ">= 0"),
+    (dict(parameters={"n_vel": [0.04], "gravity": [9.81]}), "parameters.gravity", "gravities"),
+    (dict(gravities=[-9.81]), "gravities", "> 0"),
+    (dict(gravities=["g7", 9.81]), "gravities", "distinct"),
+    (dict(gravities=["g9"]), "gravities", "g9"),
+    (dict(build_options={"n_vel": 0.1}), "parameters.n_vel", "fixed build option"),
+    (dict(build_options={"energy_cost": "nope"}), "build_options", "energy_cost")])
+def test_parameters_and_gravities_are_checked_before_the_first_run(tmp_path, stand_in, kw,
+                                                                   name, says):
+    calls = stand_in()
+    with pytest.raises(ProblemError, match=says) as e:
+        _run(SweepSpec(**{**FAST, **kw}), tmp_path / "o")
+    assert e.value.parameter == name
+    assert calls.calls == [] and not (tmp_path / "o").exists()
+
+
+def test_a_missing_or_unreachable_scheduler_is_one_named_line(tmp_path, monkeypatch):
+    import importlib.util
+
+    cfg = tmp_path / "s.toml"
+    cfg.write_text('gravities = ["g7"]\nimpacts = 20\n[parameters]\nn_vel = [0.04]\n')
+    pytest.importorskip("distributed")
+    monkeypatch.setattr(S, "_SCHEDULER_TIMEOUT_S", 1)
+    r = CliRunner().invoke(main, ["sweep", str(cfg), "--out", str(tmp_path / "a"),
+                                  "--scheduler", "tcp://127.0.0.1:1"])
+    assert r.exit_code != 0 and "Traceback" not in r.output
+    assert "scheduler='tcp://127.0.0.1:1'" in r.output and "no dask scheduler answered" in \
+        r.output and len(r.output.strip().splitlines()) == 1
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda n, *a: None if n == "distributed" else real(n, *a))
+    r = CliRunner().invoke(main, ["sweep", str(cfg), "--out", str(tmp_path / "b"),
+                                  "--scheduler", "tcp://127.0.0.1:1"])
+    assert r.exit_code != 0 and "needs dask.distributed" in r.output
+    assert len(r.output.strip().splitlines()) == 1 and not (tmp_path / "b").exists()
+
+
+@pytest.mark.slow
+def test_a_dead_worker_is_reported_for_its_runs_and_the_rest_go_on(tmp_path):
+    # ~8 s: two pools of loky workers start (each imports ocbounce and casadi)
+    import cloudpickle
+
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    spec = SweepSpec(**FAST)
+    runs = runs_of(spec)
+    rows = list(S._engine(runs, {}, None, 2, fn=_killer))
+    by = {r["run_id"]: r for r in rows}
+    assert set(by) == {r["run_id"] for r in runs}
+    died = [r for r in rows if r["status"] == "worker_died"]
+    assert by[runs[1]["run_id"]]["status"] == "worker_died"  # the run that killed its worker
+    assert 1 <= len(died) <= 2  # it, and the one other run in flight with it
+    assert all("TerminatedWorkerError" in r["message"] and "SIGKILL" in r["message"]
+               for r in died)
+    assert sum(r["status"] == "completed" for r in rows) == 6 - len(died)
+
+
+def _killer(spec_data, run):
+    import os
+    import signal
+    import time
+
+    if run["spawn_key"] == [1]:
+        os.kill(os.getpid(), signal.SIGKILL)
+    time.sleep(0.05)
+    return S._row(run, "completed", "", 0.0, {m: 1.0 for m in S.METRICS})
