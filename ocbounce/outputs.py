@@ -24,8 +24,9 @@ Guard
     same run again: it is replaced whole). Anything else (another run's files, a different
     spec, files no manifest lists, a folder written by an older version) is refused with
     :class:`~ocbounce.errors.OutputError` naming the folder; ``overwrite=True``
-    (``--overwrite``) replaces it whole. The current directory, its ancestors and the home
-    directory are never replaced.
+    (``--overwrite``) replaces it whole. The current directory, its ancestors, the home and
+    the root directory are never moved or replaced: a run is written into one of them only
+    when it is empty (file by file, the manifest last).
 Before the work
     The guard, the writability of the destination (a probe file is created and removed: a
     permission bit is not proof, e.g. for root or on a read-only mount) and the optional
@@ -405,8 +406,10 @@ def verify_manifest(folder: str | Path, *, complete: bool = True) -> list[str]:
 
 
 def _listing(folder: Path) -> list[str]:
-    return sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*")
-                  if not p.is_dir())
+    """The files under ``folder``, without the partial folders of runs in progress."""
+    return sorted(q for q in (p.relative_to(folder).as_posix() for p in folder.rglob("*")
+                              if not p.is_dir())
+                  if not (q.startswith(".") and _PARTIAL_MARK in q.split("/")[0]))
 
 
 def _some(names: Sequence[str], n: int = 4) -> str:
@@ -433,6 +436,12 @@ def _verdict(dest: Path, kind: str, spec: Mapping[str, Any], overwrite: bool) ->
     if not dest.is_dir():
         raise OutputError(f"output folder {dest} is a file, not a folder; choose another path")
     present = _listing(dest)
+    if _protected(dest):  # never moved away: written into only when empty
+        if present:
+            raise OutputError(f"output folder {dest} is the current, home or root directory "
+                              "(or a parent of the current one) and is not empty; choose a "
+                              "dedicated output folder")
+        return "in_place"
     if not present:
         return "new"
     doc = read_manifest(dest)
@@ -451,10 +460,6 @@ def _verdict(dest: Path, kind: str, spec: Mapping[str, Any], overwrite: bool) ->
         why = f"holds files that are not this run's ({_some(foreign)})"
     if not overwrite:
         raise _refusal(dest, why)
-    if _protected(dest):
-        raise OutputError(f"refusing to replace {dest} (the current, home or root directory, "
-                          "or a parent of the current one) even with overwrite; choose a "
-                          "dedicated output folder")
     return "replace"
 
 
@@ -525,14 +530,17 @@ class OutputFolder:
         for module, purpose, install in needs:
             require_module(module, purpose, install)
         self.verdict = _verdict(self.path, kind, self.spec, overwrite)
-        check_writable(self.path.parent if self.path.exists() else self.path)
+        check_writable(self.path.parent if self.path.exists() and self.verdict != "in_place"
+                       else self.path)
 
     @contextlib.contextmanager
     def write(self) -> Iterator[Stage]:
         """Yield a :class:`Stage`; when the block ends normally, write the manifest and move
         the stage into place (replacing the destination whole). On an exception the stage is
         removed and the destination is untouched; ``OSError`` becomes ``OutputError``."""
-        parent = self.path.parent
+        # beside the destination, so that it can be moved into place; inside it when the
+        # destination is the current (or home) directory, which is never moved
+        parent = self.path if self.verdict == "in_place" else self.path.parent
         try:
             parent.mkdir(parents=True, exist_ok=True)
             tmp = Path(tempfile.mkdtemp(prefix=f".{self.path.name}{_PARTIAL_MARK}", dir=parent))
@@ -558,9 +566,12 @@ class OutputFolder:
 
     def _commit(self, tmp: Path) -> None:
         try:  # the destination may have changed while the run was in progress
-            _verdict(self.path, self.kind, self.spec, self.overwrite)
+            verdict = _verdict(self.path, self.kind, self.spec, self.overwrite)
         except OutputError as e:
             raise OutputError(f"{e}; the finished run is kept in {tmp}") from None
+        if verdict == "in_place":
+            self._move_into(tmp)
+            return
         old = None
         try:
             if self.path.exists() or self.path.is_symlink():
@@ -575,6 +586,19 @@ class OutputFolder:
         _fsync_dir(self.path.parent)
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
+
+    def _move_into(self, tmp: Path) -> None:
+        """Move the files into the (empty) destination one by one, the manifest last: a
+        folder cut short holds no manifest, so the guard refuses to mix it with a later run."""
+        try:
+            names = sorted(p.name for p in tmp.iterdir() if p.name != MANIFEST) + [MANIFEST]
+            for name in names:
+                os.rename(tmp / name, self.path / name)
+            tmp.rmdir()
+        except OSError as e:
+            raise OutputError(f"cannot move the finished run into {self.path}: "
+                              f"{e.strerror or e}; what is left is in {tmp}") from None
+        _fsync_dir(self.path)
 
 
 # --------------------------------------------------------------------------------------------
