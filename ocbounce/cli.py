@@ -95,7 +95,7 @@ def solve_cmd(backend: str, gravity: str, params: tuple[str, ...], options: tupl
     """
     from formulations import ronsse2010
 
-    from .outputs import check_writable, write_csv
+    from .outputs import check_writable, make_folder, write_csv
 
     try:
         if trajectory is not None:
@@ -103,7 +103,7 @@ def solve_cmd(backend: str, gravity: str, params: tuple[str, ...], options: tupl
         problem = ronsse2010.build(gravity, **_key_values(params, "--param"))
         sol = solve(problem, backend, **_key_values(options, "--option"))
         if trajectory is not None:
-            write_csv(trajectory, sol.to_dataframe())
+            write_csv(make_folder(trajectory.parent) / trajectory.name, sol.to_dataframe())
     except (OcbounceError, TypeError) as e:
         raise click.ClickException(str(e)) from e
     if as_json:

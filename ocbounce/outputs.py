@@ -60,8 +60,8 @@ from .errors import OutputError
 
 __all__ = ["MANIFEST", "OutputWarning", "OutputFolder", "Stage", "atomic_path", "write_text",
            "write_bytes", "write_json", "write_csv", "write_figure", "append_line",
-           "check_writable", "require_module", "versions", "canonical", "file_hashes",
-           "write_manifest", "verify_manifest", "read_manifest", "open_store"]
+           "check_writable", "make_folder", "require_module", "versions", "canonical",
+           "file_hashes", "write_manifest", "verify_manifest", "read_manifest", "open_store"]
 
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "ocbounce-manifest/1"
@@ -250,6 +250,16 @@ def check_writable(path: str | Path) -> None:
     except OSError as e:
         raise OutputError(f"cannot write into {dest}: {e.strerror or e} (tried {base}); "
                           "choose a writable folder") from None
+
+
+def make_folder(path: str | Path) -> Path:
+    """Create ``path`` (and its parents) if needed; ``OSError`` becomes ``OutputError``."""
+    p = Path(path)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise _io_error("output folder", p, e) from None
+    return p
 
 
 def require_module(module: str, purpose: str, install: str) -> None:

@@ -458,3 +458,21 @@ def _killer(spec_data, run):
         os.kill(os.getpid(), signal.SIGKILL)
     time.sleep(0.05)
     return S._row(run, "completed", "", 0.0, {m: 1.0 for m in S.METRICS})
+
+
+def test_an_unwritable_sweep_folder_is_refused_before_the_first_run(tmp_path, stand_in,
+                                                                     monkeypatch):
+    calls = stand_in()
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    with pytest.raises(S.OutputError, match="is a file, not a folder"):
+        _run(SweepSpec(**FAST), blocker / "out")
+    import ocbounce.outputs as O
+
+    def read_only(*a, **kw):  # root ignores permission bits: make the probe fail
+        raise PermissionError(30, "Read-only file system")
+
+    monkeypatch.setattr(O.tempfile, "mkstemp", read_only)
+    with pytest.raises(S.OutputError, match="Read-only file system"):
+        _run(SweepSpec(**FAST), tmp_path / "out")
+    assert calls.calls == [] and not (tmp_path / "out").exists()
