@@ -107,6 +107,13 @@ def _is_real(x: Any) -> bool:
         x, (bool, np.bool_))
 
 
+def _is_list(x: Any) -> bool:
+    """A list, tuple or 1-D array (not a string)."""
+    if isinstance(x, np.ndarray):
+        return x.ndim == 1
+    return isinstance(x, Sequence) and not isinstance(x, (str, bytes))
+
+
 def _is_int(x: Any) -> bool:
     return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
 
@@ -179,8 +186,7 @@ class SweepSpec:
                                f"must exceed drop_first + 3 = {self.drop_first + 3}")
         if not (_is_int(self.seed) and self.seed >= 0):
             raise ProblemError("seed", self.seed, "must be an integer >= 0")
-        if isinstance(self.gravities, (str, bytes)) or not isinstance(
-                self.gravities, Sequence) or not len(self.gravities):
+        if not _is_list(self.gravities) or not len(self.gravities):
             raise ProblemError("gravities", self.gravities,
                                "must be a non-empty list of condition names or m/s^2")
         for g in self.gravities:
@@ -201,7 +207,7 @@ def _check_parameter(design: str, name: Any, values: Any) -> None:
         raise ProblemError("parameters", name, "must be named by non-empty strings")
     where = f"parameters.{name}"
     if design == "grid":
-        if isinstance(values, (str, bytes)) or not isinstance(values, Sequence) or not values:
+        if not _is_list(values) or not len(values):
             raise ProblemError(where, values, "must be a non-empty list of numbers (grid)")
         for v in values:
             if not (_is_real(v) and math.isfinite(v)):
@@ -688,13 +694,13 @@ def _sweep(spec: SweepSpec, runs: list[dict[str, Any]], outdir: Path, record: di
     rows, damaged = _load_store(store, runs, spec_hash, columns)
     if damaged:
         warnings.warn(f"{store}: {len(damaged)} damaged run file(s) dropped and their runs "
-                      f"redone ({_some(damaged)})", OutputWarning, stacklevel=2)
+                      f"redone ({_some(damaged)})", OutputWarning, stacklevel=3)
     path = outdir / "runs.csv"
     if path.exists():
         _, problems = _strict_csv(path, columns)
         if problems:
             warnings.warn(f"{path} was damaged ({'; '.join(problems)}); rebuilt from the "
-                          f"{len(rows)} runs in {store}", OutputWarning, stacklevel=2)
+                          f"{len(rows)} runs in {store}", OutputWarning, stacklevel=3)
     todo = [r for r in runs if r["run_id"] not in rows or rows[r["run_id"]]["status"] in RETRIED]
     redo = {r["run_id"] for r in todo}
     write_csv(path, _frame({k: v for k, v in rows.items() if k not in redo}, runs, columns))
