@@ -43,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from ocbounce import _validate as V
 from ocbounce import ball as ballmod
 from ocbounce.errors import ProblemError
 from ocbounce.problem import (
@@ -172,21 +173,30 @@ def _symbols() -> Symbols:
 
 
 def gravity_value(gravity: float | str) -> float:
-    """A gravity in m/s^2 from a number or a condition name (``"g1"`` .. ``"g7"``)."""
+    """A gravity in m/s^2 from a number or a condition name (``"g1"`` .. ``"g7"``).
+
+    Raises
+    ------
+    ProblemError
+        Unless ``gravity`` is a condition name or a finite number > 0 (a string is never read
+        as a number, and a bool is not a number).
+    """
     if isinstance(gravity, str):
         if gravity in GRAVITY_CONDITIONS:
             return GRAVITY_CONDITIONS[gravity]
-        try:
-            return float(gravity)
-        except ValueError:
-            raise ProblemError("gravity", gravity, "must be a number or one of "
-                               f"{', '.join(GRAVITY_CONDITIONS)}") from None
-    return float(gravity)
+        raise ProblemError("gravity", gravity, "must be a number (m/s^2) or one of "
+                           f"{', '.join(GRAVITY_CONDITIONS)}")
+    g = V.real("gravity", gravity)
+    V.gravity(g)
+    return g
 
 
 def w_rest(gravity: float, coefficient: float = 0.012) -> float:
     r"""Table 2's rest weight, :math:`w_{rest} = 0.012\sqrt{g_i}`."""
-    return coefficient * math.sqrt(gravity)
+    g = gravity_value(gravity)
+    c = V.real("coefficient", coefficient)
+    V.nonnegative("coefficient", c)
+    return V.finite_result(c * math.sqrt(g), {"gravity": g, "coefficient": c})
 
 
 def steady_state(gravity: float, drop: float = 0.6, restitution: float = 0.6,
@@ -199,11 +209,22 @@ def steady_state(gravity: float, drop: float = 0.6, restitution: float = 0.6,
         ``ball_position = target_apex - drop``, ``ball_velocity = sqrt(2 g drop)`` (Eq 2),
         ``racket_velocity`` from Eq 6 at steady state, ``period`` from Eq 5.
     """
-    b = target_apex - drop
-    v = math.sqrt(2.0 * gravity * drop)
-    rv = ballmod.desired_racket_velocity(b, -v, gravity, restitution, target_apex)
+    gravity = gravity_value(gravity)
+    drop = V.real("drop", drop)
+    V.positive("drop", drop)
+    restitution = V.real("restitution", restitution)
+    V.restitution(restitution)
+    target_apex = V.real("target_apex", target_apex)
+    names = dict(gravity=gravity, drop=drop, target_apex=target_apex)
+    b = V.finite_result(target_apex - drop, names)
+    v = V.finite_result(math.sqrt(2.0 * gravity * drop), names)
+    try:
+        rv = ballmod.desired_racket_velocity(b, -v, gravity, restitution, target_apex)
+        period = ballmod.steady_period(gravity, drop)
+    except ProblemError:  # an overflow, reported under this function's names
+        V.finite_result(math.inf, names)
     return dict(ball_position=b, ball_velocity=v, racket_position=b,
-                racket_velocity=float(rv), period=float(ballmod.steady_period(gravity, drop)))
+                racket_velocity=float(rv), period=float(period))
 
 
 def build(
@@ -245,41 +266,56 @@ def build(
     -------
     CycleProblem
     """
-    for name, value in (("energy_cost", energy_cost), ("rest_cost", rest_cost)):
+    for name, value in (("energy_cost", energy_cost), ("rest_cost", rest_cost),
+                        ("signal_noise_scaling", signal_noise_scaling),
+                        ("internal_noise_scale", internal_noise_scale),
+                        ("internal_noise_redraw", internal_noise_redraw)):
         allowed = OPTIONS[name][1]
-        if value not in allowed:
+        if not isinstance(value, str) or value not in allowed:
             raise ProblemError(name, value, f"must be one of {allowed}")
     known = {*PARAMETERS, *REQUIRED_PARAMETERS, "w_rest", "energy_weight_step",
-             "rest_weight_step"}
+             "rest_weight_step"} - {"gravity"}
     unknown = sorted(set(overrides) - known)
     if unknown:
         raise ProblemError("overrides", unknown, "are not parameters of ronsse2010",
                            f"known parameters: {', '.join(sorted(known))}")
+    overrides = {k: V.real(k, v) for k, v in overrides.items()}  # named, before any use
     g = gravity_value(gravity)
-    if not (isinstance(g, float) and math.isfinite(g) and g > 0):
-        raise ProblemError("gravity", gravity, "must be > 0 (m/s^2)")
+    default_drop = V.real("default_drop", default_drop)
+    if not default_drop > 0:
+        raise ProblemError("default_drop", default_drop, "must be > 0 (m below the target apex)")
+    if ball is not None:
+        ball = V.pair("ball", ball, 2)
+    if racket is not None:
+        racket = V.pair("racket", racket, 3)
     values: dict[str, float] = {k: p.value for k, p in PARAMETERS.items()}
     values["gravity"] = g
     values.update({k: v for k, v in overrides.items() if k in PARAMETERS})
-    ss = steady_state(g, default_drop, values["restitution"], values["target_apex"])
+    V.restitution(values["restitution"])
+    try:
+        ss = steady_state(g, default_drop, values["restitution"], values["target_apex"])
+    except ProblemError as e:  # steady_state names its drop "drop"
+        if e.parameter != "drop":
+            raise
+        raise ProblemError("default_drop", default_drop, e.requirement, e.hint) from None
     if ball is None and ss["ball_position"] < values["lowest_impact_height"]:
         raise ProblemError("default_drop", default_drop,
                            f"puts the default ball state below the ground (b = target_apex - "
                            f"default_drop = {ss['ball_position']:g} m)",
                            "pass ball=(position, velocity) or a default_drop below the "
                            "target apex")
+    given_ball = ball
     if ball is None:
         ball = (ss["ball_position"], ss["ball_velocity"])
     if racket is None:
         racket = (ball[0], ss["racket_velocity"], 0.0)
-    if len(ball) != 2:
-        raise ProblemError("ball", ball, "must be (position, velocity)")
-    if len(racket) != 3:
-        raise ProblemError("racket", racket, "must be (position, velocity, force)")
     values.update(ball_position=ball[0], ball_velocity=ball[1], racket_position=racket[0],
                   racket_velocity=racket[1], racket_force=racket[2])
     dt = values["paper_dt"]
-    values["w_rest"] = w_rest(g, values.pop("w_rest_coefficient"))
+    coefficient = values.pop("w_rest_coefficient")
+    if coefficient < 0:
+        raise ProblemError("w_rest_coefficient", coefficient, "must be >= 0")
+    values["w_rest"] = w_rest(g, coefficient)
     values["energy_weight_step"] = dt if energy_cost == "per_step" else 1.0
     values["rest_weight_step"] = dt if rest_cost == "per_step" else 1.0
     values.update(overrides)
@@ -299,11 +335,20 @@ def build(
                    internal_noise_scale=internal_noise_scale,
                    internal_noise_redraw=internal_noise_redraw, default_drop=default_drop)
     cond = next((c for c, v in GRAVITY_CONDITIONS.items() if np.isclose(v, g)), None)
-    return CycleProblem(
-        symbols=sym, parameters=values, cost_terms=terms, noise=noise,
-        impact_time_bounds=impact_time_bounds, units=units, options=options,
-        name=f"ronsse2010 {cond or f'g={g:g}'}",
-    )
+    try:
+        return CycleProblem(
+            symbols=sym, parameters=values, cost_terms=terms, noise=noise,
+            impact_time_bounds=impact_time_bounds, units=units, options=options,
+            name=f"ronsse2010 {cond or f'g={g:g}'}",
+        )
+    except ProblemError as e:
+        derived = not ({"ball_position", "ball_velocity"} & set(overrides)) and given_ball is None
+        if e.parameter != "ball state" or not derived:
+            raise
+        raise ProblemError(
+            "gravity", gravity, f"gives a default ball state (the steady state for "
+            f"default_drop={default_drop:g} m) that would {e.requirement}",
+            "pass ball=(position, velocity), or a gravity of physical size") from None
 
 
 def human_data():

@@ -1,13 +1,40 @@
-"""Small input checks shared by the physics and problem modules (internal)."""
+"""Small input checks shared by the physics, problem and formulation modules (internal).
+
+Every check takes the *name* of the parameter it checks, so that the
+:class:`~ocbounce.errors.ProblemError` it raises names the input the caller gave (not the
+argument of some helper deeper down). Scalars of the built-in types take a fast path of a few
+type and comparison tests; arrays and NumPy scalars go through NumPy.
+
+What counts as a number: a real ``int``/``float`` or a NumPy integer/floating scalar or
+array. ``bool`` (Python or NumPy) is never a number, and a string is never a number (the
+command line parses text before it calls the library).
+"""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
 from .errors import ProblemError
+
+__all__ = [
+    "is_symbolic",
+    "finite",
+    "positive",
+    "nonnegative",
+    "gravity",
+    "restitution",
+    "as_float",
+    "real",
+    "flag",
+    "pair",
+    "finite_result",
+]
+
+_FAST = (float, int, np.float64)  # exact types of the fast scalar path (bool is excluded)
 
 
 def is_symbolic(*values: Any) -> bool:
@@ -19,61 +46,165 @@ def is_symbolic(*values: Any) -> bool:
     return any(isinstance(v, (ca.SX, ca.MX)) for v in values)
 
 
+def _kind_error(name: str, value: Any) -> ProblemError:
+    if isinstance(value, (bool, np.bool_)):
+        return ProblemError(name, value, "must be a number, not a boolean")
+    if isinstance(value, (str, bytes)):
+        return ProblemError(name, value, "must be a number, not a string",
+                            "pass a float, e.g. 0.5 rather than '0.5'")
+    return ProblemError(name, value, "must be a real number")
+
+
+def _array(name: str, value: Any) -> np.ndarray:
+    """``value`` as a float array, refusing booleans, strings and other non-numbers."""
+    if isinstance(value, (bool, np.bool_, str, bytes)) or value is None:
+        raise _kind_error(name, value)
+    try:
+        arr = np.asarray(value)
+    except (TypeError, ValueError):  # ragged sequences
+        raise _kind_error(name, value) from None
+    if arr.dtype.kind not in "fiu":
+        raise _kind_error(name, value)
+    return arr.astype(float, copy=False)
+
+
 def finite(name: str, value: Any) -> None:
     """Raise :class:`ProblemError` unless ``value`` is a finite number (or array of them)."""
-    if type(value) is float or type(value) is int:  # fast path for scalars
+    t = type(value)
+    if t is float or t is int or t is np.float64:  # fast path for scalars
         if not math.isfinite(value):
             raise ProblemError(name, value, "must be a finite number")
         return
-    arr = np.asarray(value, dtype=float) if not isinstance(value, bool) else np.asarray(value)
-    if arr.dtype.kind not in "fiu" or not np.all(np.isfinite(arr)):
+    if not np.all(np.isfinite(_array(name, value))):
         raise ProblemError(name, value, "must be a finite number")
 
 
 def positive(name: str, value: Any) -> None:
-    finite(name, value)
-    if not np.all(np.asarray(value, dtype=float) > 0):
-        raise ProblemError(name, value, "must be > 0")
+    """A finite number (or array) > 0."""
+    t = type(value)
+    if t is float or t is int or t is np.float64:
+        if not (math.isfinite(value) and value > 0):
+            raise ProblemError(name, value, "must be a finite number > 0")
+        return
+    arr = _array(name, value)
+    if not np.all(np.isfinite(arr) & (arr > 0)):
+        raise ProblemError(name, value, "must be a finite number > 0")
 
 
 def nonnegative(name: str, value: Any) -> None:
-    finite(name, value)
-    if not np.all(np.asarray(value, dtype=float) >= 0):
-        raise ProblemError(name, value, "must be >= 0")
-
-
-def gravity(value: Any) -> None:
-    if type(value) is float or type(value) is int:
-        if not (math.isfinite(value) and value > 0):
-            raise ProblemError(
-                "gravity", value, "must be > 0 (m/s^2, acting downwards)",
-                "give the magnitude, e.g. 9.81; the sign convention is fixed by Eq 1",
-            )
+    """A finite number (or array) >= 0."""
+    t = type(value)
+    if t is float or t is int or t is np.float64:
+        if not (math.isfinite(value) and value >= 0):
+            raise ProblemError(name, value, "must be a finite number >= 0")
         return
-    finite("gravity", value)
-    if not np.all(np.asarray(value, dtype=float) > 0):
+    arr = _array(name, value)
+    if not np.all(np.isfinite(arr) & (arr >= 0)):
+        raise ProblemError(name, value, "must be a finite number >= 0")
+
+
+def gravity(value: Any, name: str = "gravity") -> None:
+    """Gravity: a finite magnitude > 0 (m/s^2)."""
+    t = type(value)
+    if t is float or t is int or t is np.float64:
+        ok = math.isfinite(value) and value > 0
+    else:
+        arr = _array(name, value)
+        ok = bool(np.all(np.isfinite(arr) & (arr > 0)))
+    if not ok:
         raise ProblemError(
-            "gravity", value, "must be > 0 (m/s^2, acting downwards)",
+            name, value, "must be a finite gravity > 0 (m/s^2, acting downwards)",
             "give the magnitude, e.g. 9.81; the sign convention is fixed by Eq 1",
         )
 
 
-def restitution(value: Any) -> None:
-    if type(value) is float or type(value) is int:
+def restitution(value: Any, name: str = "restitution") -> None:
+    """Coefficient of restitution in [0, 1] (Eq 3)."""
+    t = type(value)
+    if t is float or t is int or t is np.float64:
         if not (math.isfinite(value) and 0 <= value <= 1):
-            raise ProblemError("restitution", value, "must lie in [0, 1]")
+            raise ProblemError(name, value, "must lie in [0, 1]")
         return
-    finite("restitution", value)
-    v = np.asarray(value, dtype=float)
-    if not np.all((v >= 0) & (v <= 1)):
-        raise ProblemError("restitution", value, "must lie in [0, 1]")
+    v = _array(name, value)
+    if not np.all(np.isfinite(v) & (v >= 0) & (v <= 1)):
+        raise ProblemError(name, value, "must lie in [0, 1]")
+
+
+def real(name: str, value: Any, *, allow_inf: bool = False) -> float:
+    """``value`` as a Python float: a real scalar, not a bool or a string; finite unless
+    ``allow_inf`` (NaN is refused always)."""
+    t = type(value)
+    if t is float or t is int or t is np.float64:
+        out = float(value)
+    elif isinstance(value, (np.integer, np.floating)):
+        out = float(value)
+    elif isinstance(value, np.ndarray) and value.shape == () and value.dtype.kind in "fiu":
+        out = float(value)
+    else:
+        raise _kind_error(name, value)
+    if math.isnan(out) or (not allow_inf and math.isinf(out)):
+        raise ProblemError(name, value, "must be a finite number" if not allow_inf
+                           else "must be a number (not NaN)")
+    return out
 
 
 def as_float(name: str, value: Any) -> float:
-    try:
-        out = float(value)
-    except (TypeError, ValueError):
-        raise ProblemError(name, value, "must be a real number") from None
-    if not math.isfinite(out):
-        raise ProblemError(name, value, "must be a finite number")
-    return out
+    """A finite real scalar as a float (see :func:`real`)."""
+    return real(name, value)
+
+
+def flag(name: str, value: Any) -> bool:
+    """A real boolean (Python or NumPy); anything else is refused."""
+    if value is True or value is False:
+        return value
+    if isinstance(value, np.bool_):
+        return bool(value)
+    raise ProblemError(name, value, "must be True or False")
+
+
+def pair(name: str, value: Any, n: int = 2, *, allow_inf: bool = False) -> tuple[float, ...]:
+    """A sequence of ``n`` real numbers as a tuple of floats."""
+    if isinstance(value, (str, bytes)) or not isinstance(value, (Sequence, np.ndarray)):
+        raise ProblemError(name, value, f"must be a sequence of {n} numbers")
+    if len(value) != n:
+        raise ProblemError(name, value, f"must be a sequence of {n} numbers, not {len(value)}")
+    out = []
+    for v in value:
+        try:
+            out.append(real(name, v, allow_inf=allow_inf))
+        except ProblemError as e:
+            raise ProblemError(name, value, f"must hold {n} numbers: {e.requirement}") from None
+    return tuple(out)
+
+
+def finite_result(result: Any, inputs: dict[str, Any]) -> Any:
+    """Return ``result`` if every number in it is finite; else raise a :class:`ProblemError`
+    naming the input of largest magnitude (the one that made the computation overflow)."""
+    if type(result) is float:
+        if math.isfinite(result):
+            return result
+    elif isinstance(result, tuple):
+        for r in result:
+            finite_result(r, inputs)
+        return result
+    elif np.all(np.isfinite(result)):
+        return result
+    name, value = _extreme(inputs)
+    raise ProblemError(name, value, "is too large or too small in magnitude: the result "
+                       "overflows", "use values of physical size (SI units)")
+
+
+def _extreme(inputs: dict[str, Any]) -> tuple[str, Any]:
+    """The input farthest from 1 in orders of magnitude (zeros do not count)."""
+    def size(v: Any) -> float:
+        try:
+            a = np.abs(np.asarray(v, dtype=float)).ravel()
+        except (TypeError, ValueError):
+            return 0.0
+        a = a[a > 0]
+        if a.size == 0:
+            return 0.0
+        with np.errstate(all="ignore"):
+            return float(np.max(np.abs(np.log10(a))))
+
+    return max(inputs.items(), key=lambda kv: size(kv[1]))

@@ -11,6 +11,7 @@ validated; symbolic ones are not.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -48,15 +49,36 @@ def _sqrt(x: Any) -> Any:
     return np.sqrt(x)
 
 
-def _check(g: Any = None, restitution: Any = None, **finite: Any) -> None:
+def _check(g: Any = None, restitution: Any = None, **finite: Any) -> bool:
+    """Validate numeric inputs by the caller's parameter names; False if any is symbolic
+    (a CasADi expression: nothing is checked, nothing needs to be)."""
     if V.is_symbolic(g, restitution, *finite.values()):
-        return
+        return False
     if g is not None:
-        V.gravity(g)
+        V.gravity(g, "g")
     if restitution is not None:
         V.restitution(restitution)
     for name, value in finite.items():
         V.finite(name, value)
+    return True
+
+
+def _scalars(g: Any = None, restitution: Any = None, **values: Any) -> dict[str, float]:
+    """Validate scalar-only inputs and return them as floats, by name."""
+    out = {name: V.real(name, v) for name, v in values.items()}
+    if g is not None:
+        out["g"] = V.real("g", g)
+        V.gravity(out["g"], "g")
+    if restitution is not None:
+        out["restitution"] = V.real("restitution", restitution)
+        V.restitution(out["restitution"])
+    return out
+
+
+def _done(result: Any, **inputs: Any) -> Any:
+    """``result`` if every number in it is finite, else a ProblemError naming the input of
+    extreme magnitude that made it overflow."""
+    return V.finite_result(result, inputs)
 
 
 def flight(t: Any, position: Any, velocity: Any, g: Any) -> tuple[Any, Any]:
@@ -78,14 +100,23 @@ def flight(t: Any, position: Any, velocity: Any, g: Any) -> tuple[Any, Any]:
     (b, b_dot)
         Ball position and velocity at ``t``.
     """
-    _check(g=g, t=t, position=position, velocity=velocity)
+    if not _check(g=g, t=t, position=position, velocity=velocity):
+        return _flight(t, position, velocity, g)
+    with np.errstate(all="ignore"):
+        out = _flight(t, position, velocity, g)
+    return _done(out, t=t, position=position, velocity=velocity, g=g)
+
+
+def _flight(t: Any, position: Any, velocity: Any, g: Any) -> tuple[Any, Any]:
     return position + velocity * t - 0.5 * g * t * t, velocity - g * t
 
 
 def apex_time(velocity: Any, g: Any) -> Any:
     r"""Time from the impact to the apex, :math:`t_{apex} = \dot b_k / g` (text after Eq 1)."""
-    _check(g=g, velocity=velocity)
-    return velocity / g
+    if not _check(g=g, velocity=velocity):
+        return velocity / g
+    with np.errstate(all="ignore"):
+        return _done(velocity / g, velocity=velocity, g=g)
 
 
 def apex(position: Any, velocity: Any, g: Any) -> Any:
@@ -96,8 +127,11 @@ def apex(position: Any, velocity: Any, g: Any) -> Any:
     Valid for an upward velocity ``velocity >= 0``; for a ball already falling the highest point
     of the remaining flight is ``position`` itself, which this formula does not return.
     """
-    _check(g=g, position=position, velocity=velocity)
-    return position + velocity * velocity / (2.0 * g)
+    if not _check(g=g, position=position, velocity=velocity):
+        return position + velocity * velocity / (2.0 * g)
+    with np.errstate(all="ignore"):
+        out = position + velocity * velocity / (2.0 * g)
+    return _done(out, position=position, velocity=velocity, g=g)
 
 
 def impact(velocity_before: Any, racket_velocity: Any, restitution: Any) -> Any:
@@ -114,9 +148,12 @@ def impact(velocity_before: Any, racket_velocity: Any, restitution: Any) -> Any:
     restitution
         Coefficient of restitution :math:`\alpha \in [0, 1]`.
     """
-    _check(restitution=restitution, velocity_before=velocity_before,
-           racket_velocity=racket_velocity)
-    return -restitution * velocity_before + (1.0 + restitution) * racket_velocity
+    if not _check(restitution=restitution, velocity_before=velocity_before,
+                  racket_velocity=racket_velocity):
+        return -restitution * velocity_before + (1.0 + restitution) * racket_velocity
+    with np.errstate(all="ignore"):
+        out = -restitution * velocity_before + (1.0 + restitution) * racket_velocity
+    return _done(out, velocity_before=velocity_before, racket_velocity=racket_velocity)
 
 
 def period_from_velocity(velocity: Any, g: Any) -> Any:
@@ -124,8 +161,10 @@ def period_from_velocity(velocity: Any, g: Any) -> Any:
 
     .. math:: T = 2 \dot b^* / g
     """
-    _check(g=g, velocity=velocity)
-    return 2.0 * velocity / g
+    if not _check(g=g, velocity=velocity):
+        return 2.0 * velocity / g
+    with np.errstate(all="ignore"):
+        return _done(2.0 * velocity / g, velocity=velocity, g=g)
 
 
 def steady_period(g: Any, drop: Any) -> Any:
@@ -140,16 +179,19 @@ def steady_period(g: Any, drop: Any) -> Any:
     drop
         :math:`b^*_{apex} - b^*` (m, > 0).
     """
-    _check(g=g, drop=drop)
-    if not V.is_symbolic(drop):
-        V.positive("drop", drop)
-    return _sqrt(8.0 * drop / g)
+    if not _check(g=g, drop=drop):
+        return _sqrt(8.0 * drop / g)
+    V.positive("drop", drop)
+    with np.errstate(all="ignore"):
+        return _done(_sqrt(8.0 * drop / g), drop=drop, g=g)
 
 
 def steady_drop(g: Any, period: Any) -> Any:
     r"""Apex-to-impact drop implied by a steady period: Eq 5 solved for :math:`\Delta b`."""
-    _check(g=g, period=period)
-    return g * period * period / 8.0
+    if not _check(g=g, period=period):
+        return g * period * period / 8.0
+    with np.errstate(all="ignore"):
+        return _done(g * period * period / 8.0, period=period, g=g)
 
 
 def desired_racket_velocity(
@@ -169,15 +211,23 @@ def desired_racket_velocity(
     g, restitution, target_apex
         Gravity, coefficient of restitution, target apex height :math:`b^*_{apex}` (m).
     """
-    _check(g=g, restitution=restitution, position=position, velocity_before=velocity_before,
-           target_apex=target_apex)
-    if not V.is_symbolic(position, target_apex):
-        if np.any(np.asarray(position, dtype=float) > np.asarray(target_apex, dtype=float)):
-            raise ProblemError(
-                "target_apex", target_apex,
-                f"must be at or above the impact position {position!r}",
-                "the ball cannot be sent up to a target below the impact (Eq 6)",
-            )
+    if not _check(g=g, restitution=restitution, position=position,
+                  velocity_before=velocity_before, target_apex=target_apex):
+        return _eq6(position, velocity_before, g, restitution, target_apex)
+    if np.any(np.asarray(position, dtype=float) > np.asarray(target_apex, dtype=float)):
+        raise ProblemError(
+            "target_apex", target_apex,
+            f"must be at or above the impact position {position!r}",
+            "the ball cannot be sent up to a target below the impact (Eq 6)",
+        )
+    with np.errstate(all="ignore"):
+        out = _eq6(position, velocity_before, g, restitution, target_apex)
+    return _done(out, position=position, velocity_before=velocity_before, g=g,
+                 target_apex=target_apex)
+
+
+def _eq6(position: Any, velocity_before: Any, g: Any, restitution: Any,
+         target_apex: Any) -> Any:
     return (restitution * velocity_before + _sqrt(2.0 * g * (target_apex - position))) / (
         1.0 + restitution
     )
@@ -204,16 +254,22 @@ def impact_target(T: Any, position: Any, velocity: Any, g: Any, restitution: Any
     -------
     (r_des, r_dot_des)
     """
-    b, b_dot = flight(T, position, velocity, g)
-    if not V.is_symbolic(T, position, velocity, g, target_apex):
-        apex_ = np.asarray(target_apex, dtype=float)
-        if np.any(np.asarray(b) > apex_ + 1e-9 * (1.0 + np.abs(apex_))):
-            raise ProblemError("T", T, "gives an impact above the target apex",
-                               "use the admissible impact times (descending branch)")
-        b_eq6 = np.minimum(b, apex_)  # round-off at the admissible bound
-    else:
-        b_eq6 = b
-    return b, desired_racket_velocity(b_eq6, b_dot, g, restitution, target_apex)
+    if not _check(g=g, restitution=restitution, T=T, position=position, velocity=velocity,
+                  target_apex=target_apex):
+        b, b_dot = _flight(T, position, velocity, g)
+        return b, _eq6(b, b_dot, g, restitution, target_apex)
+    with np.errstate(all="ignore"):
+        b, b_dot = _flight(T, position, velocity, g)
+    _done((b, b_dot), T=T, position=position, velocity=velocity, g=g)
+    apex_ = np.asarray(target_apex, dtype=float)
+    if np.any(np.asarray(b) > apex_ + 1e-9 * (1.0 + np.abs(apex_))):
+        raise ProblemError("T", T, "gives an impact above the target apex",
+                           "use the admissible impact times (descending branch)")
+    b_eq6 = np.minimum(b, apex_)  # round-off at the admissible bound
+    with np.errstate(all="ignore"):
+        r_dot = _eq6(b_eq6, b_dot, g, restitution, target_apex)
+    return b, _done(r_dot, T=T, position=position, velocity=velocity, g=g,
+                    target_apex=target_apex)
 
 
 def vhe_gain_optimal(g: Any, restitution: Any, drop: Any) -> Any:
@@ -233,10 +289,12 @@ def vhe_gain_optimal(g: Any, restitution: Any, drop: Any) -> Any:
     float
         d(racket velocity at impact k+1) / d(HE in cycle k), in (m/s)/m = 1/s.
     """
-    _check(g=g, restitution=restitution, drop=drop)
-    if not V.is_symbolic(drop):
-        V.positive("drop", drop)
-    return -restitution / (2.0 * (1.0 + restitution)) * _sqrt(2.0 * g / drop)
+    if not _check(g=g, restitution=restitution, drop=drop):
+        return -restitution / (2.0 * (1.0 + restitution)) * _sqrt(2.0 * g / drop)
+    V.positive("drop", drop)
+    with np.errstate(all="ignore"):
+        out = -restitution / (2.0 * (1.0 + restitution)) * _sqrt(2.0 * g / drop)
+    return _done(out, drop=drop, g=g)
 
 
 def time_at_height(
@@ -261,14 +319,19 @@ def time_at_height(
         The time (s), or ``nan`` if the flight never reaches ``height`` on that branch
         (for ``"ascending"``, also when the root lies in the past).
     """
-    _check(g=g, position=position, velocity=velocity, height=height)
-    if branch not in ("descending", "ascending"):
-        raise ValueError(f"branch must be 'descending' or 'ascending', not {branch!r}")
+    x = _scalars(g=g, position=position, velocity=velocity, height=height)
+    position, velocity, g, height = x["position"], x["velocity"], x["g"], x["height"]
+    if not isinstance(branch, str) or branch not in ("descending", "ascending"):
+        raise ProblemError("branch", branch, "must be 'descending' or 'ascending'")
     disc = velocity * velocity + 2.0 * g * (position - height)
+    if not math.isfinite(disc):
+        _done(disc, **x)
     if disc < 0:
         return float("nan")
-    root = np.sqrt(disc)
+    root = math.sqrt(disc)
     t = (velocity + root) / g if branch == "descending" else (velocity - root) / g
+    if not math.isfinite(t):
+        _done(t, **x)
     return float(t) if t >= 0 else float("nan")
 
 
@@ -302,9 +365,12 @@ def impact_map(
     (phase, velocity)
         :math:`(\delta_{k+1}, v_{k+1})`.
     """
-    _check(g=g, restitution=restitution, phase=phase, velocity=velocity, period=period,
-           racket_velocity=racket_velocity, racket_acceleration=racket_acceleration)
-    T, rv, ra = period, racket_velocity, racket_acceleration
+    x = _scalars(g=g, restitution=restitution, phase=phase, velocity=velocity,
+                 period=period, racket_velocity=racket_velocity,
+                 racket_acceleration=racket_acceleration)
+    V.positive("period", x["period"])
+    g, restitution, phase, velocity = x["g"], x["restitution"], x["phase"], x["velocity"]
+    T, rv, ra = x["period"], x["racket_velocity"], x["racket_acceleration"]
 
     def r(d: float) -> float:
         return rv * d + 0.5 * ra * d * d
@@ -314,7 +380,12 @@ def impact_map(
     a2 = -0.5 * g - 0.5 * ra
     a1 = velocity - g * h - rv
     a0 = r(phase) + velocity * h - 0.5 * g * h * h
-    if abs(a2) < 1e-300:  # pragma: no cover - degenerate (g = -racket acceleration)
+    _done((a2, a1, a0), **x)
+    if abs(a2) < 1e-300:  # degenerate (g = -racket acceleration): the map is linear
+        if a1 == 0:
+            raise ProblemError("racket_acceleration", ra,
+                               "makes the impact map degenerate (equal to -g with no "
+                               "relative velocity)")
         roots = np.array([-a0 / a1])
     else:
         roots = np.roots([a2, a1, a0])
@@ -325,7 +396,7 @@ def impact_map(
     s = float(roots[np.argmin(np.abs(roots))])
     tau = T + s - phase
     v_next = -restitution * (velocity - g * tau) + (1.0 + restitution) * (rv + ra * s)
-    return s, float(v_next)
+    return _done((s, float(v_next)), **x)
 
 
 def impact_map_jacobian(racket_acceleration: float, g: float, restitution: float) -> NDArray:
@@ -341,11 +412,13 @@ def impact_map_jacobian(racket_acceleration: float, g: float, restitution: float
     with :math:`\det J = \alpha^2` and :math:`\operatorname{tr} J = 1 + \alpha^2 +
     (1+\alpha)^2\ddot r^*/g`; it does not depend on the period.
     """
-    _check(g=g, restitution=restitution, racket_acceleration=racket_acceleration)
-    a, ra = restitution, racket_acceleration
-    return np.array(
-        [[1.0, (1.0 + a) / g], [(1.0 + a) * ra, a * a + (1.0 + a) ** 2 * ra / g]]
-    )
+    x = _scalars(g=g, restitution=restitution, racket_acceleration=racket_acceleration)
+    a, ra, g = x["restitution"], x["racket_acceleration"], x["g"]
+    with np.errstate(all="ignore"):
+        J = np.array(
+            [[1.0, (1.0 + a) / g], [(1.0 + a) * ra, a * a + (1.0 + a) ** 2 * ra / g]]
+        )
+    return _done(J, **x)
 
 
 def passive_stability_bounds(g: float, restitution: float) -> tuple[float, float]:
@@ -360,9 +433,9 @@ def passive_stability_bounds(g: float, restitution: float) -> tuple[float, float
     (lower, upper)
         The open interval of stable racket accelerations (m/s^2).
     """
-    _check(g=g, restitution=restitution)
-    a = restitution
-    return -2.0 * g * (1.0 + a * a) / (1.0 + a) ** 2, 0.0
+    x = _scalars(g=g, restitution=restitution)
+    a = x["restitution"]
+    return _done((-2.0 * x["g"] * (1.0 + a * a) / (1.0 + a) ** 2, 0.0), **x)
 
 
 @dataclass(frozen=True)
@@ -410,10 +483,14 @@ def period_one_fixed_point(
     g, restitution
         Gravity and coefficient of restitution.
     """
-    _check(g=g, restitution=restitution, racket_acceleration=racket_acceleration)
-    V.positive("period", period)
+    x = _scalars(g=g, restitution=restitution, racket_acceleration=racket_acceleration,
+                 period=period)
+    V.positive("period", x["period"])
+    g, restitution, period = x["g"], x["restitution"], x["period"]
+    racket_acceleration = x["racket_acceleration"]
     v = float(g * period / 2.0)
     rv = v * (1.0 - restitution) / (1.0 + restitution)
+    _done((v, rv), **x)
     J = impact_map_jacobian(racket_acceleration, g, restitution)
     eig = np.linalg.eigvals(J)
     return PeriodOneFixedPoint(

@@ -11,6 +11,7 @@ from collections.abc import Mapping
 from types import ModuleType
 from typing import Any
 
+from . import _validate as V
 from .errors import ProblemError
 from .problem import CycleProblem
 
@@ -21,12 +22,21 @@ def load_formulation(formulation: str | ModuleType) -> ModuleType:
     """The formulation module: ``"ronsse2010"`` -> ``formulations.ronsse2010``; a module is
     returned as it is."""
     if not isinstance(formulation, str):
+        if not callable(getattr(formulation, "build", None)):
+            raise ProblemError("formulation", formulation,
+                               "must be a formulation name or a module with a build() function")
         return formulation
+    if not formulation.isidentifier():
+        raise ProblemError("formulation", formulation,
+                           "is not a module of the formulations package")
     try:
-        return importlib.import_module(f"formulations.{formulation}")
+        module = importlib.import_module(f"formulations.{formulation}")
     except ImportError:
         raise ProblemError("formulation", formulation,
                            "is not a module of the formulations package") from None
+    if not callable(getattr(module, "build", None)):
+        raise ProblemError("formulation", formulation, "has no build() function")
+    return module
 
 
 def trial_problem(formulation: str | ModuleType, build: Mapping[str, Any]) -> CycleProblem:
@@ -39,15 +49,18 @@ def trial_problem(formulation: str | ModuleType, build: Mapping[str, Any]) -> Cy
     changed.
     """
     form = load_formulation(formulation)
+    if not isinstance(build, Mapping) or not all(isinstance(k, str) for k in build):
+        raise ProblemError("build", build, "must be a mapping of option names to values")
     try:
         return form.build(**build)
     except ProblemError as e:
         if e.parameter != "default_drop" or "ball" in build or "default_drop" in build:
             raise
         defaults = {k: getattr(v, "value", v) for k, v in getattr(form, "PARAMETERS", {}).items()}
-        apex = float(build.get("target_apex", defaults.get("target_apex", float("nan"))))
-        floor = float(build.get("lowest_impact_height",
-                                defaults.get("lowest_impact_height", 0.0)))
+        apex = V.real("target_apex", build.get("target_apex", defaults.get("target_apex")))
+        floor = V.real("lowest_impact_height",
+                       build.get("lowest_impact_height",
+                                 defaults.get("lowest_impact_height", 0.0)))
         if not apex > floor:
             raise
         return form.build(**build, default_drop=0.5 * (apex - floor))

@@ -78,6 +78,38 @@ REQUIRED_PARAMETERS: dict[str, str] = {
 }
 
 _POSITIVE = ("gravity", "inertia", "time_constant")
+_STATE_AND_INPUT = ("r", "r_dot", "f", "u")
+
+
+class _NoSuchName(ProblemError, KeyError):
+    """A name (symbol, cost term) that the problem does not have; also a ``KeyError``."""
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return str(self.args[0]) if self.args else ""
+
+
+def _name(what: str, value: Any) -> str:
+    if not isinstance(value, str) or not value:
+        raise ProblemError(what, value, "must be a non-empty string")
+    return value
+
+
+def _symbols_arg(sym: Any) -> None:
+    if not isinstance(sym, Symbols):
+        raise ProblemError("sym", sym, "must be the problem's Symbols (problem.symbols)")
+
+
+def _scalar_expr(what: str, expr: Any) -> ca.SX:
+    """``expr`` as a scalar CasADi SX expression (a number is a constant expression)."""
+    if isinstance(expr, (bool, np.bool_, str, bytes)) or expr is None:
+        raise ProblemError(what, expr, "must be a scalar CasADi expression")
+    try:
+        out = ca.SX(expr)
+    except (TypeError, ValueError, NotImplementedError, RuntimeError):
+        raise ProblemError(what, expr, "must be a scalar CasADi expression") from None
+    if out.shape != (1, 1):
+        raise ProblemError(what, out.shape, "must be a scalar expression (1x1)")
+    return out
 _NONNEGATIVE = ("damping", "impact_damping_factor", "impact_duration", "signal_noise",
                 "n_pos", "n_vel")
 
@@ -152,10 +184,12 @@ class Symbols:
         for attr in ("r", "r_dot", "f", "u", "t", "T", "r_des", "r_dot_des"):
             if name == attr:
                 return getattr(self, attr)
-        raise KeyError(f"no symbol named {name!r}; parameters are {', '.join(self.names)}")
+        raise _NoSuchName("symbol", name,
+                          "names no symbol of the problem",
+                          f"states and input: r, r_dot, f, u; parameters: {', '.join(self.names)}")
 
-    def __contains__(self, name: str) -> bool:
-        return name in self._p
+    def __contains__(self, name: object) -> bool:
+        return isinstance(name, str) and name in self._p
 
     def ball(self) -> tuple[ca.SX, ca.SX]:
         """Ball position and velocity at time ``t`` of the cycle (Eq 1), symbolically."""
@@ -188,6 +222,25 @@ class CostTerm:
     expr: ca.SX
     weight: str | float | ca.SX = 1.0
     description: str = ""
+
+    def __post_init__(self) -> None:
+        _name("cost term name", self.name)
+        where = f"cost term {self.name!r}"
+        if self.kind not in ("terminal", "running"):
+            raise ProblemError(f"{where} kind", self.kind, "must be 'terminal' or 'running'")
+        object.__setattr__(self, "expr", _scalar_expr(f"{where} expr", self.expr))
+        w = self.weight
+        if isinstance(w, str):
+            _name(f"{where} weight", w)
+        elif isinstance(w, (ca.SX, ca.MX)):
+            _scalar_expr(f"{where} weight", w)
+        else:
+            w = V.real(f"{where} weight", w)
+            if w < 0:
+                raise ProblemError(f"{where} weight", w, "must be >= 0")
+            object.__setattr__(self, "weight", w)
+        if not isinstance(self.description, str):
+            raise ProblemError(f"{where} description", self.description, "must be a string")
 
     def weight_expr(self, sym: Symbols) -> ca.SX:
         """The weight as a CasADi expression in the parameters."""
@@ -234,6 +287,33 @@ class Constraint:
     end: float = 0.0
     description: str = ""
 
+    def __post_init__(self) -> None:
+        _name("constraint name", self.name)
+        where = f"constraint {self.name!r}"
+        object.__setattr__(self, "expr", _scalar_expr(f"{where} expr", self.expr))
+        lo = V.real(f"{where} lower", self.lower, allow_inf=True)
+        hi = V.real(f"{where} upper", self.upper, allow_inf=True)
+        if not lo <= hi:
+            raise ProblemError(f"{where} bounds", (lo, hi), "lower must not exceed upper")
+        if lo == math.inf or hi == -math.inf:
+            raise ProblemError(f"{where} bounds", (lo, hi), "can never hold")
+        object.__setattr__(self, "lower", lo)
+        object.__setattr__(self, "upper", hi)
+        if self.kind not in ("path", "terminal"):
+            raise ProblemError(f"{where} kind", self.kind, "must be 'path' or 'terminal'")
+        if not (isinstance(self.start, str) and self.start == "impact_phase"):
+            start = V.real(f"{where} start", self.start)
+            if start < 0:
+                raise ProblemError(f"{where} start", start,
+                                   "must be >= 0 (s after the last impact) or 'impact_phase'")
+            object.__setattr__(self, "start", start)
+        end = V.real(f"{where} end", self.end)
+        if end < 0:
+            raise ProblemError(f"{where} end", end, "must be >= 0 (s before the impact)")
+        object.__setattr__(self, "end", end)
+        if not isinstance(self.description, str):
+            raise ProblemError(f"{where} description", self.description, "must be a string")
+
 
 @dataclass(frozen=True)
 class NoiseReadings:
@@ -262,7 +342,7 @@ class NoiseReadings:
                            ("internal_noise_scale", ("std", "variance")),
                            ("internal_noise_redraw", ("step", "cycle"))):
             v = getattr(self, f)
-            if v not in allowed:
+            if not isinstance(v, str) or v not in allowed:
                 raise ProblemError(f, v, f"must be one of {allowed}")
 
     def internal_std(self, n_pos: float, n_vel: float) -> tuple[float, float]:
@@ -350,24 +430,56 @@ def no_early_contact(sym: Symbols, margin: float = 0.0, start: str | float = "im
         an instant), so the answer would depend on where a backend samples the constraint.
         Default 0 for ``margin = 0``.
     """
+    _symbols_arg(sym)
+    margin = V.real("margin", margin)
     V.nonnegative("margin", margin)
     if end is None:
         if margin > 0:
             raise ProblemError("end", end, "must be given (> 0) with a clearance margin > 0",
                                "e.g. end=0.03: the clearance holds until 30 ms before impact")
         end = 0.0
+    end = V.real("end", end)
     V.nonnegative("end", end)
+    if isinstance(start, str) and start == "impact_phase":
+        start_val: float | str = start
+    else:
+        start_val = V.real("start", start)
+        V.nonnegative("start", start_val)
+    _name("name", name)
     b, _ = sym.ball()
-    start_val = start if start == "impact_phase" else V.as_float("start", start)
     return Constraint(name, sym.r - b, upper=-margin, kind="path", start=start_val,
-                      end=float(end),
+                      end=end,
                       description=f"racket stays {margin:g} m below the ball until "
                                   f"{end:g} s before impact")
 
 
 def bound(sym: Symbols, variable: str, lower: float = -math.inf, upper: float = math.inf,
           name: str | None = None) -> Constraint:
-    """A bound on a state or input along the cycle, e.g. ``bound(sym, "f", -5, 5)``."""
+    """A bound on a state or input along the cycle, e.g. ``bound(sym, "f", -5, 5)``.
+
+    Parameters
+    ----------
+    sym
+        The problem's symbols.
+    variable
+        ``"r"``, ``"r_dot"``, ``"f"`` (the state of Eqs 8-9) or ``"u"`` (the input).
+    lower, upper
+        The bounds (``-inf``/``inf`` for one side); ``lower <= upper``.
+    name
+        Default ``"<variable>_bounds"``.
+    """
+    _symbols_arg(sym)
+    if not isinstance(variable, str) or variable not in _STATE_AND_INPUT:
+        raise ProblemError("variable", variable, f"must be one of {_STATE_AND_INPUT}")
+    lower = V.real("lower", lower, allow_inf=True)
+    upper = V.real("upper", upper, allow_inf=True)
+    if not lower <= upper:
+        raise ProblemError("lower", lower, f"must not exceed upper={upper!r}")
+    if lower == math.inf or upper == -math.inf:
+        raise ProblemError("lower" if lower == math.inf else "upper",
+                           lower if lower == math.inf else upper, "leaves no admissible value")
+    if name is not None:
+        _name("name", name)
     return Constraint(name or f"{variable}_bounds", sym[variable], lower=lower, upper=upper,
                       kind="path", description=f"{lower:g} <= {variable} <= {upper:g}")
 
@@ -383,17 +495,30 @@ def admissible_range(ball_position: float, ball_velocity: float, gravity: float,
     ProblemError
         If the range is empty.
     """
-    g, b0, v0 = gravity, ball_position, ball_velocity
-    lo = max(v0 / g, 0.0, min_time)
-    t_apex_target = ballmod.time_at_height(b0, v0, g, target_apex, "descending")
+    inputs = dict(ball_position=ball_position, ball_velocity=ball_velocity,
+                  target_apex=target_apex, lowest_impact_height=lowest_impact_height,
+                  min_time=min_time)
+    x = {k: V.real(k, v) for k, v in inputs.items()}
+    g = V.real("gravity", gravity)
+    V.gravity(g)
+    x["gravity"] = g
+    if bounds is not None:
+        bounds = V.pair("impact_time_bounds", bounds, allow_inf=True)
+    b0, v0 = x["ball_position"], x["ball_velocity"]
+    try:
+        lo = max(v0 / g, 0.0, x["min_time"])
+        t_apex_target = ballmod.time_at_height(b0, v0, g, x["target_apex"], "descending")
+        hi = ballmod.time_at_height(b0, v0, g, x["lowest_impact_height"], "descending")
+    except ProblemError:  # an overflow, reported under this function's names
+        V.finite_result(math.inf, x)
+    V.finite_result(lo, x)
     if not math.isnan(t_apex_target):
         lo = max(lo, t_apex_target)
-    hi = ballmod.time_at_height(b0, v0, g, lowest_impact_height, "descending")
     if math.isnan(hi):
         hi = 0.0
     if bounds is not None:
-        lo = max(lo, float(bounds[0]))
-        hi = min(hi, float(bounds[1]))
+        lo = max(lo, bounds[0])
+        hi = min(hi, bounds[1])
     if not hi > lo:
         raise ProblemError(
             "impact_time_bounds" if bounds else "ball state", bounds or (b0, v0),
@@ -460,12 +585,11 @@ class CycleProblem:
 
     # ---------------------------------------------------------------- construction
     def __post_init__(self) -> None:
+        self._validate_fields()
         params = {}
         for k, v in dict(self.parameters).items():
-            params[k] = V.as_float(k, v)
+            params[_name("parameter name", k)] = V.real(k, v)
         object.__setattr__(self, "parameters", params)
-        object.__setattr__(self, "cost_terms", tuple(self.cost_terms))
-        object.__setattr__(self, "constraints", tuple(self.constraints))
         missing = [k for k in self.symbols.names if k not in params]
         if missing:
             raise ProblemError("parameters", sorted(missing), "have no value",
@@ -483,7 +607,50 @@ class CycleProblem:
         self._validate_constraints()
         for phase in ("impact", "free"):
             self._check_free_symbols(f"plant ({phase} phase)", self.dynamics(phase), "running")
-        self.admissible_impact_times()  # raises if empty
+        self._check_scale()
+
+    def _check_scale(self) -> None:
+        """The admissible range is not empty and the target of Eq 6 is finite over it: values
+        so large or small that the ball flight overflows are named here, not in a backend."""
+        lo, hi = self.admissible_impact_times()  # raises if empty
+        p = self.parameters
+        names = ("gravity", "ball_position", "ball_velocity", "target_apex", "restitution")
+        try:
+            target = self.target_at(np.array([lo, hi]))
+        except ProblemError:
+            target = np.array([math.inf])
+        V.finite_result(target, {k: p[k] for k in names})
+
+    def _validate_fields(self) -> None:
+        """Types of the fields (the values are checked by :meth:`_validate_values`)."""
+        if not isinstance(self.symbols, Symbols):
+            raise ProblemError("symbols", self.symbols, "must be a Symbols instance")
+        if not isinstance(self.parameters, Mapping):
+            raise ProblemError("parameters", self.parameters,
+                               "must be a mapping of parameter names to numbers")
+        for f, cls in (("cost_terms", CostTerm), ("constraints", Constraint)):
+            items = getattr(self, f)
+            if isinstance(items, (str, bytes, Mapping)) or not isinstance(items, Iterable):
+                raise ProblemError(f, items, f"must be a sequence of {cls.__name__}")
+            items = tuple(items)
+            bad = [i for i in items if not isinstance(i, cls)]
+            if bad:
+                raise ProblemError(f, bad[0], f"must be a sequence of {cls.__name__}")
+            object.__setattr__(self, f, items)
+        if not isinstance(self.noise, NoiseReadings):
+            raise ProblemError("noise", self.noise, "must be a NoiseReadings instance")
+        if self.impact_time_bounds is not None:
+            object.__setattr__(self, "impact_time_bounds",
+                               V.pair("impact_time_bounds", self.impact_time_bounds,
+                                      allow_inf=True))
+        for f in ("units", "options"):
+            if not isinstance(getattr(self, f), Mapping):
+                raise ProblemError(f, getattr(self, f), "must be a mapping")
+        if not isinstance(self.name, str):
+            raise ProblemError("name", self.name, "must be a string")
+        if not callable(self.plant):
+            raise ProblemError("plant", self.plant,
+                               "must be a callable plant(symbols, phase) -> SX")
 
     def _validate_values(self) -> None:
         p = self.parameters
@@ -511,7 +678,10 @@ class CycleProblem:
                                f"{p['lowest_impact_height']} m)",
                                "the last impact cannot have happened below the ground")
         if self.impact_time_bounds is not None:
-            lo, hi = (V.as_float("impact_time_bounds", v) for v in self.impact_time_bounds)
+            lo, hi = self.impact_time_bounds
+            if lo < 0:
+                raise ProblemError("impact_time_bounds", self.impact_time_bounds,
+                                   "must not start before the last impact (lower >= 0)")
             if not lo < hi:
                 raise ProblemError("impact_time_bounds", self.impact_time_bounds,
                                    "must be an increasing pair (lower, upper)")
@@ -585,11 +755,25 @@ class CycleProblem:
         """Evaluate an expression with the parameters bound; ``values`` binds other symbols
         by name (``x``, ``u``, ``t``, ``T``, ``target``). Returns a float or an array."""
         s = self.symbols
+        unknown = sorted(set(values) - {"x", "u", "t", "T", "target"})
+        if unknown:
+            raise TypeError(f"evaluate() got unknown symbols {unknown}; "
+                            "use x, u, t, T, target")
+        expr = expr if isinstance(expr, ca.SX) else ca.SX(V.real("expr", expr))
         ins = [s.x, s.u, s.t, s.T, s.target, s.p]
-        f = ca.Function("eval", ins, [ca.SX(expr)], {"allow_free": True})
-        args = [values.get("x", np.zeros(3)), values.get("u", 0.0), values.get("t", 0.0),
-                values.get("T", 0.0), values.get("target", np.zeros(2)), self.p]
-        out = np.array(f(*args), dtype=float)
+        f = ca.Function("eval", ins, [expr], {"allow_free": True})
+        shapes = {"x": 3, "u": 1, "t": 1, "T": 1, "target": 2}
+        args = []
+        for k, n in shapes.items():
+            if k not in values:
+                args.append(np.zeros(n))
+                continue
+            V.finite(k, values[k])
+            v = np.asarray(values[k], dtype=float).reshape(-1)
+            if v.size != n:
+                raise ProblemError(k, values[k], f"must hold {n} number(s)")
+            args.append(v)
+        out = np.array(f(*args, self.p), dtype=float)
         return float(out.squeeze()) if out.size == 1 else out.squeeze()
 
     @property
@@ -668,8 +852,8 @@ class CycleProblem:
         for t in self.cost_terms:
             if t.name == name:
                 return t
-        raise KeyError(f"no cost term {name!r}; terms are "
-                       f"{', '.join(t.name for t in self.cost_terms)}")
+        raise _NoSuchName("cost term", name, "names no cost term of the problem",
+                          f"terms: {', '.join(t.name for t in self.cost_terms)}")
 
     def terms(self, kind: str) -> tuple[CostTerm, ...]:
         """The cost terms of one kind (``"terminal"`` or ``"running"``)."""
@@ -690,6 +874,8 @@ class CycleProblem:
 
     def with_cost_term(self, term: CostTerm, **parameters: float) -> CycleProblem:
         """A copy with ``term`` appended (``parameters`` adds the values it needs)."""
+        if not isinstance(term, CostTerm):
+            raise ProblemError("term", term, "must be a CostTerm")
         if any(t.name == term.name for t in self.cost_terms):
             raise ProblemError("cost term", term.name, "already exists",
                                "use with_weight() or without_cost_term() first")
@@ -710,6 +896,8 @@ class CycleProblem:
 
     def with_constraint(self, constraint: Constraint) -> CycleProblem:
         """A copy with ``constraint`` added."""
+        if not isinstance(constraint, Constraint):
+            raise ProblemError("constraint", constraint, "must be a Constraint")
         return self.replace(constraints=(*self.constraints, constraint))
 
     def with_impact_time_bounds(self, lower: float, upper: float) -> CycleProblem:
