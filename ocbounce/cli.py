@@ -1,9 +1,15 @@
-"""The ``ocbounce`` command line: thin commands over the public API."""
+"""The ``ocbounce`` command line: thin commands over the public API.
+
+Exit codes are those of :class:`ocbounce.exitcodes.ExitCode`; an input error prints one line
+(``Error: invalid NAME=VALUE: ...``) and no traceback.
+"""
 
 from __future__ import annotations
 
+import functools
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -11,14 +17,63 @@ import click
 
 from . import available_backends, registered_backends, solve
 from .backends import get_backend
-from .errors import OcbounceError
+from .errors import (
+    BackendNotFound,
+    BackendUnavailable,
+    OcbounceError,
+    OutputError,
+    ProblemError,
+    UnsupportedProblem,
+)
+from .exitcodes import ExitCode
+
+_INPUT_ERRORS = (ProblemError, BackendNotFound, BackendUnavailable, UnsupportedProblem,
+                 TypeError)
+
+
+class CommandError(click.ClickException):
+    """A one-line error with the exit code of its kind (see :class:`ExitCode`)."""
+
+    def __init__(self, message: str, code: ExitCode):
+        super().__init__(" ".join(message.split()))  # one line
+        self.exit_code = int(code)
+
+
+def _error(e: BaseException) -> CommandError:
+    """The command-line error for a library exception: input errors exit with
+    ``INVALID_INPUT``, output errors with ``OUTPUT``, anything else that the library raised
+    while working (a solver that failed) with ``NOT_SUCCESSFUL``."""
+    if isinstance(e, OutputError):
+        return CommandError(str(e), ExitCode.OUTPUT)
+    if isinstance(e, _INPUT_ERRORS):
+        return CommandError(str(e), ExitCode.INVALID_INPUT)
+    return CommandError(f"{type(e).__name__}: {e}", ExitCode.NOT_SUCCESSFUL)
+
+
+def _library_errors(command: Callable[..., Any]) -> Callable[..., Any]:
+    """Last resort at the command boundary: a library error raised anywhere in a command
+    (``OcbounceError``, or an ``ArithmeticError`` from a numerical step) becomes one line and
+    its exit code instead of a traceback."""
+
+    @functools.wraps(command)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return command(*args, **kwargs)
+        except click.ClickException:
+            raise
+        except (OcbounceError, ArithmeticError) as e:
+            raise _error(e) from e
+
+    return wrapper
 
 
 def _parse_value(text: str) -> Any:
-    low = text.lower()
-    if low in ("true", "false"):
-        return low == "true"
-    if low in ("none", "null"):
+    """A ``NAME=VALUE`` value: ``true``/``false`` (only these words) are booleans, ``none`` is
+    None, a comma-separated list is a tuple, an integer or float literal is a number; any
+    other text stays a string, for the library to accept or refuse by name."""
+    if text in ("true", "false"):
+        return text == "true"
+    if text.lower() in ("none", "null"):
         return None
     if "," in text:
         return tuple(_parse_value(t.strip()) for t in text.split(",") if t.strip())
@@ -32,13 +87,25 @@ def _parse_value(text: str) -> Any:
         return text
 
 
+def _gravity(text: str) -> float | str:
+    """``--gravity``: a condition name stays a name; a number literal becomes a float; other
+    text is passed on as it is (the formulation refuses it by name)."""
+    try:
+        return float(text)
+    except ValueError:
+        return text.strip()
+
+
 def _key_values(pairs: tuple[str, ...], what: str) -> dict[str, Any]:
     out = {}
     for item in pairs:
         if "=" not in item:
             raise click.BadParameter(f"expected NAME=VALUE, got {item!r}", param_hint=what)
         k, v = item.split("=", 1)
-        out[k.strip().replace("-", "_")] = _parse_value(v.strip())
+        key = k.strip().replace("-", "_")
+        if not key:
+            raise click.BadParameter(f"expected NAME=VALUE, got {item!r}", param_hint=what)
+        out[key] = _parse_value(v.strip())
     return out
 
 
@@ -79,6 +146,7 @@ def backends_cmd() -> None:
               help="Print one JSON object: backend, status, impact_time, cost, cost_terms.")
 @click.option("--trajectory", type=click.Path(dir_okay=False, path_type=Path),
               help="Also write the optimal trajectory (time, r, r_dot, f, u) to this CSV.")
+@_library_errors
 def solve_cmd(backend: str, gravity: str, params: tuple[str, ...], options: tuple[str, ...],
               as_json: bool, trajectory: Path | None) -> None:
     """Solve one cycle of the ball-bouncing problem and report T* and the cost.
@@ -90,10 +158,10 @@ def solve_cmd(backend: str, gravity: str, params: tuple[str, ...], options: tupl
     from formulations import ronsse2010
 
     try:
-        problem = ronsse2010.build(gravity, **_key_values(params, "--param"))
+        problem = ronsse2010.build(_gravity(gravity), **_key_values(params, "--param"))
         sol = solve(problem, backend, **_key_values(options, "--option"))
-    except (OcbounceError, TypeError) as e:
-        raise click.ClickException(str(e)) from e
+    except _INPUT_ERRORS as e:
+        raise _error(e) from e
     if trajectory is not None:
         sol.to_dataframe().to_csv(trajectory, index=False)
     if as_json:
@@ -110,7 +178,7 @@ def solve_cmd(backend: str, gravity: str, params: tuple[str, ...], options: tupl
             click.echo(f"  {k:22s} {v:.6e}")
         click.echo(f"setup/solve  {sol.setup_time * 1e3:.1f} ms / {sol.solve_time * 1e3:.1f} ms")
     if not sol.success:
-        sys.exit(2)
+        sys.exit(ExitCode.NOT_SUCCESSFUL)
 
 
 @main.command("compare")
@@ -123,13 +191,15 @@ def solve_cmd(backend: str, gravity: str, params: tuple[str, ...], options: tupl
 @click.option("--param", "-p", "params", multiple=True, metavar="NAME=VALUE",
               help="Override a formulation parameter (repeatable).")
 @click.option("--json", "as_json", is_flag=True, help="Print the agreement table as JSON.")
+@_library_errors
 def compare_cmd(gravity: str, backends: str | None, out: Path | None,
                 params: tuple[str, ...], as_json: bool) -> None:
     """Solve the cycle with several backends and check that they agree.
 
     Every pair is judged against tolerances that reflect its discretizations (see
-    ocbounce.comparison). Exits with status 1 when any pair disagrees or a backend fails.
-    The comparison uses the deterministic cycle (signal_noise = 0).
+    ocbounce.comparison). Exits with status 4 when a pair disagrees, 5 when fewer than two
+    backends succeeded (nothing was compared). The comparison uses the deterministic cycle
+    (signal_noise = 0).
     """
     from formulations import ronsse2010
 
@@ -137,15 +207,18 @@ def compare_cmd(gravity: str, backends: str | None, out: Path | None,
     from .reproduce import _conditions
 
     names = [b.strip() for b in backends.split(",")] if backends else None
-    conds = _conditions(gravity, ronsse2010.GRAVITY_CONDITIONS)
+    try:
+        conds = _conditions(gravity, ronsse2010.GRAVITY_CONDITIONS)
+    except ProblemError as e:
+        raise _error(e) from e
     results = []
     from tqdm.auto import tqdm
 
     for cname, g in tqdm(conds, desc="compare", disable=len(conds) < 2 or as_json):
         try:
             comp = compare(ronsse2010.build(g, **_key_values(params, "--param")), names)
-        except (OcbounceError, TypeError) as e:
-            raise click.ClickException(str(e)) from e
+        except _INPUT_ERRORS as e:
+            raise _error(e) from e
         results.append((cname, comp))
         if out is not None:
             write_report(comp, out, stem=f"report_{cname}" if len(conds) > 1 else "report")
@@ -171,8 +244,24 @@ def compare_cmd(gravity: str, backends: str | None, out: Path | None,
                 click.echo(f"  not run: {k}: {v}")
             for k, v in comp.failures.items():
                 click.echo(f"  failed: {k}: {v}")
-    if not all(c.ok for _, c in results):
-        sys.exit(1)
+    verdicts = [_verdict(c) for _, c in results]
+    if "disagree" in verdicts:
+        sys.exit(ExitCode.DISAGREEMENT)
+    if "inconclusive" in verdicts:
+        sys.exit(ExitCode.INCONCLUSIVE)
+
+
+def _verdict(comp: Any) -> str:
+    """``"agree"``, ``"disagree"`` or ``"inconclusive"`` for a Comparison (its ``verdict``,
+    or, for a Comparison without one, ``ok`` and the number of successful backends)."""
+    verdict = getattr(comp, "verdict", None)
+    if verdict is not None:
+        return str(verdict)
+    solutions = getattr(comp, "solutions", None) or {}
+    succeeded = {k for k, s in dict(solutions).items() if getattr(s, "success", False)}
+    if comp.ok:
+        return "agree" if len(succeeded) >= 2 or not solutions else "inconclusive"
+    return "disagree"
 
 
 @main.command("sweep")
@@ -182,6 +271,7 @@ def compare_cmd(gravity: str, backends: str | None, out: Path | None,
 @click.option("--scheduler", default=None, metavar="ADDRESS",
               help="Run on this dask.distributed scheduler (default: local processes).")
 @click.option("--jobs", "-j", default=None, type=int, help="Local worker processes.")
+@_library_errors
 def sweep_cmd(config: Path, out: Path, scheduler: str | None, jobs: int | None) -> None:
     """Run a parameter sweep described by CONFIG (TOML), streaming one row per run.
 
@@ -200,9 +290,21 @@ def sweep_cmd(config: Path, out: Path, scheduler: str | None, jobs: int | None) 
 
     try:
         spec = load_spec(config)
+    except (OcbounceError, TypeError, ValueError, AttributeError, KeyError) as e:
+        # a config that does not describe a sweep (e.g. parameters = "n_vel", not a table)
+        raise CommandError(f"invalid sweep config {config}: {e}", ExitCode.INVALID_INPUT) from e
+    try:
         df = sweep(spec, out, scheduler=scheduler, n_jobs=jobs)
-    except (OcbounceError, TypeError, ValueError) as e:
-        raise click.ClickException(str(e)) from e
+    except _INPUT_ERRORS as e:
+        raise _error(e) from e
+    except ImportError as e:  # dask.distributed is an optional dependency
+        raise CommandError(f"invalid --scheduler={scheduler!r}: needs dask.distributed "
+                           f"({e}); install ocbounce[dist]", ExitCode.INVALID_INPUT) from e
+    except OSError as e:
+        if scheduler is None or isinstance(e, OutputError):
+            raise
+        raise CommandError(f"invalid --scheduler={scheduler!r}: cannot connect ({e})",
+                           ExitCode.INVALID_INPUT) from e
     n_ok = int((df.status == "completed").sum()) if len(df) else 0
     click.echo(f"{len(df)} runs ({n_ok} completed); wrote {out / 'runs.csv'} and "
                f"{out / 'report.md'}")
@@ -216,16 +318,27 @@ def sweep_cmd(config: Path, out: Path, scheduler: str | None, jobs: int | None) 
 @click.option("--seeds", default="0,1,2", show_default=True, help="One fit per seed.")
 @click.option("--impacts", "-n", default=846, show_default=True, type=int)
 @click.option("--gravity", "-g", default="g1,g2,g3,g4,g5,g6,g7", show_default=True)
+@_library_errors
 def fit_cmd(out: Path, parameters: str, seeds: str, impacts: int, gravity: str) -> None:
     """Fit the free noise parameters to the human SDs of HE and T (Table 3)."""
+    from formulations import ronsse2010
+
     from .sweep import fit_noise
 
+    gravities = tuple(g.strip() for g in gravity.split(","))
+    for g in gravities:  # the fit compares with Table 3, which has these conditions only
+        if g not in ronsse2010.HUMAN_DATA:
+            raise _error(ProblemError("gravity", g, "must be a condition of Table 3: "
+                                      f"{', '.join(ronsse2010.HUMAN_DATA)}"))
+    try:
+        seed_list = tuple(int(s) for s in seeds.split(","))
+    except ValueError:
+        raise _error(ProblemError("seeds", seeds, "must be comma-separated integers")) from None
     try:
         res = fit_noise(tuple(p.strip() for p in parameters.split(",")),
-                        gravities=tuple(g.strip() for g in gravity.split(",")),
-                        seeds=tuple(int(s) for s in seeds.split(",")), impacts=impacts)
-    except (OcbounceError, TypeError, ValueError) as e:
-        raise click.ClickException(str(e)) from e
+                        gravities=gravities, seeds=seed_list, impacts=impacts)
+    except _INPUT_ERRORS as e:
+        raise _error(e) from e
     out.mkdir(parents=True, exist_ok=True)
     res.fits.to_csv(out / "fit.csv", index=False)
     res.table.to_csv(out / "fit_summary.csv", index=False)
@@ -249,6 +362,7 @@ def fit_cmd(out: Path, parameters: str, seeds: str, impacts: int, gravity: str) 
 @click.option("--table", type=click.Choice(["csv", "parquet"]), default="csv",
               show_default=True, help="Format of the impact table written to --out.")
 @click.option("--json", "as_json", is_flag=True, help="Print the metrics as JSON.")
+@_library_errors
 def simulate_cmd(gravity: str, impacts: int, seed: int, controller: str, feedback: str,
                  params: tuple[str, ...], out: Path | None, table: str, as_json: bool) -> None:
     """Simulate the two-layer controller bouncing the ball and report the paper's measures.
@@ -259,17 +373,17 @@ def simulate_cmd(gravity: str, impacts: int, seed: int, controller: str, feedbac
     from .simulation import simulate
 
     try:
-        tr = simulate("ronsse2010", gravity=gravity, impacts=impacts, seed=seed,
+        tr = simulate("ronsse2010", gravity=_gravity(gravity), impacts=impacts, seed=seed,
                       controller=controller, feedback=feedback,
                       **_key_values(params, "--param"))
-    except (OcbounceError, TypeError) as e:
-        raise click.ClickException(str(e)) from e
+    except _INPUT_ERRORS as e:
+        raise _error(e) from e
     m = tr.metrics() if len(tr.impacts) > 9 else {}
     if out is not None:
         try:
             tr.save(out, table=table)
         except OcbounceError as e:
-            raise click.ClickException(str(e)) from e
+            raise _error(e) from e
         (out / "metrics.json").write_text(json.dumps(m, indent=2))
     if as_json:
         click.echo(json.dumps({"status": tr.status, "message": tr.message, **m}))
@@ -280,7 +394,7 @@ def simulate_cmd(gravity: str, impacts: int, seed: int, controller: str, feedbac
         for k, v in m.items():
             click.echo(f"  {k:20s} {v:.4g}")
     if tr.status != "completed":
-        sys.exit(2)
+        sys.exit(ExitCode.NOT_SUCCESSFUL)
 
 
 @main.command("reproduce")
@@ -298,6 +412,7 @@ def simulate_cmd(gravity: str, impacts: int, seed: int, controller: str, feedbac
               help="Override a formulation parameter or option (repeatable).")
 @click.option("--figure-format", "figure_formats", default="png", show_default=True,
               help="Comma-separated figure formats: png, svg, pdf, eps (e.g. png,pdf).")
+@_library_errors
 def reproduce_cmd(out: Path, gravity: str, impacts: int, seed: int, jobs: int | None,
                   no_ablation: bool, params: tuple[str, ...], figure_formats: str) -> None:
     """Reproduce Table 3 and Figs 5-10 of Ronsse, Wei & Sternad (2010), beside the human data.
@@ -313,8 +428,8 @@ def reproduce_cmd(out: Path, gravity: str, impacts: int, seed: int, jobs: int | 
                         ablation=not no_ablation,
                         figure_formats=[f for f in figure_formats.split(",") if f],
                         **_key_values(params, "--param"))
-    except (OcbounceError, TypeError, ValueError) as e:
-        raise click.ClickException(str(e)) from e
+    except _INPUT_ERRORS as e:
+        raise _error(e) from e
     click.echo(rep.summary.to_string(index=False, float_format=lambda v: f"{v:.4g}"))
     click.echo("")
     for k, (ok, msg) in rep.checks.items():

@@ -372,7 +372,7 @@ def racket_dynamics(sym: Symbols, phase: Literal["impact", "free"]) -> ca.SX:
     if phase == "impact":
         gamma = gamma * sym["impact_damping_factor"]
     elif phase != "free":
-        raise ValueError(f"phase must be 'impact' or 'free', not {phase!r}")
+        raise ProblemError("phase", phase, "must be 'impact' or 'free'")
     return ca.vertcat(r_dot, (f - gamma * r_dot) / sym["inertia"], (u - f) / sym["time_constant"])
 
 
