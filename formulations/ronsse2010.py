@@ -301,9 +301,14 @@ def build(
     if ball is None and ss["ball_position"] < values["lowest_impact_height"]:
         raise ProblemError("default_drop", default_drop,
                            f"puts the default ball state below the ground (b = target_apex - "
-                           f"default_drop = {ss['ball_position']:g} m)",
+                           f"default_drop = {ss['ball_position']:g} m < lowest_impact_height="
+                           f"{values['lowest_impact_height']:g} m)",
                            "pass ball=(position, velocity) or a default_drop below the "
                            "target apex")
+    if ball is None and not ss["ball_position"] < values["target_apex"]:
+        raise ProblemError("default_drop", default_drop,
+                           f"is too small for target_apex={values['target_apex']:g} m: the "
+                           "default ball state would start at the apex")
     given_ball = ball
     if ball is None:
         ball = (ss["ball_position"], ss["ball_velocity"])
@@ -312,6 +317,8 @@ def build(
     values.update(ball_position=ball[0], ball_velocity=ball[1], racket_position=racket[0],
                   racket_velocity=racket[1], racket_force=racket[2])
     dt = values["paper_dt"]
+    if not dt > 0:
+        raise ProblemError("paper_dt", dt, "must be > 0 (s)")
     coefficient = values.pop("w_rest_coefficient")
     if coefficient < 0:
         raise ProblemError("w_rest_coefficient", coefficient, "must be >= 0")
@@ -348,7 +355,7 @@ def build(
         raise ProblemError(
             "gravity", gravity, f"gives a default ball state (the steady state for "
             f"default_drop={default_drop:g} m) that would {e.requirement}",
-            "pass ball=(position, velocity), or a gravity of physical size") from None
+            "pass ball=(position, velocity), or values of physical size") from None
 
 
 def human_data():

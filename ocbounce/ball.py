@@ -49,27 +49,37 @@ def _sqrt(x: Any) -> Any:
     return np.sqrt(x)
 
 
-def _check(g: Any = None, restitution: Any = None, **finite: Any) -> bool:
+_UNSET: Any = object()
+
+
+def _check(g: Any = _UNSET, restitution: Any = _UNSET, **finite: Any) -> bool:
     """Validate numeric inputs by the caller's parameter names; False if any is symbolic
-    (a CasADi expression: nothing is checked, nothing needs to be)."""
-    if V.is_symbolic(g, restitution, *finite.values()):
+    (a CasADi expression: nothing is checked, nothing needs to be). A number or a NumPy array
+    is accepted; a list or tuple is not (the arithmetic of Eq 1-6 is not defined on it)."""
+    given = {"g": g, "restitution": restitution, **finite}
+    given = {k: v for k, v in given.items() if v is not _UNSET}
+    if V.is_symbolic(*given.values()):
         return False
-    if g is not None:
+    for name, value in given.items():
+        if isinstance(value, (list, tuple)):
+            raise ProblemError(name, value, "must be a number or a NumPy array, not a "
+                               f"{type(value).__name__}")
+    if g is not _UNSET:
         V.gravity(g, "g")
-    if restitution is not None:
+    if restitution is not _UNSET:
         V.restitution(restitution)
     for name, value in finite.items():
         V.finite(name, value)
     return True
 
 
-def _scalars(g: Any = None, restitution: Any = None, **values: Any) -> dict[str, float]:
+def _scalars(g: Any = _UNSET, restitution: Any = _UNSET, **values: Any) -> dict[str, float]:
     """Validate scalar-only inputs and return them as floats, by name."""
     out = {name: V.real(name, v) for name, v in values.items()}
-    if g is not None:
+    if g is not _UNSET:
         out["g"] = V.real("g", g)
         V.gravity(out["g"], "g")
-    if restitution is not None:
+    if restitution is not _UNSET:
         out["restitution"] = V.real("restitution", restitution)
         V.restitution(out["restitution"])
     return out
@@ -263,7 +273,8 @@ def impact_target(T: Any, position: Any, velocity: Any, g: Any, restitution: Any
     _done((b, b_dot), T=T, position=position, velocity=velocity, g=g)
     apex_ = np.asarray(target_apex, dtype=float)
     if np.any(np.asarray(b) > apex_ + 1e-9 * (1.0 + np.abs(apex_))):
-        raise ProblemError("T", T, "gives an impact above the target apex",
+        raise ProblemError("T", T, f"gives an impact above target_apex={target_apex!r} "
+                           f"(ball flight from position={position!r}, velocity={velocity!r})",
                            "use the admissible impact times (descending branch)")
     b_eq6 = np.minimum(b, apex_)  # round-off at the admissible bound
     with np.errstate(all="ignore"):
@@ -392,7 +403,10 @@ def impact_map(
     roots = roots[np.isreal(roots)].real
     roots = roots[T + roots - phase > 0]
     if roots.size == 0:
-        raise ProblemError("velocity", velocity, "the ball never returns to the racket")
+        raise ProblemError("velocity", velocity,
+                           f"the ball never returns to the racket (phase={phase!r}, "
+                           f"period={T!r}, g={g!r}, racket_velocity={rv!r}, "
+                           f"racket_acceleration={ra!r})")
     s = float(roots[np.argmin(np.abs(roots))])
     tau = T + s - phase
     v_next = -restitution * (velocity - g * tau) + (1.0 + restitution) * (rv + ra * s)

@@ -520,10 +520,11 @@ def admissible_range(ball_position: float, ball_velocity: float, gravity: float,
         lo = max(lo, bounds[0])
         hi = min(hi, bounds[1])
     if not hi > lo:
+        given = ", ".join(f"{k}={v:g}" for k, v in x.items())
         raise ProblemError(
             "impact_time_bounds" if bounds else "ball state", bounds or (b0, v0),
             f"leave no admissible impact time (descending branch gives [{lo:.4g}, "
-            f"{hi:.4g}] s)",
+            f"{hi:.4g}] s with {given})",
             "check the ball state, lowest_impact_height and impact_time_bounds",
         )
     return float(lo), float(hi)
@@ -718,7 +719,14 @@ class CycleProblem:
             self._check_free_symbols(f"cost term {term.name!r}", expr, "running")
             w = self.evaluate(term.weight_expr(self.symbols))
             if not (np.isfinite(w) and w >= 0):
-                raise ProblemError(f"weight of cost term {term.name!r}", w, "must be >= 0")
+                if isinstance(term.weight, str):
+                    raise ProblemError(term.weight, self.parameters[term.weight],
+                                       f"must be >= 0 (weight of cost term {term.name!r})")
+                used = [v.name() for v in ca.symvar(term.weight_expr(self.symbols))]
+                values = ", ".join(f"{k}={self.parameters[k]!r}" for k in used
+                                   if k in self.parameters)
+                raise ProblemError(f"weight of cost term {term.name!r}", w,
+                                   f"must be a finite number >= 0 (from {values})")
 
     def _validate_constraints(self) -> None:
         names = [c.name for c in self.constraints]
@@ -790,6 +798,7 @@ class CycleProblem:
     def ball_at(self, t: Any) -> tuple[NDArray, NDArray]:
         """Ball position and velocity at times ``t`` after the last impact (Eq 1)."""
         p = self.parameters
+        V.finite("t", t)
         b, bd = ballmod.flight(np.asarray(t, dtype=float), p["ball_position"],
                                p["ball_velocity"], p["gravity"])
         return b, bd
@@ -800,6 +809,7 @@ class CycleProblem:
         Returns an array of shape ``(2,)`` for scalar ``T`` or ``(2, len(T))``.
         """
         p = self.parameters
+        V.finite("T", T)
         b, rd = ballmod.impact_target(np.asarray(T, dtype=float), p["ball_position"],
                                       p["ball_velocity"], p["gravity"], p["restitution"],
                                       p["target_apex"])
@@ -819,9 +829,14 @@ class CycleProblem:
             If the range is empty.
         """
         p = self.parameters
-        return admissible_range(p["ball_position"], p["ball_velocity"], p["gravity"],
-                                p["target_apex"], p["lowest_impact_height"],
-                                p["impact_duration"], self.impact_time_bounds)
+        try:
+            return admissible_range(p["ball_position"], p["ball_velocity"], p["gravity"],
+                                    p["target_apex"], p["lowest_impact_height"],
+                                    p["impact_duration"], self.impact_time_bounds)
+        except ProblemError as e:  # the range's min_time is this problem's impact_duration
+            raise ProblemError(e.parameter, e.value,
+                               e.requirement.replace("min_time", "impact_duration"),
+                               e.hint) from None
 
     # ---------------------------------------------------------------- symbolic access
     def dynamics(self, phase: Literal["impact", "free"]) -> ca.SX:

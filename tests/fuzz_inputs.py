@@ -292,7 +292,10 @@ def judge_solution(sol: Any) -> tuple[str, str]:
 def judge_trial(tr: Any) -> tuple[str, str]:
     if tr.status != "completed":
         return ("failed_status", tr.status) if tr.message else ("no_message", tr.status)
-    if all_finite(tr.impacts):
+    impacts = tr.impacts.copy()
+    if len(impacts) and "period" in impacts:  # the first impact has no period: NaN by design
+        impacts = impacts.iloc[1:]
+    if all_finite(impacts):
         return "finite_success", ""
     return "nan_success", f"completed with non-finite impacts: {tr.impacts.head(3)}"
 
@@ -308,11 +311,17 @@ def judge_comparison(comp: Any) -> tuple[str, str]:
     return "nan_success", "agree with a non-finite solution"
 
 
-def judge_spec(spec: Any) -> tuple[str, str]:
+def judge_runs(runs: Any) -> tuple[str, str]:
+    """The runs of a sweep design: every parameter value and gravity must be finite."""
+    return judge_value([dict(r) for r in runs][:50])
+
+
+def spec_runs(make_spec: Callable[[], Any]) -> Any:
+    """A sweep design's runs: the spec is validated when made and when its runs are laid
+    out (before any simulation)."""
     from ocbounce.sweep import runs_of
 
-    runs = runs_of(spec)
-    return judge_value([r.get("params", r) for r in runs][:50])
+    return runs_of(make_spec())
 
 
 # ------------------------------------------------------------------------------------------
@@ -424,7 +433,7 @@ def build_case(draw: st.DrawFn) -> Case:
     unknown = False
     if draw(st.integers(0, 19)) == 0:
         kw["n_vell"] = 0.1
-        names, unknown = ("n_vell",), True
+        names, unknown = (*names, "n_vell"), True
     return Case("build", names, lambda: R.build(**kw), judge_problem, _label(kw, names),
                 unknown)
 
@@ -641,10 +650,11 @@ def spec_case(draw: st.DrawFn) -> Case:
                 with tempfile.TemporaryDirectory() as d:
                     f = Path(d) / "spec.toml"
                     f.write_text(toml)
-                    return load_spec(f)
+                    return spec_runs(lambda: load_spec(f))
 
-            return Case("load_spec", names, call_toml, judge_spec, _label(kw, names), u)
-    return Case("SweepSpec", names, lambda: SweepSpec(**kw), judge_spec, _label(kw, names), u)
+            return Case("load_spec", names, call_toml, judge_runs, _label(kw, names), u)
+    return Case("SweepSpec", names, lambda: spec_runs(lambda: SweepSpec(**kw)), judge_runs,
+                _label(kw, names), u)
 
 
 def _toml(kw: Mapping[str, Any]) -> str | None:

@@ -1,0 +1,134 @@
+"""Bad-input property test over the public API (strategies and the rule: tests/fuzz_inputs.py).
+
+Every generated call — invalid and extreme values (NaN, +-inf, 0, negative, 1e300, 1e-300,
+bools, NumPy bools, strings, None, lists, unknown keywords) given to build, CycleProblem and
+its helpers, ocbounce.ball, solve with every backend and its options, simulate, compare,
+sweep specs and the command line — must raise a library error naming the input, return a
+failed status that says why, or return a success whose numbers are all finite, within a
+per-call deadline. The examples are derandomized, so every run tries the same inputs and the
+counts printed are reproducible.
+
+* ``test_bad_inputs_fast``: the physics, formulation and problem layers, 150 examples (~1 s),
+  in the default run.
+* ``test_bad_inputs_whole_api``: every family, 1,200 examples (about 15-25 min); marked
+  ``slow`` and run only when asked for: ``python -m pytest tests/test_fuzz.py -m slow -s``.
+  It fails while the cases of ``KNOWN_LEAKS`` (and their kind) are unfixed.
+* ``test_known_leak``: one call per known leak in the solver, simulation, comparison and sweep
+  layers, each ``xfail(strict=True)``: a fixed leak turns into XPASS, which fails the run —
+  then delete its entry here.
+
+``python benchmarks/fuzz_report.py`` prints the same table of counts.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import fuzz_inputs as F
+import pytest
+
+import ocbounce
+
+FAST_EXAMPLES = 150
+SLOW_EXAMPLES = 1200
+
+
+def _wanted_slow(config: pytest.Config) -> bool:
+    return "slow" in (config.getoption("markexpr") or "") or \
+        os.environ.get("OCBOUNCE_SLOW") == "1"
+
+
+def _check(c: F.Collector, expected: int) -> None:
+    print("\n" + c.report())
+    assert len(c.outcomes) >= expected * 0.95, f"only {len(c.outcomes)} examples ran"
+    assert not c.faults, f"{len(c.faults)} faulty outcomes:\n{c.report()}"
+
+
+def test_bad_inputs_fast():
+    c = F.run_fuzz(FAST_EXAMPLES, F.FAST_FAMILIES)
+    # the premise: the strategies reach every outcome the rule allows, so it can fail
+    kinds = c.counts()
+    assert kinds["clear_error"] > 0.3 * FAST_EXAMPLES and kinds["finite_success"] > 10
+    _check(c, FAST_EXAMPLES)
+
+
+@pytest.mark.slow
+def test_bad_inputs_whole_api(request):
+    if not _wanted_slow(request.config):
+        pytest.skip("slow: run with -m slow (or OCBOUNCE_SLOW=1)")
+    F.warm_up()
+    c = F.run_fuzz(SLOW_EXAMPLES)
+    assert {o.target.split()[0] for o in c.outcomes} >= {
+        "build", "solve", "simulate", "compare", "cli", "SweepSpec", "ball.apex"}
+    _check(c, SLOW_EXAMPLES)
+
+
+def test_the_rule_counts_what_it_must():
+    """The classifier itself: each kind of outcome is recognised (the test can fail)."""
+    def case(call, judge=F.judge_value, names=("x",), unknown=False):
+        return F.run_case(F.Case("t", names, call, judge, "", unknown), 2.0).kind
+
+    def raise_(e):
+        raise e
+
+    assert case(lambda: raise_(ocbounce.ProblemError("x", 1, "bad"))) == "clear_error"
+    assert case(lambda: raise_(ocbounce.ProblemError("y", 1, "bad"))) == "wrong_name"
+    assert case(lambda: raise_(ValueError("x"))) == "leak"
+    assert case(lambda: raise_(TypeError("x"))) == "leak"
+    assert case(lambda: raise_(TypeError("unknown x")), unknown=True) == "clear_error"
+    assert case(lambda: (1.0, math.nan)) == "nan_success"
+    assert case(lambda: {"a": [1.0, 2.0]}) == "finite_success"
+    assert case(lambda: __import__("time").sleep(5)) == "hang"
+    sol = ocbounce.solve(F.base_problem(), "lqg")
+    assert case(lambda: sol, F.judge_solution) == "finite_success"
+    bad = sol.__class__(**{**sol.__dict__, "cost": math.nan})
+    assert case(lambda: bad, F.judge_solution) == "nan_success"
+
+
+def _problem():
+    return F.base_problem()
+
+
+#: (label, call, names the error must mention) of leaks in files other than the physics,
+#: problem, formulation and command-line modules; listed in /work/notes/leaks.md.
+KNOWN_LEAKS = [
+    ("SweepSpec(parameters='n_vel') AttributeError",
+     lambda: F.spec_runs(lambda: __import__("ocbounce.sweep").sweep.SweepSpec(
+         parameters="n_vel")), ("parameters",)),
+    ("simulate(controller=0.05) TypeError not naming controller",
+     lambda: ocbounce.simulate("ronsse2010", gravity="g7", impacts=3, controller=0.05),
+     ("controller",)),
+    ("simulate(perturbations=-1.0) TypeError",
+     lambda: ocbounce.simulate("ronsse2010", gravity="g7", impacts=3, perturbations=-1.0),
+     ("perturbations",)),
+    ("solve osqp settings={'no_such_key': 1} ValueError",
+     lambda: ocbounce.solve(_problem(), "osqp", settings={"no_such_key": 1}), ("no_such_key",)),
+    ("solve osqp settings=5 TypeError",
+     lambda: ocbounce.solve(_problem(), "osqp", settings=5), ("settings",)),
+    ("solve collocation tol='grid' casadi RuntimeError",
+     lambda: ocbounce.solve(_problem(), "collocation", tol="grid"), ("tol",)),
+    ("solve collocation impact_time_bounds=100 TypeError",
+     lambda: ocbounce.solve(_problem(), "collocation", impact_time_bounds=100),
+     ("impact_time_bounds",)),
+    ("solve collocation ipopt_options='radau' ValueError",
+     lambda: ocbounce.solve(_problem(), "collocation", ipopt_options="radau"),
+     ("ipopt_options",)),
+    ("compare(backends=nan) TypeError",
+     lambda: ocbounce.compare(_problem(), float("nan")), ("backends",)),
+    ("simulate with every weight zero: lqg._Singular (ArithmeticError)",
+     lambda: ocbounce.simulate("ronsse2010", gravity="g7", impacts=3, w_energy=0.0,
+                               w_rest=0.0, w_position=0.0, w_velocity=0.0), ("w_energy",)),
+]
+
+
+@pytest.mark.parametrize("label,call,names", [
+    pytest.param(*k, id=k[0], marks=pytest.mark.xfail(strict=True, reason="leaks.md"))
+    for k in KNOWN_LEAKS])
+def test_known_leak(label, call, names):
+    judge = F.judge_solution if label.startswith("solve") else (
+        F.judge_trial if label.startswith("simulate") else F.judge_value)
+    if label.startswith("compare"):
+        judge = F.judge_comparison
+    out = F.run_case(F.Case("known", names, call, judge, label), 60.0)
+    assert out.kind in F.GOOD, f"{out.kind}: {out.detail}"
