@@ -785,7 +785,7 @@ def cli_case(draw: st.DrawFn) -> Case:
             names = ("gravity",) if where == "-g" else ("backend", text)
     else:
         field_ = draw(st.sampled_from(sorted(SPEC_ARGS)))
-        body = {**SPEC_ARGS, "impacts": 8, "gravities": ["g7"],
+        body = {**SPEC_ARGS, "impacts": 12, "gravities": ["g7"],
                 "parameters": {"n_vel": [0.08]}}
         raw = text if re.fullmatch(r"-?[0-9.e+-]+|nan|inf|-inf|true|false", text) \
             else json.dumps(text)

@@ -135,3 +135,43 @@ def test_bad_restitution_raises(a):
 def test_target_below_the_impact_raises():
     with pytest.raises(ProblemError, match="target_apex"):
         ball.desired_racket_velocity(0.9, -2.0, 9.81, 0.6, 0.8)
+
+
+# --- inputs are checked under the caller's parameter names ---------------------------------
+
+
+@pytest.mark.parametrize("bad", [True, np.bool_(True), "9.81", None, [9.81]])
+def test_gravity_must_be_a_number_not_a_bool_string_or_list(bad):
+    with pytest.raises(ProblemError, match=r"invalid g="):
+        ball.apex(0.2, 3.0, bad)
+
+
+def test_restitution_true_is_not_one():
+    with pytest.raises(ProblemError, match="restitution=True.*boolean"):
+        ball.impact(-2.0, 0.5, True)
+
+
+@pytest.mark.parametrize("call,name", [
+    (lambda: ball.apex(0.0, 1e300, 9.81), "velocity"),      # v^2 overflows
+    (lambda: ball.apex(0.0, 1.0, 1e-320), "g"),              # 1 / (2 g) overflows
+    (lambda: ball.flight(1e300, 0.2, 1.0, 9.81), "t"),
+    (lambda: ball.time_at_height(1e308, 1.0, 9.81, 0.0), "position"),
+    (lambda: ball.steady_drop(9.81, 1e300), "period"),
+    (lambda: ball.period_one_fixed_point(1e300, -5.0, 1e300, 0.6), "period"),
+])
+def test_overflowing_inputs_are_refused_naming_the_input(call, name):
+    # an IEEE overflow would return inf or NaN as if it were an answer
+    with pytest.raises(ProblemError, match=rf"invalid {name}=.*overflows"):
+        call()
+
+
+def test_a_branch_that_is_not_a_branch_is_named():
+    with pytest.raises(ProblemError, match="branch=3"):
+        ball.time_at_height(0.2, 1.0, 9.81, 0.1, 3)
+
+
+def test_arrays_still_work_and_are_checked_elementwise():
+    b, v = ball.flight(np.array([0.0, 0.1]), 0.2, 1.0, 9.81)
+    assert b.shape == (2,) and np.isfinite(b).all()
+    with pytest.raises(ProblemError, match="invalid t="):
+        ball.flight(np.array([0.0, np.nan]), 0.2, 1.0, 9.81)

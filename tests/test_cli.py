@@ -1,6 +1,7 @@
 """The command line through click's CliRunner."""
 
 import json
+import math
 
 from click.testing import CliRunner
 
@@ -57,3 +58,110 @@ def test_solve_with_the_collocation_backend():
     out = json.loads(r.output)
     assert out["backend"] == "collocation" and out["status"] == "optimal"
     assert 0.6 < out["impact_time"] < 0.75
+
+
+# --- one line per input error, one exit code per meaning -----------------------------------
+
+import pytest  # noqa: E402
+
+from ocbounce.cli import _parse_value  # noqa: E402
+from ocbounce.errors import OutputError  # noqa: E402
+from ocbounce.exitcodes import ExitCode  # noqa: E402
+
+
+def _one_error_line(res, *words):
+    lines = [ln for ln in res.output.strip().splitlines() if ln.strip()]
+    assert res.exception is None or isinstance(res.exception, SystemExit), res.exception
+    assert len(lines) == 1 and lines[0].startswith("Error: "), res.output
+    for w in words:
+        assert w in lines[0], res.output
+
+
+@pytest.mark.parametrize("args,words", [
+    (["compare", "--gravity", "g9"], ["gravity='g9'"]),
+    (["solve", "-p", "restitution=abc"], ["restitution='abc'", "not a string"]),
+    (["solve", "-p", "default_drop=-1"], ["default_drop=-1"]),
+    (["solve", "-p", "restitution=True"], ["restitution='True'"]),  # not the word true
+    (["solve", "-g", "abc"], ["gravity='abc'"]),
+    (["solve", "-g", "nan"], ["gravity=nan"]),
+    (["solve", "-b", "nope"], ["nope"]),
+    (["solve", "-o", "dtt=1"], ["dtt"]),
+    (["simulate", "-n", "3", "-p", "n_vel=abc"], ["n_vel='abc'"]),
+    (["fit", "-g", "g9", "--out", "unused"], ["gravity='g9'"]),
+])
+def test_input_errors_print_one_line_and_exit_invalid_input(args, words):
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code == ExitCode.INVALID_INPUT, res.output
+    _one_error_line(res, *words)
+
+
+def test_usage_errors_keep_click_code():
+    res = CliRunner().invoke(main, ["solve", "--no-such-flag"])
+    assert res.exit_code == ExitCode.USAGE
+    res = CliRunner().invoke(main, ["simulate", "-n", "abc"])
+    assert res.exit_code == ExitCode.USAGE and "impacts" in res.output
+
+
+def test_a_sweep_config_that_is_not_a_sweep_is_named(tmp_path):
+    cfg = tmp_path / "spec.toml"
+    cfg.write_text('parameters = "n_vel"\nimpacts = 8\n')
+    res = CliRunner().invoke(main, ["sweep", str(cfg), "--out", str(tmp_path / "o")])
+    assert res.exit_code == ExitCode.INVALID_INPUT
+    _one_error_line(res, "sweep config")
+
+
+@pytest.mark.parametrize("exc,words", [
+    (ImportError("No module named 'distributed'"), ["--scheduler", "dask"]),
+    (OSError("Timed out trying to connect"), ["--scheduler", "cannot connect"]),
+])
+def test_a_scheduler_that_cannot_be_used_is_named(tmp_path, monkeypatch, exc, words):
+    import ocbounce.sweep
+
+    def fail(*args, **kwargs):
+        raise exc
+
+    monkeypatch.setattr(ocbounce.sweep, "sweep", fail)
+    cfg = tmp_path / "spec.toml"
+    cfg.write_text('impacts = 20\ngravities = ["g7"]\n[parameters]\nn_vel = [0.08]\n')
+    res = CliRunner().invoke(main, ["sweep", str(cfg), "--out", str(tmp_path / "o"),
+                                    "--scheduler", "tcp://127.0.0.1:1"])
+    assert res.exit_code == ExitCode.INVALID_INPUT
+    _one_error_line(res, *words)
+
+
+def test_an_output_error_exits_output(tmp_path, monkeypatch):
+    import ocbounce.simulation
+
+    def refuse(self, *args, **kwargs):
+        raise OutputError(f"{tmp_path} holds another run's files; use --overwrite")
+
+    monkeypatch.setattr(ocbounce.simulation.Trial, "save", refuse)
+    res = CliRunner().invoke(main, ["simulate", "-n", "3", "--out", str(tmp_path)])
+    assert res.exit_code == ExitCode.OUTPUT
+    assert res.output.strip().splitlines()[-1].startswith("Error: ")
+
+
+def test_a_solve_that_runs_but_fails_exits_not_successful():
+    zero = ["-p", "w_energy=0", "-p", "w_rest=0", "-p", "w_position=0", "-p", "w_velocity=0"]
+    res = CliRunner().invoke(main, ["solve", "--json", *zero])
+    assert res.exit_code == ExitCode.NOT_SUCCESSFUL, res.output
+    assert json.loads(res.output)["success"] is False
+    # simulate: the library leaks a private ArithmeticError here; the command line reports
+    # it in one line (last resort) instead of a traceback
+    res = CliRunner().invoke(main, ["simulate", "-n", "3", *zero])
+    assert res.exit_code == ExitCode.NOT_SUCCESSFUL
+    assert "Traceback" not in res.output and res.output.strip().startswith(("Error", "status"))
+
+
+def test_compare_with_one_backend_is_inconclusive():
+    res = CliRunner().invoke(main, ["compare", "--backends", "lqg"])
+    assert res.exit_code == ExitCode.INCONCLUSIVE, res.output
+
+
+def test_values_are_parsed_without_coercion():
+    assert _parse_value("true") is True and _parse_value("false") is False
+    assert _parse_value("True") == "True" and _parse_value("1") == 1
+    assert _parse_value("abc") == "abc"  # stays a string, for the library to refuse by name
+    assert _parse_value("0.5") == 0.5 and _parse_value("0.4,0.75") == (0.4, 0.75)
+    assert _parse_value("none") is None
+    assert math.isnan(_parse_value("nan"))

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from formulations import ronsse2010 as R
 from ocbounce import ball
 from ocbounce.errors import ProblemError
-from ocbounce.problem import CostTerm, bound, no_early_contact
+from ocbounce.problem import Constraint, CostTerm, admissible_range, bound, no_early_contact
 
 
 def test_default_problem_is_the_steady_state_cycle():
@@ -210,3 +210,95 @@ def test_a_ball_state_below_the_ground_raises():
     with pytest.raises(ProblemError, match="default_drop"):
         R.build("g7", target_apex=0.3)  # default ball state 0.3 - 0.6 m
     assert R.build("g7", target_apex=0.3, default_drop=0.2)["ball_position"] == pytest.approx(0.1)
+
+
+# --- validation at the boundary: the right name, no coercion -------------------------------
+
+
+def test_nan_target_apex_is_reported_as_target_apex():
+    # it used to be reported as "invalid position=nan" from deep in the ball module
+    with pytest.raises(ProblemError, match=r"^invalid target_apex=nan"):
+        R.build(target_apex=float("nan"))
+
+
+@pytest.mark.parametrize("value", [True, np.bool_(False), "0.5", None, [0.5]])
+def test_numbers_never_come_from_bools_strings_or_lists(value):
+    with pytest.raises(ProblemError, match=r"^invalid restitution="):
+        R.build(restitution=value)
+
+
+def test_gravity_is_a_number_or_a_condition_name():
+    assert R.build("g1")["gravity"] == 0.61
+    assert R.gravity_value(1.57) == 1.57
+    for bad in ("9.81", "g9", True, float("inf")):
+        with pytest.raises(ProblemError, match=r"^invalid gravity="):
+            R.build(bad)
+
+
+@pytest.mark.parametrize("kw,name", [
+    (dict(default_drop=-1), "default_drop"),       # used to be a math domain error
+    (dict(default_drop=1e-300), "default_drop"),   # the ball would start at the apex
+    (dict(w_position=-1.0), "w_position"),
+    (dict(gravity=1e300), "gravity"),              # flight shorter than the impact phase
+    (dict(ball_velocity=1e300), "ball_velocity"),  # the flight overflows
+    (dict(paper_dt=0.0), "paper_dt"),
+    (dict(ball=(0.2,)), "ball"),
+    (dict(racket=(0.2, 1.0, "0")), "racket"),
+    (dict(energy_cost=np.array([1, 2])), "energy_cost"),
+])
+def test_build_names_the_offending_input(kw, name):
+    with pytest.raises(ProblemError, match=rf"^invalid {name}="):
+        R.build(**kw)
+
+
+def test_helpers_check_their_arguments_by_name():
+    sym = R.build().symbols
+    with pytest.raises(ProblemError, match="invalid lower=nan"):
+        bound(sym, "f", float("nan"), 1.0)
+    with pytest.raises(ProblemError, match="invalid upper=True"):
+        bound(sym, "f", -1.0, True)
+    with pytest.raises(ProblemError, match="invalid variable='x'"):
+        bound(sym, "x", -1.0, 1.0)
+    with pytest.raises(ProblemError, match="invalid sym="):
+        bound("sym", "f", -1.0, 1.0)
+    with pytest.raises(ProblemError, match="invalid margin=True"):
+        no_early_contact(sym, margin=True, end=0.03)
+    with pytest.raises(ProblemError, match="invalid start=-1"):
+        no_early_contact(sym, start=-1.0)
+    with pytest.raises(ProblemError, match="invalid gravity=0"):
+        admissible_range(0.2, 3.4, 0.0, 0.8, 0.0)
+    with pytest.raises(ProblemError, match="invalid impact_time_bounds=3"):
+        admissible_range(0.2, 3.4, 9.81, 0.8, 0.0, bounds=3)
+
+
+def test_cost_terms_and_constraints_are_checked_when_made():
+    sym = R.build().symbols
+    with pytest.raises(ProblemError, match="weight=True"):
+        CostTerm("x", "running", sym.f ** 2, True)
+    with pytest.raises(ProblemError, match="kind"):
+        CostTerm("x", "sometimes", sym.f ** 2)
+    with pytest.raises(ProblemError, match="expr"):
+        CostTerm("x", "running", "f**2")
+    with pytest.raises(ProblemError, match="lower=nan"):
+        Constraint("c", sym.f, lower=float("nan"))
+    with pytest.raises(ProblemError, match="start"):
+        Constraint("c", sym.f, start="later")
+
+
+def test_problem_fields_and_copies_are_checked():
+    p = R.build()
+    with pytest.raises(ProblemError, match="impact_time_bounds"):
+        p.with_impact_time_bounds(0.4, float("nan"))
+    with pytest.raises(ProblemError, match="impact_time_bounds"):
+        p.replace(impact_time_bounds=(0.4,))
+    with pytest.raises(ProblemError, match="constraint"):
+        p.with_constraint("no")
+    with pytest.raises(ProblemError, match="gravity=True"):
+        p.with_parameters(gravity=True)
+    with pytest.raises(ProblemError, match="invalid T="):
+        p.target_at("0.5")
+    # an unknown term is both a ProblemError and, as before, a KeyError
+    with pytest.raises(ProblemError, match="no cost term"):
+        p.with_weight("nope", 1.0)
+    with pytest.raises(KeyError):
+        p.term("nope")
