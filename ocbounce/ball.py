@@ -11,6 +11,7 @@ validated; symbolic ones are not.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -52,12 +53,33 @@ def _sqrt(x: Any) -> Any:
 _UNSET: Any = object()
 
 
+_PLAIN = (float, int)
+_QUIET = contextlib.nullcontext()
+
+
+def _quiet(*values: Any) -> Any:
+    """Silence NumPy's overflow warnings (overflows are reported by :func:`_done`); Python
+    scalars do not warn, so they skip the cost of the context."""
+    if all(type(v) in _PLAIN for v in values):
+        return _QUIET
+    return np.errstate(all="ignore")
+
+
 def _check(g: Any = _UNSET, restitution: Any = _UNSET, **finite: Any) -> bool:
     """Validate numeric inputs by the caller's parameter names; False if any is symbolic
     (a CasADi expression: nothing is checked, nothing needs to be). A number or a NumPy array
     is accepted; a list or tuple is not (the arithmetic of Eq 1-6 is not defined on it)."""
     given = {"g": g, "restitution": restitution, **finite}
     given = {k: v for k, v in given.items() if v is not _UNSET}
+    if all(type(v) in _PLAIN for v in given.values()):  # the fast path: Python scalars
+        if g is not _UNSET:
+            V.gravity(g, "g")
+        if restitution is not _UNSET:
+            V.restitution(restitution)
+        for name, value in finite.items():
+            if not math.isfinite(value):
+                raise ProblemError(name, value, "must be a finite number")
+        return True
     if V.is_symbolic(*given.values()):
         return False
     for name, value in given.items():
@@ -112,7 +134,7 @@ def flight(t: Any, position: Any, velocity: Any, g: Any) -> tuple[Any, Any]:
     """
     if not _check(g=g, t=t, position=position, velocity=velocity):
         return _flight(t, position, velocity, g)
-    with np.errstate(all="ignore"):
+    with _quiet(t, position, velocity, g):
         out = _flight(t, position, velocity, g)
     return _done(out, t=t, position=position, velocity=velocity, g=g)
 
@@ -125,7 +147,7 @@ def apex_time(velocity: Any, g: Any) -> Any:
     r"""Time from the impact to the apex, :math:`t_{apex} = \dot b_k / g` (text after Eq 1)."""
     if not _check(g=g, velocity=velocity):
         return velocity / g
-    with np.errstate(all="ignore"):
+    with _quiet(velocity, g):
         return _done(velocity / g, velocity=velocity, g=g)
 
 
@@ -139,7 +161,7 @@ def apex(position: Any, velocity: Any, g: Any) -> Any:
     """
     if not _check(g=g, position=position, velocity=velocity):
         return position + velocity * velocity / (2.0 * g)
-    with np.errstate(all="ignore"):
+    with _quiet(position, velocity, g):
         out = position + velocity * velocity / (2.0 * g)
     return _done(out, position=position, velocity=velocity, g=g)
 
@@ -161,7 +183,7 @@ def impact(velocity_before: Any, racket_velocity: Any, restitution: Any) -> Any:
     if not _check(restitution=restitution, velocity_before=velocity_before,
                   racket_velocity=racket_velocity):
         return -restitution * velocity_before + (1.0 + restitution) * racket_velocity
-    with np.errstate(all="ignore"):
+    with _quiet(velocity_before, racket_velocity, restitution):
         out = -restitution * velocity_before + (1.0 + restitution) * racket_velocity
     return _done(out, velocity_before=velocity_before, racket_velocity=racket_velocity)
 
@@ -173,7 +195,7 @@ def period_from_velocity(velocity: Any, g: Any) -> Any:
     """
     if not _check(g=g, velocity=velocity):
         return 2.0 * velocity / g
-    with np.errstate(all="ignore"):
+    with _quiet(velocity, g):
         return _done(2.0 * velocity / g, velocity=velocity, g=g)
 
 
@@ -192,7 +214,7 @@ def steady_period(g: Any, drop: Any) -> Any:
     if not _check(g=g, drop=drop):
         return _sqrt(8.0 * drop / g)
     V.positive("drop", drop)
-    with np.errstate(all="ignore"):
+    with _quiet(drop, g):
         return _done(_sqrt(8.0 * drop / g), drop=drop, g=g)
 
 
@@ -200,7 +222,7 @@ def steady_drop(g: Any, period: Any) -> Any:
     r"""Apex-to-impact drop implied by a steady period: Eq 5 solved for :math:`\Delta b`."""
     if not _check(g=g, period=period):
         return g * period * period / 8.0
-    with np.errstate(all="ignore"):
+    with _quiet(period, g):
         return _done(g * period * period / 8.0, period=period, g=g)
 
 
@@ -230,7 +252,7 @@ def desired_racket_velocity(
             f"must be at or above the impact position {position!r}",
             "the ball cannot be sent up to a target below the impact (Eq 6)",
         )
-    with np.errstate(all="ignore"):
+    with _quiet(position, velocity_before, g, restitution, target_apex):
         out = _eq6(position, velocity_before, g, restitution, target_apex)
     return _done(out, position=position, velocity_before=velocity_before, g=g,
                  target_apex=target_apex)
@@ -268,7 +290,7 @@ def impact_target(T: Any, position: Any, velocity: Any, g: Any, restitution: Any
                   target_apex=target_apex):
         b, b_dot = _flight(T, position, velocity, g)
         return b, _eq6(b, b_dot, g, restitution, target_apex)
-    with np.errstate(all="ignore"):
+    with _quiet(T, position, velocity, g):
         b, b_dot = _flight(T, position, velocity, g)
     _done((b, b_dot), T=T, position=position, velocity=velocity, g=g)
     apex_ = np.asarray(target_apex, dtype=float)
@@ -277,7 +299,7 @@ def impact_target(T: Any, position: Any, velocity: Any, g: Any, restitution: Any
                            f"(ball flight from position={position!r}, velocity={velocity!r})",
                            "use the admissible impact times (descending branch)")
     b_eq6 = np.minimum(b, apex_)  # round-off at the admissible bound
-    with np.errstate(all="ignore"):
+    with _quiet(T, position, velocity, g, restitution, target_apex):
         r_dot = _eq6(b_eq6, b_dot, g, restitution, target_apex)
     return b, _done(r_dot, T=T, position=position, velocity=velocity, g=g,
                     target_apex=target_apex)
@@ -303,7 +325,7 @@ def vhe_gain_optimal(g: Any, restitution: Any, drop: Any) -> Any:
     if not _check(g=g, restitution=restitution, drop=drop):
         return -restitution / (2.0 * (1.0 + restitution)) * _sqrt(2.0 * g / drop)
     V.positive("drop", drop)
-    with np.errstate(all="ignore"):
+    with _quiet(g, restitution, drop):
         out = -restitution / (2.0 * (1.0 + restitution)) * _sqrt(2.0 * g / drop)
     return _done(out, drop=drop, g=g)
 
@@ -428,7 +450,7 @@ def impact_map_jacobian(racket_acceleration: float, g: float, restitution: float
     """
     x = _scalars(g=g, restitution=restitution, racket_acceleration=racket_acceleration)
     a, ra, g = x["restitution"], x["racket_acceleration"], x["g"]
-    with np.errstate(all="ignore"):
+    with _quiet(a, ra, g):
         J = np.array(
             [[1.0, (1.0 + a) / g], [(1.0 + a) * ra, a * a + (1.0 + a) ** 2 * ra / g]]
         )

@@ -162,15 +162,27 @@ class Collector:
                 f"NaN-as-success {c['nan_success']}, no message {c['no_message']}, "
                 f"hangs {c['hang']}")
 
+    def origins(self) -> str:
+        """The faults grouped by kind, exception type and the library line they come from."""
+        groups: Counter = Counter()
+        for o in self.faults:
+            exc = o.detail.split(":", 1)[0] if o.kind == "leak" else o.kind
+            where = re.findall(r"\[([^\]]+:\d+)\]", o.detail)
+            groups[(o.kind, exc, where[-1] if where else "-", o.target)] += 1
+        lines = [f"  {n:4d}  {k:10s} {e:22s} {w:38s} {t}"
+                 for (k, e, w, t), n in sorted(groups.items(), key=lambda kv: -kv[1])]
+        return "\n".join(["faults by origin (count, kind, exception, from, target):", *lines])
+
     def report(self, limit: int = 60) -> str:
-        out = [self.table(), "", self.summary()]
+        out = [self.table(), "", self.summary(), self.origins()]
         seen: set[tuple[str, str]] = set()
         for o in self.faults:
             key = (o.target, o.detail[:80])
             if key in seen:
                 continue
             seen.add(key)
-            out.append(f"  [{o.kind}] {o.target}: {o.label} -> {o.detail[:300]}")
+            detail = " ".join(o.detail.split())[:300]
+            out.append(f"  [{o.kind}] {o.target}: {o.label} -> {detail}")
             if len(seen) >= limit:
                 out.append("  ...")
                 break
@@ -197,7 +209,7 @@ def run_case(case: Case, seconds: float) -> Outcome:
     except TypeError as e:
         ok = case.unknown_keyword and _names_in(case.names, str(e))
         return Outcome(case.target, "clear_error" if ok else "leak", case.label,
-                       f"TypeError: {e}", time.perf_counter() - t0)
+                       f"TypeError: {e} [{_origin(e)}]", time.perf_counter() - t0)
     except Exception as e:  # noqa: BLE001 - every other exception is the fault counted here
         where = _origin(e)
         return Outcome(case.target, "leak", case.label, f"{type(e).__name__}: {e} [{where}]",

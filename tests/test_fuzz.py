@@ -10,7 +10,7 @@ counts printed are reproducible.
 
 * ``test_bad_inputs_fast``: the physics, formulation and problem layers, 150 examples (~1 s),
   in the default run.
-* ``test_bad_inputs_whole_api``: every family, 1,200 examples (about 15-25 min); marked
+* ``test_bad_inputs_whole_api``: every family, 2,000 examples (about 2-5 min); marked
   ``slow`` and run only when asked for: ``python -m pytest tests/test_fuzz.py -m slow -s``.
   It fails while the cases of ``KNOWN_LEAKS`` (and their kind) are unfixed.
 * ``test_known_leak``: one call per known leak in the solver, simulation, comparison and sweep
@@ -31,7 +31,7 @@ import pytest
 import ocbounce
 
 FAST_EXAMPLES = 150
-SLOW_EXAMPLES = 1200
+SLOW_EXAMPLES = 2000
 
 
 def _wanted_slow(config: pytest.Config) -> bool:
