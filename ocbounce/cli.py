@@ -45,7 +45,7 @@ def _error(e: BaseException) -> CommandError:
     while working (a solver that failed) with ``NOT_SUCCESSFUL``."""
     if isinstance(e, OutputError):
         return CommandError(str(e), ExitCode.OUTPUT)
-    if isinstance(e, _INPUT_ERRORS):
+    if isinstance(e, (*_INPUT_ERRORS, ValueError)):
         return CommandError(str(e), ExitCode.INVALID_INPUT)
     return CommandError(f"{type(e).__name__}: {e}", ExitCode.NOT_SUCCESSFUL)
 
@@ -295,7 +295,7 @@ def sweep_cmd(config: Path, out: Path, scheduler: str | None, jobs: int | None) 
         raise CommandError(f"invalid sweep config {config}: {e}", ExitCode.INVALID_INPUT) from e
     try:
         df = sweep(spec, out, scheduler=scheduler, n_jobs=jobs)
-    except _INPUT_ERRORS as e:
+    except (*_INPUT_ERRORS, ValueError) as e:  # ValueError: a spec value the sweep refuses
         raise _error(e) from e
     except ImportError as e:  # dask.distributed is an optional dependency
         raise CommandError(f"invalid --scheduler={scheduler!r}: needs dask.distributed "
@@ -337,7 +337,7 @@ def fit_cmd(out: Path, parameters: str, seeds: str, impacts: int, gravity: str) 
     try:
         res = fit_noise(tuple(p.strip() for p in parameters.split(",")),
                         gravities=gravities, seeds=seed_list, impacts=impacts)
-    except _INPUT_ERRORS as e:
+    except (*_INPUT_ERRORS, ValueError) as e:
         raise _error(e) from e
     out.mkdir(parents=True, exist_ok=True)
     res.fits.to_csv(out / "fit.csv", index=False)
@@ -428,7 +428,7 @@ def reproduce_cmd(out: Path, gravity: str, impacts: int, seed: int, jobs: int | 
                         ablation=not no_ablation,
                         figure_formats=[f for f in figure_formats.split(",") if f],
                         **_key_values(params, "--param"))
-    except _INPUT_ERRORS as e:
+    except (*_INPUT_ERRORS, ValueError) as e:
         raise _error(e) from e
     click.echo(rep.summary.to_string(index=False, float_format=lambda v: f"{v:.4g}"))
     click.echo("")

@@ -90,12 +90,17 @@ def _problem():
     return F.base_problem()
 
 
+def _spec(**changes):
+    from ocbounce.sweep import SweepSpec
+
+    return SweepSpec(**{**F.SPEC_ARGS, **changes})
+
+
 #: (label, call, names the error must mention) of leaks in files other than the physics,
 #: problem, formulation and command-line modules; listed in /work/notes/leaks.md.
 KNOWN_LEAKS = [
     ("SweepSpec(parameters='n_vel') AttributeError",
-     lambda: F.spec_runs(lambda: __import__("ocbounce.sweep").sweep.SweepSpec(
-         parameters="n_vel")), ("parameters",)),
+     lambda: F.spec_runs(lambda: _spec(parameters="n_vel")), ("parameters",)),
     ("simulate(controller=0.05) TypeError not naming controller",
      lambda: ocbounce.simulate("ronsse2010", gravity="g7", impacts=3, controller=0.05),
      ("controller",)),
@@ -116,6 +121,16 @@ KNOWN_LEAKS = [
      ("ipopt_options",)),
     ("compare(backends=nan) TypeError",
      lambda: ocbounce.compare(_problem(), float("nan")), ("backends",)),
+    ("SweepSpec(seed=nan) TypeError",
+     lambda: F.spec_runs(lambda: _spec(seed=float("nan"))), ("seed",)),
+    ("SweepSpec(gravities=0.3) TypeError",
+     lambda: F.spec_runs(lambda: _spec(gravities=0.3)), ("gravities",)),
+    ("compare(options=5) AttributeError",
+     lambda: ocbounce.compare(_problem(), options=5), ("options",)),
+    ("solve osqp dt=1e-300 ValueError (no horizon cap)",
+     lambda: ocbounce.solve(_problem(), "osqp", dt=1e-300), ("dt",)),
+    ("solve collocation max_iter='exact' casadi RuntimeError",
+     lambda: ocbounce.solve(_problem(), "collocation", max_iter="exact"), ("max_iter",)),
     ("simulate with every weight zero: lqg._Singular (ArithmeticError)",
      lambda: ocbounce.simulate("ronsse2010", gravity="g7", impacts=3, w_energy=0.0,
                                w_rest=0.0, w_position=0.0, w_velocity=0.0), ("w_energy",)),
