@@ -11,6 +11,8 @@ validated; symbolic ones are not.
 
 from __future__ import annotations
 
+import contextlib
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -48,15 +50,67 @@ def _sqrt(x: Any) -> Any:
     return np.sqrt(x)
 
 
-def _check(g: Any = None, restitution: Any = None, **finite: Any) -> None:
-    if V.is_symbolic(g, restitution, *finite.values()):
-        return
-    if g is not None:
-        V.gravity(g)
-    if restitution is not None:
+_UNSET: Any = object()
+
+
+_PLAIN = (float, int)
+_QUIET = contextlib.nullcontext()
+
+
+def _quiet(*values: Any) -> Any:
+    """Silence NumPy's overflow warnings (overflows are reported by :func:`_done`); Python
+    scalars do not warn, so they skip the cost of the context."""
+    if all(type(v) in _PLAIN for v in values):
+        return _QUIET
+    return np.errstate(all="ignore")
+
+
+def _check(g: Any = _UNSET, restitution: Any = _UNSET, **finite: Any) -> bool:
+    """Validate numeric inputs by the caller's parameter names; False if any is symbolic
+    (a CasADi expression: nothing is checked, nothing needs to be). A number or a NumPy array
+    is accepted; a list or tuple is not (the arithmetic of Eq 1-6 is not defined on it)."""
+    given = {"g": g, "restitution": restitution, **finite}
+    given = {k: v for k, v in given.items() if v is not _UNSET}
+    if all(type(v) in _PLAIN for v in given.values()):  # the fast path: Python scalars
+        if g is not _UNSET:
+            V.gravity(g, "g")
+        if restitution is not _UNSET:
+            V.restitution(restitution)
+        for name, value in finite.items():
+            if not math.isfinite(value):
+                raise ProblemError(name, value, "must be a finite number")
+        return True
+    if V.is_symbolic(*given.values()):
+        return False
+    for name, value in given.items():
+        if isinstance(value, (list, tuple)):
+            raise ProblemError(name, value, "must be a number or a NumPy array, not a "
+                               f"{type(value).__name__}")
+    if g is not _UNSET:
+        V.gravity(g, "g")
+    if restitution is not _UNSET:
         V.restitution(restitution)
     for name, value in finite.items():
         V.finite(name, value)
+    return True
+
+
+def _scalars(g: Any = _UNSET, restitution: Any = _UNSET, **values: Any) -> dict[str, float]:
+    """Validate scalar-only inputs and return them as floats, by name."""
+    out = {name: V.real(name, v) for name, v in values.items()}
+    if g is not _UNSET:
+        out["g"] = V.real("g", g)
+        V.gravity(out["g"], "g")
+    if restitution is not _UNSET:
+        out["restitution"] = V.real("restitution", restitution)
+        V.restitution(out["restitution"])
+    return out
+
+
+def _done(result: Any, **inputs: Any) -> Any:
+    """``result`` if every number in it is finite, else a ProblemError naming the input of
+    extreme magnitude that made it overflow."""
+    return V.finite_result(result, inputs)
 
 
 def flight(t: Any, position: Any, velocity: Any, g: Any) -> tuple[Any, Any]:
@@ -78,14 +132,23 @@ def flight(t: Any, position: Any, velocity: Any, g: Any) -> tuple[Any, Any]:
     (b, b_dot)
         Ball position and velocity at ``t``.
     """
-    _check(g=g, t=t, position=position, velocity=velocity)
+    if not _check(g=g, t=t, position=position, velocity=velocity):
+        return _flight(t, position, velocity, g)
+    with _quiet(t, position, velocity, g):
+        out = _flight(t, position, velocity, g)
+    return _done(out, t=t, position=position, velocity=velocity, g=g)
+
+
+def _flight(t: Any, position: Any, velocity: Any, g: Any) -> tuple[Any, Any]:
     return position + velocity * t - 0.5 * g * t * t, velocity - g * t
 
 
 def apex_time(velocity: Any, g: Any) -> Any:
     r"""Time from the impact to the apex, :math:`t_{apex} = \dot b_k / g` (text after Eq 1)."""
-    _check(g=g, velocity=velocity)
-    return velocity / g
+    if not _check(g=g, velocity=velocity):
+        return velocity / g
+    with _quiet(velocity, g):
+        return _done(velocity / g, velocity=velocity, g=g)
 
 
 def apex(position: Any, velocity: Any, g: Any) -> Any:
@@ -96,8 +159,11 @@ def apex(position: Any, velocity: Any, g: Any) -> Any:
     Valid for an upward velocity ``velocity >= 0``; for a ball already falling the highest point
     of the remaining flight is ``position`` itself, which this formula does not return.
     """
-    _check(g=g, position=position, velocity=velocity)
-    return position + velocity * velocity / (2.0 * g)
+    if not _check(g=g, position=position, velocity=velocity):
+        return position + velocity * velocity / (2.0 * g)
+    with _quiet(position, velocity, g):
+        out = position + velocity * velocity / (2.0 * g)
+    return _done(out, position=position, velocity=velocity, g=g)
 
 
 def impact(velocity_before: Any, racket_velocity: Any, restitution: Any) -> Any:
@@ -114,9 +180,12 @@ def impact(velocity_before: Any, racket_velocity: Any, restitution: Any) -> Any:
     restitution
         Coefficient of restitution :math:`\alpha \in [0, 1]`.
     """
-    _check(restitution=restitution, velocity_before=velocity_before,
-           racket_velocity=racket_velocity)
-    return -restitution * velocity_before + (1.0 + restitution) * racket_velocity
+    if not _check(restitution=restitution, velocity_before=velocity_before,
+                  racket_velocity=racket_velocity):
+        return -restitution * velocity_before + (1.0 + restitution) * racket_velocity
+    with _quiet(velocity_before, racket_velocity, restitution):
+        out = -restitution * velocity_before + (1.0 + restitution) * racket_velocity
+    return _done(out, velocity_before=velocity_before, racket_velocity=racket_velocity)
 
 
 def period_from_velocity(velocity: Any, g: Any) -> Any:
@@ -124,8 +193,10 @@ def period_from_velocity(velocity: Any, g: Any) -> Any:
 
     .. math:: T = 2 \dot b^* / g
     """
-    _check(g=g, velocity=velocity)
-    return 2.0 * velocity / g
+    if not _check(g=g, velocity=velocity):
+        return 2.0 * velocity / g
+    with _quiet(velocity, g):
+        return _done(2.0 * velocity / g, velocity=velocity, g=g)
 
 
 def steady_period(g: Any, drop: Any) -> Any:
@@ -140,16 +211,19 @@ def steady_period(g: Any, drop: Any) -> Any:
     drop
         :math:`b^*_{apex} - b^*` (m, > 0).
     """
-    _check(g=g, drop=drop)
-    if not V.is_symbolic(drop):
-        V.positive("drop", drop)
-    return _sqrt(8.0 * drop / g)
+    if not _check(g=g, drop=drop):
+        return _sqrt(8.0 * drop / g)
+    V.positive("drop", drop)
+    with _quiet(drop, g):
+        return _done(_sqrt(8.0 * drop / g), drop=drop, g=g)
 
 
 def steady_drop(g: Any, period: Any) -> Any:
     r"""Apex-to-impact drop implied by a steady period: Eq 5 solved for :math:`\Delta b`."""
-    _check(g=g, period=period)
-    return g * period * period / 8.0
+    if not _check(g=g, period=period):
+        return g * period * period / 8.0
+    with _quiet(period, g):
+        return _done(g * period * period / 8.0, period=period, g=g)
 
 
 def desired_racket_velocity(
@@ -169,15 +243,23 @@ def desired_racket_velocity(
     g, restitution, target_apex
         Gravity, coefficient of restitution, target apex height :math:`b^*_{apex}` (m).
     """
-    _check(g=g, restitution=restitution, position=position, velocity_before=velocity_before,
-           target_apex=target_apex)
-    if not V.is_symbolic(position, target_apex):
-        if np.any(np.asarray(position, dtype=float) > np.asarray(target_apex, dtype=float)):
-            raise ProblemError(
-                "target_apex", target_apex,
-                f"must be at or above the impact position {position!r}",
-                "the ball cannot be sent up to a target below the impact (Eq 6)",
-            )
+    if not _check(g=g, restitution=restitution, position=position,
+                  velocity_before=velocity_before, target_apex=target_apex):
+        return _eq6(position, velocity_before, g, restitution, target_apex)
+    if np.any(np.asarray(position, dtype=float) > np.asarray(target_apex, dtype=float)):
+        raise ProblemError(
+            "target_apex", target_apex,
+            f"must be at or above the impact position {position!r}",
+            "the ball cannot be sent up to a target below the impact (Eq 6)",
+        )
+    with _quiet(position, velocity_before, g, restitution, target_apex):
+        out = _eq6(position, velocity_before, g, restitution, target_apex)
+    return _done(out, position=position, velocity_before=velocity_before, g=g,
+                 target_apex=target_apex)
+
+
+def _eq6(position: Any, velocity_before: Any, g: Any, restitution: Any,
+         target_apex: Any) -> Any:
     return (restitution * velocity_before + _sqrt(2.0 * g * (target_apex - position))) / (
         1.0 + restitution
     )
@@ -204,16 +286,23 @@ def impact_target(T: Any, position: Any, velocity: Any, g: Any, restitution: Any
     -------
     (r_des, r_dot_des)
     """
-    b, b_dot = flight(T, position, velocity, g)
-    if not V.is_symbolic(T, position, velocity, g, target_apex):
-        apex_ = np.asarray(target_apex, dtype=float)
-        if np.any(np.asarray(b) > apex_ + 1e-9 * (1.0 + np.abs(apex_))):
-            raise ProblemError("T", T, "gives an impact above the target apex",
-                               "use the admissible impact times (descending branch)")
-        b_eq6 = np.minimum(b, apex_)  # round-off at the admissible bound
-    else:
-        b_eq6 = b
-    return b, desired_racket_velocity(b_eq6, b_dot, g, restitution, target_apex)
+    if not _check(g=g, restitution=restitution, T=T, position=position, velocity=velocity,
+                  target_apex=target_apex):
+        b, b_dot = _flight(T, position, velocity, g)
+        return b, _eq6(b, b_dot, g, restitution, target_apex)
+    with _quiet(T, position, velocity, g):
+        b, b_dot = _flight(T, position, velocity, g)
+    _done((b, b_dot), T=T, position=position, velocity=velocity, g=g)
+    apex_ = np.asarray(target_apex, dtype=float)
+    if np.any(np.asarray(b) > apex_ + 1e-9 * (1.0 + np.abs(apex_))):
+        raise ProblemError("T", T, f"gives an impact above target_apex={target_apex!r} "
+                           f"(ball flight from position={position!r}, velocity={velocity!r})",
+                           "use the admissible impact times (descending branch)")
+    b_eq6 = np.minimum(b, apex_)  # round-off at the admissible bound
+    with _quiet(T, position, velocity, g, restitution, target_apex):
+        r_dot = _eq6(b_eq6, b_dot, g, restitution, target_apex)
+    return b, _done(r_dot, T=T, position=position, velocity=velocity, g=g,
+                    target_apex=target_apex)
 
 
 def vhe_gain_optimal(g: Any, restitution: Any, drop: Any) -> Any:
@@ -233,10 +322,12 @@ def vhe_gain_optimal(g: Any, restitution: Any, drop: Any) -> Any:
     float
         d(racket velocity at impact k+1) / d(HE in cycle k), in (m/s)/m = 1/s.
     """
-    _check(g=g, restitution=restitution, drop=drop)
-    if not V.is_symbolic(drop):
-        V.positive("drop", drop)
-    return -restitution / (2.0 * (1.0 + restitution)) * _sqrt(2.0 * g / drop)
+    if not _check(g=g, restitution=restitution, drop=drop):
+        return -restitution / (2.0 * (1.0 + restitution)) * _sqrt(2.0 * g / drop)
+    V.positive("drop", drop)
+    with _quiet(g, restitution, drop):
+        out = -restitution / (2.0 * (1.0 + restitution)) * _sqrt(2.0 * g / drop)
+    return _done(out, drop=drop, g=g)
 
 
 def time_at_height(
@@ -261,14 +352,19 @@ def time_at_height(
         The time (s), or ``nan`` if the flight never reaches ``height`` on that branch
         (for ``"ascending"``, also when the root lies in the past).
     """
-    _check(g=g, position=position, velocity=velocity, height=height)
-    if branch not in ("descending", "ascending"):
-        raise ValueError(f"branch must be 'descending' or 'ascending', not {branch!r}")
+    x = _scalars(g=g, position=position, velocity=velocity, height=height)
+    position, velocity, g, height = x["position"], x["velocity"], x["g"], x["height"]
+    if not isinstance(branch, str) or branch not in ("descending", "ascending"):
+        raise ProblemError("branch", branch, "must be 'descending' or 'ascending'")
     disc = velocity * velocity + 2.0 * g * (position - height)
+    if not math.isfinite(disc):
+        _done(disc, **x)
     if disc < 0:
         return float("nan")
-    root = np.sqrt(disc)
+    root = math.sqrt(disc)
     t = (velocity + root) / g if branch == "descending" else (velocity - root) / g
+    if not math.isfinite(t):
+        _done(t, **x)
     return float(t) if t >= 0 else float("nan")
 
 
@@ -302,9 +398,12 @@ def impact_map(
     (phase, velocity)
         :math:`(\delta_{k+1}, v_{k+1})`.
     """
-    _check(g=g, restitution=restitution, phase=phase, velocity=velocity, period=period,
-           racket_velocity=racket_velocity, racket_acceleration=racket_acceleration)
-    T, rv, ra = period, racket_velocity, racket_acceleration
+    x = _scalars(g=g, restitution=restitution, phase=phase, velocity=velocity,
+                 period=period, racket_velocity=racket_velocity,
+                 racket_acceleration=racket_acceleration)
+    V.positive("period", x["period"])
+    g, restitution, phase, velocity = x["g"], x["restitution"], x["phase"], x["velocity"]
+    T, rv, ra = x["period"], x["racket_velocity"], x["racket_acceleration"]
 
     def r(d: float) -> float:
         return rv * d + 0.5 * ra * d * d
@@ -314,18 +413,26 @@ def impact_map(
     a2 = -0.5 * g - 0.5 * ra
     a1 = velocity - g * h - rv
     a0 = r(phase) + velocity * h - 0.5 * g * h * h
-    if abs(a2) < 1e-300:  # pragma: no cover - degenerate (g = -racket acceleration)
+    _done((a2, a1, a0), **x)
+    if abs(a2) < 1e-300:  # degenerate (g = -racket acceleration): the map is linear
+        if a1 == 0:
+            raise ProblemError("racket_acceleration", ra,
+                               "makes the impact map degenerate (equal to -g with no "
+                               "relative velocity)")
         roots = np.array([-a0 / a1])
     else:
         roots = np.roots([a2, a1, a0])
     roots = roots[np.isreal(roots)].real
     roots = roots[T + roots - phase > 0]
     if roots.size == 0:
-        raise ProblemError("velocity", velocity, "the ball never returns to the racket")
+        raise ProblemError("velocity", velocity,
+                           f"the ball never returns to the racket (phase={phase!r}, "
+                           f"period={T!r}, g={g!r}, racket_velocity={rv!r}, "
+                           f"racket_acceleration={ra!r})")
     s = float(roots[np.argmin(np.abs(roots))])
     tau = T + s - phase
     v_next = -restitution * (velocity - g * tau) + (1.0 + restitution) * (rv + ra * s)
-    return s, float(v_next)
+    return _done((s, float(v_next)), **x)
 
 
 def impact_map_jacobian(racket_acceleration: float, g: float, restitution: float) -> NDArray:
@@ -341,11 +448,13 @@ def impact_map_jacobian(racket_acceleration: float, g: float, restitution: float
     with :math:`\det J = \alpha^2` and :math:`\operatorname{tr} J = 1 + \alpha^2 +
     (1+\alpha)^2\ddot r^*/g`; it does not depend on the period.
     """
-    _check(g=g, restitution=restitution, racket_acceleration=racket_acceleration)
-    a, ra = restitution, racket_acceleration
-    return np.array(
-        [[1.0, (1.0 + a) / g], [(1.0 + a) * ra, a * a + (1.0 + a) ** 2 * ra / g]]
-    )
+    x = _scalars(g=g, restitution=restitution, racket_acceleration=racket_acceleration)
+    a, ra, g = x["restitution"], x["racket_acceleration"], x["g"]
+    with _quiet(a, ra, g):
+        J = np.array(
+            [[1.0, (1.0 + a) / g], [(1.0 + a) * ra, a * a + (1.0 + a) ** 2 * ra / g]]
+        )
+    return _done(J, **x)
 
 
 def passive_stability_bounds(g: float, restitution: float) -> tuple[float, float]:
@@ -360,9 +469,9 @@ def passive_stability_bounds(g: float, restitution: float) -> tuple[float, float
     (lower, upper)
         The open interval of stable racket accelerations (m/s^2).
     """
-    _check(g=g, restitution=restitution)
-    a = restitution
-    return -2.0 * g * (1.0 + a * a) / (1.0 + a) ** 2, 0.0
+    x = _scalars(g=g, restitution=restitution)
+    a = x["restitution"]
+    return _done((-2.0 * x["g"] * (1.0 + a * a) / (1.0 + a) ** 2, 0.0), **x)
 
 
 @dataclass(frozen=True)
@@ -410,10 +519,14 @@ def period_one_fixed_point(
     g, restitution
         Gravity and coefficient of restitution.
     """
-    _check(g=g, restitution=restitution, racket_acceleration=racket_acceleration)
-    V.positive("period", period)
+    x = _scalars(g=g, restitution=restitution, racket_acceleration=racket_acceleration,
+                 period=period)
+    V.positive("period", x["period"])
+    g, restitution, period = x["g"], x["restitution"], x["period"]
+    racket_acceleration = x["racket_acceleration"]
     v = float(g * period / 2.0)
     rv = v * (1.0 - restitution) / (1.0 + restitution)
+    _done((v, rv), **x)
     J = impact_map_jacobian(racket_acceleration, g, restitution)
     eig = np.linalg.eigvals(J)
     return PeriodOneFixedPoint(
