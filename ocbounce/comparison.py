@@ -231,9 +231,13 @@ def discretization(s: CycleSolution) -> Discretization:
     if land is None and "impact_times" in s.extras and "cost_curve" in s.extras:
         land = (s.extras["impact_times"], s.extras["cost_curve"])
     landscape, fixed = None, False
+    rng = getattr(s, "impact_time_range", None)
+    if rng is not None:  # the range searched: one point for a fixed impact time
+        fixed = bool(float(rng[1]) - float(rng[0]) <= 1e-9 * max(1.0, float(rng[1])))
     if land is not None:
         Ts, Q = (np.asarray(v, dtype=float).ravel() for v in land)
-        fixed = Ts.size == 1
+        if rng is None:
+            fixed = Ts.size == 1
         keep = np.isfinite(Ts) & np.isfinite(Q) if Ts.size == Q.size else np.zeros(0, bool)
         Ts, Q = (Ts[keep], Q[keep]) if keep.size else (Ts[:0], Q[:0])
         on_grid = dt is not None and bool(np.all(np.abs(Ts / dt - np.round(Ts / dt)) < 1e-6))

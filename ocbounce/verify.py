@@ -156,7 +156,7 @@ def check_solution(problem: CycleProblem, sol: CycleSolution,
     if sol.target is not None:
         target = float(np.max(np.abs(np.asarray(sol.target, float) - problem.target_at(T))))
     lo, hi = sol.impact_time_range or problem.admissible_impact_times()
-    slack = 1e-9 * max(1.0, hi)
+    slack = 1e-7 * max(1.0, hi)  # an interior-point solver relaxes its bounds by ~1e-8
     admissible = bool(lo - slack <= T <= hi + slack)
     return SolutionCheck(dynamics=dyn, constraints=cons, target=target, admissible=admissible,
                          tolerances=tol)

@@ -542,6 +542,8 @@ class CollocationBackend(Backend):
         lo, hi = self._bounds(problem, o)
         inner = 1e-6 * (hi - lo)
         mode = o.global_search
+        if hi - lo <= 1e-6 * max(1.0, hi):
+            mode = "none"  # a fixed impact time: nothing to search
         scan = None
         if mode in ("auto", "scan"):
             scan = _zoh_scan(problem, lo, hi)
