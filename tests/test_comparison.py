@@ -40,12 +40,20 @@ def _random_cycles_module():
 
 
 class PerturbedLQG(LQGBackend):
-    """A wrong backend: the lqg answer with the impact time, cost and trajectory perturbed."""
+    """A wrong backend: the lqg answer with the impact time, cost and trajectory perturbed.
+
+    With ``self_check=False`` it skips the residual check every backend's solutions pass
+    through (as a backend that lies about its answer would), so that compare must catch it."""
 
     name = "perturbed"
 
-    def __init__(self, dT=0.0, cost=0.0, dr=0.0):
-        self.dT, self.dcost, self.dr = dT, cost, dr
+    def __init__(self, dT=0.0, cost=0.0, dr=0.0, self_check=False):
+        self.dT, self.dcost, self.dr, self.self_check = dT, cost, dr, self_check
+
+    def certify(self, problem, sol, options):
+        if self.self_check:
+            return super().certify(problem, sol, options)
+        return replace(sol, problem=problem)
 
     def _solve(self, problem, o, warm_start):
         s = super()._solve(problem, o, warm_start)
@@ -206,6 +214,15 @@ def test_a_wrong_backend_is_flagged(g4, kw, failed):
     good = comp.pairs[~comp.pairs.pair.str.contains("perturbed")]
     assert good.ok.all()
     assert "perturbed" in comp.reason and "disagree on" in comp.reason
+
+
+@pytest.mark.parametrize("kw, what", [(dict(dT=0.003), "target error"),
+                                      (dict(dr=0.002), "dynamics residual")])
+def test_a_wrong_answer_fails_its_own_check(g4, kw, what):
+    # a T* moved off its target, or states off the plant, fail the solution's own residuals:
+    # the backend cannot report them as a success
+    s = PerturbedLQG(**kw, self_check=True).solve(g4, **EXACT)
+    assert s.status.name == "CHECK_FAILED" and not s.success and what in s.message
 
 
 def test_a_failure_is_never_agreement(g4):
