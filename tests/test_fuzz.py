@@ -96,8 +96,8 @@ def _spec(**changes):
     return SweepSpec(**{**F.SPEC_ARGS, **changes})
 
 
-#: (label, call, names the error must mention) of leaks in files other than the physics,
-#: problem, formulation and command-line modules; listed in /work/notes/leaks.md.
+#: (label, call, names the error must mention) of leaks once found in the solver, comparison
+#: and sweep layers: the fixed ones must stay fixed; those of the simulation loop are open.
 KNOWN_LEAKS = [
     ("SweepSpec(parameters='n_vel') AttributeError",
      lambda: F.spec_runs(lambda: _spec(parameters="n_vel")), ("parameters",)),
@@ -137,8 +137,12 @@ KNOWN_LEAKS = [
 ]
 
 
+_STILL_OPEN = ("simulate(controller", "simulate(perturbations")  # the loop's own checks
+
+
 @pytest.mark.parametrize("label,call,names", [
-    pytest.param(*k, id=k[0], marks=pytest.mark.xfail(strict=True, reason="leaks.md"))
+    pytest.param(*k, id=k[0], marks=pytest.mark.xfail(strict=True, reason="open leak"))
+    if k[0].startswith(_STILL_OPEN) else pytest.param(*k, id=k[0])
     for k in KNOWN_LEAKS])
 def test_known_leak(label, call, names):
     judge = F.judge_solution if label.startswith("solve") else (

@@ -168,7 +168,10 @@ class LQGBackend(Backend):
         if reason:
             raise UnsupportedProblem(f"backend {self.name!r} cannot control {problem.name!r}: "
                                      f"{reason}")
-        return LQGController(problem, o)
+        try:
+            return LQGController(problem, o)
+        except RiccatiBreakdown as e:
+            raise RiccatiBreakdown(f"{e}; {_input_weights(problem)}") from None
 
     # ------------------------------------------------------------------ building blocks
     def grid(self, problem: CycleProblem, options: LQGOptions | None = None) -> CycleGrid:
@@ -191,7 +194,8 @@ class LQGBackend(Backend):
         try:
             sol = self._scan_and_evaluate(problem, o, grid)
         except RiccatiBreakdown as e:
-            return self._failed(problem, str(e), setup, _time.perf_counter() - t1)
+            return self._failed(problem, f"{e}; {_input_weights(problem)}", setup,
+                                _time.perf_counter() - t1)
         solve = _time.perf_counter() - t1
         return _replace_times(sol, setup, solve)
 
@@ -351,6 +355,24 @@ class LQGBackend(Backend):
             dt=dt, grid_only=False, refined=refined, grid_impact_time=grid_T,
             target=z0[3:5].copy(), landscape=(Ts, curve), on_bound=on_bound,
             impact_time_range=(lo, hi) if not fixed else (T_star, T_star), problem=problem)
+
+
+def _input_weights(problem: CycleProblem) -> str:
+    """The weights of the cost terms on the input, for a message about a singular recursion."""
+    s = problem.symbols
+    import casadi as ca
+
+    parts = []
+    for t in problem.terms("running"):
+        if not ca.depends_on(ca.SX(t.expr), s.u):
+            continue
+        w = t.weight_expr(s)
+        names = ", ".join(f"{v.name()}={problem[v.name()]:g}" for v in ca.symvar(ca.SX(w))
+                          if v.name() in problem.parameters)
+        parts.append(f"{t.name} (weight {problem.evaluate(w):g}" + (f"; {names})" if names
+                                                                   else ")"))
+    return ("the input must have a positive cost: cost terms on u are "
+            + (", ".join(parts) if parts else "none"))
 
 
 def _replace_times(sol: CycleSolution, setup: float, solve: float) -> CycleSolution:
