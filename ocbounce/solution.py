@@ -296,6 +296,35 @@ class CycleSolution:
         data["u"] = u
         return pd.DataFrame(data)
 
+    def save(self, path: Any) -> Any:
+        """Save to one ``.npz`` file (trajectory, landscape, gains, extras, residuals and
+        metadata; not the problem statement). Returns the path. See
+        :mod:`ocbounce.solution_io`."""
+        from .solution_io import save_solution
+
+        return save_solution(self, path)
+
+    @classmethod
+    def load(cls, path: Any) -> CycleSolution:
+        """A solution saved by :meth:`save` (equal to it field by field, without the
+        problem)."""
+        from .solution_io import load_solution
+
+        return load_solution(path)
+
+    def to_xarray(self):
+        """The trajectory, Q(T) landscape and gains as an :class:`xarray.Dataset` with units."""
+        from .solution_io import solution_to_xarray
+
+        return solution_to_xarray(self)
+
+    def plot(self, path: Any = None):
+        """r, r_dot, f, u over the cycle and the Q(T) landscape (units on every axis); returns
+        the matplotlib figure, saved when ``path`` is given."""
+        from .solution_io import plot_solution
+
+        return plot_solution(self, path)
+
     def __repr__(self) -> str:
         return (f"CycleSolution(backend={self.backend!r}, status={self.status.name}, "
                 f"impact_time={self.impact_time:.6g}, cost={self.cost:.6g})")

@@ -1,0 +1,244 @@
+"""Saving, loading, xarray conversion and plots of a :class:`~ocbounce.solution.CycleSolution`.
+
+A solution is saved as one ``.npz`` file: every array (trajectory, gains, the Q(T) landscape,
+collocation nodes, covariances — any NumPy array among the typed fields and ``extras``) under
+its own key, and the rest of the metadata as one JSON document, so a loaded solution equals the
+saved one field by field (the problem statement itself is not saved: CasADi expressions do not
+serialize; :meth:`CycleSolution.check` then needs it passed in). The file is written to a
+temporary name and moved into place when complete.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from .errors import OutputError, ProblemError
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .solution import CycleSolution
+
+__all__ = ["save_solution", "load_solution", "solution_to_xarray", "plot_solution",
+           "FORMAT_VERSION"]
+
+FORMAT_VERSION = 1
+"""Version of the saved layout (stored in the file, checked on load)."""
+
+_ARRAY_FIELDS = ("time", "states", "inputs", "target", "nodes")
+_SCALAR_FIELDS = ("backend", "message", "impact_time", "cost", "setup_time", "solve_time",
+                  "problem_name", "dt", "grid_only", "refined", "grid_impact_time", "on_bound",
+                  "iterations")
+
+
+def _encode(value: Any, arrays: dict[str, np.ndarray], key: str) -> Any:
+    """JSON-able form of ``value``; arrays are moved into ``arrays`` and referenced."""
+    if isinstance(value, np.ndarray):
+        if value.dtype == object:
+            return [_encode(v, arrays, f"{key}.{i}") for i, v in enumerate(value)]
+        arrays[key] = value
+        return {"__array__": key}
+    if isinstance(value, (np.floating, np.integer, np.bool_)):
+        return value.item()
+    if isinstance(value, float):
+        return value if np.isfinite(value) else {"__float__": repr(value)}
+    if isinstance(value, Mapping):
+        return {"__map__": [[str(k), _encode(v, arrays, f"{key}.{k}")]
+                            for k, v in value.items()]}
+    if isinstance(value, (list, tuple)):
+        return {"__seq__": [_encode(v, arrays, f"{key}.{i}") for i, v in enumerate(value)],
+                "tuple": isinstance(value, tuple)}
+    if value is None or isinstance(value, (bool, int, str)):
+        return value
+    return {"__repr__": repr(value)}  # anything else is kept as its text
+
+
+def _decode(value: Any, arrays: Mapping[str, np.ndarray]) -> Any:
+    if isinstance(value, dict):
+        if "__array__" in value:
+            return np.asarray(arrays[value["__array__"]])
+        if "__float__" in value:
+            return float(value["__float__"])
+        if "__map__" in value:
+            return {k: _decode(v, arrays) for k, v in value["__map__"]}
+        if "__seq__" in value:
+            seq = [_decode(v, arrays) for v in value["__seq__"]]
+            return tuple(seq) if value.get("tuple") else seq
+        if "__repr__" in value:
+            return value["__repr__"]
+    if isinstance(value, list):
+        return [_decode(v, arrays) for v in value]
+    return value
+
+
+def save_solution(sol: CycleSolution, path: str | os.PathLike) -> Path:
+    """Save ``sol`` to ``path`` (``.npz`` is appended if missing); returns the path.
+
+    Raises
+    ------
+    OutputError
+        If the folder cannot be written (nothing is left behind).
+    """
+    p = Path(path)
+    if p.suffix != ".npz":
+        p = p.with_name(p.name + ".npz")
+    if not p.parent.is_dir():
+        raise OutputError(f"cannot save the solution to {p}: the folder {p.parent} does not "
+                          "exist")
+    arrays: dict[str, np.ndarray] = {}
+    meta: dict[str, Any] = {"format": FORMAT_VERSION, "status": sol.status.name}
+    for f in _SCALAR_FIELDS:
+        meta[f] = _encode(getattr(sol, f), arrays, f)
+    for f in _ARRAY_FIELDS:
+        v = getattr(sol, f)
+        meta[f] = None if v is None else _encode(np.asarray(v), arrays, f)
+    meta["cost_terms"] = _encode(dict(sol.cost_terms), arrays, "cost_terms")
+    meta["landscape"] = None if sol.landscape is None else _encode(
+        tuple(np.asarray(a) for a in sol.landscape), arrays, "landscape")
+    meta["impact_time_range"] = _encode(sol.impact_time_range, arrays, "impact_time_range")
+    meta["extras"] = _encode(dict(sol.extras), arrays, "extras")
+    meta["residuals"] = None if sol.residuals is None else {
+        **{k: _encode(v, arrays, f"residuals.{k}") for k, v in
+           dataclasses.asdict(sol.residuals).items() if k != "tolerances"},
+        "tolerances": dataclasses.asdict(sol.residuals.tolerances)}
+    payload = {f"a/{k}": v for k, v in arrays.items()}
+    payload["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+    from .outputs import atomic_path
+
+    try:
+        with atomic_path(p) as tmp, open(tmp, "wb") as fh:
+            np.savez(fh, **payload)
+    except OSError as e:
+        raise OutputError(f"cannot save the solution to {p}: {e}") from e
+    return p
+
+
+def load_solution(path: str | os.PathLike) -> CycleSolution:
+    """Load a solution saved by :func:`save_solution`.
+
+    Raises
+    ------
+    ProblemError
+        If the file is not a saved solution (or of a newer format).
+    """
+    from .solution import CheckTolerances, CycleSolution, SolutionCheck, Status
+
+    p = Path(path)
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            meta = json.loads(bytes(z["meta"]).decode())
+            arrays = {k[2:]: z[k] for k in z.files if k.startswith("a/")}
+    except (OSError, KeyError, ValueError) as e:
+        raise ProblemError("path", str(p), f"is not a saved CycleSolution ({e})") from None
+    if meta.get("format") != FORMAT_VERSION:
+        raise ProblemError("path", str(p), f"has format {meta.get('format')!r}; this version "
+                           f"reads format {FORMAT_VERSION}")
+    kw: dict[str, Any] = {f: _decode(meta[f], arrays) for f in _SCALAR_FIELDS}
+    for f in _ARRAY_FIELDS:
+        kw[f] = None if meta[f] is None else _decode(meta[f], arrays)
+    kw["status"] = Status[meta["status"]]
+    kw["cost_terms"] = _decode(meta["cost_terms"], arrays)
+    land = meta["landscape"]
+    kw["landscape"] = None if land is None else tuple(_decode(land, arrays))
+    rng = _decode(meta["impact_time_range"], arrays)
+    kw["impact_time_range"] = None if rng is None else tuple(rng)
+    kw["extras"] = _decode(meta["extras"], arrays)
+    res = meta["residuals"]
+    if res is not None:
+        kw["residuals"] = SolutionCheck(
+            dynamics=_decode(res["dynamics"], arrays),
+            constraints=_decode(res["constraints"], arrays), target=_decode(res["target"],
+                                                                               arrays),
+            admissible=res["admissible"], tolerances=CheckTolerances(**res["tolerances"]))
+    return CycleSolution(**kw)
+
+
+_UNITS = {"r": "m", "r_dot": "m/s", "f": "N", "u": "N"}
+
+
+def solution_to_xarray(sol: CycleSolution):
+    """The trajectory as an :class:`xarray.Dataset`: ``r``, ``r_dot``, ``f``, ``u`` over
+    ``time`` (s since the last impact; ``u`` is NaN at the impact sample), the Q(T)
+    landscape over ``candidate_impact_time`` and the gains (when the backend has them) over
+    ``step`` x ``gain_entry``; status, T*, the cost and its terms as attributes."""
+    import xarray as xr
+
+    from .problem import STATE_NAMES
+
+    t = np.asarray(sol.time, float)
+    u = np.full(t.size, np.nan)
+    if t.size:
+        u[:-1] = np.asarray(sol.inputs, float)[0]
+    data = {n: ("time", np.asarray(sol.states, float)[i], {"units": _UNITS[n]})
+            for i, n in enumerate(STATE_NAMES)}
+    data["u"] = ("time", u, {"units": _UNITS["u"], "long_name": "neural command (Eq 9)"})
+    coords: dict[str, Any] = {"time": ("time", t, {"units": "s",
+                                                   "long_name": "time since the last impact"})}
+    if sol.landscape is not None:
+        Ts, Q = (np.asarray(a, float) for a in sol.landscape)
+        coords["candidate_impact_time"] = ("candidate_impact_time", Ts, {"units": "s"})
+        data["landscape_cost"] = ("candidate_impact_time", Q, {"units": "1",
+                                                               "long_name": "cost Q(T)"})
+    gains = sol.extras.get("gains")
+    if isinstance(gains, np.ndarray) and gains.ndim == 2:
+        labels = list(sol.extras.get("gain_labels", range(gains.shape[1])))
+        data["gains"] = (("step", "gain_entry"), gains, {"long_name": "L_t of Eq 11"})
+        coords["gain_entry"] = ("gain_entry", [str(x) for x in labels])
+    attrs = {"backend": sol.backend, "status": sol.status.name, "message": sol.message,
+             "impact_time_s": float(sol.impact_time), "cost": float(sol.cost),
+             "problem": sol.problem_name,
+             **{f"cost[{k}]": float(v) for k, v in sol.cost_terms.items()}}
+    if sol.dt is not None:
+        attrs["dt_s"] = float(sol.dt)
+    return xr.Dataset(data, coords=coords, attrs=attrs)
+
+
+def plot_solution(sol: CycleSolution, path: str | os.PathLike | None = None):
+    """Racket position, velocity, force and command over the cycle, and the Q(T) landscape
+    with T* marked; units on every axis. Returns the matplotlib figure (saved when ``path``
+    is given)."""
+    import matplotlib
+
+    if path is not None:
+        matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 5 if sol.landscape is not None else 4, figsize=(15, 3.2))
+    if sol.time.size < 2:
+        fig.suptitle(f"{sol.backend}: {sol.status.name.lower()} (no trajectory)")
+    else:
+        t = np.linspace(0.0, float(sol.impact_time), 600)
+        X, U = sol.sample(t)
+        labels = [("r", "racket position r (m)"), ("r_dot", "racket velocity (m/s)"),
+                  ("f", "muscle force f (N)")]
+        for i, (_, lab) in enumerate(labels):
+            axes[i].plot(t, X[i])
+            axes[i].set(xlabel="time since the last impact (s)", ylabel=lab)
+        axes[3].plot(t, U)
+        axes[3].set(xlabel="time since the last impact (s)", ylabel="command u (N, Eq 9)")
+        if sol.target is not None:
+            axes[0].axhline(float(sol.target[0]), ls=":", color="0.4", lw=1)
+            axes[1].axhline(float(sol.target[1]), ls=":", color="0.4", lw=1)
+    if sol.landscape is not None:
+        Ts, Q = (np.asarray(a, float) for a in sol.landscape)
+        ax = axes[4]
+        ax.plot(Ts, Q, ".-" if Ts.size < 40 else "-")
+        if np.isfinite(sol.impact_time):
+            ax.axvline(float(sol.impact_time), color="C3", lw=1, label="T*")
+            ax.legend(fontsize=7)
+        ax.set(xlabel="impact time T (s)", ylabel="cost Q(T) (dimensionless)",
+               yscale="log" if np.all(Q[np.isfinite(Q)] > 0) else "linear")
+    fig.suptitle(f"{sol.problem_name or 'cycle'}: {sol.backend}, {sol.status.name.lower()}, "
+                 f"T* = {sol.impact_time * 1e3:.1f} ms")
+    fig.tight_layout()
+    if path is not None:
+        from .outputs import write_figure
+
+        write_figure(path, fig, dpi=150)
+        plt.close(fig)
+    return fig
