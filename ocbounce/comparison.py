@@ -526,6 +526,11 @@ class Comparison:
         drawn = False
         for n, s in ok:
             land = discretization(s).landscape
+            raw = getattr(s, "landscape", None)
+            if land is None and raw is not None:  # the few horizons a search evaluated
+                Ts, Q = (np.asarray(v, dtype=float).ravel() for v in raw)
+                keep = np.isfinite(Ts) & np.isfinite(Q) if Ts.size == Q.size else None
+                land = (Ts[keep], Q[keep]) if keep is not None and keep.any() else None
             if land is None:
                 continue
             st = styles[n]
