@@ -227,6 +227,53 @@ def steady_state(gravity: float, drop: float = 0.6, restitution: float = 0.6,
                 racket_velocity=float(rv), period=float(period))
 
 
+def _check_choices(**choices: Any) -> None:
+    """Each named reading of :data:`OPTIONS` must be one of its allowed words."""
+    for name, value in choices.items():
+        allowed = OPTIONS[name][1]
+        if not isinstance(value, str) or value not in allowed:
+            raise ProblemError(name, value, f"must be one of {allowed}")
+
+
+def _checked_overrides(overrides: Mapping[str, Any]) -> dict[str, float]:
+    """Known parameter names, each value a real number, checked under its own name before
+    any value is used (so ``target_apex=nan`` is reported as ``target_apex``)."""
+    known = {*PARAMETERS, *REQUIRED_PARAMETERS, "w_rest", "energy_weight_step",
+             "rest_weight_step"} - {"gravity"}
+    unknown = sorted(set(overrides) - known)
+    if unknown:
+        raise ProblemError("overrides", unknown, "are not parameters of ronsse2010",
+                           f"known parameters: {', '.join(sorted(known))}")
+    return {k: V.real(k, v) for k, v in overrides.items()}
+
+
+def _steady(values: Mapping[str, float], default_drop: float, derived_ball: bool
+            ) -> dict[str, float]:
+    """The steady state for ``default_drop``; when it gives the default ball state, that
+    state must lie between the ground and the target apex."""
+    try:
+        ss = steady_state(values["gravity"], default_drop, values["restitution"],
+                          values["target_apex"])
+    except ProblemError as e:  # steady_state names its drop "drop"
+        if e.parameter != "drop":
+            raise
+        raise ProblemError("default_drop", default_drop, e.requirement, e.hint) from None
+    if not derived_ball:
+        return ss
+    if ss["ball_position"] < values["lowest_impact_height"]:
+        raise ProblemError("default_drop", default_drop,
+                           f"puts the default ball state below the ground (b = target_apex - "
+                           f"default_drop = {ss['ball_position']:g} m < lowest_impact_height="
+                           f"{values['lowest_impact_height']:g} m)",
+                           "pass ball=(position, velocity) or a default_drop below the "
+                           "target apex")
+    if not ss["ball_position"] < values["target_apex"]:
+        raise ProblemError("default_drop", default_drop,
+                           f"is too small for target_apex={values['target_apex']:g} m: the "
+                           "default ball state would start at the apex")
+    return ss
+
+
 def build(
     gravity: float | str = 9.81,
     ball: tuple[float, float] | None = None,
@@ -266,52 +313,24 @@ def build(
     -------
     CycleProblem
     """
-    for name, value in (("energy_cost", energy_cost), ("rest_cost", rest_cost),
-                        ("signal_noise_scaling", signal_noise_scaling),
-                        ("internal_noise_scale", internal_noise_scale),
-                        ("internal_noise_redraw", internal_noise_redraw)):
-        allowed = OPTIONS[name][1]
-        if not isinstance(value, str) or value not in allowed:
-            raise ProblemError(name, value, f"must be one of {allowed}")
-    known = {*PARAMETERS, *REQUIRED_PARAMETERS, "w_rest", "energy_weight_step",
-             "rest_weight_step"} - {"gravity"}
-    unknown = sorted(set(overrides) - known)
-    if unknown:
-        raise ProblemError("overrides", unknown, "are not parameters of ronsse2010",
-                           f"known parameters: {', '.join(sorted(known))}")
-    overrides = {k: V.real(k, v) for k, v in overrides.items()}  # named, before any use
+    _check_choices(energy_cost=energy_cost, rest_cost=rest_cost,
+                   signal_noise_scaling=signal_noise_scaling,
+                   internal_noise_scale=internal_noise_scale,
+                   internal_noise_redraw=internal_noise_redraw)
+    overrides = _checked_overrides(overrides)
     g = gravity_value(gravity)
     default_drop = V.real("default_drop", default_drop)
     if not default_drop > 0:
         raise ProblemError("default_drop", default_drop, "must be > 0 (m below the target apex)")
-    if ball is not None:
-        ball = V.pair("ball", ball, 2)
+    given_ball = None if ball is None else V.pair("ball", ball, 2)
     if racket is not None:
         racket = V.pair("racket", racket, 3)
     values: dict[str, float] = {k: p.value for k, p in PARAMETERS.items()}
     values["gravity"] = g
     values.update({k: v for k, v in overrides.items() if k in PARAMETERS})
     V.restitution(values["restitution"])
-    try:
-        ss = steady_state(g, default_drop, values["restitution"], values["target_apex"])
-    except ProblemError as e:  # steady_state names its drop "drop"
-        if e.parameter != "drop":
-            raise
-        raise ProblemError("default_drop", default_drop, e.requirement, e.hint) from None
-    if ball is None and ss["ball_position"] < values["lowest_impact_height"]:
-        raise ProblemError("default_drop", default_drop,
-                           f"puts the default ball state below the ground (b = target_apex - "
-                           f"default_drop = {ss['ball_position']:g} m < lowest_impact_height="
-                           f"{values['lowest_impact_height']:g} m)",
-                           "pass ball=(position, velocity) or a default_drop below the "
-                           "target apex")
-    if ball is None and not ss["ball_position"] < values["target_apex"]:
-        raise ProblemError("default_drop", default_drop,
-                           f"is too small for target_apex={values['target_apex']:g} m: the "
-                           "default ball state would start at the apex")
-    given_ball = ball
-    if ball is None:
-        ball = (ss["ball_position"], ss["ball_velocity"])
+    ss = _steady(values, default_drop, derived_ball=given_ball is None)
+    ball = given_ball or (ss["ball_position"], ss["ball_velocity"])
     if racket is None:
         racket = (ball[0], ss["racket_velocity"], 0.0)
     values.update(ball_position=ball[0], ball_velocity=ball[1], racket_position=racket[0],
