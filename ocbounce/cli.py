@@ -284,7 +284,8 @@ def sweep_cmd(config: Path, out: Path, scheduler: str | None, jobs: int | None) 
         [parameters]
         n_vel = [0.04, 0.08, 0.12]
 
-    An interrupted sweep resumes: runs already in OUT/runs.csv are not redone.
+    An interrupted sweep resumes: runs already in OUT/runs.csv are not redone. Exits with
+    status 1 when no run completed.
     """
     from .sweep import load_spec, sweep
 
@@ -308,6 +309,8 @@ def sweep_cmd(config: Path, out: Path, scheduler: str | None, jobs: int | None) 
     n_ok = int((df.status == "completed").sum()) if len(df) else 0
     click.echo(f"{len(df)} runs ({n_ok} completed); wrote {out / 'runs.csv'} and "
                f"{out / 'report.md'}")
+    if len(df) and n_ok == 0:
+        sys.exit(ExitCode.NOT_SUCCESSFUL)
 
 
 @main.command("fit")

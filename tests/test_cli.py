@@ -165,3 +165,12 @@ def test_values_are_parsed_without_coercion():
     assert _parse_value("0.5") == 0.5 and _parse_value("0.4,0.75") == (0.4, 0.75)
     assert _parse_value("none") is None
     assert math.isnan(_parse_value("nan"))
+
+
+def test_a_sweep_in_which_every_run_fails_exits_not_successful(tmp_path):
+    cfg = tmp_path / "spec.toml"
+    # n_vel = -1 is refused by every run (the runs report the error, the sweep goes on)
+    cfg.write_text('impacts = 12\ngravities = ["g7"]\n[parameters]\nn_vel = [-1.0]\n')
+    res = CliRunner().invoke(main, ["sweep", str(cfg), "--out", str(tmp_path / "o"), "-j", "1"])
+    assert res.exit_code in (ExitCode.NOT_SUCCESSFUL, ExitCode.INVALID_INPUT), res.output
+    assert "Traceback" not in res.output
