@@ -164,7 +164,8 @@ def flag(name: str, value: Any) -> bool:
 
 def pair(name: str, value: Any, n: int = 2, *, allow_inf: bool = False) -> tuple[float, ...]:
     """A sequence of ``n`` real numbers as a tuple of floats."""
-    if isinstance(value, (str, bytes)) or not isinstance(value, (Sequence, np.ndarray)):
+    if isinstance(value, (str, bytes)) or not isinstance(value, (Sequence, np.ndarray)) or \
+            (isinstance(value, np.ndarray) and value.ndim != 1):
         raise ProblemError(name, value, f"must be a sequence of {n} numbers")
     if len(value) != n:
         raise ProblemError(name, value, f"must be a sequence of {n} numbers, not {len(value)}")

@@ -243,6 +243,8 @@ def test_gravity_is_a_number_or_a_condition_name():
     (dict(ball_velocity=1e300), "ball_velocity"),  # the flight overflows
     (dict(paper_dt=0.0), "paper_dt"),
     (dict(ball=(0.2,)), "ball"),
+    (dict(ball=np.array(0.5)), "ball"),            # a 0-d array has no len()
+    (dict(ball=[0.2, [3.4]]), "ball"),
     (dict(racket=(0.2, 1.0, "0")), "racket"),
     (dict(energy_cost=np.array([1, 2])), "energy_cost"),
 ])
