@@ -3,7 +3,7 @@
 Usage::
 
     python benchmarks/fuzz_report.py                  # every family, 2,000 examples
-    python benchmarks/fuzz_report.py --fast           # physics/formulation/problem, 150
+    python benchmarks/fuzz_report.py --fast           # physics/formulation/problem, 300
     python benchmarks/fuzz_report.py --examples 300 --families solve,cli
 
 The cases are derandomized: the same command prints the same counts (up to timing: a call
@@ -32,7 +32,7 @@ def main() -> None:
     args = ap.parse_args()
     families = tuple(args.families.split(",")) if args.families else (
         F.FAST_FAMILIES if args.fast else tuple(F.FAMILIES))
-    n = args.examples or (150 if args.fast else 2000)
+    n = args.examples or (300 if args.fast else 2000)
     t0 = time.perf_counter()
     if set(families) - set(F.FAST_FAMILIES):
         F.warm_up()

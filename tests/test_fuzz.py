@@ -8,7 +8,7 @@ failed status that says why, or return a success whose numbers are all finite, w
 per-call deadline. The examples are derandomized, so every run tries the same inputs and the
 counts printed are reproducible.
 
-* ``test_bad_inputs_fast``: the physics, formulation and problem layers, 150 examples (~1 s),
+* ``test_bad_inputs_fast``: the physics, formulation and problem layers, 300 examples (~1-2 s),
   in the default run.
 * ``test_bad_inputs_whole_api``: every family, 2,000 examples (about 2-5 min); marked
   ``slow`` and run only when asked for: ``python -m pytest tests/test_fuzz.py -m slow -s``.
@@ -30,7 +30,7 @@ import pytest
 
 import ocbounce
 
-FAST_EXAMPLES = 150
+FAST_EXAMPLES = 300
 SLOW_EXAMPLES = 2000
 
 
