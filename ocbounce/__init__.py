@@ -23,7 +23,7 @@ __version__ = "0.1.0"
 
 
 
-def solve(problem: CycleProblem, backend: str | Backend | type[Backend] = "lqg", /,
+def solve(problem: CycleProblem, backend: str | Backend | type[Backend] = "lqg",
           *, warm_start: CycleSolution | None = None, **options) -> CycleSolution:
     """Solve one cycle with a backend (a name, an instance or a class).
 
@@ -32,7 +32,9 @@ def solve(problem: CycleProblem, backend: str | Backend | type[Backend] = "lqg",
     problem
         The cycle, e.g. ``formulations.ronsse2010.build(gravity=9.81)``.
     backend
-        ``"lqg"`` (default), or any name of :func:`available_backends`.
+        ``"lqg"`` (default), or any name of :func:`available_backends`, an instance or a
+        class; positionally or by keyword (``solve(p, backend="osqp")``, like scipy's
+        ``method=``).
     warm_start
         A previous solution the backend may start from.
     **options

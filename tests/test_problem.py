@@ -304,3 +304,28 @@ def test_problem_fields_and_copies_are_checked():
         p.with_weight("nope", 1.0)
     with pytest.raises(KeyError):
         p.term("nope")
+
+
+def test_solve_takes_the_backend_by_keyword_and_reserved_option_names_are_refused():
+    from dataclasses import dataclass
+
+    import ocbounce
+    from formulations import ronsse2010
+    from ocbounce.backends.base import register_backend
+    from ocbounce.backends.lqg import LQGBackend
+
+    p = ronsse2010.build("g7", signal_noise=0.0)
+    a = ocbounce.solve(p, backend="osqp")
+    b = ocbounce.solve(p, "osqp")
+    assert a.backend == b.backend == "osqp" and a.impact_time == b.impact_time
+
+    @dataclass(frozen=True)
+    class BadOptions:
+        backend: str = "x"
+
+    class Bad(LQGBackend):
+        name = "bad_options"
+        Options = BadOptions
+
+    with pytest.raises(TypeError, match="collide"):
+        register_backend(Bad)

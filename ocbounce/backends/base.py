@@ -262,8 +262,18 @@ def register_backend(cls: type[Backend]) -> type[Backend]:
     """Class decorator: register a backend under ``cls.name`` (insertion order = preference)."""
     if not getattr(cls, "name", None):
         raise TypeError("a backend class needs a non-empty 'name'")
+    opts = getattr(cls, "Options", None)
+    if opts is not None and dataclasses.is_dataclass(opts):
+        clash = sorted({f.name for f in dataclasses.fields(opts)} & RESERVED_OPTION_NAMES)
+        if clash:
+            raise TypeError(f"backend {cls.name!r}: option(s) {', '.join(clash)} collide with "
+                            "the arguments of ocbounce.solve; rename them")
     _REGISTRY[cls.name] = cls
     return cls
+
+
+RESERVED_OPTION_NAMES = frozenset({"problem", "backend", "warm_start", "options"})
+"""Names a backend option may not take: they are the arguments of :func:`ocbounce.solve`."""
 
 
 def registered_backends() -> list[str]:
