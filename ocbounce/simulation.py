@@ -18,8 +18,10 @@ The loop, per cycle (METHODS, "In summary, the simulations were performed as fol
    unrestricted re-plan was seen to pick a far, low impact and lose the ball once in ~30
    trials), or keeps the last gain until contact (``replan="hold"``).
 
-The inner loop over time steps is compiled with numba for linear policies (the ``lqg``
-controller); other policies (the ``osqp`` MPC) run the same loop in Python.
+With the ``lqg`` controller the whole trial runs compiled (numba, cached on disk): the grid
+planning of step 1, the racket steps, the contact and the impact; Python only validates the
+inputs once, grows buffers and builds the tables. Other controllers (the ``osqp`` MPC) run the
+same loop in Python, with the same random draws in the same order.
 """
 
 from __future__ import annotations
@@ -35,24 +37,22 @@ from typing import Any, Literal
 
 import numpy as np
 import pandas as pd
+from numba import njit
 from numpy.typing import NDArray
 
 from . import ball as ballmod
 from .backends import get_backend
 from .backends.base import Controller, Plan
-from .discretize import cycle_grid, zoh
+from .backends.lqg import LQGController
+from .backends.lqg import _kernels as _lqg_kernels
+from .discretize import CycleGrid, cycle_grid
 from .errors import OcbounceError, ProblemError
 from .formulation import trial_problem
 from .problem import CycleProblem
 
-try:  # pragma: no cover - exercised when numba is installed (a dependency)
-    from numba import njit
-except ImportError:  # pragma: no cover
-    def njit(*args, **kwargs):
-        def wrap(f):
-            f.py_func = f
-            return f
-        return wrap(args[0]) if args and callable(args[0]) else wrap
+# the lqg controller's compiled planner, called from the compiled trial loop
+_plan_on_grid = _lqg_kernels().plan_on_grid
+_descending_time = _lqg_kernels().descending_time
 
 __all__ = ["Trial", "simulate", "SimulationOptions", "steady_impact_target"]
 
@@ -125,6 +125,217 @@ def _run_cycle(Ai, Bi, Af, Bf, n_imp, gains, target, eta, eps, sqrt_kappa, x0, b
         x[:] = xn
         out_x[k + 1, :] = x
     return -1, 0.0, 0.0
+
+
+@njit(cache=True)
+def _state_at(M, x, w, s, out):  # pragma: no cover - compiled
+    """The racket state ``s`` seconds into a ZOH step from ``x`` with the held input ``w``.
+
+    The first three entries of :math:`e^{Ms}[x; w; 1]` with the 5x5 generator
+    ``M = [[A, B, a], [0, 0, 0]]`` of the phase (the exact ZOH state, as
+    :func:`ocbounce.discretize.zoh` gives it), by its Taylor series on the vector: ``s`` is split
+    into ``m`` pieces with :math:`\\|M\\|_1 s/m \\le 1/2` and the series of each piece is summed
+    until a term falls below 1e-20 of the sum (no BLAS, no matrix exponential).
+    """
+    norm = 0.0
+    for c in range(5):
+        col = 0.0
+        for r in range(5):
+            col += abs(M[r, c])
+        norm = max(norm, col)
+    m = max(1, int(np.ceil(norm * s / 0.5)))
+    h = s / m
+    y = np.empty(5)
+    y[0], y[1], y[2], y[3], y[4] = x[0], x[1], x[2], w, 1.0
+    term = np.empty(5)
+    nxt = np.empty(5)
+    for _ in range(m):
+        term[:] = y
+        for k in range(1, 60):
+            big = 0.0
+            small = 0.0
+            for r in range(5):
+                acc = 0.0
+                for c in range(5):
+                    acc += M[r, c] * term[c]
+                nxt[r] = acc * h / k
+            for r in range(5):
+                term[r] = nxt[r]
+                y[r] += nxt[r]
+                big = max(big, abs(y[r]))
+                small = max(small, abs(nxt[r]))
+            if not small > 1e-20 * big:
+                break
+    out[0], out[1], out[2] = y[0], y[1], y[2]
+
+
+# Return codes of the compiled trial loop
+_DONE, _PLAN_FAILED, _SERIES_FULL, _TABLES_SHORT, _TOO_MANY_REPLANS, _BAD_CONTACT = range(6)
+# Columns of the impact table, in the order of the compiled loop's rows
+_IMPACT_COLUMNS = ["impact", "time", "period", "ball_position", "ball_velocity_before",
+                   "ball_velocity_after", "racket_position", "racket_velocity", "racket_force",
+                   "planned_time", "target_position", "target_velocity", "apex", "height_error",
+                   "replans"]
+_SERIES_COLUMNS = ["time", "r", "r_dot", "f", "u", "ball"]
+
+
+@njit(cache=True)
+def _trial_loop(rng, Ai, Bi, Af, Bf, Mi, Mf, S_imp, S_free, L_imp, L_free, par, ipar,
+                pert_on, pert_dv, fs, ist, rows, ser):  # pragma: no cover - compiled
+    """The whole trial with the ``lqg`` controller, compiled: both layers, cycle after cycle.
+
+    The same steps, in the same order and with the same random draws, as the Python loop of
+    :func:`simulate` (``_run_python``): plan on the grid (``plan_on_grid`` of the ``lqg``
+    backend), draw the noise of the cycle, run the racket until contact or the plan's end,
+    apply the impact (Eq 3) or re-plan. It stops when ``ipar[5]`` impacts are recorded, or
+    returns early with a code when Python has to act (grow a buffer or the gain tables, or
+    report a loss); the state in ``fs``/``ist`` is then that of a cycle's start, so the call
+    can be repeated.
+
+    Parameters: ``par = [g, alpha, apex, floor, impact_duration, dt, sqrt_kappa, sd_pos,
+    sd_vel, replan_window (nan: none), r_fix, rd_fix]``; ``ipar = [n_imp, per_step_eta, fixed
+    target, hold, max_replans, stop_at, record]``; state ``fs = [t_now, b, v, r, r_dot, f,
+    last_impact]`` and ``ist = [after_impact, replans, n_rows, steps, n_series]``.
+
+    Returns ``(code, need)``: ``need`` is the plan's status for ``_PLAN_FAILED``, the series
+    length needed for ``_SERIES_FULL`` and the free steps needed for ``_TABLES_SHORT``.
+    """
+    g, alpha, apex, floor, t_imp, dt = par[0], par[1], par[2], par[3], par[4], par[5]
+    sqrt_kappa, sd_pos, sd_vel, window, r_fix, rd_fix = (par[6], par[7], par[8], par[9],
+                                                        par[10], par[11])
+    n_imp, per_step_eta, fixed, hold = ipar[0], ipar[1] != 0, ipar[2] != 0, ipar[3] != 0
+    max_replans, stop_at, record = ipar[4], ipar[5], ipar[6] != 0
+    t_now, b, v, last_impact = fs[0], fs[1], fs[2], fs[6]
+    x = fs[3:6].copy()
+    after, replans, n_rows, steps, n_ser = ist[0] != 0, ist[1], ist[2], ist[3], ist[4]
+    xn = np.empty(3)
+    xi = np.empty(3)
+    code, need = _DONE, 0
+    while n_rows < stop_at:
+        # ---- discrete layer: plan the cycle
+        if fixed:  # the impact planned when the ball reaches the fixed height
+            T_fix = _descending_time(b, v, g, r_fix)
+            status, N, r_des, rd_des = _plan_on_grid(
+                S_imp, S_free, b, v, x[0], x[1], x[2], g, alpha, apex, floor, t_imp, dt,
+                n_imp, after, T_fix, True, r_fix, rd_fix, False, 0.0, 0.0)
+        elif replans == 0 or np.isnan(window):
+            status, N, r_des, rd_des = _plan_on_grid(
+                S_imp, S_free, b, v, x[0], x[1], x[2], g, alpha, apex, floor, t_imp, dt,
+                n_imp, after, np.nan, False, 0.0, 0.0, False, 0.0, 0.0)
+        else:  # a re-plan during the flight: the contact is imminent
+            status, N, r_des, rd_des = _plan_on_grid(
+                S_imp, S_free, b, v, x[0], x[1], x[2], g, alpha, apex, floor, t_imp, dt,
+                n_imp, False, np.nan, False, 0.0, 0.0, True, 0.0, window)
+        if status == 3:
+            code, need = _TABLES_SHORT, N
+            break
+        if status != 0:
+            code, need = _PLAN_FAILED, status
+            break
+        n_run = N
+        if hold:  # keep the last gain until contact
+            t_floor = _descending_time(b, v, g, floor)
+            if not np.isnan(t_floor):
+                n_run = N + max(0, int(np.ceil(t_floor / dt)) + 2 - N)
+        if record and n_ser + n_run > ser.shape[1]:
+            code, need = _SERIES_FULL, n_ser + n_run
+            break
+        # ---- the noise of the cycle (Eqs 10, 12), drawn as the Python loop draws it
+        eps = np.empty(n_run)
+        for k in range(n_run):
+            eps[k] = rng.standard_normal()
+        eta = np.empty((n_run, 2))
+        if per_step_eta:
+            for k in range(n_run):
+                eta[k, 0] = rng.standard_normal() * sd_pos
+                eta[k, 1] = rng.standard_normal() * sd_vel
+        else:
+            e0 = rng.standard_normal() * sd_pos
+            e1 = rng.standard_normal() * sd_vel
+            for k in range(n_run):
+                eta[k, 0], eta[k, 1] = e0, e1
+        # ---- continuous layer: the racket on the grid (Eqs 10-11) until contact
+        n0 = n_imp if after else 0
+        j = N - n0
+        gap_old = b - x[0]
+        hit, s, w = -1, 0.0, 0.0
+        for k in range(n_run):
+            if k < n0:
+                l0, l1, l2 = L_imp[j, k, 0], L_imp[j, k, 1], L_imp[j, k, 2]
+                l3, l4, l5 = L_imp[j, k, 3], L_imp[j, k, 4], L_imp[j, k, 5]
+            else:
+                i = N - 1 - k if k < N else 0
+                l0, l1, l2 = L_free[i, 0], L_free[i, 1], L_free[i, 2]
+                l3, l4, l5 = L_free[i, 3], L_free[i, 4], L_free[i, 5]
+            u = -(l0 * x[0] + l1 * x[1] + l2 * x[2] + l3 * (r_des + eta[k, 0])
+                  + l4 * (rd_des + eta[k, 1]) + l5)
+            w = u * (1.0 + sqrt_kappa * eps[k])
+            if k < n0:
+                for i in range(3):
+                    xn[i] = (Ai[i, 0] * x[0] + Ai[i, 1] * x[1] + Ai[i, 2] * x[2] + Ai[i, 5]
+                             + Bi[i] * w)
+            else:
+                for i in range(3):
+                    xn[i] = (Af[i, 0] * x[0] + Af[i, 1] * x[1] + Af[i, 2] * x[2] + Af[i, 5]
+                             + Bf[i] * w)
+            if record:
+                tau = dt * k
+                c = n_ser + k
+                ser[0, c] = t_now + tau
+                ser[1, c], ser[2, c], ser[3, c], ser[4, c] = x[0], x[1], x[2], u
+                ser[5, c] = b + v * tau - 0.5 * g * tau * tau
+            t1 = (k + 1) * dt
+            gap = b + v * t1 - 0.5 * g * t1 * t1 - xn[0]
+            if gap <= 0.0 and gap_old > 0.0 and (v - g * t1) < xn[1]:
+                hit = k
+                s = _locate_contact(x, xn, b, v, g, k * dt, dt)
+                break
+            gap_old = gap
+            x[0], x[1], x[2] = xn[0], xn[1], xn[2]
+        if hit < 0:  # the plan ended before contact: re-plan from here
+            steps += n_run
+            if record:
+                n_ser += n_run
+            T = n_run * dt
+            b, v = b + v * T - 0.5 * g * T * T, v - g * T
+            t_now += T
+            after = False
+            replans += 1
+            if replans > max_replans:
+                code = _TOO_MANY_REPLANS
+                break
+            continue
+        # ---- the impact, inside step `hit` at s seconds (exact ZOH state, Eq 3)
+        steps += hit + 1
+        if record:
+            n_ser += hit + 1
+        _state_at(Mi if hit < n0 else Mf, x, w, s, xi)
+        t_hit = t_now + hit * dt + s
+        tau = hit * dt + s
+        b_imp = b + v * tau - 0.5 * g * tau * tau
+        v_before = v - g * tau
+        if not (np.isfinite(xi[0]) and np.isfinite(xi[1]) and np.isfinite(xi[2])):
+            code = _BAD_CONTACT
+            break
+        v_after = -alpha * v_before + (1.0 + alpha) * xi[1]
+        if pert_on[n_rows]:
+            v_after += pert_dv[n_rows]
+        ap = b_imp + v_after * v_after / (2.0 * g) if v_after > 0 else b_imp
+        row = rows[n_rows]
+        row[0], row[1], row[2], row[3] = n_rows, t_hit, t_hit - last_impact, b_imp
+        row[4], row[5], row[6], row[7], row[8] = v_before, v_after, xi[0], xi[1], xi[2]
+        row[9], row[10], row[11] = t_now + N * dt, r_des, rd_des
+        row[12], row[13], row[14] = ap, ap - apex, replans
+        n_rows += 1
+        last_impact = t_hit
+        t_now = t_hit
+        b, v = b_imp, v_after
+        x[0], x[1], x[2] = b_imp, xi[1], xi[2]  # the racket is at the ball
+        after = True
+        replans = 0
+    fs[0], fs[1], fs[2], fs[3], fs[4], fs[5], fs[6] = t_now, b, v, x[0], x[1], x[2], last_impact
+    ist[0], ist[1], ist[2], ist[3], ist[4] = 1 if after else 0, replans, n_rows, steps, n_ser
+    return code, need
 
 
 def steady_impact_target(problem: CycleProblem, controller: str = "lqg",
@@ -477,157 +688,49 @@ def simulate(
         raise ProblemError("seed", seed, "must be None, a non-negative int, a "
                            "numpy.random.SeedSequence or a numpy.random.Generator") from None
     p = problem.parameters
-    g, alpha, apex = p["gravity"], p["restitution"], p["target_apex"]
+    g = p["gravity"]
     if not opts.drop_height > p["rest_position"]:
         raise ProblemError("drop_height", opts.drop_height,
                            f"must be above the racket at rest (rest_position="
                            f"{p['rest_position']} m)", "the ball is dropped onto the racket")
+    kicks = _perturbation_steps(opts.perturbations, opts.impacts)
     backend = get_backend(controller)
     c_opts = dict(opts.controller_options)
     if controller != "lqg":
         c_opts.setdefault("ignore_noise", True)
-    ctrl: Controller = backend.controller(problem, **c_opts)
-    dt = ctrl.dt
-    grid = cycle_grid(problem, dt, include_noise=True)  # the true plant and its noise
-    Ai = np.ascontiguousarray(grid.impact.A[:3])
-    Bi = np.ascontiguousarray(grid.impact.B[:3])
-    Af = np.ascontiguousarray(grid.free.A[:3])
-    Bf = np.ascontiguousarray(grid.free.B[:3])
-    sqrt_kappa = math.sqrt(grid.free.kappa)
-    n_imp_steps = grid.n_impact
-    sd_pos, sd_vel = problem.noise.internal_std(p["n_pos"], p["n_vel"])
-    per_step_eta = problem.noise.internal_noise_redraw == "step"
-    Ac = {ph: grid.model.A[ph][:3, :] for ph in ("impact", "free")}
-    Bc = {ph: grid.model.B[ph][:3, :] for ph in ("impact", "free")}
+    with one_blas_thread():  # the set-up's few LAPACK calls (expm, eigvalsh)
+        ctrl: Controller = backend.controller(problem, **c_opts)
+        grid = getattr(ctrl, "grid", None)
+        if not (isinstance(grid, CycleGrid) and grid.include_noise and grid.dt == ctrl.dt):
+            grid = cycle_grid(problem, ctrl.dt, include_noise=True)  # the true plant, noise
+        plant = _Plant.of(problem, grid)
     # open-loop ablation: a constant desired impact state
     fixed_target = None
     if opts.feedback == "open_loop":
         if opts.open_loop_target is not None:
             fixed_target = np.asarray(opts.open_loop_target, float)
+            if fixed_target.shape != (2,) or not np.all(np.isfinite(fixed_target)):
+                raise ProblemError("open_loop_target", opts.open_loop_target,
+                                   "must be (position, velocity), finite")
         else:
             fixed_target = steady_impact_target(problem, controller, c_opts)
-    # the start: ball dropped from rest, racket at rest at r0
-    t_now = 0.0
-    b, v = float(opts.drop_height), 0.0
-    x = np.array([p["rest_position"], 0.0, 0.0])
-    after_impact = False
-    last_impact = float("nan")
-    rows: list[dict[str, float]] = []
-    series_chunks: list[tuple[NDArray, NDArray, NDArray, NDArray]] = []
-    status, message = "completed", ""
-    steps = 0
     show = progress if progress is not None else (opts.impacts >= 200 and _stderr_is_tty())
     bar = _progress(opts.impacts, show, f"g={g:g}")
     t_wall = _time.perf_counter()
-    replans = 0
-    cap = 4096
-    out_x = np.empty((cap + 1, 3))
-    out_u = np.empty(cap)
     try:
-        while len(rows) < opts.impacts:
-            # ---- discrete layer: plan the cycle
-            try:
-                if fixed_target is not None:
-                    # the impact planned when the ball reaches the fixed height (at least one
-                    # step ahead); if it is already below it, the impact time is free
-                    T_arr = ballmod.time_at_height(b, v, g, fixed_target[0], "descending")
-                    plan = ctrl.plan(b, v, x, after_impact=after_impact,
-                                     impact_time=T_arr if np.isfinite(T_arr) else None,
-                                     target=fixed_target)
-                elif replans == 0 or opts.replan_window is None:
-                    plan = ctrl.plan(b, v, x, after_impact=after_impact)
-                else:  # a re-plan during the flight: the contact is imminent
-                    plan = ctrl.plan(b, v, x, after_impact=False,
-                                     impact_time_bounds=(0.0, opts.replan_window))
-            except OcbounceError as e:
-                status, message = ("ball_lost", f"after {len(rows)} impacts: {e}"
-                                   + _held_at_apex(rows, apex))
-                break
-            N = plan.n_steps
-            if opts.replan == "hold" and plan.gains is not None:
-                t_floor = ballmod.time_at_height(b, v, g, p["lowest_impact_height"],
-                                                 "descending")
-                extra = max(0, int(math.ceil(t_floor / dt)) + 2 - N)
-                if extra:
-                    plan = dataclasses.replace(
-                        plan, gains=np.vstack([plan.gains,
-                                               np.repeat(plan.gains[-1:], extra, 0)]))
-                    N += extra
-            if N > cap:
-                cap = 2 * N
-                out_x = np.empty((cap + 1, 3))
-                out_u = np.empty(cap)
-            eps = rng.standard_normal(N)
-            if per_step_eta:
-                eta = rng.standard_normal((N, 2)) * (sd_pos, sd_vel)
-            else:
-                eta = np.repeat(rng.standard_normal((1, 2)) * (sd_pos, sd_vel), N, axis=0)
-            n_imp = n_imp_steps if after_impact else 0
-            if plan.gains is not None:
-                k, s, w = _run_cycle(Ai, Bi, Af, Bf, n_imp, plan.gains, plan.target, eta, eps,
-                                     sqrt_kappa, x, b, v, g, dt, out_x, out_u)
-            else:
-                k, s, w = _run_cycle_policy(Ai, Bi, Af, Bf, n_imp, plan, eta, eps,
-                                            sqrt_kappa, x, b, v, g, dt, out_x, out_u)
-            k = int(k)
-            n_done = (k + 1) if k >= 0 else N
-            steps += n_done
-            if opts.record_series:
-                tau_k = dt * np.arange(n_done)
-                series_chunks.append((t_now + tau_k, out_x[:n_done].copy(),
-                                      out_u[:n_done].copy(),
-                                      ballmod.flight(tau_k, b, v, g)[0]))
-            if k < 0:  # the plan ended before contact
-                x = out_x[N].copy()
-                t_now += N * dt
-                b, v = ballmod.flight(N * dt, b, v, g)
-                b, v = float(b), float(v)
-                after_impact = False
-                replans += 1
-                if replans > opts.max_replans:
-                    status, message = "ball_lost", (f"after {len(rows)} impacts: {replans} "
-                                                    "re-plans without contact"
-                                                    + _held_at_apex(rows, apex))
-                    break
-                continue
-            # ---- the impact, inside step k at s seconds
-            phase = "impact" if k < n_imp else "free"
-            As, Bs = zoh(Ac[phase][:, :3], np.hstack([Bc[phase], Ac[phase][:, 5:6]]), s)
-            x_imp = As @ out_x[k] + Bs @ np.array([w, 1.0])
-            t_imp = t_now + k * dt + s
-            tau = k * dt + s
-            b_imp, v_before = ballmod.flight(tau, b, v, g)
-            b_imp, v_before = float(b_imp), float(v_before)
-            v_after = float(ballmod.impact(v_before, x_imp[1], alpha))
-            idx = len(rows)
-            if idx in opts.perturbations:
-                v_after += float(opts.perturbations[idx])
-            if on_impact is not None:
-                b_imp, v_after = on_impact(idx, b_imp, v_after)
-            ap = ballmod.apex(b_imp, v_after, g) if v_after > 0 else b_imp
-            rows.append(dict(
-                impact=idx, time=t_imp, period=t_imp - last_impact, ball_position=b_imp,
-                ball_velocity_before=v_before, ball_velocity_after=v_after,
-                racket_position=x_imp[0], racket_velocity=x_imp[1], racket_force=x_imp[2],
-                planned_time=t_now + plan.impact_time, target_position=plan.target[0],
-                target_velocity=plan.target[1], apex=ap, height_error=ap - apex,
-                replans=replans))
-            bar.update(1)
-            last_impact = t_imp
-            t_now = t_imp
-            b, v = b_imp, v_after
-            x = np.array([b_imp, x_imp[1], x_imp[2]])  # the racket is at the ball
-            after_impact = True
-            replans = 0
+        if isinstance(ctrl, LQGController):
+            run = _run_compiled(ctrl, plant, problem, opts, kicks, rng, fixed_target,
+                                on_impact, bar, show)
+        else:
+            run = _run_python(ctrl, plant, problem, opts, kicks, rng, fixed_target, on_impact,
+                              bar)
     finally:
         bar.close()
     wall = _time.perf_counter() - t_wall
-    impacts_df = pd.DataFrame(rows, columns=[
-        "impact", "time", "period", "ball_position", "ball_velocity_before",
-        "ball_velocity_after", "racket_position", "racket_velocity", "racket_force",
-        "planned_time", "target_position", "target_velocity", "apex", "height_error",
-        "replans"])
-    series = _series(series_chunks) if opts.record_series else pd.DataFrame()
+    impacts_df = pd.DataFrame(run.rows, columns=_IMPACT_COLUMNS)
+    impacts_df["impact"] = impacts_df["impact"].astype(np.int64)
+    impacts_df["replans"] = impacts_df["replans"].astype(np.int64)
+    series = run.series if opts.record_series else pd.DataFrame()
     return Trial(impacts=impacts_df, series=series, gravity=g, seed=_seed_repr(seed),
                  options={**{k: getattr(opts, k) for k in (
                      "impacts", "controller", "feedback", "replan", "replan_window",
@@ -635,22 +738,315 @@ def simulate(
                           "perturbations": dict(opts.perturbations),
                           "controller_options": dict(opts.controller_options),
                           "formulation_options": dict(problem.options),
-                          "dt": dt},
-                 parameters=dict(p), status=status, message=message, steps=steps,
+                          "dt": plant.dt},
+                 parameters=dict(p), status=run.status, message=run.message, steps=run.steps,
                  wall_time=wall)
 
 
-def _held_at_apex(rows: list[dict[str, float]], apex: float, last: int = 2) -> str:
+def one_blas_thread() -> Any:
+    """A context in which BLAS and LAPACK run on one thread (``threadpoolctl``).
+
+    The simulation's set-up makes a few small LAPACK calls (matrix exponentials, eigenvalues);
+    on a loaded machine a multi-threaded BLAS can take milliseconds each for them (threads
+    waiting on each other), so they run on one thread, as do the reproduction's workers. The
+    previous limits are restored on exit.
+    """
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1, user_api="blas")
+
+
+def _perturbation_steps(perturbations: Mapping[Any, Any], impacts: int
+                        ) -> tuple[NDArray, NDArray]:
+    """``(on, dv)`` per impact index from ``{impact index: velocity step}`` (checked once)."""
+    on = np.zeros(impacts, dtype=bool)
+    dv = np.zeros(impacts)
+    for k, step in perturbations.items():
+        if isinstance(step, bool) or not isinstance(step, (int, float, np.integer, np.floating)
+                                                     ) or not math.isfinite(step):
+            raise ProblemError(f"perturbations[{k!r}]", step,
+                               "must be a finite velocity step (m/s)")
+    for idx in range(impacts):
+        if idx in perturbations:  # the keys as a dict lookup sees them (6, 6.0, np.int64(6))
+            on[idx], dv[idx] = True, float(perturbations[idx])
+    return on, dv
+
+
+@dataclass(frozen=True)
+class _Plant:
+    """The true racket plant on the control grid and its noise (Eqs 10, 12)."""
+
+    Ai: NDArray  # (3, 6) impact-phase ZOH step on [x, target, 1] (target columns unused)
+    Bi: NDArray  # (3,)
+    Af: NDArray
+    Bf: NDArray
+    Mi: NDArray  # (5, 5) continuous generator [[A, B, a], 0] of the impact phase
+    Mf: NDArray
+    sqrt_kappa: float
+    n_imp: int
+    dt: float
+    sd_pos: float
+    sd_vel: float
+    per_step_eta: bool
+
+    @classmethod
+    def of(cls, problem: CycleProblem, grid: CycleGrid) -> _Plant:
+        """The plant of ``grid`` (discretized with its noise, ``include_noise=True``)."""
+
+        def generator(phase: str) -> NDArray:
+            A, B = grid.model.A[phase], grid.model.B[phase]
+            M = np.zeros((5, 5))
+            M[:3, :3], M[:3, 3], M[:3, 4] = A[:3, :3], B[:3, 0], A[:3, 5]
+            return M
+
+        sd_pos, sd_vel = problem.noise.internal_std(problem["n_pos"], problem["n_vel"])
+        return cls(Ai=np.ascontiguousarray(grid.impact.A[:3]),
+                   Bi=np.ascontiguousarray(grid.impact.B[:3, 0]),
+                   Af=np.ascontiguousarray(grid.free.A[:3]),
+                   Bf=np.ascontiguousarray(grid.free.B[:3, 0]),
+                   Mi=generator("impact"), Mf=generator("free"),
+                   sqrt_kappa=math.sqrt(grid.free.kappa), n_imp=grid.n_impact, dt=grid.dt,
+                   sd_pos=sd_pos, sd_vel=sd_vel,
+                   per_step_eta=problem.noise.internal_noise_redraw == "step")
+
+
+@dataclass
+class _Run:
+    """What a trial loop produced."""
+
+    rows: NDArray  # (n_impacts, 15), columns _IMPACT_COLUMNS
+    series: pd.DataFrame
+    steps: int
+    status: str = "completed"
+    message: str = ""
+
+
+def _plan(ctrl: Controller, b: float, v: float, x: NDArray, after_impact: bool, replans: int,
+          fixed_target: NDArray | None, window: float | None, g: float) -> Plan:
+    """The discrete layer's call for this cycle (the compiled loop makes the same choice)."""
+    if fixed_target is not None:
+        # the impact planned when the ball reaches the fixed height; if it is already below
+        # it, the impact time is free
+        T_arr = ballmod.time_at_height(b, v, g, fixed_target[0], "descending")
+        return ctrl.plan(b, v, x, after_impact=after_impact,
+                         impact_time=T_arr if np.isfinite(T_arr) else None, target=fixed_target)
+    if replans == 0 or window is None:
+        return ctrl.plan(b, v, x, after_impact=after_impact)
+    # a re-plan during the flight: the contact is imminent
+    return ctrl.plan(b, v, x, after_impact=False, impact_time_bounds=(0.0, window))
+
+
+def _series_capacity(problem: CycleProblem, impacts: int, dt: float) -> int:
+    """A first guess of the trial's grid steps: the admissible flight of the cycle, + 20 %."""
+    try:
+        hi = problem.admissible_impact_times()[1]
+    except OcbounceError:
+        hi = 512 * dt
+    return int(1.2 * impacts * math.ceil(hi / dt)) + 4096
+
+
+def _run_compiled(ctrl: LQGController, plant: _Plant, problem: CycleProblem,
+                  opts: SimulationOptions, kicks: tuple[NDArray, NDArray],
+                  rng: np.random.Generator, fixed_target: NDArray | None,
+                  on_impact: Callable[[int, float, float], tuple[float, float]] | None,
+                  bar: Any, show: bool) -> _Run:
+    """The trial in the compiled loop (:func:`_trial_loop`); Python acts only between calls:
+    growing the buffers and gain tables, the ``on_impact`` hook, the progress bar, losses."""
+    p = problem.parameters
+    g, apex, n = p["gravity"], p["target_apex"], opts.impacts
+    window = math.nan if opts.replan_window is None else float(opts.replan_window)
+    fixed = fixed_target is not None
+    tgt = (float(fixed_target[0]), float(fixed_target[1])) if fixed else (0.0, 0.0)
+    par = np.array([g, p["restitution"], apex, p["lowest_impact_height"],
+                    p["impact_duration"], plant.dt, plant.sqrt_kappa, plant.sd_pos,
+                    plant.sd_vel, window, *tgt])
+    ipar = np.array([plant.n_imp, plant.per_step_eta, fixed, opts.replan == "hold",
+                     opts.max_replans, n, opts.record_series], dtype=np.int64)
+    fs = np.array([0.0, float(opts.drop_height), 0.0, p["rest_position"], 0.0, 0.0, math.nan])
+    ist = np.zeros(5, dtype=np.int64)
+    rows = np.empty((n, len(_IMPACT_COLUMNS)))
+    ser = np.empty((len(_SERIES_COLUMNS),
+                    _series_capacity(problem, n, plant.dt) if opts.record_series else 0))
+    status, message = "completed", ""
+    chunk = n if not show else max(1, n // 100)
+    while ist[2] < n:
+        done = int(ist[2])
+        ipar[5] = done + 1 if on_impact is not None else min(n, done + chunk)
+        code, need = _trial_loop(rng, plant.Ai, plant.Bi, plant.Af, plant.Bf, plant.Mi,
+                                 plant.Mf, *ctrl._kernel_data(), par, ipar, *kicks, fs, ist,
+                                 rows, ser)
+        if ist[2] > done:
+            bar.update(int(ist[2]) - done)
+            if on_impact is not None:
+                _apply_hook(on_impact, done, rows, fs, g, apex)
+        if code == _DONE:
+            continue
+        if code == _SERIES_FULL:
+            grown = np.empty((ser.shape[0], max(int(need), 2 * ser.shape[1])))
+            grown[:, :ist[4]] = ser[:, :ist[4]]
+            ser = grown
+            continue
+        if code == _TABLES_SHORT:
+            try:
+                ctrl._extend(int(need))
+                continue
+            except OcbounceError as e:
+                reason = str(e)
+        elif code == _PLAN_FAILED:
+            try:
+                _plan(ctrl, fs[1], fs[2], fs[3:6].copy(), bool(ist[0]), int(ist[1]),
+                      fixed_target, opts.replan_window, g)
+                reason = "no grid horizon to plan an impact"  # pragma: no cover - same kernel
+            except OcbounceError as e:
+                reason = str(e)
+        elif code == _TOO_MANY_REPLANS:
+            reason = f"{ist[1]} re-plans without contact"
+        else:  # _BAD_CONTACT
+            reason = ("the racket state at contact is not finite (the closed loop diverged)")
+        status = "ball_lost"
+        message = (f"after {ist[2]} impacts: {reason}"
+                   + _held_at_apex(rows[:ist[2], 3], apex))
+        break
+    used = int(ist[4])
+    if used < 0.8 * ser.shape[1]:  # return the unused memory
+        ser = ser[:, :used].copy()
+    series = pd.DataFrame(ser[:, :used].T, columns=_SERIES_COLUMNS, copy=False)
+    return _Run(rows=rows[:ist[2]], series=series, steps=int(ist[3]), status=status,
+                message=message)
+
+
+def _apply_hook(on_impact: Callable[[int, float, float], tuple[float, float]], idx: int,
+                rows: NDArray, fs: NDArray, g: float, apex: float) -> None:
+    """``on_impact`` on the impact just recorded: its row and the loop's ball state."""
+    row = rows[idx]
+    b_imp, v_after = on_impact(idx, float(row[3]), float(row[5]))
+    b_imp, v_after = float(b_imp), float(v_after)
+    ap = ballmod.apex(b_imp, v_after, g) if v_after > 0 else b_imp
+    row[3], row[5], row[12], row[13] = b_imp, v_after, ap, ap - apex
+    fs[1], fs[2], fs[3] = b_imp, v_after, b_imp  # the racket is at the ball
+
+
+def _run_python(ctrl: Controller, plant: _Plant, problem: CycleProblem,
+                opts: SimulationOptions, kicks: tuple[NDArray, NDArray],
+                rng: np.random.Generator, fixed_target: NDArray | None,
+                on_impact: Callable[[int, float, float], tuple[float, float]] | None,
+                bar: Any) -> _Run:
+    """The trial loop in Python, for any controller (e.g. the ``osqp`` MPC): the same steps as
+    :func:`_trial_loop`, each cycle's racket run by :func:`_run_cycle` (linear plans) or
+    :func:`_run_cycle_policy`."""
+    p = problem.parameters
+    g, alpha, apex = p["gravity"], p["restitution"], p["target_apex"]
+    dt, n_imp_steps = plant.dt, plant.n_imp
+    # the start: ball dropped from rest, racket at rest at r0
+    t_now = 0.0
+    b, v = float(opts.drop_height), 0.0
+    x = np.array([p["rest_position"], 0.0, 0.0])
+    after_impact = False
+    last_impact = float("nan")
+    rows: list[tuple[float, ...]] = []
+    series_chunks: list[tuple[NDArray, NDArray, NDArray, NDArray]] = []
+    status, message = "completed", ""
+    steps = 0
+    replans = 0
+    cap = 4096
+    out_x = np.empty((cap + 1, 3))
+    out_u = np.empty(cap)
+    x_imp = np.empty(3)
+    while len(rows) < opts.impacts:
+        # ---- discrete layer: plan the cycle
+        try:
+            plan = _plan(ctrl, b, v, x, after_impact, replans, fixed_target,
+                         opts.replan_window, g)
+        except OcbounceError as e:
+            status, message = ("ball_lost", f"after {len(rows)} impacts: {e}"
+                               + _held_at_apex([r[3] for r in rows], apex))
+            break
+        N = plan.n_steps
+        if opts.replan == "hold" and plan.gains is not None:
+            t_floor = ballmod.time_at_height(b, v, g, p["lowest_impact_height"], "descending")
+            extra = max(0, int(math.ceil(t_floor / dt)) + 2 - N) if np.isfinite(t_floor) else 0
+            if extra:
+                plan = dataclasses.replace(
+                    plan, gains=np.vstack([plan.gains, np.repeat(plan.gains[-1:], extra, 0)]))
+                N += extra
+        if N > cap:
+            cap = 2 * N
+            out_x = np.empty((cap + 1, 3))
+            out_u = np.empty(cap)
+        eps = rng.standard_normal(N)
+        if plant.per_step_eta:
+            eta = rng.standard_normal((N, 2)) * (plant.sd_pos, plant.sd_vel)
+        else:
+            eta = np.repeat(rng.standard_normal((1, 2)) * (plant.sd_pos, plant.sd_vel), N,
+                            axis=0)
+        n_imp = n_imp_steps if after_impact else 0
+        if plan.gains is not None:
+            k, s, w = _run_cycle(plant.Ai, plant.Bi[:, None], plant.Af, plant.Bf[:, None],
+                                 n_imp, plan.gains, plan.target, eta, eps, plant.sqrt_kappa,
+                                 x, b, v, g, dt, out_x, out_u)
+        else:
+            k, s, w = _run_cycle_policy(plant.Ai, plant.Bi[:, None], plant.Af,
+                                        plant.Bf[:, None], n_imp, plan, eta, eps,
+                                        plant.sqrt_kappa, x, b, v, g, dt, out_x, out_u)
+        k = int(k)
+        n_done = (k + 1) if k >= 0 else N
+        steps += n_done
+        if opts.record_series:
+            tau_k = dt * np.arange(n_done)
+            series_chunks.append((t_now + tau_k, out_x[:n_done].copy(), out_u[:n_done].copy(),
+                                  ballmod.flight(tau_k, b, v, g)[0]))
+        if k < 0:  # the plan ended before contact
+            x = out_x[N].copy()
+            t_now += N * dt
+            b, v = ballmod.flight(N * dt, b, v, g)
+            b, v = float(b), float(v)
+            after_impact = False
+            replans += 1
+            if replans > opts.max_replans:
+                status, message = "ball_lost", (f"after {len(rows)} impacts: {replans} "
+                                                "re-plans without contact"
+                                                + _held_at_apex([r[3] for r in rows], apex))
+                break
+            continue
+        # ---- the impact, inside step k at s seconds
+        _state_at(plant.Mi if k < n_imp else plant.Mf, out_x[k], w, s, x_imp)
+        t_imp = t_now + k * dt + s
+        tau = k * dt + s
+        b_imp, v_before = ballmod.flight(tau, b, v, g)
+        b_imp, v_before = float(b_imp), float(v_before)
+        v_after = float(ballmod.impact(v_before, x_imp[1], alpha))
+        idx = len(rows)
+        if kicks[0][idx]:
+            v_after += kicks[1][idx]
+        if on_impact is not None:
+            b_imp, v_after = on_impact(idx, b_imp, v_after)
+            b_imp, v_after = float(b_imp), float(v_after)
+        ap = ballmod.apex(b_imp, v_after, g) if v_after > 0 else b_imp
+        rows.append((idx, t_imp, t_imp - last_impact, b_imp, v_before, v_after, x_imp[0],
+                     x_imp[1], x_imp[2], t_now + plan.impact_time, plan.target[0],
+                     plan.target[1], ap, ap - apex, replans))
+        bar.update(1)
+        last_impact = t_imp
+        t_now = t_imp
+        b, v = b_imp, v_after
+        x = np.array([b_imp, x_imp[1], x_imp[2]])  # the racket is at the ball
+        after_impact = True
+        replans = 0
+    table = np.array(rows, dtype=float).reshape(-1, len(_IMPACT_COLUMNS))
+    return _Run(rows=table, series=_series(series_chunks), steps=steps, status=status,
+                message=message)
+
+
+def _held_at_apex(heights: Any, apex: float, last: int = 2) -> str:
     """A diagnosis to append to a loss message when the impacts crept up to the target apex.
 
     The collapse METHODS warns of: with too little rest cost the racket rises to meet the ball
     ever higher until it holds it at the apex (the impacts come faster and faster, the ball
     barely leaves the racket): the last impacts all happen near the apex.
     """
-    if len(rows) < last:
+    if len(heights) < last:
         return ""
-    heights = [r["ball_position"] for r in rows[-last:]]
-    if min(heights) > 0.95 * apex:
+    if min(heights[-last:]) > 0.95 * apex:
         return ("; the impacts rose to the target apex and the racket ended up holding the "
                 "ball there (the trivial solution of METHODS): these parameters have no "
                 "bouncing pattern below the apex (e.g. the rest weight is too small for the "
@@ -661,7 +1057,7 @@ def _held_at_apex(rows: list[dict[str, float]], apex: float, last: int = 2) -> s
 
 def _series(chunks) -> pd.DataFrame:
     if not chunks:
-        return pd.DataFrame(columns=["time", "r", "r_dot", "f", "u", "ball"])
+        return pd.DataFrame(columns=_SERIES_COLUMNS)
     t, X, U, B = (np.concatenate([c[i] for c in chunks]) for i in range(4))
     return pd.DataFrame({"time": t, "r": X[:, 0], "r_dot": X[:, 1], "f": X[:, 2], "u": U,
                          "ball": B})

@@ -44,7 +44,6 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import minimize_scalar
 
-from .. import ball as ballmod
 from ..discretize import (
     AUGMENTED_STATE_NAMES,
     N_Z,
@@ -496,6 +495,13 @@ def _replace_times(sol: CycleSolution, setup: float, solve: float) -> CycleSolut
     return dataclasses.replace(sol, setup_time=setup, solve_time=solve)
 
 
+#: The longest planning horizon, in grid steps, that :class:`LQGController` builds gain tables
+#: for (200,000 steps: 400 s of flight on the 2-ms grid, ~0.3 GB of tables). A horizon longer
+#: than this (e.g. a gravity of 1e-9 m/s^2 would need billions of steps) is refused with a
+#: :class:`~ocbounce.errors.ProblemError` before any memory is taken.
+MAX_HORIZON_STEPS = 200_000
+
+
 class LQGController(Controller):
     """The paper's two-layer controller with the LQG continuous layer, for repeated cycles.
 
@@ -503,7 +509,9 @@ class LQGController(Controller):
     horizons of the admissible range (Eqs 1, 6, 7) and the continuous layer applies the gains
     ``L_t`` of that horizon (Eq 11). The Riccati sweep (free phase) and the impact-phase steps
     of every horizon are computed once, at construction, and extended when a longer horizon is
-    needed.
+    needed; each plan then evaluates one quadratic form per candidate horizon, in compiled code
+    (the same kernel serves :meth:`plan` and the compiled loop of
+    :func:`ocbounce.simulation.simulate`).
 
     Parameters
     ----------
@@ -512,6 +520,14 @@ class LQGController(Controller):
         passes the current ones).
     options
         :class:`LQGOptions` (``refine`` and ``impact_time`` are not used: plans are on the grid).
+
+    Raises
+    ------
+    ProblemError
+        If the problem's admissible impact times need a horizon above
+        :data:`MAX_HORIZON_STEPS` grid steps.
+    UnsupportedProblem
+        If the Riccati curvature is not positive (e.g. a zero energy weight).
     """
 
     def __init__(self, problem: CycleProblem, options: LQGOptions | None = None):
@@ -523,60 +539,313 @@ class LQGController(Controller):
         p = problem.parameters
         self._phys = (p["gravity"], p["restitution"], p["target_apex"],
                       p["lowest_impact_height"], p["impact_duration"])
-        self._J = 0
+        g = self.grid
+        self._steps = tuple(np.ascontiguousarray(a, dtype=float) for a in (
+            g.free.A, g.free.B[:, 0], g.free.W, g.impact.A, g.impact.B[:, 0], g.impact.W,
+            g.model.terminal_total))
+        self._kappa = (float(g.free.kappa), float(g.impact.kappa))
+        self._J = -1
+        self._S_free = np.empty((0, N_Z, N_Z))
+        self._L_free = np.empty((0, N_Z))
+        self._S_imp = np.empty((0, N_Z, N_Z))
+        self._L_imp = np.empty((0, g.n_impact, N_Z))
         lo, hi = problem.admissible_impact_times()
-        self._extend(int(math.ceil(1.5 * hi / o.dt)) + 1)
+        need = int(math.ceil(hi / o.dt)) + 1
+        self._extend(min(max(need, int(math.ceil(1.5 * hi / o.dt)) + 1),
+                         max(need, MAX_HORIZON_STEPS)))
 
+    # ------------------------------------------------------------------ tables
     def _extend(self, J: int) -> None:
+        """Make the tables cover horizons of up to ``J`` free steps (grown by >= 25 %)."""
         if J <= self._J:
             return
-        g = self.grid
-        S_free, L_free = backward_sweep(g.free, g.model.terminal_total, J)
-        n = g.n_impact
-        L_imp = np.empty((n, J + 1, N_Z))
-        S = S_free.copy()
-        for i in range(n - 1, -1, -1):
-            S, L, H = riccati_step(S, g.impact)
-            if not np.all(H > 0):
-                raise _Singular("the Riccati curvature is not positive in the impact phase")
-            L_imp[i] = L[:, 0, :]
-        self._S_free, self._L_free = S_free, L_free[:, 0, :]
-        self._S_imp, self._L_imp = S, L_imp
+        if J > MAX_HORIZON_STEPS:
+            g, _, apex, _, _ = self._phys
+            raise ProblemError(
+                "gravity", g, f"needs a planning horizon of {J:,} steps of dt={self.dt:g} s "
+                f"({J * self.dt:.4g} s of flight below the target apex {apex:g} m), above the "
+                f"cap of {MAX_HORIZON_STEPS:,} steps (MAX_HORIZON_STEPS)",
+                "use a larger gravity, a lower target_apex or a coarser dt")
+        if self._J >= 0:
+            J = min(max(J, int(1.25 * self._J)), MAX_HORIZON_STEPS)
+        J0 = self._J + 1  # rows already computed
+        n = self.grid.n_impact
+        S_free = np.empty((J + 1, N_Z, N_Z))
+        L_free = np.empty((J, N_Z))
+        S_imp = np.empty((J + 1, N_Z, N_Z))
+        L_imp = np.empty((J + 1, n, N_Z))
+        S_free[:J0], L_free[:max(J0 - 1, 0)] = self._S_free, self._L_free
+        S_imp[:J0], L_imp[:J0] = self._S_imp, self._L_imp
+        bad = _kernels().riccati_tables(*self._steps, *self._kappa, n, J0, S_free, L_free,
+                                        S_imp, L_imp)
+        if bad:
+            where = (f"{bad} steps before the impact" if bad > 0
+                     else f"in the impact phase ({-bad - 1} free steps before the impact)")
+            raise UnsupportedProblem(
+                f"the Riccati curvature H is not positive {where}: the cost has no unique "
+                "optimal input (is the energy weight zero?)")
+        self._S_free, self._L_free, self._S_imp, self._L_imp = S_free, L_free, S_imp, L_imp
         self._J = J
 
+    def _kernel_data(self) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+        """``(S_imp, S_free, L_imp, L_free)`` for the compiled simulation loop.
+
+        ``S_free[j]``: cost-to-go with ``j`` free steps remaining; ``S_imp[j]``: the same with
+        the impact phase before them; ``L_free[j]``: the gain with ``j + 1`` free steps
+        remaining; ``L_imp[j, i]``: the gain of impact-phase step ``i`` when ``j`` free steps
+        follow it.
+        """
+        return self._S_imp, self._S_free, self._L_imp, self._L_free
+
+    # ------------------------------------------------------------------ planning
     def plan(self, ball_position: float, ball_velocity: float, racket_state: NDArray, *,
              after_impact: bool = True, impact_time: float | None = None,
              target: NDArray | None = None,
              impact_time_bounds: tuple[float, float] | None = None) -> Plan:
+        b, v, x, T, tgt, bnd = _plan_arguments(ball_position, ball_velocity, racket_state,
+                                               after_impact, impact_time, target,
+                                               impact_time_bounds)
         g, a, apex, floor, t_imp = self._phys
-        dt = self.dt
-        n_imp = self.grid.n_impact if after_impact else 0
-        if impact_time is not None:
-            Ns = np.array([max(int(round(impact_time / dt)), n_imp + 1)])
-        else:
-            lo, hi = admissible_range(ball_position, ball_velocity, g, apex, floor,
-                                      t_imp if after_impact else dt, impact_time_bounds)
-            N_lo = max(int(math.ceil(lo / dt - 1e-9)), n_imp + 1)
-            N_hi = int(math.floor(hi / dt + 1e-9))
-            if N_hi < N_lo:
-                raise ProblemError("ball state", (ball_position, ball_velocity),
-                                   "leaves no grid horizon to plan an impact")
-            Ns = np.arange(N_lo, N_hi + 1)
-        self._extend(int(Ns[-1]) + 1)
-        T = Ns * dt
-        Z = np.empty((Ns.size, N_Z))
-        Z[:, :3] = racket_state
-        if target is None:
-            Z[:, 3], Z[:, 4] = ballmod.impact_target(T, ball_position, ball_velocity, g, a, apex)
-        else:
-            Z[:, 3:5] = target
-        Z[:, 5] = 1.0
-        S0 = self._S_imp[Ns - n_imp] if after_impact else self._S_free[Ns]
-        q = np.einsum("ni,nij,nj->n", Z, S0, Z)
-        k = int(np.argmin(q))
-        N = int(Ns[k])
-        j = N - n_imp
+        n_imp = self.grid.n_impact
+        plan_on_grid = _kernels().plan_on_grid
+        while True:
+            status, N, r_des, rd_des = plan_on_grid(
+                self._S_imp, self._S_free, b, v, x[0], x[1], x[2], g, a, apex, floor, t_imp,
+                self.dt, n_imp, after_impact, T, tgt is not None,
+                *(tgt if tgt is not None else (0.0, 0.0)), bnd is not None,
+                *(bnd if bnd is not None else (0.0, 0.0)))
+            if status != _NEEDS_TABLES:
+                break
+            self._extend(N)
+        if status != _PLANNED:
+            self._refuse(status, b, v, after_impact, bnd)
+        return self._grid_plan(N, after_impact, np.array([r_des, rd_des]))
+
+    def _grid_plan(self, n_steps: int, after_impact: bool, target: NDArray) -> Plan:
+        """The plan of the grid horizon ``n_steps`` towards ``target``: its gains (Eq 11)."""
+        n0 = self.grid.n_impact if after_impact else 0
+        j = n_steps - n0
+        self._extend(j)
         free = self._L_free[:j][::-1]
-        gains = np.concatenate([self._L_imp[:, j, :], free]) if after_impact else free
-        return Plan(n_steps=N, impact_time=N * dt, target=Z[k, 3:5].copy(), dt=dt,
+        gains = np.concatenate([self._L_imp[j], free]) if after_impact else free
+        return Plan(n_steps=n_steps, impact_time=n_steps * self.dt, target=target, dt=self.dt,
                     gains=np.ascontiguousarray(gains))
+
+    def _refuse(self, status: int, b: float, v: float, after_impact: bool,
+                bounds: tuple[float, float] | None) -> None:
+        """Raise the error a failed plan stands for (the kernel only returns a code)."""
+        g, a, apex, floor, t_imp = self._phys
+        if status == _EMPTY_RANGE:  # admissible_range raises the error that names the reason
+            admissible_range(b, v, g, apex, floor, t_imp if after_impact else self.dt, bounds)
+        if status == _TARGET_ABOVE_APEX:
+            raise ProblemError("T", "a planned impact", "gives an impact above the target apex",
+                               "use the admissible impact times (descending branch)")
+        raise ProblemError("ball state", (b, v), "leaves no grid horizon to plan an impact")
+
+
+# Status codes of the compiled planner (``plan_on_grid``)
+_PLANNED, _EMPTY_RANGE, _NO_GRID_HORIZON, _NEEDS_TABLES, _TARGET_ABOVE_APEX = range(5)
+
+
+def _plan_arguments(ball_position: Any, ball_velocity: Any, racket_state: Any,
+                    after_impact: Any, impact_time: Any, target: Any, bounds: Any):
+    """The arguments of :meth:`LQGController.plan`, checked once (the kernel checks nothing)."""
+    from .. import _validate as V
+
+    b = V.as_float("ball_position", ball_position)
+    v = V.as_float("ball_velocity", ball_velocity)
+    if not isinstance(after_impact, (bool, np.bool_)):
+        raise ProblemError("after_impact", after_impact, "must be True or False")
+    x = np.asarray(racket_state, dtype=float)
+    if x.shape != (3,) or not np.all(np.isfinite(x)):
+        raise ProblemError("racket_state", racket_state, "must be 3 finite numbers "
+                           "(position, velocity, force)")
+    T = math.nan
+    if impact_time is not None:
+        T = V.as_float("impact_time", impact_time)
+        if not T >= 0:
+            raise ProblemError("impact_time", impact_time, "must be a time >= 0 (s)")
+    tgt = None
+    if target is not None:
+        tgt = tuple(float(t) for t in np.asarray(target, dtype=float).ravel())
+        if len(tgt) != 2 or not all(math.isfinite(t) for t in tgt):
+            raise ProblemError("target", target, "must be [r_des, r_dot_des], finite")
+    bnd = None
+    if bounds is not None:
+        lo_hi = np.asarray(bounds, dtype=float).ravel()
+        if lo_hi.shape != (2,) or np.isnan(lo_hi).any():
+            raise ProblemError("impact_time_bounds", bounds, "must be (lower, upper) in s")
+        bnd = (float(lo_hi[0]), float(lo_hi[1]))
+    return b, v, x, T, tgt, bnd
+
+
+_KERNELS: Any = None
+
+
+def _kernels() -> Any:
+    """The controller's compiled kernels (numba, imported on first use, cached on disk)."""
+    global _KERNELS
+    if _KERNELS is None:
+        _KERNELS = _compile_kernels()
+    return _KERNELS
+
+
+def _compile_kernels() -> Any:  # pragma: no cover - the bodies run compiled
+    """Define the compiled Riccati tables and grid planner.
+
+    ``ocbounce.simulation``'s compiled loop calls ``plan_on_grid``; numba's disk cache tracks
+    only the source file of the function it caches, so after editing ``plan_on_grid`` here,
+    touch ``ocbounce/simulation.py`` (or clear its ``__pycache__``) too.
+    """
+    from types import SimpleNamespace
+
+    from numba import njit
+
+    # The kernels call no other kernel: a closure over another compiled function would change
+    # numba's cache key in every process (the cache would never be hit).
+    @njit(cache=True)
+    def riccati_tables(Af, Bf, Wf, Ai, Bi, Wi, S_terminal, kf, ki, n_imp, J0, S_free, L_free,
+                       S_imp, L_imp):
+        """Fill rows ``J0..J`` of the tables (rows below ``J0`` are kept) with the recursion of
+        :func:`riccati_step`; 0 on success, else the first step whose curvature ``H`` is not
+        positive (``j`` free steps before the impact, or ``-(j + 1)`` in the impact phase)."""
+        J = S_free.shape[0] - 1
+        S = np.empty((6, 6))
+        SA = np.empty((6, 6))
+        SB = np.empty(6)
+        G = np.empty(6)
+        P = np.empty((6, 6))
+        for j in range(J0, J + 1):
+            if j == 0:
+                S[:, :] = S_terminal
+                S_free[0] = S
+            else:
+                S[:, :] = S_free[j - 1]
+            # stage 0: the free step that makes S_free[j]; stages 1..n_imp: the impact phase
+            for stage in range(0 if j > 0 else 1, n_imp + 1):
+                if stage == 0:
+                    A, B, W, kappa, L = Af, Bf, Wf, kf, L_free[j - 1]
+                else:
+                    A, B, W, kappa, L = Ai, Bi, Wi, ki, L_imp[j, n_imp - stage]
+                for r in range(6):
+                    sb = 0.0
+                    for c in range(6):
+                        acc = 0.0
+                        for k in range(6):
+                            acc += S[r, k] * A[k, c]
+                        SA[r, c] = acc
+                        sb += S[r, c] * B[c]
+                    SB[r] = sb
+                bsb = 0.0
+                for r in range(6):
+                    bsb += B[r] * SB[r]
+                H = W[6, 6] + (1.0 + kappa) * bsb
+                if not H > 0:
+                    return j if stage == 0 else -(j + 1)
+                for c in range(6):
+                    acc = 0.0
+                    for r in range(6):
+                        acc += B[r] * SA[r, c]
+                    G[c] = acc + W[c, 6]
+                for c in range(6):
+                    L[c] = G[c] / H
+                for r in range(6):
+                    for c in range(6):
+                        acc = 0.0
+                        for k in range(6):
+                            acc += A[k, r] * SA[k, c]
+                        P[r, c] = W[r, c] + acc - G[r] * L[c]
+                for r in range(6):
+                    for c in range(6):
+                        S[r, c] = 0.5 * (P[r, c] + P[c, r])
+                if stage == 0:
+                    S_free[j] = S
+            S_imp[j] = S
+        return 0
+
+    @njit(cache=True)
+    def descending_time(b, v, g, height):
+        """:func:`ocbounce.ball.time_at_height` on the descending branch (nan if never)."""
+        disc = v * v + 2.0 * g * (b - height)
+        if disc < 0:
+            return np.nan
+        t = (v + np.sqrt(disc)) / g
+        return t if t >= 0 else np.nan
+
+    @njit(cache=True)
+    def plan_on_grid(S_imp, S_free, b, v, x0, x1, x2, g, alpha, apex, floor, t_imp, dt, n_imp,
+                     after_impact, impact_time, fixed, r_fix, rd_fix, bounded, lo_b, hi_b):
+        """The discrete layer on the grid: the horizon minimizing ``z0' S0 z0`` (Eqs 1, 6, 7).
+
+        Returns ``(status, N, r_des, r_dot_des)``; with ``status == _NEEDS_TABLES``, ``N`` is
+        the number of free steps the tables must cover.
+        """
+        n0 = n_imp if after_impact else 0
+        if not np.isnan(impact_time):
+            N_lo = max(int(np.rint(impact_time / dt)), n0 + 1)
+            N_hi = N_lo
+        else:
+            # ocbounce.problem.admissible_range, with the same operations
+            lo = v / g
+            if 0.0 > lo:
+                lo = 0.0
+            min_time = t_imp if after_impact else dt
+            if min_time > lo:
+                lo = min_time
+            # ocbounce.ball.time_at_height (descending) of the target apex and of the floor
+            disc = v * v + 2.0 * g * (b - apex)
+            if disc >= 0:
+                t_apex = (v + np.sqrt(disc)) / g
+                if t_apex >= 0 and t_apex > lo:
+                    lo = t_apex
+            hi = 0.0
+            disc = v * v + 2.0 * g * (b - floor)
+            if disc >= 0:
+                t_floor = (v + np.sqrt(disc)) / g
+                if t_floor >= 0:
+                    hi = t_floor
+            if bounded:
+                if lo_b > lo:
+                    lo = lo_b
+                if hi_b < hi:
+                    hi = hi_b
+            if not hi > lo:
+                return 1, 0, 0.0, 0.0
+            N_lo = max(int(np.ceil(lo / dt - 1e-9)), n0 + 1)
+            N_hi = int(np.floor(hi / dt + 1e-9))
+            if N_hi < N_lo:
+                return 2, 0, 0.0, 0.0
+        if N_hi + 1 > S_free.shape[0] - 1:
+            return 3, N_hi + 1, 0.0, 0.0
+        tol = apex + 1e-9 * (1.0 + abs(apex))
+        tab = S_imp if after_impact else S_free
+        best, q_best, r_best, rd_best = -1, np.inf, 0.0, 0.0
+        z0, z1, z2 = x0, x1, x2
+        z3, z4 = r_fix, rd_fix
+        for N in range(N_lo, N_hi + 1):
+            if not fixed:  # Eqs 1 and 6 (ocbounce.ball.impact_target)
+                T = N * dt
+                bT = b + v * T - 0.5 * g * T * T
+                if bT > tol:
+                    return 4, 0, 0.0, 0.0
+                b6 = bT if bT < apex else apex
+                z3 = bT
+                z4 = (alpha * (v - g * T) + np.sqrt(2.0 * g * (apex - b6))) / (1.0 + alpha)
+            i = N - n0
+            # z' S z, S symmetric, z = [x, r_des, r_dot_des, 1]
+            q = (tab[i, 0, 0] * z0 * z0 + tab[i, 1, 1] * z1 * z1 + tab[i, 2, 2] * z2 * z2
+                 + tab[i, 3, 3] * z3 * z3 + tab[i, 4, 4] * z4 * z4 + tab[i, 5, 5]
+                 + 2.0 * (z0 * (tab[i, 0, 1] * z1 + tab[i, 0, 2] * z2 + tab[i, 0, 3] * z3
+                                + tab[i, 0, 4] * z4 + tab[i, 0, 5])
+                          + z1 * (tab[i, 1, 2] * z2 + tab[i, 1, 3] * z3 + tab[i, 1, 4] * z4
+                                  + tab[i, 1, 5])
+                          + z2 * (tab[i, 2, 3] * z3 + tab[i, 2, 4] * z4 + tab[i, 2, 5])
+                          + z3 * (tab[i, 3, 4] * z4 + tab[i, 3, 5]) + z4 * tab[i, 4, 5]))
+            if best < 0 or q < q_best or np.isnan(q):  # numpy's argmin: first minimum or nan
+                best, q_best, r_best, rd_best = N, q, z3, z4
+                if np.isnan(q):
+                    break
+        return 0, best, r_best, rd_best
+
+    return SimpleNamespace(riccati_tables=riccati_tables, plan_on_grid=plan_on_grid,
+                           descending_time=descending_time)
