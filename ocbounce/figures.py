@@ -6,11 +6,13 @@ manuscript) and return the paths of the first format; they use matplotlib's Agg 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 __all__ = ["reproduction_figures"]
 
@@ -41,10 +43,42 @@ def check_formats(formats: Sequence[str]) -> tuple[str, ...]:
     return out
 
 
+@dataclass
+class _Figures:
+    """What every figure of a reproduction draws from."""
+
+    ok: list[tuple[str, float, dict[str, Any]]]
+    names: list[str]
+    g: NDArray
+    m: dict[str, NDArray]
+    human: Mapping[str, Mapping[str, float]]
+    hg: NDArray
+    colors: list[Any]
+    form: Any
+    outdir: Path
+    formats: tuple[str, ...]
+
+    def save(self, fig: Any, name: str) -> Path:
+        """Lay out, write in every format, close; the path in the first format."""
+        plt = _plt()
+        stem = Path(name).stem
+        fig.tight_layout()
+        paths = []
+        for fmt in self.formats:
+            p = self.outdir / f"{stem}.{fmt}"
+            fig.savefig(p, dpi=150)
+            paths.append(p)
+        plt.close(fig)
+        return paths[0]
+
+
 def reproduction_figures(conds: Sequence[tuple[str, float]], runs: Sequence[dict[str, Any]],
-                         form: Any, outdir: Path,
-                         formats: Sequence[str] = ("png",)) -> list[Path]:
+                         form: Any, outdir: Path, formats: Sequence[str] = ("png",),
+                         n_jobs: int = 1) -> list[Path]:
     """Write Figs 5-10 (and the Table 3 periods) for a reproduction.
+
+    With ``n_jobs > 1`` (on Linux) the figures are drawn by that many processes forked from
+    this one (matplotlib imported once, here); the files are the same.
 
     Returns the paths in the first of ``formats``; every figure is also written in the others.
     """
@@ -54,47 +88,79 @@ def reproduction_figures(conds: Sequence[tuple[str, float]], runs: Sequence[dict
     if not ok:
         return []
     names = [c for c, _, _ in ok]
-    g = np.array([x for _, x, _ in ok])
-    m = {k: np.array([r["metrics"][k] for _, _, r in ok]) for k in ok[0][2]["metrics"]}
     human = getattr(form, "HUMAN_DATA", {})
-    hg = np.array([human[n]["gravity"] for n in names if n in human])
-    paths: list[Path] = []
     cmap = plt.get_cmap("viridis")
-    colors = [cmap(i / max(1, len(ok) - 1)) for i in range(len(ok))]
+    ctx = _Figures(
+        ok=ok, names=names, g=np.array([x for _, x, _ in ok]),
+        m={k: np.array([r["metrics"][k] for _, _, r in ok]) for k in ok[0][2]["metrics"]},
+        human=human, hg=np.array([human[n]["gravity"] for n in names if n in human]),
+        colors=[cmap(i / max(1, len(ok) - 1)) for i in range(len(ok))], form=form,
+        outdir=Path(outdir), formats=formats)
+    drawers = [_table3_periods, _fig5, _fig6, _fig7, _fig8]
+    if any("gains" in r for _, _, r in ok):
+        drawers.append(_fig9)
+    drawers.append(_fig10)
+    import sys
 
-    def save(fig, name):
-        stem = Path(name).stem
-        fig.tight_layout()
-        for i, fmt in enumerate(formats):
-            p = outdir / f"{stem}.{fmt}"
-            fig.savefig(p, dpi=150)
-            if i == 0:
-                paths.append(p)
-        plt.close(fig)
+    if n_jobs > 1 and sys.platform.startswith("linux"):
+        return _draw_in_processes(ctx, drawers, n_jobs)
+    return [draw(ctx) for draw in drawers]
 
-    # Table 3: periods
+
+_JOB: tuple[_Figures, list[Callable[[_Figures], Path]]] | None = None
+
+
+def _draw_job(i: int) -> Path:
+    assert _JOB is not None
+    ctx, drawers = _JOB
+    return drawers[i](ctx)
+
+
+def _draw_in_processes(ctx: _Figures, drawers: list[Callable[[_Figures], Path]],
+                       n_jobs: int) -> list[Path]:
+    """Each figure in one of ``n_jobs`` processes forked from this one (which holds the data
+    and the imported matplotlib); the paths in the order of ``drawers``."""
+    import multiprocessing as mp
+
+    global _JOB
+    _JOB = (ctx, drawers)
+    try:
+        with mp.get_context("fork").Pool(min(n_jobs, len(drawers))) as pool:
+            return pool.map(_draw_job, range(len(drawers)), chunksize=1)
+    finally:
+        _JOB = None
+
+
+def _table3_periods(f: _Figures) -> Path:
+    plt, human, names, m = _plt(), f.human, f.names, f.m
     fig, ax = plt.subplots(figsize=(5, 3.5))
-    if len(hg):
-        ax.errorbar(hg, [human[n]["mean_period_ms"] for n in names if n in human],
+    if len(f.hg):
+        ax.errorbar(f.hg, [human[n]["mean_period_ms"] for n in names if n in human],
                     yerr=[human[n]["sd_period_ms"] for n in names if n in human], fmt="k-o",
                     capsize=3, label="human (Table 3)")
-    ax.errorbar(g, m["mean_period_ms"], yerr=m["sd_period_ms"], fmt="--s", color="0.5",
+    ax.errorbar(f.g, m["mean_period_ms"], yerr=m["sd_period_ms"], fmt="--s", color="0.5",
                 capsize=3, label="model")
     ax.set(xlabel="gravity (m/s$^2$)", ylabel="period T (ms)", title="Table 3: cycle period")
     ax.legend()
-    save(fig, "table3_periods.png")
+    return f.save(fig, "table3_periods.png")
 
-    # Fig 5: SD of HE
+
+def _fig5(f: _Figures) -> Path:
+    """Fig 5: SD of HE."""
+    plt, human, names, m = _plt(), f.human, f.names, f.m
     fig, ax = plt.subplots(figsize=(5, 3.5))
-    if len(hg):
-        ax.plot(hg, [human[n]["sd_he_mm"] for n in names if n in human], "k-o",
+    if len(f.hg):
+        ax.plot(f.hg, [human[n]["sd_he_mm"] for n in names if n in human], "k-o",
                 label="human (Table 3)")
-    ax.plot(g, m["sd_he_mm"], "--s", color="0.5", label="model")
+    ax.plot(f.g, m["sd_he_mm"], "--s", color="0.5", label="model")
     ax.set(xlabel="gravity (m/s$^2$)", ylabel="SD of HE (mm)", title="Fig 5")
     ax.legend()
-    save(fig, "fig5_sd_he.png")
+    return f.save(fig, "fig5_sd_he.png")
 
-    # Fig 6: V/HE and AC-1
+
+def _fig6(f: _Figures) -> Path:
+    """Fig 6: V/HE and AC-1."""
+    plt, names, m, g, form = _plt(), f.names, f.m, f.g, f.form
     fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.5))
     a.plot(g, m["vhe_gain_eq13"], "-", color="0.75", lw=3, label="Eq 13")
     a.plot(g, m["vhe_gain"], "--s", color="0.4", label="model")
@@ -107,11 +173,14 @@ def reproduction_figures(conds: Sequence[tuple[str, float]], runs: Sequence[dict
     b.plot(g, m["ac1"], "--s", color="0.4", label="model")
     b.set(xlabel="gravity (m/s$^2$)", ylabel="AC-1 of HE", title="Fig 6B", ylim=(-0.5, 0.8))
     b.legend()
-    save(fig, "fig6_regression.png")
+    return f.save(fig, "fig6_regression.png")
 
-    # Fig 7: time-normalized profiles
+
+def _fig7(f: _Figures) -> Path:
+    """Fig 7: time-normalized profiles."""
+    plt = _plt()
     fig, (a, b) = plt.subplots(2, 1, figsize=(6, 6), sharex=True)
-    for (c, gv, r), col in zip(ok, colors, strict=True):
+    for (c, gv, r), col in zip(f.ok, f.colors, strict=True):
         x = np.linspace(0, 1, r["profiles"]["position_mean"].size)
         a.plot(x, 100 * r["profiles"]["position_mean"], color=col, label=f"{c} ({gv:g})")
         b.plot(x, r["profiles"]["velocity_mean"], color=col)
@@ -119,9 +188,13 @@ def reproduction_figures(conds: Sequence[tuple[str, float]], runs: Sequence[dict
     b.set(xlabel="normalized time (impact to impact)",
           ylabel=r"rescaled velocity $\dot r\,\sqrt{g_7/g_i}$ (m/s)")
     a.legend(fontsize=7, ncol=2)
-    save(fig, "fig7_profiles.png")
+    return f.save(fig, "fig7_profiles.png")
 
-    # Fig 8: RA and AP
+
+def _fig8(f: _Figures) -> Path:
+    """Fig 8: RA and AP."""
+    plt, names, m, g, form = _plt(), f.names, f.m, f.g, f.form
+    q = getattr(form, "QUALITATIVE_RESULTS", {})
     fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.5))
     a.plot(g, m["ra_cm"], "--s", color="0.4", label="model")
     a.set(xlabel="gravity (m/s$^2$)", ylabel="RA (cm)",
@@ -134,32 +207,36 @@ def reproduction_figures(conds: Sequence[tuple[str, float]], runs: Sequence[dict
                label="human: ~50 % at g1")
     b.set(xlabel="gravity (m/s$^2$)", ylabel="AP (%)", title="Fig 8B")
     b.legend(fontsize=8)
-    save(fig, "fig8_kinematics.png")
+    return f.save(fig, "fig8_kinematics.png")
 
-    # Fig 9: gains
-    with_gains = [(c, gv, r, col) for (c, gv, r), col in zip(ok, colors, strict=True)
+
+def _fig9(f: _Figures) -> Path:
+    """Fig 9: the gains of the steady cycle."""
+    plt = _plt()
+    with_gains = [(c, gv, r, col) for (c, gv, r), col in zip(f.ok, f.colors, strict=True)
                   if "gains" in r]
-    if with_gains:
-        fig, axes = plt.subplots(2, 3, figsize=(11, 5.5), sharex=True)
-        for (c, _gv, r, col) in with_gains:
-            L = r["gains"]
-            x = np.linspace(0, 1, L.shape[1])
-            for i, ax in enumerate(axes.ravel()[: L.shape[0]]):
-                ax.plot(x, L[i], color=col, label=f"{c}")
-        for i, ax in enumerate(axes.ravel()):
-            ax.set_title(GAIN_LABELS[i] if i < len(GAIN_LABELS) else "")
-            ax.set_xlabel("normalized time")
-        axes[0, 0].legend(fontsize=7)
-        fig.suptitle("Fig 9: gains $L_t$ of the steady cycle (u = -L z)")
-        save(fig, "fig9_gains.png")
+    fig, axes = plt.subplots(2, 3, figsize=(11, 5.5), sharex=True)
+    for (c, _gv, r, col) in with_gains:
+        L = r["gains"]
+        x = np.linspace(0, 1, L.shape[1])
+        for i, ax in enumerate(axes.ravel()[: L.shape[0]]):
+            ax.plot(x, L[i], color=col, label=f"{c}")
+    for i, ax in enumerate(axes.ravel()):
+        ax.set_title(GAIN_LABELS[i] if i < len(GAIN_LABELS) else "")
+        ax.set_xlabel("normalized time")
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle("Fig 9: gains $L_t$ of the steady cycle (u = -L z)")
+    return f.save(fig, "fig9_gains.png")
 
-    # Fig 10: SD profiles
+
+def _fig10(f: _Figures) -> Path:
+    """Fig 10: SD profiles."""
+    plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 3.5))
-    for (c, _gv, r), col in zip(ok, colors, strict=True):
+    for (c, _gv, r), col in zip(f.ok, f.colors, strict=True):
         sd = r["profiles"]["velocity_sd"]
         ax.plot(np.linspace(0, 1, sd.size), sd, color=col, label=c)
     ax.set(xlabel="normalized time", ylabel="SD of rescaled velocity (m/s)",
            title="Fig 10B (model)")
     ax.legend(fontsize=7, ncol=2)
-    save(fig, "fig10_sd_velocity.png")
-    return paths
+    return f.save(fig, "fig10_sd_velocity.png")

@@ -121,6 +121,9 @@ def time_normalized(time: ArrayLike, signal: ArrayLike, impact_times: ArrayLike,
                     n: int = 500) -> NDArray:
     """Each cycle resampled at ``n`` equally time-spaced samples between its two impacts.
 
+    Cycles not covered by ``time`` are left out. One :func:`numpy.interp` call serves every
+    cycle (the sample times of all cycles at once).
+
     Returns
     -------
     ndarray
@@ -128,12 +131,16 @@ def time_normalized(time: ArrayLike, signal: ArrayLike, impact_times: ArrayLike,
         (linear interpolation of the signal).
     """
     t, y, ti = _arr("time", time), _arr("signal", signal), _arr("impact_times", impact_times)
-    rows = []
-    for k in range(ti.size - 1):
-        if ti[k] < t[0] or ti[k + 1] > t[-1]:
-            continue
-        rows.append(np.interp(np.linspace(ti[k], ti[k + 1], n), t, y))
-    return np.array(rows).reshape(-1, n)
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ProblemError("n", n, "must be a positive whole number of samples")
+    if t.size != y.size:
+        raise ProblemError("signal", y.size, f"must have as many samples as time ({t.size})")
+    if t.size == 0 or ti.size < 2:
+        return np.empty((0, int(n)))
+    start, end = ti[:-1], ti[1:]
+    keep = (start >= t[0]) & (end <= t[-1])
+    grid = np.linspace(start[keep], end[keep], int(n), axis=-1)  # (n_cycles, n)
+    return np.interp(grid.ravel(), t, y).reshape(-1, int(n))
 
 
 def rescale_velocity(velocity: ArrayLike, gravity: float, reference: float = 9.81,

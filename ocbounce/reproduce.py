@@ -62,9 +62,24 @@ def run_condition(formulation: str, gravity: float, impacts: int, seed_entropy: 
     """Simulate one gravity condition and reduce it to plain data (runs in a worker).
 
     Returns the metrics, the mean and SD time-normalized profiles of the racket position and
-    rescaled velocity (Figs 7, 10), the gains of the steady cycle (Fig 9), and timings.
+    rescaled velocity (Figs 7, 10), the gains of the steady cycle (Fig 9), and timings. BLAS
+    runs on one thread meanwhile (the runs are the parallel units), so the numbers and the
+    speed do not depend on the machine's BLAS settings.
     """
+    from .simulation import one_blas_thread
+
+    with one_blas_thread():
+        return _run_condition(formulation, gravity, impacts, seed_entropy, spawn_key,
+                              build_options, drop_first, feedback, open_loop_target, n_bins)
+
+
+def _run_condition(formulation: str, gravity: float, impacts: int, seed_entropy: Any,
+                   spawn_key: Sequence[int], build_options: Mapping[str, Any],
+                   drop_first: int, feedback: str,
+                   open_loop_target: tuple[float, float] | None,
+                   n_bins: int) -> dict[str, Any]:
     from . import metrics as M
+    from .backends.lqg import LQGController
     from .simulation import simulate
 
     form = load_formulation(formulation)
@@ -76,6 +91,8 @@ def run_condition(formulation: str, gravity: float, impacts: int, seed_entropy: 
                            "message": tr.message, "steps": tr.steps, "wall_time": tr.wall_time,
                            "impacts": len(tr.impacts)}
     if len(tr.impacts) <= drop_first + 3:
+        if feedback == "full":
+            out["ablation_target"] = None
         return out
     out["metrics"] = tr.metrics(drop_first=drop_first)
     d = tr.impacts.iloc[drop_first:]
@@ -89,17 +106,20 @@ def run_condition(formulation: str, gravity: float, impacts: int, seed_entropy: 
     out["mean_impact_height"] = float(d["ball_position"].mean())
     out["steady_target"] = None
     if feedback == "full" and out["mean_impact_height"] < problem["target_apex"]:
-        # Fig 9: the gains of the noiseless steady cycle, time-normalized
-        from . import solve
-
+        # Fig 9: the gains of the noiseless steady cycle (the grid plan of the lqg backend,
+        # as solve(steady, "lqg", refine=False) gives them), time-normalized
         b = out["mean_impact_height"]
         steady = form.build(gravity=gravity, ball=(b, math.sqrt(
             2 * gravity * (problem["target_apex"] - b))), **build_options)
-        sol = solve(steady, "lqg", refine=False)
-        L = sol.extras["gains"]
+        sp = steady.parameters
+        plan = LQGController(steady).plan(
+            sp["ball_position"], sp["ball_velocity"], np.asarray(steady.initial_state))
+        L = plan.gains
         tt = np.linspace(0, 1, L.shape[0])
         grid = np.linspace(0, 1, n_bins)
         out["gains"] = np.stack([np.interp(grid, tt, L[:, i]) for i in range(L.shape[1])])
+    if feedback == "full":
+        out["ablation_target"] = _ablation_target(problem, out["mean_impact_height"])
     return out
 
 
@@ -167,7 +187,8 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
         Root seed; condition ``i`` uses ``SeedSequence(seed).spawn(n)[i]``, for the full model
         and its ablation alike (common random numbers).
     n_jobs
-        Worker processes (default: the number of cores, at most the number of runs).
+        Runs at once (default: the number of cores, at most the number of runs): one in this
+        process, the others in worker processes.
     progress
         Show a progress bar over the runs (default: when stderr is a terminal).
     ablation
@@ -180,12 +201,9 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
     formulation, **build_options
         The formulation module and its ``build`` options (parameters, ambiguous readings).
     """
-    import os
-
-    from joblib import Parallel, delayed
-
     form = load_formulation(formulation)
     conds = _conditions(gravity, form.GRAVITY_CONDITIONS)
+    n_jobs = _n_jobs(n_jobs, 2 * len(conds) if ablation else len(conds))
     if figures:
         from .figures import check_formats
 
@@ -197,36 +215,10 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
     # numbers: their difference is the feedback's, not the noise draw's)
     children = root.spawn(len(conds))
     t0 = _time.perf_counter()
-    n_jobs = n_jobs or min(os.cpu_count() or 1, len(conds))
-
-    def jobs(feedback, targets=None):
-        for i, (_, g) in enumerate(conds):
-            ch = children[i]
-            yield delayed(run_condition)(formulation, g, impacts, root.entropy, ch.spawn_key,
-                                         build_options, drop_first, feedback,
-                                         None if targets is None else targets[i])
-
     show = progress if progress is not None else _tty()
-    full = _run(Parallel(n_jobs=n_jobs, return_as="generator"), jobs("full"), len(conds),
-                show, "full model")
-    runs = list(full)
-    abl_runs: list[dict[str, Any]] = []
-    if ablation:
-        targets = []
-        for r in runs:
-            b = r.get("mean_impact_height")
-            p = trial_problem(form, dict(build_options, gravity=r["gravity"]))
-            if b is None or not b < p["target_apex"]:
-                targets.append(None)  # the noiseless steady state (simulate's default)
-                continue
-            from .ball import desired_racket_velocity
-
-            drop = p["target_apex"] - b
-            targets.append((b, float(desired_racket_velocity(
-                b, -math.sqrt(2 * r["gravity"] * drop), r["gravity"], p["restitution"],
-                p["target_apex"]))))
-        abl_runs = list(_run(Parallel(n_jobs=n_jobs, return_as="generator"),
-                             jobs("open_loop", targets), len(conds), show, "ablation"))
+    args = [(formulation, g, impacts, root.entropy, children[i].spawn_key, build_options,
+             drop_first) for i, (_, g) in enumerate(conds)]
+    runs, abl_runs = _run(args, ablation, n_jobs, show)
     wall = _time.perf_counter() - t0
     rep = _tables(conds, runs, abl_runs, form, outdir)
     rep.wall_time = wall
@@ -234,7 +226,8 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
     if figures:
         from . import figures as F
 
-        rep.figures = F.reproduction_figures(conds, runs, form, outdir, figure_formats)
+        rep.figures = F.reproduction_figures(conds, runs, form, outdir, figure_formats,
+                                             n_jobs=n_jobs)
     _report(rep, conds, form, build_options, impacts, drop_first, seed, outdir)
     return rep
 
@@ -245,14 +238,156 @@ def _tty() -> bool:
     return bool(getattr(sys.stderr, "isatty", lambda: False)())
 
 
-def _run(parallel, jobs, total, show, desc):
-    results = parallel(jobs)
+def _n_jobs(n_jobs: Any, n_runs: int) -> int:
+    """Parallel runs: ``n_jobs`` checked, default the number of cores, at most ``n_runs``."""
+    import os
+
+    if n_jobs is None:
+        return max(1, min(os.cpu_count() or 1, n_runs))
+    if isinstance(n_jobs, bool) or not isinstance(n_jobs, (int, np.integer)) or n_jobs < 1:
+        raise ProblemError("n_jobs", n_jobs, "must be a positive whole number of parallel runs")
+    return int(min(n_jobs, n_runs))
+
+
+def _ablation_target(problem: Any, b: float) -> tuple[float, float] | None:
+    """The open-loop ablation's constant desired impact state after a full-model run: its mean
+    impact height ``b`` and the steady-state velocity of Eq 6 there (``None`` when ``b`` is not
+    below the target apex: the noiseless steady state,
+    :func:`ocbounce.simulation.steady_impact_target`)."""
+    from .ball import desired_racket_velocity
+
+    p = problem.parameters
+    if not b < p["target_apex"]:
+        return None
+    g = p["gravity"]
+    drop = p["target_apex"] - b
+    return (b, float(desired_racket_velocity(b, -math.sqrt(2 * g * drop), g, p["restitution"],
+                                             p["target_apex"])))
+
+
+def _run(args: Sequence[tuple], ablation: bool, n_jobs: int, show: bool
+         ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """Run every condition, and its ablation once the full run has given its target.
+
+    ``n_jobs`` worker processes run at once (``n_jobs = 1``: this process). On Linux the
+    workers are forked from this process after it has loaded the compiled kernels
+    (:func:`_warm_up`), so they start at once with everything imported; elsewhere they are
+    joblib's loky workers. The heaviest runs (lowest gravity: longest cycles) go first.
+
+    Returns
+    -------
+    (runs, abl_runs)
+        The full-model runs and the ablation runs, in the order of ``args``.
+    """
+    import heapq
+    import queue
+
+    n = len(args)
+    full: list[Any] = [None] * n
+    abl: list[Any] = [None] * (n if ablation else 0)
+    # ready runs: (gravity, order, index, feedback, target); the lowest gravity first
+    ready: list[tuple[float, int, int, str, Any]] = [(a[1], i, i, "full", None)
+                                                     for i, a in enumerate(args)]
+    heapq.heapify(ready)
+    done: queue.Queue = queue.Queue()
+    workers = _Workers(n_jobs, args[0], done) if n_jobs > 1 else None
+    bar = _progress_bar(n + len(abl), show)
+    running = 0
+    try:
+        while ready or running:
+            while ready and running < n_jobs:
+                _, _, i, feedback, target = heapq.heappop(ready)
+                task = (*args[i], feedback, target)
+                if workers is None:
+                    done.put(((i, feedback), run_condition(*task), None))
+                else:
+                    workers.submit((i, feedback), task)
+                running += 1
+            (i, feedback), result, error = done.get()
+            running -= 1
+            if error is not None:
+                raise error
+            bar.update(1)
+            if feedback == "full":
+                full[i] = result
+                if ablation:
+                    heapq.heappush(ready, (args[i][1], n + i, i, "open_loop",
+                                           result["ablation_target"]))
+            else:
+                abl[i] = result
+    finally:
+        bar.close()
+        if workers is not None:
+            workers.close()
+    return full, abl
+
+
+class _Workers:
+    """Worker processes that put ``(key, result, error)`` into ``done`` as each run ends."""
+
+    def __init__(self, n_jobs: int, warm_args: tuple, done: Any) -> None:
+        import multiprocessing as mp
+        import sys
+
+        self.done = done
+        self.pool: Any = None
+        self.loky: Any = None
+        if sys.platform.startswith("linux"):
+            _warm_up(warm_args)  # the forked workers inherit the loaded kernels
+            self.pool = mp.get_context("fork").Pool(n_jobs, initializer=_pin_blas)
+        else:  # pragma: no cover - no fork: fresh interpreters
+            from joblib.externals.loky import get_reusable_executor
+
+            self.loky = get_reusable_executor(max_workers=n_jobs, initializer=_pin_blas)
+
+    def submit(self, key: Any, task: tuple) -> None:
+        if self.pool is not None:
+            self.pool.apply_async(run_condition, task,
+                                  callback=lambda r: self.done.put((key, r, None)),
+                                  error_callback=lambda e: self.done.put((key, None, e)))
+            return
+        fut = self.loky.submit(run_condition, *task)  # pragma: no cover - no fork
+
+        def put(f: Any) -> None:  # pragma: no cover
+            e = f.exception()
+            self.done.put((key, None if e else f.result(), e))
+
+        fut.add_done_callback(put)  # pragma: no cover
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.terminate()
+            self.pool.join()
+
+
+def _pin_blas() -> None:
+    """Worker initializer: BLAS and LAPACK on one thread for the worker's life (the runs are
+    the parallel units; see :func:`ocbounce.simulation.one_blas_thread`)."""
+    global _BLAS_LIMIT
+    from threadpoolctl import threadpool_limits
+
+    _BLAS_LIMIT = threadpool_limits(limits=1, user_api="blas")
+
+
+_BLAS_LIMIT: Any = None
+
+
+def _warm_up(args: tuple) -> None:
+    """A short run in this process, so that the compiled kernels (numba's disk cache), CasADi's
+    functions and the imports are loaded once, before the workers are forked."""
+    formulation, gravity, _, entropy, key, build_options, drop_first = args
+    run_condition(formulation, gravity, drop_first + 6, entropy, key, build_options,
+                  drop_first)
+
+
+def _progress_bar(total: int, show: bool) -> Any:
     if not show:
-        yield from results
-        return
+        from .simulation import _NoBar
+
+        return _NoBar()
     from tqdm.auto import tqdm
 
-    yield from tqdm(results, total=total, desc=desc, unit="condition")
+    return tqdm(total=total, desc="runs", unit="run")
 
 
 def _tables(conds, runs, abl_runs, form, outdir: Path) -> Reproduction:

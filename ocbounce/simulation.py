@@ -402,18 +402,34 @@ class SimulationOptions:
     max_replans: int = 20
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.impacts, int) and self.impacts >= 1):
+        if not (_is_int(self.impacts) and self.impacts >= 1):
             raise ProblemError("impacts", self.impacts, "must be a positive integer")
         if self.feedback not in ("full", "open_loop"):
             raise ProblemError("feedback", self.feedback, "must be 'full' or 'open_loop'")
         if self.replan not in ("horizon_end", "hold"):
             raise ProblemError("replan", self.replan, "must be 'horizon_end' or 'hold'")
-        if not (isinstance(self.drop_height, (int, float)) and math.isfinite(self.drop_height)):
+        if not (_is_real(self.drop_height) and math.isfinite(self.drop_height)):
             raise ProblemError("drop_height", self.drop_height, "must be a finite height (m)")
         if self.replan_window is not None and not (
-                isinstance(self.replan_window, (int, float)) and self.replan_window > 0):
+                _is_real(self.replan_window) and math.isfinite(self.replan_window)
+                and self.replan_window > 0):
             raise ProblemError("replan_window", self.replan_window,
                                "must be a positive time (s) or None")
+        if not isinstance(self.record_series, (bool, np.bool_)):
+            raise ProblemError("record_series", self.record_series, "must be True or False")
+        if not (_is_int(self.max_replans) and self.max_replans >= 0):
+            raise ProblemError("max_replans", self.max_replans, "must be a whole number >= 0")
+
+
+def _is_int(x: Any) -> bool:
+    """A whole number, not a bool."""
+    return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
+
+
+def _is_real(x: Any) -> bool:
+    """A real number, not a bool."""
+    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(
+        x, (bool, np.bool_))
 
 
 @dataclass
@@ -694,6 +710,10 @@ def simulate(
                            f"must be above the racket at rest (rest_position="
                            f"{p['rest_position']} m)", "the ball is dropped onto the racket")
     kicks = _perturbation_steps(opts.perturbations, opts.impacts)
+    if on_impact is not None and not callable(on_impact):
+        raise ProblemError("on_impact", on_impact, "must be a function (k, b, v) -> (b, v)")
+    if progress is not None and not isinstance(progress, (bool, np.bool_)):
+        raise ProblemError("progress", progress, "must be True, False or None")
     backend = get_backend(controller)
     c_opts = dict(opts.controller_options)
     if controller != "lqg":
@@ -762,8 +782,7 @@ def _perturbation_steps(perturbations: Mapping[Any, Any], impacts: int
     on = np.zeros(impacts, dtype=bool)
     dv = np.zeros(impacts)
     for k, step in perturbations.items():
-        if isinstance(step, bool) or not isinstance(step, (int, float, np.integer, np.floating)
-                                                     ) or not math.isfinite(step):
+        if not (_is_real(step) and math.isfinite(step)):
             raise ProblemError(f"perturbations[{k!r}]", step,
                                "must be a finite velocity step (m/s)")
     for idx in range(impacts):
