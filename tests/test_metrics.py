@@ -90,3 +90,31 @@ def test_rescale_velocity_modes():
     np.testing.assert_allclose(M.rescale_velocity(v, 2.45, mode="peak"), v)
     with pytest.raises(ProblemError, match="mode"):
         M.rescale_velocity(v, 1.0, mode="bogus")
+
+
+def _time_normalized_per_cycle(t, y, ti, n):
+    """The definition, one cycle at a time (one np.interp call per cycle)."""
+    rows = [np.interp(np.linspace(ti[k], ti[k + 1], n), t, y) for k in range(ti.size - 1)
+            if not (ti[k] < t[0] or ti[k + 1] > t[-1])]
+    return np.array(rows).reshape(-1, n)
+
+
+def test_time_normalized_is_the_per_cycle_interpolation():
+    # one interp call over every cycle's sample times: the same sample times (np.linspace of
+    # each cycle's end points) and the same interpolation, so the same numbers; cycles not
+    # covered by the signal are left out as before. 1e-12 is the tolerance asked of the
+    # vectorized form (the result is in fact equal bit for bit).
+    rng = np.random.default_rng(3)
+    t = np.cumsum(rng.uniform(0.001, 0.003, 5000))
+    y = np.sin(3 * t) + 0.1 * rng.standard_normal(t.size)
+    ti = np.sort(rng.uniform(t[0] - 0.5, t[-1] + 0.5, 40))
+    for n in (1, 2, 500):
+        P = M.time_normalized(t, y, ti, n)
+        Q = _time_normalized_per_cycle(t, y, ti, n)
+        assert P.shape == Q.shape and P.shape[0] > 30
+        np.testing.assert_allclose(P, Q, rtol=0, atol=1e-12)
+    assert M.time_normalized(t, y, ti[:1]).shape == (0, 500)
+    with pytest.raises(ProblemError, match="n"):
+        M.time_normalized(t, y, ti, 0)
+    with pytest.raises(ProblemError, match="signal"):
+        M.time_normalized(t, y[:-1], ti)
