@@ -29,6 +29,21 @@ def _plt():
     return plt
 
 
+def warm_up() -> None:
+    """Load what the first figure of a process loads (matplotlib, fonts, the mathtext parser,
+    the PNG writer) by drawing a small figure into memory."""
+    import io
+
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(2, 2))
+    ax.plot([0, 1], [0, 1], label="x")
+    ax.set(xlabel=r"$\dot r\,\sqrt{g_7/g_i}$ (m/s$^2$)", title="$L_1$")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(io.BytesIO(), format="png", dpi=150)
+    plt.close(fig)
+
+
 FORMATS = ("png", "svg", "pdf", "eps")
 
 

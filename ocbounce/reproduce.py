@@ -25,7 +25,7 @@ from __future__ import annotations
 import json
 import math
 import time as _time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -218,7 +218,8 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
     show = progress if progress is not None else _tty()
     args = [(formulation, g, impacts, root.entropy, children[i].spawn_key, build_options,
              drop_first) for i, (_, g) in enumerate(conds)]
-    runs, abl_runs = _run(args, ablation, n_jobs, show)
+    runs, abl_runs = _run(args, ablation, n_jobs, show,
+                          while_waiting=_import_matplotlib if figures else None)
     wall = _time.perf_counter() - t0
     rep = _tables(conds, runs, abl_runs, form, outdir)
     rep.wall_time = wall
@@ -265,7 +266,8 @@ def _ablation_target(problem: Any, b: float) -> tuple[float, float] | None:
                                              p["target_apex"])))
 
 
-def _run(args: Sequence[tuple], ablation: bool, n_jobs: int, show: bool
+def _run(args: Sequence[tuple], ablation: bool, n_jobs: int, show: bool,
+         while_waiting: Callable[[], Any] | None = None
          ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     """Run every condition, and its ablation once the full run has given its target.
 
@@ -273,6 +275,7 @@ def _run(args: Sequence[tuple], ablation: bool, n_jobs: int, show: bool
     workers are forked from this process after it has loaded the compiled kernels
     (:func:`_warm_up`), so they start at once with everything imported; elsewhere they are
     joblib's loky workers. The heaviest runs (lowest gravity: longest cycles) go first.
+    ``while_waiting`` is called once, in this process, while the workers run the first runs.
 
     Returns
     -------
@@ -303,6 +306,9 @@ def _run(args: Sequence[tuple], ablation: bool, n_jobs: int, show: bool
                 else:
                     workers.submit((i, feedback), task)
                 running += 1
+            if while_waiting is not None and workers is not None:
+                while_waiting()
+                while_waiting = None
             (i, feedback), result, error = done.get()
             running -= 1
             if error is not None:
@@ -370,6 +376,14 @@ def _pin_blas() -> None:
 
 
 _BLAS_LIMIT: Any = None
+
+
+def _import_matplotlib() -> None:
+    """Import matplotlib and draw a small figure (fonts, mathtext, PNG writer loaded) while
+    the workers run: the figure processes, forked later, inherit all of it."""
+    from .figures import warm_up
+
+    warm_up()
 
 
 def _warm_up(args: tuple) -> None:
