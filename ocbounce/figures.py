@@ -29,21 +29,6 @@ def _plt():
     return plt
 
 
-def warm_up() -> None:
-    """Load what the first figure of a process loads (matplotlib, fonts, the mathtext parser,
-    the PNG writer) by drawing a small figure into memory."""
-    import io
-
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(2, 2))
-    ax.plot([0, 1], [0, 1], label="x")
-    ax.set(xlabel=r"$\dot r\,\sqrt{g_7/g_i}$ (m/s$^2$)", title="$L_1$")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(io.BytesIO(), format="png", dpi=150)
-    plt.close(fig)
-
-
 FORMATS = ("png", "svg", "pdf", "eps")
 
 
@@ -133,17 +118,31 @@ def _draw_job(i: int) -> Path:
 
 def _draw_in_processes(ctx: _Figures, drawers: list[Callable[[_Figures], Path]],
                        n_jobs: int) -> list[Path]:
-    """Each figure in one of ``n_jobs`` processes forked from this one (which holds the data
-    and the imported matplotlib); the paths in the order of ``drawers``."""
+    """The figures drawn by this process and ``n_jobs - 1`` processes forked from it (which
+    inherit the data and the imported matplotlib): the workers take figures from the end of
+    the list, this process from the start; the paths in the order of ``drawers``."""
+    import gc
     import multiprocessing as mp
 
     global _JOB
     _JOB = (ctx, drawers)
+    todo = list(range(len(drawers)))
+    paths: dict[int, Path] = {}
+    gc.freeze()  # the collector then leaves the inherited objects (and pages) alone
     try:
-        with mp.get_context("fork").Pool(min(n_jobs, len(drawers))) as pool:
-            return pool.map(_draw_job, range(len(drawers)), chunksize=1)
+        with mp.get_context("fork").Pool(min(n_jobs - 1, len(drawers) - 1)) as pool:
+            gc.unfreeze()
+            there = [(i, pool.apply_async(_draw_job, (i,)))
+                     for i in todo[len(todo) - (len(todo) * (n_jobs - 1)) // n_jobs:]]
+            here = todo[:len(todo) - len(there)]
+            for i in here:
+                paths[i] = drawers[i](ctx)
+            for i, res in there:
+                paths[i] = res.get()
     finally:
+        gc.unfreeze()
         _JOB = None
+    return [paths[i] for i in todo]
 
 
 def _table3_periods(f: _Figures) -> Path:

@@ -25,7 +25,7 @@ from __future__ import annotations
 import json
 import math
 import time as _time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -218,8 +218,7 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
     show = progress if progress is not None else _tty()
     args = [(formulation, g, impacts, root.entropy, children[i].spawn_key, build_options,
              drop_first) for i, (_, g) in enumerate(conds)]
-    runs, abl_runs = _run(args, ablation, n_jobs, show,
-                          while_waiting=_import_matplotlib if figures else None)
+    runs, abl_runs = _run(args, ablation, n_jobs, show)
     wall = _time.perf_counter() - t0
     rep = _tables(conds, runs, abl_runs, form, outdir)
     rep.wall_time = wall
@@ -266,16 +265,15 @@ def _ablation_target(problem: Any, b: float) -> tuple[float, float] | None:
                                              p["target_apex"])))
 
 
-def _run(args: Sequence[tuple], ablation: bool, n_jobs: int, show: bool,
-         while_waiting: Callable[[], Any] | None = None
+def _run(args: Sequence[tuple], ablation: bool, n_jobs: int, show: bool
          ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     """Run every condition, and its ablation once the full run has given its target.
 
-    ``n_jobs`` worker processes run at once (``n_jobs = 1``: this process). On Linux the
-    workers are forked from this process after it has loaded the compiled kernels
-    (:func:`_warm_up`), so they start at once with everything imported; elsewhere they are
-    joblib's loky workers. The heaviest runs (lowest gravity: longest cycles) go first.
-    ``while_waiting`` is called once, in this process, while the workers run the first runs.
+    ``n_jobs`` runs go at once: one in a thread of this process, the others in
+    ``n_jobs - 1`` worker processes (``n_jobs = 1``: all here, in turn). On Linux the workers
+    are forked from this process after it has loaded the compiled kernels (:func:`_warm_up`),
+    so they start at once with everything loaded; elsewhere they are joblib's loky workers.
+    The heaviest runs (lowest gravity: longest cycles) go first.
 
     Returns
     -------
@@ -293,24 +291,36 @@ def _run(args: Sequence[tuple], ablation: bool, n_jobs: int, show: bool,
                                                      for i, a in enumerate(args)]
     heapq.heapify(ready)
     done: queue.Queue = queue.Queue()
-    workers = _Workers(n_jobs, args[0], done) if n_jobs > 1 else None
+    workers = _Workers(n_jobs - 1, args[0], done) if n_jobs > 1 else None
+    local = None
+    if workers is not None:  # a thread only after the fork
+        from concurrent.futures import ThreadPoolExecutor
+
+        local = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ocbounce-run")
     bar = _progress_bar(n + len(abl), show)
-    running = 0
+    busy_here, busy_there = 0, 0
     try:
-        while ready or running:
-            while ready and running < n_jobs:
+        while ready or busy_here or busy_there:
+            while ready and (busy_here < 1 or (workers and busy_there < n_jobs - 1)):
                 _, _, i, feedback, target = heapq.heappop(ready)
-                task = (*args[i], feedback, target)
-                if workers is None:
-                    done.put(((i, feedback), run_condition(*task), None))
+                task, key = (*args[i], feedback, target), (i, feedback)
+                if local is None:
+                    done.put((key, run_condition(*task), None, True))
+                elif busy_here < 1:
+                    fut = local.submit(run_condition, *task)
+                    fut.add_done_callback(lambda f, key=key: done.put(
+                        (key, None if f.exception() else f.result(), f.exception(), True)))
                 else:
-                    workers.submit((i, feedback), task)
-                running += 1
-            if while_waiting is not None and workers is not None:
-                while_waiting()
-                while_waiting = None
-            (i, feedback), result, error = done.get()
-            running -= 1
+                    workers.submit(key, task)  # type: ignore[union-attr]
+                if busy_here < 1:
+                    busy_here += 1
+                else:
+                    busy_there += 1
+            (i, feedback), result, error, here = done.get()
+            if here:
+                busy_here -= 1
+            else:
+                busy_there -= 1
             if error is not None:
                 raise error
             bar.update(1)
@@ -323,13 +333,16 @@ def _run(args: Sequence[tuple], ablation: bool, n_jobs: int, show: bool,
                 abl[i] = result
     finally:
         bar.close()
+        if local is not None:
+            local.shutdown(wait=True, cancel_futures=True)
         if workers is not None:
             workers.close()
     return full, abl
 
 
 class _Workers:
-    """Worker processes that put ``(key, result, error)`` into ``done`` as each run ends."""
+    """Worker processes that put ``(key, result, error, False)`` into ``done`` as each run
+    ends."""
 
     def __init__(self, n_jobs: int, warm_args: tuple, done: Any) -> None:
         import multiprocessing as mp
@@ -339,8 +352,14 @@ class _Workers:
         self.pool: Any = None
         self.loky: Any = None
         if sys.platform.startswith("linux"):
+            import gc
+
             _warm_up(warm_args)  # the forked workers inherit the loaded kernels
-            self.pool = mp.get_context("fork").Pool(n_jobs, initializer=_pin_blas)
+            gc.freeze()  # the collector then leaves the inherited objects (and pages) alone
+            try:
+                self.pool = mp.get_context("fork").Pool(n_jobs, initializer=_pin_blas)
+            finally:
+                gc.unfreeze()
         else:  # pragma: no cover - no fork: fresh interpreters
             from joblib.externals.loky import get_reusable_executor
 
@@ -349,14 +368,14 @@ class _Workers:
     def submit(self, key: Any, task: tuple) -> None:
         if self.pool is not None:
             self.pool.apply_async(run_condition, task,
-                                  callback=lambda r: self.done.put((key, r, None)),
-                                  error_callback=lambda e: self.done.put((key, None, e)))
+                                  callback=lambda r: self.done.put((key, r, None, False)),
+                                  error_callback=lambda e: self.done.put((key, None, e, False)))
             return
         fut = self.loky.submit(run_condition, *task)  # pragma: no cover - no fork
 
         def put(f: Any) -> None:  # pragma: no cover
             e = f.exception()
-            self.done.put((key, None if e else f.result(), e))
+            self.done.put((key, None if e else f.result(), e, False))
 
         fut.add_done_callback(put)  # pragma: no cover
 
@@ -376,14 +395,6 @@ def _pin_blas() -> None:
 
 
 _BLAS_LIMIT: Any = None
-
-
-def _import_matplotlib() -> None:
-    """Import matplotlib and draw a small figure (fonts, mathtext, PNG writer loaded) while
-    the workers run: the figure processes, forked later, inherit all of it."""
-    from .figures import warm_up
-
-    warm_up()
 
 
 def _warm_up(args: tuple) -> None:
