@@ -60,35 +60,56 @@ def periods(impact_times: ArrayLike) -> NDArray:
     return np.diff(t)
 
 
-def _cycles(time: NDArray, impact_times: NDArray):
-    """Index ranges of the samples of each complete cycle (between successive impacts)."""
+def _cycles(time: NDArray, impact_times: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+    """The complete cycles (between successive impacts, at least two samples): the sample
+    ranges ``[a, b)`` and the impact ``t_end`` that ends each."""
     edges = np.searchsorted(time, impact_times)
-    for k in range(edges.size - 1):
-        a, b = edges[k], edges[k + 1]
-        if b - a >= 2:
-            yield a, b, impact_times[k + 1]
+    a, b = edges[:-1], edges[1:]
+    keep = (b - a) >= 2
+    return a[keep], b[keep], impact_times[1:][keep]
+
+
+def _per_cycle(x: NDArray, a: NDArray, b: NDArray, ufunc: np.ufunc) -> NDArray:
+    """``ufunc.reduce(x[a_i:b_i])`` for each cycle, in one ``reduceat`` call."""
+    idx = np.empty(2 * a.size, dtype=np.intp)
+    idx[0::2], idx[1::2] = a, b
+    padded = np.append(x, x[:1])  # reduceat wants every index below the length
+    return ufunc.reduceat(padded, idx)[0::2]
 
 
 def racket_amplitude(time: ArrayLike, position: ArrayLike, impact_times: ArrayLike) -> NDArray:
     """RA: highest minus lowest racket position within each cycle (m)."""
     t, r, ti = _arr("time", time), _arr("position", position), _arr("impact_times",
                                                                      impact_times)
-    return np.array([r[a:b].max() - r[a:b].min() for a, b, _ in _cycles(t, ti)])
+    a, b, _ = _cycles(t, ti)
+    if a.size == 0:
+        return np.empty(0)
+    return _per_cycle(r, a, b, np.maximum) - _per_cycle(r, a, b, np.minimum)
 
 
 def activity_period(time: ArrayLike, velocity: ArrayLike, impact_times: ArrayLike,
                     threshold: float = 0.05) -> NDArray:
     """AP: percentage of each cycle during which |racket velocity| exceeds ``threshold`` (5 %)
-    of its peak in that cycle (time-weighted on the samples)."""
+    of its peak in that cycle (time-weighted on the samples: each sample holds until the next,
+    the last one until the impact)."""
     t, v, ti = _arr("time", time), _arr("velocity", velocity), _arr("impact_times",
                                                                      impact_times)
-    out = []
-    for a, b, t_end in _cycles(t, ti):
-        w = np.abs(v[a:b])
-        dur = np.diff(np.r_[t[a:b], t_end])  # each sample holds until the next
-        active = w > threshold * w.max()
-        out.append(100.0 * dur[active].sum() / dur.sum())
-    return np.array(out)
+    a, b, t_end = _cycles(t, ti)
+    if a.size == 0:
+        return np.empty(0)
+    w = np.abs(v)
+    lengths = b - a
+    starts = np.cumsum(lengths) - lengths  # where each cycle begins among the samples
+    j = np.arange(lengths.sum()) + np.repeat(a - starts, lengths)  # the cycles' samples
+    tj = t[j]
+    dur = np.empty_like(tj)
+    dur[:-1] = tj[1:] - tj[:-1]
+    ends = starts + lengths - 1
+    dur[ends] = t_end - tj[ends]
+    peak = _per_cycle(w, a, b, np.maximum)
+    active = w[j] > np.repeat(threshold * peak, lengths)
+    return 100.0 * (np.add.reduceat(np.where(active, dur, 0.0), starts)
+                    / np.add.reduceat(dur, starts))
 
 
 def vhe_gain(height_errors: ArrayLike, racket_velocity_at_next_impact: ArrayLike) -> float:

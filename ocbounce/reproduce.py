@@ -271,9 +271,10 @@ def _run(args: Sequence[tuple], ablation: bool, n_jobs: int, show: bool
 
     ``n_jobs`` runs go at once: one in a thread of this process, the others in
     ``n_jobs - 1`` worker processes (``n_jobs = 1``: all here, in turn). On Linux the workers
-    are forked from this process after it has loaded the compiled kernels (:func:`_warm_up`),
-    so they start at once with everything loaded; elsewhere they are joblib's loky workers.
-    The heaviest runs (lowest gravity: longest cycles) go first.
+    are forked from this process after it has made the lightest run itself (which loads the
+    compiled kernels and the imports), so they start at once with everything loaded;
+    elsewhere they are joblib's loky workers. Then the heaviest runs (lowest gravity: longest
+    cycles) go first.
 
     Returns
     -------
@@ -291,14 +292,22 @@ def _run(args: Sequence[tuple], ablation: bool, n_jobs: int, show: bool
                                                      for i, a in enumerate(args)]
     heapq.heapify(ready)
     done: queue.Queue = queue.Queue()
-    workers = _Workers(n_jobs - 1, args[0], done) if n_jobs > 1 else None
+    if n_jobs > 1 and _can_fork():
+        # the lightest run first, here: it loads the compiled kernels and the imports, which
+        # the workers forked next inherit
+        light = max(ready)
+        ready.remove(light)
+        heapq.heapify(ready)
+        _, _, i, feedback, target = light
+        done.put(((i, feedback), run_condition(*args[i], feedback, target), None, True))
+    workers = _Workers(n_jobs - 1, done) if n_jobs > 1 else None
     local = None
     if workers is not None:  # a thread only after the fork
         from concurrent.futures import ThreadPoolExecutor
 
         local = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ocbounce-run")
     bar = _progress_bar(n + len(abl), show)
-    busy_here, busy_there = 0, 0
+    busy_here, busy_there = done.qsize(), 0
     try:
         while ready or busy_here or busy_there:
             while ready and (busy_here < 1 or (workers and busy_there < n_jobs - 1)):
@@ -344,17 +353,15 @@ class _Workers:
     """Worker processes that put ``(key, result, error, False)`` into ``done`` as each run
     ends."""
 
-    def __init__(self, n_jobs: int, warm_args: tuple, done: Any) -> None:
+    def __init__(self, n_jobs: int, done: Any) -> None:
         import multiprocessing as mp
-        import sys
 
         self.done = done
         self.pool: Any = None
         self.loky: Any = None
-        if sys.platform.startswith("linux"):
+        if _can_fork():
             import gc
 
-            _warm_up(warm_args)  # the forked workers inherit the loaded kernels
             gc.freeze()  # the collector then leaves the inherited objects (and pages) alone
             try:
                 self.pool = mp.get_context("fork").Pool(n_jobs, initializer=_pin_blas)
@@ -397,12 +404,11 @@ def _pin_blas() -> None:
 _BLAS_LIMIT: Any = None
 
 
-def _warm_up(args: tuple) -> None:
-    """A short run in this process, so that the compiled kernels (numba's disk cache), CasADi's
-    functions and the imports are loaded once, before the workers are forked."""
-    formulation, gravity, _, entropy, key, build_options, drop_first = args
-    run_condition(formulation, gravity, drop_first + 6, entropy, key, build_options,
-                  drop_first)
+def _can_fork() -> bool:
+    """Workers are forked on Linux (elsewhere fork is unsafe or missing)."""
+    import sys
+
+    return sys.platform.startswith("linux")
 
 
 def _progress_bar(total: int, show: bool) -> Any:

@@ -118,3 +118,42 @@ def test_time_normalized_is_the_per_cycle_interpolation():
         M.time_normalized(t, y, ti, 0)
     with pytest.raises(ProblemError, match="signal"):
         M.time_normalized(t, y[:-1], ti)
+
+
+def _per_cycle_definitions(t, r, v, ti, threshold=0.05):
+    """RA and AP one cycle at a time, as written in the paper's terms."""
+    edges = np.searchsorted(t, ti)
+    ra, ap = [], []
+    for k in range(edges.size - 1):
+        a, b = edges[k], edges[k + 1]
+        if b - a < 2:
+            continue
+        ra.append(r[a:b].max() - r[a:b].min())
+        w = np.abs(v[a:b])
+        dur = np.diff(np.r_[t[a:b], ti[k + 1]])
+        ap.append(100.0 * dur[w > threshold * w.max()].sum() / dur.sum())
+    return np.array(ra), np.array(ap)
+
+
+def test_racket_amplitude_and_activity_period_are_the_per_cycle_definitions():
+    # one reduceat over all cycles instead of a loop: RA (max and min are exact) equal, AP equal
+    # up to the order of its sums (relative 1e-12 is ~1e4 ulps; a cycle has <= 2000 samples)
+    import ocbounce
+
+    tr = ocbounce.simulate(gravity="g5", impacts=60, seed=4)
+    s, ti = tr.series, tr.impacts.time.to_numpy()
+    t, r, v = s.time.to_numpy(), s.r.to_numpy(), s.r_dot.to_numpy()
+    ra, ap = _per_cycle_definitions(t, r, v, ti)
+    np.testing.assert_array_equal(M.racket_amplitude(t, r, ti), ra)
+    np.testing.assert_allclose(M.activity_period(t, v, ti), ap, rtol=1e-12)
+    # cycles with fewer than two samples and impacts outside the series are left out alike
+    rng = np.random.default_rng(5)
+    tt = np.sort(rng.uniform(0, 10, 300))
+    rr, vv = rng.standard_normal(300), rng.standard_normal(300)
+    tj = np.sort(np.r_[rng.uniform(-1, 11, 30), tt[10] + 1e-9, tt[10] + 2e-9])
+    ra, ap = _per_cycle_definitions(tt, rr, vv, tj)
+    assert 0 < ra.size < tj.size - 1
+    np.testing.assert_array_equal(M.racket_amplitude(tt, rr, tj), ra)
+    np.testing.assert_allclose(M.activity_period(tt, vv, tj), ap, rtol=1e-12)
+    assert M.racket_amplitude(tt, rr, tj[:1]).shape == (0,)
+    assert M.activity_period(tt, vv, [20.0, 21.0]).shape == (0,)
