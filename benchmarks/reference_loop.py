@@ -280,7 +280,8 @@ def reproduce(impacts: int = 846, seed: int = 2010) -> dict[str, dict]:
     children = np.random.SeedSequence(seed).spawn(len(GRAVITIES))
     out = {}
     for (name, g), ch in zip(GRAVITIES.items(), children, strict=True):
-        full = summary(simulate(g, impacts, np.random.SeedSequence(seed, spawn_key=ch.spawn_key)), g)
+        full = summary(simulate(g, impacts, np.random.SeedSequence(seed, spawn_key=ch.spawn_key)),
+                       g)
         b = full["mean_impact_height"]
         target = np.array([b, (-RESTITUTION * math.sqrt(2 * g * (APEX - b))
                                + math.sqrt(2 * g * (APEX - b))) / (1 + RESTITUTION)])
