@@ -100,9 +100,11 @@ def reproduction_figures(conds: Sequence[tuple[str, float]], runs: Sequence[dict
     if any("gains" in r for _, _, r in ok):
         drawers.append(_fig9)
     drawers.append(_fig10)
+    import multiprocessing
     import sys
 
-    if n_jobs > 1 and sys.platform.startswith("linux"):
+    if (n_jobs > 1 and sys.platform.startswith("linux")
+            and not multiprocessing.current_process().daemon):  # a daemon may have no children
         return _draw_in_processes(ctx, drawers, n_jobs)
     return [draw(ctx) for draw in drawers]
 

@@ -282,8 +282,11 @@ def _run(args: Sequence[tuple], ablation: bool, n_jobs: int, show: bool
         The full-model runs and the ablation runs, in the order of ``args``.
     """
     import heapq
+    import multiprocessing
     import queue
 
+    if multiprocessing.current_process().daemon:  # a daemonic worker may not have children
+        n_jobs = 1
     n = len(args)
     full: list[Any] = [None] * n
     abl: list[Any] = [None] * (n if ablation else 0)
