@@ -90,3 +90,70 @@ def test_rescale_velocity_modes():
     np.testing.assert_allclose(M.rescale_velocity(v, 2.45, mode="peak"), v)
     with pytest.raises(ProblemError, match="mode"):
         M.rescale_velocity(v, 1.0, mode="bogus")
+
+
+def _time_normalized_per_cycle(t, y, ti, n):
+    """The definition, one cycle at a time (one np.interp call per cycle)."""
+    rows = [np.interp(np.linspace(ti[k], ti[k + 1], n), t, y) for k in range(ti.size - 1)
+            if not (ti[k] < t[0] or ti[k + 1] > t[-1])]
+    return np.array(rows).reshape(-1, n)
+
+
+def test_time_normalized_is_the_per_cycle_interpolation():
+    # one interp call over every cycle's sample times: the same sample times (np.linspace of
+    # each cycle's end points) and the same interpolation, so the same numbers; cycles not
+    # covered by the signal are left out as before. 1e-12 is the tolerance asked of the
+    # vectorized form (the result is in fact equal bit for bit).
+    rng = np.random.default_rng(3)
+    t = np.cumsum(rng.uniform(0.001, 0.003, 5000))
+    y = np.sin(3 * t) + 0.1 * rng.standard_normal(t.size)
+    ti = np.sort(rng.uniform(t[0] - 0.5, t[-1] + 0.5, 40))
+    for n in (1, 2, 500):
+        P = M.time_normalized(t, y, ti, n)
+        Q = _time_normalized_per_cycle(t, y, ti, n)
+        assert P.shape == Q.shape and P.shape[0] > 30
+        np.testing.assert_allclose(P, Q, rtol=0, atol=1e-12)
+    assert M.time_normalized(t, y, ti[:1]).shape == (0, 500)
+    with pytest.raises(ProblemError, match="n"):
+        M.time_normalized(t, y, ti, 0)
+    with pytest.raises(ProblemError, match="signal"):
+        M.time_normalized(t, y[:-1], ti)
+
+
+def _per_cycle_definitions(t, r, v, ti, threshold=0.05):
+    """RA and AP one cycle at a time, as written in the paper's terms."""
+    edges = np.searchsorted(t, ti)
+    ra, ap = [], []
+    for k in range(edges.size - 1):
+        a, b = edges[k], edges[k + 1]
+        if b - a < 2:
+            continue
+        ra.append(r[a:b].max() - r[a:b].min())
+        w = np.abs(v[a:b])
+        dur = np.diff(np.r_[t[a:b], ti[k + 1]])
+        ap.append(100.0 * dur[w > threshold * w.max()].sum() / dur.sum())
+    return np.array(ra), np.array(ap)
+
+
+def test_racket_amplitude_and_activity_period_are_the_per_cycle_definitions():
+    # one reduceat over all cycles instead of a loop: RA (max and min are exact) equal, AP equal
+    # up to the order of its sums (relative 1e-12 is ~1e4 ulps; a cycle has <= 2000 samples)
+    import ocbounce
+
+    tr = ocbounce.simulate(gravity="g5", impacts=60, seed=4)
+    s, ti = tr.series, tr.impacts.time.to_numpy()
+    t, r, v = s.time.to_numpy(), s.r.to_numpy(), s.r_dot.to_numpy()
+    ra, ap = _per_cycle_definitions(t, r, v, ti)
+    np.testing.assert_array_equal(M.racket_amplitude(t, r, ti), ra)
+    np.testing.assert_allclose(M.activity_period(t, v, ti), ap, rtol=1e-12)
+    # cycles with fewer than two samples and impacts outside the series are left out alike
+    rng = np.random.default_rng(5)
+    tt = np.sort(rng.uniform(0, 10, 300))
+    rr, vv = rng.standard_normal(300), rng.standard_normal(300)
+    tj = np.sort(np.r_[rng.uniform(-1, 11, 30), tt[10] + 1e-9, tt[10] + 2e-9])
+    ra, ap = _per_cycle_definitions(tt, rr, vv, tj)
+    assert 0 < ra.size < tj.size - 1
+    np.testing.assert_array_equal(M.racket_amplitude(tt, rr, tj), ra)
+    np.testing.assert_allclose(M.activity_period(tt, vv, tj), ap, rtol=1e-12)
+    assert M.racket_amplitude(tt, rr, tj[:1]).shape == (0,)
+    assert M.activity_period(tt, vv, [20.0, 21.0]).shape == (0,)
