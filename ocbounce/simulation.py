@@ -46,7 +46,7 @@ from .backends.base import Controller, Plan
 from .backends.lqg import LQGController
 from .backends.lqg import _kernels as _lqg_kernels
 from .discretize import CycleGrid, cycle_grid
-from .errors import OcbounceError, ProblemError
+from .errors import OcbounceError, ProblemError, SolverFailed, UnsupportedProblem
 from .formulation import trial_problem
 from .problem import CycleProblem
 
@@ -451,7 +451,8 @@ class Trial:
     gravity, seed, options, parameters
         What produced it.
     status, message
-        ``"completed"`` or ``"ball_lost"`` (and why).
+        ``"completed"``, ``"ball_lost"`` (no impact could be planned for the ball) or
+        ``"solver_failed"`` (the planner's solver broke down or refused), and why.
     steps, wall_time
         Simulated grid steps and the wall-clock time of the loop.
     """
@@ -909,6 +910,12 @@ def _plan(ctrl: Controller, b: float, v: float, x: NDArray, after_impact: bool, 
     return ctrl.plan(b, v, x, after_impact=False, impact_time_bounds=(0.0, window))
 
 
+def _loss_status(e: BaseException) -> str:
+    """``"solver_failed"`` when the planner's solver failed or refused (a numerical breakdown,
+    an unsupported statement), ``"ball_lost"`` when no impact can be planned for the ball."""
+    return "solver_failed" if isinstance(e, (SolverFailed, UnsupportedProblem)) else "ball_lost"
+
+
 def _series_capacity(problem: CycleProblem, impacts: int, dt: float) -> int:
     """A first guess of the trial's grid steps: the admissible flight of the cycle, + 20 %."""
     try:
@@ -964,19 +971,20 @@ def _run_compiled(ctrl: LQGController, plant: _Plant, problem: CycleProblem,
                 ctrl._extend(int(need))
                 continue
             except OcbounceError as e:
-                reason = str(e)
+                reason, status = str(e), _loss_status(e)
         elif code == _PLAN_FAILED:
             try:
                 _plan(ctrl, fs[1], fs[2], fs[3:6].copy(), bool(ist[0]), int(ist[1]),
                       fixed_target, opts.replan_window, g)
                 reason = "no grid horizon to plan an impact"  # pragma: no cover - same kernel
             except OcbounceError as e:
-                reason = str(e)
+                reason, status = str(e), _loss_status(e)
         elif code == _TOO_MANY_REPLANS:
             reason = f"{ist[1]} re-plans without contact"
         else:  # _BAD_CONTACT
             reason = ("the racket state at contact is not finite (the closed loop diverged)")
-        status = "ball_lost"
+        if status == "completed":
+            status = "ball_lost"
         message = (f"after {ist[2]} impacts: {reason}"
                    + _held_at_apex(rows[:ist[2], 3], apex))
         break
@@ -1031,7 +1039,7 @@ def _run_python(ctrl: Controller, plant: _Plant, problem: CycleProblem,
             plan = _plan(ctrl, b, v, x, after_impact, replans, fixed_target,
                          opts.replan_window, g)
         except OcbounceError as e:
-            status, message = ("ball_lost", f"after {len(rows)} impacts: {e}"
+            status, message = (_loss_status(e), f"after {len(rows)} impacts: {e}"
                                + _held_at_apex([r[3] for r in rows], apex))
             break
         N = plan.n_steps
