@@ -169,8 +169,8 @@ class LQGBackend(Backend):
                                      f"{reason}")
         try:
             return LQGController(problem, o)
-        except RiccatiBreakdown as e:
-            raise RiccatiBreakdown(f"{e}; {_input_weights(problem)}") from None
+        except (RiccatiBreakdown, UnsupportedProblem) as e:
+            raise type(e)(f"{e}; {_input_weights(problem)}") from None
 
     # ------------------------------------------------------------------ building blocks
     def grid(self, problem: CycleProblem, options: LQGOptions | None = None) -> CycleGrid:
