@@ -745,6 +745,17 @@ def simulate(
     -------
     Trial
     """
+    for name, value in (("perturbations", perturbations),
+                        ("controller_options", controller_options)):
+        if value is not None and not isinstance(value, Mapping):
+            raise ProblemError(name, value, "must be a mapping (or None)")
+    from .backends.base import Backend
+
+    if not (isinstance(controller, (str, Backend))
+            or (isinstance(controller, type) and issubclass(controller, Backend))):
+        raise ProblemError("controller", controller,
+                           "must be a backend name (e.g. 'lqg' or 'osqp'), a Backend or a "
+                           "Backend class")
     opts = SimulationOptions(impacts=impacts, controller=controller, feedback=feedback,
                              replan=replan, replan_window=replan_window,
                              drop_height=drop_height,

@@ -137,7 +137,7 @@ KNOWN_LEAKS = [
 ]
 
 
-_STILL_OPEN = ("simulate(controller", "simulate(perturbations")  # the loop's own checks
+_STILL_OPEN: tuple[str, ...] = ()  # leaks still open (none)
 
 
 @pytest.mark.parametrize("label,call,names", [
