@@ -15,7 +15,9 @@ and never in one of the faults ``wrong_name`` (a library error naming none of th
 parameters), ``leak`` (any other exception type, or a traceback at the command line),
 ``nan_success`` (a success holding NaN/inf), ``no_message`` (a failure that does not say why)
 or ``hang`` (longer than the per-call deadline, measured in wall time; a SIGALRM interrupts
-the call at the deadline where the running code lets Python handle signals).
+the call at the deadline where the running code lets Python handle signals, and the calls of
+the solver, simulation, comparison, sweep and command-line families run in a forked child
+that is killed 10 s after its deadline).
 """
 
 from __future__ import annotations
@@ -24,7 +26,10 @@ import contextlib
 import dataclasses
 import json
 import math
+import os
+import pickle
 import re
+import select
 import signal
 import tempfile
 import time
@@ -223,6 +228,48 @@ def run_case(case: Case, seconds: float) -> Outcome:
     except Exception as e:  # noqa: BLE001 - a result that cannot be inspected is a fault
         kind, detail = "leak", f"inspecting the result: {type(e).__name__}: {e}"
     return Outcome(case.target, kind, case.label, detail, elapsed)
+
+
+def run_case_isolated(case: Case, seconds: float, grace: float = 10.0) -> Outcome:
+    """:func:`run_case` in a forked child process, killed if it has not answered
+    ``grace`` seconds after its deadline: a call stuck in compiled code that never lets
+    Python handle the SIGALRM is still bounded (and counted as a hang), and whatever state
+    an interrupted call leaves behind dies with the child."""
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: run, send the outcome, leave without any clean-up
+        os.close(r)
+        try:
+            data = pickle.dumps(run_case(case, seconds))
+        except BaseException as e:  # noqa: BLE001 - anything at all is reported
+            data = pickle.dumps(Outcome(case.target, "leak", case.label,
+                                        f"child: {type(e).__name__}: {e}", 0.0))
+        with os.fdopen(w, "wb") as f:
+            f.write(data)
+        os._exit(0)
+    os.close(w)
+    t0 = time.perf_counter()
+    chunks: list[bytes] = []
+    with os.fdopen(r, "rb", buffering=0) as f:
+        while True:
+            left = seconds + grace - (time.perf_counter() - t0)
+            ready, _, _ = select.select([f], [], [], max(left, 0.0))
+            if not ready:
+                os.kill(pid, signal.SIGKILL)
+                os.waitpid(pid, 0)
+                return Outcome(case.target, "hang", case.label,
+                               f"killed: no answer {seconds + grace:g} s after the start",
+                               time.perf_counter() - t0)
+            chunk = f.read(1 << 16)
+            if not chunk:
+                break
+            chunks.append(chunk)
+    _, status = os.waitpid(pid, 0)
+    if not chunks:
+        return Outcome(case.target, "leak", case.label,
+                       f"the call killed its process (wait status {status})",
+                       time.perf_counter() - t0)
+    return pickle.loads(b"".join(chunks))
 
 
 def _origin(e: BaseException) -> str:
@@ -834,6 +881,8 @@ FAMILIES: dict[str, tuple[Callable[[], st.SearchStrategy[Case]], int, float]] = 
 }
 
 FAST_FAMILIES = ("ball", "build", "helpers")
+"""Pure computations, run in the test process; the other families run each call in a
+forked child (:func:`run_case_isolated`)."""
 
 
 def warm_up() -> None:
@@ -849,7 +898,7 @@ def run_fuzz(n_examples: int, families: tuple[str, ...] = tuple(FAMILIES),
     """Draw ``n_examples`` cases from ``families`` (derandomized: the same cases each run),
     run each under its deadline (times ``scale``) and collect the outcomes."""
     collector = collector if collector is not None else Collector()
-    weighted = [(FAMILIES[f][0], FAMILIES[f][2]) for f in families
+    weighted = [(FAMILIES[f][0], (FAMILIES[f][2], f not in FAST_FAMILIES)) for f in families
                 for _ in range(FAMILIES[f][1])]
     strategy = st.sampled_from(range(len(weighted))).flatmap(
         lambda i: st.tuples(weighted[i][0](), st.just(weighted[i][1])))
@@ -857,9 +906,10 @@ def run_fuzz(n_examples: int, families: tuple[str, ...] = tuple(FAMILIES),
     @settings(max_examples=n_examples, deadline=None, derandomize=True, database=None,
               phases=[Phase.generate], suppress_health_check=list(HealthCheck))
     @given(strategy)
-    def one(case_and_deadline: tuple[Case, float]) -> None:
-        case, seconds = case_and_deadline
-        collector.add(run_case(case, seconds * scale))
+    def one(case_and_deadline: tuple[Case, tuple[float, bool]]) -> None:
+        case, (seconds, isolated) = case_and_deadline
+        run = run_case_isolated if isolated else run_case
+        collector.add(run(case, seconds * scale))
 
     one()
     return collector

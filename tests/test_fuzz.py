@@ -80,6 +80,16 @@ def test_the_rule_counts_what_it_must():
     assert case(lambda: (1.0, math.nan)) == "nan_success"
     assert case(lambda: {"a": [1.0, 2.0]}) == "finite_success"
     assert case(lambda: __import__("time").sleep(5)) == "hang"
+    # a call that never lets Python handle the alarm (as compiled solver code may) is killed
+    def stuck():
+        import signal
+        import time
+
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGALRM})
+        time.sleep(30)
+
+    out = F.run_case_isolated(F.Case("t", ("x",), stuck, F.judge_value, ""), 0.5, grace=0.5)
+    assert out.kind == "hang" and out.seconds < 10
     sol = ocbounce.solve(F.base_problem(), "lqg")
     assert case(lambda: sol, F.judge_solution) == "finite_success"
     bad = sol.__class__(**{**sol.__dict__, "cost": math.nan})
