@@ -1,13 +1,15 @@
-"""ocbounce: optimal control of hybrid rhythmic-discrete tasks (the bouncing ball)."""
+"""ocbounce: optimal control of hybrid rhythmic-discrete tasks (the bouncing ball).
 
-from . import ball
-from .backends import (
-    Backend,
-    available_backends,
-    get_backend,
-    register_backend,
-    registered_backends,
-)
+The public names are imported on first use (PEP 562), so ``import ocbounce`` stays light: the
+backends (and SciPy, CasADi and numba behind them) load when a name that needs them is first
+touched, e.g. ``ocbounce.solve(...)`` or ``from ocbounce import CycleProblem``.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
 from .errors import (
     BackendNotFound,
     BackendUnavailable,
@@ -16,11 +18,52 @@ from .errors import (
     SolverFailed,
     UnsupportedProblem,
 )
-from .problem import Constraint, CostTerm, CycleProblem, NoiseReadings
-from .solution import CycleSolution, Status
+
+if TYPE_CHECKING:  # pragma: no cover
+    from . import ball
+    from .backends import (
+        Backend,
+        available_backends,
+        get_backend,
+        register_backend,
+        registered_backends,
+    )
+    from .problem import Constraint, CostTerm, CycleProblem, NoiseReadings
+    from .solution import CycleSolution, Status
 
 __version__ = "0.1.0"
 
+# public name -> the submodule that defines it (``None``: the name is the submodule itself)
+_LAZY: dict[str, tuple[str, str | None]] = {
+    "ball": (".ball", None),
+    "Backend": (".backends", "Backend"),
+    "available_backends": (".backends", "available_backends"),
+    "get_backend": (".backends", "get_backend"),
+    "register_backend": (".backends", "register_backend"),
+    "registered_backends": (".backends", "registered_backends"),
+    "Constraint": (".problem", "Constraint"),
+    "CostTerm": (".problem", "CostTerm"),
+    "CycleProblem": (".problem", "CycleProblem"),
+    "NoiseReadings": (".problem", "NoiseReadings"),
+    "CycleSolution": (".solution", "CycleSolution"),
+    "Status": (".solution", "Status"),
+}
+
+
+def __getattr__(name: str) -> Any:
+    """Import a public name on first use and keep it in the module namespace."""
+    try:
+        module, attr = _LAZY[name]
+    except KeyError:
+        raise AttributeError(f"module 'ocbounce' has no attribute {name!r}") from None
+    mod = importlib.import_module(module, __name__)
+    value = mod if attr is None else getattr(mod, attr)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))
 
 
 def solve(problem: CycleProblem, backend: str | Backend | type[Backend] = "lqg", /,
@@ -42,7 +85,9 @@ def solve(problem: CycleProblem, backend: str | Backend | type[Backend] = "lqg",
     -------
     CycleSolution
     """
-    return get_backend(backend).solve(problem, warm_start=warm_start, **options)
+    from .backends import get_backend as _get_backend
+
+    return _get_backend(backend).solve(problem, warm_start=warm_start, **options)
 
 
 def simulate(*args, **kwargs):

@@ -22,7 +22,6 @@ from typing import Literal
 
 import casadi as ca
 import numpy as np
-import scipy.linalg as sla
 from numpy.typing import NDArray
 
 from .errors import ProblemError, UnsupportedProblem
@@ -218,7 +217,9 @@ def zoh(A: NDArray, B: NDArray, h: float) -> tuple[NDArray, NDArray]:
     M = np.zeros((n + m, n + m))
     M[:n, :n] = A
     M[:n, n:] = B
-    E = sla.expm(M * h)
+    from scipy.linalg import expm  # imported on first use: it costs ~0.4 s at start-up
+
+    E = expm(M * h)
     return E[:n, :n], E[:n, n:]
 
 
@@ -239,7 +240,9 @@ def integrated_cost(A: NDArray, B: NDArray, W: NDArray, h: float) -> NDArray:
     M[:k, :k] = -F.T
     M[:k, k:] = W
     M[k:, k:] = F
-    E = sla.expm(M * h)
+    from scipy.linalg import expm
+
+    E = expm(M * h)
     Wd = E[k:, k:].T @ E[:k, k:]
     return 0.5 * (Wd + Wd.T)
 
