@@ -15,10 +15,12 @@ affine plant). A stage cost is :math:`[z; u]^\top W [z; u]` and the terminal cos
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Mapping
+import threading
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import casadi as ca
 import numpy as np
@@ -48,6 +50,46 @@ __all__ = [
 AUGMENTED_STATE_NAMES: tuple[str, ...] = ("r", "r_dot", "f", "r_des", "r_dot_des", "1")
 N_Z = 6
 _PHASES = ("impact", "free")
+
+_BLAS_LOCK = threading.RLock()
+_BLAS_CONTROLLER: list[Any] = []  # [threadpoolctl.ThreadpoolController or None], made once
+
+
+@contextlib.contextmanager
+def one_blas_thread() -> Iterator[None]:
+    """Run the enclosed linear algebra on one BLAS thread (and restore the setting after).
+
+    The matrices here are 6x6 to 14x14: threads gain nothing on them, and on a loaded machine
+    a multi-threaded BLAS waits for its threads (a 7x7 ``expm`` measured 16 ms with two
+    threads against 11 us with one). The results are the same bits either way. Re-entrant and
+    thread-safe (one limit at a time); a no-op without ``threadpoolctl``.
+    """
+    with _BLAS_LOCK:
+        if not _BLAS_CONTROLLER:
+            try:
+                import scipy.linalg  # noqa: F401 - its BLAS must be loaded to be seen
+                from threadpoolctl import ThreadpoolController
+                _BLAS_CONTROLLER.append(ThreadpoolController())
+            except Exception:  # pragma: no cover - threadpoolctl missing or unusable
+                _BLAS_CONTROLLER.append(None)
+        ctl = _BLAS_CONTROLLER[0]
+        depth = getattr(_BLAS_STATE, "depth", 0)
+        if ctl is None or depth:
+            _BLAS_STATE.depth = depth + 1
+            try:
+                yield
+            finally:
+                _BLAS_STATE.depth = depth
+            return
+        _BLAS_STATE.depth = 1
+        try:
+            with ctl.limit(limits=1, user_api="blas"):
+                yield
+        finally:
+            _BLAS_STATE.depth = 0
+
+
+_BLAS_STATE = threading.local()
 
 
 @dataclass(frozen=True)
@@ -219,7 +261,8 @@ def zoh(A: NDArray, B: NDArray, h: float) -> tuple[NDArray, NDArray]:
     M[:n, n:] = B
     from scipy.linalg import expm  # imported on first use: it costs ~0.4 s at start-up
 
-    E = expm(M * h)
+    with one_blas_thread():
+        E = expm(M * h)
     return E[:n, :n], E[:n, n:]
 
 
@@ -242,7 +285,8 @@ def integrated_cost(A: NDArray, B: NDArray, W: NDArray, h: float) -> NDArray:
     M[k:, k:] = F
     from scipy.linalg import expm
 
-    E = expm(M * h)
+    with one_blas_thread():
+        E = expm(M * h)
     Wd = E[k:, k:].T @ E[:k, k:]
     return 0.5 * (Wd + Wd.T)
 
@@ -380,18 +424,24 @@ class CycleGrid:
 
 def cycle_grid(problem: CycleProblem, dt: float, *,
                cost: Literal["per_step", "exact"] = "per_step",
-               include_noise: bool = True) -> CycleGrid:
-    """Derive the linear-quadratic data of ``problem`` and discretize both phases on ``dt``."""
-    model = linear_quadratic(problem)
-    n_imp = impact_steps(problem, dt)
-    kw = dict(cost=cost, noise_scaling=problem.noise.signal_noise_scaling, dt=dt,
-              include_noise=include_noise)
-    return CycleGrid(model=model, dt=dt, n_impact=n_imp,
-                     impact=discretize(model, "impact", dt, **kw),
-                     free=discretize(model, "free", dt, **kw),
-                     cost_discretization=cost,
-                     noise_scaling=problem.noise.signal_noise_scaling,
-                     include_noise=include_noise)
+               include_noise: bool = True,
+               model: LinearQuadraticModel | None = None) -> CycleGrid:
+    """Derive the linear-quadratic data of ``problem`` and discretize both phases on ``dt``.
+
+    ``model`` is ``linear_quadratic(problem)`` when the caller has already derived it.
+    """
+    with one_blas_thread():
+        if model is None:
+            model = linear_quadratic(problem)
+        n_imp = impact_steps(problem, dt)
+        kw = dict(cost=cost, noise_scaling=problem.noise.signal_noise_scaling, dt=dt,
+                  include_noise=include_noise)
+        return CycleGrid(model=model, dt=dt, n_impact=n_imp,
+                         impact=discretize(model, "impact", dt, **kw),
+                         free=discretize(model, "free", dt, **kw),
+                         cost_discretization=cost,
+                         noise_scaling=problem.noise.signal_noise_scaling,
+                         include_noise=include_noise)
 
 
 def split_horizon(T: float, dt: float, n_impact: int) -> tuple[int, float]:

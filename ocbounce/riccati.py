@@ -18,6 +18,14 @@ the form is pure rounding noise). :func:`horizon_costs` therefore bounds the rou
 every form, and wherever the bound leaves the minimum undecided it evaluates the candidate
 horizons by propagating the moments forward and summing the expected stage costs — every term
 non-negative, so nothing cancels — and decides on those.
+
+**Compiled kernels.** The loops over time steps (the backward sweep, the impact phase of every
+candidate horizon at once, the forward moment propagation with its square-root covariance
+update, the cost of sub-grid horizons) are compiled with numba on first use and cached on disk
+(``cache=True``), so a later process loads them instead of compiling. They do the arithmetic of
+the formulas above in the same order as a dense implementation, skipping only the structural
+zeros of ``A`` and ``B`` (adding an exact zero changes no sum). Without numba the same
+functions run as plain Python.
 """
 
 from __future__ import annotations
@@ -42,9 +50,526 @@ __all__ = [
     "HorizonCosts",
     "horizon_costs",
     "expected_costs",
+    "impact_phase",
+    "head_recursion",
+    "PartialStepModel",
+    "horizon_forms",
     "FORM_ERROR_FACTOR",
 ]
 
+
+# --------------------------------------------------------------------------------------------
+# Compiled kernels (numba, compiled on first use and cached; plain Python without numba)
+# --------------------------------------------------------------------------------------------
+
+
+def _k_nonzeros(A: NDArray) -> tuple[NDArray, NDArray]:
+    """Row indices of the nonzero entries of each column of ``A`` (``idx[j, :cnt[j]]``)."""
+    n = A.shape[0]
+    idx = np.zeros((A.shape[1], n), dtype=np.int64)
+    cnt = np.zeros(A.shape[1], dtype=np.int64)
+    for j in range(A.shape[1]):
+        for k in range(n):
+            if A[k, j] != 0.0:
+                idx[j, cnt[j]] = k
+                cnt[j] += 1
+    return idx, cnt
+
+
+def _k_vec_nonzeros(b: NDArray) -> tuple[NDArray, int]:
+    idx = np.zeros(b.shape[0], dtype=np.int64)
+    c = 0
+    for k in range(b.shape[0]):
+        if b[k] != 0.0:
+            idx[c] = k
+            c += 1
+    return idx, c
+
+
+def _k_step(S, A, B, W, kappa, nzA, cA, nzB, cB, SA, X, G, S_out, L_out):
+    """One Riccati step ``S_{t+1} -> (S_t, L_t)`` into ``S_out``, ``L_out``; returns ``H_t``.
+    ``SA``, ``X`` (6x6) and ``G`` (6,) are work arrays."""
+    n = S.shape[0]
+    for i in range(n):
+        for j in range(n):
+            acc = 0.0
+            for q in range(cA[j]):
+                k = nzA[j, q]
+                acc += S[i, k] * A[k, j]
+            SA[i, j] = acc
+    bsb = 0.0
+    for q in range(cB):
+        k = nzB[q]
+        sb = 0.0
+        for p in range(cB):
+            sb += S[k, nzB[p]] * B[nzB[p]]
+        bsb += B[k] * sb
+    H = W[n, n] + (1.0 + kappa) * bsb
+    for j in range(n):
+        acc = 0.0
+        for q in range(cB):
+            k = nzB[q]
+            acc += B[k] * SA[k, j]
+        G[j] = acc + W[j, n]
+        L_out[j] = G[j] / H
+    for i in range(n):
+        for j in range(n):
+            acc = 0.0
+            for q in range(cA[i]):
+                k = nzA[i, q]
+                acc += A[k, i] * SA[k, j]
+            X[i, j] = W[i, j] + acc - G[i] * L_out[j]
+    for i in range(n):
+        for j in range(n):
+            S_out[i, j] = 0.5 * (X[i, j] + X[j, i])
+    return H
+
+
+def _k_sweep(A, B, W, kappa, S_T, n_steps, S_all, L_all):
+    """``n_steps`` backward steps from ``S_T`` into ``S_all`` ``(n+1, 6, 6)`` and ``L_all``
+    ``(n, 6)``; returns the index of the first step whose curvature is not positive, or -1."""
+    n = S_T.shape[0]
+    nzA, cA = _k_nonzeros(A)
+    nzB, cB = _k_vec_nonzeros(B)
+    SA = np.empty((n, n))
+    X = np.empty((n, n))
+    G = np.empty(n)
+    S_all[0] = S_T
+    for j in range(n_steps):
+        H = _k_step(S_all[j], A, B, W, kappa, nzA, cA, nzB, cB, SA, X, G, S_all[j + 1],
+                    L_all[j])
+        if not H > 0.0:
+            return j
+    return -1
+
+
+def _k_head(S_start, Ak, Bk, Wk, kapk, seq, gains, S_out):
+    """Backward recursion over the head steps ``seq`` (kind of each step, in time order) from
+    ``S_start``: the gains ``(m, 6)`` and ``S_0`` into ``S_out``; returns -1 or the failing
+    step."""
+    n = S_start.shape[0]
+    SA = np.empty((n, n))
+    X = np.empty((n, n))
+    G = np.empty(n)
+    S = S_start.copy()
+    for t in range(seq.shape[0] - 1, -1, -1):
+        k = seq[t]
+        nzA, cA = _k_nonzeros(Ak[k])
+        nzB, cB = _k_vec_nonzeros(Bk[k])
+        H = _k_step(S, Ak[k], Bk[k], Wk[k], kapk[k], nzA, cA, nzB, cB, SA, X, G, S_out,
+                    gains[t])
+        if not H > 0.0:
+            return t
+        S[:, :] = S_out
+    S_out[:, :] = S
+    return -1
+
+
+def _k_impact_batch(A, B, W, kappa, S, n_imp, L_out):
+    """``n_imp`` Riccati steps applied to ``C`` cost-to-go matrices at once.
+
+    ``S`` is ``(6, 6, C)`` (candidates last, so the inner loops run over contiguous memory) and
+    is overwritten with the result; ``L_out`` is ``(n_imp, 6, C)``. Returns -1, or the step at
+    which a curvature is not positive."""
+    n = S.shape[0]
+    C = S.shape[2]
+    nzA, cA = _k_nonzeros(A)
+    nzB, cB = _k_vec_nonzeros(B)
+    SA = np.empty((n, n, C))
+    X = np.empty((n, n, C))
+    G = np.empty((n, C))
+    H = np.empty(C)
+    sb = np.empty(C)
+    for step in range(n_imp - 1, -1, -1):
+        for i in range(n):
+            for j in range(n):
+                row = SA[i, j]
+                for c in range(C):
+                    row[c] = 0.0
+                for q in range(cA[j]):
+                    k = nzA[j, q]
+                    a = A[k, j]
+                    src = S[i, k]
+                    for c in range(C):
+                        row[c] += src[c] * a
+        for c in range(C):
+            H[c] = 0.0
+        for q in range(cB):
+            k = nzB[q]
+            for c in range(C):
+                sb[c] = 0.0
+            for p in range(cB):
+                kp = nzB[p]
+                bp = B[kp]
+                src = S[k, kp]
+                for c in range(C):
+                    sb[c] += src[c] * bp
+            bk = B[k]
+            for c in range(C):
+                H[c] += bk * sb[c]
+        for c in range(C):
+            H[c] = W[n, n] + (1.0 + kappa) * H[c]
+        bad = False
+        for c in range(C):
+            if not H[c] > 0.0:
+                bad = True
+        if bad:
+            return step
+        for j in range(n):
+            g = G[j]
+            for c in range(C):
+                g[c] = 0.0
+            for q in range(cB):
+                k = nzB[q]
+                bk = B[k]
+                src = SA[k, j]
+                for c in range(C):
+                    g[c] += bk * src[c]
+            wj = W[j, n]
+            lo = L_out[step, j]
+            for c in range(C):
+                g[c] = g[c] + wj
+                lo[c] = g[c] / H[c]
+        for i in range(n):
+            for j in range(n):
+                row = X[i, j]
+                for c in range(C):
+                    row[c] = 0.0
+                for q in range(cA[i]):
+                    k = nzA[i, q]
+                    a = A[k, i]
+                    src = SA[k, j]
+                    for c in range(C):
+                        row[c] += a * src[c]
+                wij = W[i, j]
+                gi = G[i]
+                lj = L_out[step, j]
+                for c in range(C):
+                    row[c] = wij + row[c] - gi[c] * lj[c]
+        for i in range(n):
+            for j in range(n):
+                dst = S[i, j]
+                a = X[i, j]
+                b = X[j, i]
+                for c in range(C):
+                    dst[c] = 0.5 * (a[c] + b[c])
+    return -1
+
+
+def _k_sqrt_update(Mt, U):
+    """Square-root covariance update: ``U`` (lower triangular) with ``U U^T = M M^T`` from the
+    Householder QR of ``Mt = M^T`` (``(k, 6)``, overwritten)."""
+    m, n = Mt.shape
+    for j in range(n):
+        s = 0.0
+        for i in range(j, m):
+            s += Mt[i, j] * Mt[i, j]
+        if s == 0.0:
+            continue
+        nrm = math.sqrt(s)
+        alpha = -nrm if Mt[j, j] >= 0.0 else nrm
+        v0 = Mt[j, j] - alpha
+        vn2 = v0 * v0
+        for i in range(j + 1, m):
+            vn2 += Mt[i, j] * Mt[i, j]
+        for c in range(j + 1, n):
+            dot = v0 * Mt[j, c]
+            for i in range(j + 1, m):
+                dot += Mt[i, j] * Mt[i, c]
+            f = 2.0 * dot / vn2
+            Mt[j, c] -= f * v0
+            for i in range(j + 1, m):
+                Mt[i, c] -= f * Mt[i, j]
+        Mt[j, j] = alpha
+        for i in range(j + 1, m):
+            Mt[i, j] = 0.0
+    for i in range(n):
+        for j in range(n):
+            U[i, j] = Mt[j, i] if j <= i else 0.0
+
+
+def _k_moments(Ak, Bk, kapk, idx, G, z0, feL, Fs, rs, w66, Ft, rt, noisy, store, m_out,
+               U_out, exp_out, nom_out):
+    """Forward propagation of the mean and square-root covariance of the policy
+    ``u_t = -G_t (z_t + e_t)`` with the expected (``exp_out``) and nominal (``nom_out``) cost of
+    each running term (factors ``Fs[term, kind, :rs[term, kind]]`` of ``[z; u]``) and terminal
+    term (``Ft[term, :rt[term]]``). ``feL[t]`` is ``G_t Se G_t^T`` of the estimate error. With
+    ``store`` the moments are written to ``m_out`` ``(n+1, 6)`` and ``U_out`` ``(n+1, 6, 6)``.
+    """
+    n = idx.shape[0]
+    nz = z0.shape[0]
+    n_terms = Fs.shape[0]
+    m = z0.copy()
+    mn = np.empty(nz)
+    U = np.zeros((nz, nz))
+    Acl = np.empty((nz, nz))
+    Mt = np.empty((nz + 1, nz))
+    FK = np.empty(nz)
+    for a in range(exp_out.shape[0]):
+        exp_out[a] = 0.0
+        nom_out[a] = 0.0
+    if store:
+        m_out[0] = m
+        U_out[0] = U
+    for t in range(n):
+        k = idx[t]
+        A = Ak[k]
+        B = Bk[k]
+        L = G[t]
+        u = 0.0
+        for i in range(nz):
+            u -= L[i] * m[i]
+        for term in range(n_terms):
+            F = Fs[term, k]
+            e_nom = 0.0
+            e_cov = 0.0
+            for r in range(rs[term, k]):
+                fz = F[r, nz] * u
+                for i in range(nz):
+                    fz += F[r, i] * m[i]
+                e_nom += fz * fz
+                if noisy:
+                    for i in range(nz):
+                        FK[i] = F[r, i] - F[r, nz] * L[i]
+                    for c in range(nz):
+                        acc = 0.0
+                        for i in range(c, nz):  # U is lower triangular
+                            acc += FK[i] * U[i, c]
+                        e_cov += acc * acc
+            nom_out[term] += e_nom
+            exp_out[term] += e_nom + e_cov + w66[term, k] * feL[t]
+        for i in range(nz):
+            acc = 0.0
+            for j in range(nz):
+                Acl[i, j] = A[i, j] - B[i] * L[j]
+                acc += Acl[i, j] * m[j]
+            mn[i] = acc
+        if noisy:
+            Eu2 = u * u + feL[t]
+            for c in range(nz):
+                acc = 0.0
+                for i in range(c, nz):
+                    acc += L[i] * U[i, c]
+                Eu2 += acc * acc
+            for c in range(nz):
+                for i in range(nz):
+                    acc = 0.0
+                    for j in range(c, nz):
+                        acc += Acl[i, j] * U[j, c]
+                    Mt[c, i] = acc
+            col = math.sqrt(kapk[k] * Eu2 + feL[t])
+            for i in range(nz):
+                Mt[nz, i] = col * B[i]
+            _k_sqrt_update(Mt, U)
+        for i in range(nz):
+            m[i] = mn[i]
+        if store:
+            m_out[t + 1] = m
+            U_out[t + 1] = U
+    for term in range(Ft.shape[0]):
+        e_nom = 0.0
+        e_cov = 0.0
+        for r in range(rt[term]):
+            fz = 0.0
+            for i in range(nz):
+                fz += Ft[term, r, i] * m[i]
+            e_nom += fz * fz
+            if noisy:
+                for c in range(nz):
+                    acc = 0.0
+                    for i in range(c, nz):
+                        acc += Ft[term, r, i] * U[i, c]
+                    e_cov += acc * acc
+        nom_out[n_terms + term] = e_nom
+        exp_out[n_terms + term] = e_nom + e_cov
+
+
+def _k_expected_costs(Ak, Bk, kapk, n_imp, L_imp, L_free, Ns, Z0, Fs, rs, Ft, rt, noisy, out):
+    """Expected cost of each candidate horizon ``Ns[c]`` (kind 0 = impact, 1 = free) with the
+    impact-phase gains ``L_imp[:, c]`` and the free-phase gains by steps remaining."""
+    C = Ns.shape[0]
+    nz = Z0.shape[1]
+    w66 = np.zeros((1, Ak.shape[0]))
+    exp = np.empty(2)
+    nom = np.empty(2)
+    dm = np.empty((1, nz))
+    dU = np.empty((1, nz, nz))
+    J = L_free.shape[0]
+    for c in range(C):
+        N = Ns[c]
+        idx = np.empty(N, dtype=np.int64)
+        G = np.empty((N, nz))
+        for t in range(N):
+            if t < n_imp:
+                idx[t] = 0
+                G[t] = L_imp[t, c]
+            else:
+                idx[t] = 1
+                j = min(max(N - 1 - t, 0), J - 1)
+                G[t] = L_free[j]
+        feL = np.zeros(N)
+        _k_moments(Ak, Bk, kapk, idx, G, Z0[c], feL, Fs, rs, w66, Ft, rt, noisy, False, dm, dU,
+                   exp, nom)
+        out[c] = exp[0] + exp[1]
+
+
+def _k_expm(M, out):
+    """``expm(M)`` by scaling and squaring of the Taylor series (no BLAS)."""
+    n = M.shape[0]
+    nrm = 0.0
+    for j in range(n):
+        s = 0.0
+        for i in range(n):
+            s += abs(M[i, j])
+        nrm = max(nrm, s)
+    sq = 0
+    while nrm > 0.25 and sq < 1074:
+        nrm *= 0.5
+        sq += 1
+    scale = 0.5 ** sq
+    X = M * scale
+    term = np.eye(n)
+    E = np.eye(n)
+    tmp = np.empty((n, n))
+    for k in range(1, 30):
+        big = 0.0
+        for i in range(n):
+            for j in range(n):
+                acc = 0.0
+                for p in range(n):
+                    acc += term[i, p] * X[p, j]
+                tmp[i, j] = acc / k
+        for i in range(n):
+            for j in range(n):
+                term[i, j] = tmp[i, j]
+                E[i, j] += tmp[i, j]
+                big = max(big, abs(tmp[i, j]))
+        if big <= 1e-18 * max(1.0, np.abs(E).max()):
+            break
+    for _ in range(sq):
+        for i in range(n):
+            for j in range(n):
+                acc = 0.0
+                for p in range(n):
+                    acc += E[i, p] * E[p, j]
+                tmp[i, j] = acc
+        E[:, :] = tmp
+    out[:, :] = E
+
+
+def _k_partial_step(Ac, Bc, Wc, h, exact, Ad, Bd, Wd):
+    """Zero-order hold of the free phase over ``h`` (``Ad``, ``Bd``) and its stage weight
+    ``Wd``: ``Wc h`` (per step) or the Van Loan integral of ``Wc`` (``exact``)."""
+    n = Ac.shape[0]
+    k = n + 1
+    F = np.zeros((k, k))
+    F[:n, :n] = Ac
+    F[:n, n] = Bc
+    E = np.empty((k, k))
+    _k_expm(F * h, E)
+    Ad[:, :] = E[:n, :n]
+    Bd[:] = E[:n, n]
+    if not exact:
+        for i in range(k):
+            for j in range(k):
+                Wd[i, j] = Wc[i, j] * h
+        return
+    M = np.zeros((2 * k, 2 * k))
+    M[:k, :k] = -F.T
+    M[:k, k:] = Wc
+    M[k:, k:] = F
+    E2 = np.empty((2 * k, 2 * k))
+    _k_expm(M * h, E2)
+    for i in range(k):
+        for j in range(k):
+            acc = 0.0
+            for p in range(k):
+                acc += E2[k + p, k + i] * E2[p, k + j]
+            Wd[i, j] = acc
+    for i in range(k):
+        for j in range(i + 1, k):
+            s = 0.5 * (Wd[i, j] + Wd[j, i])
+            Wd[i, j] = s
+            Wd[j, i] = s
+
+
+def _k_horizon_forms(js, deltas, Z, S_free, Ac, Bc, Wc, exact, c2, dt, brownian, Ai, Bi, Wi,
+                     kapi, n_imp, out):
+    """Quadratic form ``z^T S_0 z`` of sub-grid horizons: ``js[p]`` free grid steps after a
+    partial free step of ``deltas[p]`` (none when 0) after the ``n_imp`` impact steps; NaN
+    where a curvature is not positive."""
+    n = S_free.shape[1]
+    Ad = np.empty((n, n))
+    Bd = np.empty(n)
+    Wd = np.empty((n + 1, n + 1))
+    SA = np.empty((n, n))
+    X = np.empty((n, n))
+    G = np.empty(n)
+    L = np.empty(n)
+    S = np.empty((n, n))
+    S2 = np.empty((n, n))
+    nzA, cA = _k_nonzeros(Ai)
+    nzB, cB = _k_vec_nonzeros(Bi)
+    for p in range(js.shape[0]):
+        S[:, :] = S_free[js[p]]
+        ok = True
+        h = deltas[p]
+        if h > 0.0:
+            _k_partial_step(Ac, Bc, Wc, h, exact, Ad, Bd, Wd)
+            kap = c2 / h if brownian else c2 * h / dt
+            nzAp, cAp = _k_nonzeros(Ad)
+            nzBp, cBp = _k_vec_nonzeros(Bd)
+            H = _k_step(S, Ad, Bd, Wd, kap, nzAp, cAp, nzBp, cBp, SA, X, G, S2, L)
+            ok = H > 0.0
+            S[:, :] = S2
+        for _ in range(n_imp):
+            if not ok:
+                break
+            H = _k_step(S, Ai, Bi, Wi, kapi, nzA, cA, nzB, cB, SA, X, G, S2, L)
+            ok = H > 0.0
+            S[:, :] = S2
+        if not ok:
+            out[p] = np.nan
+            continue
+        acc = 0.0
+        for i in range(n):
+            for j in range(n):
+                acc += Z[p, i] * S[i, j] * Z[p, j]
+        out[p] = acc
+
+
+_KERNELS = ("_k_nonzeros", "_k_vec_nonzeros", "_k_step", "_k_sweep", "_k_head",
+            "_k_impact_batch", "_k_sqrt_update", "_k_moments", "_k_expected_costs", "_k_expm",
+            "_k_partial_step", "_k_horizon_forms")
+"""The kernels, callees before callers (each is compiled seeing its callees compiled)."""
+
+_compiled = False
+
+
+def _kernels() -> None:
+    """Compile the kernels with numba on first use (loaded from numba's on-disk cache when a
+    previous process compiled them); without numba they stay plain Python."""
+    global _compiled
+    if _compiled:
+        return
+    try:
+        from numba import njit
+    except ImportError:  # pragma: no cover - numba is a dependency
+        _compiled = True
+        return
+    g = globals()
+    for name in _KERNELS:
+        g[name] = njit(cache=True, nogil=True, error_model="numpy")(g[name])
+    _compiled = True
+
+
+def _c(a: NDArray, dtype: type = float) -> NDArray:
+    return np.ascontiguousarray(a, dtype=dtype)
+
+
+# --------------------------------------------------------------------------------------------
+# The recursion
+# --------------------------------------------------------------------------------------------
 
 
 def riccati_step(S: NDArray, step: DiscreteStep) -> tuple[NDArray, NDArray, NDArray]:
@@ -77,28 +602,104 @@ def riccati_step(S: NDArray, step: DiscreteStep) -> tuple[NDArray, NDArray, NDAr
 
 
 def backward_sweep(step: DiscreteStep, S_terminal: NDArray, n: int) -> tuple[NDArray, NDArray]:
-    """``n`` backward steps of a time-invariant step from ``S_terminal``.
+    """``n`` backward steps of a time-invariant step from ``S_terminal`` (compiled).
 
     Returns
     -------
     (S, L)
         ``S[j]`` is the cost-to-go with ``j`` steps remaining (``S[0] = S_terminal``), shape
         ``(n+1, 6, 6)``; ``L[j]`` is the gain applied when ``j+1`` steps remain, ``(n, 1, 6)``.
+
+    Raises
+    ------
+    RiccatiBreakdown
+        If a curvature ``H`` is not positive.
     """
+    _kernels()
+    n = int(n)
     S = np.empty((n + 1, N_Z, N_Z))
-    L = np.empty((n, 1, N_Z))
-    S[0] = S_terminal
-    for j in range(n):
-        S[j + 1], L[j], H = riccati_step(S[j], step)
-        if not H[0, 0] > 0:
-            raise RiccatiBreakdown(f"the Riccati curvature H={H[0, 0]:.3g} is not positive "
-                            f"{j + 1} steps before the impact (is the energy weight zero?)")
-    return S, L
+    L = np.empty((n, N_Z))
+    fail = _k_sweep(_c(step.A), _c(step.B[:, 0]), _c(step.W), float(step.kappa),
+                    _c(S_terminal), n, S, L)
+    if fail >= 0:
+        _, _, H = riccati_step(S[fail], step)
+        raise RiccatiBreakdown(f"the Riccati curvature H={H[0, 0]:.3g} is not positive "
+                               f"{fail + 1} steps before the impact (is the energy weight "
+                               "zero?)")
+    return S, L.reshape(n, 1, N_Z)
 
 
 class RiccatiBreakdown(SolverFailed, ArithmeticError):
     """The Riccati recursion broke down: its curvature ``H_t`` is not positive (e.g. every
     weight on the input is zero and the input cannot be chosen uniquely)."""
+
+
+def _pack_steps(steps: Sequence[DiscreteStep]) -> tuple[list[DiscreteStep], NDArray]:
+    """The distinct steps of a step list (by identity) and the kind index of every step."""
+    kinds: dict[int, int] = {}
+    first: list[DiscreteStep] = []
+    idx = np.empty(len(steps), dtype=np.int64)
+    for t, st in enumerate(steps):
+        j = kinds.get(id(st))
+        if j is None:
+            j = kinds[id(st)] = len(first)
+            first.append(st)
+        idx[t] = j
+    return first, idx
+
+
+def _step_arrays(kinds: Sequence[DiscreteStep]) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+    Ak = np.array([st.A for st in kinds], dtype=float).reshape(-1, N_Z, N_Z)
+    Bk = np.array([st.B[:, 0] for st in kinds], dtype=float).reshape(-1, N_Z)
+    Wk = np.array([st.W for st in kinds], dtype=float).reshape(-1, N_Z + 1, N_Z + 1)
+    kap = np.array([st.kappa for st in kinds], dtype=float)
+    return Ak, Bk, Wk, kap
+
+
+def _factors(weights: Sequence[Sequence[NDArray]], size: int) -> tuple[NDArray, NDArray]:
+    """``psd_factor`` of ``weights[term][kind]``, padded: ``(n_terms, n_kinds, size, size)``
+    and the row counts ``(n_terms, n_kinds)``."""
+    n_t = len(weights)
+    n_k = len(weights[0]) if n_t else 0
+    F = np.zeros((n_t, n_k, size, size))
+    r = np.zeros((n_t, n_k), dtype=np.int64)
+    for a, row in enumerate(weights):
+        for b, W in enumerate(row):
+            f = psd_factor(W)
+            F[a, b, : f.shape[0]] = f
+            r[a, b] = f.shape[0]
+    return F, r
+
+
+def head_recursion(S_start: NDArray, steps: Sequence[DiscreteStep]) -> tuple[NDArray, NDArray]:
+    """The backward recursion over ``steps`` (in time order) from ``S_start`` (compiled).
+
+    Returns
+    -------
+    (S0, gains)
+        The cost-to-go before the first step and the gains ``(len(steps), 6)``.
+
+    Raises
+    ------
+    RiccatiBreakdown
+        If a curvature is not positive.
+    """
+    _kernels()
+    kinds, seq = _pack_steps(steps)
+    gains = np.empty((len(steps), N_Z))
+    S0 = np.array(S_start, dtype=float, copy=True)
+    if not len(steps):
+        return S0, gains
+    Ak, Bk, Wk, kap = _step_arrays(kinds)
+    out = np.empty((N_Z, N_Z))
+    if _k_head(_c(S_start), Ak, Bk, Wk, kap, seq, gains, out) >= 0:
+        raise RiccatiBreakdown("the Riccati curvature is not positive")
+    return out, gains
+
+
+# --------------------------------------------------------------------------------------------
+# Policy evaluation
+# --------------------------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
@@ -139,7 +740,7 @@ def evaluate_policy(
     terminal_terms: Mapping[str, NDArray],
     estimate_cov: NDArray | None = None,
 ) -> PolicyEvaluation:
-    r"""Exact policy evaluation of ``u_t = -L_t (z_t + e_t)`` by moment propagation.
+    r"""Exact policy evaluation of ``u_t = -L_t (z_t + e_t)`` by moment propagation (compiled).
 
     .. math::
         m_{t+1} = (A - BL)m_t,\quad
@@ -148,7 +749,10 @@ def evaluate_policy(
 
     with :math:`\mathbb E[u_t^2] = L(P_t + m_tm_t^\top)L^\top + L\Sigma_eL^\top`. Each expected
     stage cost is :math:`\operatorname{tr}(K^\top W K (P_t + m_tm_t^\top)) +
-    \operatorname{tr}(W_{uu} L\Sigma_e L^\top)` with :math:`K = [I; -L]`.
+    \operatorname{tr}(W_{uu} L\Sigma_e L^\top)` with :math:`K = [I; -L]`, evaluated through the
+    factor :math:`W = F^\top F` as :math:`|F K m|^2 + |F K U|^2` with the square root
+    :math:`P = U U^\top` (propagated by a QR update, never :math:`P` itself), so nothing
+    cancels.
 
     Parameters
     ----------
@@ -164,56 +768,41 @@ def evaluate_policy(
         Optional 6x6 covariance of a state-estimate error ``e_t``, redrawn every step (the
         internal target noise of Eq 12 acts on the target entries).
     """
+    _kernels()
     n = len(steps)
-    m = np.empty((n + 1, N_Z))
-    P = np.zeros((n + 1, N_Z, N_Z))
-    U = np.zeros((n + 1, N_Z, N_Z))  # square root of P, P = U U^T (propagated, never P)
-    m[0] = z0
+    G = np.ascontiguousarray(np.asarray(gains, float).reshape(n, N_Z))
     Se = np.zeros((N_Z, N_Z)) if estimate_cov is None else np.asarray(estimate_cov, float)
-    Fe = psd_factor(Se).T  # Se = Fe Fe^T
-    G = np.asarray(gains, float).reshape(n, 1, N_Z)
-    LSeL = np.einsum("tij,jk,tlk->t", G, Se, G)  # (n,)
-    for t, st in enumerate(steps):
-        L = G[t]
-        BL = st.B @ L
-        Acl = st.A - BL
-        Eu2 = float(np.sum((L @ U[t]) ** 2) + (L @ m[t]).item() ** 2 + LSeL[t])
-        m[t + 1] = Acl @ m[t]
-        U[t + 1] = _sqrt_update(np.hstack([Acl @ U[t], BL @ Fe,
-                                           math.sqrt(st.kappa * Eu2) * st.B]))
-        P[t + 1] = U[t + 1] @ U[t + 1].T
-    u = -np.einsum("tij,tj->t", G, m[:n])
-    # stage costs, vectorized over t:  [z; u] = K z - [0; L e],  K = [I; -L]; each weight is
-    # applied through its factor W = F'F, |F K m|^2 + tr(F K P K'F'), so nothing cancels
-    K = np.concatenate([np.broadcast_to(np.eye(N_Z), (n, N_Z, N_Z)), -G], axis=1)
-    zu = np.einsum("tij,tj->ti", K, m[:n])
+    feL = np.einsum("ti,ij,tj->t", G, Se, G) if n else np.zeros(0)
+    kinds, idx = _pack_steps(steps)
     names = list(steps[0].W_terms) if n else []
-    exp: dict[str, float] = {}
-    nom: dict[str, float] = {}
-    kinds: dict[int, int] = {}
-    first: list[DiscreteStep] = []
-    idx = np.empty(n, dtype=int)
-    for t, st in enumerate(steps):
-        idx[t] = kinds.setdefault(id(st), len(first))
-        if idx[t] == len(first):
-            first.append(st)
-    for k in names:
-        nom_k = exp_k = 0.0
-        for j, st in enumerate(first):
-            sel = idx == j
-            F = psd_factor(st.W_terms[k])  # (r, 7)
-            FK = np.einsum("ra,tai->tri", F, K[sel])
-            Fm = np.einsum("tri,ti->tr", FK, m[:n][sel])
-            FKU = np.einsum("tri,tij->trj", FK, U[:n][sel])
-            nom_k += float(np.sum(np.einsum("ra,ta->tr", F, zu[sel]) ** 2))
-            exp_k += float(np.sum(Fm ** 2) + np.sum(FKU ** 2)
-                           + st.W_terms[k][N_Z, N_Z] * np.sum(LSeL[sel]))
-        nom[k], exp[k] = nom_k, exp_k
-    for k, Wf in terminal_terms.items():
-        F = psd_factor(Wf)
-        nom[k] = float(np.sum((F @ m[n]) ** 2))
-        exp[k] = nom[k] + float(np.sum((F @ U[n]) ** 2))
-    return PolicyEvaluation(mean=m, cov=P, inputs=u, expected_terms=exp, nominal_terms=nom)
+    term_names = list(terminal_terms)
+    m = np.empty((n + 1, N_Z))
+    U = np.empty((n + 1, N_Z, N_Z))
+    exp = np.zeros(len(names) + len(term_names))
+    nom = np.zeros_like(exp)
+    Fs, rs = _factors([[st.W_terms[k] for st in kinds] for k in names], N_Z + 1)
+    w66 = np.array([[st.W_terms[k][N_Z, N_Z] for st in kinds] for k in names],
+                   dtype=float).reshape(len(names), len(kinds))
+    Ft, rt = _factors([[terminal_terms[k]] for k in term_names], N_Z)
+    if n:
+        Ak, Bk, _, kap = _step_arrays(kinds)
+        noisy = bool(np.any(kap > 0) or np.any(Se != 0))
+        _k_moments(Ak, Bk, kap, idx, G, _c(z0), _c(feL), Fs.reshape(len(names), len(kinds),
+                   N_Z + 1, N_Z + 1), rs.reshape(len(names), len(kinds)), w66,
+                   Ft.reshape(len(term_names), N_Z, N_Z), rt.reshape(len(term_names)), noisy,
+                   True, m, U, exp, nom)
+    else:
+        m[0] = z0
+        U[0] = 0.0
+        for a, k in enumerate(term_names):
+            F = psd_factor(terminal_terms[k])
+            nom[len(names) + a] = exp[len(names) + a] = float(np.sum((F @ m[0]) ** 2))
+    P = np.einsum("tij,tkj->tik", U, U)
+    u = -np.einsum("tj,tj->t", G, m[:n])
+    keys = names + term_names
+    return PolicyEvaluation(mean=m, cov=P, inputs=u,
+                            expected_terms={k: float(exp[a]) for a, k in enumerate(keys)},
+                            nominal_terms={k: float(nom[a]) for a, k in enumerate(keys)})
 
 
 def _sqrt_update(M: NDArray) -> NDArray:
@@ -260,8 +849,6 @@ def monte_carlo_cost(
     return J
 
 
-
-
 # --------------------------------------------------------------------------------------------
 # The cost of every candidate horizon of a free-time cycle
 # --------------------------------------------------------------------------------------------
@@ -275,7 +862,8 @@ by the (contractive) recursion, measured below 10 eps on the paper's cycles."""
 
 def impact_phase(S_end: NDArray, impact: DiscreteStep, n_impact: int
                  ) -> tuple[NDArray, NDArray]:
-    """The ``n_impact`` impact-phase steps applied to a batch of cost-to-go matrices.
+    """The ``n_impact`` impact-phase steps applied to a batch of cost-to-go matrices (compiled,
+    all candidates at once).
 
     Returns
     -------
@@ -288,19 +876,21 @@ def impact_phase(S_end: NDArray, impact: DiscreteStep, n_impact: int
     RiccatiBreakdown
         If a curvature is not positive.
     """
-    S = np.array(S_end, dtype=float, copy=True)
-    L = np.empty((n_impact, S.shape[0], N_Z))
-    for i in range(n_impact - 1, -1, -1):
-        S, Li, H = riccati_step(S, impact)
-        if not np.all(H > 0):
-            raise RiccatiBreakdown("the Riccati curvature is not positive in the impact phase")
-        L[i] = Li[:, 0, :]
-    return S, L
+    _kernels()
+    S_end = np.asarray(S_end, dtype=float)
+    C = S_end.shape[0]
+    S = np.ascontiguousarray(np.moveaxis(S_end, 0, -1))  # (6, 6, C)
+    L = np.empty((n_impact, N_Z, C))
+    if _k_impact_batch(_c(impact.A), _c(impact.B[:, 0]), _c(impact.W), float(impact.kappa),
+                       S, int(n_impact), L) >= 0:
+        raise RiccatiBreakdown("the Riccati curvature is not positive in the impact phase")
+    return np.ascontiguousarray(np.moveaxis(S, -1, 0)), np.ascontiguousarray(np.moveaxis(L, 1, 2))
 
 
 def expected_costs(impact: DiscreteStep, free: DiscreteStep, n_impact: int, L_imp: NDArray,
                    L_free: NDArray, Ns: NDArray, Z0: NDArray, terminal: NDArray) -> NDArray:
-    r"""Expected cost of the optimal policy of each horizon, by forward moment propagation.
+    r"""Expected cost of the optimal policy of each horizon, by forward moment propagation
+    (compiled).
 
     Horizon ``Ns[c]`` starts with the ``n_impact`` impact-phase steps (gains ``L_imp[:, c]``)
     and continues with free steps whose gain depends only on the steps remaining
@@ -330,45 +920,17 @@ def expected_costs(impact: DiscreteStep, free: DiscreteStep, n_impact: int, L_im
     ndarray
         ``(C,)`` expected costs.
     """
-    Ns = np.asarray(Ns, dtype=int)
-    C = Ns.size
-    Lf = np.asarray(L_free, float).reshape(-1, N_Z)
-    m = np.array(Z0, dtype=float, copy=True)
-    noisy = impact.kappa > 0 or free.kappa > 0
-    U = np.zeros((C, N_Z, N_Z)) if noisy else None  # covariance square roots
-    J = np.zeros(C)
-    eye = np.eye(N_Z)
-    F_step = {id(impact): psd_factor(impact.W), id(free): psd_factor(free.W)}
-    F_term = psd_factor(terminal)
-    for t in range(int(Ns.max())):
-        act = Ns > t
-        st = impact if t < n_impact else free
-        if t < n_impact:
-            L = L_imp[t]
-        else:
-            L = Lf[np.clip(Ns - 1 - t, 0, Lf.shape[0] - 1)]
-        # [z; u] = K z with K = [I; -L]
-        K = np.concatenate([np.broadcast_to(eye, (C, N_Z, N_Z)), -L[:, None, :]], axis=1)
-        F = F_step[id(st)]
-        FK = np.einsum("ra,cai->cri", F, K)
-        stage = np.sum(np.einsum("cri,ci->cr", FK, m) ** 2, axis=1)
-        Acl = st.A[None] - st.B[None] @ L[:, None, :]
-        if noisy:
-            stage = stage + np.sum(np.einsum("cri,cij->crj", FK, U) ** 2, axis=(1, 2))
-            Eu2 = np.sum(np.einsum("ci,cij->cj", L, U) ** 2, axis=1) + (L * m).sum(1) ** 2
-            col = np.sqrt(st.kappa * Eu2)[:, None, None] * st.B[None]
-            U = _sqrt_update(np.concatenate([Acl @ U, col], axis=2))
-        J += np.where(act, stage, 0.0)
-        m_next = np.einsum("cij,cj->ci", Acl, m)
-        m = np.where(act[:, None], m_next, m)
-        ends = Ns == t + 1
-        if np.any(ends):
-            term = np.sum((m[ends] @ F_term.T) ** 2, axis=1)
-            if noisy:
-                term = term + np.sum(np.einsum("ri,cij->crj", F_term, U[ends]) ** 2,
-                                     axis=(1, 2))
-            J[ends] += term
-    return J
+    _kernels()
+    Ns = np.asarray(Ns, dtype=np.int64)
+    Lf = _c(np.asarray(L_free, float).reshape(-1, N_Z))
+    Ak, Bk, _, kap = _step_arrays([impact, free])
+    noisy = bool(impact.kappa > 0 or free.kappa > 0)
+    Fs, rs = _factors([[impact.W, free.W]], N_Z + 1)
+    Ft, rt = _factors([[terminal]], N_Z)
+    out = np.empty(Ns.size)
+    _k_expected_costs(Ak, Bk, kap, int(n_impact), _c(L_imp), Lf, Ns, _c(Z0), Fs, rs,
+                      Ft[:, 0], rt[:, 0], noisy, out)
+    return out
 
 
 @dataclass(frozen=True)
@@ -451,3 +1013,60 @@ def horizon_costs(impact: DiscreteStep, free: DiscreteStep, n_impact: int, S_fre
         best = int(idx[np.argmin(cost[idx])])
     return HorizonCosts(horizons=Ns, form=form, form_error=err, cost=cost, evaluated=evaluated,
                         best=best)
+
+
+# --------------------------------------------------------------------------------------------
+# Sub-grid horizons
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PartialStepModel:
+    """What a partial free step of any duration ``h`` needs, for :func:`horizon_forms`.
+
+    Attributes
+    ----------
+    A, B
+        Continuous-time free-phase matrices, 6x6 and ``(6,)``.
+    W
+        Continuous-time total running weight, 7x7.
+    exact
+        Integrate the running cost over the step (Van Loan) instead of ``W h``.
+    c2
+        Variance factor ``c^2`` of the signal-dependent noise (0 without noise).
+    dt
+        The grid step the per-step noise reading refers to.
+    brownian
+        Noise variance ``c^2 / h`` instead of ``c^2 h / dt``.
+    """
+
+    A: NDArray
+    B: NDArray
+    W: NDArray
+    exact: bool
+    c2: float
+    dt: float
+    brownian: bool
+
+
+def horizon_forms(js: NDArray, deltas: NDArray, Z: NDArray, S_free: NDArray,
+                  partial: PartialStepModel, impact: DiscreteStep, n_impact: int) -> NDArray:
+    """Quadratic forms ``z^T S_0 z`` of sub-grid horizons (compiled).
+
+    Horizon ``p`` is the ``n_impact`` impact-phase steps, a partial free step of
+    ``deltas[p]`` seconds (none when 0) discretized from ``partial``, then ``js[p]`` free grid
+    steps whose cost-to-go is ``S_free[js[p]]``.
+
+    Returns
+    -------
+    ndarray
+        The forms; NaN where a curvature is not positive.
+    """
+    _kernels()
+    js = np.asarray(js, dtype=np.int64)
+    out = np.empty(js.size)
+    _k_horizon_forms(js, _c(deltas), _c(Z), S_free, _c(partial.A), _c(partial.B),
+                     _c(partial.W), bool(partial.exact), float(partial.c2), float(partial.dt),
+                     bool(partial.brownian), _c(impact.A), _c(impact.B[:, 0]), _c(impact.W),
+                     float(impact.kappa), int(n_impact), out)
+    return out

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import math
 import time as _time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -48,6 +49,7 @@ from ..discretize import (
     N_Z,
     CycleGrid,
     DiscreteStep,
+    LinearQuadraticModel,
     augmented_initial_state,
     cycle_grid,
     linear_quadratic,
@@ -56,12 +58,15 @@ from ..discretize import (
 from ..errors import ProblemError, UnsupportedProblem
 from ..problem import CycleProblem, admissible_range
 from ..riccati import (
+    HorizonCosts,
+    PartialStepModel,
     PolicyEvaluation,
     RiccatiBreakdown,
     backward_sweep,
     evaluate_policy,
+    head_recursion,
     horizon_costs,
-    impact_phase,
+    horizon_forms,
     monte_carlo_cost,
     riccati_step,
 )
@@ -143,6 +148,7 @@ class LQGBackend(Backend):
     Options = LQGOptions
     description = ("finite-horizon LQG, signal-dependent noise, one Riccati sweep for every "
                    "impact time on the grid")
+    _lq: tuple[CycleProblem, LinearQuadraticModel] | None = None
 
     def unsupported_reason(self, problem: CycleProblem, options: Any = None) -> str | None:
         if problem.constraints:
@@ -150,10 +156,19 @@ class LQGBackend(Backend):
             return (f"it cannot honour constraints ({names}); use the 'osqp' or 'collocation' "
                     "backend, or drop the constraints")
         try:
-            linear_quadratic(problem)
+            self._model(problem)
         except UnsupportedProblem as e:
             return str(e)
         return None
+
+    def _model(self, problem: CycleProblem) -> LinearQuadraticModel:
+        """The LQ data of ``problem``, derived once for a check followed by a solve."""
+        hit = self._lq
+        if hit is not None and hit[0] is problem:
+            return hit[1]
+        model = linear_quadratic(problem)
+        self._lq = (problem, model)
+        return model
 
     def controller(self, problem: CycleProblem, options: Any = None,
                    **kwargs: Any) -> LQGController:
@@ -178,7 +193,7 @@ class LQGBackend(Backend):
         """Derive and discretize the problem on the backend's grid."""
         o = options or LQGOptions()
         return cycle_grid(problem, o.dt, cost=o.cost_discretization,
-                          include_noise=o.signal_noise)
+                          include_noise=o.signal_noise, model=self._model(problem))
 
     @staticmethod
     def initial_state(problem: CycleProblem, T: Any) -> NDArray:
@@ -240,13 +255,16 @@ class LQGBackend(Backend):
                               refined, on_bound)
 
     def _refine(self, problem: CycleProblem, o: LQGOptions, grid: CycleGrid, S_free: NDArray,
-                L_free: NDArray, scan: Any, lo: float, hi: float) -> tuple[float, bool]:
-        """Brent's method on the cost of sub-grid horizons between the grid neighbours of the
-        best grid horizon; on the quadratic form where its rounding bound is far below the
-        cost differences there, else on the forward (stable) cost."""
-        from scipy.optimize import minimize_scalar
+                L_free: NDArray, scan: HorizonCosts, lo: float, hi: float
+                ) -> tuple[float, bool]:
+        """The sub-grid impact time between the grid neighbours of the best grid horizon.
 
-        dt, n_imp = grid.dt, grid.n_impact
+        Brent's method (to ``refine_tol``) then :func:`_polish` on the cost of sub-grid
+        horizons: the quadratic form where its rounding bound is far below the cost differences
+        there, else the forward (stable) cost. The refinement is kept only if it does not lose
+        against the best grid horizon on the same cost.
+        """
+        dt = grid.dt
         Ns, k = scan.horizons, scan.best
         Ts = Ns * dt
         a = max(Ts[k] - dt if k > 0 else lo, lo)
@@ -255,58 +273,86 @@ class LQGBackend(Backend):
             return float(Ts[k]), False
         neighbours = [scan.landscape[j] for j in (k - 1, k + 1) if 0 <= j < len(Ts)]
         spread = max(min(neighbours) - scan.landscape[k], 0.0) if neighbours else 0.0
-        stable = not (scan.form_error[k] <= 1e-3 * spread)
-
-        def q_of(T: float) -> float:
-            N, delta = split_horizon(T, dt, n_imp)
-            S = S_free[N - n_imp][None]
-            if delta > 0:
-                S, _, _ = riccati_step(S, grid.partial(delta))
-            S0, _ = impact_phase(S, grid.impact, n_imp)
-            z = self.initial_state(problem, T)
-            if not stable:
-                steps = grid.steps(N, delta)
-                gains = self._gains(steps, grid, L_free, N - n_imp, S_free)
-                return float(evaluate_policy(steps, gains, z[0], grid.model.terminal)
-                             .expected_cost)
-            return float(z[0] @ S0[0] @ z[0])
-
-        res = minimize_scalar(q_of, bounds=(a, b), method="bounded",
-                              options={"xatol": o.refine_tol})
-        best_grid = float(scan.landscape[k]) if stable else float(scan.form[k])
-        if res.success and np.isfinite(res.fun) and res.fun <= best_grid:
-            return float(res.x), True
+        forward = not (scan.form_error[k] <= 1e-3 * spread)
+        if forward:
+            cost = self._forward_costs(problem, grid, S_free, L_free)
+            best_grid = float(scan.landscape[k])
+        else:
+            cost = self._form_costs(problem, grid, S_free, float(Ts[k]))
+            best_grid = float(scan.form[k])
+        x = _bounded_brent(lambda T: float(cost(np.array([T]))[0]), a, b, o.refine_tol)
+        x = _polish(cost, x, a, b, float(Ts[k]))
+        fx = float(cost(np.array([x]))[0])
+        if np.isfinite(fx) and fx <= best_grid:
+            return x, True
         return float(Ts[k]), False
 
+    def _form_costs(self, problem: CycleProblem, grid: CycleGrid, S_free: NDArray,
+                    T_check: float) -> Callable[[NDArray], NDArray]:
+        """``T -> z_0(T)^T S_0(T) z_0(T)`` for sub-grid impact times (compiled kernels)."""
+        dt, n_imp = grid.dt, grid.n_impact
+        m = grid.model
+        partial = PartialStepModel(
+            A=m.A["free"], B=m.B["free"][:, 0], W=m.running_total,
+            exact=grid.cost_discretization == "exact",
+            c2=m.signal_noise_gain ** 2 if grid.include_noise else 0.0, dt=dt,
+            brownian=grid.noise_scaling == "brownian")
+        target = _target_function(problem, T_check)
+        x0 = problem.initial_state
+
+        def cost(T: NDArray) -> NDArray:
+            js = np.empty(T.size, dtype=np.int64)
+            deltas = np.empty(T.size)
+            Z = np.empty((T.size, N_Z))
+            Z[:, :3] = x0
+            Z[:, 5] = 1.0
+            for i, Ti in enumerate(T.tolist()):
+                N, deltas[i] = split_horizon(Ti, dt, n_imp)
+                js[i] = N - n_imp
+                Z[i, 3], Z[i, 4] = target(Ti)
+            return horizon_forms(js, deltas, Z, S_free, partial, grid.impact, n_imp)
+
+        return cost
+
+    def _forward_costs(self, problem: CycleProblem, grid: CycleGrid, S_free: NDArray,
+                       L_free: NDArray) -> Callable[[NDArray], NDArray]:
+        """``T -> expected cost`` of sub-grid impact times by forward moment propagation (the
+        stable cost, for when the quadratic form cannot resolve the cost differences)."""
+
+        def cost(T: NDArray) -> NDArray:
+            out = np.empty(T.size)
+            for i, Ti in enumerate(T.tolist()):
+                steps, gains, _ = self._policy(grid, S_free, L_free, Ti)
+                z = self.initial_state(problem, Ti)[0]
+                out[i] = evaluate_policy(steps, gains, z, grid.model.terminal).expected_cost
+            return out
+
+        return cost
+
     @staticmethod
-    def _gains(steps: list[DiscreteStep], grid: CycleGrid, L_free: NDArray, n_free: int,
-               S_free: NDArray) -> NDArray:
-        """Gains of a horizon: the sweep's for its free steps, a recursion for the rest."""
+    def _policy(grid: CycleGrid, S_free: NDArray, L_free: NDArray, T: float
+                ) -> tuple[list[DiscreteStep], NDArray, NDArray]:
+        """The steps, gains ``(n, 1, 6)`` and ``S_0`` of the horizon ending at ``T``: the
+        sweep's gains for its free grid steps, a recursion for the impact and partial steps."""
+        N, delta = split_horizon(T, grid.dt, grid.n_impact)
+        n_free = N - grid.n_impact
+        steps = grid.steps(N, delta)
+        n_head = len(steps) - n_free
+        S0, head = head_recursion(S_free[n_free], steps[:n_head])
         gains = np.empty((len(steps), 1, N_Z))
-        if n_free:
-            gains[len(steps) - n_free:] = L_free[:n_free][::-1]
-        S = S_free[n_free]
-        head = steps[: len(steps) - n_free]
-        for i in range(len(head) - 1, -1, -1):
-            S, gains[i], H = riccati_step(S, head[i])
-            if not H[0, 0] > 0:
-                raise RiccatiBreakdown("the Riccati curvature is not positive")
-        return gains
+        gains[:n_head, 0] = head
+        gains[n_head:] = L_free[:n_free][::-1]
+        return steps, gains, S0
 
     def _evaluate(self, problem: CycleProblem, o: LQGOptions, grid: CycleGrid,
-                  S_free: NDArray, L_free: NDArray, T_star: float, scan: Any, lo: float,
-                  hi: float, fixed: bool, refined: bool, on_bound: bool) -> CycleSolution:
+                  S_free: NDArray, L_free: NDArray, T_star: float, scan: HorizonCosts | None,
+                  lo: float, hi: float, fixed: bool, refined: bool,
+                  on_bound: bool) -> CycleSolution:
         """The policy of the chosen horizon, its exact moments and expected cost."""
         dt, n_imp = grid.dt, grid.n_impact
-        N, delta = split_horizon(T_star, dt, n_imp)
-        n_free = N - n_imp
-        steps = grid.steps(N, delta)
-        gains = self._gains(steps, grid, L_free, n_free, S_free)
-        S = S_free[n_free]
-        for st in steps[: len(steps) - n_free][::-1]:
-            S, _, _ = riccati_step(S, st)
+        steps, gains, S0 = self._policy(grid, S_free, L_free, T_star)
         z0 = self.initial_state(problem, T_star)[0]
-        q_form = float(z0 @ S @ z0)
+        q_form = float(z0 @ S0 @ z0)
         ev = evaluate_policy(steps, gains, z0, grid.model.terminal)
         if scan is not None and refined and ev.expected_cost > scan.landscape[scan.best]:
             # the refinement must not lose against the best grid horizon on the stable cost
@@ -355,6 +401,157 @@ class LQGBackend(Backend):
             dt=dt, grid_only=False, refined=refined, grid_impact_time=grid_T,
             target=z0[3:5].copy(), landscape=(Ts, curve), on_bound=on_bound,
             impact_time_range=(lo, hi) if not fixed else (T_star, T_star), problem=problem)
+
+
+# --------------------------------------------------------------------------------------------
+# Sub-grid refinement
+# --------------------------------------------------------------------------------------------
+
+_GOLDEN = 0.5 * (3.0 - math.sqrt(5.0))
+
+POLISH_HALF_WIDTH = 3e-5
+"""Half-width (s) of the stencil of :func:`_polish`. The cost is far from parabolic on this
+scale (the vertex of a least-squares parabola moves by 1e-8 s from a half-width of 1e-6 s to
+3e-5 s on g1..g7), but the local minimum of a least-squares cubic agrees to 5e-12 s for
+half-widths from 1e-6 to 1e-4 s; at 3e-5 s the rounding noise of the cost (4e-14 relative)
+moves it by less than 1e-11 s."""
+
+POLISH_POINTS = 9
+"""Points of the stencil of :func:`_polish` (odd, symmetric about its centre)."""
+
+
+def _bounded_brent(f: Callable[[float], float], a: float, b: float, xatol: float) -> float:
+    """Brent's minimization (golden section with parabolic steps) of ``f`` on ``[a, b]``.
+
+    The termination rule is that of Brent (1973) with ``tol = 1.5e-8 |x| + xatol / 3``, so the
+    minimizer is located to about ``xatol``; the result is the best point evaluated.
+    """
+    sqrt_eps = math.sqrt(2.2e-16)
+    v = w = x = a + _GOLDEN * (b - a)
+    fv = fw = fx = f(x)
+    d = e = 0.0
+    for _ in range(500):
+        xm = 0.5 * (a + b)
+        tol1 = sqrt_eps * abs(x) + xatol / 3.0
+        tol2 = 2.0 * tol1
+        if abs(x - xm) <= tol2 - 0.5 * (b - a):
+            break
+        golden = True
+        if abs(e) > tol1:  # try a parabola through x, w, v
+            r = (x - w) * (fx - fv)
+            q = (x - v) * (fx - fw)
+            p = (x - v) * q - (x - w) * r
+            q = 2.0 * (q - r)
+            if q > 0.0:
+                p = -p
+            q = abs(q)
+            e_prev, e = e, d
+            if abs(p) < abs(0.5 * q * e_prev) and q * (a - x) < p < q * (b - x):
+                d = p / q
+                u = x + d
+                if u - a < tol2 or b - u < tol2:
+                    d = tol1 if xm >= x else -tol1
+                golden = False
+        if golden:
+            e = (a - x) if x >= xm else (b - x)
+            d = _GOLDEN * e
+        u = x + (d if abs(d) >= tol1 else math.copysign(tol1, d if d != 0 else 1.0))
+        fu = f(u)
+        if fu <= fx:
+            if u >= x:
+                a = x
+            else:
+                b = x
+            v, fv, w, fw, x, fx = w, fw, x, fx, u, fu
+        else:
+            if u < x:
+                a = u
+            else:
+                b = u
+            if fu <= fw or w == x:
+                v, fv, w, fw = w, fw, u, fu
+            elif fu <= fv or v == x or v == w:
+                v, fv = u, fu
+    return x
+
+
+def _cubic_minimum(s: NDArray, f: NDArray) -> float | None:
+    """The local minimum, in ``s`` units, of the least-squares cubic through ``(s, f)`` on a
+    stencil symmetric about 0 (``None`` if the fit has none)."""
+    s2 = s * s
+    m0, m2, m4, m6 = float(s.size), float(s2.sum()), float((s2 * s2).sum()), float(
+        (s2 * s2 * s2).sum())
+    even0, even2 = float(f.sum()), float(s2 @ f)
+    odd1, odd3 = float(s @ f), float((s2 * s) @ f)
+    p2 = (m0 * even2 - m2 * even0) / (m0 * m4 - m2 * m2)
+    det = m2 * m6 - m4 * m4
+    p1 = (m6 * odd1 - m4 * odd3) / det
+    p3 = (m2 * odd3 - m4 * odd1) / det
+    D = p2 * p2 - 3.0 * p1 * p3  # f' = p1 + 2 p2 s + 3 p3 s^2 = 0
+    if not (D >= 0.0 and p2 > 0.0):
+        return None
+    return -p1 / (p2 + math.sqrt(D))
+
+
+def _polish(cost: Callable[[NDArray], NDArray], x: float, a: float, b: float,
+            kink: float) -> float:
+    """The local minimum of a least-squares cubic through the cost on a symmetric stencil
+    about ``x`` (:data:`POLISH_POINTS` points over ``+- POLISH_HALF_WIDTH``), recentred once.
+
+    Brent's method compares costs that differ by less than their rounding noise near the
+    minimum (4e-14 relative), so its answer wanders by ~1e-8 s between implementations; the
+    minimum of a fit over a stencil averages the noise out and is reproducible to ~1e-11 s.
+    The stencil stays on one side of the grid time ``kink`` (where the cost, smooth in the
+    partial step between grid times, may have a kink) and inside ``[a, b]``. Returns ``x`` when
+    the fit has no minimum or it leaves the neighbourhood of ``x``.
+    """
+    lo, hi = (a, kink) if x < kink else (kink, b)
+    if not lo < hi:
+        lo, hi = a, b
+    w = POLISH_HALF_WIDTH
+    if hi - lo < 4 * w:
+        return x
+    K = POLISH_POINTS // 2
+    s = np.arange(-K, K + 1) / K
+    c = x
+    for _ in range(2):
+        c = min(max(c, lo + w), hi - w)
+        f = cost(c + w * s)
+        if not np.all(np.isfinite(f)):
+            return x
+        v = _cubic_minimum(s, f - f[K])
+        if v is None:
+            return x
+        v = min(max(c + w * v, lo), hi)
+        if abs(v - c) <= w:
+            return v if abs(v - x) <= 4 * w else x
+        c = v
+    return x
+
+
+def _target_function(problem: CycleProblem, T_check: float
+                     ) -> Callable[[float], tuple[float, float]]:
+    """``T -> (r_des, r_dot_des)`` of Eqs 1 and 6 in scalar arithmetic (the operations of
+    :func:`ocbounce.ball.impact_target`, without its array checks), checked against
+    :meth:`CycleProblem.target_at` at ``T_check``; that method itself if they differ."""
+    p = problem.parameters
+    b0, v0, g = p["ball_position"], p["ball_velocity"], p["gravity"]
+    alpha, apex = p["restitution"], p["target_apex"]
+
+    def fast(T: float) -> tuple[float, float]:
+        b = b0 + v0 * T - 0.5 * g * T * T
+        r_dot = (alpha * (v0 - g * T) + math.sqrt(2.0 * g * (apex - min(b, apex)))) / (
+            1.0 + alpha)
+        return b, r_dot
+
+    def slow(T: float) -> tuple[float, float]:
+        tg = problem.target_at(T)
+        return float(tg[0]), float(tg[1])
+
+    ref = slow(T_check)
+    got = fast(T_check)
+    same = all(abs(x - y) <= 4e-16 * max(abs(y), 1.0) for x, y in zip(got, ref, strict=True))
+    return fast if same else slow
 
 
 def _input_weights(problem: CycleProblem) -> str:
