@@ -21,7 +21,7 @@ from ocbounce.backends.lqg import (
     monte_carlo_cost,
     riccati_step,
 )
-from ocbounce.discretize import integrated_cost, linear_quadratic, zoh
+from ocbounce.discretize import integrated_cost, linear_quadratic, split_horizon, zoh
 from ocbounce.errors import BackendNotFound, ProblemError, UnsupportedProblem
 from ocbounce.problem import CostTerm, bound
 from ocbounce.solution import Status
@@ -378,3 +378,83 @@ def test_no_nan_or_inf_leaks_from_a_valid_problem(g, b, v, c, rv):
         assert all(np.isfinite(v) and v >= 0 for v in sol.cost_terms.values())
     else:
         assert np.isnan(sol.cost)
+
+
+# ------------------------------------------------------------------ a cost the forms cannot resolve
+
+
+def _factor(W):
+    """W = F'F from the eigendecomposition, dropping the eigenvalues that are rounding noise
+    (below 1e-12 of the largest): an implementation of its own, for the check."""
+    lam, V = np.linalg.eigh(0.5 * (W + W.T))
+    keep = lam > 1e-12 * lam.max()
+    return np.sqrt(lam[keep])[:, None] * V[:, keep].T
+
+
+def _independent_expected_cost(grid, N, delta, z0):
+    """Expected cost of the optimal policy of one horizon: its own backward recursion (numpy),
+    then the mean and a square root of the covariance propagated forward (numpy QR), every
+    weight applied through its factor (sums of non-negative terms)."""
+    steps = grid.steps(N, delta)
+    S = grid.model.terminal_total
+    gains = []
+    for st in reversed(steps):
+        S, L, _ = riccati_step(S, st)
+        gains.append(L)
+    m, U, J = np.array(z0, float), np.zeros((6, 6)), 0.0
+    for st, L in zip(steps, gains[::-1], strict=True):
+        FK = _factor(st.W) @ np.vstack([np.eye(6), -L])
+        J += float(np.sum((FK @ m) ** 2) + np.sum((FK @ U) ** 2))
+        Acl = st.A - st.B @ L
+        Eu2 = float(np.sum((L @ U) ** 2) + (L @ m).item() ** 2)
+        M = np.hstack([Acl @ U, np.sqrt(st.kappa * Eu2) * st.B])
+        U = np.linalg.qr(M.T, mode="r").T[:, :6]
+        m = Acl @ m
+    Ft = _factor(grid.model.terminal_total)
+    return J + float(np.sum((Ft @ m) ** 2) + np.sum((Ft @ U) ** 2))
+
+
+@pytest.mark.parametrize("cond", ["g7", pytest.param("g4", marks=pytest.mark.slow)])
+def test_huge_terminal_weights_choose_the_horizon_of_least_expected_cost(cond):
+    # With w_position = w_velocity = 1e15 the quadratic forms z'S z are rounding noise (terms
+    # of ~1e14 summing to ~1e-3), so the decision must come from the stable cost. Checked
+    # against an independent evaluation (own recursion, own forward pass) of 16 grid horizons
+    # across the range and the neighbours of the choice: the chosen horizon costs least.
+    # Tolerances: the recursion itself subtracts matrices of 1e15 to form gains of ~1e2, so
+    # two implementations of it give policies whose costs differ by a smooth offset (measured
+    # 9e-6 of the cost at g7, 4e-5 at g4: hence 1e-4 for the agreement of the two costs);
+    # that offset moves by < 3e-7 of the cost from one horizon to the next while the costs of
+    # the neighbours of the minimum differ by > 8e-5, so the ordering needs no tolerance, and
+    # the refinement (2.5e-6 below the best grid cost at g7) is checked to 1e-6.
+    from ocbounce.backends.common import grid_horizons
+    from ocbounce.riccati import backward_sweep, horizon_costs
+
+    p = R.build(cond, w_position=1e15, w_velocity=1e15)
+    be = LQGBackend()
+    sol = be.solve(p, refine=False)
+    assert sol.success, sol.message
+    grid = be.grid(p)
+    lo, hi = p.admissible_impact_times()
+    Ns = grid_horizons(p, grid.dt, grid.n_impact, lo, hi)
+    # the premise: the rounding bounds of the forms leave the minimum undecided
+    S_free, L_free = backward_sweep(grid.free, grid.model.terminal_total,
+                                    Ns[-1] - grid.n_impact + 1)
+    scan = horizon_costs(grid.impact, grid.free, grid.n_impact, S_free, L_free, Ns,
+                         be.initial_state(p, Ns * grid.dt), grid.model.terminal_total)
+    assert scan.evaluated.sum() > 1
+    k = int(np.flatnonzero(Ns * grid.dt == sol.impact_time)[0])
+    assert np.argmin(scan.form) != k  # the forms alone would choose another horizon
+    sample = sorted(set(range(0, len(Ns), len(Ns) // 16)) | {j for j in range(k - 2, k + 3)
+                                                   if 0 <= j < len(Ns)})
+    J = {j: _independent_expected_cost(grid, int(Ns[j]), 0.0,
+                                       be.initial_state(p, Ns[j] * grid.dt)[0])
+         for j in sample}
+    assert J[k] == pytest.approx(sol.cost, rel=1e-4)
+    assert J[k] <= min(J[j] for j in sample if j != k)
+    # the refined impact time does not lose against the best grid horizon on that cost
+    ref = be.solve(p)
+    assert ref.cost <= sol.cost
+    N, delta = split_horizon(ref.impact_time, grid.dt, grid.n_impact)
+    J_ref = _independent_expected_cost(grid, N, delta, be.initial_state(p, ref.impact_time)[0])
+    assert J_ref == pytest.approx(ref.cost, rel=1e-4)
+    assert J_ref <= J[k] * (1 + 1e-6)
