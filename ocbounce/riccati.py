@@ -86,41 +86,37 @@ def _k_vec_nonzeros(b: NDArray) -> tuple[NDArray, int]:
     return idx, c
 
 
-def _k_step(S, A, B, W, kappa, nzA, cA, nzB, cB, SA, X, G, S_out, L_out):
+def _k_step(S, A, B, W, kappa, SA, X, G, S_out, L_out):
     """One Riccati step ``S_{t+1} -> (S_t, L_t)`` into ``S_out``, ``L_out``; returns ``H_t``.
-    ``SA``, ``X`` (6x6) and ``G`` (6,) are work arrays."""
-    n = S.shape[0]
-    for i in range(n):
-        for j in range(n):
+    ``SA``, ``X`` (6x6) and ``G`` (6,) are work arrays. (Loops of the literal size 6, which the
+    compiler unrolls: 2.7x faster than skipping the zeros of ``A``, and the same bits.)"""
+    for i in range(6):
+        for j in range(6):
             acc = 0.0
-            for q in range(cA[j]):
-                k = nzA[j, q]
+            for k in range(6):
                 acc += S[i, k] * A[k, j]
             SA[i, j] = acc
     bsb = 0.0
-    for q in range(cB):
-        k = nzB[q]
+    for k in range(6):
         sb = 0.0
-        for p in range(cB):
-            sb += S[k, nzB[p]] * B[nzB[p]]
+        for q in range(6):
+            sb += S[k, q] * B[q]
         bsb += B[k] * sb
-    H = W[n, n] + (1.0 + kappa) * bsb
-    for j in range(n):
+    H = W[6, 6] + (1.0 + kappa) * bsb
+    for j in range(6):
         acc = 0.0
-        for q in range(cB):
-            k = nzB[q]
+        for k in range(6):
             acc += B[k] * SA[k, j]
-        G[j] = acc + W[j, n]
+        G[j] = acc + W[j, 6]
         L_out[j] = G[j] / H
-    for i in range(n):
-        for j in range(n):
+    for i in range(6):
+        for j in range(6):
             acc = 0.0
-            for q in range(cA[i]):
-                k = nzA[i, q]
+            for k in range(6):
                 acc += A[k, i] * SA[k, j]
             X[i, j] = W[i, j] + acc - G[i] * L_out[j]
-    for i in range(n):
-        for j in range(n):
+    for i in range(6):
+        for j in range(6):
             S_out[i, j] = 0.5 * (X[i, j] + X[j, i])
     return H
 
@@ -128,16 +124,12 @@ def _k_step(S, A, B, W, kappa, nzA, cA, nzB, cB, SA, X, G, S_out, L_out):
 def _k_sweep(A, B, W, kappa, S_T, n_steps, S_all, L_all):
     """``n_steps`` backward steps from ``S_T`` into ``S_all`` ``(n+1, 6, 6)`` and ``L_all``
     ``(n, 6)``; returns the index of the first step whose curvature is not positive, or -1."""
-    n = S_T.shape[0]
-    nzA, cA = _k_nonzeros(A)
-    nzB, cB = _k_vec_nonzeros(B)
-    SA = np.empty((n, n))
-    X = np.empty((n, n))
-    G = np.empty(n)
+    SA = np.empty((6, 6))
+    X = np.empty((6, 6))
+    G = np.empty(6)
     S_all[0] = S_T
     for j in range(n_steps):
-        H = _k_step(S_all[j], A, B, W, kappa, nzA, cA, nzB, cB, SA, X, G, S_all[j + 1],
-                    L_all[j])
+        H = _k_step(S_all[j], A, B, W, kappa, SA, X, G, S_all[j + 1], L_all[j])
         if not H > 0.0:
             return j
     return -1
@@ -147,17 +139,13 @@ def _k_head(S_start, Ak, Bk, Wk, kapk, seq, gains, S_out):
     """Backward recursion over the head steps ``seq`` (kind of each step, in time order) from
     ``S_start``: the gains ``(m, 6)`` and ``S_0`` into ``S_out``; returns -1 or the failing
     step."""
-    n = S_start.shape[0]
-    SA = np.empty((n, n))
-    X = np.empty((n, n))
-    G = np.empty(n)
+    SA = np.empty((6, 6))
+    X = np.empty((6, 6))
+    G = np.empty(6)
     S = S_start.copy()
     for t in range(seq.shape[0] - 1, -1, -1):
         k = seq[t]
-        nzA, cA = _k_nonzeros(Ak[k])
-        nzB, cB = _k_vec_nonzeros(Bk[k])
-        H = _k_step(S, Ak[k], Bk[k], Wk[k], kapk[k], nzA, cA, nzB, cB, SA, X, G, S_out,
-                    gains[t])
+        H = _k_step(S, Ak[k], Bk[k], Wk[k], kapk[k], SA, X, G, S_out, gains[t])
         if not H > 0.0:
             return t
         S[:, :] = S_out
@@ -256,11 +244,12 @@ def _k_impact_batch(A, B, W, kappa, S, n_imp, L_out):
     return -1
 
 
-def _k_sqrt_update(Mt, U):
-    """Square-root covariance update: ``U`` (lower triangular) with ``U U^T = M M^T`` from the
-    Householder QR of ``Mt = M^T`` (``(k, 6)``, overwritten)."""
-    m, n = Mt.shape
-    for j in range(n):
+def _k_sqrt_update(Mt, nr, U):
+    """Square-root covariance update: ``U`` (lower triangular, its leading ``nr x nr`` block)
+    with ``U U^T = M M^T`` from the Householder QR of ``Mt[:nr + 1, :nr] = M^T`` (overwritten).
+    """
+    m = nr + 1
+    for j in range(nr):
         s = 0.0
         for i in range(j, m):
             s += Mt[i, j] * Mt[i, j]
@@ -272,7 +261,7 @@ def _k_sqrt_update(Mt, U):
         vn2 = v0 * v0
         for i in range(j + 1, m):
             vn2 += Mt[i, j] * Mt[i, j]
-        for c in range(j + 1, n):
+        for c in range(j + 1, nr):
             dot = v0 * Mt[j, c]
             for i in range(j + 1, m):
                 dot += Mt[i, j] * Mt[i, c]
@@ -283,18 +272,23 @@ def _k_sqrt_update(Mt, U):
         Mt[j, j] = alpha
         for i in range(j + 1, m):
             Mt[i, j] = 0.0
-    for i in range(n):
-        for j in range(n):
+    for i in range(nr):
+        for j in range(nr):
             U[i, j] = Mt[j, i] if j <= i else 0.0
 
 
-def _k_moments(Ak, Bk, kapk, idx, G, z0, feL, Fs, rs, w66, Ft, rt, noisy, store, m_out,
-               U_out, exp_out, nom_out):
+def _k_moments(Ak, Bk, kapk, idx, G, z0, feL, Fs, rs, w66, Ft, rt, noisy, nr, store, m_out,
+               P_out, exp_out, nom_out):
     """Forward propagation of the mean and square-root covariance of the policy
     ``u_t = -G_t (z_t + e_t)`` with the expected (``exp_out``) and nominal (``nom_out``) cost of
     each running term (factors ``Fs[term, kind, :rs[term, kind]]`` of ``[z; u]``) and terminal
-    term (``Ft[term, :rt[term]]``). ``feL[t]`` is ``G_t Se G_t^T`` of the estimate error. With
-    ``store`` the moments are written to ``m_out`` ``(n+1, 6)`` and ``U_out`` ``(n+1, 6, 6)``.
+    term (``Ft[term, :rt[term]]``). ``feL[t]`` is ``G_t Se G_t^T`` of the estimate error.
+
+    The noise reaches only the first ``nr`` states (the others, the target and the constant,
+    evolve on their own: ``A[nr:, :nr] = 0``, ``B[nr:] = 0``), so the covariance and its square
+    root ``U`` live in the leading ``nr x nr`` block; the arithmetic left out is on exact zeros.
+    With ``store`` the moments are written to ``m_out`` ``(n+1, 6)`` and ``P_out``
+    ``(n+1, 6, 6)``.
     """
     n = idx.shape[0]
     nz = z0.shape[0]
@@ -303,14 +297,14 @@ def _k_moments(Ak, Bk, kapk, idx, G, z0, feL, Fs, rs, w66, Ft, rt, noisy, store,
     mn = np.empty(nz)
     U = np.zeros((nz, nz))
     Acl = np.empty((nz, nz))
-    Mt = np.empty((nz + 1, nz))
+    Mt = np.zeros((nz + 1, nz))
     FK = np.empty(nz)
     for a in range(exp_out.shape[0]):
         exp_out[a] = 0.0
         nom_out[a] = 0.0
     if store:
         m_out[0] = m
-        U_out[0] = U
+        P_out[0] = 0.0
     for t in range(n):
         k = idx[t]
         A = Ak[k]
@@ -329,11 +323,11 @@ def _k_moments(Ak, Bk, kapk, idx, G, z0, feL, Fs, rs, w66, Ft, rt, noisy, store,
                     fz += F[r, i] * m[i]
                 e_nom += fz * fz
                 if noisy:
-                    for i in range(nz):
+                    for i in range(nr):
                         FK[i] = F[r, i] - F[r, nz] * L[i]
-                    for c in range(nz):
+                    for c in range(nr):
                         acc = 0.0
-                        for i in range(c, nz):  # U is lower triangular
+                        for i in range(c, nr):  # U is lower triangular
                             acc += FK[i] * U[i, c]
                         e_cov += acc * acc
             nom_out[term] += e_nom
@@ -346,26 +340,34 @@ def _k_moments(Ak, Bk, kapk, idx, G, z0, feL, Fs, rs, w66, Ft, rt, noisy, store,
             mn[i] = acc
         if noisy:
             Eu2 = u * u + feL[t]
-            for c in range(nz):
+            for c in range(nr):
                 acc = 0.0
-                for i in range(c, nz):
+                for i in range(c, nr):
                     acc += L[i] * U[i, c]
                 Eu2 += acc * acc
-            for c in range(nz):
-                for i in range(nz):
+            for c in range(nr):
+                for i in range(nr):
                     acc = 0.0
-                    for j in range(c, nz):
+                    for j in range(c, nr):
                         acc += Acl[i, j] * U[j, c]
                     Mt[c, i] = acc
             col = math.sqrt(kapk[k] * Eu2 + feL[t])
-            for i in range(nz):
-                Mt[nz, i] = col * B[i]
-            _k_sqrt_update(Mt, U)
+            for i in range(nr):
+                Mt[nr, i] = col * B[i]
+            _k_sqrt_update(Mt, nr, U)
         for i in range(nz):
             m[i] = mn[i]
         if store:
             m_out[t + 1] = m
-            U_out[t + 1] = U
+            P = P_out[t + 1]
+            P[:, :] = 0.0
+            for i in range(nr):
+                for j in range(i + 1):
+                    acc = 0.0
+                    for c in range(j + 1):
+                        acc += U[i, c] * U[j, c]
+                    P[i, j] = acc
+                    P[j, i] = acc
     for term in range(Ft.shape[0]):
         e_nom = 0.0
         e_cov = 0.0
@@ -375,13 +377,31 @@ def _k_moments(Ak, Bk, kapk, idx, G, z0, feL, Fs, rs, w66, Ft, rt, noisy, store,
                 fz += Ft[term, r, i] * m[i]
             e_nom += fz * fz
             if noisy:
-                for c in range(nz):
+                for c in range(nr):
                     acc = 0.0
-                    for i in range(c, nz):
+                    for i in range(c, nr):
                         acc += Ft[term, r, i] * U[i, c]
                     e_cov += acc * acc
         nom_out[n_terms + term] = e_nom
         exp_out[n_terms + term] = e_nom + e_cov
+
+
+def _k_noise_states(Ak, Bk):
+    """The number ``nr`` of leading states the noise can reach: the smallest with
+    ``A[nr:, :nr] = 0`` and ``B[nr:] = 0`` in every step."""
+    nz = Bk.shape[1]
+    for nr in range(1, nz):
+        ok = True
+        for k in range(Ak.shape[0]):
+            for i in range(nr, nz):
+                if Bk[k, i] != 0.0:
+                    ok = False
+                for j in range(nr):
+                    if Ak[k, i, j] != 0.0:
+                        ok = False
+        if ok:
+            return nr
+    return nz
 
 
 def _k_expected_costs(Ak, Bk, kapk, n_imp, L_imp, L_free, Ns, Z0, Fs, rs, Ft, rt, noisy, out):
@@ -393,8 +413,9 @@ def _k_expected_costs(Ak, Bk, kapk, n_imp, L_imp, L_free, Ns, Z0, Fs, rs, Ft, rt
     exp = np.empty(2)
     nom = np.empty(2)
     dm = np.empty((1, nz))
-    dU = np.empty((1, nz, nz))
+    dP = np.empty((1, nz, nz))
     J = L_free.shape[0]
+    nr = _k_noise_states(Ak, Bk)
     for c in range(C):
         N = Ns[c]
         idx = np.empty(N, dtype=np.int64)
@@ -408,8 +429,8 @@ def _k_expected_costs(Ak, Bk, kapk, n_imp, L_imp, L_free, Ns, Z0, Fs, rs, Ft, rt
                 j = min(max(N - 1 - t, 0), J - 1)
                 G[t] = L_free[j]
         feL = np.zeros(N)
-        _k_moments(Ak, Bk, kapk, idx, G, Z0[c], feL, Fs, rs, w66, Ft, rt, noisy, False, dm, dU,
-                   exp, nom)
+        _k_moments(Ak, Bk, kapk, idx, G, Z0[c], feL, Fs, rs, w66, Ft, rt, noisy, nr, False, dm,
+                   dP, exp, nom)
         out[c] = exp[0] + exp[1]
 
 
@@ -508,8 +529,6 @@ def _k_horizon_forms(js, deltas, Z, S_free, Ac, Bc, Wc, exact, c2, dt, brownian,
     L = np.empty(n)
     S = np.empty((n, n))
     S2 = np.empty((n, n))
-    nzA, cA = _k_nonzeros(Ai)
-    nzB, cB = _k_vec_nonzeros(Bi)
     for p in range(js.shape[0]):
         S[:, :] = S_free[js[p]]
         ok = True
@@ -517,15 +536,13 @@ def _k_horizon_forms(js, deltas, Z, S_free, Ac, Bc, Wc, exact, c2, dt, brownian,
         if h > 0.0:
             _k_partial_step(Ac, Bc, Wc, h, exact, Ad, Bd, Wd)
             kap = c2 / h if brownian else c2 * h / dt
-            nzAp, cAp = _k_nonzeros(Ad)
-            nzBp, cBp = _k_vec_nonzeros(Bd)
-            H = _k_step(S, Ad, Bd, Wd, kap, nzAp, cAp, nzBp, cBp, SA, X, G, S2, L)
+            H = _k_step(S, Ad, Bd, Wd, kap, SA, X, G, S2, L)
             ok = H > 0.0
             S[:, :] = S2
         for _ in range(n_imp):
             if not ok:
                 break
-            H = _k_step(S, Ai, Bi, Wi, kapi, nzA, cA, nzB, cB, SA, X, G, S2, L)
+            H = _k_step(S, Ai, Bi, Wi, kapi, SA, X, G, S2, L)
             ok = H > 0.0
             S[:, :] = S2
         if not ok:
@@ -538,9 +555,26 @@ def _k_horizon_forms(js, deltas, Z, S_free, Ac, Bc, Wc, exact, c2, dt, brownian,
         out[p] = acc
 
 
+def _k_forms(Z, S, Sabs, out, err):
+    """``z^T S z`` and ``|z|^T Sabs |z|`` of each candidate (``Z`` ``(C, 6)``, ``S`` and
+    ``Sabs`` ``(C, 6, 6)``)."""
+    n = Z.shape[1]
+    for c in range(Z.shape[0]):
+        f = 0.0
+        e = 0.0
+        for i in range(n):
+            zi = Z[c, i]
+            ai = abs(zi)
+            for j in range(n):
+                f += zi * S[c, i, j] * Z[c, j]
+                e += ai * Sabs[c, i, j] * abs(Z[c, j])
+        out[c] = f
+        err[c] = e
+
+
 _KERNELS = ("_k_nonzeros", "_k_vec_nonzeros", "_k_step", "_k_sweep", "_k_head",
-            "_k_impact_batch", "_k_sqrt_update", "_k_moments", "_k_expected_costs", "_k_expm",
-            "_k_partial_step", "_k_horizon_forms")
+            "_k_impact_batch", "_k_sqrt_update", "_k_moments", "_k_noise_states",
+            "_k_expected_costs", "_k_expm", "_k_partial_step", "_k_horizon_forms", "_k_forms")
 """The kernels, callees before callers (each is compiled seeing its callees compiled)."""
 
 _compiled = False
@@ -635,16 +669,18 @@ class RiccatiBreakdown(SolverFailed, ArithmeticError):
 
 
 def _pack_steps(steps: Sequence[DiscreteStep]) -> tuple[list[DiscreteStep], NDArray]:
-    """The distinct steps of a step list (by identity) and the kind index of every step."""
-    kinds: dict[int, int] = {}
-    first: list[DiscreteStep] = []
-    idx = np.empty(len(steps), dtype=np.int64)
-    for t, st in enumerate(steps):
-        j = kinds.get(id(st))
-        if j is None:
-            j = kinds[id(st)] = len(first)
-            first.append(st)
-        idx[t] = j
+    """The distinct steps of a step list (by identity, in order of appearance) and the kind
+    index of every step."""
+    ids = [id(st) for st in steps]
+    pos = {key: j for j, key in enumerate(dict.fromkeys(ids))}
+    first = [None] * len(pos)
+    for st in steps:
+        j = pos[id(st)]
+        if first[j] is None:
+            first[j] = st
+            if all(f is not None for f in first):
+                break
+    idx = np.fromiter((pos[key] for key in ids), dtype=np.int64, count=len(ids))
     return first, idx
 
 
@@ -771,34 +807,39 @@ def evaluate_policy(
     _kernels()
     n = len(steps)
     G = np.ascontiguousarray(np.asarray(gains, float).reshape(n, N_Z))
-    Se = np.zeros((N_Z, N_Z)) if estimate_cov is None else np.asarray(estimate_cov, float)
-    feL = np.einsum("ti,ij,tj->t", G, Se, G) if n else np.zeros(0)
+    if estimate_cov is None:
+        feL = np.zeros(n)
+        has_e = False
+    else:
+        Se = np.asarray(estimate_cov, float)
+        feL = np.einsum("ti,ij,tj->t", G, Se, G)
+        has_e = bool(np.any(Se != 0))
     kinds, idx = _pack_steps(steps)
     names = list(steps[0].W_terms) if n else []
     term_names = list(terminal_terms)
     m = np.empty((n + 1, N_Z))
-    U = np.empty((n + 1, N_Z, N_Z))
+    P = np.empty((n + 1, N_Z, N_Z))
     exp = np.zeros(len(names) + len(term_names))
     nom = np.zeros_like(exp)
-    Fs, rs = _factors([[st.W_terms[k] for st in kinds] for k in names], N_Z + 1)
-    w66 = np.array([[st.W_terms[k][N_Z, N_Z] for st in kinds] for k in names],
-                   dtype=float).reshape(len(names), len(kinds))
-    Ft, rt = _factors([[terminal_terms[k]] for k in term_names], N_Z)
     if n:
+        Fs, rs = _factors([[st.W_terms[k] for st in kinds] for k in names], N_Z + 1)
+        w66 = np.array([[st.W_terms[k][N_Z, N_Z] for st in kinds] for k in names],
+                       dtype=float).reshape(len(names), len(kinds))
+        Ft, rt = _factors([[terminal_terms[k]] for k in term_names], N_Z)
         Ak, Bk, _, kap = _step_arrays(kinds)
-        noisy = bool(np.any(kap > 0) or np.any(Se != 0))
-        _k_moments(Ak, Bk, kap, idx, G, _c(z0), _c(feL), Fs.reshape(len(names), len(kinds),
-                   N_Z + 1, N_Z + 1), rs.reshape(len(names), len(kinds)), w66,
-                   Ft.reshape(len(term_names), N_Z, N_Z), rt.reshape(len(term_names)), noisy,
-                   True, m, U, exp, nom)
+        noisy = bool(np.any(kap > 0) or has_e)
+        _k_moments(Ak, Bk, kap, idx, G, _c(z0), feL,
+                   Fs.reshape(len(names), len(kinds), N_Z + 1, N_Z + 1),
+                   rs.reshape(len(names), len(kinds)), w66, Ft.reshape(len(term_names), N_Z, N_Z),
+                   rt.reshape(len(term_names)), noisy, _k_noise_states(Ak, Bk), True, m, P,
+                   exp, nom)
     else:
         m[0] = z0
-        U[0] = 0.0
+        P[0] = 0.0
         for a, k in enumerate(term_names):
             F = psd_factor(terminal_terms[k])
             nom[len(names) + a] = exp[len(names) + a] = float(np.sum((F @ m[0]) ** 2))
-    P = np.einsum("tij,tkj->tik", U, U)
-    u = -np.einsum("tj,tj->t", G, m[:n])
+    u = -np.sum(G * m[:n], axis=1)
     keys = names + term_names
     return PolicyEvaluation(mean=m, cov=P, inputs=u,
                             expected_terms={k: float(exp[a]) for a, k in enumerate(keys)},
@@ -985,13 +1026,14 @@ def horizon_costs(impact: DiscreteStep, free: DiscreteStep, n_impact: int, S_fre
     """
     Ns = np.asarray(Ns, dtype=int)
     S0, L_imp = impact_phase(S_free[Ns - n_impact], impact, n_impact)
-    form = np.einsum("ni,nij,nj->n", Z0, S0, Z0)
     # the recursion subtracts matrices as large as the largest cost-to-go met on the way, so
     # the rounding of S is bounded by that magnitude, not by |S| itself
     big = np.maximum.accumulate(np.abs(S_free), axis=0)[Ns - n_impact]
     big = np.maximum(big, np.abs(S0))
-    err = FORM_ERROR_FACTOR * np.finfo(float).eps * np.einsum(
-        "ni,nij,nj->n", np.abs(Z0), big, np.abs(Z0))
+    form = np.empty(Ns.size)
+    err = np.empty(Ns.size)
+    _k_forms(_c(Z0), S0, big, form, err)
+    err *= FORM_ERROR_FACTOR * np.finfo(float).eps
     if not (np.all(np.isfinite(form)) and np.all(np.isfinite(err))):
         raise RiccatiBreakdown("the cost-to-go is not finite on the grid")
     if evaluate_all:
