@@ -126,7 +126,8 @@ class LinearQuadraticModel:
 # Compiled CasADi functions p -> matrices, one per symbolic statement (plant + terms), so a new
 # cycle with new numbers only evaluates them. The values keep the expressions alive, so the
 # ids in the key cannot be reused while the entry exists.
-_CACHE: dict[tuple, tuple[ca.Function, tuple[str, ...], tuple[str, ...], object]] = {}
+_CACHE: dict[tuple, tuple[ca.Function, tuple[str, ...], tuple[str, ...], object,
+                          tuple[tuple[int, int], ...]]] = {}
 
 
 def _statement_key(problem: CycleProblem) -> tuple:
@@ -215,8 +216,10 @@ def _compile(problem: CycleProblem):
             "the signal-dependent noise is not of the form c * u (Todorov 2005); lqg supports "
             "control-multiplicative noise only.")
     outs.append(ca.jacobian(sn, s.u))
-    fn = ca.Function("lq_data", [s.p], outs)
-    entry = (fn, tuple(running_names), tuple(terminal_names), problem.cost_terms)
+    # one output vector (column-major blocks): one conversion to numpy instead of one per matrix
+    shapes = tuple((o.size1(), o.size2()) for o in outs)
+    fn = ca.Function("lq_data", [s.p], [ca.vertcat(*[ca.vec(o) for o in outs])])
+    entry = (fn, tuple(running_names), tuple(terminal_names), problem.cost_terms, shapes)
     if len(_CACHE) > 64:
         _CACHE.clear()
     _CACHE[key] = entry
@@ -230,8 +233,13 @@ def linear_quadratic(problem: CycleProblem) -> LinearQuadraticModel:
     is not linear, or a term that is not quadratic (or depends on ``t``/``T`` explicitly), is
     refused with :class:`~ocbounce.errors.UnsupportedProblem` naming it.
     """
-    fn, running_names, terminal_names, _ = _compile(problem)
-    vals = [np.array(o, dtype=float) for o in fn(problem.p)]
+    fn, running_names, terminal_names, _, shapes = _compile(problem)
+    flat = np.array(fn(problem.p), dtype=float).ravel()
+    vals = []
+    start = 0
+    for rows, cols in shapes:
+        vals.append(flat[start:start + rows * cols].reshape((rows, cols), order="F").copy())
+        start += rows * cols
     A = {"impact": vals[0], "free": vals[2]}
     B = {"impact": vals[1], "free": vals[3]}
     k = 4

@@ -21,8 +21,17 @@ every horizon. One backward sweep gives :math:`S^{(j)}` for all *j*; the cost of
 impact time. Every grid horizon of the admissible range is evaluated and the global minimum
 taken (the paper's outer loop, done exactly); optional sub-grid refinement inserts one partial
 step of length :math:`\delta \in (0, dt)` right after the impact phase, which makes
-:math:`Q(T)` continuous in ``T``, and minimizes it with Brent's method between the grid
-neighbours of the minimum.
+:math:`Q(T)` continuous in ``T``, and minimizes it between the grid neighbours of the minimum:
+Brent's method to ``refine_tol``, then the local minimum of a least-squares cubic through
+:math:`Q` on a fixed stencil about Brent's point (:func:`_polish`). Near its minimum
+:math:`Q(T)` is flat to within its rounding noise over ~1e-8 s, so Brent's answer depends on
+the last bits of the arithmetic; the fit averages the noise out and makes ``T*`` reproducible
+to ~1e-11 s by any implementation of the same mathematics (``benchmarks/bench_lqg.py`` checks
+1e-9 s against two of them).
+
+**Speed.** The loops over steps (the sweep, the impact phase of every candidate at once, the
+sub-grid forms with their partial step, the forward moments) are compiled kernels of
+:mod:`ocbounce.riccati`, and the small matrix exponentials of the grid run on one BLAS thread.
 
 **Expected cost.** With no additive noise, the expected cost of the optimal policy is
 :math:`z_0^\top S_0 z_0`. Optimal costs are ~1e-4 to 1e-6 while the entries of
@@ -112,7 +121,8 @@ class LQGOptions:
     refine
         Refine ``T*`` below the grid (default True).
     refine_tol
-        Absolute tolerance of the refinement (s).
+        Absolute tolerance (s) of the Brent stage of the refinement; the cubic fit that follows
+        locates ``T*`` to ~1e-11 s on the paper's cycles.
     impact_time
         Solve for this fixed impact time (s) instead of searching; with ``refine=False`` it is
         rounded to the grid.
