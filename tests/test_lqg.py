@@ -458,3 +458,204 @@ def test_huge_terminal_weights_choose_the_horizon_of_least_expected_cost(cond):
     J_ref = _independent_expected_cost(grid, N, delta, be.initial_state(p, ref.impact_time)[0])
     assert J_ref == pytest.approx(ref.cost, rel=1e-4)
     assert J_ref <= J[k] * (1 + 1e-6)
+
+
+# ------------------------------------------------------------------ the compiled kernels
+
+
+@pytest.fixture(scope="module")
+def grid_g7():
+    p = R.build("g7")
+    return p, LQGBackend().grid(p)
+
+
+def test_compiled_sweep_and_impact_phase_equal_the_numpy_recursion(grid_g7):
+    # The same arithmetic in another order: relative 1e-13 on S and L (the recursion is
+    # contractive; measured 1e-15), checked on every step.
+    from ocbounce.riccati import backward_sweep, impact_phase
+
+    p, grid = grid_g7
+    S, L = backward_sweep(grid.free, grid.model.terminal_total, 300)
+    S_np = grid.model.terminal_total
+    for j in range(300):
+        S_np, L_np, _ = riccati_step(S_np, grid.free)
+        np.testing.assert_allclose(S[j + 1], S_np, rtol=1e-13, atol=1e-13 * np.abs(S_np).max())
+        np.testing.assert_allclose(L[j], L_np, rtol=1e-13, atol=1e-13 * np.abs(L_np).max())
+    S0, L_imp = impact_phase(S[[10, 200, 300]], grid.impact, grid.n_impact)
+    batch = S[[10, 200, 300]]
+    for i in range(grid.n_impact - 1, -1, -1):
+        batch, Lb, _ = riccati_step(batch, grid.impact)
+        np.testing.assert_allclose(L_imp[i], Lb[:, 0], rtol=1e-13,
+                                   atol=1e-13 * np.abs(Lb).max())
+    np.testing.assert_allclose(S0, batch, rtol=1e-13, atol=1e-13 * np.abs(batch).max())
+
+
+@pytest.mark.parametrize("cost", ["per_step", "exact"])
+def test_partial_step_kernel_equals_the_discretization(cost):
+    # The refinement discretizes its partial step by a Taylor series (no BLAS); the grid uses
+    # scipy's expm. Both are accurate to a few ulps of these well-scaled matrices (1e-14).
+    from ocbounce.riccati import _k_partial_step, _kernels
+
+    _kernels()
+    p = R.build("g4")
+    grid = LQGBackend().grid(p, LQGOptions(cost_discretization=cost))
+    m = grid.model
+    for h in (1e-7, 3.3e-4, 0.0019999):
+        st = grid.partial(h)
+        Ad, Bd, Wd = np.empty((6, 6)), np.empty(6), np.empty((7, 7))
+        _k_partial_step(m.A["free"], np.ascontiguousarray(m.B["free"][:, 0]), m.running_total,
+                        h, cost == "exact", Ad, Bd, Wd)
+        np.testing.assert_allclose(Ad, st.A, rtol=1e-14, atol=1e-14)
+        np.testing.assert_allclose(Bd, st.B[:, 0], rtol=1e-14, atol=1e-14 * np.abs(st.B).max())
+        np.testing.assert_allclose(Wd, st.W, rtol=1e-13, atol=1e-14 * np.abs(st.W).max())
+
+
+@pytest.mark.parametrize("cost", ["per_step", "exact"])
+def test_subgrid_forms_equal_a_separate_recursion_with_the_partial_step(cost):
+    # The forms cancel digits, so they agree to their rounding bound (256 eps |z|'|S||z|,
+    # see riccati.FORM_ERROR_FACTOR) rather than to a fixed relative tolerance.
+    from ocbounce.riccati import (
+        FORM_ERROR_FACTOR,
+        PartialStepModel,
+        backward_sweep,
+        horizon_forms,
+    )
+
+    p = R.build("g4")
+    be = LQGBackend()
+    grid = be.grid(p, LQGOptions(cost_discretization=cost))
+    m = grid.model
+    S_free, _ = backward_sweep(grid.free, m.terminal_total, 1000)
+    partial = PartialStepModel(A=m.A["free"], B=m.B["free"][:, 0], W=m.running_total,
+                               exact=cost == "exact", c2=m.signal_noise_gain ** 2,
+                               dt=grid.dt, brownian=False)
+    Ts = np.array([1.7, 1.7000004, 1.80123, 1.8199999, 1.9])
+    js, ds = zip(*(split_horizon(T, grid.dt, grid.n_impact) for T in Ts), strict=True)
+    js = np.array(js) - grid.n_impact
+    Z = be.initial_state(p, Ts)
+    forms = horizon_forms(js, np.array(ds), Z, S_free, partial, grid.impact, grid.n_impact)
+    for T, z, f in zip(Ts, Z, forms, strict=True):
+        S, _, _ = separate_recursion(grid, *split_horizon(T, grid.dt, grid.n_impact))
+        bound = FORM_ERROR_FACTOR * np.finfo(float).eps * np.abs(z) @ np.abs(S) @ np.abs(z)
+        assert abs(f - z @ S @ z) <= 2 * bound
+
+
+def test_plain_python_kernels_equal_the_compiled_ones(grid_g7):
+    # Without numba the kernels run as Python; that code path must give the same numbers.
+    from ocbounce import riccati as rc
+
+    rc._kernels()
+    p, grid = grid_g7
+    st = grid.free
+    args = (np.ascontiguousarray(st.A), np.ascontiguousarray(st.B[:, 0]), st.W, st.kappa,
+            grid.model.terminal_total, 20)
+    S1, L1, S2, L2 = (np.empty((21, 6, 6)), np.empty((20, 6)), np.empty((21, 6, 6)),
+                      np.empty((20, 6)))
+    assert rc._k_sweep(*args, S1, L1) == -1
+    assert rc._k_sweep.py_func(*args, S2, L2) == -1
+    np.testing.assert_array_equal(S1, S2)
+    np.testing.assert_array_equal(L1, L2)
+    steps = grid.steps(30)
+    gains = np.tile(L1[-1], (30, 1, 1))
+    z0 = LQGBackend.initial_state(p, 0.06)[0]
+    ev = rc.evaluate_policy(steps, gains, z0, grid.model.terminal)
+    kinds, idx = rc._pack_steps(steps)
+    Ak, Bk, _, kap = rc._step_arrays(kinds)
+    names = list(steps[0].W_terms)
+    Fs, rs = rc._factors([[s.W_terms[k] for s in kinds] for k in names], 7)
+    w66 = np.array([[s.W_terms[k][6, 6] for s in kinds] for k in names])
+    Ft, rt = rc._factors([[grid.model.terminal[k]] for k in grid.model.terminal], 6)
+    m, P = np.empty((31, 6)), np.empty((31, 6, 6))
+    exp, nom = np.empty(len(names) + 2), np.empty(len(names) + 2)
+    rc._k_moments.py_func(Ak, Bk, kap, idx, gains[:, 0], z0, np.zeros(30), Fs, rs, w66,
+                          Ft[:, 0], rt[:, 0], True, rc._k_noise_states(Ak, Bk), True, m, P,
+                          exp, nom)
+    np.testing.assert_array_equal(m, ev.mean)
+    np.testing.assert_array_equal(P, ev.cov)
+    assert list(exp) == list(ev.expected_terms.values())
+
+
+def _independent_refinement(p, cost):
+    """T* refined by plain numpy and scipy: the grid minimum of the forms (numpy recursion),
+    scipy's bounded Brent on the form of the sub-grid horizon (partial step from scipy's expm),
+    then the least-squares cubic on 9 points over +- 30 us (numpy.polyfit)."""
+    from scipy.optimize import minimize_scalar
+
+    from ocbounce.backends.common import grid_horizons
+
+    be = LQGBackend()
+    grid = be.grid(p, LQGOptions(cost_discretization=cost))
+    dt, n_imp = grid.dt, grid.n_impact
+    lo, hi = p.admissible_impact_times()
+    Ns = grid_horizons(p, dt, n_imp, lo, hi)
+    S_free = [grid.model.terminal_total]
+    for _ in range(Ns[-1] - n_imp):
+        S_free.append(riccati_step(S_free[-1], grid.free)[0])
+    S = np.array(S_free)[Ns - n_imp]
+    for _ in range(n_imp):
+        S = riccati_step(S, grid.impact)[0]
+    Z = be.initial_state(p, Ns * dt)
+    k = int(np.argmin(np.einsum("ni,nij,nj->n", Z, S, Z)))
+
+    def q(T):
+        N, delta = split_horizon(T, dt, n_imp)
+        S = S_free[N - n_imp]
+        if delta > 0:
+            S = riccati_step(S, grid.partial(delta))[0]
+        for _ in range(n_imp):
+            S = riccati_step(S, grid.impact)[0]
+        z = be.initial_state(p, T)[0]
+        return float(z @ S @ z)
+
+    Tk = Ns[k] * dt
+    x = minimize_scalar(q, bounds=(Tk - dt, Tk + dt), method="bounded",
+                        options={"xatol": 1e-7}).x
+    lo_p, hi_p = (Tk - dt, Tk) if x < Tk else (Tk, Tk + dt)
+    s = np.linspace(-1, 1, 9)
+    for _ in range(2):
+        c = min(max(x, lo_p + 3e-5), hi_p - 3e-5)
+        f = np.array([q(t) for t in c + 3e-5 * s])
+        coef = np.polyfit(s, f - f[4], 3)
+        r = np.roots(np.polyder(coef))
+        r = r[np.isreal(r)].real
+        r = r[np.polyval(np.polyder(coef, 2), r) > 0]
+        x = c + 3e-5 * r[np.argmin(abs(r))]
+    return Tk, x
+
+
+@pytest.mark.parametrize("cond, cost", [("g7", "per_step"), ("g3", "exact")])
+def test_refined_impact_time_is_reproduced_by_an_independent_refinement(cond, cost):
+    # The cost is flat to its rounding noise (4e-14 relative) over ~1e-8 s about its minimum,
+    # so a bare Brent search answers differently in another implementation; the cubic fit of
+    # the refinement makes T* a property of the mathematics: 1e-9 s, measured 2e-13 s.
+    p = R.build(cond)
+    sol = ocbounce.solve(p, "lqg", cost_discretization=cost)
+    Tk, x = _independent_refinement(p, cost)
+    assert sol.grid_impact_time == Tk
+    assert sol.refined and abs(sol.impact_time - x) <= 1e-9
+
+
+def test_the_cubic_polish_finds_the_minimum_on_one_side_of_a_kink():
+    from ocbounce.backends.lqg import POLISH_HALF_WIDTH, _cubic_minimum, _polish
+
+    s = np.linspace(-1, 1, 9)
+    # an exact cubic with its local minimum at s = 0.3: recovered to rounding
+    g = 3 * (s - 0.3) ** 2 + 0.7 * (s - 0.3) ** 3
+    assert _cubic_minimum(s, g) == pytest.approx(0.3, abs=1e-12)
+    assert _cubic_minimum(s, -(s ** 2)) is None  # a maximum has no local minimum
+
+    # a kinked cost: smooth with its minimum at 1.0004 on [1.0, 1.002], another branch left of
+    # the kink at 1.0; the polish must fit on the right branch only
+    def cost(T):
+        T = np.asarray(T, float)
+        return np.where(T >= 1.0, (T - 1.0004) ** 2 + (T - 1.0004) ** 3,
+                        5.0 * (T - 1.0) ** 2 + 1.6e-7)
+
+    x = _polish(cost, 1.0004 + 3e-8, 0.998, 1.002, 1.0)
+    assert x == pytest.approx(1.0004, abs=1e-12)
+    # a point just left of the kink stays on the left branch, whose minimum is the kink
+    x = _polish(cost, 1.0 - 2e-6, 0.998, 1.002, 1.0)
+    assert x <= 1.0 and 1.0 - x <= 1e-9
+    # a start far from the fitted minimum (Brent stops within 1e-7 s of it) is returned as is
+    assert _polish(cost, 0.9995, 0.998, 1.002, 1.0) == 0.9995
+    assert 4 * POLISH_HALF_WIDTH < 1.0 - 0.9995
