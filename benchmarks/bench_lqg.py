@@ -29,6 +29,7 @@ Run:  python benchmarks/bench_lqg.py [--conditions g7,g1] [--rounds 5] [--before
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -364,7 +365,8 @@ def main() -> None:
     results: dict[str, dict] = {c: {} for c in conds}
     for c in conds:  # warm-up (numba compilation or its cache, first imports)
         for name, f in rows[c].items():
-            with threadpool_limits(1, "blas") if name in ("numpy", "per-horizon") else _null():
+            with (threadpool_limits(1, "blas") if name in ("numpy", "per-horizon")
+                  else contextlib.nullcontext()):
                 results[c][name] = f()
     before_T = {}
     for _ in range(args.rounds):
@@ -419,14 +421,6 @@ def main() -> None:
               f"both baselines" + (f", {spread:.1e} s with before" if c in before_T else ""))
     if not ok:
         raise SystemExit("the implementations disagree on T*")
-
-
-class _null:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
 
 
 if __name__ == "__main__":

@@ -23,14 +23,16 @@ non-negative, so nothing cancels — and decides on those.
 candidate horizon at once, the forward moment propagation with its square-root covariance
 update, the cost of sub-grid horizons) are compiled with numba on first use and cached on disk
 (``cache=True``), so a later process loads them instead of compiling. They do the arithmetic of
-the formulas above in the same order as a dense implementation, skipping only the structural
-zeros of ``A`` and ``B`` (adding an exact zero changes no sum). Without numba the same
-functions run as plain Python.
+the formulas above in the order of a dense implementation; the batched impact phase skips the
+structural zeros of ``A`` and ``B`` and the forward pass keeps the covariance to the states the
+noise reaches (adding an exact zero changes no sum). Without numba the same functions run as
+plain Python.
 """
 
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -77,6 +79,7 @@ def _k_nonzeros(A: NDArray) -> tuple[NDArray, NDArray]:
 
 
 def _k_vec_nonzeros(b: NDArray) -> tuple[NDArray, int]:
+    """Indices of the nonzero entries of a vector (``idx[:count]``) and their count."""
     idx = np.zeros(b.shape[0], dtype=np.int64)
     c = 0
     for k in range(b.shape[0]):
@@ -86,7 +89,8 @@ def _k_vec_nonzeros(b: NDArray) -> tuple[NDArray, int]:
     return idx, c
 
 
-def _k_step(S, A, B, W, kappa, SA, X, G, S_out, L_out):
+def _k_step(S: NDArray, A: NDArray, B: NDArray, W: NDArray, kappa: float, SA: NDArray,
+            X: NDArray, G: NDArray, S_out: NDArray, L_out: NDArray) -> float:
     """One Riccati step ``S_{t+1} -> (S_t, L_t)`` into ``S_out``, ``L_out``; returns ``H_t``.
     ``SA``, ``X`` (6x6) and ``G`` (6,) are work arrays. (Loops of the literal size 6, which the
     compiler unrolls: 2.7x faster than skipping the zeros of ``A``, and the same bits.)"""
@@ -121,7 +125,8 @@ def _k_step(S, A, B, W, kappa, SA, X, G, S_out, L_out):
     return H
 
 
-def _k_sweep(A, B, W, kappa, S_T, n_steps, S_all, L_all):
+def _k_sweep(A: NDArray, B: NDArray, W: NDArray, kappa: float, S_T: NDArray, n_steps: int,
+             S_all: NDArray, L_all: NDArray) -> int:
     """``n_steps`` backward steps from ``S_T`` into ``S_all`` ``(n+1, 6, 6)`` and ``L_all``
     ``(n, 6)``; returns the index of the first step whose curvature is not positive, or -1."""
     SA = np.empty((6, 6))
@@ -135,7 +140,8 @@ def _k_sweep(A, B, W, kappa, S_T, n_steps, S_all, L_all):
     return -1
 
 
-def _k_head(S_start, Ak, Bk, Wk, kapk, seq, gains, S_out):
+def _k_head(S_start: NDArray, Ak: NDArray, Bk: NDArray, Wk: NDArray, kapk: NDArray,
+            seq: NDArray, gains: NDArray, S_out: NDArray) -> int:
     """Backward recursion over the head steps ``seq`` (kind of each step, in time order) from
     ``S_start``: the gains ``(m, 6)`` and ``S_0`` into ``S_out``; returns -1 or the failing
     step."""
@@ -153,7 +159,8 @@ def _k_head(S_start, Ak, Bk, Wk, kapk, seq, gains, S_out):
     return -1
 
 
-def _k_impact_batch(A, B, W, kappa, S, n_imp, L_out):
+def _k_impact_batch(A: NDArray, B: NDArray, W: NDArray, kappa: float, S: NDArray, n_imp: int,
+                    L_out: NDArray) -> int:
     """``n_imp`` Riccati steps applied to ``C`` cost-to-go matrices at once.
 
     ``S`` is ``(6, 6, C)`` (candidates last, so the inner loops run over contiguous memory) and
@@ -244,7 +251,7 @@ def _k_impact_batch(A, B, W, kappa, S, n_imp, L_out):
     return -1
 
 
-def _k_sqrt_update(Mt, nr, U):
+def _k_sqrt_update(Mt: NDArray, nr: int, U: NDArray) -> None:
     """Square-root covariance update: ``U`` (lower triangular, its leading ``nr x nr`` block)
     with ``U U^T = M M^T`` from the Householder QR of ``Mt[:nr + 1, :nr] = M^T`` (overwritten).
     """
@@ -277,8 +284,10 @@ def _k_sqrt_update(Mt, nr, U):
             U[i, j] = Mt[j, i] if j <= i else 0.0
 
 
-def _k_moments(Ak, Bk, kapk, idx, G, z0, feL, Fs, rs, w66, Ft, rt, noisy, nr, store, m_out,
-               P_out, exp_out, nom_out):
+def _k_moments(Ak: NDArray, Bk: NDArray, kapk: NDArray, idx: NDArray, G: NDArray, z0: NDArray,
+               feL: NDArray, Fs: NDArray, rs: NDArray, w66: NDArray, Ft: NDArray, rt: NDArray,
+               noisy: bool, nr: int, store: bool, m_out: NDArray, P_out: NDArray,
+               exp_out: NDArray, nom_out: NDArray) -> None:
     """Forward propagation of the mean and square-root covariance of the policy
     ``u_t = -G_t (z_t + e_t)`` with the expected (``exp_out``) and nominal (``nom_out``) cost of
     each running term (factors ``Fs[term, kind, :rs[term, kind]]`` of ``[z; u]``) and terminal
@@ -386,7 +395,7 @@ def _k_moments(Ak, Bk, kapk, idx, G, z0, feL, Fs, rs, w66, Ft, rt, noisy, nr, st
         exp_out[n_terms + term] = e_nom + e_cov
 
 
-def _k_noise_states(Ak, Bk):
+def _k_noise_states(Ak: NDArray, Bk: NDArray) -> int:
     """The number ``nr`` of leading states the noise can reach: the smallest with
     ``A[nr:, :nr] = 0`` and ``B[nr:] = 0`` in every step."""
     nz = Bk.shape[1]
@@ -404,7 +413,9 @@ def _k_noise_states(Ak, Bk):
     return nz
 
 
-def _k_expected_costs(Ak, Bk, kapk, n_imp, L_imp, L_free, Ns, Z0, Fs, rs, Ft, rt, noisy, out):
+def _k_expected_costs(Ak: NDArray, Bk: NDArray, kapk: NDArray, n_imp: int, L_imp: NDArray,
+                      L_free: NDArray, Ns: NDArray, Z0: NDArray, Fs: NDArray, rs: NDArray,
+                      Ft: NDArray, rt: NDArray, noisy: bool, out: NDArray) -> None:
     """Expected cost of each candidate horizon ``Ns[c]`` (kind 0 = impact, 1 = free) with the
     impact-phase gains ``L_imp[:, c]`` and the free-phase gains by steps remaining."""
     C = Ns.shape[0]
@@ -434,7 +445,7 @@ def _k_expected_costs(Ak, Bk, kapk, n_imp, L_imp, L_free, Ns, Z0, Fs, rs, Ft, rt
         out[c] = exp[0] + exp[1]
 
 
-def _k_expm(M, out):
+def _k_expm(M: NDArray, out: NDArray) -> None:
     """``expm(M)`` by scaling and squaring of the Taylor series (no BLAS)."""
     n = M.shape[0]
     nrm = 0.0
@@ -478,7 +489,8 @@ def _k_expm(M, out):
     out[:, :] = E
 
 
-def _k_partial_step(Ac, Bc, Wc, h, exact, Ad, Bd, Wd):
+def _k_partial_step(Ac: NDArray, Bc: NDArray, Wc: NDArray, h: float, exact: bool, Ad: NDArray,
+                    Bd: NDArray, Wd: NDArray) -> None:
     """Zero-order hold of the free phase over ``h`` (``Ad``, ``Bd``) and its stage weight
     ``Wd``: ``Wc h`` (per step) or the Van Loan integral of ``Wc`` (``exact``)."""
     n = Ac.shape[0]
@@ -514,8 +526,10 @@ def _k_partial_step(Ac, Bc, Wc, h, exact, Ad, Bd, Wd):
             Wd[j, i] = s
 
 
-def _k_horizon_forms(js, deltas, Z, S_free, Ac, Bc, Wc, exact, c2, dt, brownian, Ai, Bi, Wi,
-                     kapi, n_imp, out):
+def _k_horizon_forms(js: NDArray, deltas: NDArray, Z: NDArray, S_free: NDArray, Ac: NDArray,
+                     Bc: NDArray, Wc: NDArray, exact: bool, c2: float, dt: float,
+                     brownian: bool, Ai: NDArray, Bi: NDArray, Wi: NDArray, kapi: float,
+                     n_imp: int, out: NDArray) -> None:
     """Quadratic form ``z^T S_0 z`` of sub-grid horizons: ``js[p]`` free grid steps after a
     partial free step of ``deltas[p]`` (none when 0) after the ``n_imp`` impact steps; NaN
     where a curvature is not positive."""
@@ -555,7 +569,7 @@ def _k_horizon_forms(js, deltas, Z, S_free, Ac, Bc, Wc, exact, c2, dt, brownian,
         out[p] = acc
 
 
-def _k_forms(Z, S, Sabs, out, err):
+def _k_forms(Z: NDArray, S: NDArray, Sabs: NDArray, out: NDArray, err: NDArray) -> None:
     """``z^T S z`` and ``|z|^T Sabs |z|`` of each candidate (``Z`` ``(C, 6)``, ``S`` and
     ``Sabs`` ``(C, 6, 6)``)."""
     n = Z.shape[1]
@@ -575,26 +589,33 @@ def _k_forms(Z, S, Sabs, out, err):
 _KERNELS = ("_k_nonzeros", "_k_vec_nonzeros", "_k_step", "_k_sweep", "_k_head",
             "_k_impact_batch", "_k_sqrt_update", "_k_moments", "_k_noise_states",
             "_k_expected_costs", "_k_expm", "_k_partial_step", "_k_horizon_forms", "_k_forms")
-"""The kernels, callees before callers (each is compiled seeing its callees compiled)."""
+"""The kernels. Each is typed and compiled on its first call, when the kernels it calls are
+already numba functions in this namespace."""
 
 _compiled = False
+_compile_lock = threading.Lock()
 
 
 def _kernels() -> None:
-    """Compile the kernels with numba on first use (loaded from numba's on-disk cache when a
-    previous process compiled them); without numba they stay plain Python."""
+    """Make the kernels numba functions on first use (compiled on their first call, or loaded
+    from numba's on-disk cache when a previous process compiled them); without numba they stay
+    plain Python. ``error_model="numpy"``: a division by zero gives inf/NaN, which the callers
+    check (a curvature that is not positive), instead of raising."""
     global _compiled
     if _compiled:
         return
-    try:
-        from numba import njit
-    except ImportError:  # pragma: no cover - numba is a dependency
+    with _compile_lock:
+        if _compiled:
+            return
+        try:
+            from numba import njit
+        except ImportError:  # pragma: no cover - numba is a dependency
+            _compiled = True
+            return
+        g = globals()
+        for name in _KERNELS:
+            g[name] = njit(cache=True, nogil=True, error_model="numpy")(g[name])
         _compiled = True
-        return
-    g = globals()
-    for name in _KERNELS:
-        g[name] = njit(cache=True, nogil=True, error_model="numpy")(g[name])
-    _compiled = True
 
 
 def _c(a: NDArray, dtype: type = float) -> NDArray:
@@ -844,18 +865,6 @@ def evaluate_policy(
     return PolicyEvaluation(mean=m, cov=P, inputs=u,
                             expected_terms={k: float(exp[a]) for a, k in enumerate(keys)},
                             nominal_terms={k: float(nom[a]) for a, k in enumerate(keys)})
-
-
-def _sqrt_update(M: NDArray) -> NDArray:
-    """A square ``(..., 6, 6)`` factor ``U`` with ``U U^T = M M^T`` for ``M`` of shape
-    ``(..., 6, k)``, from the QR factorization of ``M^T``: the square-root covariance update,
-    which keeps the covariance positive semidefinite and its small directions accurate."""
-    R = np.linalg.qr(np.swapaxes(M, -1, -2), mode="r")
-    U = np.swapaxes(R, -1, -2)
-    if U.shape[-1] < N_Z:
-        pad = np.zeros((*U.shape[:-1], N_Z - U.shape[-1]))
-        U = np.concatenate([U, pad], axis=-1)
-    return U[..., :N_Z, :N_Z]
 
 
 def monte_carlo_cost(
