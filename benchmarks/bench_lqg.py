@@ -394,19 +394,21 @@ def main() -> None:
                 before_T[c] = data[c]["T"]
 
     load = os.getloadavg()
-    print(f"lqg free-time decision, medians of {args.rounds} interleaved rounds x {args.reps} "
-          f"calls; load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} on {os.cpu_count()} "
-          "cores")
-    print(f"{'cond':4s} {'path':9s} {'before':>9s} {'after':>9s} {'numpy':>9s} "
+    print(f"lqg free-time decision, medians (and minima) of {args.rounds} interleaved rounds x "
+          f"{args.reps} calls; load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} on "
+          f"{os.cpu_count()} cores")
+    print(f"{'cond':4s} {'path':12s} {'before':>9s} {'after':>9s} {'numpy':>9s} "
           f"{'per-hor.':>9s} {'numpy/after':>11s} {'per-hor./after':>14s} {'before/after':>12s}")
     ok = True
     for c in conds:
-        med = {k: statistics.median(v) * 1e3 if v else float("nan") for k, v in times[c].items()}
-        for path in ("decision", "solve"):
-            after, before = med[path], med[f"before {path}"]
-            print(f"{c:4s} {path:9s} {before:7.1f}ms {after:7.1f}ms {med['numpy']:7.1f}ms "
-                  f"{med['per-horizon']:7.1f}ms {med['numpy'] / after:10.1f}x "
-                  f"{med['per-horizon'] / after:13.1f}x {before / after:11.1f}x")
+        for stat, fn in (("median", statistics.median), ("min", min)):
+            v = {k: fn(t) * 1e3 if t else float("nan") for k, t in times[c].items()}
+            for path in ("decision", "solve"):
+                after, before = v[path], v[f"before {path}"]
+                label = path if stat == "median" else f"{path} min"
+                print(f"{c:4s} {label:12s} {before:7.1f}ms {after:7.1f}ms {v['numpy']:7.1f}ms "
+                      f"{v['per-horizon']:7.1f}ms {v['numpy'] / after:10.1f}x "
+                      f"{v['per-horizon'] / after:13.1f}x {before / after:11.1f}x")
         Tg = {k: v[0] for k, v in results[c].items()}
         Tr = {k: v[1] for k, v in results[c].items()}
         if c in before_T:

@@ -480,15 +480,28 @@ def psd_factor(W: NDArray) -> NDArray:
     A quadratic cost :math:`z^\top W z` evaluated as :math:`\|F z\|^2` does not cancel digits
     (e.g. a terminal weight of 1e15 on :math:`r - r_{des}`: the form sums terms of 1e14 to
     give ~1e-4, while :math:`F z` subtracts before it squares). Eigenvalues below 1e-14 of the
-    largest are dropped.
+    largest are dropped. Recently factored weights are remembered (a copy is returned).
     """
-    W = np.asarray(W, dtype=float)
-    lam, V = np.linalg.eigh(0.5 * (W + W.T))
-    top = float(lam.max()) if lam.size else 0.0
-    if not top > 0:
-        return np.zeros((0, W.shape[0]))
-    keep = lam > 1e-14 * top
-    return np.sqrt(lam[keep])[:, None] * V[:, keep].T
+    W = np.ascontiguousarray(W, dtype=float)
+    key = (W.shape, W.tobytes())
+    hit = _FACTORS.get(key)
+    if hit is None:
+        lam, V = np.linalg.eigh(0.5 * (W + W.T))
+        top = float(lam.max()) if lam.size else 0.0
+        if not top > 0:
+            hit = np.zeros((0, W.shape[0]))
+        else:
+            keep = lam > 1e-14 * top
+            hit = np.sqrt(lam[keep])[:, None] * V[:, keep].T
+        if len(_FACTORS) >= 256:
+            _FACTORS.clear()
+        _FACTORS[key] = hit
+    return hit.copy()
+
+
+_FACTORS: dict[tuple, NDArray] = {}
+"""Factors of the weights met recently (the grid's steps and terminal weights recur from one
+solve to the next); keyed by the bytes of the weight, so a hit is the same result."""
 
 
 def trajectory_cost_terms(steps, z: NDArray, u: NDArray,

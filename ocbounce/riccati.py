@@ -692,16 +692,14 @@ class RiccatiBreakdown(SolverFailed, ArithmeticError):
 def _pack_steps(steps: Sequence[DiscreteStep]) -> tuple[list[DiscreteStep], NDArray]:
     """The distinct steps of a step list (by identity, in order of appearance) and the kind
     index of every step."""
-    ids = [id(st) for st in steps]
-    pos = {key: j for j, key in enumerate(dict.fromkeys(ids))}
-    first = [None] * len(pos)
-    for st in steps:
-        j = pos[id(st)]
-        if first[j] is None:
-            first[j] = st
-            if all(f is not None for f in first):
-                break
-    idx = np.fromiter((pos[key] for key in ids), dtype=np.int64, count=len(ids))
+    ids = np.array([id(st) for st in steps], dtype=np.int64)
+    pos = {key: j for j, key in enumerate(dict.fromkeys(ids.tolist()))}
+    idx = np.empty(ids.size, dtype=np.int64)
+    first: list[DiscreteStep] = []
+    for key, j in pos.items():
+        sel = ids == key
+        idx[sel] = j
+        first.append(steps[int(np.argmax(sel))])
     return first, idx
 
 
