@@ -15,14 +15,15 @@ affine plant). A stage cost is :math:`[z; u]^\top W [z; u]` and the terminal cos
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Mapping
+import threading
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import casadi as ca
 import numpy as np
-import scipy.linalg as sla
 from numpy.typing import NDArray
 
 from .errors import ProblemError, UnsupportedProblem
@@ -49,6 +50,46 @@ __all__ = [
 AUGMENTED_STATE_NAMES: tuple[str, ...] = ("r", "r_dot", "f", "r_des", "r_dot_des", "1")
 N_Z = 6
 _PHASES = ("impact", "free")
+
+_BLAS_LOCK = threading.RLock()
+_BLAS_CONTROLLER: list[Any] = []  # [threadpoolctl.ThreadpoolController or None], made once
+
+
+@contextlib.contextmanager
+def one_blas_thread() -> Iterator[None]:
+    """Run the enclosed linear algebra on one BLAS thread (and restore the setting after).
+
+    The matrices here are 6x6 to 14x14: threads gain nothing on them, and on a loaded machine
+    a multi-threaded BLAS waits for its threads (a 7x7 ``expm`` measured 16 ms with two
+    threads against 11 us with one). The results are the same bits either way. Re-entrant and
+    thread-safe (one limit at a time); a no-op without ``threadpoolctl``.
+    """
+    with _BLAS_LOCK:
+        if not _BLAS_CONTROLLER:
+            try:
+                import scipy.linalg  # noqa: F401 - its BLAS must be loaded to be seen
+                from threadpoolctl import ThreadpoolController
+                _BLAS_CONTROLLER.append(ThreadpoolController())
+            except Exception:  # pragma: no cover - threadpoolctl missing or unusable
+                _BLAS_CONTROLLER.append(None)
+        ctl = _BLAS_CONTROLLER[0]
+        depth = getattr(_BLAS_STATE, "depth", 0)
+        if ctl is None or depth:
+            _BLAS_STATE.depth = depth + 1
+            try:
+                yield
+            finally:
+                _BLAS_STATE.depth = depth
+            return
+        _BLAS_STATE.depth = 1
+        try:
+            with ctl.limit(limits=1, user_api="blas"):
+                yield
+        finally:
+            _BLAS_STATE.depth = 0
+
+
+_BLAS_STATE = threading.local()
 
 
 @dataclass(frozen=True)
@@ -85,7 +126,8 @@ class LinearQuadraticModel:
 # Compiled CasADi functions p -> matrices, one per symbolic statement (plant + terms), so a new
 # cycle with new numbers only evaluates them. The values keep the expressions alive, so the
 # ids in the key cannot be reused while the entry exists.
-_CACHE: dict[tuple, tuple[ca.Function, tuple[str, ...], tuple[str, ...], object]] = {}
+_CACHE: dict[tuple, tuple[ca.Function, tuple[str, ...], tuple[str, ...], object,
+                          tuple[tuple[int, int], ...]]] = {}
 
 
 def _statement_key(problem: CycleProblem) -> tuple:
@@ -174,8 +216,10 @@ def _compile(problem: CycleProblem):
             "the signal-dependent noise is not of the form c * u (Todorov 2005); lqg supports "
             "control-multiplicative noise only.")
     outs.append(ca.jacobian(sn, s.u))
-    fn = ca.Function("lq_data", [s.p], outs)
-    entry = (fn, tuple(running_names), tuple(terminal_names), problem.cost_terms)
+    # one output vector (column-major blocks): one conversion to numpy instead of one per matrix
+    shapes = tuple((o.size1(), o.size2()) for o in outs)
+    fn = ca.Function("lq_data", [s.p], [ca.vertcat(*[ca.vec(o) for o in outs])])
+    entry = (fn, tuple(running_names), tuple(terminal_names), problem.cost_terms, shapes)
     if len(_CACHE) > 64:
         _CACHE.clear()
     _CACHE[key] = entry
@@ -189,8 +233,13 @@ def linear_quadratic(problem: CycleProblem) -> LinearQuadraticModel:
     is not linear, or a term that is not quadratic (or depends on ``t``/``T`` explicitly), is
     refused with :class:`~ocbounce.errors.UnsupportedProblem` naming it.
     """
-    fn, running_names, terminal_names, _ = _compile(problem)
-    vals = [np.array(o, dtype=float) for o in fn(problem.p)]
+    fn, running_names, terminal_names, _, shapes = _compile(problem)
+    flat = np.array(fn(problem.p), dtype=float).ravel()
+    vals = []
+    start = 0
+    for rows, cols in shapes:
+        vals.append(flat[start:start + rows * cols].reshape((rows, cols), order="F").copy())
+        start += rows * cols
     A = {"impact": vals[0], "free": vals[2]}
     B = {"impact": vals[1], "free": vals[3]}
     k = 4
@@ -218,7 +267,10 @@ def zoh(A: NDArray, B: NDArray, h: float) -> tuple[NDArray, NDArray]:
     M = np.zeros((n + m, n + m))
     M[:n, :n] = A
     M[:n, n:] = B
-    E = sla.expm(M * h)
+    from scipy.linalg import expm  # imported on first use: it costs ~0.4 s at start-up
+
+    with one_blas_thread():
+        E = expm(M * h)
     return E[:n, :n], E[:n, n:]
 
 
@@ -239,7 +291,10 @@ def integrated_cost(A: NDArray, B: NDArray, W: NDArray, h: float) -> NDArray:
     M[:k, :k] = -F.T
     M[:k, k:] = W
     M[k:, k:] = F
-    E = sla.expm(M * h)
+    from scipy.linalg import expm
+
+    with one_blas_thread():
+        E = expm(M * h)
     Wd = E[k:, k:].T @ E[:k, k:]
     return 0.5 * (Wd + Wd.T)
 
@@ -377,18 +432,24 @@ class CycleGrid:
 
 def cycle_grid(problem: CycleProblem, dt: float, *,
                cost: Literal["per_step", "exact"] = "per_step",
-               include_noise: bool = True) -> CycleGrid:
-    """Derive the linear-quadratic data of ``problem`` and discretize both phases on ``dt``."""
-    model = linear_quadratic(problem)
-    n_imp = impact_steps(problem, dt)
-    kw = dict(cost=cost, noise_scaling=problem.noise.signal_noise_scaling, dt=dt,
-              include_noise=include_noise)
-    return CycleGrid(model=model, dt=dt, n_impact=n_imp,
-                     impact=discretize(model, "impact", dt, **kw),
-                     free=discretize(model, "free", dt, **kw),
-                     cost_discretization=cost,
-                     noise_scaling=problem.noise.signal_noise_scaling,
-                     include_noise=include_noise)
+               include_noise: bool = True,
+               model: LinearQuadraticModel | None = None) -> CycleGrid:
+    """Derive the linear-quadratic data of ``problem`` and discretize both phases on ``dt``.
+
+    ``model`` is ``linear_quadratic(problem)`` when the caller has already derived it.
+    """
+    with one_blas_thread():
+        if model is None:
+            model = linear_quadratic(problem)
+        n_imp = impact_steps(problem, dt)
+        kw = dict(cost=cost, noise_scaling=problem.noise.signal_noise_scaling, dt=dt,
+                  include_noise=include_noise)
+        return CycleGrid(model=model, dt=dt, n_impact=n_imp,
+                         impact=discretize(model, "impact", dt, **kw),
+                         free=discretize(model, "free", dt, **kw),
+                         cost_discretization=cost,
+                         noise_scaling=problem.noise.signal_noise_scaling,
+                         include_noise=include_noise)
 
 
 def split_horizon(T: float, dt: float, n_impact: int) -> tuple[int, float]:
@@ -419,15 +480,28 @@ def psd_factor(W: NDArray) -> NDArray:
     A quadratic cost :math:`z^\top W z` evaluated as :math:`\|F z\|^2` does not cancel digits
     (e.g. a terminal weight of 1e15 on :math:`r - r_{des}`: the form sums terms of 1e14 to
     give ~1e-4, while :math:`F z` subtracts before it squares). Eigenvalues below 1e-14 of the
-    largest are dropped.
+    largest are dropped. Recently factored weights are remembered (a copy is returned).
     """
-    W = np.asarray(W, dtype=float)
-    lam, V = np.linalg.eigh(0.5 * (W + W.T))
-    top = float(lam.max()) if lam.size else 0.0
-    if not top > 0:
-        return np.zeros((0, W.shape[0]))
-    keep = lam > 1e-14 * top
-    return np.sqrt(lam[keep])[:, None] * V[:, keep].T
+    W = np.ascontiguousarray(W, dtype=float)
+    key = (W.shape, W.tobytes())
+    hit = _FACTORS.get(key)
+    if hit is None:
+        lam, V = np.linalg.eigh(0.5 * (W + W.T))
+        top = float(lam.max()) if lam.size else 0.0
+        if not top > 0:
+            hit = np.zeros((0, W.shape[0]))
+        else:
+            keep = lam > 1e-14 * top
+            hit = np.sqrt(lam[keep])[:, None] * V[:, keep].T
+        if len(_FACTORS) >= 256:
+            _FACTORS.clear()
+        _FACTORS[key] = hit
+    return hit.copy()
+
+
+_FACTORS: dict[tuple, NDArray] = {}
+"""Factors of the weights met recently (the grid's steps and terminal weights recur from one
+solve to the next); keyed by the bytes of the weight, so a hit is the same result."""
 
 
 def trajectory_cost_terms(steps, z: NDArray, u: NDArray,

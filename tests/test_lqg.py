@@ -21,7 +21,7 @@ from ocbounce.backends.lqg import (
     monte_carlo_cost,
     riccati_step,
 )
-from ocbounce.discretize import integrated_cost, linear_quadratic, zoh
+from ocbounce.discretize import integrated_cost, linear_quadratic, split_horizon, zoh
 from ocbounce.errors import BackendNotFound, ProblemError, UnsupportedProblem
 from ocbounce.problem import CostTerm, bound
 from ocbounce.solution import Status
@@ -378,3 +378,284 @@ def test_no_nan_or_inf_leaks_from_a_valid_problem(g, b, v, c, rv):
         assert all(np.isfinite(v) and v >= 0 for v in sol.cost_terms.values())
     else:
         assert np.isnan(sol.cost)
+
+
+# ------------------------------------------------------------------ a cost the forms cannot resolve
+
+
+def _factor(W):
+    """W = F'F from the eigendecomposition, dropping the eigenvalues that are rounding noise
+    (below 1e-12 of the largest): an implementation of its own, for the check."""
+    lam, V = np.linalg.eigh(0.5 * (W + W.T))
+    keep = lam > 1e-12 * lam.max()
+    return np.sqrt(lam[keep])[:, None] * V[:, keep].T
+
+
+def _independent_expected_cost(grid, N, delta, z0):
+    """Expected cost of the optimal policy of one horizon: its own backward recursion (numpy),
+    then the mean and a square root of the covariance propagated forward (numpy QR), every
+    weight applied through its factor (sums of non-negative terms)."""
+    steps = grid.steps(N, delta)
+    S = grid.model.terminal_total
+    gains = []
+    for st in reversed(steps):
+        S, L, _ = riccati_step(S, st)
+        gains.append(L)
+    m, U, J = np.array(z0, float), np.zeros((6, 6)), 0.0
+    for st, L in zip(steps, gains[::-1], strict=True):
+        FK = _factor(st.W) @ np.vstack([np.eye(6), -L])
+        J += float(np.sum((FK @ m) ** 2) + np.sum((FK @ U) ** 2))
+        Acl = st.A - st.B @ L
+        Eu2 = float(np.sum((L @ U) ** 2) + (L @ m).item() ** 2)
+        M = np.hstack([Acl @ U, np.sqrt(st.kappa * Eu2) * st.B])
+        U = np.linalg.qr(M.T, mode="r").T[:, :6]
+        m = Acl @ m
+    Ft = _factor(grid.model.terminal_total)
+    return J + float(np.sum((Ft @ m) ** 2) + np.sum((Ft @ U) ** 2))
+
+
+@pytest.mark.parametrize("cond", ["g7", pytest.param("g4", marks=pytest.mark.slow)])
+def test_huge_terminal_weights_choose_the_horizon_of_least_expected_cost(cond):
+    # With w_position = w_velocity = 1e15 the quadratic forms z'S z are rounding noise (terms
+    # of ~1e14 summing to ~1e-3), so the decision must come from the stable cost. Checked
+    # against an independent evaluation (own recursion, own forward pass) of 16 grid horizons
+    # across the range and the neighbours of the choice: the chosen horizon costs least.
+    # Tolerances: the recursion itself subtracts matrices of 1e15 to form gains of ~1e2, so
+    # two implementations of it give policies whose costs differ by a smooth offset (measured
+    # 9e-6 of the cost at g7, 4e-5 at g4: hence 1e-4 for the agreement of the two costs);
+    # that offset moves by < 3e-7 of the cost from one horizon to the next while the costs of
+    # the neighbours of the minimum differ by > 8e-5, so the ordering needs no tolerance, and
+    # the refinement (2.5e-6 below the best grid cost at g7) is checked to 1e-6.
+    from ocbounce.backends.common import grid_horizons
+    from ocbounce.riccati import backward_sweep, horizon_costs
+
+    p = R.build(cond, w_position=1e15, w_velocity=1e15)
+    be = LQGBackend()
+    sol = be.solve(p, refine=False)
+    assert sol.success, sol.message
+    grid = be.grid(p)
+    lo, hi = p.admissible_impact_times()
+    Ns = grid_horizons(p, grid.dt, grid.n_impact, lo, hi)
+    # the premise: the rounding bounds of the forms leave the minimum undecided
+    S_free, L_free = backward_sweep(grid.free, grid.model.terminal_total,
+                                    Ns[-1] - grid.n_impact + 1)
+    scan = horizon_costs(grid.impact, grid.free, grid.n_impact, S_free, L_free, Ns,
+                         be.initial_state(p, Ns * grid.dt), grid.model.terminal_total)
+    assert scan.evaluated.sum() > 1
+    k = int(np.flatnonzero(Ns * grid.dt == sol.impact_time)[0])
+    assert np.argmin(scan.form) != k  # the forms alone would choose another horizon
+    sample = sorted(set(range(0, len(Ns), len(Ns) // 16)) | {j for j in range(k - 2, k + 3)
+                                                   if 0 <= j < len(Ns)})
+    J = {j: _independent_expected_cost(grid, int(Ns[j]), 0.0,
+                                       be.initial_state(p, Ns[j] * grid.dt)[0])
+         for j in sample}
+    assert J[k] == pytest.approx(sol.cost, rel=1e-4)
+    assert J[k] <= min(J[j] for j in sample if j != k)
+    # the refined impact time does not lose against the best grid horizon on that cost
+    ref = be.solve(p)
+    assert ref.cost <= sol.cost
+    N, delta = split_horizon(ref.impact_time, grid.dt, grid.n_impact)
+    J_ref = _independent_expected_cost(grid, N, delta, be.initial_state(p, ref.impact_time)[0])
+    assert J_ref == pytest.approx(ref.cost, rel=1e-4)
+    assert J_ref <= J[k] * (1 + 1e-6)
+
+
+# ------------------------------------------------------------------ the compiled kernels
+
+
+@pytest.fixture(scope="module")
+def grid_g7():
+    p = R.build("g7")
+    return p, LQGBackend().grid(p)
+
+
+def test_compiled_sweep_and_impact_phase_equal_the_numpy_recursion(grid_g7):
+    # The same arithmetic in another order: relative 1e-13 on S and L (the recursion is
+    # contractive; measured 1e-15), checked on every step.
+    from ocbounce.riccati import backward_sweep, impact_phase
+
+    p, grid = grid_g7
+    S, L = backward_sweep(grid.free, grid.model.terminal_total, 300)
+    S_np = grid.model.terminal_total
+    for j in range(300):
+        S_np, L_np, _ = riccati_step(S_np, grid.free)
+        np.testing.assert_allclose(S[j + 1], S_np, rtol=1e-13, atol=1e-13 * np.abs(S_np).max())
+        np.testing.assert_allclose(L[j], L_np, rtol=1e-13, atol=1e-13 * np.abs(L_np).max())
+    S0, L_imp = impact_phase(S[[10, 200, 300]], grid.impact, grid.n_impact)
+    batch = S[[10, 200, 300]]
+    for i in range(grid.n_impact - 1, -1, -1):
+        batch, Lb, _ = riccati_step(batch, grid.impact)
+        np.testing.assert_allclose(L_imp[i], Lb[:, 0], rtol=1e-13,
+                                   atol=1e-13 * np.abs(Lb).max())
+    np.testing.assert_allclose(S0, batch, rtol=1e-13, atol=1e-13 * np.abs(batch).max())
+
+
+@pytest.mark.parametrize("cost", ["per_step", "exact"])
+def test_partial_step_kernel_equals_the_discretization(cost):
+    # The refinement discretizes its partial step by a Taylor series (no BLAS); the grid uses
+    # scipy's expm. Both are accurate to a few ulps of these well-scaled matrices (1e-14).
+    from ocbounce.riccati import _k_partial_step, _kernels
+
+    _kernels()
+    p = R.build("g4")
+    grid = LQGBackend().grid(p, LQGOptions(cost_discretization=cost))
+    m = grid.model
+    for h in (1e-7, 3.3e-4, 0.0019999):
+        st = grid.partial(h)
+        Ad, Bd, Wd = np.empty((6, 6)), np.empty(6), np.empty((7, 7))
+        _k_partial_step(m.A["free"], np.ascontiguousarray(m.B["free"][:, 0]), m.running_total,
+                        h, cost == "exact", Ad, Bd, Wd)
+        np.testing.assert_allclose(Ad, st.A, rtol=1e-14, atol=1e-14)
+        np.testing.assert_allclose(Bd, st.B[:, 0], rtol=1e-14, atol=1e-14 * np.abs(st.B).max())
+        np.testing.assert_allclose(Wd, st.W, rtol=1e-13, atol=1e-14 * np.abs(st.W).max())
+
+
+@pytest.mark.parametrize("cost", ["per_step", "exact"])
+def test_subgrid_forms_equal_a_separate_recursion_with_the_partial_step(cost):
+    # The forms cancel digits, so they agree to their rounding bound (256 eps |z|'|S||z|,
+    # see riccati.FORM_ERROR_FACTOR) rather than to a fixed relative tolerance.
+    from ocbounce.riccati import (
+        FORM_ERROR_FACTOR,
+        PartialStepModel,
+        backward_sweep,
+        horizon_forms,
+    )
+
+    p = R.build("g4")
+    be = LQGBackend()
+    grid = be.grid(p, LQGOptions(cost_discretization=cost))
+    m = grid.model
+    S_free, _ = backward_sweep(grid.free, m.terminal_total, 1000)
+    partial = PartialStepModel(A=m.A["free"], B=m.B["free"][:, 0], W=m.running_total,
+                               exact=cost == "exact", c2=m.signal_noise_gain ** 2,
+                               dt=grid.dt, brownian=False)
+    Ts = np.array([1.7, 1.7000004, 1.80123, 1.8199999, 1.9])
+    js, ds = zip(*(split_horizon(T, grid.dt, grid.n_impact) for T in Ts), strict=True)
+    js = np.array(js) - grid.n_impact
+    Z = be.initial_state(p, Ts)
+    forms = horizon_forms(js, np.array(ds), Z, S_free, partial, grid.impact, grid.n_impact)
+    for T, z, f in zip(Ts, Z, forms, strict=True):
+        S, _, _ = separate_recursion(grid, *split_horizon(T, grid.dt, grid.n_impact))
+        bound = FORM_ERROR_FACTOR * np.finfo(float).eps * np.abs(z) @ np.abs(S) @ np.abs(z)
+        assert abs(f - z @ S @ z) <= 2 * bound
+
+
+def test_plain_python_kernels_equal_the_compiled_ones(grid_g7):
+    # Without numba the kernels run as Python; that code path must give the same numbers.
+    from ocbounce import riccati as rc
+
+    rc._kernels()
+    p, grid = grid_g7
+    st = grid.free
+    args = (np.ascontiguousarray(st.A), np.ascontiguousarray(st.B[:, 0]), st.W, st.kappa,
+            grid.model.terminal_total, 20)
+    S1, L1, S2, L2 = (np.empty((21, 6, 6)), np.empty((20, 6)), np.empty((21, 6, 6)),
+                      np.empty((20, 6)))
+    assert rc._k_sweep(*args, S1, L1) == -1
+    assert rc._k_sweep.py_func(*args, S2, L2) == -1
+    np.testing.assert_array_equal(S1, S2)
+    np.testing.assert_array_equal(L1, L2)
+    steps = grid.steps(30)
+    gains = np.tile(L1[-1], (30, 1, 1))
+    z0 = LQGBackend.initial_state(p, 0.06)[0]
+    ev = rc.evaluate_policy(steps, gains, z0, grid.model.terminal)
+    kinds, idx = rc._pack_steps(steps)
+    Ak, Bk, _, kap = rc._step_arrays(kinds)
+    names = list(steps[0].W_terms)
+    Fs, rs = rc._factors([[s.W_terms[k] for s in kinds] for k in names], 7)
+    w66 = np.array([[s.W_terms[k][6, 6] for s in kinds] for k in names])
+    Ft, rt = rc._factors([[grid.model.terminal[k]] for k in grid.model.terminal], 6)
+    m, P = np.empty((31, 6)), np.empty((31, 6, 6))
+    exp, nom = np.empty(len(names) + 2), np.empty(len(names) + 2)
+    rc._k_moments.py_func(Ak, Bk, kap, idx, gains[:, 0], z0, np.zeros(30), Fs, rs, w66,
+                          Ft[:, 0], rt[:, 0], True, rc._k_noise_states(Ak, Bk), True, m, P,
+                          exp, nom)
+    np.testing.assert_array_equal(m, ev.mean)
+    np.testing.assert_array_equal(P, ev.cov)
+    assert list(exp) == list(ev.expected_terms.values())
+
+
+def _independent_refinement(p, cost):
+    """T* refined by plain numpy and scipy: the grid minimum of the forms (numpy recursion),
+    scipy's bounded Brent on the form of the sub-grid horizon (partial step from scipy's expm),
+    then the least-squares cubic on 9 points over +- 30 us (numpy.polyfit)."""
+    from scipy.optimize import minimize_scalar
+
+    from ocbounce.backends.common import grid_horizons
+
+    be = LQGBackend()
+    grid = be.grid(p, LQGOptions(cost_discretization=cost))
+    dt, n_imp = grid.dt, grid.n_impact
+    lo, hi = p.admissible_impact_times()
+    Ns = grid_horizons(p, dt, n_imp, lo, hi)
+    S_free = [grid.model.terminal_total]
+    for _ in range(Ns[-1] - n_imp):
+        S_free.append(riccati_step(S_free[-1], grid.free)[0])
+    S = np.array(S_free)[Ns - n_imp]
+    for _ in range(n_imp):
+        S = riccati_step(S, grid.impact)[0]
+    Z = be.initial_state(p, Ns * dt)
+    k = int(np.argmin(np.einsum("ni,nij,nj->n", Z, S, Z)))
+
+    def q(T):
+        N, delta = split_horizon(T, dt, n_imp)
+        S = S_free[N - n_imp]
+        if delta > 0:
+            S = riccati_step(S, grid.partial(delta))[0]
+        for _ in range(n_imp):
+            S = riccati_step(S, grid.impact)[0]
+        z = be.initial_state(p, T)[0]
+        return float(z @ S @ z)
+
+    Tk = Ns[k] * dt
+    x = minimize_scalar(q, bounds=(Tk - dt, Tk + dt), method="bounded",
+                        options={"xatol": 1e-7}).x
+    lo_p, hi_p = (Tk - dt, Tk) if x < Tk else (Tk, Tk + dt)
+    s = np.linspace(-1, 1, 9)
+    for _ in range(2):
+        c = min(max(x, lo_p + 3e-5), hi_p - 3e-5)
+        f = np.array([q(t) for t in c + 3e-5 * s])
+        coef = np.polyfit(s, f - f[4], 3)
+        r = np.roots(np.polyder(coef))
+        r = r[np.isreal(r)].real
+        r = r[np.polyval(np.polyder(coef, 2), r) > 0]
+        x = c + 3e-5 * r[np.argmin(abs(r))]
+    return Tk, x
+
+
+@pytest.mark.parametrize("cond, cost", [("g7", "per_step"), ("g3", "exact")])
+def test_refined_impact_time_is_reproduced_by_an_independent_refinement(cond, cost):
+    # The cost is flat to its rounding noise (4e-14 relative) over ~1e-8 s about its minimum,
+    # so a bare Brent search answers differently in another implementation; the cubic fit of
+    # the refinement makes T* a property of the mathematics: 1e-9 s, measured 2e-13 s.
+    p = R.build(cond)
+    sol = ocbounce.solve(p, "lqg", cost_discretization=cost)
+    Tk, x = _independent_refinement(p, cost)
+    assert sol.grid_impact_time == Tk
+    assert sol.refined and abs(sol.impact_time - x) <= 1e-9
+
+
+def test_the_cubic_polish_finds_the_minimum_on_one_side_of_a_kink():
+    from ocbounce.backends.lqg import POLISH_HALF_WIDTH, _cubic_minimum, _polish
+
+    s = np.linspace(-1, 1, 9)
+    # an exact cubic with its local minimum at s = 0.3: recovered to rounding
+    g = 3 * (s - 0.3) ** 2 + 0.7 * (s - 0.3) ** 3
+    assert _cubic_minimum(s, g) == pytest.approx(0.3, abs=1e-12)
+    assert _cubic_minimum(s, -(s ** 2)) is None  # a maximum has no local minimum
+
+    # a kinked cost: smooth with its minimum at 1.0004 on [1.0, 1.002], another branch left of
+    # the kink at 1.0; the polish must fit on the right branch only
+    def cost(T):
+        T = np.asarray(T, float)
+        return np.where(T >= 1.0, (T - 1.0004) ** 2 + (T - 1.0004) ** 3,
+                        5.0 * (T - 1.0) ** 2 + 1.6e-7)
+
+    x = _polish(cost, 1.0004 + 3e-8, 0.998, 1.002, 1.0)
+    assert x == pytest.approx(1.0004, abs=1e-12)
+    # a point just left of the kink stays on the left branch, whose minimum is the kink
+    x = _polish(cost, 1.0 - 2e-6, 0.998, 1.002, 1.0)
+    assert x <= 1.0 and 1.0 - x <= 1e-9
+    # a start far from the fitted minimum (Brent stops within 1e-7 s of it) is returned as is
+    assert _polish(cost, 0.9995, 0.998, 1.002, 1.0) == 0.9995
+    assert 4 * POLISH_HALF_WIDTH < 1.0 - 0.9995
