@@ -9,7 +9,10 @@ is folded into the linear term:
     \min_v \tfrac12 v^\top P v + q^\top v + \text{const}\quad
     \text{s.t.}\quad l \le A v \le u,
 
-assembled directly in ``scipy.sparse`` CSC form (no modeling layer in the hot path).
+assembled directly in ``scipy.sparse`` CSC form (no modeling layer in the hot path). ``q``, the
+constant and the right-hand side of the dynamics rows are linear in ``c = [r_des, r_dot_des,
+1]`` (:attr:`CycleQP.q_map`, :attr:`CycleQP.dyn_map`), so a new target or initial state is a new
+``q``/``l``/``u`` of the same matrices: :class:`CycleQPSolver` re-solves the same OSQP problem.
 
 **What the backend adds to lqg.** Constraints Riccati cannot handle: any constraint of the
 statement that is affine in the racket state and input (bounds on the force, input or racket
@@ -17,28 +20,45 @@ position, and the hybrid no-early-contact constraint :math:`r(t) \le b(t) - marg
 impact, whose right-hand side moves with the ball of Eq 1).
 
 **Free time.** A search over the grid horizons of the admissible range (the ball's descending
-branch, as in ``lqg``), each QP warm-started from its nearest solved neighbour. The default,
-``search="bound"``, is a branch and bound that is exact over the grid: the unconstrained optimum
-of a horizon (one Riccati sweep gives it for every horizon, on a stable cost) is a lower bound
-of its constrained QP, so the horizons are solved in increasing order of that bound until the
-next bound is not below the best QP cost found — every horizon left out provably costs more.
-Without constraints the bound is the QP's own optimum and one to three QPs are solved.
-``"coarse_to_fine"`` (every ``stride``-th horizon, then around the best one) and
-``"exhaustive"`` (every horizon) are kept for comparison; they are not certified.
+branch, as in ``lqg``). The default, ``search="bound"``, is a branch and bound that is exact
+over the grid. Every horizon has two kinds of lower bounds of its constrained QP:
+
+* the unconstrained optimum (one Riccati sweep gives it for every horizon, on a stable cost);
+* the Lagrangian dual bound :math:`g_N(y) = \min_{v:\,\text{dynamics}} f_N(v) +
+  y^+{}^\top(Cv - u) + y^-{}^\top(l - Cv) \le QP(N)` for *any* multipliers ``y`` (weak
+  duality). Once a QP is solved, its constraint multipliers are carried to every other horizon
+  (at the same grid times, and at the same times before the impact) and :math:`g_N` is
+  computed for all of them at once by an affine Riccati recursion (the quadratic part is the
+  unconstrained sweep's) and a forward pass that sums the non-negative stage costs, so nothing
+  cancels (:class:`LagrangianBounds`). At the QP's own horizon the bound is its optimum
+  (strong duality), and nearby it stays tight.
+
+The horizons are solved in increasing order of their best bound until the next bound is not
+below the best QP cost found: every horizon left out provably costs more. Without constraints
+the first bound is the QP's own optimum and one to three QPs are solved. With the clearance "5
+cm until 0.1 s before the impact" (``no_early_contact(sym, margin=0.05, end=0.1)``) the
+unconstrained bounds rule out no horizon (the clearance multiplies the cost ~150-fold), while
+the dual bounds of the first QP rule out all but a handful. ``"coarse_to_fine"`` (every
+``stride``-th horizon, then around the best one) and ``"exhaustive"`` (every horizon) are kept
+for comparison; they are not certified.
+
+**QP solvers.** ``qp_solver="auto"`` (default) solves each QP with OSQP and hands a QP on which
+OSQP has not converged after ``switch_iter`` iterations to the interior-point solver Clarabel
+(and every later QP of the same search); ``"osqp"`` and ``"clarabel"`` force one. An active
+clearance is hard for ADMM (26,000-31,000 OSQP iterations per QP at g1 and g4, seconds each)
+and easy for an interior-point method (11-14 iterations, tens of ms); unconstrained and mildly
+constrained QPs take 50-600 OSQP iterations, and OSQP warm-starts. ``python
+benchmarks/bench_osqp.py`` prints the times and the agreement of the two solvers.
 
 **Settings, measured.** With costs ~1e-4 to 1e-6, OSQP's default tolerances (1e-3) stop far
-from the optimum; the defaults here are ``eps_abs = eps_rel = 1e-10`` with the objective scaled
-so that the largest entry of ``P`` is 1, which on the paper's cycles converges in ~50-80 ADMM
-iterations to ~1e-12 relative cost of the Riccati solution. Polishing is off by default: on this
-problem it was measured to *degrade* the trajectory (racket states off by ~2e-5 m after polishing
-a 1e-8 solution, against ~1e-9 without). With an active no-early-contact clearance (5 cm
-until 0.1 s before the impact) a QP needed ~90,000 iterations at g1 and g4 with OSQP's own rho
-adaptation and 26,000-31,000 with rho re-estimated every 25 iterations (``adaptive_rho_interval
-= 25``, the default here), with the same answer (states within 5e-7 of a 1e-12 solve);
-unconstrained and mildly constrained QPs take the same 50-600 iterations either way. A whole
-free-time search under that clearance is not faster (230 s at g4, 310 s at g1, against 224 s
-and 313 s; its warm-started QPs at other horizons do not gain), but it ended ``optimal`` at g4
-where OSQP's own adaptation ended ``inaccurate``.
+from the optimum; the defaults here are ``eps_abs = eps_rel = 1e-10`` (Clarabel: the same gap
+and feasibility tolerances) with the objective scaled so that the largest entry of ``P`` is 1,
+which on the paper's cycles converges in ~50-80 ADMM iterations to ~1e-12 relative cost of the
+Riccati solution. Polishing is off by default: on this problem it was measured to *degrade*
+the trajectory (racket states off by ~2e-5 m after polishing a 1e-8 solution, against ~1e-9
+without). rho is re-estimated every 25 iterations (``adaptive_rho_interval = 25``): with an
+active clearance a QP needed ~90,000 iterations with OSQP's own rho adaptation and
+26,000-31,000 with this one, with the same answer.
 
 **MPC.** :class:`ShrinkingHorizonMPC` is a closed-loop controller for the simulation: the
 horizon shrinks to the planned impact and the QP is re-solved every ``resolve_every`` steps
@@ -59,14 +79,17 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
+from .. import _validate as V
 from ..discretize import (
+    N_Z,
     CycleGrid,
     DiscreteStep,
     augmented_initial_state,
     cycle_grid,
+    psd_factor,
     trajectory_cost_terms,
 )
-from ..errors import ProblemError
+from ..errors import BackendUnavailable, ProblemError, UnsupportedProblem
 from ..problem import CycleProblem
 from ..riccati import RiccatiBreakdown, backward_sweep, horizon_costs
 from ..solution import CheckTolerances, CycleSolution, Status
@@ -81,8 +104,13 @@ from .common import (
     option_mapping,
 )
 
-__all__ = ["OSQPOptions", "OSQPBackend", "CycleQP", "build_cycle_qp", "ShrinkingHorizonMPC",
-           "osqp_status"]
+__all__ = ["OSQPOptions", "OSQPBackend", "CycleQP", "build_cycle_qp", "CycleQPSolver",
+           "CycleQPResult", "LagrangianBounds", "ShrinkingHorizonMPC", "osqp_status",
+           "clarabel_status"]
+
+BOUND_RTOL = 1e-9
+"""A horizon is ruled out when its lower bound is at least ``best * (1 - BOUND_RTOL)``: the
+slack covers the rounding of the bounds (relative ~1e-15) and of the QP costs compared."""
 
 
 @dataclass(frozen=True)
@@ -99,16 +127,28 @@ class OSQPOptions:
         Solve for this fixed impact time (rounded to the grid) instead of searching.
     search
         ``"bound"`` (default): branch and bound over the grid horizons with the unconstrained
-        Riccati optimum as the bound (exact over the grid, see the module docstring);
-        ``"coarse_to_fine"``: every ``max(stride, n/20)``-th of the ``n`` grid horizons, then
-        around the best one with strides shrinking fivefold (~40-60 QPs, not certified);
-        ``"exhaustive"``: every horizon.
+        Riccati optimum and the Lagrangian dual bounds as lower bounds (exact over the grid,
+        see the module docstring); ``"coarse_to_fine"``: every ``max(stride, n/20)``-th of the
+        ``n`` grid horizons, then around the best one with strides shrinking fivefold (~40-60
+        QPs, not certified); ``"exhaustive"``: every horizon.
     stride
         Smallest coarse stride (grid steps).
     eps_abs, eps_rel, max_iter, polishing
-        OSQP settings (see the module docstring for why these defaults).
+        OSQP settings (see the module docstring for why these defaults). ``eps_abs`` and
+        ``eps_rel`` are also Clarabel's absolute and relative gap tolerances (``eps_abs`` its
+        feasibility tolerance); Clarabel's iteration limit is ``min(max_iter, 500)``.
+    qp_solver
+        ``"auto"`` (default): OSQP, and Clarabel for a QP on which OSQP has not converged
+        after ``switch_iter`` iterations and for every later QP of the search; ``"osqp"``;
+        ``"clarabel"`` (interior point, no warm start).
+    switch_iter
+        See ``qp_solver``. With ``max_iter <= switch_iter`` OSQP's own limit applies and a QP
+        that reaches it ends ``MAX_ITER``.
+    dual_bounds
+        Use the Lagrangian dual bounds in ``search="bound"`` (False: the unconstrained bounds
+        only, as a comparison).
     objective_scale
-        Factor on ``P`` and ``q`` inside OSQP; default: ``1 / max|P|``.
+        Factor on ``P`` and ``q`` inside the QP solver; default: ``1 / max|P|``.
     ignore_noise
         Solve the deterministic problem although the statement has signal-dependent noise.
     mpc_resolve_every
@@ -129,6 +169,9 @@ class OSQPOptions:
     eps_rel: float = 1e-10
     max_iter: int = 100000
     polishing: bool = False
+    qp_solver: Literal["auto", "osqp", "clarabel"] = "auto"
+    switch_iter: int = 2000
+    dual_bounds: bool = True
     objective_scale: float | None = None
     ignore_noise: bool = False
     mpc_resolve_every: int = 10
@@ -145,6 +188,9 @@ class OSQPOptions:
         option_float("eps_rel", self.eps_rel, positive=True, maximum=1.0)
         option_int("max_iter", self.max_iter, minimum=1)
         option_bool("polishing", self.polishing)
+        option_choice("qp_solver", self.qp_solver, ("auto", "osqp", "clarabel"))
+        option_int("switch_iter", self.switch_iter, minimum=1)
+        option_bool("dual_bounds", self.dual_bounds)
         option_float("objective_scale", self.objective_scale, positive=True, allow_none=True)
         option_bool("ignore_noise", self.ignore_noise)
         option_int("mpc_resolve_every", self.mpc_resolve_every, minimum=1)
@@ -165,6 +211,9 @@ OSQP_SETTINGS = frozenset({
     "warm_starting", "eps_abs", "eps_rel", "max_iter", "polishing", "time_limit", "verbose"})
 """The OSQP 1.x settings ``settings`` may name."""
 
+CLARABEL_MAX_ITER = 500
+"""Clarabel's iteration limit is ``min(max_iter, CLARABEL_MAX_ITER)`` (it needs 10-30)."""
+
 
 def osqp_status(status_val: int, status: str) -> Status:
     """OSQP's status mapped to the package's vocabulary."""
@@ -183,6 +232,23 @@ def osqp_status(status_val: int, status: str) -> Status:
         return table.get(S(status_val), Status.FAILED)
     except ValueError:
         return Status.FAILED
+
+
+_CLARABEL_STATUS = {
+    "Solved": Status.OPTIMAL,
+    "AlmostSolved": Status.INACCURATE,
+    "PrimalInfeasible": Status.INFEASIBLE,
+    "AlmostPrimalInfeasible": Status.INFEASIBLE,
+    "MaxIterations": Status.MAX_ITER,
+    "MaxTime": Status.TIME_LIMIT,
+}
+
+
+def clarabel_status(status: Any) -> Status:
+    """Clarabel's status (its name, e.g. ``"Solved"``) in the package's vocabulary; a dual
+    infeasibility (impossible for this bounded-below cost), a numerical error or a lack of
+    progress is ``FAILED``."""
+    return _CLARABEL_STATUS.get(str(status).split(".")[-1], Status.FAILED)
 
 
 # --------------------------------------------------------------------------------------------
@@ -209,6 +275,14 @@ class CycleQP:
         ``"mpc"`` for the state-fixing rows of the MPC mode).
     steps
         The horizon's discrete steps.
+    terminal
+        6x6 weight of each terminal cost term.
+    q_map, const_map, dyn_map
+        The data that depend on ``c``: ``q = q_map @ c`` (``(n_v, 3)``), ``const = c' const_map
+        c`` and the right-hand side of the dynamics rows ``dyn_map @ c`` (``(3N, 3)``).
+    nodes
+        For each path or terminal constraint with rows, the grid indices ``k`` of its rows
+        (the row constrains ``x_k``, and ``u_k`` for ``k < N``).
     """
 
     P: sp.csc_matrix
@@ -222,6 +296,10 @@ class CycleQP:
     rows: dict[str, tuple[int, int]]
     steps: list[DiscreteStep]
     terminal: Mapping[str, NDArray] = field(default_factory=dict)
+    q_map: sp.csc_matrix | None = None
+    const_map: NDArray | None = None
+    dyn_map: NDArray | None = None
+    nodes: dict[str, NDArray] = field(default_factory=dict)
 
     @property
     def n_x(self) -> int:
@@ -239,10 +317,16 @@ class CycleQP:
 
 _XU = [0, 1, 2, 6]
 _C = [3, 4, 5]
+_CFUN_CACHE: dict[tuple, tuple[list, object]] = {}
 
 
-def _constraint_functions(problem: CycleProblem):
-    """Affine coefficients of each constraint: ``expr = a(t) . [x; u] + e0(t)``."""
+def _constraint_functions(problem: CycleProblem) -> list:
+    """Affine coefficients of each constraint: ``expr = a(t) . [x; u] + e0(t)``, compiled once
+    per statement (the cache keeps the expressions alive, so the ids in its key stay valid)."""
+    key = (id(problem.symbols), tuple(id(c) for c in problem.constraints))
+    hit = _CFUN_CACHE.get(key)
+    if hit is not None:
+        return hit[0]
     s = problem.symbols
     xu = ca.vertcat(s.x, s.u)
     out = []
@@ -253,11 +337,65 @@ def _constraint_functions(problem: CycleProblem):
             raise _NotAffine(c.name)
         e0 = ca.substitute(e, xu, ca.DM.zeros(4))
         out.append((c, ca.Function(f"aff_{c.name}", [s.t, s.T, s.target, s.p], [J, e0])))
+    if len(_CFUN_CACHE) > 64:
+        _CFUN_CACHE.clear()
+    _CFUN_CACHE[key] = (out, (problem.symbols, problem.constraints))
     return out
 
 
 class _NotAffine(Exception):
     pass
+
+
+def _affine_rows(fn: ca.Function, t: NDArray, T: NDArray, target: NDArray, p: NDArray
+                 ) -> tuple[NDArray, NDArray]:
+    """Coefficients ``(n, 4)`` on ``[x; u]`` and offsets ``(n,)`` of a constraint at the times
+    ``t`` of horizons ending at ``T`` with targets ``target`` (``(2, n)``), in one call."""
+    n = t.size
+    if n == 0:
+        return np.zeros((0, 4)), np.zeros(0)
+    F = fn.map(n) if n > 1 else fn
+    Jm, e0m = F(t.reshape(1, n), np.broadcast_to(T, (n,)).reshape(1, n),
+                np.asarray(target, float).reshape(2, n), np.repeat(p[:, None], n, 1))
+    return np.array(Jm, float).reshape(n, 4), np.array(e0m, float).ravel()
+
+
+def _path_nodes(problem: CycleProblem, con: Any, N: int, dt: float) -> NDArray:
+    """Grid indices of a path constraint's window ``[start, T - end]`` in a horizon of ``N``
+    steps, the impact instant ``x_N`` included when it lies in the window."""
+    start = problem.constraint_start(con)
+    t_all = dt * np.arange(N + 1)
+    return np.flatnonzero((t_all >= start - 1e-12) & (t_all <= N * dt - con.end + 1e-12))
+
+
+def _constraint_rows(problem: CycleProblem, con: Any, fn: ca.Function, N: int, dt: float,
+                     c: NDArray, p: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+    """Grid indices, coefficients ``(n, 4)`` and offsets of a constraint's rows in a horizon."""
+    T = N * dt
+    if con.kind == "terminal":
+        J, e0 = _affine_rows(fn, np.array([T]), np.array([T]), c[:2, None], p)
+        if abs(J[0, 3]) > 0:
+            raise ProblemError(f"constraint {con.name!r}", "depends on u",
+                               "a terminal constraint is a function of the impact state")
+        return np.array([N]), J, e0
+    ks = _path_nodes(problem, con, N, dt)
+    Js, e0s = _affine_rows(fn, dt * ks, np.full(ks.size, T), np.repeat(c[:2, None], ks.size, 1),
+                           p)
+    if ks.size and ks[-1] == N and Js[-1, 3] != 0:
+        # u at the impact instant is u_{N-1}'s, already held at N-1
+        ks, Js, e0s = ks[:-1], Js[:-1], e0s[:-1]
+    return ks, Js, e0s
+
+
+def _step_arrays(grid: CycleGrid, N: int) -> tuple[NDArray, NDArray, NDArray]:
+    """Per-step ``W`` ``(N, 7, 7)``, ``A`` ``(N, 6, 6)`` and ``B`` ``(N, 6)`` of a horizon (the
+    impact phase, then free steps), by indexing the two discrete steps."""
+    ph = np.ones(N, dtype=int)
+    ph[: min(grid.n_impact, N)] = 0
+    W = np.stack([grid.impact.W, grid.free.W])[ph]
+    A = np.stack([grid.impact.A, grid.free.A])[ph]
+    B = np.stack([grid.impact.B[:, 0], grid.free.B[:, 0]])[ph]
+    return W, A, B
 
 
 def build_cycle_qp(problem: CycleProblem, grid: CycleGrid, n_steps: int,
@@ -283,7 +421,7 @@ def build_cycle_qp(problem: CycleProblem, grid: CycleGrid, n_steps: int,
     c = np.r_[problem.target_at(T), 1.0]
     nX = 3 * (N + 1)
     nV = nX + N
-    W = np.stack([st.W for st in steps])  # (N, 7, 7)
+    W, A_all, B_all = _step_arrays(grid, N)
     # objective: per step, the (x_t, u_t) block and its coupling to the constants
     idx = np.empty((N, 4), dtype=int)
     idx[:, :3] = 3 * np.arange(N)[:, None] + np.arange(3)
@@ -297,20 +435,27 @@ def build_cycle_qp(problem: CycleProblem, grid: CycleGrid, n_steps: int,
     rows = np.r_[rows, np.repeat(ti, 3)]
     cols = np.r_[cols, np.tile(ti, 3)]
     vals = np.r_[vals, 2.0 * Wf[:3, :3].ravel()]
-    P = sp.coo_matrix((vals, (rows, cols)), shape=(nV, nV)).tocsc()
-    P = sp.triu(P, format="csc")
-    q = np.zeros(nV)
-    np.add.at(q, idx.ravel(), 2.0 * (W[:, _XU][:, :, _C] @ c).ravel())
-    q[ti] += 2.0 * Wf[:3, 3:] @ c
-    const = float(np.einsum("i,tij,j->", c, W[:, _C][:, :, _C], c) + c @ Wf[3:, 3:] @ c)
+    keep = rows <= cols
+    P = sp.csc_matrix((vals[keep], (rows[keep], cols[keep])), shape=(nV, nV))
+    P.sum_duplicates()
+    # q = q_map @ c and const = c' const_map c
+    Wxc = 2.0 * W[:, _XU][:, :, _C]  # (N, 4, 3)
+    q_map = sp.csc_matrix(
+        (np.r_[Wxc.ravel(), 2.0 * Wf[:3, 3:].ravel()],
+         (np.r_[np.repeat(idx.ravel(), 3), np.repeat(ti, 3)],
+          np.r_[np.tile(np.arange(3), 4 * N), np.tile(np.arange(3), 3)])), shape=(nV, 3))
+    q = q_map @ c
+    n_imp = min(grid.n_impact, N)
+    const_map = (n_imp * grid.impact.W[np.ix_(_C, _C)] + (N - n_imp) * grid.free.W[np.ix_(_C, _C)]
+                 + Wf[3:, 3:])
+    const = float(c @ const_map @ c)
     # constraints: initial state, dynamics, then the statement's constraints
     Ar, Ac, Av = [np.arange(3)], [np.arange(3)], [np.ones(3)]
     lo = [problem.initial_state]
     hi = [problem.initial_state]
     blocks = {"initial": (0, 3)}
-    A_t = np.stack([st.A[:3, :3] for st in steps])
-    B_t = np.stack([st.B[:3, 0] for st in steps])
-    b_t = np.stack([st.A[:3, 3:] @ c for st in steps])
+    dyn_map = A_all[:, :3, 3:].reshape(3 * N, 3)
+    b_t = dyn_map @ c
     r0 = 3 + 3 * np.arange(N)  # first row of each step's block
     # x_{t+1}
     Ar.append((r0[:, None] + np.arange(3)).ravel())
@@ -321,43 +466,23 @@ def build_cycle_qp(problem: CycleProblem, grid: CycleGrid, n_steps: int,
     cc = (3 * np.arange(N)[:, None, None] + np.arange(3)[None, None, :]).repeat(3, axis=1)
     Ar.append(rr.ravel())
     Ac.append(cc.ravel())
-    Av.append(-A_t.ravel())
+    Av.append(-A_all[:, :3, :3].ravel())
     # -B_t u_t
     Ar.append((r0[:, None] + np.arange(3)).ravel())
     Ac.append(np.repeat(nX + np.arange(N), 3))
-    Av.append(-B_t.ravel())
-    lo.append(b_t.ravel())
-    hi.append(b_t.ravel())
+    Av.append(-B_all[:, :3].ravel())
+    lo.append(b_t)
+    hi.append(b_t)
     blocks["dynamics"] = (3, 3 + 3 * N)
     nrow = 3 + 3 * N
+    nodes: dict[str, NDArray] = {}
     if constraint_functions is None:
         constraint_functions = _constraint_functions(problem)
+    p = problem.p
     for con, fn in constraint_functions:
-        if con.kind == "terminal":
-            J, e0 = (np.array(v, float) for v in fn(T, T, c[:2], problem.p))
-            if abs(J[0, 3]) > 0:
-                raise ProblemError(f"constraint {con.name!r}", "depends on u",
-                                   "a terminal constraint is a function of the impact state")
-            ks = np.array([N])
-            Js, e0s = J.reshape(1, 4), e0.reshape(1)
-        else:
-            start = problem.constraint_start(con)
-            # every grid time of the window [start, T - end], the impact instant x_N included
-            # (the input has no value there: an input term is held at u_{N-1})
-            t_all = dt * np.arange(N + 1)
-            ks = np.flatnonzero((t_all >= start - 1e-12) & (t_all <= T - con.end + 1e-12))
-            if ks.size == 0:
-                continue
-            F = fn.map(ks.size)
-            Jm, e0m = F(t_all[ks], T, np.repeat(c[:2, None], ks.size, 1),
-                        np.repeat(problem.p[:, None], ks.size, 1))
-            Js = np.array(Jm, float).reshape(ks.size, 4)  # map concatenates horizontally
-            e0s = np.array(e0m, float).ravel()
-            if ks[-1] == N:
-                if Js[-1, 3] != 0:  # u at the impact instant is u_{N-1}'s, already held
-                    ks, Js, e0s = ks[:-1], Js[:-1], e0s[:-1]
-                if ks.size == 0:
-                    continue
+        ks, Js, e0s = _constraint_rows(problem, con, fn, N, dt, c, p)
+        if ks.size == 0:
+            continue
         n = ks.size
         rws = nrow + np.arange(n)
         for j in range(4):
@@ -370,6 +495,7 @@ def build_cycle_qp(problem: CycleProblem, grid: CycleGrid, n_steps: int,
         lo.append(con.lower - e0s)
         hi.append(con.upper - e0s)
         blocks[con.name] = (nrow, nrow + n)
+        nodes[con.name] = ks
         nrow += n
     if mpc_rows and N > 1:
         k = np.arange(1, N)
@@ -380,10 +506,11 @@ def build_cycle_qp(problem: CycleProblem, grid: CycleGrid, n_steps: int,
         hi.append(np.full(3 * (N - 1), np.inf))
         blocks["mpc"] = (nrow, nrow + 3 * (N - 1))
         nrow += 3 * (N - 1)
-    A = sp.coo_matrix((np.concatenate(Av), (np.concatenate(Ar), np.concatenate(Ac))),
-                      shape=(nrow, nV)).tocsc()
+    A = sp.csc_matrix((np.concatenate(Av), (np.concatenate(Ar), np.concatenate(Ac))),
+                      shape=(nrow, nV))
     return CycleQP(P=P, q=q, A=A, l=np.concatenate(lo), u=np.concatenate(hi), const=const,
-                   n_steps=N, c=c, rows=blocks, steps=steps, terminal=grid.model.terminal)
+                   n_steps=N, c=c, rows=blocks, steps=steps, terminal=grid.model.terminal,
+                   q_map=q_map, const_map=const_map, dyn_map=dyn_map, nodes=nodes)
 
 
 def _qp_cost(qp: CycleQP, v: NDArray) -> float:
@@ -394,7 +521,16 @@ def _qp_cost(qp: CycleQP, v: NDArray) -> float:
     return float(sum(trajectory_cost_terms(qp.steps, z, U, qp.terminal).values()))
 
 
-def _unconstrained_costs(problem: CycleProblem, grid: CycleGrid, Ns: NDArray) -> NDArray:
+@dataclass(frozen=True)
+class _Sweep:
+    """The unconstrained free-phase Riccati sweep shared by every horizon of a search."""
+
+    S_free: NDArray
+    L_free: NDArray
+
+
+def _unconstrained_costs(problem: CycleProblem, grid: CycleGrid, Ns: NDArray
+                         ) -> tuple[NDArray, _Sweep]:
     """The optimal cost of every horizon without the constraints (one Riccati sweep, on the
     stable cost of :func:`ocbounce.riccati.horizon_costs`): a lower bound of each QP."""
     S_free, L_free = backward_sweep(grid.free, grid.model.terminal_total,
@@ -404,7 +540,272 @@ def _unconstrained_costs(problem: CycleProblem, grid: CycleGrid, Ns: NDArray) ->
                        grid.model.terminal_total, evaluate_all=False)
     # where the forms were not trusted, only candidates were evaluated; the others' forms are
     # upper-bounded by their own error, so use form - error as a safe lower bound there
-    return np.where(hc.evaluated, hc.cost, hc.form - hc.form_error)
+    return np.where(hc.evaluated, hc.cost, hc.form - hc.form_error), _Sweep(S_free, L_free)
+
+
+# --------------------------------------------------------------------------------------------
+# Lagrangian dual bounds of many horizons at once
+# --------------------------------------------------------------------------------------------
+
+
+class LagrangianBounds:
+    r"""Lower bounds of the constrained QPs of many horizons from one set of multipliers.
+
+    For multipliers ``y`` of a horizon's constraint rows (OSQP's sign convention: ``y > 0`` on
+    an upper bound, ``y < 0`` on a lower bound), the Lagrangian dual function
+
+    .. math::
+        g_N(y) = \min_{v:\ \text{dynamics, } x_0} f_N(v) + \sum_i y_i^+ (a_i^\top v - u_i)
+                 + y_i^- (l_i - a_i^\top v) \;\le\; QP(N)
+
+    is a lower bound of the constrained optimum of horizon ``N`` (weak duality), with equality
+    at the multipliers of ``N``'s own solution (strong duality). The minimization is an LQ
+    problem whose stage costs gain linear terms: in the augmented state (the constant 1 carries
+    them) only the column of the 1 changes, so the quadratic part of the cost-to-go is the
+    unconstrained sweep's and its affine part obeys a linear backward recursion, batched over
+    the horizons. :math:`g_N` is then the Lagrangian of the minimizing trajectory, summed
+    forward (non-negative stage costs through their factors, plus the linear terms), so it is
+    not a difference of large quadratic forms.
+
+    Parameters
+    ----------
+    problem, grid
+        The statement and its (deterministic) grid.
+    sweep
+        The free-phase sweep of :func:`_unconstrained_costs`.
+    constraint_functions
+        The statement's compiled constraint coefficients.
+    """
+
+    def __init__(self, problem: CycleProblem, grid: CycleGrid, sweep: _Sweep,
+                 constraint_functions: list):
+        self.problem, self.grid, self.cfuns = problem, grid, constraint_functions
+        self.n_imp = grid.n_impact
+        fr = grid.free
+        self.S_free = sweep.S_free
+        self.L1 = sweep.L_free[:, 0, :5]  # (J, 5): gain on (x, c) with j + 1 steps remaining
+        self.A11, self.a, self.B5 = fr.A[:5, :5], fr.A[:5, 5], fr.B[:5, 0]
+        S11 = sweep.S_free[:-1, :5, :5]  # S_{t+1} with j steps remaining after step t
+        self.Sa = S11 @ self.a  # (J, 5)
+        self.aSa = self.Sa @ self.a  # (J,)
+        self.H = fr.W[6, 6] + np.einsum("i,jik,k->j", self.B5, S11, self.B5)
+        self.M = self.A11[None] - self.B5[None, :, None] * self.L1[:, None, :]  # (J, 5, 5)
+        self.F_imp = psd_factor(grid.impact.W)
+        self.F_free = psd_factor(fr.W)
+        self.F_term = psd_factor(grid.model.terminal_total)
+
+    def map_multipliers(self, qp: CycleQP, y: NDArray, Ns: NDArray
+                        ) -> list[tuple[NDArray, NDArray, NDArray, NDArray, NDArray]]:
+        """The events ``(batch, k, y, coefficients, constants)`` of the multipliers of ``qp``
+        carried to the horizons ``Ns``, one list per alignment of a path constraint's rows:
+        at the same grid times; at the same times before the impact; and each row by the
+        nearer end of its window (rows nearer the start at the same time, the others at the
+        same time before the impact). Any alignment gives a valid bound; when no multiplier
+        lies in the middle half of its window, the last one alone is used."""
+        dt, p = self.grid.dt, self.problem.p
+        M = qp.n_steps
+        nN = Ns.size
+        out = []
+        seen: set[bytes] = set()
+        middle = False
+        for con, _ in self.cfuns:
+            if con.kind == "terminal" or con.name not in qp.rows:
+                continue
+            a, b = qp.rows[con.name]
+            yc = np.abs(y[a:b])
+            nodes = qp.nodes[con.name]
+            if yc.size and yc.max() > 0:
+                k_act = nodes[yc > 1e-9 * yc.max()]
+                w0, w1 = nodes[0], nodes[-1]
+                middle |= bool(np.any((k_act > w0 + (w1 - w0) / 4)
+                                      & (k_act < w1 - (w1 - w0) / 4)))
+        for align in ("time", "end", "nearer") if middle else ("nearer",):
+            bs, ks, ys, Js, cst = [], [], [], [], []
+            for con, fn in self.cfuns:
+                if con.name not in qp.rows:
+                    continue
+                a, b = qp.rows[con.name]
+                yc = np.asarray(y[a:b], float)
+                if not math.isfinite(con.upper):
+                    yc = np.minimum(yc, 0.0)
+                if not math.isfinite(con.lower):
+                    yc = np.maximum(yc, 0.0)
+                big = np.abs(yc).max() if yc.size else 0.0
+                sel = np.flatnonzero(np.abs(yc) > 1e-9 * big) if big > 0 else np.zeros(0, int)
+                if sel.size == 0:
+                    continue
+                kM = qp.nodes[con.name][sel]
+                if con.kind == "terminal":
+                    kk = np.repeat(Ns[:, None], sel.size, 1)
+                else:
+                    nodes = qp.nodes[con.name]
+                    if align == "time":
+                        late = np.zeros(sel.size, dtype=bool)
+                    elif align == "end":
+                        late = np.ones(sel.size, dtype=bool)
+                    else:
+                        late = kM - nodes[0] > nodes[-1] - kM
+                    kk = kM[None, :] + np.where(late[None, :], (Ns - M)[:, None], 0)
+                bb = np.repeat(np.arange(nN)[:, None], sel.size, 1)
+                yy = np.broadcast_to(yc[sel][None, :], (nN, sel.size))
+                if con.kind != "terminal":
+                    start = self.problem.constraint_start(con)
+                    t = dt * kk
+                    inside = ((t >= start - 1e-12) & (t <= (Ns * dt)[:, None] - con.end + 1e-12)
+                              & (kk >= 0) & (kk <= Ns[:, None]))
+                else:
+                    inside = np.ones_like(kk, dtype=bool)
+                bb, kk, yy = bb[inside], kk[inside], yy[inside]
+                if bb.size == 0:
+                    continue
+                T = Ns[bb] * dt
+                J, e0 = _affine_rows(fn, dt * kk, T, self.problem.target_at(T).reshape(2, -1), p)
+                ok = ~((kk == Ns[bb]) & (J[:, 3] != 0))  # no row at N with an input term
+                bb, kk, yy, J, e0 = bb[ok], kk[ok], yy[ok], J[ok], e0[ok]
+                yp, ym = np.maximum(yy, 0.0), np.maximum(-yy, 0.0)
+                up = np.where(yp > 0, con.upper - e0, 0.0)
+                lw = np.where(ym > 0, con.lower - e0, 0.0)
+                bs.append(bb)
+                ks.append(kk)
+                ys.append(yy)
+                Js.append(J)
+                cst.append(-(yp * up) + ym * lw)
+            if bs:
+                ev = (np.concatenate(bs), np.concatenate(ks), np.concatenate(ys),
+                      np.concatenate(Js), np.concatenate(cst))
+                key = ev[0].tobytes() + ev[1].tobytes()
+                if key not in seen:  # an alignment that coincides with an earlier one
+                    seen.add(key)
+                    out.append(ev)
+        return out
+
+    def bounds(self, qp: CycleQP, y: NDArray, Ns: NDArray) -> NDArray:
+        """``max`` over the alignments of :math:`g_N(y)` for each horizon of ``Ns`` (sorted);
+        ``-inf`` where no multiplier reaches a horizon (no information)."""
+        Ns = np.asarray(Ns, dtype=int)
+        maps = self.map_multipliers(qp, y, Ns)
+        if not maps:
+            return np.full(Ns.size, -np.inf)
+        m = len(maps)
+        # one batch: entry m * b + j is horizon b under alignment j (still sorted by N)
+        ev = [np.concatenate(x) for x in zip(*[(m * bb + j, kk, yy[:, None] * J, cst)
+                                               for j, (bb, kk, yy, J, cst) in enumerate(maps)],
+                                             strict=True)]
+        g = self.dual_values(np.repeat(Ns, m), *ev)
+        reached = np.zeros(m * Ns.size, dtype=bool)
+        reached[ev[0]] = True
+        return np.where(reached, g, -np.inf).reshape(Ns.size, m).max(axis=1)
+
+    def dual_values(self, Ns: NDArray, ev_b: NDArray, ev_k: NDArray, ev_h: NDArray,
+                    ev_c: NDArray) -> NDArray:
+        r"""The dual function of each horizon ``Ns[b]`` (sorted ascending) with the linear
+        terms ``ev_h[e] . [x_k; u_k]`` at ``k = ev_k[e]`` of horizon ``ev_b[e]`` and the
+        constants ``ev_c``.
+
+        Both passes run over the free steps by steps remaining ``r`` (``k = N - r - 1``), so
+        that every horizon still in its free phase uses the same gains and matrices at the
+        same iteration; the impact phase (the first ``n_impact`` steps) is batched with per-
+        horizon matrices.
+        """
+        n_imp, dt = self.n_imp, self.grid.dt
+        nb = Ns.size
+        R_max = int(Ns.max()) - n_imp
+        Wf = self.grid.model.terminal_total
+        fr, im = self.grid.free, self.grid.impact
+        r_ev = Ns[ev_b] - ev_k - 1  # steps remaining after the event's step, -1 at k = N
+        fin = np.flatnonzero(r_ev < 0)  # rows on the impact state x_N
+        free_ev = np.flatnonzero((r_ev >= 0) & (ev_k >= n_imp))
+        order = free_ev[np.argsort(r_ev[free_ev], kind="stable")]
+        r_sorted = r_ev[order]
+        starts = np.searchsorted(Ns, np.arange(R_max) + n_imp, side="right")  # active suffix
+
+        def events(r: int) -> NDArray:
+            e0, e1 = np.searchsorted(r_sorted, [r, r + 1])
+            return order[e0:e1]
+
+        # ---- backward: affine part s = S[:5, 5], sigma = S[5, 5] of the cost-to-go, (5, nb)
+        s = np.repeat(Wf[:5, 5][:, None], nb, axis=1)
+        sig = np.full(nb, Wf[5, 5])
+        np.add.at(s[:3].T, ev_b[fin], 0.5 * ev_h[fin, :3])
+        l5 = np.zeros((R_max, nb))  # affine gain on the 1 at steps remaining r, horizon b
+        q_base, q55, n5_base = fr.W[:5, 5], fr.W[5, 5], fr.W[5, 6]
+        a = self.a
+        for r in range(R_max):
+            i0 = int(starts[r])
+            if i0 >= nb:
+                break
+            ss = s[:, i0:]
+            n5 = np.full(nb - i0, n5_base)
+            ev = events(r)
+            s_add = None
+            if ev.size:
+                np.add.at(n5, ev_b[ev] - i0, 0.5 * ev_h[ev, 3])
+                s_add = np.zeros((nb - i0, 3))
+                np.add.at(s_add, ev_b[ev] - i0, 0.5 * ev_h[ev, :3])
+            w = ss + self.Sa[r][:, None]
+            lr = (self.B5 @ w + n5) / self.H[r]
+            l5[r, i0:] = lr
+            sig[i0:] += q55 + self.aSa[r] + 2.0 * (a @ ss) - self.H[r] * lr ** 2
+            s_new = self.M[r].T @ w - self.L1[r][:, None] * n5 + q_base[:, None]
+            if s_add is not None:
+                s_new[:3] += s_add.T
+            s[:, i0:] = s_new
+        # ---- impact phase: full 6x6 steps per horizon (their quadratic part depends on N)
+        L_imp = np.zeros((max(n_imp, 1), nb, N_Z))
+        imp_ev = np.flatnonzero((ev_k < n_imp) & (r_ev >= 0))
+        if n_imp:
+            S = self.S_free[Ns - n_imp].copy()
+            S[:, :5, 5] = s.T
+            S[:, 5, :5] = s.T
+            S[:, 5, 5] = sig
+            A, B = im.A, im.B
+            for k in range(n_imp - 1, -1, -1):
+                W = np.broadcast_to(im.W, (nb, N_Z + 1, N_Z + 1)).copy()
+                ev = imp_ev[ev_k[imp_ev] == k]
+                for j, col in ((0, 0), (1, 1), (2, 2), (3, 6)):
+                    np.add.at(W[:, col, 5], ev_b[ev], 0.5 * ev_h[ev, j])
+                    np.add.at(W[:, 5, col], ev_b[ev], 0.5 * ev_h[ev, j])
+                SA = S @ A
+                SB = (S @ B)[:, :, 0]
+                H = W[:, 6, 6] + SB @ B[:, 0]
+                G = B[:, 0] @ SA + W[:, :6, 6]
+                L = G / H[:, None]
+                S = W[:, :6, :6] + np.swapaxes(SA, 1, 2) @ A - G[:, :, None] * L[:, None, :]
+                S = 0.5 * (S + np.swapaxes(S, 1, 2))
+                L_imp[k] = L
+        # ---- forward: the minimizing trajectory, its cost and the linear terms, (6, nb)
+        z = augmented_initial_state(self.problem, Ns * dt).T.copy()
+        cost = np.zeros(nb)
+        lag = np.zeros(nb)
+        Fi, Ff = self.F_imp, self.F_free
+        for k in range(n_imp):
+            u = -np.einsum("bi,ib->b", L_imp[k], z)
+            cost += np.sum((Fi[:, :6] @ z + Fi[:, 6:] * u) ** 2, axis=0)
+            ev = imp_ev[ev_k[imp_ev] == k]
+            if ev.size:
+                xu = np.vstack([z[:3], u])[:, ev_b[ev]]
+                np.add.at(lag, ev_b[ev], np.einsum("ei,ie->e", ev_h[ev], xu))
+            z = im.A @ z + im.B * u
+        A6, B6 = fr.A, fr.B
+        for r in range(R_max - 1, -1, -1):
+            i0 = int(starts[r])
+            if i0 >= nb:
+                continue
+            zz = z[:, i0:]
+            u = -(self.L1[r] @ zz[:5] + l5[r, i0:])
+            cost[i0:] += np.sum((Ff[:, :6] @ zz + Ff[:, 6:] * u) ** 2, axis=0)
+            ev = events(r)
+            if ev.size:
+                pos = ev_b[ev] - i0
+                xu = np.vstack([zz[:3, pos], u[pos]])
+                np.add.at(lag, ev_b[ev], np.einsum("ei,ie->e", ev_h[ev], xu))
+            z[:, i0:] = A6 @ zz + B6 * u
+        cost += np.sum((self.F_term @ z) ** 2, axis=0)
+        # impact-instant rows (k = N): linear terms on the final state
+        if fin.size:
+            np.add.at(lag, ev_b[fin], np.einsum("ei,ie->e", ev_h[fin, :3], z[:3, ev_b[fin]]))
+        out = cost + lag + np.bincount(ev_b, weights=ev_c, minlength=nb)
+        return np.where(np.isfinite(out), out, -np.inf)
 
 
 def _pad(v: NDArray, N_old: int, N_new: int) -> NDArray:
@@ -419,18 +820,29 @@ def _pad(v: NDArray, N_old: int, N_new: int) -> NDArray:
     return np.r_[X.ravel(), U]
 
 
+@dataclass
 class _Solved:
-    __slots__ = ("qp", "x", "y", "status", "message", "iterations", "objective", "time")
+    qp: CycleQP
+    x: NDArray
+    y: NDArray | None
+    status: Status
+    message: str
+    iterations: int
+    objective: float
+    time: float
+    solver: str = "osqp"
 
-    def __init__(self, qp, x, y, status, message, iterations, objective, time):
-        self.qp, self.x, self.y, self.status = qp, x, y, status
-        self.message, self.iterations, self.objective, self.time = message, iterations, \
-            objective, time
+
+def _clarabel_available() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("clarabel") is not None
 
 
 @register_backend
 class OSQPBackend(Backend):
-    """The cycle as a sparse QP (OSQP 1.x): constraints, free-time search, MPC."""
+    """The cycle as a sparse QP (OSQP 1.x, Clarabel for the hard ones): constraints, free-time
+    search, MPC."""
 
     name = "osqp"
     requires = ("osqp", "scipy")
@@ -439,7 +851,6 @@ class OSQPBackend(Backend):
 
     def unsupported_reason(self, problem: CycleProblem, options: Any = None) -> str | None:
         from ..discretize import linear_quadratic
-        from ..errors import UnsupportedProblem
 
         o = options if isinstance(options, OSQPOptions) else OSQPOptions()
         reason = noise_refusal(problem, o.ignore_noise, "the QP is deterministic")
@@ -453,13 +864,13 @@ class OSQPBackend(Backend):
         except _NotAffine as e:
             return (f"constraint {e.args[0]!r} is not affine in the racket state and input; "
                     "use the collocation backend for non-linear constraints")
+        if o.qp_solver == "clarabel" and not _clarabel_available():
+            return "qp_solver='clarabel' needs the clarabel package (pip install clarabel)"
         return None
 
     def controller(self, problem: CycleProblem, options: Any = None,
                    **kwargs: Any) -> OSQPController:
         """A closed-loop controller: free-time QP plan, then shrinking-horizon MPC."""
-        from ..errors import UnsupportedProblem
-
         o = make_options(OSQPOptions, options, kwargs)
         reason = self.unsupported_reason(problem, o)
         if reason:
@@ -487,12 +898,15 @@ class OSQPBackend(Backend):
         return scale, st
 
     def _solve_qp(self, qp: CycleQP, o: OSQPOptions, warm: NDArray | None = None,
-                  time_limit: float | None = None) -> _Solved:
+                  time_limit: float | None = None, max_iter: int | None = None) -> _Solved:
+        """One QP with OSQP (``max_iter`` overrides the option's limit)."""
         import osqp
 
         scale, st = self.settings(o, qp)
         if time_limit is not None:
             st["time_limit"] = max(float(time_limit), 1e-3)
+        if max_iter is not None:
+            st["max_iter"] = int(max_iter)
         t0 = _time.perf_counter()
         m = osqp.OSQP()
         m.setup(qp.P * scale, qp.q * scale, qp.A, qp.l, qp.u, **st)
@@ -505,7 +919,49 @@ class OSQPBackend(Backend):
         y = np.array(res.y, float) / scale if status.success else None
         obj = _qp_cost(qp, x) if status.success else float("nan")
         return _Solved(qp, x, y, status, f"OSQP: {res.info.status} after {res.info.iter} "
-                       "iterations", int(res.info.iter), obj, elapsed)
+                       "iterations", int(res.info.iter), obj, elapsed, "osqp")
+
+    def _solve_qp_clarabel(self, qp: CycleQP, o: OSQPOptions,
+                           time_limit: float | None = None) -> _Solved:
+        """One QP with Clarabel: ``l = u`` rows as a zero cone, finite one-sided bounds as a
+        non-negative cone; its multipliers returned in OSQP's convention."""
+        import clarabel
+
+        scale = self.settings(o, qp)[0]
+        t0 = _time.perf_counter()
+        eq = qp.l == qp.u
+        iu = np.flatnonzero(~eq & np.isfinite(qp.u))
+        il = np.flatnonzero(~eq & np.isfinite(qp.l))
+        ie = np.flatnonzero(eq)
+        Ar = qp.A.tocsr()
+        A = sp.vstack([Ar[ie], Ar[iu], -Ar[il]], format="csc")
+        b = np.r_[qp.l[ie], qp.u[iu], -qp.l[il]]
+        cones = [clarabel.ZeroConeT(ie.size)]
+        if iu.size + il.size:
+            cones.append(clarabel.NonnegativeConeT(iu.size + il.size))
+        st = clarabel.DefaultSettings()
+        st.verbose = False
+        st.tol_gap_abs, st.tol_gap_rel, st.tol_feas = o.eps_abs, o.eps_rel, o.eps_abs
+        st.max_iter = min(o.max_iter, CLARABEL_MAX_ITER)
+        if time_limit is not None:
+            st.time_limit = max(float(time_limit), 1e-3)
+        res = clarabel.DefaultSolver((qp.P * scale).tocsc(), qp.q * scale, A, b, cones,
+                                     st).solve()
+        elapsed = _time.perf_counter() - t0
+        status = clarabel_status(res.status)
+        if status.success:
+            x = np.array(res.x, float)
+            z = np.array(res.z, float) / scale
+            y = np.zeros(qp.l.size)
+            y[ie] = z[: ie.size]
+            np.add.at(y, iu, z[ie.size: ie.size + iu.size])
+            np.add.at(y, il, -z[ie.size + iu.size:])
+            obj = _qp_cost(qp, x)
+        else:
+            x, y, obj = np.full(qp.q.size, np.nan), None, float("nan")
+        return _Solved(qp, x, y, status, f"Clarabel: {str(res.status).split('.')[-1]} after "
+                       f"{res.iterations} iterations", int(res.iterations), obj, elapsed,
+                       "clarabel")
 
     def _solve(self, problem: CycleProblem, o: OSQPOptions, warm_start: Any) -> CycleSolution:
         t0 = _time.perf_counter()
@@ -523,74 +979,9 @@ class OSQPBackend(Backend):
             Ns = grid_horizons(problem, dt, n_imp, lo, hi)
         setup = _time.perf_counter() - t0
         t1 = _time.perf_counter()
-        results: dict[int, _Solved] = {}
-        cfuns = _constraint_functions(problem)  # compiled once for every horizon
-        warm_pool: dict[int, NDArray] = {}
-        if isinstance(warm_start, CycleSolution) and warm_start.backend == self.name and \
-                "qp_x" in warm_start.extras:
-            warm_pool[int(warm_start.extras["n_steps"])] = warm_start.extras["qp_x"]
-        timed_out = False
-
-        def run(N: int) -> _Solved | None:
-            nonlocal timed_out
-            N = int(N)
-            if N not in results:
-                left = deadline - _time.perf_counter()
-                if left <= 0:
-                    timed_out = True
-                    return None
-                qp = build_cycle_qp(problem, grid, N, constraint_functions=cfuns)
-                near = min(warm_pool, key=lambda M: abs(M - N)) if warm_pool else None
-                w = _pad(warm_pool[near], near, N) if near is not None else None
-                r = self._solve_qp(qp, o, w, time_limit=left)
-                results[N] = r
-                if r.status is Status.TIME_LIMIT:
-                    timed_out = True
-                if r.status.success:
-                    warm_pool[N] = r.x
-            return results[N]
-
-        search, certified, bound_curve = o.search, False, None
-        if search == "bound" and len(Ns) > 1:
-            try:
-                bound_curve = _unconstrained_costs(problem, grid, Ns)
-            except RiccatiBreakdown:
-                search = "coarse_to_fine"  # no bound: the heuristic search, not certified
-        if len(Ns) == 1 or search == "exhaustive":
-            for N in Ns:
-                if run(N) is None:
-                    break
-            certified = not timed_out
-        elif search == "bound":
-            # branch and bound: QP(N) >= LB(N); solve in increasing LB until LB >= best
-            order = np.argsort(bound_curve, kind="stable")
-            best = np.inf
-            for i in order:
-                if bound_curve[i] >= best * (1 - 1e-9) - 1e-300:
-                    certified = True
-                    break
-                r = run(Ns[i])
-                if r is None:
-                    break
-                if r.status.success:
-                    best = min(best, r.objective)
-            else:
-                certified = not timed_out
-        else:
-            # coarse to fine, see OSQPOptions.search
-            lo_N, hi_N = int(Ns[0]), int(Ns[-1])
-            step = max(o.stride, int(math.ceil((hi_N - lo_N) / 20)))
-            for N in list(range(lo_N, hi_N + 1, step)) + [hi_N]:
-                run(N)
-            while not timed_out:
-                best_N = min((r.objective if r.status.success else np.inf, N)
-                             for N, r in results.items())[1]
-                if step == 1:
-                    break
-                window, step = step, max(1, step // 5)
-                for N in range(max(lo_N, best_N - window + 1),
-                               min(hi_N, best_N + window - 1) + 1, step):
-                    run(N)
+        search = _Search(self, problem, grid, o, Ns, deadline, warm_start)
+        search.run_search()
+        results = search.results
         evaluated = np.array(sorted(results), dtype=int)
         curve = np.array([results[N].objective if results[N].status.success else np.nan
                           for N in evaluated])
@@ -603,60 +994,43 @@ class OSQPBackend(Backend):
                                          evaluated * dt, curve)
             r0 = results[int(evaluated[0])]
             status = r0.status if r0.status is not Status.OPTIMAL else Status.FAILED
+            if search.timed_out:
+                status = Status.TIME_LIMIT
             return self._no_solution(problem, status, f"no horizon was solved; {r0.message}",
                                      setup, solve, evaluated * dt, curve)
         N_best = int(min(feasible, key=lambda N: results[N].objective))
         r = results[N_best]
-        X, U = r.qp.split(r.x)
-        z = np.hstack([X.T, np.repeat(r.qp.c[None, :], X.shape[1], axis=0)])
-        terms = trajectory_cost_terms(r.qp.steps, z, U, grid.model.terminal)
-        order = [t.name for t in problem.cost_terms]
-        terms = {k: terms[k] for k in order}
-        cost = float(sum(terms.values()))
-        T = N_best * dt
         on_bound = not fixed and N_best in (int(Ns[0]), int(Ns[-1]))
         msg = r.message + (f"; T* lies on the bound of the admissible impact times "
                            f"[{lo:.6g}, {hi:.6g}] s" if on_bound else "")
         status = r.status
-        if timed_out:
+        if search.timed_out:
             status = Status.TIME_LIMIT
             msg += (f"; the search stopped at max_time={o.max_time:g} s after {len(results)} "
-                    f"QPs (best so far T = {T:.6g} s)")
-        elif len(Ns) > 1 and certified:
+                    f"QPs (best so far T = {N_best * dt:.6g} s)")
+        elif len(Ns) > 1 and search.certified:
             msg += (f"; T* global over the {len(Ns)} grid horizons"
-                    + (" (every other horizon's unconstrained optimum is higher)"
-                       if search == "bound" else ""))
+                    + (" (every other horizon's lower bound is higher)"
+                       if search.kind == "bound" else ""))
         elif len(Ns) > 1:
-            msg += "; T* not certified global (coarse-to-fine search)"
-        duals = {name: r.y[a:b] for name, (a, b) in r.qp.rows.items()
-                 if name not in ("initial", "dynamics")}
+            msg += "; T* not certified global" + (
+                f" ({search.why_not})" if search.why_not else " (coarse-to-fine search)")
         extras = {
             "impact_times": evaluated * dt,
             "cost_curve": curve,
-            "grid_impact_time": T,
-            "n_steps": N_best,
-            "iterations": r.iterations,
-            "total_iterations": int(sum(x.iterations for x in results.values())),
             "n_qp": len(results),
-            "objective": r.objective,
-            "target": r.qp.c[:2].copy(),
-            "constraint_duals": duals,
-            "qp_x": r.x,
-            "on_bound": on_bound,
+            "total_iterations": int(sum(x.iterations for x in results.values())),
+            "qp_solvers": {s: sum(1 for x in results.values() if x.solver == s)
+                           for s in ("osqp", "clarabel")},
+            "bound_updates": search.bound_updates,
+            "bound_time": search.bound_time,
             "admissible_impact_times": (lo, hi),
-            "dt": dt,
-            "grid_only": True,
-            "certified": certified,
-            "lower_bound_curve": (Ns * dt, bound_curve) if bound_curve is not None else None,
+            "certified": search.certified,
+            "lower_bound_curve": (Ns * dt, search.lb) if search.lb is not None else None,
         }
-        return CycleSolution(
-            backend=self.name, status=status, message=msg, impact_time=T, cost=cost,
-            cost_terms=terms, time=dt * np.arange(N_best + 1), states=X, inputs=U[None, :],
-            setup_time=setup, solve_time=solve, extras=extras, problem_name=problem.name,
-            dt=dt, grid_only=True, grid_impact_time=T, target=r.qp.c[:2].copy(),
-            landscape=(evaluated * dt, curve), on_bound=on_bound,
-            impact_time_range=(lo, hi) if not fixed else (T, T), iterations=r.iterations,
-            problem=problem)
+        return _grid_solution(self.name, problem, grid, r, status, msg, setup, solve, extras,
+                              on_bound=on_bound, impact_time_range=None if not fixed else
+                              (N_best * dt, N_best * dt), search_range=(lo, hi))
 
     def check_tolerances(self, options: Any) -> CheckTolerances:
         """OSQP's residuals: the states satisfy the ZOH dynamics rows to ``eps_abs``-level
@@ -668,6 +1042,206 @@ class OSQPBackend(Backend):
                                      {"impact_times": impact_times, "cost_curve": curve})
 
 
+def _grid_solution(backend: str, problem: CycleProblem, grid: CycleGrid, r: _Solved,
+                   status: Status, msg: str, setup: float, solve: float,
+                   extras: Mapping[str, Any], *, on_bound: bool = False,
+                   impact_time_range: tuple[float, float] | None = None,
+                   search_range: tuple[float, float] | None = None,
+                   target: NDArray | None = None) -> CycleSolution:
+    """The :class:`CycleSolution` of a solved horizon (cost by term on the stable form)."""
+    dt = grid.dt
+    N = r.qp.n_steps
+    X, U = r.qp.split(r.x)
+    z = np.hstack([X.T, np.repeat(r.qp.c[None, :], X.shape[1], axis=0)])
+    terms = trajectory_cost_terms(r.qp.steps, z, U, grid.model.terminal)
+    terms = {t.name: terms[t.name] for t in problem.cost_terms}
+    cost = float(sum(terms.values()))
+    T = N * dt
+    duals = ({name: r.y[a:b] for name, (a, b) in r.qp.rows.items()
+              if name not in ("initial", "dynamics", "mpc")} if r.y is not None else {})
+    ex = {
+        **extras,
+        "grid_impact_time": T,
+        "n_steps": N,
+        "iterations": r.iterations,
+        "objective": r.objective,
+        "target": r.qp.c[:2].copy(),
+        "constraint_duals": duals,
+        "qp_x": r.x,
+        "qp_solver": r.solver,
+        "on_bound": on_bound,
+        "dt": dt,
+        "grid_only": True,
+    }
+    if search_range is not None:
+        ex.setdefault("admissible_impact_times", search_range)
+    rng = impact_time_range if impact_time_range is not None else search_range
+    return CycleSolution(
+        backend=backend, status=status, message=msg, impact_time=T, cost=cost,
+        cost_terms=terms, time=dt * np.arange(N + 1), states=X, inputs=U[None, :],
+        setup_time=setup, solve_time=solve, extras=ex, problem_name=problem.name,
+        dt=dt, grid_only=True, grid_impact_time=T,
+        target=r.qp.c[:2].copy() if target is None else target,
+        landscape=(ex.get("impact_times", np.array([T])),
+                   ex.get("cost_curve", np.array([r.objective]))),
+        on_bound=on_bound, impact_time_range=rng, iterations=r.iterations, problem=problem)
+
+
+class _Search:
+    """The free-time search of one solve: the QPs solved so far, their warm starts, the QP
+    solver in use, the lower bounds and whether the result is certified."""
+
+    def __init__(self, backend: OSQPBackend, problem: CycleProblem, grid: CycleGrid,
+                 o: OSQPOptions, Ns: NDArray, deadline: float, warm_start: Any):
+        self.backend, self.problem, self.grid, self.o = backend, problem, grid, o
+        self.Ns, self.deadline = Ns, deadline
+        self.results: dict[int, _Solved] = {}
+        self.cfuns = _constraint_functions(problem)  # compiled once for every horizon
+        self.warm_pool: dict[int, NDArray] = {}
+        if isinstance(warm_start, CycleSolution) and warm_start.backend == backend.name and \
+                "qp_x" in warm_start.extras:
+            self.warm_pool[int(warm_start.extras["n_steps"])] = warm_start.extras["qp_x"]
+        self.timed_out = False
+        self.certified = False
+        self.why_not = ""
+        self.kind = o.search
+        self.lb: NDArray | None = None
+        self.bound_updates = 0
+        self.bound_time = 0.0
+        self.solver = "clarabel" if o.qp_solver == "clarabel" else "osqp"
+
+    # ---------------------------------------------------------------- one horizon
+    def left(self) -> float:
+        return self.deadline - _time.perf_counter()
+
+    def run(self, N: int) -> _Solved | None:
+        """The QP of horizon ``N`` (solved once); ``None`` when the time is up."""
+        N = int(N)
+        if N in self.results:
+            return self.results[N]
+        left = self.left()
+        if left <= 0:
+            self.timed_out = True
+            return None
+        qp = build_cycle_qp(self.problem, self.grid, N, constraint_functions=self.cfuns)
+        r = self.solve_qp(qp)
+        self.results[N] = r
+        if r.status is Status.TIME_LIMIT:
+            self.timed_out = True
+        if r.status.success and r.solver == "osqp":
+            self.warm_pool[N] = r.x
+        return r
+
+    def solve_qp(self, qp: CycleQP) -> _Solved:
+        """OSQP or Clarabel as ``qp_solver`` says (see :class:`OSQPOptions`)."""
+        o, N = self.o, qp.n_steps
+        if self.solver == "clarabel":
+            return self.backend._solve_qp_clarabel(qp, o, time_limit=self.left())
+        pool = self.warm_pool
+        near = min(pool, key=lambda M: abs(M - N)) if pool else None
+        w = _pad(pool[near], near, N) if near is not None else None
+        switch = (o.qp_solver == "auto" and o.switch_iter < o.max_iter
+                  and _clarabel_available())
+        r = self.backend._solve_qp(qp, o, w, time_limit=self.left(),
+                                   max_iter=o.switch_iter if switch else None)
+        if switch and r.status is Status.MAX_ITER:
+            self.solver = "clarabel"  # and for every later QP of this search
+            c = self.backend._solve_qp_clarabel(qp, o, time_limit=self.left())
+            c.message += f" (OSQP had not converged after {r.iterations} iterations)"
+            c.iterations += r.iterations
+            c.time += r.time
+            return c
+        return r
+
+    # ---------------------------------------------------------------- the searches
+    def run_search(self) -> None:
+        Ns, o = self.Ns, self.o
+        if len(Ns) == 1 or o.search == "exhaustive":
+            for N in Ns:
+                if self.run(N) is None:
+                    break
+            self.certified = not self.timed_out and not self._unresolved(np.inf)
+            return
+        if o.search == "bound":
+            try:
+                self.lb, sweep = _unconstrained_costs(self.problem, self.grid, Ns)
+            except RiccatiBreakdown:
+                self.kind = "coarse_to_fine"  # no bound: the heuristic search, not certified
+            else:
+                self.branch_and_bound(sweep)
+                return
+        self.coarse_to_fine()
+
+    def _unresolved(self, best: float) -> list[int]:
+        """Solved horizons whose QP neither succeeded nor proved infeasible, and whose lower
+        bound does not rule them out: nothing is known of their cost."""
+        out = []
+        for i, N in enumerate(self.Ns):
+            r = self.results.get(int(N))
+            if r is None or r.status.success or r.status is Status.INFEASIBLE:
+                continue
+            if self.lb is None or not self.lb[i] >= best * (1 - BOUND_RTOL):
+                out.append(int(N))
+        return out
+
+    def branch_and_bound(self, sweep: _Sweep) -> None:
+        """Solve horizons in increasing order of their lower bound until the next bound is
+        not below the best cost; tighten the bounds with each QP's multipliers."""
+        Ns, o = self.Ns, self.o
+        lb = self.lb
+        assert lb is not None
+        done = np.zeros(Ns.size, dtype=bool)
+        duals = LagrangianBounds(self.problem, self.grid, sweep, self.cfuns) \
+            if o.dual_bounds and self.cfuns else None
+        best = np.inf
+        while True:
+            open_ = ~done & ~(lb >= best * (1 - BOUND_RTOL) - 1e-300)
+            if not open_.any():
+                break
+            i = int(np.flatnonzero(open_)[np.argmin(lb[open_])])
+            r = self.run(Ns[i])
+            if r is None:
+                break
+            done[i] = True
+            if r.status.success:
+                best = min(best, r.objective)
+                lb[i] = max(lb[i], r.objective)
+            elif r.status is Status.INFEASIBLE:
+                lb[i] = np.inf
+            if self.timed_out:
+                break
+            cand = np.flatnonzero(~done & ~(lb >= best * (1 - BOUND_RTOL)))
+            if duals is not None and r.status.success and cand.size >= 2 and r.y is not None:
+                if self.left() <= 0:
+                    self.timed_out = True
+                    break
+                tb = _time.perf_counter()
+                g = duals.bounds(r.qp, r.y, Ns[cand])
+                lb[cand] = np.maximum(lb[cand], g)
+                self.bound_updates += 1
+                self.bound_time += _time.perf_counter() - tb
+        unresolved = self._unresolved(best)
+        self.certified = not self.timed_out and not unresolved
+        if unresolved:
+            self.why_not = (f"the QPs of {len(unresolved)} horizon(s) failed without proving "
+                            f"infeasibility, e.g. N = {unresolved[0]}: "
+                            f"{self.results[unresolved[0]].message}")
+
+    def coarse_to_fine(self) -> None:
+        """See :class:`OSQPOptions` ``search``."""
+        lo_N, hi_N = int(self.Ns[0]), int(self.Ns[-1])
+        step = max(self.o.stride, int(math.ceil((hi_N - lo_N) / 20)))
+        for N in list(range(lo_N, hi_N + 1, step)) + [hi_N]:
+            self.run(N)
+        while not self.timed_out:
+            best_N = min((r.objective if r.status.success else np.inf, N)
+                         for N, r in self.results.items())[1]
+            if step == 1:
+                break
+            window, step = step, max(1, step // 5)
+            for N in range(max(lo_N, best_N - window + 1),
+                           min(hi_N, best_N + window - 1) + 1, step):
+                self.run(N)
 # --------------------------------------------------------------------------------------------
 # Closed-loop MPC
 # --------------------------------------------------------------------------------------------
@@ -813,3 +1387,366 @@ class OSQPController(Controller):
         return Plan(n_steps=mpc.n_steps, impact_time=mpc.n_steps * o.dt,
                     target=mpc.qp.c[:2].copy(), dt=o.dt,
                     policy=lambda k, x, tgt: mpc.control(k, x))
+
+
+# --------------------------------------------------------------------------------------------
+# Parametric re-solve of one horizon
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CycleQPResult:
+    """One solve of a :class:`CycleQPSolver`.
+
+    Attributes
+    ----------
+    status, message
+        OSQP's outcome in the package's vocabulary, and its own words.
+    impact_time
+        ``N * dt`` (s).
+    target
+        The ``[r_des, r_dot_des]`` solved for.
+    states, inputs
+        ``(3, N + 1)`` racket states and ``(N,)`` inputs (NaN when not a success).
+    cost
+        The cost (Eq 7 on the grid) on the stable, factored form, as the backend reports it.
+    iterations
+        OSQP iterations of this solve.
+    solve_time
+        Wall time of :meth:`CycleQPSolver.solve` (s): prediction, update and OSQP.
+    primal_residual
+        ``max(l - Av, Av - u, 0)`` of the unscaled QP at the solution.
+    predicted
+        The solve started from the active-set prediction (see :class:`CycleQPSolver`).
+    x, y
+        OSQP's primal variables and the multipliers of the unscaled QP (OSQP's convention).
+    """
+
+    status: Status
+    message: str
+    impact_time: float
+    target: NDArray
+    states: NDArray
+    inputs: NDArray
+    cost: float
+    iterations: int
+    solve_time: float
+    primal_residual: float
+    predicted: bool
+    x: NDArray = field(repr=False)
+    y: NDArray = field(repr=False)
+
+    @property
+    def success(self) -> bool:
+        """True when :attr:`status` is ``OPTIMAL`` or ``INACCURATE``."""
+        return self.status.success
+
+
+class CycleQPSolver:
+    r"""The QP of one horizon, set up once in OSQP and re-solved for new targets, initial
+    states or ball states (parametric re-solve).
+
+    The matrices ``P`` and ``A`` of a horizon depend only on the plant, the cost weights and
+    ``dt``; a new impact target ``c`` (Eq 6, or imposed), initial racket state ``x_0`` or ball
+    state (which moves the target and the right-hand side of a no-early-contact constraint)
+    changes only ``q = q_map c``, the constant and the bounds ``l, u``. :meth:`update` writes
+    those into the *same* OSQP object (no new factorization) and :meth:`solve` re-solves it,
+    warm-started from a prediction: the equality-constrained QP of the last solution's active
+    set (the dynamics, the initial state and the constraint rows with a non-zero multiplier)
+    solved directly with a sparse LU factorization of its KKT matrix, cached per active set.
+    When the active set does not change, the prediction is the new optimum and OSQP confirms
+    it in one iteration (termination is checked every iteration); otherwise OSQP iterates from
+    there. The answer is OSQP's, at the backend's tolerances: it equals
+    ``OSQPBackend().solve(problem, impact_time=T)`` of the updated statement to solver
+    precision.
+
+    Parameters
+    ----------
+    problem
+        The statement (deterministic, or with ``ignore_noise=True`` in the options).
+    impact_time
+        The impact time (s), rounded to the grid as the backend's ``impact_time`` option.
+    options
+        :class:`OSQPOptions` (or a mapping); ``kwargs`` are merged in. ``search``,
+        ``qp_solver`` and ``impact_time`` do not apply.
+
+    Raises
+    ------
+    UnsupportedProblem
+        If the backend cannot solve the statement.
+    ProblemError
+        For an impact time the flight does not allow.
+
+    Examples
+    --------
+    >>> qps = CycleQPSolver(problem, 0.7)                              # doctest: +SKIP
+    >>> first = qps.solve()                                            # doctest: +SKIP
+    >>> qps.update(ball_position=0.01, ball_velocity=3.3)              # doctest: +SKIP
+    >>> again = qps.solve()           # same OSQP object, warm          # doctest: +SKIP
+    """
+
+    def __init__(self, problem: CycleProblem, impact_time: float, options: Any = None,
+                 **kwargs: Any):
+        import osqp
+
+        backend = OSQPBackend()
+        if not backend.is_available():
+            raise BackendUnavailable("CycleQPSolver needs osqp and scipy (pip install osqp)")
+        o = make_options(OSQPOptions, options, kwargs)
+        reason = backend.unsupported_reason(problem, o)
+        if reason:
+            raise UnsupportedProblem(f"backend 'osqp' cannot solve {problem.name!r}: {reason}")
+        t0 = _time.perf_counter()
+        self.options, self.problem, self._backend = o, problem, backend
+        self.grid = cycle_grid(problem, o.dt, cost=o.cost_discretization, include_noise=False)
+        dt = self.grid.dt
+        T = check_impact_time(problem, impact_time)
+        N = max(int(round(T / dt)), self.grid.n_impact + 1)
+        self.impact_time = check_impact_time(problem, N * dt, "impact_time (on the grid)")
+        self.impact_time = N * dt
+        self.n_steps = N
+        self._cfuns = _constraint_functions(problem)
+        self.qp = build_cycle_qp(problem, self.grid, N, constraint_functions=self._cfuns)
+        qp = self.qp
+        self.scale, st = OSQPBackend.settings(o, qp)
+        st["check_termination"] = 1
+        st["warm_starting"] = True
+        self._m = osqp.OSQP()
+        self._m.setup(qp.P * self.scale, qp.q * self.scale, qp.A, qp.l.copy(), qp.u.copy(),
+                      **st)
+        self._Pfull = (qp.P + sp.triu(qp.P, 1, format="csc").T).tocsc() * self.scale
+        self._Arows = qp.A.tocsr()
+        self._eq = qp.l == qp.u
+        self._imposed = False
+        # constraint rows whose offsets follow the target or the ball
+        s = problem.symbols
+        ball = ca.vertcat(s["ball_position"], s["ball_velocity"])
+        self._rows = []
+        for con, fn in self._cfuns:
+            if con.name not in qp.rows:
+                continue
+            e = ca.SX(con.expr)
+            self._rows.append((con, fn, qp.nodes[con.name], qp.rows[con.name],
+                               bool(ca.depends_on(e, s.target)), bool(ca.depends_on(e, ball))))
+        self._coef = {con.name: self._row_data(con, fn, ks, qp.c, problem.p)[0]
+                      for con, fn, ks, _, _, _ in self._rows}
+        F = [psd_factor(self.grid.impact.W), psd_factor(self.grid.free.W)]
+        self._F = F
+        self._F_term = psd_factor(self.grid.model.terminal_total)
+        self._x: NDArray | None = None
+        self._y: NDArray | None = None  # OSQP's (scaled) multipliers of the last success
+        self._lu: dict[bytes, Any] = {}
+        self.last: CycleQPResult | None = None
+        self.setup_time = _time.perf_counter() - t0
+
+    # ---------------------------------------------------------------- data
+    def _row_data(self, con: Any, fn: ca.Function, ks: NDArray, c: NDArray, p: NDArray
+                  ) -> tuple[NDArray, NDArray]:
+        dt, T = self.grid.dt, self.impact_time
+        if con.kind == "terminal":
+            return _affine_rows(fn, np.array([T]), np.array([T]), c[:2, None], p)
+        return _affine_rows(fn, dt * ks, np.full(ks.size, T), np.repeat(c[:2, None], ks.size, 1),
+                            p)
+
+    @property
+    def target(self) -> NDArray:
+        """The impact target ``[r_des, r_dot_des]`` the next solve uses."""
+        return self.qp.c[:2].copy()
+
+    def update(self, *, initial_state: Any = None, target: Any = None,
+               ball_position: Any = None, ball_velocity: Any = None) -> None:
+        """New data for the next :meth:`solve`, written into the same OSQP problem.
+
+        Parameters
+        ----------
+        initial_state
+            ``[r, r_dot, f]`` at the cycle start.
+        target
+            Impose the impact target ``[r_des, r_dot_des]`` instead of Eq 6.
+        ball_position, ball_velocity
+            A new ball state after the last impact (either or both): the target becomes Eq 6
+            at the same impact time for this ball (unless ``target`` is given), and the
+            offsets of the constraints that depend on the ball (e.g. no early contact) move.
+
+        Raises
+        ------
+        ProblemError
+            For a value that is not a finite number (or pair/triple of them), or a ball state
+            whose flight does not allow this solver's impact time.
+        UnsupportedProblem
+            If a constraint's coefficients on the state and input change with the ball state
+            (only its offsets may; build a new solver instead).
+        """
+        prob = self.problem
+        changes: dict[str, float] = {}
+        if initial_state is not None:
+            x0 = V.pair("initial_state", initial_state, 3)
+            changes.update(racket_position=x0[0], racket_velocity=x0[1], racket_force=x0[2])
+        moved = ball_position is not None or ball_velocity is not None
+        if ball_position is not None:
+            changes["ball_position"] = V.real("ball_position", ball_position)
+        if ball_velocity is not None:
+            changes["ball_velocity"] = V.real("ball_velocity", ball_velocity)
+        tg = V.pair("target", target, 2) if target is not None else None
+        if changes:
+            prob = prob.with_parameters(**changes)
+        if moved:
+            try:
+                check_impact_time(prob, self.impact_time)
+            except ProblemError as e:
+                raise ProblemError("ball state", (prob["ball_position"], prob["ball_velocity"]),
+                                   f"does not allow this solver's impact time "
+                                   f"{self.impact_time:.6g} s: {e.requirement}") from None
+        qp = self.qp
+        c_old = qp.c.copy()
+        if tg is not None:
+            c = np.r_[tg, 1.0]
+            self._imposed = True
+        elif moved and not self._imposed:
+            c = np.r_[prob.target_at(self.impact_time), 1.0]
+        else:
+            c = c_old
+        if not np.all(np.isfinite(c)):
+            raise ProblemError("target", tuple(c[:2]), "must be finite")
+        c_changed = not np.array_equal(c, c_old)
+        l, u = qp.l, qp.u
+        if c_changed:
+            qp.q = qp.q_map @ c
+            qp.const = float(c @ qp.const_map @ c)
+            a, b = qp.rows["dynamics"]
+            l[a:b] = u[a:b] = qp.dyn_map @ c
+            qp.c = c
+        if initial_state is not None:
+            l[0:3] = u[0:3] = prob.initial_state
+        for con, fn, ks, (a, b), on_target, on_ball in self._rows:
+            if not ((on_target and c_changed) or (on_ball and moved)):
+                continue
+            J, e0 = self._row_data(con, fn, ks, c, prob.p)
+            if not np.array_equal(J, self._coef[con.name]):
+                raise UnsupportedProblem(
+                    f"the coefficients of constraint {con.name!r} on the racket state and "
+                    "input change with this update; build a new CycleQPSolver")
+            l[a:b] = con.lower - e0
+            u[a:b] = con.upper - e0
+        self.problem = prob
+        self._m.update(q=qp.q * self.scale, l=l, u=u)
+
+    # ---------------------------------------------------------------- solve
+    def _active(self) -> NDArray:
+        """Rows of the prediction: every equality row and the rows with a non-zero multiplier
+        at the last solution."""
+        act = self._eq.copy()
+        if self._y is not None:
+            y = self._y
+            big = float(np.abs(y[~self._eq]).max()) if (~self._eq).any() else 0.0
+            if big > 0:
+                act |= np.abs(y) > 1e-9 * max(big, float(np.abs(y).max()))
+        return np.flatnonzero(act)
+
+    def _predict(self) -> tuple[NDArray, NDArray] | None:
+        """The solution of the equality-constrained QP of the active set, or None when its
+        KKT matrix is singular (dependent active rows) or the solve is not accurate."""
+        from scipy.sparse.linalg import splu
+
+        act = self._active()
+        key = np.packbits(np.isin(np.arange(self.qp.l.size), act)).tobytes()
+        lu = self._lu.get(key)
+        n = self.qp.q.size
+        Aa = self._Arows[act]
+        if lu is None:
+            K = sp.bmat([[self._Pfull, Aa.T], [Aa, None]], format="csc")
+            try:
+                lu = splu(K, permc_spec="COLAMD")
+            except RuntimeError:  # exactly singular
+                lu = False
+            if len(self._lu) >= 8:
+                self._lu.clear()
+            self._lu[key] = lu
+        if lu is False:
+            return None
+        y_old = self._y if self._y is not None else np.zeros(self.qp.l.size)
+        side = np.where(y_old[act] < 0, self.qp.l[act], self.qp.u[act])
+        rhs = np.r_[-self.qp.q * self.scale, side]
+        sol = lu.solve(rhs)
+        if not np.all(np.isfinite(sol)):
+            return None
+        x = sol[:n]
+        y = np.zeros(self.qp.l.size)
+        y[act] = sol[n:]
+        return x, y
+
+    def solve(self) -> CycleQPResult:
+        """Re-solve the QP with the current data (see the class docstring)."""
+        t0 = _time.perf_counter()
+        pred = self._predict()
+        if pred is not None:
+            self._m.warm_start(x=pred[0], y=pred[1])
+        res = self._m.solve(raise_error=False)
+        status = osqp_status(res.info.status_val, res.info.status)
+        qp = self.qp
+        N = self.n_steps
+        if status.success:
+            x = np.array(res.x, float)
+            y = np.array(res.y, float)
+            self._x, self._y = x, y
+            X, U = qp.split(x)
+            Av = qp.A @ x
+            prim = float(np.max(np.maximum(np.maximum(qp.l - Av, Av - qp.u), 0.0)))
+            cost = self._cost(X, U)
+        else:
+            x = np.full(qp.q.size, np.nan)
+            y = np.full(qp.l.size, np.nan)
+            X, U = np.full((3, N + 1), np.nan), np.full(N, np.nan)
+            prim, cost = float("nan"), float("nan")
+        self.last = CycleQPResult(
+            status=status, message=f"OSQP: {res.info.status} after {res.info.iter} iterations",
+            impact_time=self.impact_time, target=qp.c[:2].copy(), states=X, inputs=U,
+            cost=cost, iterations=int(res.info.iter), solve_time=_time.perf_counter() - t0,
+            primal_residual=prim, predicted=pred is not None, x=x, y=y / self.scale)
+        return self.last
+
+    def _cost(self, X: NDArray, U: NDArray) -> float:
+        """Eq 7 on the grid through the factors of the stage and terminal weights."""
+        N, n_imp = self.n_steps, min(self.grid.n_impact, self.n_steps)
+        c = self.qp.c
+        zu = np.empty((N, N_Z + 1))
+        zu[:, :3] = X[:, :N].T
+        zu[:, 3:6] = c
+        zu[:, 6] = U
+        total = float(np.sum((zu[:n_imp] @ self._F[0].T) ** 2)
+                      + np.sum((zu[n_imp:] @ self._F[1].T) ** 2))
+        return total + float(np.sum((self._F_term @ np.r_[X[:, N], c]) ** 2))
+
+    def solution(self) -> CycleSolution:
+        """The last solve as a :class:`~ocbounce.solution.CycleSolution` of the current
+        statement, checked like the backend's (:meth:`Backend.certify`). With an imposed
+        target the solution reports no Eq 6 target (its ``extras["target"]`` is the imposed
+        one).
+
+        Raises
+        ------
+        ProblemError
+            If :meth:`solve` has not been called.
+        """
+        r = self.last
+        if r is None:
+            raise ProblemError("solution", None, "call solve() first")
+        dt = self.grid.dt
+        if not r.success:
+            sol = CycleSolution.failure("osqp", self.problem, r.status, r.message, 0.0,
+                                        r.solve_time)
+            return sol
+        s = _Solved(self.qp, r.x, r.y, r.status, r.message, r.iterations, r.cost,
+                    r.solve_time)
+        extras = {"impact_times": np.array([r.impact_time]), "cost_curve": np.array([r.cost]),
+                  "n_qp": 1, "total_iterations": r.iterations, "certified": True,
+                  "predicted": r.predicted}
+        sol = _grid_solution("osqp", self.problem, self.grid, s, r.status, r.message, 0.0,
+                             r.solve_time, extras,
+                             impact_time_range=(self.n_steps * dt, self.n_steps * dt),
+                             target=None if not self._imposed else np.full(2, np.nan))
+        if self._imposed:
+            import dataclasses
+
+            sol = dataclasses.replace(sol, target=None)
+        return self._backend.certify(self.problem, sol, self.options)
