@@ -11,7 +11,13 @@ import pytest
 import ocbounce
 from formulations import ronsse2010 as R
 from ocbounce.backends.lqg import LQGBackend
-from ocbounce.backends.osqp import OSQPBackend, OSQPOptions, ShrinkingHorizonMPC, build_cycle_qp
+from ocbounce.backends.osqp import (
+    CycleQPSolver,
+    OSQPBackend,
+    OSQPOptions,
+    ShrinkingHorizonMPC,
+    build_cycle_qp,
+)
 from ocbounce.discretize import cycle_grid
 from ocbounce.errors import UnsupportedProblem
 from ocbounce.problem import Constraint, bound, no_early_contact
@@ -194,3 +200,201 @@ def test_warm_started_mpc_needs_no_more_iterations_than_cold():
             z = st.A @ z + st.B[:, 0] * u * (1 + 0.3 * rng.standard_normal())
         runs[warm] = np.mean(mpc.iterations[1:])
     assert runs[True] <= runs[False]
+
+
+# --------------------------------------------------------------------------------------------
+# Parametric re-solve (CycleQPSolver)
+# --------------------------------------------------------------------------------------------
+# Tolerances: the re-solve and a fresh backend solve are two OSQP runs to eps = 1e-10 on the same
+# QP (objective scaled to max|P| = 1); measured agreement 1.5e-10 in the states relative to each
+# state's peak and 1e-10 in the cost, tested at 1e-8 (the tolerance the unconstrained agreement
+# with lqg above uses). The lqg solution of the same horizon is the exact (Riccati) optimum.
+
+
+def _new_ball(p, k):
+    """A ball state of the same flight family, slightly off the steady state (k-th draw)."""
+    rng = np.random.default_rng(k)
+    return (p["ball_position"] + 0.004 * abs(rng.standard_normal()),
+            p["ball_velocity"] * (1 + 0.01 * rng.standard_normal()))
+
+
+def _close(a, b, rel=1e-8):
+    scale = np.abs(b.states).max(axis=1, keepdims=True)
+    assert np.all(np.abs(a.states - b.states) <= rel * scale)
+    assert a.cost == pytest.approx(b.cost, rel=rel)
+
+
+def test_parametric_resolve_equals_a_fresh_solve_and_the_riccati_optimum():
+    p = R.build("g7", signal_noise=0.0)
+    T = ocbounce.solve(p, "osqp").impact_time
+    qs = CycleQPSolver(p, T)
+    first = qs.solve()
+    m = qs._m
+    assert first.success and first.impact_time == pytest.approx(T, abs=1e-12)
+    for k in range(3):
+        bp, bv = _new_ball(p, k)
+        x0 = p.initial_state + [-0.002 * k, -0.01 * k, 0.05 * k]
+        qs.update(ball_position=bp, ball_velocity=bv, initial_state=x0)
+        r = qs.solve()
+        assert qs._m is m  # the same OSQP problem, updated
+        q = p.with_parameters(ball_position=bp, ball_velocity=bv, racket_position=x0[0],
+                              racket_velocity=x0[1], racket_force=x0[2])
+        fresh = OSQPBackend().solve(q, impact_time=T)
+        lq = LQGBackend().solve(q, impact_time=T, refine=False)
+        np.testing.assert_allclose(r.target, fresh.target, rtol=1e-13)
+        for ref in (fresh, lq):
+            _close(r, ref)
+        # unchanged active set: the prediction is the optimum and OSQP confirms it at once
+        assert r.predicted and r.iterations <= 5 and r.primal_residual < 1e-12
+    sol = qs.solution()
+    assert sol.status is Status.OPTIMAL and sol.residuals.passed
+    assert sol.cost == pytest.approx(r.cost, rel=1e-12)
+
+
+def test_parametric_resolve_with_active_constraints_equals_a_fresh_solve():
+    p = R.build("g7", signal_noise=0.0)
+    free = ocbounce.solve(p, "osqp")
+    fmax = 0.8 * np.abs(free.states[2]).max()
+    for con in (bound(p.symbols, "f", -fmax, fmax),
+                no_early_contact(p.symbols, margin=0.05, end=0.01)):
+        q = p.with_constraint(con)
+        qs = CycleQPSolver(q, 0.7)
+        assert qs.solve().success
+        for k in range(2):
+            bp, bv = _new_ball(p, 10 + k)
+            qs.update(ball_position=bp, ball_velocity=bv)
+            r = qs.solve()
+            # against Clarabel to a gap of 1e-13: the re-solve confirms the KKT solution of
+            # the active set, measured within 1e-12 of it (a fresh OSQP solve to 1e-10 is only
+            # within 2e-7 here, and Clarabel to 1e-10 within 7e-9)
+            fresh = OSQPBackend().solve(q.with_parameters(ball_position=bp, ball_velocity=bv),
+                                        impact_time=0.7, qp_solver="clarabel", eps_abs=1e-13,
+                                        eps_rel=1e-13)
+            duals = fresh.extras["constraint_duals"][con.name]
+            assert np.abs(duals).max() > 0, "the constraint is active (the test's premise)"
+            _close(r, fresh, rel=1e-8)
+            assert r.primal_residual < 1e-9 and r.iterations <= 5
+
+
+def test_an_imposed_target_is_the_same_qp_as_the_ball_state_that_gives_it():
+    p = R.build("g4", signal_noise=0.0)
+    T = 1.7
+    bp, bv = _new_ball(p, 3)
+    a = CycleQPSolver(p, T)
+    a.update(ball_position=bp, ball_velocity=bv)
+    ra = a.solve()
+    b = CycleQPSolver(p, T)
+    b.update(target=ra.target)
+    rb = b.solve()
+    _close(rb, ra, rel=1e-8)
+    sol = b.solution()  # an imposed target: no Eq 6 target to check
+    assert sol.success and sol.target is None
+
+
+def test_parametric_update_refuses_bad_values_by_name():
+    p = R.build("g7", signal_noise=0.0)
+    qs = CycleQPSolver(p, 0.7)
+    for kw, name in ((dict(ball_position=float("nan")), "ball_position"),
+                     (dict(ball_velocity=True), "ball_velocity"),
+                     (dict(initial_state=[0.0, 1.0]), "initial_state"),
+                     (dict(target=[0.1, "x"]), "target"),
+                     (dict(initial_state=[5.0, 0.0, 0.0]), "racket_position"),
+                     (dict(ball_velocity=-3.0), "ball state")):
+        with pytest.raises(ocbounce.ProblemError) as e:
+            qs.update(**kw)
+        assert e.value.parameter == name
+    with pytest.raises(ocbounce.ProblemError, match="solve"):
+        qs.solution()
+    # nothing was changed by the refused updates
+    assert qs.solve().cost == pytest.approx(ocbounce.solve(p, "osqp", impact_time=0.7).cost,
+                                            rel=1e-8)
+    with pytest.raises(UnsupportedProblem, match="ignore_noise"):
+        CycleQPSolver(R.build("g7"), 0.7)
+    with pytest.raises(ocbounce.ProblemError, match="impact_time"):
+        CycleQPSolver(p, 5.0)
+
+
+# --------------------------------------------------------------------------------------------
+# Free-time search under constraints: dual bounds, Clarabel
+# --------------------------------------------------------------------------------------------
+
+
+def test_dual_bounds_are_lower_bounds_and_tight_at_their_own_horizon():
+    # weak duality: g_N(y) <= QP(N) for any multipliers; strong duality: g_M(y_M) = QP(M)
+    # up to the QP's own accuracy (Clarabel, gap 1e-10: measured 3e-11 relative)
+    from ocbounce.backends.osqp import (
+        LagrangianBounds,
+        _constraint_functions,
+        _unconstrained_costs,
+    )
+
+    p = R.build("g7", signal_noise=0.0)
+    q = p.with_constraint(no_early_contact(p.symbols, margin=0.05, end=0.01))
+    grid = cycle_grid(q, 0.002, include_noise=False)
+    Ns = np.arange(340, 361, 4)
+    unc, sweep = _unconstrained_costs(q, grid, Ns)
+    cf = _constraint_functions(q)
+    lb = LagrangianBounds(q, grid, sweep, cf)
+    be, o = OSQPBackend(), OSQPOptions()
+    sols = {int(N): be._solve_qp_clarabel(build_cycle_qp(q, grid, int(N), constraint_functions=cf),
+                                          o) for N in Ns}
+    costs = np.array([sols[int(N)].objective for N in Ns])
+    assert np.all(costs > unc * (1 + 1e-3))  # premise: the clearance is active everywhere
+    for M in (344, 356):
+        g = lb.bounds(sols[M].qp, sols[M].y, Ns)
+        assert np.all(g <= costs * (1 + 1e-9))
+        assert g[list(Ns).index(M)] == pytest.approx(sols[M].objective, rel=1e-8)
+        assert np.all(g > unc)  # tighter than the unconstrained bound
+    # zero multipliers: the dual function is the unconstrained optimum of every horizon, here
+    # against lqg's cost of the same horizon (a forward sum of the same Riccati policy: 1e-12)
+    ev = np.zeros(0, dtype=int)
+    g0 = lb.dual_values(Ns[[0, -1]], ev, ev, np.zeros((0, 4)), np.zeros(0))
+    for g, N in zip(g0, Ns[[0, -1]], strict=True):
+        lq = LQGBackend().solve(p, impact_time=N * 0.002, refine=False)
+        assert g == pytest.approx(lq.cost, rel=1e-10)
+
+
+def test_constrained_search_is_certified_with_few_qps_and_equals_the_exhaustive_search():
+    p = R.build("g7", signal_noise=0.0)
+    q = p.with_constraint(no_early_contact(p.symbols, margin=0.05, end=0.01))
+    a = ocbounce.solve(q, "osqp")
+    b = ocbounce.solve(q, "osqp", search="exhaustive", qp_solver="clarabel")
+    assert a.status is Status.OPTIMAL and a.extras["certified"]
+    assert a.impact_time == pytest.approx(b.impact_time, abs=1e-12)
+    # Clarabel (gap 1e-10) against itself or OSQP (eps 1e-10) at the same horizon: 1e-8
+    assert a.cost == pytest.approx(b.cost, rel=1e-8)
+    assert a.extras["n_qp"] <= 5 < b.extras["n_qp"] and a.extras["bound_updates"] >= 1
+    # the unconstrained bounds alone leave more horizons to solve
+    c = ocbounce.solve(q, "osqp", dual_bounds=False, qp_solver="clarabel")
+    assert c.impact_time == a.impact_time and c.extras["n_qp"] > a.extras["n_qp"]
+
+
+def test_osqp_and_clarabel_agree_on_a_constrained_horizon_and_auto_switches():
+    p = R.build("g7", signal_noise=0.0)
+    q = p.with_constraint(no_early_contact(p.symbols, margin=0.05, end=0.01))
+    o = ocbounce.solve(q, "osqp", impact_time=0.71, qp_solver="osqp")
+    c = ocbounce.solve(q, "osqp", impact_time=0.71, qp_solver="clarabel")
+    assert o.extras["qp_solver"] == "osqp" and c.extras["qp_solver"] == "clarabel"
+    # two solvers to 1e-10: measured 1e-9 (cost) and 5e-7 of the peak (states)
+    assert o.cost == pytest.approx(c.cost, rel=1e-7)
+    _close(o, c, rel=1e-5)
+    s = ocbounce.solve(q, "osqp", impact_time=0.71, switch_iter=50)
+    assert s.extras["qp_solver"] == "clarabel" and "not converged after 50" in s.message
+    assert s.cost == pytest.approx(c.cost, rel=1e-12)
+
+
+def test_statuses_stay_honest_with_clarabel():
+    p = R.build("g7", signal_noise=0.0)
+    q = p.with_constraint(bound(p.symbols, "f", 5.0, 6.0))  # f(0) = 0 is outside
+    s = ocbounce.solve(q, "osqp", impact_time=0.7, qp_solver="clarabel")
+    assert s.status is Status.INFEASIBLE and np.isnan(s.cost)
+    nc = p.with_constraint(no_early_contact(p.symbols, margin=0.05, end=0.01))
+    s = ocbounce.solve(nc, "osqp", impact_time=0.71, qp_solver="clarabel", max_iter=3)
+    assert s.status is Status.MAX_ITER and not s.success  # it needs 10-14
+    # max_iter below switch_iter: OSQP's own limit, no hand-over
+    s = ocbounce.solve(p, "osqp", impact_time=0.7, max_iter=3, switch_iter=10)
+    assert s.status is Status.MAX_ITER
+    with pytest.raises(ocbounce.ProblemError, match="qp_solver"):
+        OSQPOptions(qp_solver="gurobi")
+    with pytest.raises(ocbounce.ProblemError, match="dual_bounds"):
+        OSQPOptions(dual_bounds=1)

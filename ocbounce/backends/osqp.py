@@ -1497,12 +1497,17 @@ class CycleQPSolver:
         if reason:
             raise UnsupportedProblem(f"backend 'osqp' cannot solve {problem.name!r}: {reason}")
         t0 = _time.perf_counter()
-        self.options, self.problem, self._backend = o, problem, backend
+        self.options, self._backend = o, backend
+        self._base, self._problem = problem, problem
+        self._params = dict(problem.parameters)
+        self._changed: dict[str, float] = {}
+        self._p = problem.p
+        self._pidx = {n: i for i, n in enumerate(problem.symbols.names)}
         self.grid = cycle_grid(problem, o.dt, cost=o.cost_discretization, include_noise=False)
         dt = self.grid.dt
         T = check_impact_time(problem, impact_time)
         N = max(int(round(T / dt)), self.grid.n_impact + 1)
-        self.impact_time = check_impact_time(problem, N * dt, "impact_time (on the grid)")
+        check_impact_time(problem, N * dt, "impact_time (on the grid)")
         self.impact_time = N * dt
         self.n_steps = N
         self._cfuns = _constraint_functions(problem)
@@ -1535,7 +1540,10 @@ class CycleQPSolver:
         self._F_term = psd_factor(self.grid.model.terminal_total)
         self._x: NDArray | None = None
         self._y: NDArray | None = None  # OSQP's (scaled) multipliers of the last success
-        self._lu: dict[bytes, Any] = {}
+        self._eq_rows = np.flatnonzero(self._eq)
+        self._n_eq = self._eq_rows.size
+        self._K0: Any = None
+        self._resp: dict[int, NDArray] = {}
         self.last: CycleQPResult | None = None
         self.setup_time = _time.perf_counter() - t0
 
@@ -1553,6 +1561,14 @@ class CycleQPSolver:
         """The impact target ``[r_des, r_dot_des]`` the next solve uses."""
         return self.qp.c[:2].copy()
 
+    @property
+    def problem(self) -> CycleProblem:
+        """The statement with the current data (built and validated on first access after an
+        :meth:`update`, which itself checks only the values it changes)."""
+        if self._problem is None:
+            self._problem = self._base.with_parameters(**self._changed)
+        return self._problem
+
     def update(self, *, initial_state: Any = None, target: Any = None,
                ball_position: Any = None, ball_velocity: Any = None) -> None:
         """New data for the next :meth:`solve`, written into the same OSQP problem.
@@ -1565,19 +1581,20 @@ class CycleQPSolver:
             Impose the impact target ``[r_des, r_dot_des]`` instead of Eq 6.
         ball_position, ball_velocity
             A new ball state after the last impact (either or both): the target becomes Eq 6
-            at the same impact time for this ball (unless ``target`` is given), and the
+            at the same impact time for this ball (unless a target is imposed), and the
             offsets of the constraints that depend on the ball (e.g. no early contact) move.
 
         Raises
         ------
         ProblemError
-            For a value that is not a finite number (or pair/triple of them), or a ball state
-            whose flight does not allow this solver's impact time.
+            For a value that is not a finite number (or pair/triple of them), a racket above
+            the ball, or a ball state whose flight does not allow this solver's impact time
+            (Eqs 1 and 6).
         UnsupportedProblem
             If a constraint's coefficients on the state and input change with the ball state
             (only its offsets may; build a new solver instead).
         """
-        prob = self.problem
+        par = dict(self._params)
         changes: dict[str, float] = {}
         if initial_state is not None:
             x0 = V.pair("initial_state", initial_state, 3)
@@ -1588,91 +1605,170 @@ class CycleQPSolver:
         if ball_velocity is not None:
             changes["ball_velocity"] = V.real("ball_velocity", ball_velocity)
         tg = V.pair("target", target, 2) if target is not None else None
-        if changes:
-            prob = prob.with_parameters(**changes)
-        if moved:
-            try:
-                check_impact_time(prob, self.impact_time)
-            except ProblemError as e:
-                raise ProblemError("ball state", (prob["ball_position"], prob["ball_velocity"]),
-                                   f"does not allow this solver's impact time "
-                                   f"{self.impact_time:.6g} s: {e.requirement}") from None
+        par.update(changes)
+        if par["racket_position"] > par["ball_position"] + 1e-9:
+            raise ProblemError("racket_position", par["racket_position"],
+                               f"must not be above the ball (ball_position="
+                               f"{par['ball_position']})")
+        if not par["target_apex"] > par["racket_position"]:
+            raise ProblemError("racket_position", par["racket_position"],
+                               f"must be below target_apex={par['target_apex']}")
+        if par["ball_position"] < par["lowest_impact_height"]:
+            raise ProblemError("ball_position", par["ball_position"],
+                               f"is below the lowest impact height (lowest_impact_height="
+                               f"{par['lowest_impact_height']} m)")
+        T = self.impact_time
         qp = self.qp
         c_old = qp.c.copy()
         if tg is not None:
             c = np.r_[tg, 1.0]
             self._imposed = True
         elif moved and not self._imposed:
-            c = np.r_[prob.target_at(self.impact_time), 1.0]
+            c = np.r_[self._eq6_target(par, T), 1.0]
         else:
             c = c_old
-        if not np.all(np.isfinite(c)):
-            raise ProblemError("target", tuple(c[:2]), "must be finite")
+        if moved and self._imposed:
+            self._eq6_target(par, T)  # the flight must still allow T
         c_changed = not np.array_equal(c, c_old)
         l, u = qp.l, qp.u
+        pv = self._p.copy()
+        for k, v in changes.items():
+            if k in self._pidx:
+                pv[self._pidx[k]] = v
         if c_changed:
             qp.q = qp.q_map @ c
             qp.const = float(c @ qp.const_map @ c)
             a, b = qp.rows["dynamics"]
             l[a:b] = u[a:b] = qp.dyn_map @ c
-            qp.c = c
-        if initial_state is not None:
-            l[0:3] = u[0:3] = prob.initial_state
+        rows = []
         for con, fn, ks, (a, b), on_target, on_ball in self._rows:
             if not ((on_target and c_changed) or (on_ball and moved)):
                 continue
-            J, e0 = self._row_data(con, fn, ks, c, prob.p)
+            J, e0 = self._row_data(con, fn, ks, c, pv)
             if not np.array_equal(J, self._coef[con.name]):
                 raise UnsupportedProblem(
                     f"the coefficients of constraint {con.name!r} on the racket state and "
                     "input change with this update; build a new CycleQPSolver")
-            l[a:b] = con.lower - e0
-            u[a:b] = con.upper - e0
-        self.problem = prob
+            rows.append((a, b, con.lower - e0, con.upper - e0))
+        # every check passed: commit
+        qp.c = c
+        if initial_state is not None:
+            l[0:3] = u[0:3] = np.array(x0)
+        for a, b, lo_, hi_ in rows:
+            l[a:b], u[a:b] = lo_, hi_
+        self._params, self._p = par, pv
+        if changes:
+            self._changed.update(changes)
+            self._problem = None
         self._m.update(q=qp.q * self.scale, l=l, u=u)
 
+    @staticmethod
+    def _eq6_target(par: Mapping[str, float], T: float) -> NDArray:
+        """Eq 6 at ``T`` for the flight of ``par``, refusing a ``T`` the flight does not allow
+        (after the ball falls below ``lowest_impact_height``, or with the ball above the
+        target apex)."""
+        from .. import ball as ballmod
+
+        bp, bv, g = par["ball_position"], par["ball_velocity"], par["gravity"]
+        t_low = ballmod.time_at_height(bp, bv, g, par["lowest_impact_height"], "descending")
+        state = (bp, bv)
+        if not (np.isfinite(t_low) and T <= t_low + 1e-9 * max(1.0, t_low)):
+            raise ProblemError("ball state", state, f"does not allow this solver's impact time "
+                               f"{T:.6g} s: the ball is below lowest_impact_height then")
+        try:
+            tg = np.array(ballmod.impact_target(T, bp, bv, g, par["restitution"],
+                                                par["target_apex"]), float)
+        except ProblemError as e:
+            raise ProblemError("ball state", state, f"does not allow this solver's impact "
+                               f"time {T:.6g} s: {e.requirement}") from None
+        if not np.all(np.isfinite(tg)):
+            raise ProblemError("ball state", state, f"gives no finite target at {T:.6g} s")
+        return tg
+
     # ---------------------------------------------------------------- solve
-    def _active(self) -> NDArray:
-        """Rows of the prediction: every equality row and the rows with a non-zero multiplier
-        at the last solution."""
-        act = self._eq.copy()
+    def _side(self) -> NDArray:
+        """The active set of the last solution: ``+1`` on an upper bound, ``-1`` on a lower
+        bound (rows with a non-zero multiplier), ``2`` on the equality rows, 0 elsewhere."""
+        side = np.where(self._eq, 2, 0).astype(np.int8)
         if self._y is not None:
             y = self._y
-            big = float(np.abs(y[~self._eq]).max()) if (~self._eq).any() else 0.0
+            ineq = ~self._eq
+            big = float(np.abs(y[ineq]).max()) if ineq.any() else 0.0
             if big > 0:
-                act |= np.abs(y) > 1e-9 * max(big, float(np.abs(y).max()))
-        return np.flatnonzero(act)
+                on = ineq & (np.abs(y) > 1e-9 * max(big, float(np.abs(y).max())))
+                side[on & (y > 0)] = 1
+                side[on & (y < 0)] = -1
+        return side
 
-    def _predict(self) -> tuple[NDArray, NDArray] | None:
-        """The solution of the equality-constrained QP of the active set, or None when its
-        KKT matrix is singular (dependent active rows) or the solve is not accurate."""
+    def _responses(self, rows: NDArray) -> NDArray:
+        """Columns ``K0^{-1} [a_i; 0]`` of the equality-constrained KKT matrix ``K0`` for the
+        inequality rows ``rows``, computed once per row."""
+        new = [int(i) for i in rows if int(i) not in self._resp]
+        if new:
+            n = self.qp.q.size
+            rhs = np.zeros((n + self._n_eq, len(new)))
+            rhs[:n] = self._Arows[new].toarray().T
+            cols = self._K0.solve(rhs)
+            for k, i in enumerate(new):
+                self._resp[i] = cols[:, k]
+        return np.column_stack([self._resp[int(i)] for i in rows])
+
+    def _predict(self, rounds: int = 50) -> tuple[NDArray, NDArray] | None:
+        """The prediction of the optimum: the KKT solution of the QP with the last solution's
+        active rows held at their bounds, corrected by primal-dual active-set steps (rows it
+        violates are added at the violated bound, rows whose multiplier changed sign are freed)
+        until it is consistent. The equality rows' KKT matrix ``K0`` is factorized once (sparse
+        LU); active rows enter through their Schur complement, so a step that changes a few
+        rows costs a few solves. None when a matrix is singular."""
         from scipy.sparse.linalg import splu
 
-        act = self._active()
-        key = np.packbits(np.isin(np.arange(self.qp.l.size), act)).tobytes()
-        lu = self._lu.get(key)
-        n = self.qp.q.size
-        Aa = self._Arows[act]
-        if lu is None:
-            K = sp.bmat([[self._Pfull, Aa.T], [Aa, None]], format="csc")
+        qp = self.qp
+        n, eq = qp.q.size, self._eq_rows
+        if self._K0 is None:
+            E = self._Arows[eq]
+            K = sp.bmat([[self._Pfull, E.T], [E, None]], format="csc")
             try:
-                lu = splu(K, permc_spec="COLAMD")
-            except RuntimeError:  # exactly singular
-                lu = False
-            if len(self._lu) >= 8:
-                self._lu.clear()
-            self._lu[key] = lu
-        if lu is False:
+                self._K0 = splu(K, permc_spec="COLAMD")
+            except RuntimeError:  # exactly singular: dependent equality rows
+                self._K0 = False
+        if self._K0 is False:
             return None
-        y_old = self._y if self._y is not None else np.zeros(self.qp.l.size)
-        side = np.where(y_old[act] < 0, self.qp.l[act], self.qp.u[act])
-        rhs = np.r_[-self.qp.q * self.scale, side]
-        sol = lu.solve(rhs)
-        if not np.all(np.isfinite(sol)):
-            return None
-        x = sol[:n]
-        y = np.zeros(self.qp.l.size)
-        y[act] = sol[n:]
+        sol0 = self._K0.solve(np.r_[-qp.q * self.scale, qp.l[eq]])
+        x0, ye0 = sol0[:n], sol0[n:]
+        side = self._side()
+        tol_u = 1e-9 * (1.0 + np.abs(np.where(np.isfinite(qp.u), qp.u, 0.0)))
+        tol_l = 1e-9 * (1.0 + np.abs(np.where(np.isfinite(qp.l), qp.l, 0.0)))
+        y = np.zeros(qp.l.size)
+        x = x0
+        for _ in range(rounds):
+            act = np.flatnonzero((side == 1) | (side == -1))
+            y[:] = 0.0
+            if act.size:
+                R = self._responses(act)
+                G = self._Arows[act] @ R[:n]
+                bnd = np.where(side[act] < 0, qp.l[act], qp.u[act])
+                try:
+                    yc = np.linalg.solve(G, self._Arows[act] @ x0 - bnd)
+                except np.linalg.LinAlgError:  # dependent active rows
+                    return None
+                x = x0 - R[:n] @ yc
+                y[eq] = ye0 - R[n:] @ yc
+                y[act] = yc
+            else:
+                x = x0
+                y[eq] = ye0
+            if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+                return None
+            Av = self._Arows @ x
+            free = side == 0
+            up = free & (Av > qp.u + tol_u)
+            lo = free & (Av < qp.l - tol_l)
+            ytol = 1e-12 * float(np.abs(y).max())
+            wrong = ((side == 1) & (y < -ytol)) | ((side == -1) & (y > ytol))
+            if not (up.any() or lo.any() or wrong.any()):
+                break
+            side = side.copy()
+            side[up], side[lo], side[wrong] = 1, -1, 0
         return x, y
 
     def solve(self) -> CycleQPResult:
