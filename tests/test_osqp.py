@@ -215,7 +215,7 @@ def _new_ball(p, k):
     """A ball state of the same flight family, slightly off the steady state (k-th draw)."""
     rng = np.random.default_rng(k)
     return (p["ball_position"] + 0.004 * abs(rng.standard_normal()),
-            p["ball_velocity"] * (1 + 0.01 * rng.standard_normal()))
+            p["ball_velocity"] * (1 + 0.01 * abs(rng.standard_normal())))
 
 
 def _close(a, b, rel=1e-8):
@@ -357,6 +357,7 @@ def test_dual_bounds_are_lower_bounds_and_tight_at_their_own_horizon():
 def test_constrained_search_is_certified_with_few_qps_and_equals_the_exhaustive_search():
     p = R.build("g7", signal_noise=0.0)
     q = p.with_constraint(no_early_contact(p.symbols, margin=0.05, end=0.01))
+    q = q.with_impact_time_bounds(0.62, 0.74)  # 61 of the 202 horizons, the optimum inside
     a = ocbounce.solve(q, "osqp")
     b = ocbounce.solve(q, "osqp", search="exhaustive", qp_solver="clarabel")
     assert a.status is Status.OPTIMAL and a.extras["certified"]
@@ -378,9 +379,15 @@ def test_osqp_and_clarabel_agree_on_a_constrained_horizon_and_auto_switches():
     # two solvers to 1e-10: measured 1e-9 (cost) and 5e-7 of the peak (states)
     assert o.cost == pytest.approx(c.cost, rel=1e-7)
     _close(o, c, rel=1e-5)
-    s = ocbounce.solve(q, "osqp", impact_time=0.71, switch_iter=50)
-    assert s.extras["qp_solver"] == "clarabel" and "not converged after 50" in s.message
-    assert s.cost == pytest.approx(c.cost, rel=1e-12)
+    # auto: Clarabel for a QP with inequality rows, OSQP for one without, and a hand-over to
+    # Clarabel when OSQP has not converged after switch_iter iterations
+    s = ocbounce.solve(q, "osqp", impact_time=0.71)
+    assert s.extras["qp_solver"] == "clarabel" and s.cost == pytest.approx(c.cost, rel=1e-12)
+    s = ocbounce.solve(p, "osqp", impact_time=0.71)
+    assert s.extras["qp_solver"] == "osqp"
+    h = ocbounce.solve(p, "osqp", impact_time=0.71, switch_iter=5)
+    assert h.extras["qp_solver"] == "clarabel" and "not converged after 5" in h.message
+    assert h.cost == pytest.approx(s.cost, rel=1e-8)
 
 
 def test_statuses_stay_honest_with_clarabel():

@@ -69,6 +69,7 @@ rebuild) and warm-starting from the previous solution.
 from __future__ import annotations
 
 import math
+import re
 import time as _time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -138,9 +139,10 @@ class OSQPOptions:
         ``eps_rel`` are also Clarabel's absolute and relative gap tolerances (``eps_abs`` its
         feasibility tolerance); Clarabel's iteration limit is ``min(max_iter, 500)``.
     qp_solver
-        ``"auto"`` (default): OSQP, and Clarabel for a QP on which OSQP has not converged
-        after ``switch_iter`` iterations and for every later QP of the search; ``"osqp"``;
-        ``"clarabel"`` (interior point, no warm start).
+        ``"auto"`` (default): Clarabel (interior point) for a QP with inequality rows, OSQP
+        (ADMM, warm-started from the nearest solved horizon) for one without, and Clarabel for
+        a QP on which OSQP has not converged after ``switch_iter`` iterations and for every
+        later QP of the search; ``"osqp"`` or ``"clarabel"`` for every QP.
     switch_iter
         See ``qp_solver``. With ``max_iter <= switch_iter`` OSQP's own limit applies and a QP
         that reaches it ends ``MAX_ITER``.
@@ -959,9 +961,9 @@ class OSQPBackend(Backend):
             obj = _qp_cost(qp, x)
         else:
             x, y, obj = np.full(qp.q.size, np.nan), None, float("nan")
-        return _Solved(qp, x, y, status, f"Clarabel: {str(res.status).split('.')[-1]} after "
-                       f"{res.iterations} iterations", int(res.iterations), obj, elapsed,
-                       "clarabel")
+        words = re.sub(r"(?<!^)([A-Z])", r" \1", str(res.status).split(".")[-1]).lower()
+        return _Solved(qp, x, y, status, f"Clarabel: {words} after {res.iterations} "
+                       "iterations", int(res.iterations), obj, elapsed, "clarabel")
 
     def _solve(self, problem: CycleProblem, o: OSQPOptions, warm_start: Any) -> CycleSolution:
         t0 = _time.perf_counter()
@@ -1135,7 +1137,9 @@ class _Search:
     def solve_qp(self, qp: CycleQP) -> _Solved:
         """OSQP or Clarabel as ``qp_solver`` says (see :class:`OSQPOptions`)."""
         o, N = self.o, qp.n_steps
-        if self.solver == "clarabel":
+        has_ineq = bool(np.any(qp.l != qp.u))
+        if self.solver == "clarabel" or (o.qp_solver == "auto" and has_ineq
+                                         and _clarabel_available()):
             return self.backend._solve_qp_clarabel(qp, o, time_limit=self.left())
         pool = self.warm_pool
         near = min(pool, key=lambda M: abs(M - N)) if pool else None
@@ -1469,6 +1473,9 @@ class CycleQPSolver:
     options
         :class:`OSQPOptions` (or a mapping); ``kwargs`` are merged in. ``search``,
         ``qp_solver`` and ``impact_time`` do not apply.
+    predict
+        Start each solve from the active-set prediction (default); False: from OSQP's own
+        previous iterate (its warm start), for comparison.
 
     Raises
     ------
@@ -1485,8 +1492,8 @@ class CycleQPSolver:
     >>> again = qps.solve()           # same OSQP object, warm          # doctest: +SKIP
     """
 
-    def __init__(self, problem: CycleProblem, impact_time: float, options: Any = None,
-                 **kwargs: Any):
+    def __init__(self, problem: CycleProblem, impact_time: float, options: Any = None, *,
+                 predict: bool = True, **kwargs: Any):
         import osqp
 
         backend = OSQPBackend()
@@ -1496,6 +1503,7 @@ class CycleQPSolver:
         reason = backend.unsupported_reason(problem, o)
         if reason:
             raise UnsupportedProblem(f"backend 'osqp' cannot solve {problem.name!r}: {reason}")
+        self.predict = option_bool("predict", predict)
         t0 = _time.perf_counter()
         self.options, self._backend = o, backend
         self._base, self._problem = problem, problem
@@ -1543,6 +1551,8 @@ class CycleQPSolver:
         self._eq_rows = np.flatnonzero(self._eq)
         self._n_eq = self._eq_rows.size
         self._K0: Any = None
+        self._Z0: NDArray | None = None
+        self._n_ineq = int(qp.l.size - self._n_eq)
         self._resp: dict[int, NDArray] = {}
         self.last: CycleQPResult | None = None
         self.setup_time = _time.perf_counter() - t0
@@ -1731,10 +1741,28 @@ class CycleQPSolver:
                 self._K0 = splu(K, permc_spec="COLAMD")
             except RuntimeError:  # exactly singular: dependent equality rows
                 self._K0 = False
+            else:
+                # the equality-constrained optimum is linear in (c, x0) when the only
+                # equality rows are the initial state and the dynamics: K0^{-1} of its
+                # six right-hand sides, once
+                a, b = qp.rows["dynamics"]
+                if self._n_eq == b:
+                    rhs = np.zeros((n + self._n_eq, 6))
+                    rhs[:n, :3] = -(qp.q_map * self.scale).toarray()
+                    rhs[n + a: n + b, :3] = qp.dyn_map
+                    rhs[n: n + 3, 3:] = np.eye(3)
+                    self._Z0 = self._K0.solve(rhs)
         if self._K0 is False:
             return None
-        sol0 = self._K0.solve(np.r_[-qp.q * self.scale, qp.l[eq]])
+        if self._Z0 is not None:
+            sol0 = self._Z0 @ np.r_[qp.c, qp.l[:3]]
+        else:
+            sol0 = self._K0.solve(np.r_[-qp.q * self.scale, qp.l[eq]])
         x0, ye0 = sol0[:n], sol0[n:]
+        if self._n_ineq == 0:
+            y = np.zeros(qp.l.size)
+            y[eq] = ye0
+            return x0, y
         side = self._side()
         tol_u = 1e-9 * (1.0 + np.abs(np.where(np.isfinite(qp.u), qp.u, 0.0)))
         tol_l = 1e-9 * (1.0 + np.abs(np.where(np.isfinite(qp.l), qp.l, 0.0)))
@@ -1774,7 +1802,7 @@ class CycleQPSolver:
     def solve(self) -> CycleQPResult:
         """Re-solve the QP with the current data (see the class docstring)."""
         t0 = _time.perf_counter()
-        pred = self._predict()
+        pred = self._predict() if self.predict else None
         if pred is not None:
             self._m.warm_start(x=pred[0], y=pred[1])
         res = self._m.solve(raise_error=False)
