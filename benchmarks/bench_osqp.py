@@ -110,8 +110,8 @@ def resolve(conditions: list[str], n: int) -> dict[str, dict[str, float]]:
 
     print("1. parametric re-solve of one horizon (new ball and initial states -> new targets)")
     print(f"{'cond':5s} {'N':>5s} {'CycleQPSolver':>13s} {'no predict':>10s} {'fresh':>8s} "
-          f"{'cvxpy same P':>12s} {'cvxpy ref':>9s} {'x fresh':>7s} {'x cvxpy':>7s}  max dX vs "
-          "fresh / cvxpy, OSQP it.")
+          f"{'(own)':>7s} {'cvxpy same P':>12s} {'cvxpy ref':>9s} {'x fresh':>7s} "
+          f"{'x cvxpy':>7s}  max dX vs fresh / cvxpy, OSQP it.")
     out = {}
     for cond in conditions:
         p = R.build(cond, signal_noise=0.0)
@@ -129,7 +129,7 @@ def resolve(conditions: list[str], n: int) -> dict[str, dict[str, float]]:
             prob.solve(**kw)
         qs.solve()
         plain.solve()
-        t = {k: [] for k in ("ours", "plain", "fresh", "same", "ref")}
+        t = {k: [] for k in ("ours", "plain", "fresh", "fresh_own", "same", "ref")}
         its, dx_fresh, dx_cvx = [], 0.0, 0.0
         for i, (bp, bv, x0v) in enumerate(_data_sets(p, n)):
             t0 = time.perf_counter()
@@ -158,17 +158,19 @@ def resolve(conditions: list[str], n: int) -> dict[str, dict[str, float]]:
                 t0 = time.perf_counter()
                 f = OSQPBackend().solve(q, impact_time=T)
                 t["fresh"].append(time.perf_counter() - t0)
+                t["fresh_own"].append(f.setup_time + f.solve_time)
                 dx_fresh = max(dx_fresh, float(np.max(np.abs(r.states - f.states).max(axis=1)
                                                       / np.abs(f.states).max(axis=1))))
         m = {k: med(v) for k, v in t.items()}
         base = min(m["same"], m["ref"])
         out[cond] = {**m, "baseline": base}
         print(f"{cond:5s} {N:5d} {m['ours'] * 1e3:11.2f}ms {m['plain'] * 1e3:8.2f}ms "
-              f"{m['fresh'] * 1e3:6.1f}ms {m['same'] * 1e3:10.2f}ms {m['ref'] * 1e3:7.2f}ms "
+              f"{m['fresh'] * 1e3:6.1f}ms {m['fresh_own'] * 1e3:5.1f}ms "
+              f"{m['same'] * 1e3:10.2f}ms {m['ref'] * 1e3:7.2f}ms "
               f"{m['fresh'] / m['ours']:6.1f}x {base / m['ours']:6.1f}x  {dx_fresh:.1e} / "
               f"{dx_cvx:.1e}, {med(its):.0f}")
     print("   (x = time ratio to CycleQPSolver; dX relative to each state's peak; the fresh "
-          "solve includes its self-check)")
+          "solve includes its self-check, (own) is its setup_time + solve_time)")
     return out
 
 
@@ -233,7 +235,7 @@ def constrained(conditions: list[str], repeat: int, slow: bool, slow_time: float
 
     print("\n3. free-time search with 5 cm clearance until 0.1 s before impact")
     print(f"{'cond':5s} {'variant':34s} {'wall':>8s} {'status':>10s} {'T*':>7s} {'cost':>14s} "
-          f"{'QPs':>4s} {'bound':>6s}  QP solvers")
+          f"{'QPs':>4s} {'it/QP':>6s} {'s/QP':>6s} {'bound':>6s}  QP solvers")
     out: dict[str, dict[str, Any]] = {}
     for cond in conditions:
         p = R.build(cond, signal_noise=0.0)
@@ -246,6 +248,9 @@ def constrained(conditions: list[str], repeat: int, slow: bool, slow_time: float
         if exhaustive:
             variants.append(("every horizon, Clarabel",
                              dict(search="exhaustive", qp_solver="clarabel", max_time=900.0), 1))
+        free = ocbounce.solve(p, "osqp")
+        print(f"{cond:5s} (the unconstrained optimum: T* = {free.impact_time:.3f} s, cost "
+              f"{free.cost:.3e}; the clearance multiplies it by the factor below)")
         res: dict[str, Any] = {}
         for name, kw, n in variants:
             walls = []
@@ -255,10 +260,22 @@ def constrained(conditions: list[str], repeat: int, slow: bool, slow_time: float
                 walls.append(time.perf_counter() - t0)
             res[name] = (med(walls), s)
             ex = s.extras
+            nq = max(ex.get("n_qp", 0), 1)
+            per = (s.solve_time - ex.get("bound_time", 0.0)) / nq
             print(f"{cond:5s} {name:34s} {med(walls):7.2f}s {s.status.name:>10s} "
                   f"{s.impact_time:7.3f} {s.cost:14.10f} {ex.get('n_qp', 0):4d} "
+                  f"{ex.get('total_iterations', 0) / nq:6.0f} {per:6.2f} "
                   f"{ex.get('bound_time', 0.0):5.2f}s  {ex.get('qp_solvers')}")
         ref = res["default (dual bounds, Clarabel)"][1]
+        print(f"      cost / unconstrained cost = {ref.cost / free.cost:.0f}")
+        if slow:
+            from ocbounce.backends.osqp import OSQPBackend
+
+            for rho in (0, 25):  # OSQP's own rho interval against the backend's 25
+                s = OSQPBackend().solve(q, impact_time=ref.impact_time, qp_solver="osqp",
+                                        settings={"adaptive_rho_interval": rho}, max_time=600.0)
+                print(f"      one QP at T*, OSQP, adaptive_rho_interval={rho}: "
+                      f"{s.extras['total_iterations']} iterations, {s.status.name}")
         for name, (_, s) in res.items():
             if s is not ref and s.success:
                 print(f"      {name}: |dT*| = {abs(s.impact_time - ref.impact_time):.1e} s, "

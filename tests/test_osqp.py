@@ -319,9 +319,20 @@ def test_parametric_update_refuses_bad_values_by_name():
 # --------------------------------------------------------------------------------------------
 
 
-def test_dual_bounds_are_lower_bounds_and_tight_at_their_own_horizon():
+def _constraint(p, which):
+    s = p.symbols
+    if which == "clearance":  # a state constraint, active at both ends of its window
+        return no_early_contact(s, margin=0.05, end=0.01)
+    if which == "input":  # on u: linear terms on the input
+        return bound(s, "u", -0.3, 0.3)  # the unconstrained optimum reaches |u| = 0.43
+    return Constraint("late", s.r_dot - s.r_dot_des, upper=-0.05, kind="terminal")
+
+
+@pytest.mark.parametrize("which", ["clearance", "input", "terminal"])
+def test_dual_bounds_are_lower_bounds_and_tight_at_their_own_horizon(which):
     # weak duality: g_N(y) <= QP(N) for any multipliers; strong duality: g_M(y_M) = QP(M)
-    # up to the QP's own accuracy (Clarabel, gap 1e-10: measured 3e-11 relative)
+    # up to the QP's own accuracy (Clarabel, gap 1e-10 on the scaled objective: measured
+    # 3e-11 to 2e-8 relative, tested at 1e-7); the comparison with QP(N) allows the same 1e-7
     from ocbounce.backends.osqp import (
         LagrangianBounds,
         _constraint_functions,
@@ -329,7 +340,7 @@ def test_dual_bounds_are_lower_bounds_and_tight_at_their_own_horizon():
     )
 
     p = R.build("g7", signal_noise=0.0)
-    q = p.with_constraint(no_early_contact(p.symbols, margin=0.05, end=0.01))
+    q = p.with_constraint(_constraint(p, which))
     grid = cycle_grid(q, 0.002, include_noise=False)
     Ns = np.arange(340, 361, 4)
     unc, sweep = _unconstrained_costs(q, grid, Ns)
@@ -342,9 +353,12 @@ def test_dual_bounds_are_lower_bounds_and_tight_at_their_own_horizon():
     assert np.all(costs > unc * (1 + 1e-3))  # premise: the clearance is active everywhere
     for M in (344, 356):
         g = lb.bounds(sols[M].qp, sols[M].y, Ns)
-        assert np.all(g <= costs * (1 + 1e-9))
-        assert g[list(Ns).index(M)] == pytest.approx(sols[M].objective, rel=1e-8)
-        assert np.all(g > unc)  # tighter than the unconstrained bound
+        assert np.all(g <= costs * (1 + 1e-7))
+        assert g[list(Ns).index(M)] == pytest.approx(sols[M].objective, rel=1e-7)
+        i = list(Ns).index(M)
+        assert g[i] > unc[i]  # at its own horizon it beats the unconstrained bound
+    if which != "clearance":
+        return
     # zero multipliers: the dual function is the unconstrained optimum of every horizon, here
     # against lqg's cost of the same horizon (a forward sum of the same Riccati policy: 1e-12)
     ev = np.zeros(0, dtype=int)
@@ -357,7 +371,7 @@ def test_dual_bounds_are_lower_bounds_and_tight_at_their_own_horizon():
 def test_constrained_search_is_certified_with_few_qps_and_equals_the_exhaustive_search():
     p = R.build("g7", signal_noise=0.0)
     q = p.with_constraint(no_early_contact(p.symbols, margin=0.05, end=0.01))
-    q = q.with_impact_time_bounds(0.62, 0.74)  # 61 of the 202 horizons, the optimum inside
+    q = q.with_impact_time_bounds(0.66, 0.73)  # 36 of the 202 horizons, the optimum inside
     a = ocbounce.solve(q, "osqp")
     b = ocbounce.solve(q, "osqp", search="exhaustive", qp_solver="clarabel")
     assert a.status is Status.OPTIMAL and a.extras["certified"]

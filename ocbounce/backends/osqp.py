@@ -42,13 +42,13 @@ the dual bounds of the first QP rule out all but a handful. ``"coarse_to_fine"``
 ``stride``-th horizon, then around the best one) and ``"exhaustive"`` (every horizon) are kept
 for comparison; they are not certified.
 
-**QP solvers.** ``qp_solver="auto"`` (default) solves each QP with OSQP and hands a QP on which
-OSQP has not converged after ``switch_iter`` iterations to the interior-point solver Clarabel
-(and every later QP of the same search); ``"osqp"`` and ``"clarabel"`` force one. An active
-clearance is hard for ADMM (26,000-31,000 OSQP iterations per QP at g1 and g4, seconds each)
-and easy for an interior-point method (11-14 iterations, tens of ms); unconstrained and mildly
-constrained QPs take 50-600 OSQP iterations, and OSQP warm-starts. ``python
-benchmarks/bench_osqp.py`` prints the times and the agreement of the two solvers.
+**QP solvers.** ``qp_solver="auto"`` (default) solves a QP with inequality rows with the
+interior-point solver Clarabel and one without with OSQP (ADMM, warm-started from the nearest
+solved horizon), and hands a QP on which OSQP has not converged after ``switch_iter``
+iterations to Clarabel; ``"osqp"`` and ``"clarabel"`` force one. An active clearance is hard
+for ADMM and easy for an interior-point method: ``python benchmarks/bench_osqp.py`` prints
+the iterations and seconds per QP of both on the search above, and that they reach the same
+T* and cost (to ~3e-9).
 
 **Settings, measured.** With costs ~1e-4 to 1e-6, OSQP's default tolerances (1e-3) stop far
 from the optimum; the defaults here are ``eps_abs = eps_rel = 1e-10`` (Clarabel: the same gap
@@ -59,6 +59,10 @@ the trajectory (racket states off by ~2e-5 m after polishing a 1e-8 solution, ag
 without). rho is re-estimated every 25 iterations (``adaptive_rho_interval = 25``): with an
 active clearance a QP needed ~90,000 iterations with OSQP's own rho adaptation and
 26,000-31,000 with this one, with the same answer.
+
+**Parametric re-solve.** :class:`CycleQPSolver` sets up the QP of one horizon once and
+re-solves it for new targets, initial states or ball states by updating ``q``, ``l`` and
+``u`` of the same OSQP object, warm-started from an active-set prediction (see the class).
 
 **MPC.** :class:`ShrinkingHorizonMPC` is a closed-loop controller for the simulation: the
 horizon shrinks to the planned impact and the QP is re-solved every ``resolve_every`` steps
@@ -685,6 +689,8 @@ class LagrangianBounds:
         """``max`` over the alignments of :math:`g_N(y)` for each horizon of ``Ns`` (sorted);
         ``-inf`` where no multiplier reaches a horizon (no information)."""
         Ns = np.asarray(Ns, dtype=int)
+        if y is None or not np.all(np.isfinite(y)):
+            return np.full(Ns.size, -np.inf)
         maps = self.map_multipliers(qp, y, Ns)
         if not maps:
             return np.full(Ns.size, -np.inf)
@@ -1049,7 +1055,7 @@ def _grid_solution(backend: str, problem: CycleProblem, grid: CycleGrid, r: _Sol
                    extras: Mapping[str, Any], *, on_bound: bool = False,
                    impact_time_range: tuple[float, float] | None = None,
                    search_range: tuple[float, float] | None = None,
-                   target: NDArray | None = None) -> CycleSolution:
+                   report_target: bool = True) -> CycleSolution:
     """The :class:`CycleSolution` of a solved horizon (cost by term on the stable form)."""
     dt = grid.dt
     N = r.qp.n_steps
@@ -1083,7 +1089,7 @@ def _grid_solution(backend: str, problem: CycleProblem, grid: CycleGrid, r: _Sol
         cost_terms=terms, time=dt * np.arange(N + 1), states=X, inputs=U[None, :],
         setup_time=setup, solve_time=solve, extras=ex, problem_name=problem.name,
         dt=dt, grid_only=True, grid_impact_time=T,
-        target=r.qp.c[:2].copy() if target is None else target,
+        target=r.qp.c[:2].copy() if report_target else None,
         landscape=(ex.get("impact_times", np.array([T])),
                    ex.get("cost_curve", np.array([r.objective]))),
         on_bound=on_bound, impact_time_range=rng, iterations=r.iterations, problem=problem)
@@ -1868,9 +1874,5 @@ class CycleQPSolver:
         sol = _grid_solution("osqp", self.problem, self.grid, s, r.status, r.message, 0.0,
                              r.solve_time, extras,
                              impact_time_range=(self.n_steps * dt, self.n_steps * dt),
-                             target=None if not self._imposed else np.full(2, np.nan))
-        if self._imposed:
-            import dataclasses
-
-            sol = dataclasses.replace(sol, target=None)
+                             report_target=not self._imposed)
         return self._backend.certify(self.problem, sol, self.options)
