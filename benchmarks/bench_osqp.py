@@ -267,7 +267,10 @@ def constrained(conditions: list[str], repeat: int, slow: bool, slow_time: float
                   f"{ex.get('total_iterations', 0) / nq:6.0f} {per:6.2f} "
                   f"{ex.get('bound_time', 0.0):5.2f}s  {ex.get('qp_solvers')}")
         ref = res["default (dual bounds, Clarabel)"][1]
-        print(f"      cost / unconstrained cost = {ref.cost / free.cost:.0f}")
+        scan = ocbounce.solve(p, "lqg", refine=False).extras["cost_curve"]
+        print(f"      cost / unconstrained cost = {ref.cost / free.cost:.0f}; horizons whose "
+              f"unconstrained optimum is below the constrained T*'s cost (left open by those "
+              f"bounds): {int(np.sum(scan < ref.cost))} of {scan.size}")
         if slow:
             from ocbounce.backends.osqp import OSQPBackend
 

@@ -37,10 +37,10 @@ The horizons are solved in increasing order of their best bound until the next b
 below the best QP cost found: every horizon left out provably costs more. Without constraints
 the first bound is the QP's own optimum and one to three QPs are solved. With the clearance "5
 cm until 0.1 s before the impact" (``no_early_contact(sym, margin=0.05, end=0.1)``) the
-unconstrained bounds rule out no horizon (the clearance multiplies the cost ~150-fold), while
-the dual bounds of the first QP rule out all but a handful. ``"coarse_to_fine"`` (every
-``stride``-th horizon, then around the best one) and ``"exhaustive"`` (every horizon) are kept
-for comparison; they are not certified.
+unconstrained bounds rule out no horizon at g1 and g4 (the clearance multiplies the cost 150-
+to 860-fold), while the dual bounds of the first QP rule out all but at most one other.
+``"coarse_to_fine"`` (every ``stride``-th horizon, then around the best one) and
+``"exhaustive"`` (every horizon) are kept for comparison; they are not certified.
 
 **QP solvers.** ``qp_solver="auto"`` (default) solves a QP with inequality rows with the
 interior-point solver Clarabel and one without with OSQP (ADMM, warm-started from the nearest
@@ -48,7 +48,8 @@ solved horizon), and hands a QP on which OSQP has not converged after ``switch_i
 iterations to Clarabel; ``"osqp"`` and ``"clarabel"`` force one. An active clearance is hard
 for ADMM and easy for an interior-point method: ``python benchmarks/bench_osqp.py`` prints
 the iterations and seconds per QP of both on the search above, and that they reach the same
-T* and cost (to ~3e-9).
+T* and cost (to ~3e-9): ~30,000-55,000 OSQP iterations (~10 s) per QP at g1 and g4 against
+12-14 Clarabel iterations (~0.2 s).
 
 **Settings, measured.** With costs ~1e-4 to 1e-6, OSQP's default tolerances (1e-3) stop far
 from the optimum; the defaults here are ``eps_abs = eps_rel = 1e-10`` (Clarabel: the same gap
