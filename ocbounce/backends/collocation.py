@@ -36,7 +36,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .. import ball as ballmod
+from .. import nlp
 from ..errors import ProblemError
+from ..nlp import collocation_coefficients, collocation_interval, quadrature_weights
 from ..problem import CycleProblem
 from ..solution import CheckTolerances, CycleSolution, Status
 from .base import Backend, noise_refusal, register_backend
@@ -182,213 +184,153 @@ def _check_ipopt_options(opts: Mapping[str, Any]) -> None:
                            "see the IPOPT options reference") from None
 
 
-def collocation_coefficients(degree: int, scheme: str) -> tuple[NDArray, NDArray, NDArray,
-                                                                 NDArray]:
-    """Collocation points and the coefficients of the collocation, continuity and quadrature
-    equations.
-
-    Returns
-    -------
-    (tau, C, D, B)
-        ``tau`` = [0, collocation points] on [0, 1]; ``C[r, j]`` the derivative at ``tau[j]`` of
-        the ``r``-th Lagrange basis polynomial; ``D[r]`` its value at 1; ``B[r]`` its integral
-        over [0, 1].
-    """
-    tau = np.r_[0.0, ca.collocation_points(degree, scheme)]
-    n = degree + 1
-    C = np.zeros((n, n))
-    D = np.zeros(n)
-    B = np.zeros(n)
-    for r in range(n):
-        p = np.poly1d([1.0])
-        for s in range(n):
-            if s != r:
-                p *= np.poly1d([1.0, -tau[s]]) / (tau[r] - tau[s])
-        D[r] = p(1.0)
-        dp = np.polyder(p)
-        C[r] = dp(tau)
-        B[r] = np.polyint(p)(1.0)
-    return tau, C, D, B
-
-
-def _lagrange_sym(nodes: NDArray, r: int, x: Any) -> Any:
-    """The ``r``-th Lagrange basis polynomial of ``nodes`` at ``x`` (numeric or symbolic)."""
-    out = 1.0
-    for m in range(len(nodes)):
-        if m != r:
-            out = out * (x - nodes[m]) / (nodes[r] - nodes[m])
-    return out
-
-
-def quadrature_weights(nodes: NDArray) -> NDArray:
-    """Interpolatory quadrature weights on [0, 1] for ``nodes`` (integrals of their Lagrange
-    basis): Gauss-Legendre or Gauss-Radau weights for the collocation points."""
-    w = np.zeros(len(nodes))
-    for r in range(len(nodes)):
-        p = np.poly1d([1.0])
-        for s in range(len(nodes)):
-            if s != r:
-                p *= np.poly1d([1.0, -nodes[s]]) / (nodes[r] - nodes[s])
-        w[r] = np.polyint(p)(1.0)
-    return w
-
-
 class _Transcription:
-    """The NLP of one statement on one mesh (built once, solved many times)."""
+    """The NLP of one statement on one mesh (built once, solved many times).
+
+    The decision vector is ``w = [T, X_0, (Xc_k, U_k, X_{k+1}) for k in intervals]``; its
+    blocks are the columns of a matrix, so the equations of every interval of a phase come
+    from one mapped call of the interval function (:func:`ocbounce.nlp.collocation_interval`).
+    The rows of ``g`` are the interval blocks in order, then the terminal constraints, then
+    Eq 6's ``b(T) <= b*_apex``.
+    """
 
     def __init__(self, problem: CycleProblem, o: CollocationOptions, n_free: int):
         s = problem.symbols
-        d = o.degree
-        self.d = d
+        d = self.d = o.degree
         self.n_imp = o.impact_intervals or max(
             1, int(math.ceil(problem.impact_duration / o.step - 1e-9)))
         self.n_free = n_free
         self.control = o.control
-        tau, C, D, _ = collocation_coefficients(d, o.scheme)
+        tau, _, _, _ = collocation_coefficients(d, o.scheme)
         # quadrature on the collocation points: integrals of their own Lagrange basis (exact for
         # degree 2d-2 (Radau) or 2d-1 (Legendre); for d = 1 this differs from the B of the
         # (d+1)-node basis, which also weighs the interval start)
-        B = np.r_[0.0, quadrature_weights(tau[1:])]
-        self.tau, self.B = tau, B
-        self.u_nodes = tau[1:]
-        p = ca.SX.sym("p", s.p.numel())
-        T = ca.SX.sym("T")
-        args = [s.x, s.u, s.t, s.T, s.target, s.p]
-        f_imp = ca.Function("f_imp", [s.x, s.u, s.p], [problem.dynamics("impact")])
-        f_free = ca.Function("f_free", [s.x, s.u, s.p], [problem.dynamics("free")])
-        target_fn = ca.Function("target", [s.T, s.p], [problem.target])
+        self.tau, self.B = tau, np.r_[0.0, quadrature_weights(tau[1:])]
+        nu = self.nu = d if o.control == "collocated" else 1
+        self.tau_imp = tau_imp = problem.impact_duration  # fixed by the statement's value
+        n_imp, n_int = self.n_imp, self.n_imp + n_free
         self.term_names = [t.name for t in problem.cost_terms]
-        running = [ca.Function(f"l_{t.name}", args, [t.weighted(s)])
-                   for t in problem.terms("running")]
-        terminal = [ca.Function(f"phi_{t.name}", args, [t.weighted(s)])
-                    for t in problem.terms("terminal")]
         self.running_names = [t.name for t in problem.terms("running")]
         self.terminal_names = [t.name for t in problem.terms("terminal")]
-        cons = [(c, ca.Function(f"c_{c.name}", args, [ca.SX(c.expr)]))
-                for c in problem.constraints]
-        tau_imp = problem.impact_duration  # fixed by the statement's parameter value
-        self.tau_imp = tau_imp
-        tgt = target_fn(T, p)
-        nu = d if o.control == "collocated" else 1
-        self.nu = nu
+        self.path = [c for c in problem.constraints if c.kind == "path"]
+        impact_instant = not abs(tau[-1] - 1.0) < 1e-12  # no node at the impact: add one
+        kw = dict(degree=d, scheme=o.scheme, control=o.control)
+        F_imp, L_imp = collocation_interval(problem, "impact", **kw, name="interval_impact")
+        F_free, L_free = collocation_interval(problem, "free", **kw, with_end=True,
+                                              name="interval_free")
+        F_last, L_last = collocation_interval(problem, "free", **kw, with_end=True,
+                                              with_impact_instant=impact_instant,
+                                              name="interval_last")
+        # the decision vector w = [T, X_0, (Xc_k, U_k, X_{k+1}) for every interval k]: stage k
+        # reads v_k = [T, X_k, Xc_k, U_k, X_{k+1}], contiguous after T
+        m = 3 * d + nu + 3
+        self.nw = nw = 4 + m * n_int
+        blk = 4 + m * np.arange(n_int)[:, None]
+        self.x_idx = np.c_[np.arange(1, 4)[:, None], (blk.T + 3 * d + nu) + np.arange(3)[:, None]]
+        self.xc_idx = blk + np.arange(3 * d)  # (n_int, 3d), point after point
+        self.u_idx = blk + 3 * d + np.arange(nu)
+        v_index = np.c_[np.zeros((n_int, 1), int), blk - 3 + np.arange(m + 3)]
+        n_p = s.p.numel()
+        target = ca.Function("target", [s.T, s.p], [problem.target])
+        hA = tau_imp / n_imp
 
-        w: list[ca.SX] = []
-        g: list[ca.SX] = []
-        lbg: list[float] = []
-        ubg: list[float] = []
-        # path-constraint rows: (row, interval, fraction of the interval, constraint), so that
-        # rows before a constraint's start time can be relaxed at solve time
-        self.path_rows: list[tuple[int, int, float, Any]] = []
-        self.end_rows: list[tuple[int, int, Any]] = []
-        run = [0] * len(running)
-        w.append(T)
-        X = ca.SX.sym("X0", 3)
-        w.append(X)
-        offsets = 4
-        x_index, xc_index, u_index = [slice(1, 4)], [], []
-        n_int = self.n_imp + n_free
-        for k in range(n_int):
-            impact = k < self.n_imp
+        def stage(F: ca.Function, impact: bool) -> tuple[ca.Function, ca.Function]:
+            v, c, pp = ca.SX.sym("v", m + 4), ca.SX.sym("c", 2 if impact else 1), \
+                ca.SX.sym("p", n_p + 1)
+            T, p, scale = v[0], pp[:n_p], pp[n_p]
             if impact:
-                h = tau_imp / self.n_imp
-                t0 = k * h
+                t0, h = c[0], c[1]
             else:
                 h = (T - tau_imp) / n_free
-                t0 = tau_imp + (k - self.n_imp) * h
-            Xc = ca.SX.sym(f"Xc{k}", 3, d)
-            U = ca.SX.sym(f"U{k}", 1, nu)
-            w += [ca.vec(Xc), ca.vec(U)]
-            xc_index.append(slice(offsets, offsets + 3 * d))
-            offsets += 3 * d
-            u_index.append(slice(offsets, offsets + nu))
-            offsets += nu
-            pts = [X] + [Xc[:, j] for j in range(d)]
-            f = f_imp if impact else f_free
-            def u_at(theta: float, U: ca.SX = U) -> ca.SX:
-                # the interval's input at a fraction theta: its polynomial (or constant)
-                if nu == d:
-                    return sum(_lagrange_sym(tau[1:], r, theta) * U[0, r] for r in range(d))
-                return U[0, 0]
+                t0 = tau_imp + c[0] * h
+            g, q = F(v[1:4], v[4:4 + 3 * d], v[4 + 3 * d:4 + 3 * d + nu], v[m + 1:], t0, h, T,
+                     target(T, p), p)
+            return (ca.Function(f"stage_{F.name()}", [v, c, pp], [g, scale * ca.sum1(q)]),
+                    ca.Function(f"quadrature_{F.name()}", [v, c, pp], [q]))
 
-            for c, fn in cons:  # at the interval start (the cycle start and the phase ends)
-                if c.kind == "path":
-                    self.path_rows.append((len(lbg), k, 0.0, c))
-                    g.append(fn(X, u_at(0.0), t0, T, tgt, p))
-                    lbg.append(c.lower)
-                    ubg.append(c.upper)
-            for j in range(1, d + 1):
-                xp = sum(C[r, j] * pts[r] for r in range(d + 1))
-                uj = U[0, j - 1] if nu == d else U[0, 0]
-                g.append(h * f(pts[j], uj, p) - xp)
-                lbg += [0.0] * 3
-                ubg += [0.0] * 3
-                tj = t0 + tau[j] * h
-                for i, fn in enumerate(running):
-                    run[i] = run[i] + B[j] * h * fn(pts[j], uj, tj, T, tgt, p)
-                for c, fn in cons:
-                    if c.kind == "path":
-                        self.path_rows.append((len(lbg), k, tau[j], c))
-                        g.append(fn(pts[j], uj, tj, T, tgt, p))
-                        lbg.append(c.lower)
-                        ubg.append(c.upper)
-            last = k == n_int - 1
-            if last and not abs(tau[-1] - 1.0) < 1e-12:  # the impact instant, if no node
-                x_end = sum(D[r] * pts[r] for r in range(d + 1))
-                for c, fn in cons:
-                    if c.kind == "path":
-                        self.path_rows.append((len(lbg), k, 1.0, c))
-                        g.append(fn(x_end, u_at(1.0), T, T, tgt, p))
-                        lbg.append(c.lower)
-                        ubg.append(c.upper)
-            for c, fn in cons:
-                # a window that ends at T - end: the constraint at exactly that instant, on
-                # the interval's polynomials (only the row of the interval holding it is kept)
-                if c.kind == "path" and c.end > 0 and not impact:
-                    theta = (T - c.end - t0) / h
-                    xs = sum(_lagrange_sym(tau, r, theta) * pts[r] for r in range(d + 1))
-                    if nu == d:
-                        us = sum(_lagrange_sym(tau[1:], r, theta) * U[0, r] for r in range(d))
-                    else:
-                        us = U[0, 0]
-                    self.end_rows.append((len(lbg), k, c))
-                    g.append(fn(xs, us, T - c.end, T, tgt, p))
-                    lbg.append(c.lower)
-                    ubg.append(c.upper)
-            X_end = sum(D[r] * pts[r] for r in range(d + 1))
-            X = ca.SX.sym(f"X{k + 1}", 3)
-            w.append(X)
-            x_index.append(slice(offsets, offsets + 3))
-            offsets += 3
-            g.append(X_end - X)
-            lbg += [0.0] * 3
-            ubg += [0.0] * 3
-        term_vals = [fn(X, 0, T, T, tgt, p) for fn in terminal]
-        for c, fn in cons:
-            if c.kind == "terminal":
-                g.append(fn(X, 0, T, T, tgt, p))
-                lbg.append(c.lower)
-                ubg.append(c.upper)
-        # Eq 6 needs the impact below the target apex
+        (S_imp, Q_imp), (S_free, Q_free), (S_last, Q_last) = (
+            stage(F_imp, True), stage(F_free, False), stage(F_last, False))
+        k_free = np.arange(n_free, dtype=float)[None, :]
+        groups = [nlp.StageGroup(S_imp, v_index[:n_imp],
+                                 np.vstack([np.arange(n_imp) * hA, np.full(n_imp, hA)]))]
+        quad = [Q_imp]
+        if n_free > 1:
+            groups.append(nlp.StageGroup(S_free, v_index[n_imp:-1], k_free[:, :-1]))
+            quad.append(Q_free)
+        groups.append(nlp.StageGroup(S_last, v_index[-1:], k_free[:, -1:]))
+        quad.append(Q_last)
+        # the impact: terminal terms and constraints at x(T), and Eq 6's b(T) <= b*_apex
+        vT, cT, pT = ca.SX.sym("v", 4), ca.SX.sym("c", 0), ca.SX.sym("p", n_p + 1)
+        T, x_T, p = vT[0], vT[1:], pT[:n_p]
+        tgt = target(T, p)
+        args = [s.x, s.u, s.t, s.T, s.target, s.p]
+        phi = [ca.Function(f"phi_{t.name}", args, [t.weighted(s)])(x_T, 0, T, T, tgt, p)
+               for t in problem.terms("terminal")]
+        terminal = [c for c in problem.constraints if c.kind == "terminal"]
+        g_T = [ca.Function(f"c_{c.name}", args, [ca.SX(c.expr)])(x_T, 0, T, T, tgt, p)
+               for c in terminal]
         b_T, _ = ballmod.flight(T, p[s.names.index("ball_position")],
                                 p[s.names.index("ball_velocity")], p[s.names.index("gravity")])
-        g.append(p[s.names.index("target_apex")] - b_T)
-        lbg.append(0.0)
-        ubg.append(ca.inf)
-        self.x_index, self.xc_index, self.u_index = x_index, xc_index, u_index
-        scale = ca.SX.sym("scale")
-        J = sum(run) + sum(term_vals)
-        wv = ca.vertcat(*w)
-        self.nw = wv.numel()
-        self.lbg, self.ubg = np.array(lbg, float), np.array(ubg, float)
-        nlp = {"x": wv, "p": ca.vertcat(p, scale), "f": scale * J, "g": ca.vertcat(*g)}
+        g_T.append(p[s.names.index("target_apex")] - b_T)
+        S_T = ca.Function("stage_impact", [vT, cT, pT],
+                          [ca.vertcat(*g_T), pT[n_p] * sum(phi, ca.SX(0))])
+        groups.append(nlp.StageGroup(S_T, np.r_[0, nw - 3:nw][None, :], np.zeros((0, 1))))
+        self.staged = staged = nlp.StagedNLP(groups, nw, n_p + 1)
+        # bounds of the rows, and the tables of the path-constraint rows
+        layouts = [L_imp] * n_imp + [L_free] * (n_free - 1) + [L_last]
+        offs = np.r_[0, np.cumsum([lay.n_rows for lay in layouts])]
+        self._row_tables(layouts, offs)
+        n_rows = int(offs[-1])
+        lower = np.array([c.lower for c in self.path] + [0.0])
+        upper = np.array([c.upper for c in self.path] + [0.0])
+        self.lbg = np.r_[np.zeros(n_rows), [c.lower for c in terminal], 0.0]
+        self.ubg = np.r_[np.zeros(n_rows), [c.upper for c in terminal], np.inf]
+        for table, idx in ((self.path_row_table, 3), (self.end_row_table, 2)):
+            self.lbg[table[0]] = lower[table[idx]]
+            self.ubg[table[0]] = upper[table[idx]]
+        assert self.lbg.size == staged.ng
+        # the cost by term: each running term's quadrature and each terminal term
+        w, pp = staged.w, staged.p
+        Q = ca.horzcat(*[
+            (Qf if gr.n == 1 else Qf.map(gr.n))(
+                ca.reshape(w[gr.var_index.ravel().tolist()], m + 4, gr.n),
+                ca.DM(gr.constants.reshape(-1, gr.n)), pp)
+            for Qf, gr in zip(quad, groups[:-1], strict=True)])
+        phi_fn = ca.Function("phi", [vT, pT], [ca.vertcat(*phi, ca.SX(0, 1))])
+        run = ca.sum2(Q) if self.running_names else ca.MX(0, 1)
+        terms = ca.Function("terms_scaled", [w, pp], [ca.vertcat(
+            run, phi_fn(w[[0, nw - 3, nw - 2, nw - 1]], pp))])
+        p_phys = ca.MX.sym("p", n_p)
+        self.terms_fn = ca.Function("terms", [w, p_phys], [terms(w, ca.vertcat(p_phys, 1.0))])
         ip = {"tol": o.tol, "max_iter": o.max_iter, "print_level": 0, "sb": "yes",
               "mu_strategy": "adaptive", "max_wall_time": float(o.max_time)}
         ip.update(dict(o.ipopt_options))
         self._ipopt_user = dict(o.ipopt_options)
-        self.solver = ca.nlpsol("colloc", "ipopt", nlp, {"ipopt": ip, "print_time": False})
-        self._nlp, self._ipopt = nlp, ip
+        self._ipopt = ip
+        self.solver = staged.solver("colloc", ip)
         self._warm_solver = None
-        self.terms_fn = ca.Function("terms", [wv, p], [*run, *term_vals])
+
+    def _row_tables(self, layouts: list[nlp.IntervalLayout], offs: NDArray) -> None:
+        """Global rows of the path-constraint rows (row, interval, fraction, constraint) and of
+        the rows at ``T - end`` (row, interval, constraint), so that rows outside a window can
+        be relaxed at solve time."""
+        pr, pk, pf, pi, er, ek, ei = ([] for _ in range(7))
+        for k, lay in enumerate(layouts):
+            if lay.path_rows.size:
+                pr.append(offs[k] + lay.path_rows)
+                pk.append(np.full(lay.path_rows.size, k))
+                pf.append(lay.path_fracs)
+                pi.append(lay.path_index)
+            if lay.end_rows.size:
+                er.append(offs[k] + lay.end_rows)
+                ek.append(np.full(lay.end_rows.size, k))
+                ei.append(lay.end_index)
+
+        def cat(v: list[NDArray], dtype: type) -> NDArray:
+            return np.concatenate(v).astype(dtype) if v else np.zeros(0, dtype)
+
+        self.path_row_table = (cat(pr, int), cat(pk, int), cat(pf, float), cat(pi, int))
+        self.end_row_table = (cat(er, int), cat(ek, int), cat(ei, int))
 
     def warm_solver(self) -> ca.Function:
         """The same NLP with IPOPT's primal-dual warm start (built on first use)."""
@@ -396,8 +338,7 @@ class _Transcription:
             ip = {**self._ipopt, "warm_start_init_point": "yes", "mu_init": 1e-6,
                   "warm_start_bound_push": 1e-9, "warm_start_mult_bound_push": 1e-9}
             ip.update(self._ipopt_user)
-            self._warm_solver = ca.nlpsol("colloc_warm", "ipopt", self._nlp,
-                                          {"ipopt": ip, "print_time": False})
+            self._warm_solver = self.staged.solver("colloc_warm", ip)
         return self._warm_solver
 
     # time of interval starts and collocation points for a given T
@@ -674,11 +615,9 @@ class CollocationBackend(Backend):
             xc, uc = guess(colloc.ravel())
             xc = xc.reshape(3, *colloc.shape)
             uc = uc.reshape(colloc.shape)
-            for k, sl in enumerate(tr.x_index):
-                x0[sl] = xs[:, k]
-            for k in range(len(tr.xc_index)):
-                x0[tr.xc_index[k]] = xc[:, k, :].T.ravel()
-                x0[tr.u_index[k]] = uc[k] if tr.nu == tr.d else uc[k].mean()
+            x0[tr.x_idx] = xs
+            x0[tr.xc_idx] = xc.transpose(1, 2, 0).reshape(tr.xc_idx.shape)
+            x0[tr.u_idx] = uc if tr.nu == tr.d else uc.mean(axis=1, keepdims=True)
         lbx = np.full(tr.nw, -np.inf)
         ubx = np.full(tr.nw, np.inf)
         lbx[0], ubx[0] = lo, hi
@@ -727,11 +666,10 @@ class CollocationBackend(Backend):
         terms = {k: float(terms[k]) for k in tr.term_names}
         cost = float(sum(terms.values()))
         starts, colloc = tr.times(T)
-        states = np.column_stack([w[sl] for sl in tr.x_index])
-        Uc = np.vstack([np.broadcast_to(w[sl], (tr.d,)) if tr.nu == 1 else w[sl]
-                        for sl in tr.u_index])  # (n_int, d)
+        states = w[tr.x_idx]
+        Uc = np.broadcast_to(w[tr.u_idx], (tr.u_idx.shape[0], tr.d))  # (n_int, d)
         u_mean = Uc @ tr.B[1:]
-        Xc = np.stack([w[sl].reshape(tr.d, 3).T for sl in tr.xc_index], axis=1)  # 3,n,d
+        Xc = w[tr.xc_idx].reshape(-1, tr.d, 3).transpose(2, 0, 1)  # (3, n_int, d)
         g_val = np.array(res["g"], float).ravel()
         viol = float(np.max(np.r_[0.0, lbg - g_val, g_val - ubg]))
         if not (np.isfinite(cost) and np.all(np.isfinite(states))):
@@ -769,16 +707,20 @@ class CollocationBackend(Backend):
     def _constraint_bounds(tr: _Transcription, problem: CycleProblem,
                            T: float) -> tuple[NDArray, NDArray]:
         lbg, ubg = tr.lbg.copy(), tr.ubg.copy()
+        if not tr.path:
+            return lbg, ubg
         starts, _ = tr.times(T)
         h = np.diff(starts)
-        for row, k, frac, c in tr.path_rows:
-            t = starts[k] + frac * h[k]
-            if t < problem.constraint_start(c) - 1e-12 or t > T - c.end + 1e-12:
-                lbg[row], ubg[row] = -np.inf, np.inf
-        for row, k, c in tr.end_rows:
-            te = T - c.end
-            if not (starts[k] <= te < starts[k] + h[k]) or te < problem.constraint_start(c):
-                lbg[row], ubg[row] = -np.inf, np.inf
+        c_start = np.array([problem.constraint_start(c) for c in tr.path])
+        c_end = np.array([c.end for c in tr.path])
+        rows, k, frac, ci = tr.path_row_table
+        t = starts[k] + frac * h[k]
+        out = (t < c_start[ci] - 1e-12) | (t > T - c_end[ci] + 1e-12)
+        lbg[rows[out]], ubg[rows[out]] = -np.inf, np.inf
+        rows, k, ci = tr.end_row_table
+        te = T - c_end[ci]
+        out = ~((starts[k] <= te) & (te < starts[k] + h[k])) | (te < c_start[ci])
+        lbg[rows[out]], ubg[rows[out]] = -np.inf, np.inf
         return lbg, ubg
 
     def _failed(self, problem: CycleProblem, msg: str, setup: float,

@@ -1,0 +1,396 @@
+r"""The shared NLP layer of the transcription backends: statement keys, collocation
+coefficients and the per-interval functions that a transcription maps over its intervals.
+
+A cycle is transcribed interval by interval (direct collocation or multiple shooting): on each
+interval the same equations hold with different numbers, so they are written once, as one
+CasADi :class:`~casadi.Function` of the interval's variables, its start time ``t0``, its length
+``h``, the impact time ``T``, the impact target and the parameters, and evaluated on all the
+intervals of a phase at once with :meth:`casadi.Function.map`. Building the NLP then costs a few
+calls whatever the mesh; the expression graph is the one a loop over intervals would build.
+
+Contents
+--------
+statement_key
+    The identity of a symbolic statement (plant, cost terms, constraints): equal keys mean the
+    same NLP up to parameter values.
+collocation_coefficients, quadrature_weights, lagrange_basis
+    Lagrange interpolation on the collocation points (derivative, end-value and quadrature
+    coefficients).
+IntervalLayout, collocation_interval
+    The collocation equations, quadrature and path constraints of one interval, and where each
+    constraint row lies in the interval's block of rows.
+StageGroup, StagedNLP
+    An NLP whose objective and constraints are sums and stacks of one local function per stage
+    (interval), with its gradient, constraint Jacobian and Lagrangian Hessian assembled from
+    the mapped derivatives of the local functions -- so neither building nor differentiating
+    it visits the whole expression graph.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import casadi as ca
+import numpy as np
+from numpy.typing import NDArray
+
+from .problem import Constraint, CycleProblem
+
+__all__ = [
+    "statement_key",
+    "constraints_key",
+    "collocation_coefficients",
+    "quadrature_weights",
+    "lagrange_basis",
+    "IntervalLayout",
+    "collocation_interval",
+    "StageGroup",
+    "StagedNLP",
+]
+
+
+def statement_key(problem: CycleProblem) -> tuple:
+    """The identity of the symbolic statement of ``problem``: its symbols, plant and cost terms
+    (name, kind, expression and weight).
+
+    Two problems with equal keys differ only in parameter values (e.g. the copies made by
+    :meth:`CycleProblem.with_parameters`), so a function compiled for one serves the other.
+    The key holds object ids: a cache that stores it must keep the objects alive with the
+    entry, so that the ids stay unique.
+    """
+    terms = tuple((t.name, t.kind, id(t.expr),
+                   t.weight if isinstance(t.weight, (str, float, int)) else id(t.weight))
+                  for t in problem.cost_terms)
+    return (id(problem.symbols), id(problem.plant), terms)
+
+
+def constraints_key(problem: CycleProblem) -> tuple:
+    """The identity of the constraints of ``problem`` (name, expression, bounds, kind and
+    window), to extend :func:`statement_key` for a transcription that enforces them."""
+    return tuple((c.name, id(c.expr), c.lower, c.upper, c.kind, problem.constraint_start(c),
+                  c.end) for c in problem.constraints)
+
+
+def lagrange_basis(nodes: NDArray, r: int, x: Any) -> Any:
+    """The ``r``-th Lagrange basis polynomial of ``nodes`` at ``x`` (a number or a CasADi
+    expression)."""
+    out = 1.0
+    for m in range(len(nodes)):
+        if m != r:
+            out = out * (x - nodes[m]) / (nodes[r] - nodes[m])
+    return out
+
+
+def _basis_poly(nodes: NDArray, r: int) -> np.poly1d:
+    p = np.poly1d([1.0])
+    for s in range(len(nodes)):
+        if s != r:
+            p *= np.poly1d([1.0, -nodes[s]]) / (nodes[r] - nodes[s])
+    return p
+
+
+def collocation_coefficients(degree: int, scheme: str) -> tuple[NDArray, NDArray, NDArray,
+                                                                 NDArray]:
+    """Collocation points and the coefficients of the collocation, continuity and quadrature
+    equations.
+
+    Returns
+    -------
+    (tau, C, D, B)
+        ``tau`` = [0, collocation points] on [0, 1]; ``C[r, j]`` the derivative at ``tau[j]`` of
+        the ``r``-th Lagrange basis polynomial; ``D[r]`` its value at 1; ``B[r]`` its integral
+        over [0, 1].
+    """
+    tau = np.r_[0.0, ca.collocation_points(degree, scheme)]
+    n = degree + 1
+    C = np.zeros((n, n))
+    D = np.zeros(n)
+    B = np.zeros(n)
+    for r in range(n):
+        p = _basis_poly(tau, r)
+        D[r] = p(1.0)
+        C[r] = np.polyder(p)(tau)
+        B[r] = np.polyint(p)(1.0)
+    return tau, C, D, B
+
+
+def quadrature_weights(nodes: NDArray) -> NDArray:
+    """Interpolatory quadrature weights on [0, 1] for ``nodes`` (integrals of their Lagrange
+    basis): Gauss-Legendre or Gauss-Radau weights for the collocation points."""
+    return np.array([np.polyint(_basis_poly(nodes, r))(1.0) for r in range(len(nodes))])
+
+
+@dataclass(frozen=True)
+class IntervalLayout:
+    """Where the rows of one interval's block lie.
+
+    Attributes
+    ----------
+    n_rows
+        Rows of the block.
+    path_rows, path_fracs, path_index
+        For each path-constraint row: its row in the block, the fraction of the interval where
+        it is evaluated (0 = the interval's start, ``tau[j]`` a collocation point, 1 = its end)
+        and the index of its constraint in the problem's path constraints.
+    end_rows, end_index
+        Rows of the constraints evaluated at ``T - end`` (windows that close before the impact)
+        and the index of their constraint.
+    """
+
+    n_rows: int
+    path_rows: NDArray
+    path_fracs: NDArray
+    path_index: NDArray
+    end_rows: NDArray
+    end_index: NDArray
+
+
+def collocation_interval(problem: CycleProblem, phase: str, degree: int, scheme: str,
+                         control: str, *, with_end: bool = False, with_impact_instant: bool = False,
+                         name: str = "interval") -> tuple[ca.Function, IntervalLayout]:
+    r"""The collocation equations of one interval as a CasADi function.
+
+    On an interval ``[t0, t0 + h]`` the state is the Lagrange polynomial through its start ``X``
+    and the ``degree`` collocation points ``Xc`` (``tau`` of :func:`collocation_coefficients`);
+    the input is the polynomial through ``U`` at the collocation points (``control =
+    "collocated"``) or the constant ``U``.
+
+    Inputs: ``X`` (3), ``Xc`` (3 x degree, stacked by point), ``U`` (degree or 1), ``Xn`` (the
+    next interval's start, 3), ``t0``, ``h``, ``T``, ``target`` (2), ``p`` (parameters).
+
+    Outputs:
+
+    ``g``
+        The interval's rows, in this order: every path constraint at the start; for each
+        collocation point ``j`` the defects :math:`h f(x_j, u_j) - \sum_r C_{rj} x_r` (3) and
+        every path constraint at the point; with ``with_impact_instant`` (the cycle's last
+        interval, when its last point is not its end) every path constraint at the end; with
+        ``with_end`` every path constraint with ``end > 0`` at :math:`T - end` (on the
+        interval's polynomials, meaningful in the interval that holds that instant); the
+        continuity :math:`\sum_r D_r x_r - X_n` (3).
+    ``q``
+        The quadrature :math:`h\sum_j B_j\,l(x_j, u_j, t_j)` of each running cost term (in the
+        order of ``problem.terms("running")``).
+
+    Returns
+    -------
+    (function, layout)
+        The function and the :class:`IntervalLayout` of its rows.
+    """
+    s = problem.symbols
+    d = degree
+    tau, C, D, _ = collocation_coefficients(d, scheme)
+    Bq = quadrature_weights(tau[1:])
+    nu = d if control == "collocated" else 1
+    X = ca.SX.sym("X", 3)
+    Xc = ca.SX.sym("Xc", 3 * d)
+    U = ca.SX.sym("U", nu)
+    Xn = ca.SX.sym("Xn", 3)
+    t0, h, T = ca.SX.sym("t0"), ca.SX.sym("h"), ca.SX.sym("T")
+    tgt = ca.SX.sym("target", 2)
+    p = ca.SX.sym("p", s.p.numel())
+    args = [s.x, s.u, s.t, s.T, s.target, s.p]
+    f = ca.Function("f", [s.x, s.u, s.p], [problem.dynamics(phase)])
+    running = [ca.Function(f"l_{t.name}", args, [t.weighted(s)])
+               for t in problem.terms("running")]
+    path: list[tuple[int, Constraint, ca.Function]] = [
+        (i, c, ca.Function(f"c_{c.name}", args, [ca.SX(c.expr)]))
+        for i, c in enumerate(c for c in problem.constraints if c.kind == "path")]
+    pts = [X] + [Xc[3 * j:3 * j + 3] for j in range(d)]
+
+    def u_at(theta: Any) -> Any:
+        if nu == d:
+            return sum(lagrange_basis(tau[1:], r, theta) * U[r] for r in range(d))
+        return U[0]
+
+    rows: list[Any] = []
+    prow: list[int] = []
+    pfrac: list[float] = []
+    pidx: list[int] = []
+    erow: list[int] = []
+    eidx: list[int] = []
+    n = 0
+
+    def add(expr: Any, size: int = 1) -> int:
+        nonlocal n
+        rows.append(expr)
+        n += size
+        return n - size
+
+    def add_path(x: Any, u: Any, t: Any, frac: float) -> None:
+        for i, _, fn in path:
+            prow.append(add(fn(x, u, t, T, tgt, p)))
+            pfrac.append(frac)
+            pidx.append(i)
+
+    add_path(X, u_at(0.0), t0, 0.0)
+    q = [0.0] * len(running)
+    for j in range(1, d + 1):
+        xp = sum(C[r, j] * pts[r] for r in range(d + 1))
+        uj = U[j - 1] if nu == d else U[0]
+        add(h * f(pts[j], uj, p) - xp, 3)
+        tj = t0 + tau[j] * h
+        for i, fn in enumerate(running):
+            q[i] = q[i] + Bq[j - 1] * h * fn(pts[j], uj, tj, T, tgt, p)
+        add_path(pts[j], uj, tj, float(tau[j]))
+    if with_impact_instant:
+        x_end = sum(D[r] * pts[r] for r in range(d + 1))
+        add_path(x_end, u_at(1.0), T, 1.0)
+    if with_end:
+        for i, c, fn in path:
+            if c.end > 0:
+                theta = (T - c.end - t0) / h
+                xs = sum(lagrange_basis(tau, r, theta) * pts[r] for r in range(d + 1))
+                erow.append(add(fn(xs, u_at(theta), T - c.end, T, tgt, p)))
+                eidx.append(i)
+    add(sum(D[r] * pts[r] for r in range(d + 1)) - Xn, 3)
+    g = ca.vertcat(*rows) if rows else ca.SX(0, 1)
+    qv = ca.vertcat(*q) if q else ca.SX(0, 1)
+    fn = ca.Function(name, [X, Xc, U, Xn, t0, h, T, tgt, p], [g, qv],
+                     ["X", "Xc", "U", "Xn", "t0", "h", "T", "target", "p"], ["g", "q"])
+    layout = IntervalLayout(n_rows=n, path_rows=np.array(prow, int),
+                            path_fracs=np.array(pfrac, float), path_index=np.array(pidx, int),
+                            end_rows=np.array(erow, int), end_index=np.array(eidx, int))
+    return fn, layout
+
+
+@dataclass(frozen=True)
+class StageGroup:
+    """Stages that share one local function.
+
+    Attributes
+    ----------
+    fn
+        ``(v, c, p) -> (g, f)``, an SX function: ``v`` the stage's decision variables, ``c``
+        the stage's constants (e.g. its start time), ``p`` the NLP's parameters; ``g`` its
+        constraint rows, ``f`` its share of the objective (a scalar).
+    var_index
+        ``(n_stages, n_v)``: where each stage's ``v`` lies in the decision vector, increasing
+        along each row.
+    constants
+        ``(n_c, n_stages)`` values of ``c``.
+    """
+
+    fn: ca.Function
+    var_index: NDArray
+    constants: NDArray = field(default_factory=lambda: np.zeros((0, 1)))
+
+    @property
+    def n(self) -> int:
+        return int(self.var_index.shape[0])
+
+    @property
+    def n_rows(self) -> int:
+        return int(self.fn.size1_out(0))
+
+
+def _ccs(n_rows: int, n_cols: int, rows: NDArray, cols: NDArray) -> tuple[ca.Sparsity, ca.DM]:
+    """The sparsity of the entries ``(rows, cols)`` (repeated entries summed) and the sparse
+    0/1 matrix that maps the entries' values onto its nonzeros."""
+    key = cols.astype(np.int64) * n_rows + rows
+    uniq, which = np.unique(key, return_inverse=True)  # sorted: column-major, as CCS
+    r, c = uniq % n_rows, uniq // n_rows
+    colind = np.r_[0, np.cumsum(np.bincount(c, minlength=n_cols))]
+    sp = ca.Sparsity(n_rows, n_cols, colind.tolist(), r.tolist())
+    n = rows.size
+    S = ca.DM(ca.Sparsity.triplet(uniq.size, n, which.tolist(), list(range(n))), 1.0)
+    return sp, S
+
+
+class StagedNLP:
+    """An NLP ``min f(w; p)  s.t.  g(w; p)`` assembled from stage groups, with the functions
+    IPOPT needs (``grad_f``, ``jac_g``, ``hess_lag``) built from the derivatives of the local
+    functions, mapped over the stages.
+
+    ``g`` stacks the groups in order, each group's stages in order; ``f`` sums every stage's
+    ``f``. Everything is MX around mapped SX functions: the graph has a few nodes per group
+    whatever the number of stages, and its evaluation runs the SX functions stage after stage.
+
+    Parameters
+    ----------
+    groups
+        The stage groups.
+    nw
+        Length of the decision vector.
+    n_p
+        Length of the parameter vector.
+    """
+
+    def __init__(self, groups: Sequence[StageGroup], nw: int, n_p: int):
+        self.groups = list(groups)
+        self.nw, self.n_p = nw, n_p
+        w = self.w = ca.MX.sym("w", nw)
+        p = self.p = ca.MX.sym("p", n_p)
+        lam_f = ca.MX.sym("lam_f")
+        self.ng = ng = sum(gr.n * gr.n_rows for gr in self.groups)
+        lam_g = ca.MX.sym("lam_g", ng)
+        g_parts, f_parts, grad_parts, jac_parts, hess_parts = [], [], [], [], []
+        jr, jc, gi, hr, hc = [], [], [], [], []
+        row0 = 0
+        for gr in self.groups:
+            v_sym = ca.SX.sym("v", gr.fn.size1_in(0))
+            c_sym = ca.SX.sym("c", gr.fn.size1_in(1))
+            p_sym = ca.SX.sym("p", n_p)
+            l_sym = ca.SX.sym("lam", gr.n_rows)
+            s_sym = ca.SX.sym("sigma")
+            g_loc, f_loc = gr.fn(v_sym, c_sym, p_sym)
+            J = ca.jacobian(g_loc, v_sym)
+            gf = ca.gradient(f_loc, v_sym)
+            H = ca.triu(ca.hessian(s_sym * f_loc + ca.dot(l_sym, g_loc), v_sym)[0])
+            name = gr.fn.name()
+            ins = [v_sym, c_sym, p_sym]
+            g_fn = ca.Function(f"{name}_g", ins, [g_loc])
+            f_fn = ca.Function(f"{name}_f", ins, [f_loc])
+            j_fn = ca.Function(f"{name}_jac_g", ins, [ca.vertcat(*J.nonzeros())])
+            d_fn = ca.Function(f"{name}_grad_f", ins, [gf])
+            h_fn = ca.Function(f"{name}_hess", [*ins, l_sym, s_sym], [ca.vertcat(*H.nonzeros())])
+            m = gr.n
+            V = ca.reshape(w[gr.var_index.ravel().tolist()], gr.var_index.shape[1], m)
+            C = ca.DM(np.asarray(gr.constants, float).reshape(-1, m))
+            L = ca.reshape(lam_g[row0:row0 + m * gr.n_rows], gr.n_rows, m)
+
+            def mapped(fn: ca.Function, *args: Any, m: int = m) -> Any:
+                return fn(*args) if m == 1 else fn.map(m)(*args)
+
+            G, F = mapped(g_fn, V, C, p), mapped(f_fn, V, C, p)
+            Jnz, Gf = mapped(j_fn, V, C, p), mapped(d_fn, V, C, p)
+            Hnz = mapped(h_fn, V, C, p, L, lam_f)
+            g_parts.append(ca.vec(G))
+            f_parts.append(ca.sum2(F))
+            grad_parts.append(ca.vec(Gf))
+            jac_parts.append(ca.vec(Jnz))
+            hess_parts.append(ca.vec(Hnz))
+            # global positions of every local entry, stage after stage
+            jrow, jcol = (np.asarray(a) for a in J.sparsity().get_triplet())
+            stage_rows = row0 + gr.n_rows * np.arange(m)[:, None]
+            jr.append((stage_rows + jrow).ravel())
+            jc.append(gr.var_index[:, jcol].ravel())
+            gi.append(gr.var_index.ravel())
+            hrow, hcol = (np.asarray(a) for a in H.sparsity().get_triplet())
+            hr.append(gr.var_index[:, hrow].ravel())
+            hc.append(gr.var_index[:, hcol].ravel())
+            row0 += m * gr.n_rows
+        g = ca.vertcat(*g_parts)
+        f = sum(f_parts[1:], f_parts[0])
+        sp_g, S_g = _ccs(nw, 1, np.concatenate(gi), np.zeros(sum(a.size for a in gi), int))
+        grad = ca.MX(sp_g, ca.mtimes(S_g, ca.vertcat(*grad_parts)))
+        sp_j, S_j = _ccs(ng, nw, np.concatenate(jr), np.concatenate(jc))
+        jac = ca.MX(sp_j, ca.mtimes(S_j, ca.vertcat(*jac_parts)))
+        sp_h, S_h = _ccs(nw, nw, np.concatenate(hr), np.concatenate(hc))
+        hess = ca.MX(sp_h, ca.mtimes(S_h, ca.vertcat(*hess_parts)))
+        self.f, self.g = f, g
+        self.nlp = {"x": w, "p": p, "f": f, "g": g}
+        self.grad_f = ca.Function("nlp_grad_f", [w, p], [f, ca.densify(grad)],
+                                  ["x", "p"], ["f", "grad_f_x"])
+        self.jac_g = ca.Function("nlp_jac_g", [w, p], [g, jac], ["x", "p"], ["g", "jac_g_x"])
+        self.hess_lag = ca.Function("nlp_hess_l", [w, p, lam_f, lam_g], [hess],
+                                    ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
+
+    def solver(self, name: str, ipopt: dict[str, Any]) -> ca.Function:
+        """An IPOPT solver of this NLP with the assembled derivatives (built in milliseconds:
+        nothing is differentiated again)."""
+        return ca.nlpsol(name, "ipopt", self.nlp, {
+            "ipopt": ipopt, "print_time": False, "calc_lam_p": False,
+            "grad_f": self.grad_f, "jac_g": self.jac_g, "hess_lag": self.hess_lag})
