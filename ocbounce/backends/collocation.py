@@ -375,21 +375,88 @@ def _hermite_guess(problem: CycleProblem, T: float, t: NDArray) -> tuple[NDArray
     return np.vstack([r, rd, f]), u
 
 
+@dataclass
+class _ScanTables:
+    """The Riccati tables of one grid, for every horizon up to ``n`` free steps: the free-phase
+    sweep, and the cost-to-go at the cycle start with the impact-phase gains and the rounding
+    magnitudes of :func:`ocbounce.riccati.horizon_costs` (so a re-scan with a new ball state
+    only evaluates the quadratic forms)."""
+
+    grid: Any
+    S_free: NDArray
+    L_free: NDArray
+    S0: NDArray  # (n + 1, 6, 6): S0[j] for j free steps, filled on demand
+    L_imp: NDArray  # (n_impact, n + 1, 6)
+    big: NDArray  # (n + 1, 6, 6)
+    done: NDArray  # (n + 1,) which j are filled
+
+    @property
+    def n(self) -> int:
+        return self.S_free.shape[0] - 1
+
+    def fill(self, j: NDArray) -> None:
+        """The impact phase for the horizons of ``j`` free steps not computed yet."""
+        from ..riccati import impact_phase
+
+        todo = j[~self.done[j]]
+        if todo.size:
+            S0, L = impact_phase(self.S_free[todo], self.grid.impact, self.grid.n_impact)
+            self.S0[todo], self.L_imp[:, todo] = S0, L
+            self.big[todo] = np.maximum(self.big[todo], np.abs(S0))
+            self.done[todo] = True
+
+
+_SCANS: dict[tuple, _ScanTables] = {}
+"""Scan tables by grid (step, impact steps and the exact LQ matrices), bounded in size."""
+
+
+def _scan_tables(problem: CycleProblem, model: Any, dt: float, n_needed: int) -> _ScanTables:
+    """The tables of ``problem``'s grid (``model`` its linear-quadratic data) reaching
+    ``n_needed`` free steps (cached: a cycle whose plant and weights are unchanged, e.g. a new
+    ball state, reuses them)."""
+    from ..discretize import cycle_grid, impact_steps
+    from ..riccati import backward_sweep
+
+    n_imp = impact_steps(problem, dt)
+    mats = [model.A["impact"], model.B["impact"], model.A["free"], model.B["free"],
+            *model.running.values(), *model.terminal.values()]
+    key = (dt, n_imp, problem.noise.signal_noise_scaling, tuple(model.running),
+           tuple(model.terminal), tuple(np.asarray(M, float).tobytes() for M in mats))
+    hit = _SCANS.get(key)
+    if hit is not None and hit.n >= n_needed:
+        return hit
+    grid = cycle_grid(problem, dt, cost="exact", include_noise=False)
+    # a margin, so that the next cycles (a slightly different ball) fit the same tables
+    n = max(n_needed + n_needed // 4, hit.n * 2 if hit is not None else 0)
+    S_free, L_free = backward_sweep(grid.free, grid.model.terminal_total, n)
+    if len(_SCANS) >= 16:
+        _SCANS.clear()
+    tables = _SCANS[key] = _ScanTables(
+        grid, S_free, L_free, np.full_like(S_free, np.nan),
+        np.full((grid.n_impact, n + 1, S_free.shape[1]), np.nan),
+        np.maximum.accumulate(np.abs(S_free), axis=0), np.zeros(n + 1, bool))
+    return tables
+
+
 def _zoh_scan(problem: CycleProblem, lo: float, hi: float) -> tuple[float, float] | None:
     """The best impact time of ``[lo, hi]`` on a ~2-ms grid and its cost, for a linear-quadratic
     statement without constraints (else ``None``): the exact (Van Loan) cost of the optimal
     zero-order-hold input of every grid horizon, from one Riccati sweep. A ZOH input is an
     admissible continuous input, so each grid cost bounds the continuous optimum at that
-    impact time from above."""
-    from ..discretize import augmented_initial_state, cycle_grid, linear_quadratic
+    impact time from above.
+
+    The minimum is decided as :func:`ocbounce.riccati.horizon_costs` decides it: on the
+    quadratic forms where their rounding bounds single one horizon out, else on the forward
+    (cancellation-free) costs of the candidates."""
+    from ..discretize import augmented_initial_state, linear_quadratic
     from ..errors import UnsupportedProblem
-    from ..riccati import RiccatiBreakdown, backward_sweep, horizon_costs
+    from ..riccati import FORM_ERROR_FACTOR, RiccatiBreakdown, expected_costs
     from .common import MAX_HORIZON_STEPS, grid_horizons
 
     if problem.constraints:
         return None
     try:
-        linear_quadratic(problem)
+        model = linear_quadratic(problem)
     except UnsupportedProblem:
         return None
     D = problem.impact_duration
@@ -397,16 +464,29 @@ def _zoh_scan(problem: CycleProblem, lo: float, hi: float) -> tuple[float, float
     while hi / dt > MAX_HORIZON_STEPS / 4:
         dt *= 2  # a coarser grid bounds the optimum all the same
     try:
-        grid = cycle_grid(problem, dt, cost="exact", include_noise=False)
-        Ns = grid_horizons(problem, dt, grid.n_impact, lo, hi)
-        S_free, L_free = backward_sweep(grid.free, grid.model.terminal_total,
-                                        int(Ns[-1]) - grid.n_impact + 1)
-        hc = horizon_costs(grid.impact, grid.free, grid.n_impact, S_free, L_free, Ns,
-                           augmented_initial_state(problem, Ns * dt),
-                           grid.model.terminal_total)
+        n_imp = int(round(D / dt))
+        Ns = grid_horizons(problem, dt, n_imp, lo, hi)
+        tb = _scan_tables(problem, model, dt, int(Ns[-1]) - n_imp + 1)
+        grid = tb.grid
+        j = Ns - grid.n_impact
+        tb.fill(j)
+        Z0 = augmented_initial_state(problem, Ns * dt)
+        form = np.einsum("ni,nij,nj->n", Z0, tb.S0[j], Z0)
+        err = FORM_ERROR_FACTOR * np.finfo(float).eps * np.einsum(
+            "ni,nij,nj->n", np.abs(Z0), tb.big[j], np.abs(Z0))
+        if not (np.all(np.isfinite(form)) and np.all(np.isfinite(err))):
+            return None
+        cand = np.flatnonzero(form - err <= np.min(form + err))
+        if cand.size == 1:
+            return float(Ns[cand[0]] * dt), float(form[cand[0]])
+        cost = expected_costs(grid.impact, grid.free, grid.n_impact, tb.L_imp[:, j[cand]],
+                              tb.L_free, Ns[cand], Z0[cand], grid.model.terminal_total)
+        if not np.all(np.isfinite(cost)):
+            return None
     except (ProblemError, RiccatiBreakdown):
         return None
-    return float(Ns[hc.best] * dt), float(hc.landscape[hc.best])
+    k = int(np.argmin(cost))
+    return float(Ns[cand[k]] * dt), float(cost[k])
 
 
 def _interp_solution(sol: CycleSolution, t: NDArray) -> tuple[NDArray, NDArray]:
