@@ -19,6 +19,9 @@ collocation_coefficients, quadrature_weights, lagrange_basis
 IntervalLayout, collocation_interval
     The collocation equations, quadrature and path constraints of one interval, and where each
     constraint row lies in the interval's block of rows.
+sample_collocation
+    States and inputs of a collocation solution at any times (its interval polynomials),
+    vectorized over the times.
 StageGroup, StagedNLP
     An NLP whose objective and constraints are sums and stacks of one local function per stage
     (interval), with its gradient, constraint Jacobian and Lagrangian Hessian assembled from
@@ -46,6 +49,7 @@ __all__ = [
     "lagrange_basis",
     "IntervalLayout",
     "collocation_interval",
+    "sample_collocation",
     "StageGroup",
     "StagedNLP",
 ]
@@ -254,6 +258,52 @@ def collocation_interval(problem: CycleProblem, phase: str, degree: int, scheme:
                             path_fracs=np.array(pfrac, float), path_index=np.array(pidx, int),
                             end_rows=np.array(erow, int), end_index=np.array(eidx, int))
     return fn, layout
+
+
+def sample_collocation(tau: NDArray, starts: NDArray, states: NDArray, points: NDArray,
+                       inputs: NDArray, t: NDArray) -> tuple[NDArray, NDArray]:
+    """States and inputs of a collocation solution at times ``t``, from the polynomials of the
+    intervals that hold them.
+
+    Parameters
+    ----------
+    tau
+        ``[0, tau_1 .. tau_d]`` on [0, 1] (:func:`collocation_coefficients`).
+    starts
+        Interval bounds, ``(n + 1,)``.
+    states
+        States at the bounds, ``(3, n + 1)``.
+    points
+        States at the collocation points, ``(3, n, d)``.
+    inputs
+        Inputs at the collocation points, ``(n, d)``; an interval whose inputs are all equal
+        holds that value exactly (a constant input).
+    t
+        Times, ``(m,)``; outside ``[starts[0], starts[-1]]`` the first or last interval's
+        polynomials are extrapolated.
+
+    Returns
+    -------
+    (states, inputs)
+        ``(3, m)`` and ``(m,)``.
+    """
+    tau = np.asarray(tau, float)
+    starts = np.asarray(starts, float)
+    t = np.asarray(t, float)
+    k = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, starts.size - 2)
+    s = (t - starts[k]) / (starts[k + 1] - starts[k])
+    Bx = np.stack([lagrange_basis(tau, r, s) * np.ones_like(s) for r in range(tau.size)])
+    pts = np.concatenate([np.asarray(states, float)[:, :-1, None], np.asarray(points, float)],
+                         axis=2)  # (3, n, d + 1)
+    X = np.einsum("ikr,rk->ik", pts[:, k, :], Bx)
+    Uc = np.asarray(inputs, float)
+    U = Uc[k, 0].copy()
+    vary = np.ptp(Uc, axis=1)[k] > 0 if Uc.shape[1] > 1 else np.zeros(t.size, bool)
+    if np.any(vary):
+        Bu = np.stack([lagrange_basis(tau[1:], r, s[vary]) * np.ones(int(vary.sum()))
+                       for r in range(tau.size - 1)])
+        U[vary] = np.einsum("kr,rk->k", Uc[k[vary]], Bu)
+    return X, U
 
 
 @dataclass(frozen=True)

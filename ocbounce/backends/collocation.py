@@ -18,8 +18,14 @@ default; with bounds that include the rising branch IPOPT can converge to the sp
 minimum (hitting the rising ball), so a wider range must be asked for explicitly
 (``impact_time_bounds``).
 
-The symbolic NLP is built once per statement and mesh and cached on the backend instance; a new
-cycle with new numbers (``problem.with_parameters``) re-solves it without rebuilding.
+The NLP is built from one function per interval (collocation equations, quadrature and path
+constraints at its nodes, :func:`ocbounce.nlp.collocation_interval`) mapped over the intervals
+of each phase, and IPOPT is given the gradient, Jacobian and Lagrangian Hessian assembled from
+that function's own derivatives (:class:`ocbounce.nlp.StagedNLP`): building costs a few calls
+whatever the mesh. It is built once per statement and mesh and cached on the backend instance;
+a new cycle with new numbers (``problem.with_parameters``) re-solves it without rebuilding, and
+the zero-order-hold scan that certifies T* keeps its Riccati tables while the plant and the
+weights are unchanged.
 """
 
 from __future__ import annotations
@@ -184,6 +190,12 @@ def _check_ipopt_options(opts: Mapping[str, Any]) -> None:
                            "see the IPOPT options reference") from None
 
 
+def _impact_intervals(problem: CycleProblem, o: CollocationOptions) -> int:
+    """Intervals of the impact phase: ``impact_intervals``, else ``ceil(duration / step)``."""
+    return o.impact_intervals or max(1, int(math.ceil(problem.impact_duration / o.step
+                                                      - 1e-9)))
+
+
 class _Transcription:
     """The NLP of one statement on one mesh (built once, solved many times).
 
@@ -197,8 +209,7 @@ class _Transcription:
     def __init__(self, problem: CycleProblem, o: CollocationOptions, n_free: int):
         s = problem.symbols
         d = self.d = o.degree
-        self.n_imp = o.impact_intervals or max(
-            1, int(math.ceil(problem.impact_duration / o.step - 1e-9)))
+        self.n_imp = _impact_intervals(problem, o)
         self.n_free = n_free
         self.control = o.control
         tau, _, _, _ = collocation_coefficients(d, o.scheme)
@@ -288,7 +299,6 @@ class _Transcription:
         for table, idx in ((self.path_row_table, 3), (self.end_row_table, 2)):
             self.lbg[table[0]] = lower[table[idx]]
             self.ubg[table[0]] = upper[table[idx]]
-        assert self.lbg.size == staged.ng
         # the cost by term: each running term's quadrature and each terminal term
         w, pp = staged.w, staged.p
         Q = ca.horzcat(*[
@@ -303,7 +313,10 @@ class _Transcription:
         p_phys = ca.MX.sym("p", n_p)
         self.terms_fn = ca.Function("terms", [w, p_phys], [terms(w, ca.vertcat(p_phys, 1.0))])
         ip = {"tol": o.tol, "max_iter": o.max_iter, "print_level": 0, "sb": "yes",
-              "mu_strategy": "adaptive", "max_wall_time": float(o.max_time)}
+              "mu_strategy": "adaptive", "max_wall_time": float(o.max_time),
+              # QAMD: the fastest of MUMPS's orderings on these KKT systems (measured at
+              # 70-300 intervals; the solution is the same, the pivots' order differs)
+              "mumps_pivot_order": 6}
         ip.update(dict(o.ipopt_options))
         self._ipopt_user = dict(o.ipopt_options)
         self._ipopt = ip
@@ -523,13 +536,10 @@ class CollocationBackend(Backend):
                        T_guess: float) -> tuple[_Transcription, bool]:
         """The cached NLP for this statement, reusing a mesh whose free-phase step stays within
         [0.8, 1.25] x ``step`` at ``T_guess`` (so consecutive cycles do not rebuild)."""
-        from ..discretize import _statement_key
-
-        key = (_statement_key(problem), tuple((c.name, id(c.expr), c.lower, c.upper, c.kind,
-                                               problem.constraint_start(c))
-                                              for c in problem.constraints),
-               problem.impact_duration, o.degree, o.scheme, o.impact_intervals,
-               o.control, o.tol, o.max_iter, tuple(sorted(dict(o.ipopt_options).items())))
+        key = (nlp.statement_key(problem), nlp.constraints_key(problem),
+               problem.impact_duration, _impact_intervals(problem, o), o.degree, o.scheme,
+               o.control, o.tol, o.max_iter, o.max_time,
+               tuple(sorted(dict(o.ipopt_options).items())))
         span = T_guess - problem.impact_duration
         if o.n_intervals is not None:
             wanted = [o.n_intervals]
