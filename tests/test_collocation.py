@@ -222,3 +222,156 @@ def test_collocation_coefficients_integrate_and_differentiate_polynomials():
             exact_deg = 2 * d - 2 if scheme == "radau" else 2 * d - 1
             for k in range(exact_deg + 1):
                 assert w @ tau[1:] ** k == pytest.approx(1 / (k + 1), rel=1e-12)
+
+
+# ------------------------------------------------------------------ the mapped transcription
+def _small_transcription(p, **kw):
+    from ocbounce.backends.collocation import CollocationOptions, _Transcription
+
+    return _Transcription(p, CollocationOptions(impact_intervals=2, **kw), 4)
+
+
+@pytest.mark.parametrize("kw", [dict(scheme="legendre"), dict(control="constant", degree=2)])
+def test_assembled_derivatives_equal_automatic_differentiation(kw):
+    # grad_f, jac_g and the Lagrangian Hessian handed to IPOPT are assembled from the mapped
+    # derivatives of the interval functions; CasADi's AD of the assembled f and g is the
+    # reference. Both differentiate the same expressions exactly, so they differ by the
+    # summation order only (the T entries sum one contribution per interval): ~1e-16
+    # relative, checked at 1e-11 of each matrix's largest entry.
+    import casadi as ca
+
+    p = R.build("g7", signal_noise=0.0)
+    p = p.with_constraint(no_early_contact(p.symbols, margin=0.01, end=0.05))
+    p = p.with_constraint(bound(p.symbols, "f", -3.0, 3.0))
+    tr = _small_transcription(p, **kw)
+    st = tr.staged
+    assert tr.end_row_table[0].size > 0 and tr.path_row_table[0].size > 0  # the premise
+    rng = np.random.default_rng(3)
+    w = rng.normal(size=st.nw)
+    w[0] = 0.7
+    pv = np.r_[p.p, 0.37]
+    lam = rng.normal(size=st.ng)
+    sigma = 1.3
+    lam_f = ca.MX.sym("lam_f")
+    lam_g = ca.MX.sym("lam_g", st.ng)
+    ref = ca.Function("ref", [st.w, st.p, lam_f, lam_g], [
+        ca.gradient(st.f, st.w), ca.jacobian(st.g, st.w),
+        ca.triu(ca.hessian(lam_f * st.f + ca.dot(lam_g, st.g), st.w)[0])])
+    g_ref, J_ref, H_ref = (np.array(ca.densify(v)) for v in ref(w, pv, sigma, lam))
+    f_val, g_val = (np.array(v) for v in st.grad_f(w, pv))
+    _, J_val = st.jac_g(w, pv)
+    H_val = st.hess_lag(w, pv, sigma, lam)
+    for got, want in ((g_val, g_ref), (np.array(ca.densify(J_val)), J_ref),
+                      (np.array(ca.densify(H_val)), H_ref)):
+        assert got.shape == want.shape
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-11 * np.abs(want).max())
+
+
+def test_path_rows_hold_the_constraint_at_their_tabled_times(backend):
+    # each path-constraint row of g, at the solution, equals the constraint evaluated on the
+    # solution's own polynomials at the time the row table gives it (start + fraction * h):
+    # the same expression at the same point, so equal to rounding (1e-12 of the bound)
+    from ocbounce.nlp import sample_collocation
+
+    p = R.build("g7", signal_noise=0.0)
+    q = p.with_constraint(no_early_contact(p.symbols, margin=0.02, end=0.05))
+    s = backend.solve(q)
+    assert s.success, s.message
+    tr = next(tr for meshes in backend._cache.values() for tr, _ in meshes.values()
+              if tr.nw == s.extras["nlp_x"].size and tr.path)
+    g_fn = tr.solver.get_function("nlp_g")
+    g = np.array(g_fn(s.extras["nlp_x"], np.r_[q.p, 1.0])).ravel()
+    starts, _ = tr.times(s.impact_time)
+    rows, k, frac, _ = tr.path_row_table
+    t = starts[k] + frac * np.diff(starts)[k]
+    d = tr.d
+    X, U = sample_collocation(tr.tau, starts, s.states, s.extras["collocation_states"]
+                              .reshape(3, -1, d), s.extras["collocation_inputs"].reshape(-1, d),
+                              t)
+    b, _ = q.ball_at(t)
+    np.testing.assert_allclose(g[rows], X[0] - b, rtol=0, atol=1e-12)
+    # the rows at T - end: the constraint at that instant of the interval holding it
+    rows_e, k_e, _ = tr.end_row_table
+    te = s.impact_time - 0.05
+    held = (starts[k_e] <= te) & (te < starts[k_e + 1])
+    assert held.sum() == 1
+    Xe, _ = sample_collocation(tr.tau, starts, s.states, s.extras["collocation_states"]
+                               .reshape(3, -1, d), s.extras["collocation_inputs"]
+                               .reshape(-1, d), np.array([te]))
+    be, _ = q.ball_at(te)
+    assert g[rows_e[held]][0] == pytest.approx(Xe[0, 0] - be, abs=1e-12)
+    assert g[rows_e[held]][0] <= -0.02 + 1e-7  # enforced there
+
+
+@pytest.mark.parametrize("control", ["collocated", "constant"])
+def test_vectorized_sampler_equals_the_solution_sampler(control, backend):
+    # the same Lagrange polynomials evaluated in another order: equal to ~1e-15 relative
+    from ocbounce.nlp import sample_collocation
+
+    p = R.build("g7", signal_noise=0.0)
+    s = backend.solve(p, control=control, global_search="none")
+    d = s.extras["collocation_tau"].size - 1
+    t = np.r_[s.time, np.random.default_rng(0).uniform(0, s.impact_time, 500)]
+    X0, U0 = s.sample(t)
+    X1, U1 = sample_collocation(s.extras["collocation_tau"], s.time, s.states,
+                                s.extras["collocation_states"].reshape(3, -1, d),
+                                s.extras["collocation_inputs"].reshape(-1, d), t)
+    np.testing.assert_allclose(X1, X0, rtol=0, atol=1e-13 * np.abs(X0).max())
+    np.testing.assert_allclose(U1, U0, rtol=0, atol=1e-13 * np.abs(U0).max())
+
+
+def test_zoh_scan_reuses_its_tables_and_decides_as_horizon_costs():
+    # the scan's cached tables give what one fresh sweep + horizon_costs gives, bit for bit
+    # (the same operations on the same matrices), for a new ball state without a new sweep;
+    # a new plant builds new tables
+    import ocbounce.backends.collocation as C
+    from ocbounce.backends.common import grid_horizons
+    from ocbounce.discretize import augmented_initial_state, cycle_grid
+    from ocbounce.riccati import backward_sweep, horizon_costs
+
+    p = R.build("g4", signal_noise=0.0)
+    C._zoh_scan(p, *p.admissible_impact_times())
+    n_tables = len(C._SCANS)
+    for q in (p.with_parameters(ball_velocity=p["ball_velocity"] * 1.01),
+              p.with_parameters(ball_position=p["ball_position"] + 0.01)):
+        lo, hi = q.admissible_impact_times()
+        T, J = C._zoh_scan(q, lo, hi)
+        assert len(C._SCANS) == n_tables  # no new sweep
+        dt = 0.002
+        grid = cycle_grid(q, dt, cost="exact", include_noise=False)
+        Ns = grid_horizons(q, dt, grid.n_impact, lo, hi)
+        S, L = backward_sweep(grid.free, grid.model.terminal_total,
+                              int(Ns[-1]) - grid.n_impact + 1)
+        hc = horizon_costs(grid.impact, grid.free, grid.n_impact, S, L, Ns,
+                           augmented_initial_state(q, Ns * dt), grid.model.terminal_total)
+        assert T == Ns[hc.best] * dt
+        assert J == pytest.approx(hc.landscape[hc.best], rel=1e-14)
+    r = p.with_parameters(inertia=p["inertia"] * 1.1)
+    C._zoh_scan(r, *r.admissible_impact_times())
+    assert len(C._SCANS) == n_tables + 1 or len(C._SCANS) == 1  # a new entry (or a reset)
+
+
+def test_a_new_ball_state_reuses_the_nlp_and_its_warm_solver(backend):
+    # the re-solve of a new cycle neither rebuilds the NLP nor differentiates it again: the
+    # warm solver shares the assembled derivative functions (measured 4-6 iterations)
+    p = R.build("g7", signal_noise=0.0)
+    first = backend.solve(p)
+    q = p.with_parameters(ball_velocity=p["ball_velocity"] * 1.005,
+                          ball_position=p["ball_position"] + 0.002)
+    w = backend.solve(q, warm_start=first)
+    assert w.status is Status.OPTIMAL and not w.extras["built"]
+    assert w.extras["iterations"] <= 8
+    c = backend.solve(q)
+    assert w.impact_time == pytest.approx(c.impact_time, abs=1e-9)
+    assert w.cost == pytest.approx(c.cost, rel=1e-9)
+
+
+def test_a_time_limit_is_part_of_the_cached_solver(backend):
+    # IPOPT's wall-time limit is fixed when its solver is created, so a solver cached for one
+    # limit must not serve another: after a solve with the default 60 s on this mesh, a limit
+    # of 1 ms (below one iteration at 70 intervals) ends the solve TIME_LIMIT
+    p = R.build("g7", signal_noise=0.0)
+    kw = dict(n_intervals=70, global_search="none")
+    assert backend.solve(p, **kw).success
+    s = backend.solve(p, max_time=1e-3, **kw)
+    assert s.status is Status.TIME_LIMIT and not s.success, s.message
