@@ -31,6 +31,7 @@ StageGroup, StagedNLP
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -107,6 +108,11 @@ def collocation_coefficients(degree: int, scheme: str) -> tuple[NDArray, NDArray
         the ``r``-th Lagrange basis polynomial; ``D[r]`` its value at 1; ``B[r]`` its integral
         over [0, 1].
     """
+    return tuple(a.copy() for a in _coefficients(int(degree), str(scheme)))  # type: ignore
+
+
+@functools.lru_cache(maxsize=32)
+def _coefficients(degree: int, scheme: str) -> tuple[NDArray, NDArray, NDArray, NDArray]:
     tau = np.r_[0.0, ca.collocation_points(degree, scheme)]
     n = degree + 1
     C = np.zeros((n, n))
@@ -123,7 +129,13 @@ def collocation_coefficients(degree: int, scheme: str) -> tuple[NDArray, NDArray
 def quadrature_weights(nodes: NDArray) -> NDArray:
     """Interpolatory quadrature weights on [0, 1] for ``nodes`` (integrals of their Lagrange
     basis): Gauss-Legendre or Gauss-Radau weights for the collocation points."""
-    return np.array([np.polyint(_basis_poly(nodes, r))(1.0) for r in range(len(nodes))])
+    return np.array(_weights(tuple(float(x) for x in np.asarray(nodes, float))))
+
+
+@functools.lru_cache(maxsize=32)
+def _weights(nodes: tuple[float, ...]) -> tuple[float, ...]:
+    x = np.array(nodes)
+    return tuple(float(np.polyint(_basis_poly(x, r))(1.0)) for r in range(len(x)))
 
 
 @dataclass(frozen=True)

@@ -354,14 +354,18 @@ def test_zoh_scan_reuses_its_tables_and_decides_as_horizon_costs():
 def test_a_new_ball_state_reuses_the_nlp_and_its_warm_solver(backend):
     # the re-solve of a new cycle neither rebuilds the NLP nor differentiates it again: the
     # warm solver shares the assembled derivative functions (measured 4-6 iterations)
+    from ocbounce.backends.base import make_options
+    from ocbounce.backends.collocation import CollocationOptions
+
+    opts = make_options(CollocationOptions, None, {})
     p = R.build("g7", signal_noise=0.0)
-    first = backend.solve(p)
+    first = backend._solve(p, opts, None)  # uncertified: only the warm start's source
     q = p.with_parameters(ball_velocity=p["ball_velocity"] * 1.005,
                           ball_position=p["ball_position"] + 0.002)
     w = backend.solve(q, warm_start=first)
     assert w.status is Status.OPTIMAL and not w.extras["built"]
     assert w.extras["iterations"] <= 8
-    c = backend.solve(q)
+    c = backend._solve(q, opts, None)  # the reference: a cold solve of the same cycle
     assert w.impact_time == pytest.approx(c.impact_time, abs=1e-9)
     assert w.cost == pytest.approx(c.cost, rel=1e-9)
 

@@ -30,6 +30,7 @@ weights are unchanged.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import time as _time
@@ -413,10 +414,20 @@ class _ScanTables:
 
         todo = j[~self.done[j]]
         if todo.size:
-            S0, L = impact_phase(self.S_free[todo], self.grid.impact, self.grid.n_impact)
+            with _one_blas_thread():
+                S0, L = impact_phase(self.S_free[todo], self.grid.impact, self.grid.n_impact)
             self.S0[todo], self.L_imp[:, todo] = S0, L
             self.big[todo] = np.maximum(self.big[todo], np.abs(S0))
             self.done[todo] = True
+
+
+def _one_blas_thread() -> Any:
+    """A context in which BLAS runs on one thread (``threadpoolctl``; a no-op without it)."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - threadpoolctl is optional here
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
 
 
 _SCANS: dict[tuple, _ScanTables] = {}
@@ -438,10 +449,11 @@ def _scan_tables(problem: CycleProblem, model: Any, dt: float, n_needed: int) ->
     hit = _SCANS.get(key)
     if hit is not None and hit.n >= n_needed:
         return hit
-    grid = cycle_grid(problem, dt, cost="exact", include_noise=False)
     # a margin, so that the next cycles (a slightly different ball) fit the same tables
-    n = max(n_needed + n_needed // 4, hit.n * 2 if hit is not None else 0)
-    S_free, L_free = backward_sweep(grid.free, grid.model.terminal_total, n)
+    n = max(n_needed + n_needed // 10, hit.n * 2 if hit is not None else 0)
+    with _one_blas_thread():  # 6x6 matrices: threads only add latency (100x for expm)
+        grid = cycle_grid(problem, dt, cost="exact", include_noise=False)
+        S_free, L_free = backward_sweep(grid.free, grid.model.terminal_total, n)
     if len(_SCANS) >= 16:
         _SCANS.clear()
     tables = _SCANS[key] = _ScanTables(
