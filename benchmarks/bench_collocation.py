@@ -96,9 +96,10 @@ def worker(cond: str, n_cycles: int, check: bool, fast_check: bool) -> dict:
     out: dict = {"import": time.perf_counter() - t0}
     o = make_options(CollocationOptions, None, {})
     be = CollocationBackend()
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     first = be._solve(p, o, None)
     out["first_cold"] = time.perf_counter() - t
+    out["first_cold_cpu"] = time.process_time() - c
     if check:
         t = time.perf_counter()
         chk = be.certify(p, first, o)
@@ -114,20 +115,22 @@ def worker(cond: str, n_cycles: int, check: bool, fast_check: bool) -> dict:
             a, b = chk2.residuals.dynamics, chk.residuals.dynamics
             out["check_fast_same"] = bool(abs(a - b) <= 1e-9 * abs(b)
                                           and chk2.status == chk.status)
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     again = CollocationBackend()._solve(p, o, None)
     out["first_warm"] = time.perf_counter() - t
+    out["first_warm_cpu"] = time.process_time() - c
     res = [(first.impact_time, first.cost, first.status.name)]
-    times, iters = [], []
+    times, cpu, iters = [], [], []
     prev = first
     for q in _cycles(p, n_cycles):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         s = be._solve(q, o, prev)
         times.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
         iters.append(s.extras.get("iterations", -1))
         res.append((s.impact_time, s.cost, s.status.name))
         prev = s
-    out.update(resolve=times, iterations=iters, results=res,
+    out.update(resolve=times, resolve_cpu=cpu, iterations=iters, results=res,
                again=(again.impact_time, again.cost))
     return out
 
@@ -190,18 +193,24 @@ def main() -> None:
 def _report(cond: str, runs: dict, med) -> None:
     b, c = runs["baseline"], runs["current"]
     print(f"\n== {cond}")
-    print(f"{'':34s} {'baseline':>11s} {'current':>11s} {'ratio':>7s}")
-    for label, key in (("import ocbounce + backend", "import"),
-                       ("build + first solve, cold process", "first_cold"),
+    print(f"{'wall time (CPU time)':34s} {'baseline':>11s} {'current':>11s} {'ratio':>7s}"
+          f"   {'CPU baseline':>12s} {'CPU current':>12s}")
+    print(f"{'import ocbounce + backend':34s} {_fmt(med(r['import'] for r in b))} "
+          f"{_fmt(med(r['import'] for r in c))}")
+    for label, key in (("build + first solve, cold process", "first_cold"),
                        ("build + first solve, warm process", "first_warm")):
         vb, vc = med(r[key] for r in b), med(r[key] for r in c)
-        print(f"{label:34s} {_fmt(vb)} {_fmt(vc)} {vb / vc:6.1f}x")
+        cb, cc = med(r[key + "_cpu"] for r in b), med(r[key + "_cpu"] for r in c)
+        print(f"{label:34s} {_fmt(vb)} {_fmt(vc)} {vb / vc:6.1f}x   {_fmt(cb):>12s} "
+              f"{_fmt(cc):>12s}")
     vb = med(t for r in b for t in r["resolve"])
     vc = med(t for r in c for t in r["resolve"])
+    cb = med(t for r in b for t in r["resolve_cpu"])
+    cc = med(t for r in c for t in r["resolve_cpu"])
     ib = med(i for r in b for i in r["iterations"])
     ic = med(i for r in c for i in r["iterations"])
-    print(f"{'warm re-solve':34s} {_fmt(vb)} {_fmt(vc)} {vb / vc:6.1f}x   "
-          f"(IPOPT iterations {ib:.0f} / {ic:.0f})")
+    print(f"{'warm re-solve':34s} {_fmt(vb)} {_fmt(vc)} {vb / vc:6.1f}x   {_fmt(cb):>12s} "
+          f"{_fmt(cc):>12s}   (IPOPT iterations {ib:.0f} / {ic:.0f})")
     if "check" in b[0] and "check" in c[0]:
         print(f"{'check of a solution (solve() adds)':34s} {_fmt(b[0]['check'])} "
               f"{_fmt(c[0]['check'])}   statuses {b[0]['check_passed']} / "

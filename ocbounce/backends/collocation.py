@@ -200,15 +200,14 @@ def _impact_intervals(problem: CycleProblem, o: CollocationOptions) -> int:
 class _Transcription:
     """The NLP of one statement on one mesh (built once, solved many times).
 
-    The decision vector is ``w = [T, X_0, (Xc_k, U_k, X_{k+1}) for k in intervals]``; its
-    blocks are the columns of a matrix, so the equations of every interval of a phase come
-    from one mapped call of the interval function (:func:`ocbounce.nlp.collocation_interval`).
-    The rows of ``g`` are the interval blocks in order, then the terminal constraints, then
-    Eq 6's ``b(T) <= b*_apex``.
+    The decision vector is ``w = [T, X_0, (Xc_k, U_k, X_{k+1}) for k in intervals]``: stage
+    ``k`` reads ``v_k = [T, X_k, Xc_k, U_k, X_{k+1}]`` (contiguous after ``T``), and the
+    equations of every interval of a phase come from one mapped call of its interval function
+    (:func:`ocbounce.nlp.collocation_interval`). The rows of ``g`` are the interval blocks in
+    order, then the terminal constraints, then Eq 6's ``b(T) <= b*_apex``.
     """
 
     def __init__(self, problem: CycleProblem, o: CollocationOptions, n_free: int):
-        s = problem.symbols
         d = self.d = o.degree
         self.n_imp = _impact_intervals(problem, o)
         self.n_free = n_free
@@ -219,36 +218,59 @@ class _Transcription:
         # (d+1)-node basis, which also weighs the interval start)
         self.tau, self.B = tau, np.r_[0.0, quadrature_weights(tau[1:])]
         nu = self.nu = d if o.control == "collocated" else 1
-        self.tau_imp = tau_imp = problem.impact_duration  # fixed by the statement's value
-        n_imp, n_int = self.n_imp, self.n_imp + n_free
+        self.tau_imp = problem.impact_duration  # fixed by the statement's value
+        n_int = self.n_imp + n_free
         self.term_names = [t.name for t in problem.cost_terms]
         self.running_names = [t.name for t in problem.terms("running")]
         self.terminal_names = [t.name for t in problem.terms("terminal")]
         self.path = [c for c in problem.constraints if c.kind == "path"]
-        impact_instant = not abs(tau[-1] - 1.0) < 1e-12  # no node at the impact: add one
+        m = 3 * d + nu + 3  # one interval's block of w
+        self.nw = 4 + m * n_int
+        blk = 4 + m * np.arange(n_int)[:, None]
+        self.x_idx = np.c_[np.arange(1, 4)[:, None], (blk.T + 3 * d + nu) + np.arange(3)[:, None]]
+        self.xc_idx = blk + np.arange(3 * d)  # (n_int, 3d), point after point
+        self.u_idx = blk + 3 * d + np.arange(nu)
+        groups, quadratures, layouts = self._interval_groups(problem, o, blk - 3 + np.arange(m + 3))
+        impact_group, phi_fn = self._impact_group(problem)
+        self.staged = nlp.StagedNLP([*groups, impact_group], self.nw, problem.symbols.p.numel() + 1)
+        self._row_bounds(problem, layouts)
+        self.terms_fn = self._terms_function(groups, quadratures, phi_fn)
+        ip = {"tol": o.tol, "max_iter": o.max_iter, "print_level": 0, "sb": "yes",
+              "mu_strategy": "adaptive", "max_wall_time": float(o.max_time),
+              # QAMD: the fastest of MUMPS's orderings on these KKT systems (measured at
+              # 70-300 intervals; the solution is the same, the pivots' order differs)
+              "mumps_pivot_order": 6}
+        ip.update(dict(o.ipopt_options))
+        self._ipopt_user = dict(o.ipopt_options)
+        self._ipopt = ip
+        self.solver = self.staged.solver("colloc", ip)
+        self._warm_solver = None
+
+    def _interval_groups(self, problem: CycleProblem, o: CollocationOptions, v_index: NDArray
+                         ) -> tuple[list[nlp.StageGroup], list[ca.Function],
+                                    list[nlp.IntervalLayout]]:
+        """The stage groups of the intervals: the impact phase, the free phase but its last
+        interval, and the last interval (which also holds the impact instant if no collocation
+        point does); with their quadrature functions and the layout of every interval's rows.
+        ``v_index[k]`` locates ``v_k`` after ``T``."""
+        d, nu, n_imp, n_free, tau_imp = self.d, self.nu, self.n_imp, self.n_free, self.tau_imp
+        m = 3 * d + nu + 3
+        n_p = problem.symbols.p.numel()
+        target = ca.Function("target", [problem.symbols.T, problem.symbols.p], [problem.target])
         kw = dict(degree=d, scheme=o.scheme, control=o.control)
+        impact_instant = not abs(self.tau[-1] - 1.0) < 1e-12  # no node at the impact: add one
         F_imp, L_imp = collocation_interval(problem, "impact", **kw, name="interval_impact")
         F_free, L_free = collocation_interval(problem, "free", **kw, with_end=True,
                                               name="interval_free")
         F_last, L_last = collocation_interval(problem, "free", **kw, with_end=True,
                                               with_impact_instant=impact_instant,
                                               name="interval_last")
-        # the decision vector w = [T, X_0, (Xc_k, U_k, X_{k+1}) for every interval k]: stage k
-        # reads v_k = [T, X_k, Xc_k, U_k, X_{k+1}], contiguous after T
-        m = 3 * d + nu + 3
-        self.nw = nw = 4 + m * n_int
-        blk = 4 + m * np.arange(n_int)[:, None]
-        self.x_idx = np.c_[np.arange(1, 4)[:, None], (blk.T + 3 * d + nu) + np.arange(3)[:, None]]
-        self.xc_idx = blk + np.arange(3 * d)  # (n_int, 3d), point after point
-        self.u_idx = blk + 3 * d + np.arange(nu)
-        v_index = np.c_[np.zeros((n_int, 1), int), blk - 3 + np.arange(m + 3)]
-        n_p = s.p.numel()
-        target = ca.Function("target", [s.T, s.p], [problem.target])
-        hA = tau_imp / n_imp
 
         def stage(F: ca.Function, impact: bool) -> tuple[ca.Function, ca.Function]:
-            v, c, pp = ca.SX.sym("v", m + 4), ca.SX.sym("c", 2 if impact else 1), \
-                ca.SX.sym("p", n_p + 1)
+            # (v, c, [p; scale]) -> (rows, scale * quadrature); c = [t0, h] in the impact
+            # phase, [k] in the free phase, whose intervals move with T
+            v, c = ca.SX.sym("v", m + 4), ca.SX.sym("c", 2 if impact else 1)
+            pp = ca.SX.sym("p", n_p + 1)
             T, p, scale = v[0], pp[:n_p], pp[n_p]
             if impact:
                 t0, h = c[0], c[1]
@@ -260,69 +282,71 @@ class _Transcription:
             return (ca.Function(f"stage_{F.name()}", [v, c, pp], [g, scale * ca.sum1(q)]),
                     ca.Function(f"quadrature_{F.name()}", [v, c, pp], [q]))
 
-        (S_imp, Q_imp), (S_free, Q_free), (S_last, Q_last) = (
-            stage(F_imp, True), stage(F_free, False), stage(F_last, False))
+        v_index = np.c_[np.zeros((v_index.shape[0], 1), int), v_index]
+        hA = tau_imp / n_imp
         k_free = np.arange(n_free, dtype=float)[None, :]
-        groups = [nlp.StageGroup(S_imp, v_index[:n_imp],
-                                 np.vstack([np.arange(n_imp) * hA, np.full(n_imp, hA)]))]
-        quad = [Q_imp]
+        parts = [(F_imp, True, v_index[:n_imp], np.vstack([np.arange(n_imp) * hA,
+                                                          np.full(n_imp, hA)]))]
         if n_free > 1:
-            groups.append(nlp.StageGroup(S_free, v_index[n_imp:-1], k_free[:, :-1]))
-            quad.append(Q_free)
-        groups.append(nlp.StageGroup(S_last, v_index[-1:], k_free[:, -1:]))
-        quad.append(Q_last)
-        # the impact: terminal terms and constraints at x(T), and Eq 6's b(T) <= b*_apex
+            parts.append((F_free, False, v_index[n_imp:-1], k_free[:, :-1]))
+        parts.append((F_last, False, v_index[-1:], k_free[:, -1:]))
+        groups, quadratures = [], []
+        for F, impact, idx, consts in parts:
+            S, Q = stage(F, impact)
+            groups.append(nlp.StageGroup(S, idx, consts))
+            quadratures.append(Q)
+        layouts = [L_imp] * n_imp + [L_free] * (n_free - 1) + [L_last]
+        return groups, quadratures, layouts
+
+    def _impact_group(self, problem: CycleProblem) -> tuple[nlp.StageGroup, ca.Function]:
+        """The stage at the impact, ``v = [T, x(T)]``: the terminal terms, the terminal
+        constraints and Eq 6's ``b(T) <= b*_apex`` (with the terminal terms' function)."""
+        s = problem.symbols
+        n_p, nw = s.p.numel(), self.nw
         vT, cT, pT = ca.SX.sym("v", 4), ca.SX.sym("c", 0), ca.SX.sym("p", n_p + 1)
         T, x_T, p = vT[0], vT[1:], pT[:n_p]
-        tgt = target(T, p)
+        tgt = ca.Function("target", [s.T, s.p], [problem.target])(T, p)
         args = [s.x, s.u, s.t, s.T, s.target, s.p]
         phi = [ca.Function(f"phi_{t.name}", args, [t.weighted(s)])(x_T, 0, T, T, tgt, p)
                for t in problem.terms("terminal")]
-        terminal = [c for c in problem.constraints if c.kind == "terminal"]
         g_T = [ca.Function(f"c_{c.name}", args, [ca.SX(c.expr)])(x_T, 0, T, T, tgt, p)
-               for c in terminal]
+               for c in problem.constraints if c.kind == "terminal"]
         b_T, _ = ballmod.flight(T, p[s.names.index("ball_position")],
                                 p[s.names.index("ball_velocity")], p[s.names.index("gravity")])
         g_T.append(p[s.names.index("target_apex")] - b_T)
         S_T = ca.Function("stage_impact", [vT, cT, pT],
                           [ca.vertcat(*g_T), pT[n_p] * sum(phi, ca.SX(0))])
-        groups.append(nlp.StageGroup(S_T, np.r_[0, nw - 3:nw][None, :], np.zeros((0, 1))))
-        self.staged = staged = nlp.StagedNLP(groups, nw, n_p + 1)
-        # bounds of the rows, and the tables of the path-constraint rows
-        layouts = [L_imp] * n_imp + [L_free] * (n_free - 1) + [L_last]
+        phi_fn = ca.Function("phi", [vT, pT], [ca.vertcat(*phi, ca.SX(0, 1))])
+        return nlp.StageGroup(S_T, np.r_[0, nw - 3:nw][None, :], np.zeros((0, 1))), phi_fn
+
+    def _row_bounds(self, problem: CycleProblem, layouts: list[nlp.IntervalLayout]) -> None:
+        """``lbg``/``ubg`` (the equations 0, each constraint its bounds) and the row tables."""
         offs = np.r_[0, np.cumsum([lay.n_rows for lay in layouts])]
         self._row_tables(layouts, offs)
+        terminal = [c for c in problem.constraints if c.kind == "terminal"]
         n_rows = int(offs[-1])
-        lower = np.array([c.lower for c in self.path] + [0.0])
-        upper = np.array([c.upper for c in self.path] + [0.0])
         self.lbg = np.r_[np.zeros(n_rows), [c.lower for c in terminal], 0.0]
         self.ubg = np.r_[np.zeros(n_rows), [c.upper for c in terminal], np.inf]
+        lower = np.array([c.lower for c in self.path] + [0.0])
+        upper = np.array([c.upper for c in self.path] + [0.0])
         for table, idx in ((self.path_row_table, 3), (self.end_row_table, 2)):
             self.lbg[table[0]] = lower[table[idx]]
             self.ubg[table[0]] = upper[table[idx]]
-        # the cost by term: each running term's quadrature and each terminal term
-        w, pp = staged.w, staged.p
+
+    def _terms_function(self, groups: list[nlp.StageGroup], quadratures: list[ca.Function],
+                        phi_fn: ca.Function) -> ca.Function:
+        """``(w, p) -> [each running term's integral, each terminal term]`` (unscaled)."""
+        w, pp, nw = self.staged.w, self.staged.p, self.nw
         Q = ca.horzcat(*[
             (Qf if gr.n == 1 else Qf.map(gr.n))(
-                ca.reshape(w[gr.var_index.ravel().tolist()], m + 4, gr.n),
+                ca.reshape(w[gr.var_index.ravel().tolist()], gr.var_index.shape[1], gr.n),
                 ca.DM(gr.constants.reshape(-1, gr.n)), pp)
-            for Qf, gr in zip(quad, groups[:-1], strict=True)])
-        phi_fn = ca.Function("phi", [vT, pT], [ca.vertcat(*phi, ca.SX(0, 1))])
+            for Qf, gr in zip(quadratures, groups, strict=True)])
         run = ca.sum2(Q) if self.running_names else ca.MX(0, 1)
         terms = ca.Function("terms_scaled", [w, pp], [ca.vertcat(
             run, phi_fn(w[[0, nw - 3, nw - 2, nw - 1]], pp))])
-        p_phys = ca.MX.sym("p", n_p)
-        self.terms_fn = ca.Function("terms", [w, p_phys], [terms(w, ca.vertcat(p_phys, 1.0))])
-        ip = {"tol": o.tol, "max_iter": o.max_iter, "print_level": 0, "sb": "yes",
-              "mu_strategy": "adaptive", "max_wall_time": float(o.max_time),
-              # QAMD: the fastest of MUMPS's orderings on these KKT systems (measured at
-              # 70-300 intervals; the solution is the same, the pivots' order differs)
-              "mumps_pivot_order": 6}
-        ip.update(dict(o.ipopt_options))
-        self._ipopt_user = dict(o.ipopt_options)
-        self._ipopt = ip
-        self.solver = staged.solver("colloc", ip)
-        self._warm_solver = None
+        p_phys = ca.MX.sym("p", pp.numel() - 1)
+        return ca.Function("terms", [w, p_phys], [terms(w, ca.vertcat(p_phys, 1.0))])
 
     def _row_tables(self, layouts: list[nlp.IntervalLayout], offs: NDArray) -> None:
         """Global rows of the path-constraint rows (row, interval, fraction, constraint) and of
