@@ -10,9 +10,9 @@ calls whatever the mesh; the expression graph is the one a loop over intervals w
 
 Contents
 --------
-statement_key
-    The identity of a symbolic statement (plant, cost terms, constraints): equal keys mean the
-    same NLP up to parameter values.
+statement_key, constraints_key
+    The identity of a symbolic statement (plant and cost terms; its constraints): equal keys
+    mean the same NLP up to parameter values.
 collocation_coefficients, quadrature_weights, lagrange_basis
     Lagrange interpolation on the collocation points (derivative, end-value and quadrature
     coefficients).
@@ -40,6 +40,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
+from .errors import ProblemError
 from .problem import Constraint, CycleProblem
 
 __all__ = [
@@ -339,6 +340,16 @@ class StageGroup:
     var_index: NDArray
     constants: NDArray = field(default_factory=lambda: np.zeros((0, 1)))
 
+    def __post_init__(self) -> None:
+        idx = np.asarray(self.var_index)
+        if idx.ndim != 2 or idx.shape[1] != self.fn.size1_in(0):
+            raise ProblemError("var_index", idx.shape,
+                               f"must be (n_stages, {self.fn.size1_in(0)}) for {self.fn.name()}")
+        if idx.shape[1] > 1 and not np.all(np.diff(idx, axis=1) > 0):
+            raise ProblemError("var_index", self.fn.name(), "must increase along each stage",
+                               "order each stage's variables as in the decision vector")
+        object.__setattr__(self, "var_index", idx.astype(int))
+
     @property
     def n(self) -> int:
         return int(self.var_index.shape[0])
@@ -359,6 +370,67 @@ def _ccs(n_rows: int, n_cols: int, rows: NDArray, cols: NDArray) -> tuple[ca.Spa
     n = rows.size
     S = ca.DM(ca.Sparsity.triplet(uniq.size, n, which.tolist(), list(range(n))), 1.0)
     return sp, S
+
+
+def _assembled(n_rows: int, n_cols: int, values: list[Any], rows: list[NDArray],
+               cols: list[NDArray]) -> Any:
+    """The sparse matrix with the entries ``values`` at ``(rows, cols)`` (repeated entries
+    summed)."""
+    sp, S = _ccs(n_rows, n_cols, np.concatenate(rows), np.concatenate(cols))
+    return ca.MX(sp, ca.mtimes(S, ca.vertcat(*values)))
+
+
+@dataclass(frozen=True)
+class _GroupParts:
+    """One group's share of a :class:`StagedNLP`, mapped over its stages: its rows of ``g``,
+    its part of ``f``, and its gradient, Jacobian and Hessian entries with their positions in
+    the decision vector (``*_rows``, ``*_cols``)."""
+
+    g: Any
+    f: Any
+    grad: Any
+    grad_rows: NDArray
+    jac: Any
+    jac_rows: NDArray
+    jac_cols: NDArray
+    hess: Any
+    hess_rows: NDArray
+    hess_cols: NDArray
+
+
+def _group_parts(gr: StageGroup, w: Any, p: Any, lam_f: Any, lam_g: Any, row0: int
+                 ) -> _GroupParts:
+    """The :class:`_GroupParts` of ``gr``, whose rows start at ``row0`` of ``g`` (``lam_g``
+    are their multipliers)."""
+    v, c, ps = (ca.SX.sym(n, gr.fn.size1_in(i)) for i, n in enumerate(("v", "c", "p")))
+    lam, sigma = ca.SX.sym("lam", gr.n_rows), ca.SX.sym("sigma")
+    g_loc, f_loc = gr.fn(v, c, ps)
+    J = ca.jacobian(g_loc, v)
+    H = ca.triu(ca.hessian(sigma * f_loc + ca.dot(lam, g_loc), v)[0])
+    name, ins = gr.fn.name(), [v, c, ps]
+    fns = [ca.Function(f"{name}_g", ins, [g_loc]), ca.Function(f"{name}_f", ins, [f_loc]),
+           ca.Function(f"{name}_grad_f", ins, [ca.gradient(f_loc, v)]),
+           ca.Function(f"{name}_jac_g", ins, [ca.vertcat(*J.nonzeros())]),
+           ca.Function(f"{name}_hess", [*ins, lam, sigma], [ca.vertcat(*H.nonzeros())])]
+    m = gr.n
+    V = ca.reshape(w[gr.var_index.ravel().tolist()], gr.var_index.shape[1], m)
+    C = ca.DM(np.asarray(gr.constants, float).reshape(-1, m))
+    L = ca.reshape(lam_g, gr.n_rows, m)
+
+    def mapped(fn: ca.Function, *args: Any) -> Any:
+        return fn(*args) if m == 1 else fn.map(m)(*args)
+
+    G, F, Gf, Jnz = (mapped(fn, V, C, p) for fn in fns[:4])
+    Hnz = mapped(fns[4], V, C, p, L, lam_f)
+    jrow, jcol = (np.asarray(a, int) for a in J.sparsity().get_triplet())
+    hrow, hcol = (np.asarray(a, int) for a in H.sparsity().get_triplet())
+    stage_rows = row0 + gr.n_rows * np.arange(m)[:, None]
+    return _GroupParts(g=ca.vec(G), f=ca.sum2(F), grad=ca.vec(Gf),
+                       grad_rows=gr.var_index.ravel(), jac=ca.vec(Jnz),
+                       jac_rows=(stage_rows + jrow).ravel(),
+                       jac_cols=gr.var_index[:, jcol].ravel(), hess=ca.vec(Hnz),
+                       hess_rows=gr.var_index[:, hrow].ravel(),
+                       hess_cols=gr.var_index[:, hcol].ravel())
 
 
 class StagedNLP:
@@ -388,60 +460,21 @@ class StagedNLP:
         lam_f = ca.MX.sym("lam_f")
         self.ng = ng = sum(gr.n * gr.n_rows for gr in self.groups)
         lam_g = ca.MX.sym("lam_g", ng)
-        g_parts, f_parts, grad_parts, jac_parts, hess_parts = [], [], [], [], []
-        jr, jc, gi, hr, hc = [], [], [], [], []
-        row0 = 0
+        parts, row0 = [], 0
         for gr in self.groups:
-            v_sym = ca.SX.sym("v", gr.fn.size1_in(0))
-            c_sym = ca.SX.sym("c", gr.fn.size1_in(1))
-            p_sym = ca.SX.sym("p", n_p)
-            l_sym = ca.SX.sym("lam", gr.n_rows)
-            s_sym = ca.SX.sym("sigma")
-            g_loc, f_loc = gr.fn(v_sym, c_sym, p_sym)
-            J = ca.jacobian(g_loc, v_sym)
-            gf = ca.gradient(f_loc, v_sym)
-            H = ca.triu(ca.hessian(s_sym * f_loc + ca.dot(l_sym, g_loc), v_sym)[0])
-            name = gr.fn.name()
-            ins = [v_sym, c_sym, p_sym]
-            g_fn = ca.Function(f"{name}_g", ins, [g_loc])
-            f_fn = ca.Function(f"{name}_f", ins, [f_loc])
-            j_fn = ca.Function(f"{name}_jac_g", ins, [ca.vertcat(*J.nonzeros())])
-            d_fn = ca.Function(f"{name}_grad_f", ins, [gf])
-            h_fn = ca.Function(f"{name}_hess", [*ins, l_sym, s_sym], [ca.vertcat(*H.nonzeros())])
-            m = gr.n
-            V = ca.reshape(w[gr.var_index.ravel().tolist()], gr.var_index.shape[1], m)
-            C = ca.DM(np.asarray(gr.constants, float).reshape(-1, m))
-            L = ca.reshape(lam_g[row0:row0 + m * gr.n_rows], gr.n_rows, m)
+            parts.append(_group_parts(gr, w, p, lam_f, lam_g[row0:row0 + gr.n * gr.n_rows],
+                                      row0))
+            row0 += gr.n * gr.n_rows
 
-            def mapped(fn: ca.Function, *args: Any, m: int = m) -> Any:
-                return fn(*args) if m == 1 else fn.map(m)(*args)
+        def cat(name: str) -> list[Any]:
+            return [getattr(part, name) for part in parts]
 
-            G, F = mapped(g_fn, V, C, p), mapped(f_fn, V, C, p)
-            Jnz, Gf = mapped(j_fn, V, C, p), mapped(d_fn, V, C, p)
-            Hnz = mapped(h_fn, V, C, p, L, lam_f)
-            g_parts.append(ca.vec(G))
-            f_parts.append(ca.sum2(F))
-            grad_parts.append(ca.vec(Gf))
-            jac_parts.append(ca.vec(Jnz))
-            hess_parts.append(ca.vec(Hnz))
-            # global positions of every local entry, stage after stage
-            jrow, jcol = (np.asarray(a) for a in J.sparsity().get_triplet())
-            stage_rows = row0 + gr.n_rows * np.arange(m)[:, None]
-            jr.append((stage_rows + jrow).ravel())
-            jc.append(gr.var_index[:, jcol].ravel())
-            gi.append(gr.var_index.ravel())
-            hrow, hcol = (np.asarray(a) for a in H.sparsity().get_triplet())
-            hr.append(gr.var_index[:, hrow].ravel())
-            hc.append(gr.var_index[:, hcol].ravel())
-            row0 += m * gr.n_rows
-        g = ca.vertcat(*g_parts)
-        f = sum(f_parts[1:], f_parts[0])
-        sp_g, S_g = _ccs(nw, 1, np.concatenate(gi), np.zeros(sum(a.size for a in gi), int))
-        grad = ca.MX(sp_g, ca.mtimes(S_g, ca.vertcat(*grad_parts)))
-        sp_j, S_j = _ccs(ng, nw, np.concatenate(jr), np.concatenate(jc))
-        jac = ca.MX(sp_j, ca.mtimes(S_j, ca.vertcat(*jac_parts)))
-        sp_h, S_h = _ccs(nw, nw, np.concatenate(hr), np.concatenate(hc))
-        hess = ca.MX(sp_h, ca.mtimes(S_h, ca.vertcat(*hess_parts)))
+        g = ca.vertcat(*cat("g"))
+        f = sum(cat("f")[1:], cat("f")[0])
+        grad = _assembled(nw, 1, cat("grad"), cat("grad_rows"),
+                          [np.zeros_like(r) for r in cat("grad_rows")])
+        jac = _assembled(ng, nw, cat("jac"), cat("jac_rows"), cat("jac_cols"))
+        hess = _assembled(nw, nw, cat("hess"), cat("hess_rows"), cat("hess_cols"))
         self.f, self.g = f, g
         self.nlp = {"x": w, "p": p, "f": f, "g": g}
         self.grad_f = ca.Function("nlp_grad_f", [w, p], [f, ca.densify(grad)],

@@ -379,3 +379,19 @@ def test_a_time_limit_is_part_of_the_cached_solver(backend):
     assert backend.solve(p, **kw).success
     s = backend.solve(p, max_time=1e-3, **kw)
     assert s.status is Status.TIME_LIMIT and not s.success, s.message
+
+
+def test_a_stage_group_refuses_variables_out_of_order():
+    # the Hessian is assembled from each stage's upper triangle, which is the decision
+    # vector's upper triangle only if a stage lists its variables in increasing order
+    import casadi as ca
+
+    from ocbounce.nlp import StageGroup
+
+    v, c, p = ca.SX.sym("v", 2), ca.SX.sym("c", 0), ca.SX.sym("p", 1)
+    fn = ca.Function("stage", [v, c, p], [v[0] - v[1], v[0] * v[1]])
+    StageGroup(fn, np.array([[0, 1], [1, 2]]))
+    with pytest.raises(ProblemError, match="var_index"):
+        StageGroup(fn, np.array([[1, 0]]))
+    with pytest.raises(ProblemError, match="var_index"):
+        StageGroup(fn, np.array([[0, 1, 2]]))
