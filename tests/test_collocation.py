@@ -104,7 +104,7 @@ def test_a_local_minimum_is_never_reported_optimal(backend, monkeypatch):
     p = R.build("g7", signal_noise=0.0)
     good = backend.solve(p)
     T_b = 0.5 * sum(p.admissible_impact_times())
-    monkeypatch.setattr(C, "_zoh_scan", lambda prob, lo, hi: (T_b, 0.5 * good.cost))
+    monkeypatch.setattr(C, "_zoh_scan", lambda prob, lo, hi: (T_b, 0.5 * good.cost, T_b))
     s = backend.solve(p)
     assert s.status is Status.LOCAL_OPTIMUM and not s.success
     assert f"{T_b:.6g}" in s.message
@@ -335,7 +335,7 @@ def test_zoh_scan_reuses_its_tables_and_decides_as_horizon_costs():
     for q in (p.with_parameters(ball_velocity=p["ball_velocity"] * 1.01),
               p.with_parameters(ball_position=p["ball_position"] + 0.01)):
         lo, hi = q.admissible_impact_times()
-        T, J = C._zoh_scan(q, lo, hi)
+        T, J, T_fit = C._zoh_scan(q, lo, hi)
         assert len(C._SCANS) == n_tables  # no new sweep
         dt = 0.002
         grid = cycle_grid(q, dt, cost="exact", include_noise=False)
@@ -346,14 +346,19 @@ def test_zoh_scan_reuses_its_tables_and_decides_as_horizon_costs():
                            augmented_initial_state(q, Ns * dt), grid.model.terminal_total)
         assert T == Ns[hc.best] * dt
         assert J == pytest.approx(hc.landscape[hc.best], rel=1e-14)
+        # the parabola's vertex estimates the ZOH optimum between grid points: against lqg's
+        # refined T* (measured 0.4-3.5 us at g1-g7, while the grid point is 0.3-1 ms off)
+        ref = ocbounce.solve(q, "lqg", cost_discretization="exact")
+        assert abs(T_fit - ref.impact_time) < 1e-5
     r = p.with_parameters(inertia=p["inertia"] * 1.1)
     C._zoh_scan(r, *r.admissible_impact_times())
     assert len(C._SCANS) == n_tables + 1 or len(C._SCANS) == 1  # a new entry (or a reset)
 
 
 def test_a_new_ball_state_reuses_the_nlp_and_its_warm_solver(backend):
-    # the re-solve of a new cycle neither rebuilds the NLP nor differentiates it again: the
-    # warm solver shares the assembled derivative functions (measured 4-6 iterations)
+    # the re-solve of a new cycle neither rebuilds the NLP nor differentiates it again (the
+    # warm solver shares the assembled derivative functions), and starts from this cycle's
+    # sub-grid ZOH estimate of T*: 3 iterations measured (7 from the previous cycle's T*)
     from ocbounce.backends.base import make_options
     from ocbounce.backends.collocation import CollocationOptions
 
@@ -364,7 +369,7 @@ def test_a_new_ball_state_reuses_the_nlp_and_its_warm_solver(backend):
                           ball_position=p["ball_position"] + 0.002)
     w = backend.solve(q, warm_start=first)
     assert w.status is Status.OPTIMAL and not w.extras["built"]
-    assert w.extras["iterations"] <= 8
+    assert w.extras["iterations"] <= 4
     c = backend._solve(q, opts, None)  # the reference: a cold solve of the same cycle
     assert w.impact_time == pytest.approx(c.impact_time, abs=1e-9)
     assert w.cost == pytest.approx(c.cost, rel=1e-9)

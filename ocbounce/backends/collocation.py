@@ -487,12 +487,14 @@ def _scan_tables(problem: CycleProblem, model: Any, dt: float, n_needed: int) ->
     return tables
 
 
-def _zoh_scan(problem: CycleProblem, lo: float, hi: float) -> tuple[float, float] | None:
-    """The best impact time of ``[lo, hi]`` on a ~2-ms grid and its cost, for a linear-quadratic
-    statement without constraints (else ``None``): the exact (Van Loan) cost of the optimal
-    zero-order-hold input of every grid horizon, from one Riccati sweep. A ZOH input is an
-    admissible continuous input, so each grid cost bounds the continuous optimum at that
-    impact time from above.
+def _zoh_scan(problem: CycleProblem, lo: float, hi: float
+              ) -> tuple[float, float, float] | None:
+    """The best impact time of ``[lo, hi]`` on a ~2-ms grid, its cost, and the vertex of the
+    parabola through the costs of that horizon and its neighbours (a sub-grid estimate of the
+    ZOH optimum's T, the start of a re-solve), for a linear-quadratic statement without
+    constraints (else ``None``): the exact (Van Loan) cost of the optimal zero-order-hold input
+    of every grid horizon, from one Riccati sweep. A ZOH input is an admissible continuous
+    input, so each grid cost bounds the continuous optimum at that impact time from above.
 
     The minimum is decided as :func:`ocbounce.riccati.horizon_costs` decides it: on the
     quadratic forms where their rounding bounds single one horizon out, else on the forward
@@ -526,16 +528,46 @@ def _zoh_scan(problem: CycleProblem, lo: float, hi: float) -> tuple[float, float
         if not (np.all(np.isfinite(form)) and np.all(np.isfinite(err))):
             return None
         cand = np.flatnonzero(form - err <= np.min(form + err))
+        landscape = form.copy()
         if cand.size == 1:
-            return float(Ns[cand[0]] * dt), float(form[cand[0]])
-        cost = expected_costs(grid.impact, grid.free, grid.n_impact, tb.L_imp[:, j[cand]],
-                              tb.L_free, Ns[cand], Z0[cand], grid.model.terminal_total)
-        if not np.all(np.isfinite(cost)):
-            return None
+            best = int(cand[0])
+        else:
+            cost = expected_costs(grid.impact, grid.free, grid.n_impact, tb.L_imp[:, j[cand]],
+                                  tb.L_free, Ns[cand], Z0[cand], grid.model.terminal_total)
+            if not np.all(np.isfinite(cost)):
+                return None
+            landscape[cand] = cost
+            best = int(cand[np.argmin(cost)])
     except (ProblemError, RiccatiBreakdown):
         return None
-    k = int(np.argmin(cost))
-    return float(Ns[cand[k]] * dt), float(cost[k])
+    T_best = float(Ns[best] * dt)
+    return T_best, float(landscape[best]), _vertex(landscape, best, T_best, dt)
+
+
+def _vertex(J: NDArray, k: int, T_k: float, dt: float) -> float:
+    """The vertex of the parabola through ``J[k-1], J[k], J[k+1]`` (grid step ``dt``, ``J[k]``
+    at ``T_k``), within one step of ``T_k``; ``T_k`` at the ends or without curvature."""
+    if not 0 < k < J.size - 1:
+        return T_k
+    a, b, c = J[k - 1], J[k], J[k + 1]
+    curv = a - 2 * b + c
+    if not curv > 0:
+        return T_k
+    return T_k + dt * float(np.clip(0.5 * (a - c) / curv, -1.0, 1.0))
+
+
+def _predicted_impact_time(warm_start: CycleSolution, scan: tuple[float, float, float]
+                           ) -> float:
+    """The start of a re-solve: this cycle's sub-grid ZOH optimum shifted by the previous
+    cycle's offset between its T* and its own ZOH estimate (collocation and ZOH differ by
+    microseconds; a start within ~0.1 ms saves IPOPT one to three iterations)."""
+    prev = warm_start.extras.get("zoh_fit")
+    offset = 0.0
+    if prev is not None and np.isfinite(prev) and np.isfinite(warm_start.impact_time):
+        offset = float(warm_start.impact_time) - float(prev)
+        if abs(offset) > 0.004:  # not the same kind of estimate: do not trust it
+            offset = 0.0
+    return scan[2] + offset
 
 
 def _interp_solution(sol: CycleSolution, t: NDArray) -> tuple[NDArray, NDArray]:
@@ -623,6 +655,8 @@ class CollocationBackend(Backend):
         guessed = warm_start is not None or o.impact_time_guess is not None
         if warm_start is not None and np.isfinite(warm_start.impact_time):
             T_mesh = float(warm_start.impact_time)
+            if scan is not None:
+                T_mesh = _predicted_impact_time(warm_start, scan)
         elif scan is not None:
             T_mesh = scan[0]
         else:  # the time the ball falls back to the racket's starting height
@@ -644,7 +678,8 @@ class CollocationBackend(Backend):
             return sol
         # global: the best impact time seen elsewhere must not beat the local solve
         if scan is not None:
-            T_b, J_b = scan
+            T_b, J_b = scan[0], scan[1]
+            sol = dataclasses.replace(sol, extras={**sol.extras, "zoh_fit": scan[2]})
             rule, seen = 1e-4, "the exact cost of a zero-order-hold input on a 2-ms grid"
         elif coarse is not None and np.any(np.isfinite(coarse[1])):
             ok = np.isfinite(coarse[1])
@@ -725,9 +760,9 @@ class CollocationBackend(Backend):
         same_mesh = (warm_start is not None and warm_start.backend == self.name
                      and warm_start.extras.get("mesh") == (tr.n_imp, tr.n_free, tr.d,
                                                            tr.control))
-        if same_mesh:
+        if same_mesh:  # the previous cycle's primal point, from the impact time asked for
             x0 = np.array(warm_start.extras["nlp_x"], float)
-            T0 = float(np.clip(x0[0], lo, hi))
+            T0 = float(np.clip(T0, lo, hi))
             x0[0] = T0
         else:
             if warm_start is not None and warm_start.time.size > 1:
