@@ -438,7 +438,8 @@ class _ScanTables:
 
         todo = j[~self.done[j]]
         if todo.size:
-            with _one_blas_thread():
+            # a large batch on one BLAS thread; a few new horizons not worth the switch
+            with _one_blas_thread() if todo.size > 64 else contextlib.nullcontext():
                 S0, L = impact_phase(self.S_free[todo], self.grid.impact, self.grid.n_impact)
             self.S0[todo], self.L_imp[:, todo] = S0, L
             self.big[todo] = np.maximum(self.big[todo], np.abs(S0))
