@@ -18,12 +18,19 @@ default; with bounds that include the rising branch IPOPT can converge to the sp
 minimum (hitting the rising ball), so a wider range must be asked for explicitly
 (``impact_time_bounds``).
 
-The symbolic NLP is built once per statement and mesh and cached on the backend instance; a new
-cycle with new numbers (``problem.with_parameters``) re-solves it without rebuilding.
+The NLP is built from one function per interval (collocation equations, quadrature and path
+constraints at its nodes, :func:`ocbounce.nlp.collocation_interval`) mapped over the intervals
+of each phase, and IPOPT is given the gradient, Jacobian and Lagrangian Hessian assembled from
+that function's own derivatives (:class:`ocbounce.nlp.StagedNLP`): building costs a few calls
+whatever the mesh. It is built once per statement and mesh and cached on the backend instance;
+a new cycle with new numbers (``problem.with_parameters``) re-solves it without rebuilding, and
+the zero-order-hold scan that certifies T* keeps its Riccati tables while the plant and the
+weights are unchanged.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import time as _time
@@ -36,7 +43,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .. import ball as ballmod
+from .. import nlp
 from ..errors import ProblemError
+from ..nlp import collocation_coefficients, collocation_interval, quadrature_weights
 from ..problem import CycleProblem
 from ..solution import CheckTolerances, CycleSolution, Status
 from .base import Backend, noise_refusal, register_backend
@@ -182,213 +191,184 @@ def _check_ipopt_options(opts: Mapping[str, Any]) -> None:
                            "see the IPOPT options reference") from None
 
 
-def collocation_coefficients(degree: int, scheme: str) -> tuple[NDArray, NDArray, NDArray,
-                                                                 NDArray]:
-    """Collocation points and the coefficients of the collocation, continuity and quadrature
-    equations.
-
-    Returns
-    -------
-    (tau, C, D, B)
-        ``tau`` = [0, collocation points] on [0, 1]; ``C[r, j]`` the derivative at ``tau[j]`` of
-        the ``r``-th Lagrange basis polynomial; ``D[r]`` its value at 1; ``B[r]`` its integral
-        over [0, 1].
-    """
-    tau = np.r_[0.0, ca.collocation_points(degree, scheme)]
-    n = degree + 1
-    C = np.zeros((n, n))
-    D = np.zeros(n)
-    B = np.zeros(n)
-    for r in range(n):
-        p = np.poly1d([1.0])
-        for s in range(n):
-            if s != r:
-                p *= np.poly1d([1.0, -tau[s]]) / (tau[r] - tau[s])
-        D[r] = p(1.0)
-        dp = np.polyder(p)
-        C[r] = dp(tau)
-        B[r] = np.polyint(p)(1.0)
-    return tau, C, D, B
-
-
-def _lagrange_sym(nodes: NDArray, r: int, x: Any) -> Any:
-    """The ``r``-th Lagrange basis polynomial of ``nodes`` at ``x`` (numeric or symbolic)."""
-    out = 1.0
-    for m in range(len(nodes)):
-        if m != r:
-            out = out * (x - nodes[m]) / (nodes[r] - nodes[m])
-    return out
-
-
-def quadrature_weights(nodes: NDArray) -> NDArray:
-    """Interpolatory quadrature weights on [0, 1] for ``nodes`` (integrals of their Lagrange
-    basis): Gauss-Legendre or Gauss-Radau weights for the collocation points."""
-    w = np.zeros(len(nodes))
-    for r in range(len(nodes)):
-        p = np.poly1d([1.0])
-        for s in range(len(nodes)):
-            if s != r:
-                p *= np.poly1d([1.0, -nodes[s]]) / (nodes[r] - nodes[s])
-        w[r] = np.polyint(p)(1.0)
-    return w
+def _impact_intervals(problem: CycleProblem, o: CollocationOptions) -> int:
+    """Intervals of the impact phase: ``impact_intervals``, else ``ceil(duration / step)``."""
+    return o.impact_intervals or max(1, int(math.ceil(problem.impact_duration / o.step
+                                                      - 1e-9)))
 
 
 class _Transcription:
-    """The NLP of one statement on one mesh (built once, solved many times)."""
+    """The NLP of one statement on one mesh (built once, solved many times).
+
+    The decision vector is ``w = [T, X_0, (Xc_k, U_k, X_{k+1}) for k in intervals]``: stage
+    ``k`` reads ``v_k = [T, X_k, Xc_k, U_k, X_{k+1}]`` (contiguous after ``T``), and the
+    equations of every interval of a phase come from one mapped call of its interval function
+    (:func:`ocbounce.nlp.collocation_interval`). The rows of ``g`` are the interval blocks in
+    order, then the terminal constraints, then Eq 6's ``b(T) <= b*_apex``.
+    """
 
     def __init__(self, problem: CycleProblem, o: CollocationOptions, n_free: int):
-        s = problem.symbols
-        d = o.degree
-        self.d = d
-        self.n_imp = o.impact_intervals or max(
-            1, int(math.ceil(problem.impact_duration / o.step - 1e-9)))
+        d = self.d = o.degree
+        self.n_imp = _impact_intervals(problem, o)
         self.n_free = n_free
         self.control = o.control
-        tau, C, D, _ = collocation_coefficients(d, o.scheme)
+        tau, _, _, _ = collocation_coefficients(d, o.scheme)
         # quadrature on the collocation points: integrals of their own Lagrange basis (exact for
         # degree 2d-2 (Radau) or 2d-1 (Legendre); for d = 1 this differs from the B of the
         # (d+1)-node basis, which also weighs the interval start)
-        B = np.r_[0.0, quadrature_weights(tau[1:])]
-        self.tau, self.B = tau, B
-        self.u_nodes = tau[1:]
-        p = ca.SX.sym("p", s.p.numel())
-        T = ca.SX.sym("T")
-        args = [s.x, s.u, s.t, s.T, s.target, s.p]
-        f_imp = ca.Function("f_imp", [s.x, s.u, s.p], [problem.dynamics("impact")])
-        f_free = ca.Function("f_free", [s.x, s.u, s.p], [problem.dynamics("free")])
-        target_fn = ca.Function("target", [s.T, s.p], [problem.target])
+        self.tau, self.B = tau, np.r_[0.0, quadrature_weights(tau[1:])]
+        nu = self.nu = d if o.control == "collocated" else 1
+        self.tau_imp = problem.impact_duration  # fixed by the statement's value
+        n_int = self.n_imp + n_free
         self.term_names = [t.name for t in problem.cost_terms]
-        running = [ca.Function(f"l_{t.name}", args, [t.weighted(s)])
-                   for t in problem.terms("running")]
-        terminal = [ca.Function(f"phi_{t.name}", args, [t.weighted(s)])
-                    for t in problem.terms("terminal")]
         self.running_names = [t.name for t in problem.terms("running")]
         self.terminal_names = [t.name for t in problem.terms("terminal")]
-        cons = [(c, ca.Function(f"c_{c.name}", args, [ca.SX(c.expr)]))
-                for c in problem.constraints]
-        tau_imp = problem.impact_duration  # fixed by the statement's parameter value
-        self.tau_imp = tau_imp
-        tgt = target_fn(T, p)
-        nu = d if o.control == "collocated" else 1
-        self.nu = nu
-
-        w: list[ca.SX] = []
-        g: list[ca.SX] = []
-        lbg: list[float] = []
-        ubg: list[float] = []
-        # path-constraint rows: (row, interval, fraction of the interval, constraint), so that
-        # rows before a constraint's start time can be relaxed at solve time
-        self.path_rows: list[tuple[int, int, float, Any]] = []
-        self.end_rows: list[tuple[int, int, Any]] = []
-        run = [0] * len(running)
-        w.append(T)
-        X = ca.SX.sym("X0", 3)
-        w.append(X)
-        offsets = 4
-        x_index, xc_index, u_index = [slice(1, 4)], [], []
-        n_int = self.n_imp + n_free
-        for k in range(n_int):
-            impact = k < self.n_imp
-            if impact:
-                h = tau_imp / self.n_imp
-                t0 = k * h
-            else:
-                h = (T - tau_imp) / n_free
-                t0 = tau_imp + (k - self.n_imp) * h
-            Xc = ca.SX.sym(f"Xc{k}", 3, d)
-            U = ca.SX.sym(f"U{k}", 1, nu)
-            w += [ca.vec(Xc), ca.vec(U)]
-            xc_index.append(slice(offsets, offsets + 3 * d))
-            offsets += 3 * d
-            u_index.append(slice(offsets, offsets + nu))
-            offsets += nu
-            pts = [X] + [Xc[:, j] for j in range(d)]
-            f = f_imp if impact else f_free
-            def u_at(theta: float, U: ca.SX = U) -> ca.SX:
-                # the interval's input at a fraction theta: its polynomial (or constant)
-                if nu == d:
-                    return sum(_lagrange_sym(tau[1:], r, theta) * U[0, r] for r in range(d))
-                return U[0, 0]
-
-            for c, fn in cons:  # at the interval start (the cycle start and the phase ends)
-                if c.kind == "path":
-                    self.path_rows.append((len(lbg), k, 0.0, c))
-                    g.append(fn(X, u_at(0.0), t0, T, tgt, p))
-                    lbg.append(c.lower)
-                    ubg.append(c.upper)
-            for j in range(1, d + 1):
-                xp = sum(C[r, j] * pts[r] for r in range(d + 1))
-                uj = U[0, j - 1] if nu == d else U[0, 0]
-                g.append(h * f(pts[j], uj, p) - xp)
-                lbg += [0.0] * 3
-                ubg += [0.0] * 3
-                tj = t0 + tau[j] * h
-                for i, fn in enumerate(running):
-                    run[i] = run[i] + B[j] * h * fn(pts[j], uj, tj, T, tgt, p)
-                for c, fn in cons:
-                    if c.kind == "path":
-                        self.path_rows.append((len(lbg), k, tau[j], c))
-                        g.append(fn(pts[j], uj, tj, T, tgt, p))
-                        lbg.append(c.lower)
-                        ubg.append(c.upper)
-            last = k == n_int - 1
-            if last and not abs(tau[-1] - 1.0) < 1e-12:  # the impact instant, if no node
-                x_end = sum(D[r] * pts[r] for r in range(d + 1))
-                for c, fn in cons:
-                    if c.kind == "path":
-                        self.path_rows.append((len(lbg), k, 1.0, c))
-                        g.append(fn(x_end, u_at(1.0), T, T, tgt, p))
-                        lbg.append(c.lower)
-                        ubg.append(c.upper)
-            for c, fn in cons:
-                # a window that ends at T - end: the constraint at exactly that instant, on
-                # the interval's polynomials (only the row of the interval holding it is kept)
-                if c.kind == "path" and c.end > 0 and not impact:
-                    theta = (T - c.end - t0) / h
-                    xs = sum(_lagrange_sym(tau, r, theta) * pts[r] for r in range(d + 1))
-                    if nu == d:
-                        us = sum(_lagrange_sym(tau[1:], r, theta) * U[0, r] for r in range(d))
-                    else:
-                        us = U[0, 0]
-                    self.end_rows.append((len(lbg), k, c))
-                    g.append(fn(xs, us, T - c.end, T, tgt, p))
-                    lbg.append(c.lower)
-                    ubg.append(c.upper)
-            X_end = sum(D[r] * pts[r] for r in range(d + 1))
-            X = ca.SX.sym(f"X{k + 1}", 3)
-            w.append(X)
-            x_index.append(slice(offsets, offsets + 3))
-            offsets += 3
-            g.append(X_end - X)
-            lbg += [0.0] * 3
-            ubg += [0.0] * 3
-        term_vals = [fn(X, 0, T, T, tgt, p) for fn in terminal]
-        for c, fn in cons:
-            if c.kind == "terminal":
-                g.append(fn(X, 0, T, T, tgt, p))
-                lbg.append(c.lower)
-                ubg.append(c.upper)
-        # Eq 6 needs the impact below the target apex
-        b_T, _ = ballmod.flight(T, p[s.names.index("ball_position")],
-                                p[s.names.index("ball_velocity")], p[s.names.index("gravity")])
-        g.append(p[s.names.index("target_apex")] - b_T)
-        lbg.append(0.0)
-        ubg.append(ca.inf)
-        self.x_index, self.xc_index, self.u_index = x_index, xc_index, u_index
-        scale = ca.SX.sym("scale")
-        J = sum(run) + sum(term_vals)
-        wv = ca.vertcat(*w)
-        self.nw = wv.numel()
-        self.lbg, self.ubg = np.array(lbg, float), np.array(ubg, float)
-        nlp = {"x": wv, "p": ca.vertcat(p, scale), "f": scale * J, "g": ca.vertcat(*g)}
+        self.path = [c for c in problem.constraints if c.kind == "path"]
+        m = 3 * d + nu + 3  # one interval's block of w
+        self.nw = 4 + m * n_int
+        blk = 4 + m * np.arange(n_int)[:, None]
+        self.x_idx = np.c_[np.arange(1, 4)[:, None], (blk.T + 3 * d + nu) + np.arange(3)[:, None]]
+        self.xc_idx = blk + np.arange(3 * d)  # (n_int, 3d), point after point
+        self.u_idx = blk + 3 * d + np.arange(nu)
+        groups, quadratures, layouts = self._interval_groups(problem, o, blk - 3 + np.arange(m + 3))
+        impact_group, phi_fn = self._impact_group(problem)
+        self.staged = nlp.StagedNLP([*groups, impact_group], self.nw, problem.symbols.p.numel() + 1)
+        self._row_bounds(problem, layouts)
+        self.terms_fn = self._terms_function(groups, quadratures, phi_fn)
         ip = {"tol": o.tol, "max_iter": o.max_iter, "print_level": 0, "sb": "yes",
-              "mu_strategy": "adaptive", "max_wall_time": float(o.max_time)}
+              "mu_strategy": "adaptive", "max_wall_time": float(o.max_time),
+              # QAMD: the fastest of MUMPS's orderings on these KKT systems (measured at
+              # 70-300 intervals; the solution is the same, the pivots' order differs)
+              "mumps_pivot_order": 6}
         ip.update(dict(o.ipopt_options))
         self._ipopt_user = dict(o.ipopt_options)
-        self.solver = ca.nlpsol("colloc", "ipopt", nlp, {"ipopt": ip, "print_time": False})
-        self._nlp, self._ipopt = nlp, ip
+        self._ipopt = ip
+        self.solver = self.staged.solver("colloc", ip)
         self._warm_solver = None
-        self.terms_fn = ca.Function("terms", [wv, p], [*run, *term_vals])
+
+    def _interval_groups(self, problem: CycleProblem, o: CollocationOptions, v_index: NDArray
+                         ) -> tuple[list[nlp.StageGroup], list[ca.Function],
+                                    list[nlp.IntervalLayout]]:
+        """The stage groups of the intervals: the impact phase, the free phase but its last
+        interval, and the last interval (which also holds the impact instant if no collocation
+        point does); with their quadrature functions and the layout of every interval's rows.
+        ``v_index[k]`` locates ``v_k`` after ``T``."""
+        d, nu, n_imp, n_free, tau_imp = self.d, self.nu, self.n_imp, self.n_free, self.tau_imp
+        m = 3 * d + nu + 3
+        n_p = problem.symbols.p.numel()
+        target = ca.Function("target", [problem.symbols.T, problem.symbols.p], [problem.target])
+        kw = dict(degree=d, scheme=o.scheme, control=o.control)
+        impact_instant = not abs(self.tau[-1] - 1.0) < 1e-12  # no node at the impact: add one
+        F_imp, L_imp = collocation_interval(problem, "impact", **kw, name="interval_impact")
+        F_free, L_free = collocation_interval(problem, "free", **kw, with_end=True,
+                                              name="interval_free")
+        F_last, L_last = collocation_interval(problem, "free", **kw, with_end=True,
+                                              with_impact_instant=impact_instant,
+                                              name="interval_last")
+
+        def stage(F: ca.Function, impact: bool) -> tuple[ca.Function, ca.Function]:
+            # (v, c, [p; scale]) -> (rows, scale * quadrature); c = [t0, h] in the impact
+            # phase, [k] in the free phase, whose intervals move with T
+            v, c = ca.SX.sym("v", m + 4), ca.SX.sym("c", 2 if impact else 1)
+            pp = ca.SX.sym("p", n_p + 1)
+            T, p, scale = v[0], pp[:n_p], pp[n_p]
+            if impact:
+                t0, h = c[0], c[1]
+            else:
+                h = (T - tau_imp) / n_free
+                t0 = tau_imp + c[0] * h
+            g, q = F(v[1:4], v[4:4 + 3 * d], v[4 + 3 * d:4 + 3 * d + nu], v[m + 1:], t0, h, T,
+                     target(T, p), p)
+            return (ca.Function(f"stage_{F.name()}", [v, c, pp], [g, scale * ca.sum1(q)]),
+                    ca.Function(f"quadrature_{F.name()}", [v, c, pp], [q]))
+
+        v_index = np.c_[np.zeros((v_index.shape[0], 1), int), v_index]
+        hA = tau_imp / n_imp
+        k_free = np.arange(n_free, dtype=float)[None, :]
+        parts = [(F_imp, True, v_index[:n_imp], np.vstack([np.arange(n_imp) * hA,
+                                                          np.full(n_imp, hA)]))]
+        if n_free > 1:
+            parts.append((F_free, False, v_index[n_imp:-1], k_free[:, :-1]))
+        parts.append((F_last, False, v_index[-1:], k_free[:, -1:]))
+        groups, quadratures = [], []
+        for F, impact, idx, consts in parts:
+            S, Q = stage(F, impact)
+            groups.append(nlp.StageGroup(S, idx, consts))
+            quadratures.append(Q)
+        layouts = [L_imp] * n_imp + [L_free] * (n_free - 1) + [L_last]
+        return groups, quadratures, layouts
+
+    def _impact_group(self, problem: CycleProblem) -> tuple[nlp.StageGroup, ca.Function]:
+        """The stage at the impact, ``v = [T, x(T)]``: the terminal terms, the terminal
+        constraints and Eq 6's ``b(T) <= b*_apex`` (with the terminal terms' function)."""
+        s = problem.symbols
+        n_p, nw = s.p.numel(), self.nw
+        vT, cT, pT = ca.SX.sym("v", 4), ca.SX.sym("c", 0), ca.SX.sym("p", n_p + 1)
+        T, x_T, p = vT[0], vT[1:], pT[:n_p]
+        tgt = ca.Function("target", [s.T, s.p], [problem.target])(T, p)
+        args = [s.x, s.u, s.t, s.T, s.target, s.p]
+        phi = [ca.Function(f"phi_{t.name}", args, [t.weighted(s)])(x_T, 0, T, T, tgt, p)
+               for t in problem.terms("terminal")]
+        g_T = [ca.Function(f"c_{c.name}", args, [ca.SX(c.expr)])(x_T, 0, T, T, tgt, p)
+               for c in problem.constraints if c.kind == "terminal"]
+        b_T, _ = ballmod.flight(T, p[s.names.index("ball_position")],
+                                p[s.names.index("ball_velocity")], p[s.names.index("gravity")])
+        g_T.append(p[s.names.index("target_apex")] - b_T)
+        S_T = ca.Function("stage_impact", [vT, cT, pT],
+                          [ca.vertcat(*g_T), pT[n_p] * sum(phi, ca.SX(0))])
+        phi_fn = ca.Function("phi", [vT, pT], [ca.vertcat(*phi, ca.SX(0, 1))])
+        return nlp.StageGroup(S_T, np.r_[0, nw - 3:nw][None, :], np.zeros((0, 1))), phi_fn
+
+    def _row_bounds(self, problem: CycleProblem, layouts: list[nlp.IntervalLayout]) -> None:
+        """``lbg``/``ubg`` (the equations 0, each constraint its bounds) and the row tables."""
+        offs = np.r_[0, np.cumsum([lay.n_rows for lay in layouts])]
+        self._row_tables(layouts, offs)
+        terminal = [c for c in problem.constraints if c.kind == "terminal"]
+        n_rows = int(offs[-1])
+        self.lbg = np.r_[np.zeros(n_rows), [c.lower for c in terminal], 0.0]
+        self.ubg = np.r_[np.zeros(n_rows), [c.upper for c in terminal], np.inf]
+        lower = np.array([c.lower for c in self.path] + [0.0])
+        upper = np.array([c.upper for c in self.path] + [0.0])
+        for table, idx in ((self.path_row_table, 3), (self.end_row_table, 2)):
+            self.lbg[table[0]] = lower[table[idx]]
+            self.ubg[table[0]] = upper[table[idx]]
+
+    def _terms_function(self, groups: list[nlp.StageGroup], quadratures: list[ca.Function],
+                        phi_fn: ca.Function) -> ca.Function:
+        """``(w, p) -> [each running term's integral, each terminal term]`` (unscaled)."""
+        w, pp, nw = self.staged.w, self.staged.p, self.nw
+        Q = ca.horzcat(*[
+            (Qf if gr.n == 1 else Qf.map(gr.n))(
+                ca.reshape(w[gr.var_index.ravel().tolist()], gr.var_index.shape[1], gr.n),
+                ca.DM(gr.constants.reshape(-1, gr.n)), pp)
+            for Qf, gr in zip(quadratures, groups, strict=True)])
+        run = ca.sum2(Q) if self.running_names else ca.MX(0, 1)
+        terms = ca.Function("terms_scaled", [w, pp], [ca.vertcat(
+            run, phi_fn(w[[0, nw - 3, nw - 2, nw - 1]], pp))])
+        p_phys = ca.MX.sym("p", pp.numel() - 1)
+        return ca.Function("terms", [w, p_phys], [terms(w, ca.vertcat(p_phys, 1.0))])
+
+    def _row_tables(self, layouts: list[nlp.IntervalLayout], offs: NDArray) -> None:
+        """Global rows of the path-constraint rows (row, interval, fraction, constraint) and of
+        the rows at ``T - end`` (row, interval, constraint), so that rows outside a window can
+        be relaxed at solve time."""
+        pr, pk, pf, pi, er, ek, ei = ([] for _ in range(7))
+        for k, lay in enumerate(layouts):
+            if lay.path_rows.size:
+                pr.append(offs[k] + lay.path_rows)
+                pk.append(np.full(lay.path_rows.size, k))
+                pf.append(lay.path_fracs)
+                pi.append(lay.path_index)
+            if lay.end_rows.size:
+                er.append(offs[k] + lay.end_rows)
+                ek.append(np.full(lay.end_rows.size, k))
+                ei.append(lay.end_index)
+
+        def cat(v: list[NDArray], dtype: type) -> NDArray:
+            return np.concatenate(v).astype(dtype) if v else np.zeros(0, dtype)
+
+        self.path_row_table = (cat(pr, int), cat(pk, int), cat(pf, float), cat(pi, int))
+        self.end_row_table = (cat(er, int), cat(ek, int), cat(ei, int))
 
     def warm_solver(self) -> ca.Function:
         """The same NLP with IPOPT's primal-dual warm start (built on first use)."""
@@ -396,8 +376,7 @@ class _Transcription:
             ip = {**self._ipopt, "warm_start_init_point": "yes", "mu_init": 1e-6,
                   "warm_start_bound_push": 1e-9, "warm_start_mult_bound_push": 1e-9}
             ip.update(self._ipopt_user)
-            self._warm_solver = ca.nlpsol("colloc_warm", "ipopt", self._nlp,
-                                          {"ipopt": ip, "print_time": False})
+            self._warm_solver = self.staged.solver("colloc_warm", ip)
         return self._warm_solver
 
     # time of interval starts and collocation points for a given T
@@ -434,21 +413,102 @@ def _hermite_guess(problem: CycleProblem, T: float, t: NDArray) -> tuple[NDArray
     return np.vstack([r, rd, f]), u
 
 
-def _zoh_scan(problem: CycleProblem, lo: float, hi: float) -> tuple[float, float] | None:
-    """The best impact time of ``[lo, hi]`` on a ~2-ms grid and its cost, for a linear-quadratic
-    statement without constraints (else ``None``): the exact (Van Loan) cost of the optimal
-    zero-order-hold input of every grid horizon, from one Riccati sweep. A ZOH input is an
-    admissible continuous input, so each grid cost bounds the continuous optimum at that
-    impact time from above."""
-    from ..discretize import augmented_initial_state, cycle_grid, linear_quadratic
+@dataclass
+class _ScanTables:
+    """The Riccati tables of one grid, for every horizon up to ``n`` free steps: the free-phase
+    sweep, and the cost-to-go at the cycle start with the impact-phase gains and the rounding
+    magnitudes of :func:`ocbounce.riccati.horizon_costs` (so a re-scan with a new ball state
+    only evaluates the quadratic forms)."""
+
+    grid: Any
+    S_free: NDArray
+    L_free: NDArray
+    S0: NDArray  # (n + 1, 6, 6): S0[j] for j free steps, filled on demand
+    L_imp: NDArray  # (n_impact, n + 1, 6)
+    big: NDArray  # (n + 1, 6, 6)
+    done: NDArray  # (n + 1,) which j are filled
+
+    @property
+    def n(self) -> int:
+        return self.S_free.shape[0] - 1
+
+    def fill(self, j: NDArray) -> None:
+        """The impact phase for the horizons of ``j`` free steps not computed yet."""
+        from ..riccati import impact_phase
+
+        todo = j[~self.done[j]]
+        if todo.size:
+            # a large batch on one BLAS thread; a few new horizons not worth the switch
+            with _one_blas_thread() if todo.size > 64 else contextlib.nullcontext():
+                S0, L = impact_phase(self.S_free[todo], self.grid.impact, self.grid.n_impact)
+            self.S0[todo], self.L_imp[:, todo] = S0, L
+            self.big[todo] = np.maximum(self.big[todo], np.abs(S0))
+            self.done[todo] = True
+
+
+def _one_blas_thread() -> Any:
+    """A context in which BLAS runs on one thread (``threadpoolctl``; a no-op without it)."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - threadpoolctl is optional here
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
+
+
+_SCANS: dict[tuple, _ScanTables] = {}
+"""Scan tables by grid (step, impact steps and the exact LQ matrices), bounded in size."""
+
+
+def _scan_tables(problem: CycleProblem, model: Any, dt: float, n_needed: int) -> _ScanTables:
+    """The tables of ``problem``'s grid (``model`` its linear-quadratic data) reaching
+    ``n_needed`` free steps (cached: a cycle whose plant and weights are unchanged, e.g. a new
+    ball state, reuses them)."""
+    from ..discretize import cycle_grid, impact_steps
+    from ..riccati import backward_sweep
+
+    n_imp = impact_steps(problem, dt)
+    mats = [model.A["impact"], model.B["impact"], model.A["free"], model.B["free"],
+            *model.running.values(), *model.terminal.values()]
+    key = (dt, n_imp, problem.noise.signal_noise_scaling, tuple(model.running),
+           tuple(model.terminal), tuple(np.asarray(M, float).tobytes() for M in mats))
+    hit = _SCANS.get(key)
+    if hit is not None and hit.n >= n_needed:
+        return hit
+    # a margin, so that the next cycles (a slightly different ball) fit the same tables
+    n = max(n_needed + n_needed // 10, hit.n * 2 if hit is not None else 0)
+    with _one_blas_thread():  # 6x6 matrices: threads only add latency (100x for expm)
+        grid = cycle_grid(problem, dt, cost="exact", include_noise=False)
+        S_free, L_free = backward_sweep(grid.free, grid.model.terminal_total, n)
+    if len(_SCANS) >= 16:
+        _SCANS.clear()
+    tables = _SCANS[key] = _ScanTables(
+        grid, S_free, L_free, np.full_like(S_free, np.nan),
+        np.full((grid.n_impact, n + 1, S_free.shape[1]), np.nan),
+        np.maximum.accumulate(np.abs(S_free), axis=0), np.zeros(n + 1, bool))
+    return tables
+
+
+def _zoh_scan(problem: CycleProblem, lo: float, hi: float
+              ) -> tuple[float, float, float] | None:
+    """The best impact time of ``[lo, hi]`` on a ~2-ms grid, its cost, and the vertex of the
+    parabola through the costs of that horizon and its neighbours (a sub-grid estimate of the
+    ZOH optimum's T, the start of a re-solve), for a linear-quadratic statement without
+    constraints (else ``None``): the exact (Van Loan) cost of the optimal zero-order-hold input
+    of every grid horizon, from one Riccati sweep. A ZOH input is an admissible continuous
+    input, so each grid cost bounds the continuous optimum at that impact time from above.
+
+    The minimum is decided as :func:`ocbounce.riccati.horizon_costs` decides it: on the
+    quadratic forms where their rounding bounds single one horizon out, else on the forward
+    (cancellation-free) costs of the candidates."""
+    from ..discretize import augmented_initial_state, linear_quadratic
     from ..errors import UnsupportedProblem
-    from ..riccati import RiccatiBreakdown, backward_sweep, horizon_costs
+    from ..riccati import FORM_ERROR_FACTOR, RiccatiBreakdown, expected_costs
     from .common import MAX_HORIZON_STEPS, grid_horizons
 
     if problem.constraints:
         return None
     try:
-        linear_quadratic(problem)
+        model = linear_quadratic(problem)
     except UnsupportedProblem:
         return None
     D = problem.impact_duration
@@ -456,16 +516,59 @@ def _zoh_scan(problem: CycleProblem, lo: float, hi: float) -> tuple[float, float
     while hi / dt > MAX_HORIZON_STEPS / 4:
         dt *= 2  # a coarser grid bounds the optimum all the same
     try:
-        grid = cycle_grid(problem, dt, cost="exact", include_noise=False)
-        Ns = grid_horizons(problem, dt, grid.n_impact, lo, hi)
-        S_free, L_free = backward_sweep(grid.free, grid.model.terminal_total,
-                                        int(Ns[-1]) - grid.n_impact + 1)
-        hc = horizon_costs(grid.impact, grid.free, grid.n_impact, S_free, L_free, Ns,
-                           augmented_initial_state(problem, Ns * dt),
-                           grid.model.terminal_total)
+        n_imp = int(round(D / dt))
+        Ns = grid_horizons(problem, dt, n_imp, lo, hi)
+        tb = _scan_tables(problem, model, dt, int(Ns[-1]) - n_imp + 1)
+        grid = tb.grid
+        j = Ns - grid.n_impact
+        tb.fill(j)
+        Z0 = augmented_initial_state(problem, Ns * dt)
+        form = np.einsum("ni,nij,nj->n", Z0, tb.S0[j], Z0)
+        err = FORM_ERROR_FACTOR * np.finfo(float).eps * np.einsum(
+            "ni,nij,nj->n", np.abs(Z0), tb.big[j], np.abs(Z0))
+        if not (np.all(np.isfinite(form)) and np.all(np.isfinite(err))):
+            return None
+        cand = np.flatnonzero(form - err <= np.min(form + err))
+        landscape = form.copy()
+        if cand.size == 1:
+            best = int(cand[0])
+        else:
+            cost = expected_costs(grid.impact, grid.free, grid.n_impact, tb.L_imp[:, j[cand]],
+                                  tb.L_free, Ns[cand], Z0[cand], grid.model.terminal_total)
+            if not np.all(np.isfinite(cost)):
+                return None
+            landscape[cand] = cost
+            best = int(cand[np.argmin(cost)])
     except (ProblemError, RiccatiBreakdown):
         return None
-    return float(Ns[hc.best] * dt), float(hc.landscape[hc.best])
+    T_best = float(Ns[best] * dt)
+    return T_best, float(landscape[best]), _vertex(landscape, best, T_best, dt)
+
+
+def _vertex(J: NDArray, k: int, T_k: float, dt: float) -> float:
+    """The vertex of the parabola through ``J[k-1], J[k], J[k+1]`` (grid step ``dt``, ``J[k]``
+    at ``T_k``), within one step of ``T_k``; ``T_k`` at the ends or without curvature."""
+    if not 0 < k < J.size - 1:
+        return T_k
+    a, b, c = J[k - 1], J[k], J[k + 1]
+    curv = a - 2 * b + c
+    if not curv > 0:
+        return T_k
+    return T_k + dt * float(np.clip(0.5 * (a - c) / curv, -1.0, 1.0))
+
+
+def _predicted_impact_time(warm_start: CycleSolution, scan: tuple[float, float, float]
+                           ) -> float:
+    """The start of a re-solve: this cycle's sub-grid ZOH optimum shifted by the previous
+    cycle's offset between its T* and its own ZOH estimate (collocation and ZOH differ by
+    microseconds; a start within ~0.1 ms saves IPOPT one to three iterations)."""
+    prev = warm_start.extras.get("zoh_fit")
+    offset = 0.0
+    if prev is not None and np.isfinite(prev) and np.isfinite(warm_start.impact_time):
+        offset = float(warm_start.impact_time) - float(prev)
+        if abs(offset) > 0.004:  # not the same kind of estimate: do not trust it
+            offset = 0.0
+    return scan[2] + offset
 
 
 def _interp_solution(sol: CycleSolution, t: NDArray) -> tuple[NDArray, NDArray]:
@@ -502,13 +605,10 @@ class CollocationBackend(Backend):
                        T_guess: float) -> tuple[_Transcription, bool]:
         """The cached NLP for this statement, reusing a mesh whose free-phase step stays within
         [0.8, 1.25] x ``step`` at ``T_guess`` (so consecutive cycles do not rebuild)."""
-        from ..discretize import _statement_key
-
-        key = (_statement_key(problem), tuple((c.name, id(c.expr), c.lower, c.upper, c.kind,
-                                               problem.constraint_start(c))
-                                              for c in problem.constraints),
-               problem.impact_duration, o.degree, o.scheme, o.impact_intervals,
-               o.control, o.tol, o.max_iter, tuple(sorted(dict(o.ipopt_options).items())))
+        key = (nlp.statement_key(problem), nlp.constraints_key(problem),
+               problem.impact_duration, _impact_intervals(problem, o), o.degree, o.scheme,
+               o.control, o.tol, o.max_iter, o.max_time,
+               tuple(sorted(dict(o.ipopt_options).items())))
         span = T_guess - problem.impact_duration
         if o.n_intervals is not None:
             wanted = [o.n_intervals]
@@ -556,6 +656,8 @@ class CollocationBackend(Backend):
         guessed = warm_start is not None or o.impact_time_guess is not None
         if warm_start is not None and np.isfinite(warm_start.impact_time):
             T_mesh = float(warm_start.impact_time)
+            if scan is not None:
+                T_mesh = _predicted_impact_time(warm_start, scan)
         elif scan is not None:
             T_mesh = scan[0]
         else:  # the time the ball falls back to the racket's starting height
@@ -577,7 +679,8 @@ class CollocationBackend(Backend):
             return sol
         # global: the best impact time seen elsewhere must not beat the local solve
         if scan is not None:
-            T_b, J_b = scan
+            T_b, J_b = scan[0], scan[1]
+            sol = dataclasses.replace(sol, extras={**sol.extras, "zoh_fit": scan[2]})
             rule, seen = 1e-4, "the exact cost of a zero-order-hold input on a 2-ms grid"
         elif coarse is not None and np.any(np.isfinite(coarse[1])):
             ok = np.isfinite(coarse[1])
@@ -658,9 +761,9 @@ class CollocationBackend(Backend):
         same_mesh = (warm_start is not None and warm_start.backend == self.name
                      and warm_start.extras.get("mesh") == (tr.n_imp, tr.n_free, tr.d,
                                                            tr.control))
-        if same_mesh:
+        if same_mesh:  # the previous cycle's primal point, from the impact time asked for
             x0 = np.array(warm_start.extras["nlp_x"], float)
-            T0 = float(np.clip(x0[0], lo, hi))
+            T0 = float(np.clip(T0, lo, hi))
             x0[0] = T0
         else:
             if warm_start is not None and warm_start.time.size > 1:
@@ -674,11 +777,9 @@ class CollocationBackend(Backend):
             xc, uc = guess(colloc.ravel())
             xc = xc.reshape(3, *colloc.shape)
             uc = uc.reshape(colloc.shape)
-            for k, sl in enumerate(tr.x_index):
-                x0[sl] = xs[:, k]
-            for k in range(len(tr.xc_index)):
-                x0[tr.xc_index[k]] = xc[:, k, :].T.ravel()
-                x0[tr.u_index[k]] = uc[k] if tr.nu == tr.d else uc[k].mean()
+            x0[tr.x_idx] = xs
+            x0[tr.xc_idx] = xc.transpose(1, 2, 0).reshape(tr.xc_idx.shape)
+            x0[tr.u_idx] = uc if tr.nu == tr.d else uc.mean(axis=1, keepdims=True)
         lbx = np.full(tr.nw, -np.inf)
         ubx = np.full(tr.nw, np.inf)
         lbx[0], ubx[0] = lo, hi
@@ -727,11 +828,10 @@ class CollocationBackend(Backend):
         terms = {k: float(terms[k]) for k in tr.term_names}
         cost = float(sum(terms.values()))
         starts, colloc = tr.times(T)
-        states = np.column_stack([w[sl] for sl in tr.x_index])
-        Uc = np.vstack([np.broadcast_to(w[sl], (tr.d,)) if tr.nu == 1 else w[sl]
-                        for sl in tr.u_index])  # (n_int, d)
+        states = w[tr.x_idx]
+        Uc = np.broadcast_to(w[tr.u_idx], (tr.u_idx.shape[0], tr.d))  # (n_int, d)
         u_mean = Uc @ tr.B[1:]
-        Xc = np.stack([w[sl].reshape(tr.d, 3).T for sl in tr.xc_index], axis=1)  # 3,n,d
+        Xc = w[tr.xc_idx].reshape(-1, tr.d, 3).transpose(2, 0, 1)  # (3, n_int, d)
         g_val = np.array(res["g"], float).ravel()
         viol = float(np.max(np.r_[0.0, lbg - g_val, g_val - ubg]))
         if not (np.isfinite(cost) and np.all(np.isfinite(states))):
@@ -769,16 +869,20 @@ class CollocationBackend(Backend):
     def _constraint_bounds(tr: _Transcription, problem: CycleProblem,
                            T: float) -> tuple[NDArray, NDArray]:
         lbg, ubg = tr.lbg.copy(), tr.ubg.copy()
+        if not tr.path:
+            return lbg, ubg
         starts, _ = tr.times(T)
         h = np.diff(starts)
-        for row, k, frac, c in tr.path_rows:
-            t = starts[k] + frac * h[k]
-            if t < problem.constraint_start(c) - 1e-12 or t > T - c.end + 1e-12:
-                lbg[row], ubg[row] = -np.inf, np.inf
-        for row, k, c in tr.end_rows:
-            te = T - c.end
-            if not (starts[k] <= te < starts[k] + h[k]) or te < problem.constraint_start(c):
-                lbg[row], ubg[row] = -np.inf, np.inf
+        c_start = np.array([problem.constraint_start(c) for c in tr.path])
+        c_end = np.array([c.end for c in tr.path])
+        rows, k, frac, ci = tr.path_row_table
+        t = starts[k] + frac * h[k]
+        out = (t < c_start[ci] - 1e-12) | (t > T - c_end[ci] + 1e-12)
+        lbg[rows[out]], ubg[rows[out]] = -np.inf, np.inf
+        rows, k, ci = tr.end_row_table
+        te = T - c_end[ci]
+        out = ~((starts[k] <= te) & (te < starts[k] + h[k])) | (te < c_start[ci])
+        lbg[rows[out]], ubg[rows[out]] = -np.inf, np.inf
         return lbg, ubg
 
     def _failed(self, problem: CycleProblem, msg: str, setup: float,
