@@ -191,10 +191,34 @@ def _check_ipopt_options(opts: Mapping[str, Any]) -> None:
                            "see the IPOPT options reference") from None
 
 
+STIFFNESS_STEP = 0.5
+"""Largest ``h * rho`` on the impact phase's intervals by default, ``rho`` the spectral radius
+of its plant (the damping is multiplied there): on the paper's cycles (rho = 50 /s) it gives
+the 3 intervals of ``step``; where the impact phase is stiffer it refines, so the collocation
+defect stays ~1e-6 (measured: rho = 94 /s left a 3.3e-5 defect at 3 intervals, 8.7e-7 at 6)."""
+
+
 def _impact_intervals(problem: CycleProblem, o: CollocationOptions) -> int:
-    """Intervals of the impact phase: ``impact_intervals``, else ``ceil(duration / step)``."""
-    return o.impact_intervals or max(1, int(math.ceil(problem.impact_duration / o.step
-                                                      - 1e-9)))
+    """Intervals of the impact phase: ``impact_intervals``, else enough for both
+    ``duration / step`` and ``h * rho <= STIFFNESS_STEP`` (see :data:`STIFFNESS_STEP`)."""
+    if o.impact_intervals:
+        return o.impact_intervals
+    D = problem.impact_duration
+    n = max(1, int(math.ceil(D / o.step - 1e-9)))
+    rho = _spectral_radius(problem, "impact")
+    if math.isfinite(rho) and rho > 0:
+        n = max(n, int(math.ceil(D * rho / STIFFNESS_STEP - 1e-9)))
+    return min(n, MAX_INTERVALS)
+
+
+def _spectral_radius(problem: CycleProblem, phase: str) -> float:
+    """Largest |eigenvalue| of the plant's Jacobian in ``phase`` at the initial state."""
+    s = problem.symbols
+    J = ca.Function("plant_jacobian", [s.x, s.u, s.p], [ca.jacobian(problem.dynamics(phase), s.x)])
+    A = np.array(J(problem.initial_state, 0.0, problem.p), dtype=float)
+    if not np.all(np.isfinite(A)):
+        return float("nan")
+    return float(np.max(np.abs(np.linalg.eigvals(A))))
 
 
 class _Transcription:
