@@ -146,11 +146,12 @@ def test_a_solve_that_runs_but_fails_exits_not_successful():
     res = CliRunner().invoke(main, ["solve", "--json", *zero])
     assert res.exit_code == ExitCode.NOT_SUCCESSFUL, res.output
     assert json.loads(res.output)["success"] is False
-    # simulate: the library leaks a private ArithmeticError here; the command line reports
-    # it in one line (last resort) instead of a traceback
+    # simulate: the lqg controller refuses a statement whose input has no cost (its Riccati
+    # recursion has no unique input), by name, before any impact: an invalid input
     res = CliRunner().invoke(main, ["simulate", "-n", "3", *zero])
-    assert res.exit_code == ExitCode.NOT_SUCCESSFUL
-    assert "Traceback" not in res.output and res.output.strip().startswith(("Error", "status"))
+    assert res.exit_code == ExitCode.INVALID_INPUT, res.output
+    assert "Traceback" not in res.output and "w_energy" in res.output
+    assert len(res.output.strip().splitlines()) == 1
 
 
 def test_compare_with_one_backend_is_inconclusive():
