@@ -346,25 +346,13 @@ def _lagrange_basis(nodes: NDArray, x: NDArray) -> NDArray:
 
 
 def _sample_collocation(sol: CycleSolution, t: NDArray) -> tuple[NDArray, NDArray]:
+    """The collocation polynomials of the intervals holding ``t`` (vectorized)."""
+    from .nlp import sample_collocation
+
     ex = sol.extras
     tau = np.asarray(ex["collocation_tau"])  # [0, tau_1 .. tau_d]
     d = tau.size - 1
-    starts = np.asarray(sol.time)
-    Xs = np.asarray(sol.states)
-    Xc = np.asarray(ex["collocation_states"]).reshape(3, -1, d)
-    Uc = np.asarray(ex["collocation_inputs"]).reshape(-1, d)
-    k = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, starts.size - 2)
-    h = starts[k + 1] - starts[k]
-    s = (t - starts[k]) / h
-    X = np.empty((3, t.size))
-    U = np.empty(t.size)
-    for kk in np.unique(k):
-        m = k == kk
-        Bx = _lagrange_basis(tau, s[m])  # (d+1, n)
-        pts = np.column_stack([Xs[:, kk], Xc[:, kk, :]])  # (3, d+1)
-        X[:, m] = pts @ Bx
-        if Uc.shape[1] > 1 and np.ptp(Uc[kk]) > 0:
-            U[m] = Uc[kk] @ _lagrange_basis(tau[1:], s[m])
-        else:
-            U[m] = Uc[kk, 0]
-    return X, U
+    return sample_collocation(tau, np.asarray(sol.time), np.asarray(sol.states),
+                              np.asarray(ex["collocation_states"]).reshape(3, -1, d),
+                              np.asarray(ex["collocation_inputs"]).reshape(-1, d),
+                              np.asarray(t, dtype=float))

@@ -47,30 +47,35 @@ def _plant_functions(problem: CycleProblem) -> tuple[ca.Function, ca.Function]:
 
 def _rk4(F_imp: ca.Function, F_free: ca.Function, p: NDArray, sol: CycleSolution,
          t0: NDArray, t1: NDArray, x0: NDArray, m: int, t_imp: float) -> NDArray:
-    """End states of ``m`` RK4 substeps over each interval ``[t0, t1]`` (vectorized)."""
+    """End states of ``m`` RK4 substeps over each interval ``[t0, t1]`` (vectorized: the
+    solution is sampled once at every stage time, each phase's plant mapped over its
+    intervals with the parameters shared)."""
     n = t0.size
     h = (t1 - t0) / m
     impact = (0.5 * (t0 + t1)) < t_imp
-    P = np.repeat(p[:, None], n, axis=1)
-    Fi, Ff = F_imp.map(n), F_free.map(n)
     eps_t = 1e-12 * np.maximum(1.0, np.abs(t1))
+    # stage times: s_j, s_j + h/2, s_j + h for j = 0..m-1 -> 2m + 1 distinct fractions
+    frac = np.arange(2 * m + 1) / (2 * m)
+    tt = t0[None, :] + frac[:, None] * (t1 - t0)[None, :]
+    tt = np.minimum(tt, (t1 - eps_t)[None, :])  # a held input is not the next step's
+    _, u_all = sol.sample(tt.ravel())
+    u_all = np.asarray(u_all, float).reshape(2 * m + 1, n)
+    groups = [(np.flatnonzero(impact), F_imp), (np.flatnonzero(~impact), F_free)]
+    maps = [(idx, F.map(idx.size, [False, False, True], [False])) for idx, F in groups
+            if idx.size]
 
-    def f(x: NDArray, t: NDArray) -> NDArray:
-        # the input of the open interval: a held input is not the next step's at the end
-        tt = np.clip(t, t0, t1 - eps_t)
-        _, u = sol.sample(tt)
-        u = np.asarray(u, float).reshape(1, n)
-        a = np.asarray(Fi(x, u, P), float)
-        b = np.asarray(Ff(x, u, P), float)
-        return np.where(impact[None, :], a, b)
+    def f(x: NDArray, k: int) -> NDArray:
+        out = np.empty_like(x)
+        for idx, Fm in maps:
+            out[:, idx] = np.asarray(Fm(x[:, idx], u_all[k][None, idx], p), float)
+        return out
 
     x = np.array(x0, dtype=float, copy=True)
     for j in range(m):
-        s = t0 + j * h
-        k1 = f(x, s)
-        k2 = f(x + 0.5 * h * k1, s + 0.5 * h)
-        k3 = f(x + 0.5 * h * k2, s + 0.5 * h)
-        k4 = f(x + h * k3, s + h)
+        k1 = f(x, 2 * j)
+        k2 = f(x + 0.5 * h * k1, 2 * j + 1)
+        k3 = f(x + 0.5 * h * k2, 2 * j + 1)
+        k4 = f(x + h * k3, 2 * j + 2)
         x = x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
     return x
 
