@@ -569,6 +569,17 @@ def _k_horizon_forms(js: NDArray, deltas: NDArray, Z: NDArray, S_free: NDArray, 
         out[p] = acc
 
 
+def _k_cummax_abs(S: NDArray, out: NDArray) -> None:
+    """``out[j] = max_{i <= j} |S[i]|`` elementwise, for ``S`` of shape ``(J, 6, 6)``."""
+    for i in range(S.shape[1]):
+        for j in range(S.shape[2]):
+            out[0, i, j] = abs(S[0, i, j])
+    for t in range(1, S.shape[0]):
+        for i in range(S.shape[1]):
+            for j in range(S.shape[2]):
+                out[t, i, j] = max(out[t - 1, i, j], abs(S[t, i, j]))
+
+
 def _k_forms(Z: NDArray, S: NDArray, Sabs: NDArray, out: NDArray, err: NDArray) -> None:
     """``z^T S z`` and ``|z|^T Sabs |z|`` of each candidate (``Z`` ``(C, 6)``, ``S`` and
     ``Sabs`` ``(C, 6, 6)``)."""
@@ -588,7 +599,8 @@ def _k_forms(Z: NDArray, S: NDArray, Sabs: NDArray, out: NDArray, err: NDArray) 
 
 _KERNELS = ("_k_nonzeros", "_k_vec_nonzeros", "_k_step", "_k_sweep", "_k_head",
             "_k_impact_batch", "_k_sqrt_update", "_k_moments", "_k_noise_states",
-            "_k_expected_costs", "_k_expm", "_k_partial_step", "_k_horizon_forms", "_k_forms")
+            "_k_expected_costs", "_k_expm", "_k_partial_step", "_k_horizon_forms", "_k_cummax_abs",
+            "_k_forms")
 """The kernels. Each is typed and compiled on its first call, when the kernels it calls are
 already numba functions in this namespace."""
 
@@ -1035,8 +1047,9 @@ def horizon_costs(impact: DiscreteStep, free: DiscreteStep, n_impact: int, S_fre
     S0, L_imp = impact_phase(S_free[Ns - n_impact], impact, n_impact)
     # the recursion subtracts matrices as large as the largest cost-to-go met on the way, so
     # the rounding of S is bounded by that magnitude, not by |S| itself
-    big = np.maximum.accumulate(np.abs(S_free), axis=0)[Ns - n_impact]
-    big = np.maximum(big, np.abs(S0))
+    running = np.empty((int(np.max(Ns)) - n_impact + 1, N_Z, N_Z))
+    _k_cummax_abs(_c(S_free[: running.shape[0]]), running)
+    big = np.maximum(running[Ns - n_impact], np.abs(S0))
     form = np.empty(Ns.size)
     err = np.empty(Ns.size)
     _k_forms(_c(Z0), S0, big, form, err)
