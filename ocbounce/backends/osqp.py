@@ -48,8 +48,8 @@ solved horizon), and hands a QP on which OSQP has not converged after ``switch_i
 iterations to Clarabel; ``"osqp"`` and ``"clarabel"`` force one. An active clearance is hard
 for ADMM and easy for an interior-point method: ``python benchmarks/bench_osqp.py`` prints
 the iterations and seconds per QP of both on the search above, and that they reach the same
-T* and cost (to ~3e-9): ~30,000-55,000 OSQP iterations (~10 s) per QP at g1 and g4 against
-12-14 Clarabel iterations (~0.2 s).
+T* and cost (to 3e-9): 31,000-54,000 OSQP iterations (5-13 s) per QP at g1 and g4 against
+12-13 Clarabel iterations (0.13-0.14 s), on a loaded 2-core machine.
 
 **Settings, measured.** With costs ~1e-4 to 1e-6, OSQP's default tolerances (1e-3) stop far
 from the optimum; the defaults here are ``eps_abs = eps_rel = 1e-10`` (Clarabel: the same gap
@@ -58,8 +58,8 @@ which on the paper's cycles converges in ~50-80 ADMM iterations to ~1e-12 relati
 Riccati solution. Polishing is off by default: on this problem it was measured to *degrade*
 the trajectory (racket states off by ~2e-5 m after polishing a 1e-8 solution, against ~1e-9
 without). rho is re-estimated every 25 iterations (``adaptive_rho_interval = 25``): with an
-active clearance a QP needed ~90,000 iterations with OSQP's own rho adaptation and
-26,000-31,000 with this one, with the same answer.
+active clearance the QP at T* needed 45,000-68,000 iterations at g1 and g4 with OSQP's own rho
+interval and 31,000-49,000 with this one, with the same answer (``bench_osqp.py --slow``).
 
 **Parametric re-solve.** :class:`CycleQPSolver` sets up the QP of one horizon once and
 re-solves it for new targets, initial states or ball states by updating ``q``, ``l`` and
@@ -898,8 +898,8 @@ class OSQPBackend(Backend):
         # infeasible; with the tiny curvature of the energy term, OSQP's default certificate
         # tolerance (1e-4) was seen to report a false dual infeasibility: it is disabled.
         # rho is re-estimated every 25 iterations (OSQP's automatic interval came out at 50
-        # here): 2.9-3.4x fewer iterations on a QP with an active clearance constraint, the
-        # same count on the others (see the module docstring).
+        # here): 1.4x fewer iterations on the QP at T* with an active clearance constraint at
+        # g1 and g4 (see the module docstring).
         st = dict(eps_abs=o.eps_abs, eps_rel=o.eps_rel, max_iter=o.max_iter,
                   polishing=o.polishing, verbose=False, check_termination=5,
                   eps_dual_inf=1e-15, adaptive_rho_interval=25)
@@ -1405,6 +1405,11 @@ class OSQPController(Controller):
 # --------------------------------------------------------------------------------------------
 
 
+_UPDATABLE = ("ball_position", "ball_velocity", "racket_position", "racket_velocity",
+              "racket_force")
+"""The parameters :meth:`CycleQPSolver.update` changes."""
+
+
 @dataclass(frozen=True)
 class CycleQPResult:
     """One solve of a :class:`CycleQPSolver`.
@@ -1538,16 +1543,17 @@ class CycleQPSolver:
         self._Arows = qp.A.tocsr()
         self._eq = qp.l == qp.u
         self._imposed = False
-        # constraint rows whose offsets follow the target or the ball
+        # constraint rows whose offsets follow the target or the parameters update() sets
         s = problem.symbols
-        ball = ca.vertcat(s["ball_position"], s["ball_velocity"])
+        changeable = ca.vertcat(*(s[k] for k in _UPDATABLE if k in s))
         self._rows = []
         for con, fn in self._cfuns:
             if con.name not in qp.rows:
                 continue
             e = ca.SX(con.expr)
             self._rows.append((con, fn, qp.nodes[con.name], qp.rows[con.name],
-                               bool(ca.depends_on(e, s.target)), bool(ca.depends_on(e, ball))))
+                               bool(ca.depends_on(e, s.target)),
+                               bool(ca.depends_on(e, changeable))))
         self._coef = {con.name: self._row_data(con, fn, ks, qp.c, problem.p)[0]
                       for con, fn, ks, _, _, _ in self._rows}
         F = [psd_factor(self.grid.impact.W), psd_factor(self.grid.free.W)]
@@ -1658,8 +1664,8 @@ class CycleQPSolver:
             a, b = qp.rows["dynamics"]
             l[a:b] = u[a:b] = qp.dyn_map @ c
         rows = []
-        for con, fn, ks, (a, b), on_target, on_ball in self._rows:
-            if not ((on_target and c_changed) or (on_ball and moved)):
+        for con, fn, ks, (a, b), on_target, on_par in self._rows:
+            if not ((on_target and c_changed) or (on_par and changes)):
                 continue
             J, e0 = self._row_data(con, fn, ks, c, pv)
             if not np.array_equal(J, self._coef[con.name]):
