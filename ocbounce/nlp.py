@@ -388,6 +388,8 @@ class _GroupParts:
 
     g: Any
     f: Any
+    g_with_jac: Any  # the same values from the map that also gives the Jacobian
+    f_with_grad: Any  # and from the one that also gives the gradient
     grad: Any
     grad_rows: NDArray
     jac: Any
@@ -408,9 +410,11 @@ def _group_parts(gr: StageGroup, w: Any, p: Any, lam_f: Any, lam_g: Any, row0: i
     J = ca.jacobian(g_loc, v)
     H = ca.triu(ca.hessian(sigma * f_loc + ca.dot(lam, g_loc), v)[0])
     name, ins = gr.fn.name(), [v, c, ps]
+    # value-only functions for IPOPT's f and g, and value-and-derivative ones (sharing their
+    # subexpressions) for its gradient and Jacobian
     fns = [ca.Function(f"{name}_g", ins, [g_loc]), ca.Function(f"{name}_f", ins, [f_loc]),
-           ca.Function(f"{name}_grad_f", ins, [ca.gradient(f_loc, v)]),
-           ca.Function(f"{name}_jac_g", ins, [ca.vertcat(*J.nonzeros())]),
+           ca.Function(f"{name}_grad_f", ins, [f_loc, ca.gradient(f_loc, v)]),
+           ca.Function(f"{name}_jac_g", ins, [g_loc, ca.vertcat(*J.nonzeros())]),
            ca.Function(f"{name}_hess", [*ins, lam, sigma], [ca.vertcat(*H.nonzeros())])]
     m = gr.n
     V = ca.reshape(w[gr.var_index.ravel().tolist()], gr.var_index.shape[1], m)
@@ -420,12 +424,14 @@ def _group_parts(gr: StageGroup, w: Any, p: Any, lam_f: Any, lam_g: Any, row0: i
     def mapped(fn: ca.Function, *args: Any) -> Any:
         return fn(*args) if m == 1 else fn.map(m)(*args)
 
-    G, F, Gf, Jnz = (mapped(fn, V, C, p) for fn in fns[:4])
+    G, F = mapped(fns[0], V, C, p), mapped(fns[1], V, C, p)
+    (F2, Gf), (G2, Jnz) = mapped(fns[2], V, C, p), mapped(fns[3], V, C, p)
     Hnz = mapped(fns[4], V, C, p, L, lam_f)
     jrow, jcol = (np.asarray(a, int) for a in J.sparsity().get_triplet())
     hrow, hcol = (np.asarray(a, int) for a in H.sparsity().get_triplet())
     stage_rows = row0 + gr.n_rows * np.arange(m)[:, None]
-    return _GroupParts(g=ca.vec(G), f=ca.sum2(F), grad=ca.vec(Gf),
+    return _GroupParts(g=ca.vec(G), f=ca.sum2(F), g_with_jac=ca.vec(G2),
+                       f_with_grad=ca.sum2(F2), grad=ca.vec(Gf),
                        grad_rows=gr.var_index.ravel(), jac=ca.vec(Jnz),
                        jac_rows=(stage_rows + jrow).ravel(),
                        jac_cols=gr.var_index[:, jcol].ravel(), hess=ca.vec(Hnz),
@@ -477,9 +483,11 @@ class StagedNLP:
         hess = _assembled(nw, nw, cat("hess"), cat("hess_rows"), cat("hess_cols"))
         self.f, self.g = f, g
         self.nlp = {"x": w, "p": p, "f": f, "g": g}
-        self.grad_f = ca.Function("nlp_grad_f", [w, p], [f, ca.densify(grad)],
+        f2 = sum(cat("f_with_grad")[1:], cat("f_with_grad")[0])
+        self.grad_f = ca.Function("nlp_grad_f", [w, p], [f2, ca.densify(grad)],
                                   ["x", "p"], ["f", "grad_f_x"])
-        self.jac_g = ca.Function("nlp_jac_g", [w, p], [g, jac], ["x", "p"], ["g", "jac_g_x"])
+        self.jac_g = ca.Function("nlp_jac_g", [w, p], [ca.vertcat(*cat("g_with_jac")), jac],
+                                 ["x", "p"], ["g", "jac_g_x"])
         self.hess_lag = ca.Function("nlp_hess_l", [w, p, lam_f, lam_g], [hess],
                                     ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
 

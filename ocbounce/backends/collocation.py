@@ -790,6 +790,9 @@ class CollocationBackend(Backend):
         pv = problem.p
         if o.objective_scale is not None:
             scale = float(o.objective_scale)
+        elif same_mesh and np.isfinite(warm_start.extras.get("objective_scale", np.nan)):
+            # the previous cycle's scale: its multipliers, the dual warm start, are in it
+            scale = float(warm_start.extras["objective_scale"])
         else:
             J0 = float(sum(np.array(tr.terms_fn(x0, pv), float).ravel()))
             scale = 1.0 / J0 if np.isfinite(J0) and J0 > 1e-12 else 1.0
