@@ -704,7 +704,14 @@ def _resolve_backends(backends: Any) -> list[Backend]:
         hint = f"e.g. backends=[{backends!r}]" if single else None
         raise ProblemError("backends", backends, "must be a list of backend names, Backend "
                            "instances or Backend classes", hint)
-    items = list(backends)
+    try:
+        items = list(backends)
+    except TypeError:  # e.g. a 0-d array
+        raise ProblemError("backends", backends, "must be a list of backend names, Backend "
+                           "instances or Backend classes") from None
+    if not items:
+        raise ProblemError("backends", items, "names no backend; give at least two to compare",
+                           "or None for every registered backend")
     for b in items:
         if not (isinstance(b, (str, Backend)) or (isinstance(b, type)
                                                   and issubclass(b, Backend))):

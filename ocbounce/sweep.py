@@ -118,6 +118,11 @@ def _is_int(x: Any) -> bool:
     return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
 
 
+MAX_COUNT = {"samples": 100_000, "replicates": 10_000, "impacts": 1_000_000}
+"""Largest sample count, replicates per set and impacts per run a sweep accepts (a design
+past them is refused before any run: its enumeration alone would take minutes)."""
+
+
 @dataclass(frozen=True)
 class SweepSpec:
     """A sweep design.
@@ -179,6 +184,9 @@ class SweepSpec:
             v = getattr(self, name)
             if not (_is_int(v) and v >= 1):
                 raise ProblemError(name, v, "must be an integer >= 1")
+            if v > MAX_COUNT[name]:
+                raise ProblemError(name, v, f"must be at most {MAX_COUNT[name]:,}",
+                                   "split the study into several sweeps")
         if not (_is_int(self.drop_first) and self.drop_first >= 0):
             raise ProblemError("drop_first", self.drop_first, "must be an integer >= 0")
         if self.impacts <= self.drop_first + 3:

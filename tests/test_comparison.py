@@ -135,8 +135,13 @@ def test_the_verdict_is_one_of_three_plain_strings():
     assert all(isinstance(v, str) and str(v) == v.value for v in Verdict)
 
 
+def test_an_empty_list_of_backends_is_refused_by_name(g4):
+    with pytest.raises(ProblemError) as e:
+        compare(g4, [])
+    assert e.value.parameter == "backends"
+
+
 @pytest.mark.parametrize("backends, head", [
-    ([], "no backend was run"),
     (["lqg"], "only lqg succeeded"),
     ([LQGBackend], "only lqg succeeded"),
 ])

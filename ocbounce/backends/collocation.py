@@ -208,7 +208,17 @@ def _impact_intervals(problem: CycleProblem, o: CollocationOptions) -> int:
     rho = _spectral_radius(problem, "impact")
     if math.isfinite(rho) and rho > 0:
         n = max(n, int(math.ceil(D * rho / STIFFNESS_STEP - 1e-9)))
-    return min(n, MAX_INTERVALS)
+    if n > MAX_STIFF_INTERVALS:
+        raise ProblemError("impact_intervals", None,
+                           f"would need {n} intervals for the impact phase: its plant is stiff "
+                           f"(spectral radius {rho:.3g} 1/s over {D:g} s; check the damping, "
+                           "inertia and time constant)",
+                           f"set impact_intervals explicitly (at most {MAX_INTERVALS})")
+    return n
+
+
+MAX_STIFF_INTERVALS = 200
+"""Most impact-phase intervals the stiffness rule chooses by itself (beyond, it asks)."""
 
 
 def _spectral_radius(problem: CycleProblem, phase: str) -> float:
