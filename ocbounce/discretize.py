@@ -358,7 +358,11 @@ def discretize(
     include_noise
         False sets ``kappa = 0`` (deterministic LQR).
     """
-    if not (np.isfinite(h) and h > 0):
+    try:
+        h = float(h)
+    except (TypeError, ValueError, OverflowError):
+        raise ProblemError("dt", h, "must be a positive, finite step (s)") from None
+    if not (math.isfinite(h) and h > 0):
         raise ProblemError("dt", h, "must be a positive, finite step (s)")
     A, B = zoh(model.A[phase], model.B[phase], h)
     if cost == "per_step":

@@ -16,6 +16,7 @@ __all__ = [
     "UnsupportedProblem",
     "SolverFailed",
     "OutputError",
+    "UnknownOption",
 ]
 
 
@@ -74,3 +75,8 @@ class SolverFailed(OcbounceError, RuntimeError):
 class OutputError(OcbounceError, OSError):
     """An output folder or file cannot be written safely (it holds another run's files, is
     not writable, or an optional writer dependency is missing); the message says what to do."""
+
+
+class UnknownOption(OcbounceError, TypeError):
+    """An option a backend does not have (a ``TypeError``, like an unknown keyword argument);
+    the message lists the valid ones."""

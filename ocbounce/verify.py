@@ -17,6 +17,7 @@ A solution is judged on what it reports, independently of how it was computed:
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import casadi as ca
@@ -71,6 +72,12 @@ def _rk4(F_imp: ca.Function, F_free: ca.Function, p: NDArray, sol: CycleSolution
         return out
 
     x = np.array(x0, dtype=float, copy=True)
+    with np.errstate(over="ignore", invalid="ignore"):  # a diverging answer fails the check
+        return _rk4_steps(f, x, h, m)
+
+
+def _rk4_steps(f: Callable[[NDArray, int], NDArray], x: NDArray, h: NDArray, m: int
+               ) -> NDArray:
     for j in range(m):
         k1 = f(x, 2 * j)
         k2 = f(x + 0.5 * h * k1, 2 * j + 1)

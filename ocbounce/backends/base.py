@@ -250,8 +250,10 @@ def make_options(cls: type, options: Any, extra: Mapping[str, Any] | None = None
     fields = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(base) - fields)
     if unknown:
-        raise TypeError(f"unknown option(s) {', '.join(map(repr, unknown))} for "
-                        f"{cls.__name__}; valid options: {', '.join(sorted(fields))}")
+        from ..errors import UnknownOption
+
+        raise UnknownOption(f"unknown option(s) {', '.join(map(repr, unknown))} for "
+                            f"{cls.__name__}; valid options: {', '.join(sorted(fields))}")
     return cls(**base)
 
 
