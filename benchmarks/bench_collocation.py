@@ -61,7 +61,7 @@ def _problem(cond: str):
     import numpy as np
 
     from formulations import ronsse2010 as R
-    from ocbounce.problem import bound
+    from ocbounce.statement.problem import bound
 
     if cond == CONSTRAINED:
         p = R.build("g7", signal_noise=0.0)

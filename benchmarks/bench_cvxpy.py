@@ -136,7 +136,7 @@ def resolve(conditions: list[str], n: int) -> None:
 
 
 def constrained(conditions: list[str], slow: bool, slow_time: float) -> None:
-    from ocbounce.problem import no_early_contact
+    from ocbounce.statement.problem import no_early_contact
 
     print("\n3. free-time search with a 5 cm clearance until 0.1 s before impact (one call each)")
     print(f"{'cond':5s} {'variant':22s} {'time':>8s} {'QPs':>4s} {'T*':>7s} {'|dJ|/J vs osqp':>14s}"

@@ -1,8 +1,9 @@
-"""Benchmark: the cycle with the estimator (``ocbounce.estimation``) at g7 on the 2-ms grid.
+"""Benchmark: the cycle with the estimator (``ocbounce.numerics.estimation``) at g7 on the 2-ms
+grid.
 
 Printed:
 
-* the compiled closed loop (``ocbounce.estimation_kernels.closed_loop_batch``): simulated
+* the compiled closed loop (``ocbounce.numerics.estimation_kernels.closed_loop_batch``): simulated
   2-ms steps per second with every noise on (control-dependent, additive and state-dependent
   observation noise, internal estimation noise), without delay (n = 6) and with the 22-ms
   display delay (n = 39), best of ``--repeat`` batches;
@@ -30,10 +31,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from formulations import ronsse2010  # noqa: E402
-from ocbounce.discretize import augmented_initial_state, cycle_grid  # noqa: E402
-from ocbounce.estimation import cycle_system, solve_cycle, solve_estimation  # noqa: E402
-from ocbounce.estimation_kernels import closed_loop_batch, cycle_noise  # noqa: E402
-from ocbounce.sensing import ObservationModel, apparatus_delay  # noqa: E402
+from ocbounce.numerics.discretize import augmented_initial_state, cycle_grid  # noqa: E402
+from ocbounce.numerics.estimation import cycle_system, solve_cycle, solve_estimation  # noqa: E402
+from ocbounce.numerics.estimation_kernels import closed_loop_batch, cycle_noise  # noqa: E402
+from ocbounce.statement.sensing import ObservationModel, apparatus_delay  # noqa: E402
 
 
 def channel(delay: float) -> ObservationModel:

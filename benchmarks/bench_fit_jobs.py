@@ -1,4 +1,4 @@
-"""Benchmark: ``ocbounce.fitting.fit_data`` with ``n_jobs=1`` against ``n_jobs=2``.
+"""Benchmark: ``ocbounce.studies.fitting.fit_data`` with ``n_jobs=1`` against ``n_jobs=2``.
 
 A synthetic recording (846 impacts at g7, n_vel = 0.05 m/s, seed 1) is fitted for ``n_vel``
 with 200 bootstrap replicates, interleaved A/B runs in this process (the first fit, which
@@ -16,8 +16,8 @@ import os
 import statistics
 import time
 
-from ocbounce.fitting import fit_data
-from ocbounce.simulation import simulate
+from ocbounce.simulation.driver import simulate
+from ocbounce.studies.fitting import fit_data
 
 
 def main() -> None:

@@ -58,7 +58,7 @@ POLISH_W, POLISH_K = 3e-5, 4  # the package's stencil: 9 points over +- 30 us
 
 def problem_numbers(problem, dt):
     """Continuous matrices, candidate horizons and the target function of a problem."""
-    from ocbounce.discretize import linear_quadratic
+    from ocbounce.numerics.discretize import linear_quadratic
 
     m = linear_quadratic(problem)
     p = problem.parameters

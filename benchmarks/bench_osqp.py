@@ -5,7 +5,8 @@
    (``update`` + ``solve`` of the same OSQP object) against a fresh backend solve with
    ``impact_time=T`` (the way before) and two warm-started cvxpy Parameter problems with OSQP
    at the same settings and objective scale: the same matrices (``quad_form`` of our ``P``,
-   the strongest) and the reference least-squares model of :mod:`ocbounce.reference`. The data
+   the strongest) and the reference least-squares model of :mod:`ocbounce.numerics.reference`. The
+   data
    sets are interleaved; times are medians; the answers are compared.
 2. ``search`` -- the free-time decision: ``ocbounce.solve(p, "osqp")`` against the lqg scan
    ``ocbounce.solve(p, "lqg", refine=False)``, interleaved; whole calls (setup, search and the
@@ -80,10 +81,11 @@ def _cvxpy_same_matrices(qp, scale: float):
 
 
 def _cvxpy_reference(p, grid, N: int, scale: float):
-    """The least-squares model of ocbounce.reference with the target and x0 as Parameters."""
+    """The least-squares model of ocbounce.numerics.reference with the target and x0 as
+    Parameters."""
     import cvxpy as cp
 
-    from ocbounce.reference import psd_factor
+    from ocbounce.numerics.reference import psd_factor
 
     steps = grid.steps(N)
     c2, x0 = cp.Parameter(2), cp.Parameter(3)
@@ -233,7 +235,7 @@ def search_before(before: str, conditions: list[str], repeat: int) -> dict[str, 
 
 def constrained(conditions: list[str], repeat: int, slow: bool, slow_time: float,
                 exhaustive: bool) -> dict[str, dict[str, Any]]:
-    from ocbounce.problem import no_early_contact
+    from ocbounce.statement.problem import no_early_contact
 
     print("\n3. free-time search with 5 cm clearance until 0.1 s before impact")
     print(f"{'cond':5s} {'variant':34s} {'wall':>8s} {'status':>10s} {'T*':>7s} {'cost':>14s} "

@@ -1,9 +1,11 @@
-"""Benchmark: the simulation's delay-compensated estimator (``ocbounce.sensory_loop``) at g7.
+"""Benchmark: the simulation's delay-compensated estimator (``ocbounce.simulation.sensory_loop``)
+at g7.
 
 Printed:
 
 * the certainty-equivalent approximation: on the fully observed steady horizon (the lqg T*
-  from the formulation's cycle), the exact expected cost (``ocbounce.estimation.forward_pass``,
+  from the formulation's cycle), the exact expected cost
+  (``ocbounce.numerics.estimation.forward_pass``,
   current-state estimator) of the certainty-equivalent law (the fully observed gains on the
   estimate, what the simulation runs) against the Todorov (2005) joint optimum of law and
   filter (``solve_estimation``), for the delays 0, 22 and 50 ms and two channels: additive
@@ -14,7 +16,7 @@ Printed:
   r_dot with 2 mm and 2 cm/s noise, no delay and the 22-ms delay): steps/s and impacts/s of
   the fully observed compiled loop, of the trial on estimates in the Python loop
   (``simulation._run_python``, the loop of the other controllers) and in the compiled loop
-  (``ocbounce.sensory_trial``), side by side;
+  (``ocbounce.simulation.sensory_trial``), side by side;
 * the speed of the estimator's cycle loop (``sensory_loop.run_cycle``: true plant with its
   motor noise, delayed noisy observations, filter update, prediction through the window,
   u on the estimate), in simulated 2-ms steps per second, without delay and with 22 and
@@ -43,15 +45,15 @@ from formulations import ronsse2010  # noqa: E402
 from ocbounce import sensory_loop as sl  # noqa: E402
 from ocbounce import simulation as sim  # noqa: E402
 from ocbounce.backends import get_backend  # noqa: E402
-from ocbounce.discretize import augmented_initial_state, cycle_grid, plant_steps  # noqa: E402
-from ocbounce.estimation import (  # noqa: E402
+from ocbounce.numerics.discretize import augmented_initial_state, cycle_grid, plant_steps  # noqa: E402
+from ocbounce.numerics.estimation import (  # noqa: E402
     cycle_system,
     forward_pass,
     fully_observed_gains,
     solve_cycle,
     solve_estimation,
 )
-from ocbounce.sensing import ObservationModel  # noqa: E402
+from ocbounce.statement.sensing import ObservationModel  # noqa: E402
 
 CHANNELS = {
     "additive": dict(noise_sd=(1e-3, 1e-2)),
@@ -169,7 +171,7 @@ def speed(trials: int, repeat: int) -> None:
 def trial_speed(impacts: int, repeat: int, seed: int) -> None:
     """Whole trials: the fully observed compiled loop, the trial on estimates in the Python loop
     (``simulation._run_python``: per-cycle planning and bookkeeping in Python, the cycle
-    compiled) and in the compiled loop (``ocbounce.sensory_trial``), side by side."""
+    compiled) and in the compiled loop (``ocbounce.simulation.sensory_trial``), side by side."""
     import ocbounce
 
     noise = {"position": 0.002, "velocity": 0.02}

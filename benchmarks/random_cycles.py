@@ -9,7 +9,7 @@ state of a drop of 0.75 x the target apex (the default 0.6 m of 0.8 m). Each cyc
 * the number of cycles and the verdict counts (agree, disagree, inconclusive);
 * per pair: the cycles in which both succeeded, how many agree, the agreement rate, and the
   largest deviation of every checked quantity over the agreeing cycles (the premise of the
-  tolerances of :mod:`ocbounce.comparison`);
+  tolerances of :mod:`ocbounce.studies.comparison`);
 * every disagreement and failure with its reason, and whether a non-OPTIMAL status explains it;
 * the count of OPTIMAL results more than one grid step or 0.1 % cost from the best of all
   backends ("OPTIMAL-but-not-global").
@@ -29,9 +29,9 @@ from typing import Any
 import numpy as np
 
 from formulations import ronsse2010 as R
-from ocbounce.comparison import Comparison, compare, discretization
-from ocbounce.problem import CycleProblem
-from ocbounce.solution import Status
+from ocbounce.results.solution import Status
+from ocbounce.statement.problem import CycleProblem
+from ocbounce.studies.comparison import Comparison, compare, discretization
 
 TABLE2 = ("rest_position", "inertia", "damping", "impact_damping_factor", "time_constant",
           "w_rest_coefficient", "w_energy")

@@ -14,7 +14,7 @@ import pandas as pd
 
 from comparisons._common import write_table
 from formulations import ronsse2010 as R
-from ocbounce.comparison import compare
+from ocbounce.studies.comparison import compare
 
 
 def study(out: Path, conditions=None) -> tuple[pd.DataFrame, pd.DataFrame]:

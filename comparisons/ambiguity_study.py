@@ -16,7 +16,7 @@ from pathlib import Path
 import pandas as pd
 
 from comparisons._common import write_table
-from ocbounce.reproduce import reproduce
+from ocbounce.studies.reproduce import reproduce
 
 READINGS: list[tuple[str, dict]] = [
     ("defaults", {}),

@@ -18,7 +18,7 @@ import pandas as pd
 import ocbounce
 from comparisons._common import write_table
 from formulations import ronsse2010 as R
-from ocbounce.problem import bound, no_early_contact
+from ocbounce.statement.problem import bound, no_early_contact
 
 
 def _violation(p, sol, kind, value, end=0.0) -> float:
@@ -38,7 +38,7 @@ def study(out: Path, conditions=None) -> pd.DataFrame:
         free = ocbounce.solve(p, "osqp", cost_discretization="exact")
         fpeak = float(np.abs(free.states[2]).max())
         # clearances hold until 10 ms before the impact (a clearance up to the impact
-        # contradicts the contact; see ocbounce.problem.no_early_contact)
+        # contradicts the contact; see ocbounce.statement.problem.no_early_contact)
         cases = [("no_early_contact", 0.0, 0.0), ("no_early_contact", 0.02, 0.01),
                  ("no_early_contact", 0.05, 0.01), ("force_bound", 0.8 * fpeak, 0.0)]
         for kind, v, end in cases:

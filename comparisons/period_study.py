@@ -29,7 +29,7 @@ import pandas as pd
 import ocbounce
 from comparisons._common import write_table
 from formulations import ronsse2010 as R
-from ocbounce.simulation import simulate
+from ocbounce.simulation.driver import simulate
 
 #: ``(label, build options, controller options)``; the first row is the default model.
 READINGS: list[tuple[str, dict, dict]] = [
@@ -53,7 +53,7 @@ def steady_cycle(condition: str, impacts: int = 30, controller_options: dict | N
                  **build: float | str):
     """The noiseless closed loop's period-1 pattern: its period (s) and last impact.
 
-    Noiseless as in :func:`ocbounce.simulation.steady_impact_target`: ``c``, ``n_pos`` and
+    Noiseless as in :func:`ocbounce.simulation.driver.steady_impact_target`: ``c``, ``n_pos`` and
     ``n_vel`` are zero (the effect of ``c`` on the recursion alone is in the elasticities).
     Returns ``(NaN, None)`` if the loop did not settle.
     """

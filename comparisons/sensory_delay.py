@@ -31,7 +31,7 @@ import pandas as pd
 import ocbounce
 from comparisons._common import write_table
 from formulations import ronsse2010 as R
-from ocbounce.metrics import summarize
+from ocbounce.results.metrics import summarize
 
 DELAYS = (0.0, 0.022, 0.05, 0.1, 0.15)
 NOISES = ({"position": 0.002, "velocity": 0.02}, {"position": 0.01, "velocity": 0.1})

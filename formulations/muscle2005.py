@@ -24,9 +24,9 @@ PARAMETERS
 GRAVITY_CONDITIONS, TABLE1_PERIODS, HUMAN_DATA, QUALITATIVE_RESULTS, OPTIONS
     Those of :mod:`formulations.ronsse2010` (the same task and the same human data).
 MUSCLE
-    The plant, a :class:`~ocbounce.problem.Plant` of four states.
+    The plant, a :class:`~ocbounce.statement.problem.Plant` of four states.
 build
-    A :class:`~ocbounce.problem.CycleProblem` for one cycle.
+    A :class:`~ocbounce.statement.problem.CycleProblem` for one cycle.
 """
 
 from __future__ import annotations
@@ -54,7 +54,7 @@ from formulations.ronsse2010 import (
 )
 from ocbounce import _validate as V
 from ocbounce.errors import ProblemError
-from ocbounce.problem import (
+from ocbounce.statement.problem import (
     TASK_PARAMETERS,
     CycleProblem,
     NoiseReadings,

@@ -13,7 +13,7 @@ QUALITATIVE_RESULTS
 OPTIONS
     The paper's ambiguities (design notes section 6) as named options with their defaults.
 build
-    A :class:`~ocbounce.problem.CycleProblem` for one cycle.
+    A :class:`~ocbounce.statement.problem.CycleProblem` for one cycle.
 
 The ambiguities and the defaults chosen
 ---------------------------------------
@@ -30,7 +30,8 @@ The ambiguities and the defaults chosen
     text; the default ball state of :func:`build` is the steady state for this drop.
 ``signal_noise_scaling="per_step"``, ``internal_noise_scale="std"``,
 ``internal_noise_redraw="step"``
-    See :class:`~ocbounce.problem.NoiseReadings`: Eq 10 as written (no sqrt(dt)); n_pos and n_vel
+    See :class:`~ocbounce.statement.problem.NoiseReadings`: Eq 10 as written (no sqrt(dt)); n_pos
+    and n_vel
     as standard deviations; the Eq 12 noise redrawn every time step.
 """
 
@@ -44,9 +45,9 @@ from typing import Any
 import numpy as np
 
 from ocbounce import _validate as V
-from ocbounce import ball as ballmod
 from ocbounce.errors import ProblemError
-from ocbounce.problem import (
+from ocbounce.statement import ball as ballmod
+from ocbounce.statement.problem import (
     REQUIRED_PARAMETERS,
     CycleProblem,
     NoiseReadings,
@@ -168,7 +169,7 @@ FIDELITY_TARGETS: Mapping[str, Mapping[str, Any]] = {
                          range=(0.5, 0.75), format="AC-1 {min:.2f} to {max:.2f}"),
 }
 """The reproduction's fidelity targets, as data (the kinds are those of
-:func:`ocbounce.reproduce.evaluate_targets`)."""
+:func:`ocbounce.studies.reproduce.evaluate_targets`)."""
 
 FIGURE_ANNOTATIONS: Mapping[str, Any] = {
     "vhe_gain": [dict(condition="g7", value=QUALITATIVE_RESULTS["vhe_gain_g7"], marker="ko",
@@ -216,7 +217,7 @@ OPTIONS: Mapping[str, tuple[Any, tuple[Any, ...], str]] = {
 TRIAL: Mapping[str, Any] = {"default_drop": OPTIONS["default_drop"][0]}
 """A trial starts from the drop: when the default ball state (``default_drop`` below the target
 apex) does not fit the parameters, a trial moves it (see
-:meth:`ocbounce.formulation.ModuleFormulation.trial_problem`)."""
+:meth:`ocbounce.statement.formulation.ModuleFormulation.trial_problem`)."""
 
 _SYMBOLS: Symbols | None = None
 
@@ -373,7 +374,7 @@ def build(
         for the display's 22 ms (METHODS); and the observation noise SD per sample, a number
         (racket position, m) or ``{"position": m, "velocity": m/s}`` (velocity observed only
         when given; with a delay and no noise, both are seen without noise). See
-        :func:`ocbounce.sensing.sensory_channel`.
+        :func:`ocbounce.statement.sensing.sensory_channel`.
     **overrides
         Any parameter by name (those of :data:`PARAMETERS`, ``w_rest``, ...), e.g.
         ``signal_noise=0.0``.
@@ -454,7 +455,7 @@ def build(
 
 def _sensory_channel(delay: Any, noise: Any) -> Any:
     """The racket's sensory channel of :func:`build` (``None``: off)."""
-    from ocbounce.sensing import sensory_channel
+    from ocbounce.statement.sensing import sensory_channel
 
     if noise is None:
         pos = vel = None

@@ -11,7 +11,8 @@ import importlib
 import logging
 from typing import TYPE_CHECKING, Any
 
-from .errors import (
+from ocbounce._version import __version__
+from ocbounce.errors import (
     BackendNotFound,
     BackendUnavailable,
     OcbounceError,
@@ -21,34 +22,42 @@ from .errors import (
 )
 
 if TYPE_CHECKING:  # pragma: no cover
-    from . import ball
-    from .backends import (
+    from ocbounce.backends import (
         Backend,
         available_backends,
         get_backend,
         register_backend,
         registered_backends,
+        solve,
     )
-    from .problem import Constraint, CostTerm, CycleProblem, NoiseReadings
-    from .solution import CycleSolution, Status
+    from ocbounce.results.control_interop import as_statespace
+    from ocbounce.results.solution import CycleSolution, Status
+    from ocbounce.simulation.driver import Trial, simulate
+    from ocbounce.statement import ball
+    from ocbounce.statement.problem import Constraint, CostTerm, CycleProblem, NoiseReadings
+    from ocbounce.studies.comparison import compare
 
-__version__ = "0.1.0"
 
 # public name -> the submodule that defines it (``None``: the name is the submodule itself)
 _LAZY: dict[str, tuple[str, str | None]] = {
-    "ball": (".ball", None),
-    "Backend": (".backends", "Backend"),
-    "available_backends": (".backends", "available_backends"),
-    "get_backend": (".backends", "get_backend"),
-    "register_backend": (".backends", "register_backend"),
-    "registered_backends": (".backends", "registered_backends"),
-    "Constraint": (".problem", "Constraint"),
-    "CostTerm": (".problem", "CostTerm"),
-    "CycleProblem": (".problem", "CycleProblem"),
-    "Plant": (".problem", "Plant"),
-    "NoiseReadings": (".problem", "NoiseReadings"),
-    "CycleSolution": (".solution", "CycleSolution"),
-    "Status": (".solution", "Status"),
+    "ball": ("ocbounce.statement.ball", None),
+    "Backend": ("ocbounce.backends", "Backend"),
+    "available_backends": ("ocbounce.backends", "available_backends"),
+    "get_backend": ("ocbounce.backends", "get_backend"),
+    "register_backend": ("ocbounce.backends", "register_backend"),
+    "registered_backends": ("ocbounce.backends", "registered_backends"),
+    "Constraint": ("ocbounce.statement.problem", "Constraint"),
+    "CostTerm": ("ocbounce.statement.problem", "CostTerm"),
+    "CycleProblem": ("ocbounce.statement.problem", "CycleProblem"),
+    "Plant": ("ocbounce.statement.problem", "Plant"),
+    "NoiseReadings": ("ocbounce.statement.problem", "NoiseReadings"),
+    "CycleSolution": ("ocbounce.results.solution", "CycleSolution"),
+    "Status": ("ocbounce.results.solution", "Status"),
+    "solve": ("ocbounce.backends", "solve"),
+    "simulate": ("ocbounce.simulation.driver", "simulate"),
+    "compare": ("ocbounce.studies.comparison", "compare"),
+    "Trial": ("ocbounce.simulation.driver", "Trial"),
+    "as_statespace": ("ocbounce.results.control_interop", "as_statespace"),
 }
 
 
@@ -68,55 +77,12 @@ def __dir__() -> list[str]:
     return sorted(set(globals()) | set(_LAZY))
 
 
-def solve(problem: CycleProblem, backend: str | Backend | type[Backend] | None = None,
-          *, warm_start: CycleSolution | None = None, **options) -> CycleSolution:
-    """Solve one cycle with a backend (a name, an instance or a class).
-
-    Parameters
-    ----------
-    problem
-        The cycle, e.g. ``formulations.ronsse2010.build(gravity=9.81)``.
-    backend
-        Any name of :func:`available_backends`, an instance or a class; positionally or by
-        keyword (like scipy's ``method=``); default (``None``):
-        :data:`ocbounce.backends.base.DEFAULT_BACKEND`. ``ocbounce backends`` lists them with
-        their capabilities and options.
-    warm_start
-        A previous solution the backend may start from.
-    **options
-        Fields of the backend's options dataclass (unknown ones raise ``TypeError``).
-
-    Returns
-    -------
-    CycleSolution
-    """
-    from .backends import get_backend as _get_backend
-    from .backends.base import DEFAULT_BACKEND
-
-    chosen = DEFAULT_BACKEND if backend is None else backend
-    return _get_backend(chosen).solve(problem, warm_start=warm_start, **options)
-
-
-def simulate(*args, **kwargs):
-    """Simulate the two-layer controller over many impacts.
-
-    See :func:`ocbounce.simulation.simulate` (imported on first use: it compiles its loop).
-    """
-    from .simulation import simulate as _simulate
-
-    return _simulate(*args, **kwargs)
-
-
-def compare(problem, backends=None, **kwargs):
-    """Solve with several backends and check that they agree (see :mod:`ocbounce.comparison`)."""
-    from .comparison import compare as _compare
-
-    return _compare(problem, backends, **kwargs)
-
-
 logging.getLogger("ocbounce").addHandler(logging.NullHandler())
 
 __all__ = [
+    "__version__",
+    "Trial",
+    "as_statespace",
     "compare",
     "solve",
     "simulate",

@@ -13,12 +13,13 @@ command line parses text before it calls the library).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+import numbers
+from collections.abc import Collection, Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
-from .errors import ProblemError
+from ocbounce.errors import ProblemError
 
 __all__ = [
     "is_symbolic",
@@ -209,3 +210,110 @@ def _extreme(inputs: dict[str, Any]) -> tuple[str, Any]:
             return float(np.max(np.abs(np.log10(a))))
 
     return max(inputs.items(), key=lambda kv: size(kv[1]))
+
+
+# Options of backends and controllers: checked by name in ``__post_init__``
+
+
+def _is_real(value: Any) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
+
+
+def option_float(name: str, value: Any, *, positive: bool = False, nonnegative: bool = False,
+                 minimum: float | None = None, maximum: float | None = None,
+                 allow_none: bool = False, finite: bool = True) -> float | None:
+    """A real option value, checked; ``bool`` and strings are refused.
+
+    Raises
+    ------
+    ProblemError
+        Naming ``name`` and the value.
+    """
+    if value is None and allow_none:
+        return None
+    if not _is_real(value):
+        raise ProblemError(name, value, "must be a real number"
+                           + (" or None" if allow_none else ""))
+    v = float(value)
+    if math.isnan(v) or (finite and math.isinf(v)):
+        raise ProblemError(name, value, "must be a finite number")
+    if positive and not v > 0:
+        raise ProblemError(name, value, "must be > 0")
+    if nonnegative and not v >= 0:
+        raise ProblemError(name, value, "must be >= 0")
+    if minimum is not None and v < minimum:
+        raise ProblemError(name, value, f"must be >= {minimum:g}")
+    if maximum is not None and v > maximum:
+        raise ProblemError(name, value, f"must be <= {maximum:g}")
+    return v
+
+
+def option_int(name: str, value: Any, *, minimum: int = 1, maximum: int | None = None,
+               allow_none: bool = False) -> int | None:
+    """An integer option value (``bool`` and floats refused), within ``[minimum, maximum]``."""
+    if value is None and allow_none:
+        return None
+    if not isinstance(value, numbers.Integral) or isinstance(value, (bool, np.bool_)):
+        raise ProblemError(name, value, "must be an integer" + (" or None" if allow_none else ""))
+    v = int(value)
+    if v < minimum:
+        raise ProblemError(name, value, f"must be >= {minimum}")
+    if maximum is not None and v > maximum:
+        raise ProblemError(name, value, f"must be <= {maximum}")
+    return v
+
+
+def option_bool(name: str, value: Any) -> bool:
+    """A flag: only ``True`` or ``False`` (a numpy bool too); no truthy objects."""
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    raise ProblemError(name, value, "must be True or False")
+
+
+def option_choice(name: str, value: Any, choices: Collection[str]) -> str:
+    """One of the named ``choices``."""
+    if not isinstance(value, str) or value not in choices:
+        raise ProblemError(name, value, f"must be one of {', '.join(map(repr, choices))}")
+    return value
+
+
+def option_interval(name: str, value: Any, *, allow_none: bool = True
+                    ) -> tuple[float, float] | None:
+    """A finite increasing pair ``(lower, upper)``."""
+    if value is None and allow_none:
+        return None
+    try:
+        lo, hi = value
+    except (TypeError, ValueError):
+        raise ProblemError(name, value, "must be a pair (lower, upper)") from None
+    if not (_is_real(lo) and _is_real(hi) and math.isfinite(lo) and math.isfinite(hi)
+            and lo < hi):
+        raise ProblemError(name, value, "must be a finite increasing pair (lower, upper)")
+    return float(lo), float(hi)
+
+
+def option_mapping(name: str, value: Any, *, known: Collection[str] | None = None,
+                   forbidden: Collection[str] = ()) -> dict[str, Any]:
+    """A mapping of further solver settings with string keys, each known (when ``known`` is
+    given) and none of ``forbidden`` (settings the backend owns)."""
+    if not isinstance(value, Mapping):
+        raise ProblemError(name, value, "must be a mapping of setting names to values")
+    out = dict(value)
+    bad = [k for k in out if not isinstance(k, str)]
+    if bad:
+        raise ProblemError(name, bad, "keys must be setting names (strings)")
+    if known is not None:
+        unknown = sorted(k for k in out if k not in known)
+        if unknown:
+            raise ProblemError(name, unknown, "are not known settings",
+                               f"known: {', '.join(sorted(known))}")
+    owned = sorted(k for k in out if k in forbidden)
+    if owned:
+        raise ProblemError(name, owned, "are set through the backend's own options",
+                           f"use the options {', '.join(owned)} instead")
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Impact times
+# --------------------------------------------------------------------------------------------

@@ -16,9 +16,14 @@ from typing import Any
 
 import click
 
-from . import available_backends, registered_backends, solve
-from .backends import DEFAULT_BACKEND, get_backend
-from .errors import (
+from ocbounce.backends import (
+    DEFAULT_BACKEND,
+    available_backends,
+    get_backend,
+    registered_backends,
+    solve,
+)
+from ocbounce.errors import (
     BackendNotFound,
     BackendUnavailable,
     OcbounceError,
@@ -26,7 +31,7 @@ from .errors import (
     ProblemError,
     UnsupportedProblem,
 )
-from .exitcodes import ExitCode
+from ocbounce.exitcodes import ExitCode
 
 _INPUT_ERRORS = (ProblemError, BackendNotFound, BackendUnavailable, UnsupportedProblem,
                  TypeError)
@@ -159,7 +164,7 @@ def _formulation_name(ctx: click.Context, param: click.Parameter, value: str | N
     known one) or None."""
     if value is None:
         return None
-    from .formulation import get_formulation
+    from ocbounce.statement.formulation import get_formulation
 
     try:
         return get_formulation(value.strip()).name
@@ -209,7 +214,7 @@ def backends_cmd() -> None:
 
     Pass an option to a backend with `ocbounce solve --backend NAME -o name=value`.
     """
-    from .backends.base import option_table
+    from ocbounce.backends.base import option_table
 
     avail = set(available_backends())
     for name in registered_backends():
@@ -256,7 +261,7 @@ def _noise_hint(e: BaseException) -> BaseException:
 def _condition_name(gravity: str | float, formulation: str = "ronsse2010") -> str | None:
     """The formulation's named condition (ronsse2010: ``"g1"`` .. ``"g7"`` of Table 1) named
     by, or equal in value to, a ``--gravity`` argument; None for another value."""
-    from .formulation import get_formulation
+    from ocbounce.statement.formulation import get_formulation
 
     conditions = get_formulation(formulation).conditions
     if isinstance(gravity, str):
@@ -344,8 +349,8 @@ def solve_cmd(backend: str, gravity: str, deterministic: bool, params: tuple[str
         ocbounce solve --backend osqp --gravity g7 --deterministic
         ocbounce solve --backend collocation --gravity g7 --deterministic
     """
-    from .formulation import get_formulation
-    from .outputs import check_writable, make_folder, write_csv
+    from ocbounce.outputs import check_writable, make_folder, write_csv
+    from ocbounce.statement.formulation import get_formulation
 
     g = _gravity(gravity)
     overrides = _key_values(params, "--param")
@@ -410,16 +415,16 @@ def compare_cmd(gravity: str, backends: str | None, deterministic: bool, out: Pa
     """Solve the cycle with several backends and check that they agree.
 
     Every pair is judged against tolerances that reflect its discretizations (see
-    ocbounce.comparison). Exits with status 4 when a pair disagrees, 5 when fewer than two
+    ocbounce.studies.comparison). Exits with status 4 when a pair disagrees, 5 when fewer than two
     backends succeeded (nothing was compared). The comparison uses the deterministic cycle
     (signal_noise = 0) unless --with-noise is given.
 
     \b
         ocbounce compare --gravity g7 --backends lqg,collocation,osqp --out results/compare
     """
-    from .comparison import compare, write_report
-    from .formulation import get_formulation, select_conditions
-    from .outputs import OutputFolder, write_text
+    from ocbounce.outputs import OutputFolder, write_text
+    from ocbounce.statement.formulation import get_formulation, select_conditions
+    from ocbounce.studies.comparison import compare, write_report
 
     names = [b.strip() for b in backends.split(",")] if backends else None
     form = get_formulation(formulation)
@@ -558,8 +563,8 @@ def sweep_cmd(config: Path, out: Path, scheduler: str | None, jobs: int | None,
     """
     import warnings
 
-    from .outputs import OutputWarning
-    from .sweep import RETRIED, load_spec, sweep
+    from ocbounce.outputs import OutputWarning
+    from ocbounce.studies.sweep import RETRIED, load_spec, sweep
 
     try:
         spec = load_spec(config)
@@ -659,9 +664,9 @@ def fit_cmd(out: Path, data: Path | None, columns: tuple[str, ...], parameters: 
         _fit_data_cmd(out, data, columns, parameters, seed, bootstrap, refit, measures,
                       weights, impacts, gravity, params, jobs, formulation, overwrite)
         return
-    from .formulation import get_formulation
-    from .outputs import OutputFolder, write_csv
-    from .sweep import fit_noise
+    from ocbounce.outputs import OutputFolder, write_csv
+    from ocbounce.statement.formulation import get_formulation
+    from ocbounce.studies.sweep import fit_noise
 
     reference = get_formulation(formulation).reference or {}
     if not reference:
@@ -698,9 +703,9 @@ def _fit_data_cmd(out: Path, data: Path, columns: tuple[str, ...], parameters: s
                   bootstrap: int, refit: str, measures: str | None, weights: tuple[str, ...],
                   impacts: int | None, gravity: str | None, params: tuple[str, ...],
                   jobs: int | None, formulation: str, overwrite: bool) -> None:
-    """``fit --data``: :func:`ocbounce.fitting.fit_data`, its tables written to ``out``."""
-    from .fitting import fit_data
-    from .outputs import OutputFolder, write_csv, write_text
+    """``fit --data``: :func:`ocbounce.studies.fitting.fit_data`, its tables written to ``out``."""
+    from ocbounce.outputs import OutputFolder, write_csv, write_text
+    from ocbounce.studies.fitting import fit_data
 
     names = [p.strip() for p in parameters.split(",") if p.strip()]
     mapping = {k: str(v) for k, v in _key_values(columns, "--column").items()}
@@ -762,8 +767,8 @@ def simulate_cmd(gravity: str, impacts: int, seed: int, controller: str, feedbac
     The trial starts with the ball dropped from 0.8 m and the racket at rest; the first 6
     impacts are left out of the measures, as in the paper.
     """
-    from .outputs import OutputFolder, write_text
-    from .simulation import simulate
+    from ocbounce.outputs import OutputFolder, write_text
+    from ocbounce.simulation.driver import simulate
 
     try:
         folder = None if out is None else OutputFolder(  # before the simulation
@@ -826,7 +831,7 @@ def reproduce_cmd(out: Path, gravity: str, impacts: int, seed: int, jobs: int | 
     Markdown report stating the options that produced the numbers and which fidelity targets
     are met (those needing reference data are skipped, with a note, without it).
     """
-    from .reproduce import reproduce
+    from ocbounce.studies.reproduce import reproduce
 
     try:
         rep = reproduce(out, gravity=gravity, impacts=impacts, seed=seed, n_jobs=jobs,

@@ -35,7 +35,7 @@ Before the work
     starts. A failure while writing (a full disk) raises ``OutputError`` and leaves the
     destination as it was.
 
-Sweeps (:mod:`ocbounce.sweep`) resume in place, so they use :func:`open_store` (the same
+Sweeps (:mod:`ocbounce.studies.sweep`) resume in place, so they use :func:`open_store` (the same
 guard, for a folder that is written run by run) and the atomic file helpers.
 """
 
@@ -56,7 +56,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .errors import OutputError
+from ocbounce._version import __version__
+from ocbounce.errors import OutputError
 
 __all__ = ["MANIFEST", "OutputWarning", "OutputFolder", "Stage", "atomic_path", "write_text",
            "write_bytes", "write_json", "write_csv", "write_figure", "append_line",
@@ -328,7 +329,6 @@ def versions() -> dict[str, str]:
     """Versions of Python, ocbounce and the key dependencies (``None`` if not installed)."""
     from importlib import metadata
 
-    from . import __version__
 
     out: dict[str, Any] = {"python": platform.python_version(), "ocbounce": __version__}
     for name in _DEPENDENCIES:
@@ -529,7 +529,7 @@ class OutputFolder:
                  seed: Any = None, overwrite: bool = False,
                  needs: Sequence[tuple[str, str, str]] = ()) -> None:
         if not isinstance(overwrite, bool):
-            from .errors import ProblemError
+            from ocbounce.errors import ProblemError
 
             raise ProblemError("overwrite", overwrite, "must be True or False")
         self.path = Path(path)
@@ -656,7 +656,7 @@ def open_store(path: str | Path, kind: str, record: Mapping[str, Any], *,
         cannot be written.
     """
     if not isinstance(overwrite, bool):
-        from .errors import ProblemError
+        from ocbounce.errors import ProblemError
 
         raise ProblemError("overwrite", overwrite, "must be True or False")
     dest = Path(path)

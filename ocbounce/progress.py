@@ -12,7 +12,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from .errors import ProblemError
+from ocbounce.errors import ProblemError
 
 __all__ = ["Bar", "NoBar", "stderr_is_tty", "should_show", "wanted", "progress_bar", "bar"]
 

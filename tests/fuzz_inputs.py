@@ -45,9 +45,9 @@ from hypothesis import strategies as st
 
 import ocbounce
 from formulations import ronsse2010 as R
-from ocbounce import ball
-from ocbounce import problem as P
 from ocbounce.errors import OcbounceError
+from ocbounce.statement import ball
+from ocbounce.statement import problem as P
 
 GOOD = ("clear_error", "failed_status", "finite_success")
 FAULTS = ("wrong_name", "leak", "nan_success", "no_message", "hang")
@@ -379,7 +379,7 @@ def judge_runs(runs: Any) -> tuple[str, str]:
 def spec_runs(make_spec: Callable[[], Any]) -> Any:
     """A sweep design's runs: the spec is validated when made and when its runs are laid
     out (before any simulation)."""
-    from ocbounce.sweep import runs_of
+    from ocbounce.studies.sweep import runs_of
 
     return runs_of(make_spec())
 
@@ -408,7 +408,7 @@ BUILD_ARGS: dict[str, Any] = {
     "racket_velocity": 0.86, "racket_force": 0.0,
 }
 
-#: ``function -> valid keyword arguments`` of ocbounce.ball.
+#: ``function -> valid keyword arguments`` of ocbounce.statement.ball.
 BALL_CALLS: dict[str, dict[str, Any]] = {
     "flight": dict(t=0.3, position=0.2, velocity=3.0, g=9.81),
     "apex": dict(position=0.2, velocity=3.0, g=9.81),
@@ -580,13 +580,13 @@ def helper_case(draw: st.DrawFn) -> Case:
         name = "t" if which == "ball_at" else "T"
         return Case(which, (name,), lambda: getattr(p, which)(v), judge_value, f"{name}={v!r}")
     if which == "load_formulation":
-        from ocbounce.formulation import load_formulation
+        from ocbounce.statement.formulation import load_formulation
 
         v = draw(st.one_of(values(), st.sampled_from(["nope", "..", "ronsse2010.x", "os"])))
         return Case("load_formulation", ("formulation",), lambda: load_formulation(v),
                     lambda r: ("finite_success", ""), f"formulation={v!r}")
     if which == "trial_problem":
-        from ocbounce.formulation import trial_problem
+        from ocbounce.statement.formulation import trial_problem
 
         kw, names, u = draw(replaced(dict(gravity=9.81, target_apex=0.8, n_vel=0.08)))
         return Case("trial_problem", names, lambda: trial_problem("ronsse2010", kw),
@@ -698,7 +698,7 @@ SPEC_ARGS: dict[str, Any] = dict(
 
 @st.composite
 def spec_case(draw: st.DrawFn) -> Case:
-    from ocbounce.sweep import SweepSpec, load_spec
+    from ocbounce.studies.sweep import SweepSpec, load_spec
 
     kw, names, u = draw(replaced(SPEC_ARGS, max_replaced=1))
     if "parameters" in names and draw(st.booleans()):

@@ -6,8 +6,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from formulations import ronsse2010 as R
-from ocbounce import ball
 from ocbounce.errors import ProblemError
+from ocbounce.statement import ball
 
 
 @pytest.mark.parametrize("cond", list(R.GRAVITY_CONDITIONS))

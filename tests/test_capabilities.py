@@ -26,10 +26,10 @@ from ocbounce.backends.base import (
 from ocbounce.backends.lqg import LQGBackend
 from ocbounce.backends.osqp import OSQPBackend
 from ocbounce.cli import main
-from ocbounce.comparison import compare, default_tolerance
 from ocbounce.errors import UnsupportedProblem
-from ocbounce.problem import Constraint, CostTerm
-from ocbounce.solution import CycleSolution
+from ocbounce.results.solution import CycleSolution
+from ocbounce.statement.problem import Constraint, CostTerm
+from ocbounce.studies.comparison import compare, default_tolerance
 
 ROOT = Path(__file__).resolve().parents[1]
 BACKENDS = ocbounce.registered_backends()

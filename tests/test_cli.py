@@ -115,12 +115,12 @@ def test_a_sweep_config_that_is_not_a_sweep_is_named(tmp_path):
     (OSError("Timed out trying to connect"), ["--scheduler", "cannot connect"]),
 ])
 def test_a_scheduler_that_cannot_be_used_is_named(tmp_path, monkeypatch, exc, words):
-    import ocbounce.sweep
+    import ocbounce.studies.sweep
 
     def fail(*args, **kwargs):
         raise exc
 
-    monkeypatch.setattr(ocbounce.sweep, "sweep", fail)
+    monkeypatch.setattr(ocbounce.studies.sweep, "sweep", fail)
     cfg = tmp_path / "spec.toml"
     cfg.write_text('impacts = 20\ngravities = ["g7"]\n[parameters]\nn_vel = [0.08]\n')
     res = CliRunner().invoke(main, ["sweep", str(cfg), "--out", str(tmp_path / "o"),
@@ -130,12 +130,12 @@ def test_a_scheduler_that_cannot_be_used_is_named(tmp_path, monkeypatch, exc, wo
 
 
 def test_an_output_error_exits_output(tmp_path, monkeypatch):
-    import ocbounce.simulation
+    import ocbounce.simulation.driver
 
     def refuse(self, *args, **kwargs):
         raise OutputError(f"{tmp_path} holds another run's files; use --overwrite")
 
-    monkeypatch.setattr(ocbounce.simulation.Trial, "save", refuse)
+    monkeypatch.setattr(ocbounce.simulation.driver.Trial, "save", refuse)
     res = CliRunner().invoke(main, ["simulate", "-n", "3", "--out", str(tmp_path)])
     assert res.exit_code == ExitCode.OUTPUT
     assert res.output.strip().splitlines()[-1].startswith("Error: ")

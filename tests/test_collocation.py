@@ -18,8 +18,8 @@ from ocbounce.backends.collocation import (
     quadrature_weights,
 )
 from ocbounce.errors import ProblemError, UnsupportedProblem
-from ocbounce.problem import CostTerm, bound, no_early_contact
-from ocbounce.solution import Status
+from ocbounce.results.solution import Status
+from ocbounce.statement.problem import CostTerm, bound, no_early_contact
 
 CONDITIONS = ["g1", "g4", "g7"]
 
@@ -272,7 +272,7 @@ def test_path_rows_hold_the_constraint_at_their_tabled_times():
     # each path-constraint row of g, at the solution, equals the constraint evaluated on the
     # solution's own polynomials at the time the row table gives it (start + fraction * h):
     # the same expression at the same point, so equal to rounding (1e-12 of the bound)
-    from ocbounce.nlp import sample_collocation
+    from ocbounce.numerics.nlp import sample_collocation
 
     backend = CollocationBackend()  # its own cache: the transcription below is this one's
     p = R.build("g7", signal_noise=0.0)
@@ -308,7 +308,7 @@ def test_path_rows_hold_the_constraint_at_their_tabled_times():
 @pytest.mark.parametrize("control", ["collocated", "constant"])
 def test_vectorized_sampler_equals_the_solution_sampler(control, backend):
     # the same Lagrange polynomials evaluated in another order: equal to ~1e-15 relative
-    from ocbounce.nlp import sample_collocation
+    from ocbounce.numerics.nlp import sample_collocation
 
     p = R.build("g7", signal_noise=0.0)
     s = backend.solve(p, control=control, global_search="none")
@@ -327,9 +327,9 @@ def test_zoh_scan_reuses_its_tables_and_decides_as_horizon_costs():
     # (the same operations on the same matrices), for a new ball state without a new sweep;
     # a new plant builds new tables
     import ocbounce.backends.collocation as C
-    from ocbounce.backends.common import grid_horizons
-    from ocbounce.discretize import augmented_initial_state, cycle_grid
-    from ocbounce.riccati import backward_sweep, horizon_costs
+    from ocbounce.numerics.discretize import augmented_initial_state, cycle_grid
+    from ocbounce.numerics.grid import grid_horizons
+    from ocbounce.numerics.riccati import backward_sweep, horizon_costs
 
     p = R.build("g4", signal_noise=0.0)
     C._zoh_scan(p, *p.admissible_impact_times())
@@ -393,7 +393,7 @@ def test_a_stage_group_refuses_variables_out_of_order():
     # vector's upper triangle only if a stage lists its variables in increasing order
     import casadi as ca
 
-    from ocbounce.nlp import StageGroup
+    from ocbounce.numerics.nlp import StageGroup
 
     v, c, p = ca.SX.sym("v", 2), ca.SX.sym("c", 0), ca.SX.sym("p", 1)
     fn = ca.Function("stage", [v, c, p], [v[0] - v[1], v[0] * v[1]])
@@ -435,7 +435,7 @@ def test_a_buffered_call_is_the_ordinary_call():
     # take the ordinary call, with the same result
     import casadi as ca
 
-    from ocbounce.nlp import BufferedCall
+    from ocbounce.numerics.nlp import BufferedCall
 
     x, p = ca.SX.sym("x", 5), ca.SX.sym("p", 2)
     fn = ca.Function("f", [x, p], [ca.sin(x) * p[0] + p[1], ca.sum1(x ** 2)])

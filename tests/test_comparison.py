@@ -15,7 +15,9 @@ import ocbounce
 from formulations import ronsse2010 as R
 from ocbounce.backends.lqg import LQGBackend
 from ocbounce.cli import main
-from ocbounce.comparison import (
+from ocbounce.errors import BackendNotFound, ProblemError
+from ocbounce.results.solution import CycleSolution, Status
+from ocbounce.studies.comparison import (
     Tolerance,
     Verdict,
     compare,
@@ -23,8 +25,6 @@ from ocbounce.comparison import (
     discretization,
     write_report,
 )
-from ocbounce.errors import BackendNotFound, ProblemError
-from ocbounce.solution import CycleSolution, Status
 
 _RANDOM_CYCLES = Path(__file__).resolve().parents[1] / "benchmarks" / "random_cycles.py"
 
@@ -244,7 +244,7 @@ def test_a_failure_is_never_agreement(g4):
 
 
 def test_all_but_one_refusing_is_inconclusive(g4):
-    from ocbounce.problem import CostTerm
+    from ocbounce.statement.problem import CostTerm
 
     s = g4.symbols
     q = g4.with_cost_term(CostTerm("effort4", "running", s.u[0] ** 4, 1e-2))
@@ -392,7 +392,7 @@ def test_a_common_scaling_of_the_weights_scales_the_cost_and_keeps_the_impact_ti
 
 # Random valid cycles (benchmarks/random_cycles.py: gravity 0.7-15 m/s^2, restitution
 # 0.3-0.9, apex 0.4-1.2 m, Table 2 +-30 %, seed 2010). What the mathematics guarantees, for
-# every cycle: two OPTIMAL backends agree within the tolerances of ocbounce.comparison, so a
+# every cycle: two OPTIMAL backends agree within the tolerances of ocbounce.studies.comparison, so a
 # disagreement must come with a non-OPTIMAL status; and an OPTIMAL answer more than one grid
 # step or 0.1 % in cost from the best of all backends is never called agreement.
 

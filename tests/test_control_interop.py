@@ -2,11 +2,12 @@
 
 Tolerances:
 
-* ``c2d`` against :func:`ocbounce.discretize.zoh`: both take ``expm`` of the same block matrix
+* ``c2d`` against :func:`ocbounce.numerics.discretize.zoh`: both take ``expm`` of the same block
+matrix
   ``[[A, B], [0, 0]] dt``; they may differ only by rounding (measured: bit-identical), held to
   1e-12 of each matrix's largest entry.
 * ``dare``/``dlqr`` against the lqg backend's Riccati recursion
-  (:func:`ocbounce.riccati.backward_sweep`) on the free phase with only the running weights
+  (:func:`ocbounce.numerics.riccati.backward_sweep`) on the free phase with only the running weights
   acting far from the impact: the recursion is a contraction whose error shrinks by about
   ``rho^2`` per step (``rho`` the spectral radius of the closed loop, 0.990 at the paper's
   parameters and dt = 2 ms), so after 4000 steps it is ~``0.98^4000 = 1e-35`` of the start;
@@ -25,10 +26,10 @@ import pytest
 
 import ocbounce
 from formulations import ronsse2010 as R
-from ocbounce.control_interop import as_statespace, stage_weights, to_time_response
-from ocbounce.discretize import cycle_grid
 from ocbounce.errors import ProblemError, UnsupportedProblem
-from ocbounce.riccati import backward_sweep
+from ocbounce.numerics.discretize import cycle_grid
+from ocbounce.numerics.riccati import backward_sweep
+from ocbounce.results.control_interop import as_statespace, stage_weights, to_time_response
 
 control = pytest.importorskip("control")
 
@@ -117,7 +118,7 @@ def test_bad_inputs_are_refused_by_name(g7):
         as_statespace("g7")
     with pytest.raises(ProblemError, match="solution"):
         to_time_response(g7)
-    bad = g7.with_constraint(ocbounce.problem.bound(g7.symbols, "f", 5.0, 6.0))
+    bad = g7.with_constraint(ocbounce.statement.problem.bound(g7.symbols, "f", 5.0, 6.0))
     fail = ocbounce.solve(bad, "cvxpy", impact_time=0.7)
     with pytest.raises(ProblemError, match="no trajectory"):
         to_time_response(fail)

@@ -16,10 +16,10 @@ import pytest
 import ocbounce
 from formulations import ronsse2010 as R
 from ocbounce.backends.cvxpy_qp import CvxpyBackend, CvxpyOptions, clear_cache, cvxpy_status
-from ocbounce.comparison import SOLVER_PRECISION
 from ocbounce.errors import BackendUnavailable, ProblemError, UnknownOption, UnsupportedProblem
-from ocbounce.problem import bound, no_early_contact
-from ocbounce.solution import Status
+from ocbounce.results.solution import Status
+from ocbounce.statement.problem import bound, no_early_contact
+from ocbounce.studies.comparison import SOLVER_PRECISION
 
 cp = pytest.importorskip("cvxpy")
 
@@ -259,7 +259,7 @@ def test_dual_bound_at_the_solved_horizon_is_its_optimum(g4_clearance):
     Clarabel's at a gap of 1e-10 of the scaled objective; 1e-6 relative."""
     from ocbounce.backends.cvxpy_qp import _affine_functions, _unconstrained_bounds
     from ocbounce.backends.osqp import LagrangianBounds
-    from ocbounce.discretize import cycle_grid
+    from ocbounce.numerics.discretize import cycle_grid
 
     q = g4_clearance
     s = ocbounce.solve(q, "cvxpy", impact_time=1.818, **EXACT)
@@ -322,7 +322,7 @@ def test_a_constraint_without_state_or_input_restricts_the_impact_time(g7):
     """A terminal constraint on the ball alone (b(T) >= 0.5 m) holds or fails by T only: the
     horizons where it fails are infeasible, the search picks the best of the others, as the
     osqp backend does."""
-    from ocbounce.problem import Constraint
+    from ocbounce.statement.problem import Constraint
 
     b, _ = g7.symbols.ball()
     q = g7.with_constraint(Constraint("ball_high", b, lower=0.5, kind="terminal"))

@@ -70,7 +70,7 @@ def test_no_page_shows_raw_restructuredtext(site):
 def test_cross_references_link_and_math_is_marked_for_mathjax(site):
     api = (site / "api" / "index.html").read_text()
     # :meth:`summary` in CycleSolution.to_json, resolved in its scope, links the method
-    assert 'href="#ocbounce.solution.CycleSolution.summary"' in api
+    assert 'href="#ocbounce.results.solution.CycleSolution.summary"' in api
     # :class:`~ocbounce.errors.OutputError` shows its last component only, as a link
     assert '#ocbounce.errors.OutputError"><code>OutputError</code></a>' in api
     # a name the site does not document (pandas) stays code, without a dead link
@@ -236,7 +236,7 @@ def test_readme_python_runs(monkeypatch, tmp_path):
 
 
 def test_the_example_sweep_config_loads_and_is_shown():
-    from ocbounce.sweep import check_spec, load_spec
+    from ocbounce.studies.sweep import check_spec, load_spec
 
     spec = load_spec(ROOT / "examples" / "sweep.toml")
     runs = check_spec(spec)

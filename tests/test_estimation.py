@@ -2,7 +2,7 @@
 
 Two systems: a small generic one (a damped point mass ``[p, v]`` with a constant state, 40
 steps), and the racket cycle of ronsse2010 at g7 on the paper's 2-ms grid. Every reference
-below is computed in this file by plain numpy recursions, not by ``ocbounce.estimation``.
+below is computed in this file by plain numpy recursions, not by ``ocbounce.numerics.estimation``.
 """
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ocbounce.discretize import augmented_initial_state, cycle_grid
 from ocbounce.errors import ProblemError
-from ocbounce.estimation import (
+from ocbounce.numerics.discretize import augmented_initial_state, cycle_grid
+from ocbounce.numerics.estimation import (
     backward_pass,
     cycle_system,
     forward_pass,
@@ -23,8 +23,8 @@ from ocbounce.estimation import (
     solve_cycle,
     solve_estimation,
 )
-from ocbounce.estimation_kernels import closed_loop_batch, closed_loop_cycle
-from ocbounce.sensing import (
+from ocbounce.numerics.estimation_kernels import closed_loop_batch, closed_loop_cycle
+from ocbounce.statement.sensing import (
     APPARATUS_DELAY,
     ObservationModel,
     apparatus_delay,
@@ -560,7 +560,7 @@ def test_cost_terms_sum_to_the_cost(g7, g7_lqg):
     """The expected cost by term sums to the total (the same moments through factors of the
     terms instead of their sum: 1e-12 relative), each term is non-negative, and with the
     channel nearly off each term equals the lqg's expected term (1e-8, as in the limit test)."""
-    from ocbounce.estimation import expected_cost_terms
+    from ocbounce.numerics.estimation import expected_cost_terms
 
     problem, grid = g7
     N = int(round(g7_lqg.impact_time / grid.dt))

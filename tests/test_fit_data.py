@@ -1,4 +1,4 @@
-"""Fitting the model to a user's own per-impact data (ocbounce.fitting)."""
+"""Fitting the model to a user's own per-impact data (ocbounce.studies.fitting)."""
 
 import json
 
@@ -10,8 +10,8 @@ from click.testing import CliRunner
 from ocbounce.cli import main
 from ocbounce.errors import ProblemError
 from ocbounce.exitcodes import ExitCode
-from ocbounce.fitting import cycles_of, fit_data, read_impacts
-from ocbounce.simulation import simulate
+from ocbounce.simulation.driver import simulate
+from ocbounce.studies.fitting import cycles_of, fit_data, read_impacts
 
 
 @pytest.fixture(scope="module")

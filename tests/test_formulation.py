@@ -8,9 +8,9 @@ import pandas as pd
 import pytest
 
 from formulations import ronsse2010 as R
-from ocbounce import formulation as F
 from ocbounce.errors import ProblemError
-from ocbounce.reproduce import evaluate_targets, reproduce
+from ocbounce.statement import formulation as F
+from ocbounce.studies.reproduce import evaluate_targets, reproduce
 
 
 def test_ronsse2010_implements_the_protocol():

@@ -2,7 +2,7 @@
 
 Every generated call — invalid and extreme values (NaN, +-inf, 0, negative, 1e300, 1e-300,
 bools, NumPy bools, strings, None, lists, unknown keywords) given to build, CycleProblem and
-its helpers, ocbounce.ball, solve with every backend and its options, simulate, compare,
+its helpers, ocbounce.statement.ball, solve with every backend and its options, simulate, compare,
 sweep specs and the command line — must raise a library error naming the input, return a
 failed status that says why, or return a success whose numbers are all finite, within a
 per-call deadline. The examples are derandomized, so every run tries the same inputs and the
@@ -103,7 +103,7 @@ def _problem():
 
 
 def _spec(**changes):
-    from ocbounce.sweep import SweepSpec
+    from ocbounce.studies.sweep import SweepSpec
 
     return SweepSpec(**{**F.SPEC_ARGS, **changes})
 

@@ -21,10 +21,10 @@ from ocbounce.backends.lqg import (
     monte_carlo_cost,
     riccati_step,
 )
-from ocbounce.discretize import integrated_cost, linear_quadratic, split_horizon, zoh
 from ocbounce.errors import BackendNotFound, ProblemError, UnsupportedProblem
-from ocbounce.problem import CostTerm, bound
-from ocbounce.solution import Status
+from ocbounce.numerics.discretize import integrated_cost, linear_quadratic, split_horizon, zoh
+from ocbounce.results.solution import Status
+from ocbounce.statement.problem import CostTerm, bound
 
 CONDITIONS = ["g1", "g4", "g7"]
 
@@ -291,7 +291,7 @@ def test_lqg_refuses_a_time_varying_term(problem_g7):
 
 
 def test_lqg_refuses_a_nonlinear_plant(problem_g7):
-    from ocbounce.problem import racket_dynamics
+    from ocbounce.statement.problem import racket_dynamics
 
     def stiff(sym, phase):
         return racket_dynamics(sym, phase) + ca.vertcat(0, -sym.r ** 3, 0)
@@ -429,8 +429,8 @@ def test_huge_terminal_weights_choose_the_horizon_of_least_expected_cost(cond):
     # that offset moves by < 3e-7 of the cost from one horizon to the next while the costs of
     # the neighbours of the minimum differ by > 8e-5, so the ordering needs no tolerance, and
     # the refinement (2.5e-6 below the best grid cost at g7) is checked to 1e-6.
-    from ocbounce.backends.common import grid_horizons
-    from ocbounce.riccati import backward_sweep, horizon_costs
+    from ocbounce.numerics.grid import grid_horizons
+    from ocbounce.numerics.riccati import backward_sweep, horizon_costs
 
     p = R.build(cond, w_position=1e15, w_velocity=1e15)
     be = LQGBackend()
@@ -475,7 +475,7 @@ def grid_g7():
 def test_compiled_sweep_and_impact_phase_equal_the_numpy_recursion(grid_g7):
     # The same arithmetic in another order: relative 1e-13 on S and L (the recursion is
     # contractive; measured 1e-15), checked on every step.
-    from ocbounce.riccati import backward_sweep, impact_phase
+    from ocbounce.numerics.riccati import backward_sweep, impact_phase
 
     p, grid = grid_g7
     S, L = backward_sweep(grid.free, grid.model.terminal_total, 300)
@@ -497,7 +497,7 @@ def test_compiled_sweep_and_impact_phase_equal_the_numpy_recursion(grid_g7):
 def test_partial_step_kernel_equals_the_discretization(cost):
     # The refinement discretizes its partial step by a Taylor series (no BLAS); the grid uses
     # scipy's expm. Both are accurate to a few ulps of these well-scaled matrices (1e-14).
-    from ocbounce.riccati import _k_partial_step, _kernels
+    from ocbounce.numerics.riccati import _k_partial_step, _kernels
 
     _kernels()
     p = R.build("g4")
@@ -517,7 +517,7 @@ def test_partial_step_kernel_equals_the_discretization(cost):
 def test_subgrid_forms_equal_a_separate_recursion_with_the_partial_step(cost):
     # The forms cancel digits, so they agree to their rounding bound (256 eps |z|'|S||z|,
     # see riccati.FORM_ERROR_FACTOR) rather than to a fixed relative tolerance.
-    from ocbounce.riccati import (
+    from ocbounce.numerics.riccati import (
         FORM_ERROR_FACTOR,
         PartialStepModel,
         backward_sweep,
@@ -545,7 +545,7 @@ def test_subgrid_forms_equal_a_separate_recursion_with_the_partial_step(cost):
 
 def test_plain_python_kernels_equal_the_compiled_ones(grid_g7):
     # Without numba the kernels run as Python; that code path must give the same numbers.
-    from ocbounce import riccati as rc
+    from ocbounce.numerics import riccati as rc
 
     rc._kernels()
     p, grid = grid_g7
@@ -584,7 +584,7 @@ def _independent_refinement(p, cost):
     then the least-squares cubic on 9 points over +- 30 us (numpy.polyfit)."""
     from scipy.optimize import minimize_scalar
 
-    from ocbounce.backends.common import grid_horizons
+    from ocbounce.numerics.grid import grid_horizons
 
     be = LQGBackend()
     grid = be.grid(p, LQGOptions(cost_discretization=cost))

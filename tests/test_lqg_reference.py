@@ -27,9 +27,9 @@ import pytest
 
 import ocbounce
 from formulations import ronsse2010 as R
-from ocbounce.backends.common import grid_horizons
 from ocbounce.backends.lqg import LQGBackend, LQGOptions
-from ocbounce.riccati import backward_sweep, horizon_costs
+from ocbounce.numerics.grid import grid_horizons
+from ocbounce.numerics.riccati import backward_sweep, horizon_costs
 
 REF = np.load(__import__("pathlib").Path(__file__).with_name("data") / "lqg_reference.npz")
 CONDITIONS = ("g1", "g2", "g3", "g4", "g5", "g6", "g7")

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from ocbounce import metrics as M
 from ocbounce.errors import ProblemError
+from ocbounce.results import metrics as M
 
 
 def cycles(period=0.7, n=5, fs=2000.0):
@@ -180,7 +180,7 @@ def max_he_metric():
 
 
 def test_the_default_registry_is_the_summary_table():
-    from ocbounce.reproduce import SUMMARY_COLUMNS, summary_columns
+    from ocbounce.studies.reproduce import SUMMARY_COLUMNS, summary_columns
 
     assert M.metric_names() == DEFAULT_METRICS
     assert SUMMARY_COLUMNS == summary_columns() == ["gravity", *DEFAULT_METRICS]
@@ -192,8 +192,8 @@ def test_the_default_registry_is_the_summary_table():
 def test_a_registered_metric_appears_in_summarize_sweeps_and_the_summary_table(
         max_he_metric, tmp_path):
     import ocbounce
-    from ocbounce.reproduce import reproduce, summary_columns
-    from ocbounce.sweep import SweepSpec, sweep, to_xarray
+    from ocbounce.studies.reproduce import reproduce, summary_columns
+    from ocbounce.studies.sweep import SweepSpec, sweep, to_xarray
 
     tr = ocbounce.simulate(gravity="g7", impacts=30, seed=2)
     m = tr.metrics()

@@ -9,9 +9,9 @@ from scipy.linalg import expm
 import ocbounce
 from formulations import muscle2005 as M
 from formulations import ronsse2010 as R
-from ocbounce import simulation as S
-from ocbounce.discretize import linear_quadratic, plant_steps
 from ocbounce.errors import ProblemError
+from ocbounce.numerics.discretize import linear_quadratic, plant_steps
+from ocbounce.simulation import driver as S
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +26,7 @@ def test_it_has_the_names_of_the_paper_formulation():
                 "TRIAL"}
     missing = [n for n in R.__all__ if not hasattr(M, n) and n not in optional]
     assert not missing
-    from ocbounce.formulation import get_formulation
+    from ocbounce.statement.formulation import get_formulation
 
     assert get_formulation("muscle2005").conditions == R.GRAVITY_CONDITIONS
     assert M.GRAVITY_CONDITIONS == R.GRAVITY_CONDITIONS

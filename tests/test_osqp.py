@@ -18,11 +18,11 @@ from ocbounce.backends.osqp import (
     ShrinkingHorizonMPC,
     build_cycle_qp,
 )
-from ocbounce.discretize import cycle_grid
 from ocbounce.errors import UnsupportedProblem
-from ocbounce.problem import Constraint, bound, no_early_contact
-from ocbounce.reference import cvxpy_cycle_qp
-from ocbounce.solution import Status
+from ocbounce.numerics.discretize import cycle_grid
+from ocbounce.numerics.reference import cvxpy_cycle_qp
+from ocbounce.results.solution import Status
+from ocbounce.statement.problem import Constraint, bound, no_early_contact
 
 
 @pytest.mark.parametrize("cond", ["g4", "g7"])
@@ -435,7 +435,7 @@ def test_statuses_stay_honest_with_clarabel():
 
 def _start(p, N):
     from ocbounce.backends.osqp import _Sweep, riccati_start
-    from ocbounce.riccati import backward_sweep
+    from ocbounce.numerics.riccati import backward_sweep
 
     grid = cycle_grid(p, 0.002, include_noise=False)
     qp = build_cycle_qp(p, grid, N)

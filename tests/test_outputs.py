@@ -12,7 +12,7 @@ from click.testing import CliRunner
 from ocbounce import outputs as O
 from ocbounce.cli import main
 from ocbounce.errors import OutputError, ProblemError
-from ocbounce.simulation import Trial, simulate
+from ocbounce.simulation.driver import Trial, simulate
 
 
 def _snapshot(folder):
@@ -240,12 +240,12 @@ def test_simulate_into_another_runs_folder_is_refused_and_overwrite_replaces_it(
 
 
 def test_simulate_checks_the_folder_and_pyarrow_before_simulating(tmp_path, monkeypatch):
-    import ocbounce.simulation
+    import ocbounce.simulation.driver
 
     def must_not_run(*a, **kw):
         raise AssertionError("the simulation ran")
 
-    monkeypatch.setattr(ocbounce.simulation, "simulate", must_not_run)
+    monkeypatch.setattr(ocbounce.simulation.driver, "simulate", must_not_run)
     blocker = tmp_path / "file"
     blocker.write_text("")
     r = _simulate(["--out", str(blocker / "D")])
@@ -278,7 +278,7 @@ def test_trial_save_and_load_through_the_manifest(tmp_path):
 
 
 def _reproduce(out, **kw):
-    from ocbounce.reproduce import reproduce
+    from ocbounce.studies.reproduce import reproduce
 
     return reproduce(out, gravity="g7", impacts=20, n_jobs=1, progress=False, figures=False,
                      **kw)
@@ -286,7 +286,7 @@ def _reproduce(out, **kw):
 
 def test_reproduce_into_an_old_folder_is_refused_and_a_killed_run_leaves_it_whole(
         tmp_path, monkeypatch):
-    import ocbounce.reproduce as R
+    import ocbounce.studies.reproduce as R
 
     d = tmp_path / "R"
     rep = _reproduce(d)
@@ -314,8 +314,8 @@ def test_reproduce_into_an_old_folder_is_refused_and_a_killed_run_leaves_it_whol
 
 
 def test_compare_fit_and_solve_check_their_destination_first(tmp_path, monkeypatch):
-    import ocbounce.comparison
-    import ocbounce.sweep
+    import ocbounce.studies.comparison
+    import ocbounce.studies.sweep
 
     def must_not_run(*a, **kw):
         raise AssertionError("the work ran")
@@ -323,8 +323,8 @@ def test_compare_fit_and_solve_check_their_destination_first(tmp_path, monkeypat
     d = tmp_path / "taken"
     d.mkdir()
     (d / "notes.txt").write_text("mine")
-    monkeypatch.setattr(ocbounce.comparison, "compare", must_not_run)
-    monkeypatch.setattr(ocbounce.sweep, "fit_noise", must_not_run)
+    monkeypatch.setattr(ocbounce.studies.comparison, "compare", must_not_run)
+    monkeypatch.setattr(ocbounce.studies.sweep, "fit_noise", must_not_run)
     for args in (["compare", "-b", "lqg,osqp", "--out", str(d)], ["fit", "--out", str(d)]):
         r = CliRunner().invoke(main, args)
         assert r.exit_code != 0 and "notes.txt" in r.output and "--overwrite" in r.output

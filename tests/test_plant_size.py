@@ -12,10 +12,10 @@ from scipy.linalg import expm
 
 import ocbounce
 from formulations import ronsse2010 as R
-from ocbounce import simulation as S
-from ocbounce.discretize import augmented_layout, linear_quadratic, plant_steps
 from ocbounce.errors import ProblemError, UnsupportedProblem
-from ocbounce.problem import (
+from ocbounce.numerics.discretize import augmented_layout, linear_quadratic, plant_steps
+from ocbounce.simulation import driver as S
+from ocbounce.statement.problem import (
     RACKET,
     TASK_PARAMETERS,
     CostTerm,
@@ -237,7 +237,7 @@ def test_a_target_law_of_the_statement_is_used_by_every_backend():
     # Eq 6 stated as a target law of its own (not the built-in one): the backends take the
     # generic path (a compiled CasADi target) and must find what the built-in path finds, to
     # the rounding of the two evaluations of the same formula (1e-12 relative on the cost)
-    from ocbounce.problem import impact_target
+    from ocbounce.statement.problem import impact_target
 
     def eq6(sym: Symbols) -> ca.SX:  # Eqs 1 and 6, the height clamped at the apex
         b = sym["ball_position"] + sym["ball_velocity"] * sym.T - 0.5 * sym["gravity"] * sym.T**2

@@ -9,9 +9,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from formulations import ronsse2010 as R
-from ocbounce import ball
 from ocbounce.errors import ProblemError
-from ocbounce.problem import Constraint, CostTerm, admissible_range, bound, no_early_contact
+from ocbounce.statement import ball
+from ocbounce.statement.problem import (
+    Constraint,
+    CostTerm,
+    admissible_range,
+    bound,
+    no_early_contact,
+)
 
 
 def test_default_problem_is_the_steady_state_cycle():

@@ -11,8 +11,8 @@ import pytest
 
 import ocbounce
 from formulations import ronsse2010 as R
-from ocbounce import simulation as S
-from ocbounce.sensing import ObservationModel
+from ocbounce.simulation import driver as S
+from ocbounce.statement.sensing import ObservationModel
 
 K, DV, DELAY = 5, 0.3, 0.1  # the push: 0.3 m/s, 100 ms after impact 5
 KW = dict(gravity="g7", impacts=12, seed=4)

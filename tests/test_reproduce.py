@@ -13,7 +13,7 @@ from click.testing import CliRunner
 
 from formulations import ronsse2010 as R
 from ocbounce.cli import main
-from ocbounce.reproduce import SUMMARY_COLUMNS, reproduce
+from ocbounce.studies.reproduce import SUMMARY_COLUMNS, reproduce
 
 
 @pytest.fixture(scope="module")

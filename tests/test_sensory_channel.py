@@ -9,9 +9,9 @@ import pytest
 
 import ocbounce
 from formulations import ronsse2010 as R
-from ocbounce.discretize import cycle_grid
 from ocbounce.errors import ProblemError, UnsupportedProblem
-from ocbounce.estimation import solve_cycle
+from ocbounce.numerics.discretize import cycle_grid
+from ocbounce.numerics.estimation import solve_cycle
 
 NOISE = {"position": 0.002, "velocity": 0.02}
 
@@ -118,10 +118,10 @@ def test_simulate_with_a_vanishing_channel_tends_to_the_fully_observed_trial(mon
     differs: at SD 1e-4 the trial is measurably different. (Observing r and r_dot only leaves
     f to be inferred through the plant, with an error set by the motor noise, not by the
     observation noise.)"""
-    from ocbounce.sensing import ObservationModel
+    from ocbounce.statement.sensing import ObservationModel
 
     base = R.build("g7")
-    import ocbounce.simulation as sim
+    import ocbounce.simulation.driver as sim
 
     def python_loop(ctrl, plant, problem, opts, kicks, rng, ft, oi, bar, show):
         return sim._run_python(ctrl, plant, problem, opts, kicks, rng, ft, oi, bar)
@@ -145,7 +145,7 @@ def test_height_error_variability_rises_with_the_sensory_delay():
     """Same seeds (common motor and target noise), 300 impacts at g7: SD HE grows with the
     delay (0, 22, 100 ms) at a fixed observation noise; the effect measured is a factor ~2 per
     step, far beyond the trial's sampling error (~4 % for 294 impacts)."""
-    from ocbounce.metrics import summarize
+    from ocbounce.results.metrics import summarize
 
     sd = [summarize(ocbounce.simulate(gravity="g7", impacts=300, seed=5, record_series=False,
                                       sensory_delay=d, sensory_noise=NOISE))["sd_he_mm"]

@@ -1,7 +1,7 @@
 """The simulation's delay-compensated estimator against independent mathematics.
 
 The plant is the racket of ronsse2010 at g7 on the 2-ms grid (the simulation's true plant,
-``ocbounce.simulation._Plant``), driven by the ``lqg`` plan's gains (certainty equivalence).
+``ocbounce.simulation.driver._Plant``), driven by the ``lqg`` plan's gains (certainty equivalence).
 The references are written out here in numpy: a Kalman filter on the delay-augmented state
 (the state and its ``d`` delayed copies), the fully observed cycle of the simulation, and the
 chi-square law of the normalized estimation error.
@@ -12,10 +12,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ocbounce import sensory_loop as sl
-from ocbounce import simulation as sim
 from ocbounce.errors import ProblemError
-from ocbounce.sensing import ObservationModel
+from ocbounce.simulation import driver as sim
+from ocbounce.simulation import sensory_loop as sl
+from ocbounce.statement.sensing import ObservationModel
 
 N_X = 3  # the racket's plant state [r, r_dot, f]
 
@@ -25,7 +25,7 @@ def g7():
     """The problem, the simulation's plant, an after-impact state and its lqg plan."""
     from formulations import ronsse2010
     from ocbounce.backends import get_backend
-    from ocbounce.discretize import plant_steps
+    from ocbounce.numerics.discretize import plant_steps
 
     problem = ronsse2010.build(gravity="g7")
     ctrl = get_backend("lqg").controller(problem)
@@ -116,7 +116,8 @@ def test_delay_compensated_estimate_is_the_augmented_kalman_filter(g7, d, intern
     steps give the same conditional mean as the Kalman filter on the delay-augmented state
     (its first block), step for step, through the impact phase and into the free phase.
 
-    With internal estimation noise (Todorov 2005; ``ocbounce.estimation``: on the estimate of
+    With internal estimation noise (Todorov 2005; ``ocbounce.numerics.estimation``: on the estimate
+    of
     the current state only), the reference adds the same draw ``eta_t`` to the current block
     of its estimate after each update and ``Omega^eta`` to that block's covariance; the
     simulation's filter receives it in the delayed estimate ``d`` samples later, when the

@@ -11,10 +11,10 @@ import pytest
 
 import ocbounce
 from formulations import ronsse2010 as R
-from ocbounce import ball
-from ocbounce import simulation as S
 from ocbounce.backends.lqg import MAX_HORIZON_STEPS, LQGController
-from ocbounce.simulation import Trial, simulate
+from ocbounce.simulation import driver as S
+from ocbounce.simulation.driver import Trial, simulate
+from ocbounce.statement import ball
 
 DATA = Path(__file__).parent / "data"
 sys.path.insert(0, str(DATA))
@@ -399,9 +399,9 @@ def test_the_compiled_kernels_are_cached_on_disk():
     # a second process loads them instead of compiling (numba's cache=True)
     from numba.core.caching import NullCache
 
-    from ocbounce import sensory_loop as SL
-    from ocbounce import sensory_trial as ST
-    from ocbounce.riccati import compiled_planner
+    from ocbounce.numerics.riccati import compiled_planner
+    from ocbounce.simulation import sensory_loop as SL
+    from ocbounce.simulation import sensory_trial as ST
 
     for f in (S._trial_loop, S.state_at, S.locate_contact, S._run_cycle, *compiled_planner(),
               ST._est_trial_loop_3_2, ST._est_trial_loop_3_1, ST._est_trial_loop_any,
@@ -412,7 +412,7 @@ def test_the_compiled_kernels_are_cached_on_disk():
 def test_the_contact_state_is_the_exact_zoh_state():
     # the Taylor series of state_at against scipy's expm of the same generator, for steps
     # from 0 to dt and for a generator scaled up 1e3x (so that the step is split)
-    from ocbounce.discretize import zoh
+    from ocbounce.numerics.discretize import zoh
 
     plant = S._Plant.of(R.build("g7"), S.plant_steps(R.build("g7"), 0.002))
     out = np.empty(3)

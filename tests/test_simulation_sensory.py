@@ -1,8 +1,11 @@
-"""The trial on estimates: the compiled loop (ocbounce.sensory_trial) against the Python loop of
-the other controllers (ocbounce.simulation._run_python), the estimate in the series, and what a
+"""The trial on estimates: the compiled loop (ocbounce.simulation.sensory_trial) against the Python
+loop of
+the other controllers (ocbounce.simulation.driver._run_python), the estimate in the series, and
+what a
 saved trial keeps of it.
 
-Both loops run the estimator's cycle of ``ocbounce.sensory_loop`` and draw the same noise in
+Both loops run the estimator's cycle of ``ocbounce.simulation.sensory_loop`` and draw the same
+noise in
 the same order (motor and target noise from the trial's generator, the channel's from its own
 stream); what differs is the code around the cycles: planning on the estimate, the partial step
 and the impact sample, the re-plans, the hook, the pushes. The agreement asked is 1e-12 (in
@@ -17,8 +20,8 @@ import pytest
 
 import ocbounce
 from formulations import ronsse2010 as R
-from ocbounce import simulation as S
-from ocbounce.sensing import ObservationModel
+from ocbounce.simulation import driver as S
+from ocbounce.statement.sensing import ObservationModel
 
 TOL = 1e-12
 

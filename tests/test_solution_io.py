@@ -6,7 +6,7 @@ import pytest
 import ocbounce
 from formulations import ronsse2010 as R
 from ocbounce.errors import OutputError, ProblemError
-from ocbounce.solution import CycleSolution
+from ocbounce.results.solution import CycleSolution
 
 
 @pytest.fixture(scope="module")

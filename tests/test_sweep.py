@@ -7,11 +7,11 @@ import pandas as pd
 import pytest
 from click.testing import CliRunner
 
-from ocbounce import sweep as S
 from ocbounce.cli import main
 from ocbounce.errors import ProblemError
 from ocbounce.outputs import OutputWarning, verify_manifest
-from ocbounce.sweep import (
+from ocbounce.studies import sweep as S
+from ocbounce.studies.sweep import (
     SweepSpec,
     discrepancy,
     fit_noise,
@@ -105,7 +105,7 @@ def test_fit_recovers_a_known_noise_level():
     # same seed, D is zero there, but D is rough in n_vel (a new n_vel re-times the cycles, so
     # the same draws land elsewhere): with 400 impacts the SDs carry ~3.5 % sampling noise,
     # so the fit recovers n_vel to within 10 %
-    from ocbounce.reproduce import run_condition
+    from ocbounce.studies.reproduce import run_condition
 
     gravities = ("g7",)
     impacts = 400
@@ -483,7 +483,7 @@ def test_an_unwritable_sweep_folder_is_refused_before_the_first_run(tmp_path, st
 
 
 def test_an_unknown_formulation_is_named_with_the_closest_one(tmp_path):
-    from ocbounce.sweep import SweepSpec, check_spec
+    from ocbounce.studies.sweep import SweepSpec, check_spec
 
     spec = SweepSpec(parameters={"n_vel": [0.08]}, gravities=["g7"], impacts=30,
                      formulation="ronse2010")

@@ -1,11 +1,11 @@
-"""`Trial.plot` and `repr(Trial)` (ocbounce.trial_plot)."""
+"""`Trial.plot` and `repr(Trial)` (ocbounce.results.trial_plot)."""
 
 import numpy as np
 import pytest
 
 import ocbounce
 from ocbounce.errors import ProblemError
-from ocbounce.metrics import summarize
+from ocbounce.results.metrics import summarize
 
 
 @pytest.fixture(scope="module")

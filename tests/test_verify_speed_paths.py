@@ -1,4 +1,4 @@
-"""The fast paths of the residual check (`ocbounce.verify`): the same numbers as the
+"""The fast paths of the residual check (`ocbounce.results.check`): the same numbers as the
 stage-by-stage integration, caches keyed by the statement, and each solution checked against
 its own problem's plant and parameters.
 
@@ -18,9 +18,9 @@ import pytest
 
 import ocbounce
 from formulations import ronsse2010 as R
-from ocbounce import verify
-from ocbounce.nlp import BufferedCall
-from ocbounce.problem import RACKET, no_early_contact, racket_dynamics
+from ocbounce.numerics.nlp import BufferedCall
+from ocbounce.results import check as verify
+from ocbounce.statement.problem import RACKET, no_early_contact, racket_dynamics
 
 
 def _reference_rk4(problem, sol, t0, t1, x0, m):

@@ -10,7 +10,7 @@ docstrings are parsed, into what the MkDocs toolchain renders:
   optional><code>title</code></autoref>``: a link where the target is documented on the site,
   the name in code font where it is not (``pandas.DataFrame``), and never a warning. Names are
   resolved as Python would in the docstring's scope (``:meth:`summary``` in a method of
-  ``CycleSolution`` links ``ocbounce.solution.CycleSolution.summary``); ``~`` shows the last
+  ``CycleSolution`` links ``ocbounce.results.solution.CycleSolution.summary``); ``~`` shows the last
   component only, ``title <target>`` a title of its own;
 - ``:math:`x``` becomes ``$x$`` and a ``.. math::`` block a ``$$ ... $$`` block, which
   ``pymdownx.arithmatex`` (generic mode) hands to MathJax.

@@ -8,7 +8,7 @@ import numpy as np
 import ocbounce
 from formulations import ronsse2010
 from ocbounce import UnsupportedProblem
-from ocbounce.problem import bound, no_early_contact
+from ocbounce.statement.problem import bound, no_early_contact
 
 problem = ronsse2010.build(gravity="g7", signal_noise=0.0)
 free = ocbounce.solve(problem, "osqp")

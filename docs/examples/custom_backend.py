@@ -14,8 +14,8 @@ import ocbounce
 from formulations import ronsse2010
 from ocbounce.backends import Backend, register_backend
 from ocbounce.backends.base import Capabilities
-from ocbounce.discretize import augmented_initial_state, cycle_grid, trajectory_cost_terms
-from ocbounce.solution import CycleSolution, Status, ZOHInterpolant
+from ocbounce.numerics.discretize import augmented_initial_state, cycle_grid, trajectory_cost_terms
+from ocbounce.results.solution import CycleSolution, Status, ZOHInterpolant
 
 
 @dataclass(frozen=True)

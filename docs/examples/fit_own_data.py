@@ -2,7 +2,7 @@
 known: n_vel = 0.05 m/s, while the formulation's default is 0.08 m/s)."""
 
 import ocbounce
-from ocbounce.fitting import fit_data
+from ocbounce.studies.fitting import fit_data
 
 # a "lab recording": 300 impacts at g7, in the lab's own column names
 trial = ocbounce.simulate(gravity="g7", impacts=300, seed=12, n_vel=0.05,

@@ -1,7 +1,7 @@
 """Simulate the two-layer controller and compute the paper's measures."""
 
 import ocbounce
-from ocbounce import metrics
+from ocbounce.results import metrics
 
 trial = ocbounce.simulate(gravity="g7", impacts=120, seed=1)
 print(trial.status, f"{trial.steps_per_second:,.0f} steps/s")

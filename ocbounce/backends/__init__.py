@@ -5,7 +5,7 @@ A backend is one module: a :class:`Backend` subclass with its options dataclass 
 below (one line), which sets its place in the registry.
 """
 
-from .base import (
+from ocbounce.backends.base import (
     DEFAULT_BACKEND,
     Backend,
     Capabilities,
@@ -16,17 +16,19 @@ from .base import (
     make_options,
     register_backend,
     registered_backends,
+    solve,
 )
 
 # isort: off
 # import order = registry order = preference
-from .lqg import LQGBackend, LQGOptions
-from .collocation import CollocationBackend, CollocationOptions
-from .osqp import OSQPBackend, OSQPOptions, ShrinkingHorizonMPC
-from .cvxpy_qp import CvxpyBackend, CvxpyOptions
+from ocbounce.backends.lqg import LQGBackend, LQGOptions
+from ocbounce.backends.collocation import CollocationBackend, CollocationOptions
+from ocbounce.backends.osqp import OSQPBackend, OSQPOptions, ShrinkingHorizonMPC
+from ocbounce.backends.cvxpy_qp import CvxpyBackend, CvxpyOptions
 # isort: on
 
 __all__ = [
+    "solve",
     "Backend",
     "Capabilities",
     "NoiseHandling",

@@ -1,6 +1,6 @@
 """The backend interface and registry.
 
-A backend solves one cycle of a :class:`~ocbounce.problem.CycleProblem`. It declares the
+A backend solves one cycle of a :class:`~ocbounce.statement.problem.CycleProblem`. It declares the
 modules it needs (checked without importing them), a typed options dataclass (unknown options
 raise :class:`TypeError`), its :class:`Capabilities` as data (what it handles: noise, constraint
 kinds, non-quadratic terms, a fixed impact time, a closed-loop controller, grid-exact accuracy,
@@ -28,9 +28,9 @@ from typing import Any, ClassVar
 import numpy as np
 from numpy.typing import NDArray
 
-from ..errors import BackendNotFound, BackendUnavailable, UnsupportedProblem
-from ..problem import CycleProblem
-from ..solution import INTERPOLANTS, CheckTolerances, CycleSolution, Status
+from ocbounce.errors import BackendNotFound, BackendUnavailable, UnsupportedProblem
+from ocbounce.results.solution import INTERPOLANTS, CheckTolerances, CycleSolution, Status
+from ocbounce.statement.problem import CycleProblem
 
 __all__ = [
     "Backend",
@@ -58,7 +58,7 @@ DEFAULT_BACKEND = "lqg"
 :func:`ocbounce.simulate` (it declares ``controller=True``)."""
 
 CONSTRAINT_KINDS = ("path", "terminal")
-"""The kinds of :class:`~ocbounce.problem.Constraint` a backend may declare it honours."""
+"""The kinds of :class:`~ocbounce.statement.problem.Constraint` a backend may declare it honours."""
 
 
 class NoiseHandling(str, enum.Enum):
@@ -94,7 +94,7 @@ class Capabilities:
         Its constraints may be non-linear in the state and input (False: affine only).
     nonquadratic_costs
         It takes smooth non-quadratic cost terms and non-linear plants (False: it needs the
-        linear-quadratic statement of :func:`ocbounce.discretize.linear_quadratic`).
+        linear-quadratic statement of :func:`ocbounce.numerics.discretize.linear_quadratic`).
     fixed_impact_time
         Name of the option (a time in s) that imposes the impact time, or ``None``.
     impact_time_bounds
@@ -117,7 +117,7 @@ class Capabilities:
         continuous objective (e.g. ``{"cost_discretization": "exact"}``).
     observation
         It solves a statement with a sensory channel (:attr:`CycleProblem.observation`:
-        delayed, noisy observations and an estimator, :mod:`ocbounce.sensing`); False: it
+        delayed, noisy observations and an estimator, :mod:`ocbounce.statement.sensing`); False: it
         refuses one.
     """
 
@@ -357,7 +357,7 @@ class Backend(abc.ABC):
             raise UnsupportedProblem(f"backend {self.name!r} cannot solve {problem.name!r}: "
                                      f"{reason}")
         if warm_start is not None and not isinstance(warm_start, CycleSolution):
-            from ..errors import ProblemError
+            from ocbounce.errors import ProblemError
 
             raise ProblemError("warm_start", type(warm_start).__name__,
                                "must be a CycleSolution or None")
@@ -486,7 +486,7 @@ def capability_refusal(caps: Capabilities, problem: CycleProblem, options: Any,
                     + _alternatives(lambda k: k.nonlinear_constraints, backend,
                                     "take non-linear constraints"))
     if not caps.nonquadratic_costs:
-        from ..discretize import linear_quadratic
+        from ocbounce.numerics.discretize import linear_quadratic
 
         try:
             linear_quadratic(problem)
@@ -590,7 +590,7 @@ def make_options(cls: type, options: Any, extra: Mapping[str, Any] | None = None
     fields = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(base) - fields)
     if unknown:
-        from ..errors import UnknownOption
+        from ocbounce.errors import UnknownOption
 
         raise UnknownOption(f"unknown option(s) {', '.join(map(repr, unknown))} for "
                             f"{cls.__name__}; valid options: {', '.join(sorted(fields))}")
@@ -657,3 +657,29 @@ def get_backend(backend: str | Backend | type[Backend]) -> Backend:
                 f"no backend named {backend!r}; registered backends: "
                 f"{', '.join(_REGISTRY) or 'none'}") from None
     raise TypeError(f"backend must be a name, a Backend or a Backend class, not {backend!r}")
+
+
+def solve(problem: CycleProblem, backend: str | Backend | type[Backend] | None = None,
+          *, warm_start: CycleSolution | None = None, **options) -> CycleSolution:
+    """Solve one cycle with a backend (a name, an instance or a class).
+
+    Parameters
+    ----------
+    problem
+        The cycle, e.g. ``formulations.ronsse2010.build(gravity=9.81)``.
+    backend
+        Any name of :func:`available_backends`, an instance or a class; positionally or by
+        keyword (like scipy's ``method=``); default (``None``):
+        :data:`ocbounce.backends.base.DEFAULT_BACKEND`. ``ocbounce backends`` lists them with
+        their capabilities and options.
+    warm_start
+        A previous solution the backend may start from.
+    **options
+        Fields of the backend's options dataclass (unknown ones raise ``TypeError``).
+
+    Returns
+    -------
+    CycleSolution
+    """
+    chosen = DEFAULT_BACKEND if backend is None else backend
+    return get_backend(chosen).solve(problem, warm_start=warm_start, **options)

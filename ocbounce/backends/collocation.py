@@ -19,9 +19,11 @@ minimum (hitting the rising ball), so a wider range must be asked for explicitly
 (``impact_time_bounds``).
 
 The NLP is built from one function per interval (collocation equations, quadrature and path
-constraints at its nodes, :func:`ocbounce.nlp.collocation_interval`) mapped over the intervals
+constraints at its nodes, :func:`ocbounce.numerics.nlp.collocation_interval`) mapped over the
+intervals
 of each phase, and IPOPT is given the gradient, Jacobian and Lagrangian Hessian assembled from
-that function's own derivatives (:class:`ocbounce.nlp.StagedNLP`): building costs a few calls
+that function's own derivatives (:class:`ocbounce.numerics.nlp.StagedNLP`): building costs a few
+calls
 whatever the mesh. It is built once per statement and mesh and cached on the backend instance;
 a new cycle with new numbers (``problem.with_parameters``) re-solves it without rebuilding, and
 the zero-order-hold scan that certifies T* keeps its Riccati tables while the plant and the
@@ -42,15 +44,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from .. import ball as ballmod
-from .. import nlp
-from ..errors import ProblemError
-from ..nlp import collocation_coefficients, collocation_interval, quadrature_weights
-from ..problem import CycleProblem
-from ..solution import CheckTolerances, CollocationInterpolant, CycleSolution, Status
-from .base import Backend, Capabilities, NoiseHandling, on_bound_note, register_backend
-from .common import (
-    check_impact_time_bounds,
+from ocbounce._validate import (
     option_bool,
     option_choice,
     option_float,
@@ -58,6 +52,20 @@ from .common import (
     option_interval,
     option_mapping,
 )
+from ocbounce.backends.base import (
+    Backend,
+    Capabilities,
+    NoiseHandling,
+    on_bound_note,
+    register_backend,
+)
+from ocbounce.errors import ProblemError
+from ocbounce.numerics import nlp
+from ocbounce.numerics.grid import check_impact_time_bounds
+from ocbounce.numerics.nlp import collocation_coefficients, collocation_interval, quadrature_weights
+from ocbounce.results.solution import CheckTolerances, CollocationInterpolant, CycleSolution, Status
+from ocbounce.statement import ball as ballmod
+from ocbounce.statement.problem import CycleProblem
 
 __all__ = ["CollocationOptions", "CollocationBackend", "collocation_coefficients",
            "quadrature_weights", "IPOPT_STATUS"]
@@ -282,7 +290,8 @@ class _Transcription:
     The decision vector is ``w = [T, X_0, (Xc_k, U_k, X_{k+1}) for k in intervals]``: stage
     ``k`` reads ``v_k = [T, X_k, Xc_k, U_k, X_{k+1}]`` (contiguous after ``T``), and the
     equations of every interval of a phase come from one mapped call of its interval function
-    (:func:`ocbounce.nlp.collocation_interval`). The rows of ``g`` are the interval blocks in
+    (:func:`ocbounce.numerics.nlp.collocation_interval`). The rows of ``g`` are the interval blocks
+    in
     order, then the terminal constraints, then Eq 6's ``b(T) <= b*_apex``.
     """
 
@@ -473,7 +482,8 @@ class _Transcription:
     def run(self, solver: ca.Function, args: Mapping[str, Any]
             ) -> tuple[dict[str, NDArray], dict[str, Any]]:
         """``solver`` (:attr:`solver` or :meth:`warm_solver`) on ``args`` (its inputs by name;
-        a missing one takes its default) through its buffer (:class:`ocbounce.nlp.BufferedCall`):
+        a missing one takes its default) through its buffer
+        (:class:`ocbounce.numerics.nlp.BufferedCall`):
         the outputs by name, as flat arrays, and the solve's statistics."""
         call = self._calls.get(solver.name())
         if call is None or call.fn is not solver:
@@ -502,7 +512,8 @@ class _Transcription:
 def _hermite_guess(problem: CycleProblem, T: float, t: NDArray) -> tuple[NDArray, NDArray]:
     """A physically consistent initial guess: cubic Hermite racket position from the initial
     state to the target; the other states and the input from the plant's
-    :attr:`~ocbounce.problem.Plant.guess` (Eqs 8-9 for the racket), else held at their initial
+    :attr:`~ocbounce.statement.problem.Plant.guess` (Eqs 8-9 for the racket), else held at their
+    initial
     values with a zero input."""
     plant = problem.plant
     x_init = problem.initial_state
@@ -531,7 +542,8 @@ def _hermite_guess(problem: CycleProblem, T: float, t: NDArray) -> tuple[NDArray
 class _ScanTables:
     """The Riccati tables of one grid, for every horizon up to ``n`` free steps: the free-phase
     sweep, and the cost-to-go at the cycle start with the impact-phase gains and the rounding
-    magnitudes of :func:`ocbounce.riccati.horizon_costs` (so a re-scan with a new ball state
+    magnitudes of :func:`ocbounce.numerics.riccati.horizon_costs` (so a re-scan with a new ball
+    state
     only evaluates the quadratic forms)."""
 
     grid: Any
@@ -548,7 +560,7 @@ class _ScanTables:
 
     def fill(self, j: NDArray) -> None:
         """The impact phase for the horizons of ``j`` free steps not computed yet."""
-        from ..riccati import impact_phase
+        from ocbounce.numerics.riccati import impact_phase
 
         todo = j[~self.done[j]]
         if todo.size:
@@ -577,8 +589,8 @@ def _scan_tables(problem: CycleProblem, model: Any, dt: float, n_needed: int) ->
     """The tables of ``problem``'s grid (``model`` its linear-quadratic data) reaching
     ``n_needed`` free steps (cached: a cycle whose plant and weights are unchanged, e.g. a new
     ball state, reuses them)."""
-    from ..discretize import cycle_grid, impact_steps
-    from ..riccati import backward_sweep
+    from ocbounce.numerics.discretize import cycle_grid, impact_steps
+    from ocbounce.numerics.riccati import backward_sweep
 
     n_imp = impact_steps(problem, dt)
     mats = [model.A["impact"], model.B["impact"], model.A["free"], model.B["free"],
@@ -611,13 +623,13 @@ def _zoh_scan(problem: CycleProblem, lo: float, hi: float
     of every grid horizon, from one Riccati sweep. A ZOH input is an admissible continuous
     input, so each grid cost bounds the continuous optimum at that impact time from above.
 
-    The minimum is decided as :func:`ocbounce.riccati.horizon_costs` decides it: on the
+    The minimum is decided as :func:`ocbounce.numerics.riccati.horizon_costs` decides it: on the
     quadratic forms where their rounding bounds single one horizon out, else on the forward
     (cancellation-free) costs of the candidates."""
-    from ..discretize import augmented_initial_state, linear_quadratic
-    from ..errors import UnsupportedProblem
-    from ..riccati import FORM_ERROR_FACTOR, RiccatiBreakdown, expected_costs
-    from .common import MAX_HORIZON_STEPS, grid_horizons
+    from ocbounce.errors import UnsupportedProblem
+    from ocbounce.numerics.discretize import augmented_initial_state, linear_quadratic
+    from ocbounce.numerics.grid import MAX_HORIZON_STEPS, grid_horizons
+    from ocbounce.numerics.riccati import FORM_ERROR_FACTOR, RiccatiBreakdown, expected_costs
 
     if problem.constraints:
         return None

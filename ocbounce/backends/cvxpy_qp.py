@@ -1,7 +1,7 @@
 r"""The ``cvxpy`` backend: the cycle QP of the ``osqp`` backend, modeled in cvxpy.
 
 The same problem as ``osqp`` (and on the same zero-order-hold grid as ``lqg``,
-:func:`ocbounce.discretize.cycle_grid`): racket states :math:`x_0..x_N` and inputs
+:func:`ocbounce.numerics.discretize.cycle_grid`): racket states :math:`x_0..x_N` and inputs
 :math:`u_0..u_{N-1}` are the variables, the exactly discretized plant (Eqs 8-9) is an equality
 constraint per phase, and the cost of Eq 7 on the grid is a sum of squares through a factor
 :math:`F^\top F = W` of each stage and terminal weight,
@@ -44,7 +44,8 @@ both paths against the osqp backend's ``CycleQPSolver``.
 
 **Free time.** ``search="bound"`` (default), exact over the grid: every grid horizon of the
 admissible range has two kinds of lower bounds of its QP, the unconstrained optimum (one
-Riccati sweep gives it for every horizon, :func:`ocbounce.riccati.horizon_costs`) and, once a
+Riccati sweep gives it for every horizon, :func:`ocbounce.numerics.riccati.horizon_costs`) and,
+once a
 QP with active constraints is solved, the Lagrangian dual bound of its multipliers carried to
 every other horizon (weak duality; computed for all horizons at once by the osqp backend's
 public :class:`~ocbounce.backends.osqp.LagrangianBounds`). Horizons are solved in increasing
@@ -57,7 +58,7 @@ status is ``OPTIMAL`` only when every horizon the bounds do not rule out was sol
 ``optimal`` (or proved infeasible); otherwise it is ``INACCURATE`` (a usable answer, the grid
 minimum not proven) and the message says why.
 
-**Solver statuses** map to :class:`~ocbounce.solution.Status` (``optimal`` -> ``OPTIMAL``,
+**Solver statuses** map to :class:`~ocbounce.results.solution.Status` (``optimal`` -> ``OPTIMAL``,
 ``optimal_inaccurate`` -> ``INACCURATE``, ``infeasible`` -> ``INFEASIBLE``, ``user_limit`` ->
 ``MAX_ITER``, a ``SolverError`` -> ``FAILED``), each with the solver's own words.
 """
@@ -79,26 +80,19 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from ..discretize import (
+from ocbounce._validate import option_bool, option_choice, option_float, option_int, option_mapping
+from ocbounce.backends.base import Backend, Capabilities, NoiseHandling, register_backend
+from ocbounce.errors import ProblemError, UnsupportedProblem
+from ocbounce.numerics.discretize import (
     CycleGrid,
     augmented_initial_state,
     cycle_grid,
     psd_factor,
     trajectory_cost_terms,
 )
-from ..errors import ProblemError, UnsupportedProblem
-from ..problem import CycleProblem
-from ..solution import CheckTolerances, CycleSolution, Status, ZOHInterpolant
-from .base import Backend, Capabilities, NoiseHandling, register_backend
-from .common import (
-    check_impact_time,
-    grid_horizons,
-    option_bool,
-    option_choice,
-    option_float,
-    option_int,
-    option_mapping,
-)
+from ocbounce.numerics.grid import check_impact_time, grid_horizons
+from ocbounce.results.solution import CheckTolerances, CycleSolution, Status, ZOHInterpolant
+from ocbounce.statement.problem import CycleProblem
 
 __all__ = ["CvxpyOptions", "CvxpyBackend", "HorizonInfo", "CycleModel", "cycle_model",
            "clear_cache", "installed_solvers", "cvxpy_status", "QP_SOLVERS", "BOUND_RTOL",
@@ -545,7 +539,7 @@ def cycle_model(problem: CycleProblem, impact_time: float, options: Any = None,
     ``model.target.value`` and call ``model.problem.solve(**model.solve_options)`` for a warm
     Parameter re-solve without the backend's bookkeeping (no grid rebuilt, no self-check);
     :meth:`CvxpyBackend.solve` with ``impact_time`` gives the checked
-    :class:`~ocbounce.solution.CycleSolution` of the same model.
+    :class:`~ocbounce.results.solution.CycleSolution` of the same model.
 
     Parameters
     ----------
@@ -561,8 +555,8 @@ def cycle_model(problem: CycleProblem, impact_time: float, options: Any = None,
     BackendUnavailable, UnsupportedProblem, ProblemError
         As :meth:`CvxpyBackend.solve`.
     """
-    from ..errors import BackendUnavailable
-    from .base import make_options
+    from ocbounce.backends.base import make_options
+    from ocbounce.errors import BackendUnavailable
 
     be = CvxpyBackend()
     if not be.is_available():
@@ -644,7 +638,7 @@ class CvxpyBackend(Backend):
         compare_options={"cost_discretization": "exact"})
 
     def unsupported_reason(self, problem: CycleProblem, options: Any = None) -> str | None:
-        from ..discretize import linear_quadratic
+        from ocbounce.numerics.discretize import linear_quadratic
 
         o = options if isinstance(options, CvxpyOptions) else CvxpyOptions()
         try:
@@ -781,7 +775,7 @@ class CvxpyBackend(Backend):
             else:
                 lb, sweep = got
                 if o.dual_bounds and fns:
-                    from .osqp import LagrangianBounds
+                    from ocbounce.backends.osqp import LagrangianBounds
 
                     duals = LagrangianBounds(problem, grid, sweep, fns)
         setup = _time.perf_counter() - t0
@@ -918,9 +912,9 @@ def _check_constant_rows(grid: CycleGrid, n_x: int) -> None:
 def _unconstrained_bounds(problem: CycleProblem, grid: CycleGrid, Ns: NDArray
                           ) -> tuple[NDArray, Any] | None:
     """The unconstrained optimum of every horizon (one Riccati sweep, on the stable cost of
-    :func:`ocbounce.riccati.horizon_costs`), a lower bound of its QP, and the sweep; None
+    :func:`ocbounce.numerics.riccati.horizon_costs`), a lower bound of its QP, and the sweep; None
     when the recursion breaks down."""
-    from ..riccati import RiccatiBreakdown, backward_sweep, horizon_costs
+    from ocbounce.numerics.riccati import RiccatiBreakdown, backward_sweep, horizon_costs
 
     try:
         S_free, L_free = backward_sweep(grid.free, grid.model.terminal_total,

@@ -1,7 +1,7 @@
 r"""The ``lqg`` backend: finite-horizon LQG with signal-dependent noise and an exact free-time scan.
 
 The plant and the quadratic cost are derived from the symbolic statement
-(:func:`ocbounce.discretize.linear_quadratic`), discretized by zero-order hold on a grid of
+(:func:`ocbounce.numerics.discretize.linear_quadratic`), discretized by zero-order hold on a grid of
 ``dt`` (2 ms by default, as in the paper), and solved by the Riccati recursion of Todorov (2005)
 for control-multiplicative noise with a fully observed racket state (Eqs 10-11):
 
@@ -31,7 +31,8 @@ to ~1e-11 s by any implementation of the same mathematics (``benchmarks/bench_lq
 
 **Speed.** The loops over steps (the sweep, the impact phase of every candidate at once, the
 sub-grid forms with their partial step, the forward moments) are compiled kernels of
-:mod:`ocbounce.riccati`, and the small matrix exponentials of the grid run on one BLAS thread.
+:mod:`ocbounce.numerics.riccati`, and the small matrix exponentials of the grid run on one BLAS
+thread.
 
 **Expected cost.** With no additive noise, the expected cost of the optimal policy is
 :math:`z_0^\top S_0 z_0`. Optimal costs are ~1e-4 to 1e-6 while the entries of
@@ -52,7 +53,19 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from ..discretize import (
+from ocbounce._validate import option_bool, option_choice, option_float, option_int
+from ocbounce.backends.base import (
+    Backend,
+    Capabilities,
+    Controller,
+    NoiseHandling,
+    Plan,
+    make_options,
+    on_bound_note,
+    register_backend,
+)
+from ocbounce.errors import ProblemError, UnsupportedProblem
+from ocbounce.numerics.discretize import (
     CycleGrid,
     DiscreteStep,
     LinearQuadraticModel,
@@ -62,9 +75,13 @@ from ..discretize import (
     linear_quadratic,
     split_horizon,
 )
-from ..errors import ProblemError, UnsupportedProblem
-from ..problem import CycleProblem, admissible_range
-from ..riccati import (
+from ocbounce.numerics.grid import (
+    check_horizon,
+    check_impact_time,
+    fixed_grid_horizon,
+    grid_horizons,
+)
+from ocbounce.numerics.riccati import (
     HorizonCosts,
     PartialStepModel,
     PolicyEvaluation,
@@ -78,27 +95,8 @@ from ..riccati import (
     monte_carlo_cost,
     riccati_step,
 )
-from ..solution import CycleSolution, Status, ZOHInterpolant
-from .base import (
-    Backend,
-    Capabilities,
-    Controller,
-    NoiseHandling,
-    Plan,
-    make_options,
-    on_bound_note,
-    register_backend,
-)
-from .common import (
-    check_horizon,
-    check_impact_time,
-    fixed_grid_horizon,
-    grid_horizons,
-    option_bool,
-    option_choice,
-    option_float,
-    option_int,
-)
+from ocbounce.results.solution import CycleSolution, Status, ZOHInterpolant
+from ocbounce.statement.problem import CycleProblem, admissible_range
 
 _Singular = RiccatiBreakdown  # the controller's name for a breakdown
 
@@ -141,7 +139,7 @@ class LQGOptions:
         the estimator, ``"current"`` (default: the estimate of the current state given the
         observations up to now; tends to the fully observed law as the observation noise
         vanishes) or ``"predictor"`` (Todorov 2005's one-step predictor: the input uses the
-        observations up to the previous step). See :mod:`ocbounce.estimation`.
+        observations up to the previous step). See :mod:`ocbounce.numerics.estimation`.
     estimation_tol, estimation_max_iter
         Convergence of the iteration of the control law and the filter (relative change of
         the expected cost) and its iteration cap, per horizon.
@@ -261,9 +259,9 @@ class LQGBackend(Backend):
     def _with_estimator(self, problem: CycleProblem, o: LQGOptions, grid: CycleGrid
                         ) -> CycleSolution:
         """The cycle with a sensory channel: the control law and the filter of each horizon
-        iterated jointly (Todorov 2005, :func:`ocbounce.estimation.solve_cycle`), the free
+        iterated jointly (Todorov 2005, :func:`ocbounce.numerics.estimation.solve_cycle`), the free
         impact time by the exact search over the grid horizons (no sub-grid refinement)."""
-        from ..estimation import expected_cost_terms, solve_cycle
+        from ocbounce.numerics.estimation import expected_cost_terms, solve_cycle
 
         lo, hi = problem.admissible_impact_times()
         if o.impact_time is None:
@@ -653,7 +651,7 @@ def _polish(cost: Callable[[NDArray], NDArray], x: float, a: float, b: float,
 def _target_function(problem: CycleProblem, T_check: float
                      ) -> Callable[[float], tuple[float, float]]:
     """``T -> (r_des, r_dot_des)`` of Eqs 1 and 6 in scalar arithmetic (the operations of
-    :func:`ocbounce.ball.impact_target`, without its array checks), checked against
+    :func:`ocbounce.statement.ball.impact_target`, without its array checks), checked against
     :meth:`CycleProblem.target_at` at ``T_check``; that method itself if they differ."""
     p = problem.parameters
     b0, v0, g = p["ball_position"], p["ball_velocity"], p["gravity"]
@@ -715,7 +713,7 @@ class LQGController(Controller):
     of every horizon are computed once, at construction, and extended when a longer horizon is
     needed; each plan then evaluates one quadratic form per candidate horizon, in compiled code
     (the same kernel serves :meth:`plan` and the compiled loop of
-    :func:`ocbounce.simulation.simulate`).
+    :func:`ocbounce.simulation.driver.simulate`).
 
     Parameters
     ----------
@@ -867,7 +865,7 @@ def _plan_arguments(ball_position: Any, ball_velocity: Any, racket_state: Any,
                     after_impact: Any, impact_time: Any, target: Any, bounds: Any,
                     n_x: int = 3):
     """The arguments of :meth:`LQGController.plan`, checked once (the kernel checks nothing)."""
-    from .. import _validate as V
+    from ocbounce import _validate as V
 
     b = V.as_float("ball_position", ball_position)
     v = V.as_float("ball_velocity", ball_velocity)

@@ -1,6 +1,6 @@
 r"""The ``osqp`` backend: the cycle as a sparse QP in OSQP, with constraints, free time and MPC.
 
-On the same zero-order-hold grid as ``lqg`` (:func:`ocbounce.discretize.cycle_grid`), the
+On the same zero-order-hold grid as ``lqg`` (:func:`ocbounce.numerics.discretize.cycle_grid`), the
 racket states :math:`x_0..x_N` and inputs :math:`u_0..u_{N-1}` are the variables, the dynamics
 are equality rows, and the constant part of the augmented state (the target and the constant 1)
 is folded into the linear term:
@@ -97,22 +97,9 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from .. import _validate as V
-from ..discretize import (
-    AugmentedLayout,
-    CycleGrid,
-    DiscreteStep,
-    augmented_initial_state,
-    augmented_layout,
-    cycle_grid,
-    psd_factor,
-    trajectory_cost_terms,
-)
-from ..errors import BackendUnavailable, ProblemError, UnsupportedProblem
-from ..problem import CycleProblem
-from ..riccati import RiccatiBreakdown, backward_sweep, horizon_costs, impact_phase
-from ..solution import CheckTolerances, CycleSolution, Status, ZOHInterpolant
-from .base import (
+from ocbounce import _validate as V
+from ocbounce._validate import option_bool, option_choice, option_float, option_int, option_mapping
+from ocbounce.backends.base import (
     Backend,
     Capabilities,
     Controller,
@@ -122,15 +109,21 @@ from .base import (
     on_bound_note,
     register_backend,
 )
-from .common import (
-    fixed_grid_horizon,
-    grid_horizons,
-    option_bool,
-    option_choice,
-    option_float,
-    option_int,
-    option_mapping,
+from ocbounce.errors import BackendUnavailable, ProblemError, UnsupportedProblem
+from ocbounce.numerics.discretize import (
+    AugmentedLayout,
+    CycleGrid,
+    DiscreteStep,
+    augmented_initial_state,
+    augmented_layout,
+    cycle_grid,
+    psd_factor,
+    trajectory_cost_terms,
 )
+from ocbounce.numerics.grid import fixed_grid_horizon, grid_horizons
+from ocbounce.numerics.riccati import RiccatiBreakdown, backward_sweep, horizon_costs, impact_phase
+from ocbounce.results.solution import CheckTolerances, CycleSolution, Status, ZOHInterpolant
+from ocbounce.statement.problem import CycleProblem
 
 __all__ = ["OSQPOptions", "OSQPBackend", "CycleQP", "build_cycle_qp", "CycleQPSolver",
            "CycleQPResult", "LagrangianBounds", "ShrinkingHorizonMPC", "osqp_status",
@@ -453,7 +446,7 @@ def build_cycle_qp(problem: CycleProblem, grid: CycleGrid, n_steps: int,
     Parameters
     ----------
     problem, grid
-        The statement and its discretization (:func:`ocbounce.discretize.cycle_grid`).
+        The statement and its discretization (:func:`ocbounce.numerics.discretize.cycle_grid`).
     n_steps
         Horizon ``N``; the impact time is ``N * dt``.
     mpc_rows
@@ -625,7 +618,8 @@ class _QPRows:
 
 def _qp_terms(qp: CycleQP, v: NDArray) -> dict[str, float]:
     """The cost terms of a QP solution on the stable, factored form (see
-    :func:`ocbounce.discretize.trajectory_cost_terms`); their sum is what the free-time search
+    :func:`ocbounce.numerics.discretize.trajectory_cost_terms`); their sum is what the free-time
+    search
     compares, and the solution reports them."""
     X, U = qp.split(v)
     z = np.hstack([X.T, np.repeat(qp.c[None, :], X.shape[1], axis=0)])
@@ -643,7 +637,7 @@ class _Sweep:
 def _unconstrained_costs(problem: CycleProblem, grid: CycleGrid, Ns: NDArray
                          ) -> tuple[NDArray, _Sweep]:
     """The optimal cost of every horizon without the constraints (one Riccati sweep, on the
-    stable cost of :func:`ocbounce.riccati.horizon_costs`): a lower bound of each QP."""
+    stable cost of :func:`ocbounce.numerics.riccati.horizon_costs`): a lower bound of each QP."""
     S_free, L_free = backward_sweep(grid.free, grid.model.terminal_total,
                                     int(Ns[-1]) - grid.n_impact + 1)
     hc = horizon_costs(grid.impact, grid.free, grid.n_impact, S_free, L_free, Ns,
@@ -1088,7 +1082,7 @@ class OSQPBackend(Backend):
         compare_options={"cost_discretization": "exact"})
 
     def unsupported_reason(self, problem: CycleProblem, options: Any = None) -> str | None:
-        from ..discretize import linear_quadratic
+        from ocbounce.numerics.discretize import linear_quadratic
 
         o = options if isinstance(options, OSQPOptions) else OSQPOptions()
         try:
@@ -1683,7 +1677,7 @@ class OSQPController(Controller):
              after_impact: bool = True, impact_time: float | None = None,
              target: NDArray | None = None,
              impact_time_bounds: tuple[float, float] | None = None) -> Plan:
-        from ..errors import UnsupportedProblem
+        from ocbounce.errors import UnsupportedProblem
 
         if target is not None:
             raise UnsupportedProblem("the osqp controller plans with the target of Eq 6; an "
@@ -2008,7 +2002,7 @@ class CycleQPSolver:
         """Eq 6 at ``T`` for the flight of ``par``, refusing a ``T`` the flight does not allow
         (after the ball falls below ``lowest_impact_height``, or with the ball above the
         target apex)."""
-        from .. import ball as ballmod
+        from ocbounce.statement import ball as ballmod
 
         bp, bv, g = par["ball_position"], par["ball_velocity"], par["gravity"]
         t_low = ballmod.time_at_height(bp, bv, g, par["lowest_impact_height"], "descending")
@@ -2176,7 +2170,7 @@ class CycleQPSolver:
         return total + float(np.sum((self._F_term @ np.r_[X[:, N], c]) ** 2))
 
     def solution(self) -> CycleSolution:
-        """The last solve as a :class:`~ocbounce.solution.CycleSolution` of the current
+        """The last solve as a :class:`~ocbounce.results.solution.CycleSolution` of the current
         statement, checked like the backend's (:meth:`Backend.certify`). With an imposed
         target the solution reports no Eq 6 target (its ``extras["target"]`` is the imposed
         one).

@@ -15,7 +15,7 @@ import numpy as np
 
 import ocbounce
 from formulations import ronsse2010
-from ocbounce.simulation import simulate
+from ocbounce.simulation.driver import simulate
 
 CONDITIONS = ("g7", "g1")
 SIMULATION = dict(gravity="g7", impacts=40, seed=11)

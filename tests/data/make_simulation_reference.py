@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ocbounce.simulation import simulate
+from ocbounce.simulation.driver import simulate
 
 #: name -> keyword arguments of ``simulate``
 CASES: dict[str, dict] = {

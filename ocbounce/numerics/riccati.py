@@ -40,8 +40,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .discretize import DiscreteStep, psd_factor
-from .errors import SolverFailed
+from ocbounce.errors import SolverFailed
+from ocbounce.numerics.discretize import DiscreteStep, psd_factor
 
 __all__ = [
     "RiccatiBreakdown",
@@ -699,7 +699,7 @@ def _k_riccati_tables(Af: NDArray, Bf: NDArray, Wf: NDArray, Ai: NDArray, Bi: ND
 
 
 def _k_descending_time(b: float, v: float, g: float, height: float) -> float:
-    """:func:`ocbounce.ball.time_at_height` on the descending branch (nan if never)."""
+    """:func:`ocbounce.statement.ball.time_at_height` on the descending branch (nan if never)."""
     disc = v * v + 2.0 * g * (b - height)
     if disc < 0:
         return np.nan
@@ -724,14 +724,14 @@ def _k_plan_on_grid(S_imp: NDArray, S_free: NDArray, b: float, v: float, x: NDAr
         N_lo = max(int(np.rint(impact_time / dt)), n0 + 1)
         N_hi = N_lo
     else:
-        # ocbounce.problem.admissible_range, with the same operations
+        # ocbounce.statement.problem.admissible_range, with the same operations
         lo = v / g
         if 0.0 > lo:
             lo = 0.0
         min_time = t_imp if after_impact else dt
         if min_time > lo:
             lo = min_time
-        # ocbounce.ball.time_at_height (descending) of the target apex and of the floor
+        # ocbounce.statement.ball.time_at_height (descending) of the target apex and of the floor
         disc = v * v + 2.0 * g * (b - apex)
         if disc >= 0:
             t_apex = (v + np.sqrt(disc)) / g
@@ -765,7 +765,7 @@ def _k_plan_on_grid(S_imp: NDArray, S_free: NDArray, b: float, v: float, x: NDAr
     z[nx], z[nx + 1], z[nz - 1] = r_fix, rd_fix, 1.0
     best, q_best, r_best, rd_best = -1, np.inf, 0.0, 0.0
     for N in range(N_lo, N_hi + 1):
-        if not fixed:  # Eqs 1 and 6 (ocbounce.ball.impact_target)
+        if not fixed:  # Eqs 1 and 6 (ocbounce.statement.ball.impact_target)
             T = N * dt
             bT = b + v * T - 0.5 * g * T * T
             if bT > tol:

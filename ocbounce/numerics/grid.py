@@ -1,37 +1,29 @@
-"""Rules every backend shares, each stated once: option checks, impact-time checks, the grid
-horizons of an admissible range and its cap.
+"""The grid and horizon rules every backend shares, each stated once: the impact times a
+statement admits, the grid horizons of an admissible range and their cap.
 
-Backends validate their options in ``__post_init__`` with the ``option_*`` checks (so a bad
-value is refused by name before any work: a ``bool`` is never a number, a tolerance is positive
-and finite, an iteration count is an integer, a nested settings mapping has known keys), and
-derive their candidate horizons with :func:`grid_horizons`, which refuses a horizon longer than
-:data:`MAX_HORIZON_STEPS` with an error that says which inputs made it that long.
+Backends derive their candidate horizons with :func:`grid_horizons`, which refuses a horizon
+longer than :data:`MAX_HORIZON_STEPS` with an error that says which inputs made it that long.
 """
 
 from __future__ import annotations
 
 import math
-import numbers
-from collections.abc import Collection, Mapping
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from ..errors import ProblemError
+from ocbounce._validate import option_float, option_interval
+from ocbounce.errors import ProblemError
+from ocbounce.statement import ball as ballmod
 
 __all__ = [
     "MAX_HORIZON_STEPS",
-    "option_float",
-    "option_int",
-    "option_bool",
-    "option_choice",
-    "option_interval",
-    "option_mapping",
     "grid_horizons",
     "check_horizon",
     "check_impact_time",
     "check_impact_time_bounds",
+    "fixed_grid_horizon",
     "physical_impact_times",
 ]
 
@@ -40,114 +32,9 @@ MAX_HORIZON_STEPS = 100_000
 the paper's 2 ms step. A longer one is refused by name before memory or time runs out."""
 
 
-def _is_real(value: Any) -> bool:
-    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
-
-
-def option_float(name: str, value: Any, *, positive: bool = False, nonnegative: bool = False,
-                 minimum: float | None = None, maximum: float | None = None,
-                 allow_none: bool = False, finite: bool = True) -> float | None:
-    """A real option value, checked; ``bool`` and strings are refused.
-
-    Raises
-    ------
-    ProblemError
-        Naming ``name`` and the value.
-    """
-    if value is None and allow_none:
-        return None
-    if not _is_real(value):
-        raise ProblemError(name, value, "must be a real number"
-                           + (" or None" if allow_none else ""))
-    v = float(value)
-    if math.isnan(v) or (finite and math.isinf(v)):
-        raise ProblemError(name, value, "must be a finite number")
-    if positive and not v > 0:
-        raise ProblemError(name, value, "must be > 0")
-    if nonnegative and not v >= 0:
-        raise ProblemError(name, value, "must be >= 0")
-    if minimum is not None and v < minimum:
-        raise ProblemError(name, value, f"must be >= {minimum:g}")
-    if maximum is not None and v > maximum:
-        raise ProblemError(name, value, f"must be <= {maximum:g}")
-    return v
-
-
-def option_int(name: str, value: Any, *, minimum: int = 1, maximum: int | None = None,
-               allow_none: bool = False) -> int | None:
-    """An integer option value (``bool`` and floats refused), within ``[minimum, maximum]``."""
-    if value is None and allow_none:
-        return None
-    if not isinstance(value, numbers.Integral) or isinstance(value, (bool, np.bool_)):
-        raise ProblemError(name, value, "must be an integer" + (" or None" if allow_none else ""))
-    v = int(value)
-    if v < minimum:
-        raise ProblemError(name, value, f"must be >= {minimum}")
-    if maximum is not None and v > maximum:
-        raise ProblemError(name, value, f"must be <= {maximum}")
-    return v
-
-
-def option_bool(name: str, value: Any) -> bool:
-    """A flag: only ``True`` or ``False`` (a numpy bool too); no truthy objects."""
-    if isinstance(value, (bool, np.bool_)):
-        return bool(value)
-    raise ProblemError(name, value, "must be True or False")
-
-
-def option_choice(name: str, value: Any, choices: Collection[str]) -> str:
-    """One of the named ``choices``."""
-    if not isinstance(value, str) or value not in choices:
-        raise ProblemError(name, value, f"must be one of {', '.join(map(repr, choices))}")
-    return value
-
-
-def option_interval(name: str, value: Any, *, allow_none: bool = True
-                    ) -> tuple[float, float] | None:
-    """A finite increasing pair ``(lower, upper)``."""
-    if value is None and allow_none:
-        return None
-    try:
-        lo, hi = value
-    except (TypeError, ValueError):
-        raise ProblemError(name, value, "must be a pair (lower, upper)") from None
-    if not (_is_real(lo) and _is_real(hi) and math.isfinite(lo) and math.isfinite(hi)
-            and lo < hi):
-        raise ProblemError(name, value, "must be a finite increasing pair (lower, upper)")
-    return float(lo), float(hi)
-
-
-def option_mapping(name: str, value: Any, *, known: Collection[str] | None = None,
-                   forbidden: Collection[str] = ()) -> dict[str, Any]:
-    """A mapping of further solver settings with string keys, each known (when ``known`` is
-    given) and none of ``forbidden`` (settings the backend owns)."""
-    if not isinstance(value, Mapping):
-        raise ProblemError(name, value, "must be a mapping of setting names to values")
-    out = dict(value)
-    bad = [k for k in out if not isinstance(k, str)]
-    if bad:
-        raise ProblemError(name, bad, "keys must be setting names (strings)")
-    if known is not None:
-        unknown = sorted(k for k in out if k not in known)
-        if unknown:
-            raise ProblemError(name, unknown, "are not known settings",
-                               f"known: {', '.join(sorted(known))}")
-    owned = sorted(k for k in out if k in forbidden)
-    if owned:
-        raise ProblemError(name, owned, "are set through the backend's own options",
-                           f"use the options {', '.join(owned)} instead")
-    return out
-
-
-# --------------------------------------------------------------------------------------------
-# Impact times
-# --------------------------------------------------------------------------------------------
-
-
 def physical_impact_times(problem: Any) -> tuple[float, float]:
     """Impact times the ball flight allows at all (Eq 1): after the impact phase and before the
     ball falls below ``lowest_impact_height`` (rising branch included)."""
-    from .. import ball as ballmod
 
     p = problem.parameters
     hi = ballmod.time_at_height(p["ball_position"], p["ball_velocity"], p["gravity"],
@@ -168,7 +55,6 @@ def check_impact_time(problem: Any, value: Any, name: str = "impact_time") -> fl
     ProblemError
         Naming ``name``, its value and the impact times the flight allows.
     """
-    from .. import ball as ballmod
 
     T = option_float(name, value, positive=True)
     plo, phi = physical_impact_times(problem)
@@ -226,7 +112,8 @@ def grid_horizons(problem: Any, dt: float, n_impact: int, lo: float, hi: float,
                   max_steps: int = MAX_HORIZON_STEPS) -> NDArray:
     """The grid horizons ``N`` (steps of ``dt``) with ``N dt`` in ``[lo, hi]``, at least one
     step longer than the impact phase (``n_impact`` steps): the one rule of the grid backends'
-    free searches (the compiled planner of :func:`ocbounce.riccati.compiled_planner` applies
+    free searches (the compiled planner of :func:`ocbounce.numerics.riccati.compiled_planner`
+    applies
     the same arithmetic).
 
     Raises

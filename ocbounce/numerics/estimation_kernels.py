@@ -1,6 +1,7 @@
 r"""The compiled closed loop of one cycle with the estimator (numba, cached on disk).
 
-One cycle of the plant of :mod:`ocbounce.estimation` run on sampled noise: the true plant with
+One cycle of the plant of :mod:`ocbounce.numerics.estimation` run on sampled noise: the true plant
+with
 control-multiplicative motor noise (and optional additive motor noise), delayed noisy
 observations (additive and state-dependent noise), the filter update with the gains ``K_t``
 and internal estimation noise, and the law ``u_t = -L_t \hat x_t``:
@@ -33,8 +34,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .errors import ProblemError
-from .sensing import AugmentedSystem
+from ocbounce.errors import ProblemError
+from ocbounce.statement.sensing import AugmentedSystem
 
 __all__ = ["CycleNoise", "cycle_noise", "closed_loop_cycle", "closed_loop_batch"]
 
@@ -220,7 +221,8 @@ def _k_one(rng: Any, As: Any, Bt: NDArray, Cs: NDArray, Ps: Any, has_proc: bool,
 
 
 # --------------------------------------------------------------------------------------------
-# The forward (filter) and backward (law) passes of ocbounce.estimation, in blocks of the joint
+# The forward (filter) and backward (law) passes of ocbounce.numerics.estimation, in blocks of the
+# joint
 # state w = [x_hat; e]: every product is n x n (the 2n x 2n block matrices are never formed)
 # --------------------------------------------------------------------------------------------
 
@@ -634,10 +636,10 @@ def closed_loop_cycle(sys: AugmentedSystem, L: NDArray, K: NDArray, x0: NDArray,
     Parameters
     ----------
     sys
-        The delay-augmented system (:func:`ocbounce.sensing.delay_augmented_system`).
+        The delay-augmented system (:func:`ocbounce.statement.sensing.delay_augmented_system`).
     L, K
         ``(N, m, n)`` law and ``(N, n, k)`` filter gains
-        (:class:`ocbounce.estimation.EstimationResult`).
+        (:class:`ocbounce.numerics.estimation.EstimationResult`).
     x0, xhat0
         True initial augmented state and its estimate (default ``x0``).
     pattern

@@ -14,9 +14,9 @@ module-level names it defines (all optional but ``build``):
 - ``HUMAN_DATA``: ``{condition: {measure: value}}``, the reference data (default: none);
 - ``PARAMETERS``: ``{name: object with .value and .unit}`` (a fit's start values and units);
 - ``FIDELITY_TARGETS``: ``{name: {"text": ..., "kind": ..., ...}}`` (the kinds:
-  :func:`ocbounce.reproduce.evaluate_targets`);
+  :func:`ocbounce.studies.reproduce.evaluate_targets`);
 - ``FIGURE_ANNOTATIONS``: ``{metric: [{"condition", "value", "marker", "label"}, ...]}`` or
-  ``{metric: note}`` (see :mod:`ocbounce.figures`);
+  ``{metric: note}`` (see :mod:`ocbounce.results.figures`);
 - ``QUALITATIVE_RESULTS``: results the text states in words or single numbers;
 - ``REFERENCE_COMPARISON``: ``[(measure, rel_diff_column or None), ...]``, the measures
   compared with the reference data;
@@ -34,15 +34,16 @@ from __future__ import annotations
 
 import difflib
 import importlib
+import importlib.util
 import math
 import pkgutil
 from collections.abc import Mapping, Sequence
 from types import ModuleType
 from typing import Any, Protocol, runtime_checkable
 
-from . import _validate as V
-from .errors import ProblemError
-from .problem import CycleProblem
+from ocbounce import _validate as V
+from ocbounce.errors import ProblemError
+from ocbounce.statement.problem import CycleProblem
 
 __all__ = ["Formulation", "ModuleFormulation", "register_formulation", "available_formulations",
            "get_formulation", "load_formulation", "trial_problem", "select_conditions",
@@ -64,7 +65,7 @@ class Formulation(Protocol):
     reference: Mapping[str, Mapping[str, float]] | None
     """Reference (human) data per condition, or ``None``."""
     fidelity_targets: Mapping[str, Mapping[str, Any]]
-    """Declarative fidelity targets (see :func:`ocbounce.reproduce.evaluate_targets`)."""
+    """Declarative fidelity targets (see :func:`ocbounce.studies.reproduce.evaluate_targets`)."""
     figure_annotations: Mapping[str, Sequence[Mapping[str, Any]]]
     """Reference points to draw on the figure of a metric."""
     qualitative_results: Mapping[str, Any]
@@ -195,11 +196,10 @@ def register_formulation(formulation: Formulation | ModuleType, name: str | None
 
 
 def _package_modules() -> list[str]:
-    try:
-        import formulations
-    except ImportError:  # pragma: no cover - the package ships with ocbounce
+    spec = importlib.util.find_spec("formulations")
+    if spec is None or not spec.submodule_search_locations:  # pragma: no cover - shipped
         return []
-    return sorted(m.name for m in pkgutil.iter_modules(formulations.__path__)
+    return sorted(m.name for m in pkgutil.iter_modules(spec.submodule_search_locations)
                   if not m.name.startswith("_"))
 
 
@@ -306,7 +306,7 @@ def ablation_target(problem: CycleProblem, impact_height: float
     """The open-loop ablation's constant desired impact state for an impact height ``b``:
     ``(b, r_dot)`` with ``r_dot`` the steady-state racket velocity of Eq 6 there; ``None``
     when ``b`` is not below the target apex (no steady state)."""
-    from .ball import desired_racket_velocity
+    from ocbounce.statement.ball import desired_racket_velocity
 
     p = problem.parameters
     b = float(impact_height)

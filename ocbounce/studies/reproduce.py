@@ -7,7 +7,7 @@ V/HE forced to zero), in parallel processes, and writes into a folder:
 ``summary.csv``
     One row per gravity: ``gravity`` and every registered metric (by default ``mean_he_mm,
     sd_he_mm, mean_period_ms, sd_period_ms, vhe_gain, vhe_gain_eq13, ac1, ra_cm, ap_pct``;
-    see :func:`ocbounce.metrics.register_metric`).
+    see :func:`ocbounce.results.metrics.register_metric`).
 ``comparison.csv``
     The model's measures beside the formulation's reference data (Table 3 for ronsse2010:
     human means and SDs) with the relative differences; the model's alone for a formulation
@@ -41,18 +41,18 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from . import progress as _progress
-from ._tables import markdown_table
-from .errors import ProblemError
-from .formulation import (
+from ocbounce import progress as _progress
+from ocbounce._tables import markdown_table
+from ocbounce.errors import ProblemError
+from ocbounce.outputs import OutputFolder, write_csv, write_text
+from ocbounce.results.metrics import metric_names, metric_units
+from ocbounce.statement.formulation import (
     Formulation,
     ablation_target,
     get_formulation,
     select_conditions,
     trial_problem,
 )
-from .metrics import metric_names, metric_units
-from .outputs import OutputFolder, write_csv, write_text
 
 __all__ = ["reproduce", "Reproduction", "run_condition", "summary_columns",
            "evaluate_targets", "SUMMARY_COLUMNS"]
@@ -79,7 +79,7 @@ def run_condition(formulation: str, gravity: float, impacts: int, seed_entropy: 
     runs on one thread meanwhile (the runs are the parallel units), so the numbers and the
     speed do not depend on the machine's BLAS settings.
     """
-    from .simulation import one_blas_thread
+    from ocbounce.simulation.driver import one_blas_thread
 
     with one_blas_thread():
         return _run_condition(formulation, gravity, impacts, seed_entropy, spawn_key,
@@ -91,9 +91,9 @@ def _run_condition(formulation: str, gravity: float, impacts: int, seed_entropy:
                    drop_first: int, feedback: str,
                    open_loop_target: tuple[float, float] | None,
                    n_bins: int) -> dict[str, Any]:
-    from . import metrics as M
-    from .backends.lqg import LQGController
-    from .simulation import simulate
+    from ocbounce.backends.lqg import LQGController
+    from ocbounce.results import metrics as M
+    from ocbounce.simulation.driver import simulate
 
     form = get_formulation(formulation)
     problem = trial_problem(form, dict(build_options, gravity=gravity))
@@ -156,7 +156,7 @@ class Reproduction:
 
 
 def _conditions(gravity: Any, conditions: Mapping[str, float]) -> list[tuple[str, float]]:
-    """:func:`ocbounce.formulation.select_conditions` (kept for its callers)."""
+    """:func:`ocbounce.statement.formulation.select_conditions` (kept for its callers)."""
     return select_conditions(conditions, gravity)
 
 
@@ -205,7 +205,7 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
         Replace a folder that holds another run's files, whole.
     formulation, **build_options
         The formulation (a name, e.g. ``"ronsse2010"``, or a
-        :class:`~ocbounce.formulation.Formulation`) and its ``build`` options (parameters,
+        :class:`~ocbounce.statement.formulation.Formulation`) and its ``build`` options (parameters,
         ambiguous readings). Its conditions, reference data, fidelity targets, figure
         annotations and report text come from it; without reference data the tables have no
         human columns and the targets that need them are skipped with a note.
@@ -214,7 +214,7 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
     conds = select_conditions(form, gravity)
     n_jobs = _n_jobs(n_jobs, 2 * len(conds) if ablation else len(conds))
     if figures:
-        from .figures import check_formats
+        from ocbounce.results.figures import check_formats
 
         figure_formats = check_formats(figure_formats)  # before hours of simulation
     outdir = Path(out)
@@ -238,7 +238,7 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
         rep.wall_time = wall
         rep.runs = runs + abl_runs
         if figures:
-            from . import figures as F
+            from ocbounce.results import figures as F
 
             rep.figures = [outdir / p.name for p in F.reproduction_figures(
                 conds, runs, form, stage.path, figure_formats, n_jobs=n_jobs)]
@@ -390,7 +390,7 @@ class _Workers:
 
 def pin_blas() -> None:
     """Worker initializer: BLAS and LAPACK on one thread for the worker's life (the runs are
-    the parallel units; see :func:`ocbounce.simulation.one_blas_thread`)."""
+    the parallel units; see :func:`ocbounce.simulation.driver.one_blas_thread`)."""
     global _BLAS_LIMIT
     from threadpoolctl import threadpool_limits
 

@@ -1,7 +1,8 @@
 r"""LQG with an optimal estimator: the control law and the filter computed jointly (Todorov 2005).
 
 The plant, the channel and the estimator (on the delay-augmented state of
-:func:`ocbounce.sensing.delay_augmented_system`) are those of Todorov's (2005) problem statement:
+:func:`ocbounce.statement.sensing.delay_augmented_system`) are those of Todorov's (2005) problem
+statement:
 his dynamics with control-dependent noise, his observation with state-dependent noise, his
 control law on the estimate and his quadratic cost (here with a cross weight and a terminal
 weight :math:`W_f`). The page ``docs/estimation.md`` writes each of his equations in this
@@ -52,7 +53,7 @@ closed loop is linear with multiplicative noise for fixed gains, so that
 * the **expected cost** of every iterate is exact: the mean and covariance of :math:`w` are
   propagated forward (the state-dependent noise from the second moments), and the cost is the
   sum of the expected stage costs (non-negative terms through a factor of each weight, as in
-  :func:`ocbounce.riccati.evaluate_policy`); Todorov's expected cost
+  :func:`ocbounce.numerics.riccati.evaluate_policy`); Todorov's expected cost
   :math:`\hat x_0^\top S^x_0 \hat x_0 + \mathrm{tr}((S^x_0 + S^e_0)\Sigma^e_0) + s_0` is
   its backward counterpart (``quadratic_form_cost`` here).
 
@@ -77,9 +78,9 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from .discretize import CycleGrid, augmented_initial_state, psd_factor
-from .errors import ProblemError, SolverFailed
-from .sensing import AugmentedSystem, ObservationModel, delay_augmented_system
+from ocbounce.errors import ProblemError, SolverFailed
+from ocbounce.numerics.discretize import CycleGrid, augmented_initial_state, psd_factor
+from ocbounce.statement.sensing import AugmentedSystem, ObservationModel, delay_augmented_system
 
 __all__ = [
     "PATTERNS",
@@ -225,7 +226,7 @@ def forward_pass(sys: AugmentedSystem, L: NDArray, X0: NDArray, pattern: Pattern
     estimate ``X0`` of the initial state (before any observation); ``data`` is
     ``_pass_data(sys)`` when the caller reuses it.
     """
-    from . import estimation_kernels as ek
+    from ocbounce.numerics import estimation_kernels as ek
 
     ek._kernels()
     n, N = sys.n, sys.N
@@ -281,7 +282,7 @@ def backward_pass(sys: AugmentedSystem, K: NDArray, pattern: Pattern = "current"
     EstimationBreakdown
         If the curvature of a step is not positive definite.
     """
-    from . import estimation_kernels as ek
+    from ocbounce.numerics import estimation_kernels as ek
 
     ek._kernels()
     n, m, N = sys.n, sys.m, sys.N
@@ -560,14 +561,15 @@ def scan_horizons(problem: Any, grid: CycleGrid, observation: ObservationModel,
 
 def fully_observed_lower_bounds(problem: Any, grid: CycleGrid, horizons: NDArray) -> NDArray:
     """A lower bound of the expected cost of every horizon with any sensory channel: the fully
-    observed optimum of the same grid (one Riccati sweep, :func:`ocbounce.riccati.horizon_costs`).
+    observed optimum of the same grid (one Riccati sweep,
+    :func:`ocbounce.numerics.riccati.horizon_costs`).
 
     Every law on estimates is a causal policy of the fully observed problem too (the
     observations, their noise and the internal noise only remove information or add
     randomness), so its exact expected cost is at least the fully observed optimum; where only
     the quadratic form was computed, the form minus its rounding bound is used.
     """
-    from .riccati import backward_sweep, horizon_costs
+    from ocbounce.numerics.riccati import backward_sweep, horizon_costs
 
     Ns = np.asarray(horizons, dtype=int)
     Wf = grid.model.terminal_total
@@ -676,8 +678,13 @@ class CycleEstimate:
 
 def _fully_observed_cycle(problem: Any, grid: CycleGrid, Ns: NDArray) -> CycleEstimate:
     """The ``lqg`` backend's grid scan and policy evaluation (refine off), by the same calls of
-    :mod:`ocbounce.riccati` in the same order, so the numbers are the same bits."""
-    from .riccati import backward_sweep, evaluate_policy, head_recursion, horizon_costs
+    :mod:`ocbounce.numerics.riccati` in the same order, so the numbers are the same bits."""
+    from ocbounce.numerics.riccati import (
+        backward_sweep,
+        evaluate_policy,
+        head_recursion,
+        horizon_costs,
+    )
 
     dt, n_imp = grid.dt, grid.n_impact
     Wf = grid.model.terminal_total
@@ -710,9 +717,10 @@ def solve_cycle(problem: Any, grid: CycleGrid, observation: ObservationModel | N
     Parameters
     ----------
     problem
-        The :class:`~ocbounce.problem.CycleProblem` (its admissible impact times and targets).
+        The :class:`~ocbounce.statement.problem.CycleProblem` (its admissible impact times and
+        targets).
     grid
-        Its :func:`~ocbounce.discretize.cycle_grid`.
+        Its :func:`~ocbounce.numerics.discretize.cycle_grid`.
     observation
         The sensory channel; ``None`` gives the ``lqg`` backend's grid solution (``refine``
         off) bit for bit.
@@ -729,7 +737,7 @@ def solve_cycle(problem: Any, grid: CycleGrid, observation: ObservationModel | N
         ``costs`` are NaN); ``"scan"``: solve every horizon (:func:`scan_horizons`).
     """
     if horizons is None:
-        from .backends.common import grid_horizons
+        from ocbounce.numerics.grid import grid_horizons
 
         lo, hi = problem.admissible_impact_times()
         Ns = grid_horizons(problem, grid.dt, grid.n_impact, lo, hi)
@@ -773,7 +781,8 @@ def expected_cost_terms(grid: CycleGrid, estimate: CycleEstimate) -> dict[str, f
     """
     if estimate.estimate is None or estimate.system is None:
         raise ProblemError("estimate", "channel off", "has no estimator moments",
-                           "use ocbounce.riccati.evaluate_policy for the fully observed law")
+                           "use ocbounce.numerics.riccati.evaluate_policy for the fully "
+                           "observed law")
     fw, sys = estimate.estimate.forward, estimate.system
     n, N, nz = sys.n, sys.N, sys.n_z
     steps = grid.steps(estimate.n_steps)

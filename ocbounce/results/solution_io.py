@@ -1,4 +1,4 @@
-"""Saving, loading, xarray conversion and plots of a :class:`~ocbounce.solution.CycleSolution`.
+"""Saving, loading, xarray conversion and plots of a :class:`~ocbounce.results.solution.CycleSolution`.
 
 A solution is saved as one ``.npz`` file: every array (trajectory, gains, the Q(T) landscape,
 collocation nodes, covariances — any NumPy array among the typed fields and ``extras``) under
@@ -19,10 +19,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .errors import OutputError, ProblemError
+from ocbounce.errors import OutputError, ProblemError
 
 if TYPE_CHECKING:  # pragma: no cover
-    from .solution import CycleSolution
+    from ocbounce.results.solution import CycleSolution
 
 __all__ = ["save_solution", "load_solution", "solution_to_xarray", "plot_solution",
            "FORMAT_VERSION"]
@@ -108,7 +108,7 @@ def save_solution(sol: CycleSolution, path: str | os.PathLike) -> Path:
         "tolerances": dataclasses.asdict(sol.residuals.tolerances)}
     payload = {f"a/{k}": v for k, v in arrays.items()}
     payload["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
-    from .outputs import atomic_path
+    from ocbounce.outputs import atomic_path
 
     try:
         with atomic_path(p) as tmp, open(tmp, "wb") as fh:
@@ -126,7 +126,7 @@ def load_solution(path: str | os.PathLike) -> CycleSolution:
     ProblemError
         If the file is not a saved solution (or of a newer format).
     """
-    from .solution import CheckTolerances, CycleSolution, SolutionCheck, Status
+    from ocbounce.results.solution import CheckTolerances, CycleSolution, SolutionCheck, Status
 
     p = Path(path)
     try:
@@ -168,7 +168,7 @@ def solution_to_xarray(sol: CycleSolution):
     ``step`` x ``gain_entry``; status, T*, the cost and its terms as attributes."""
     import xarray as xr
 
-    from .problem import STATE_NAMES
+    from ocbounce.statement.problem import STATE_NAMES
 
     t = np.asarray(sol.time, float)
     u = np.full(t.size, np.nan)
@@ -237,7 +237,7 @@ def plot_solution(sol: CycleSolution, path: str | os.PathLike | None = None):
                  f"T* = {sol.impact_time * 1e3:.1f} ms")
     fig.tight_layout()
     if path is not None:
-        from .outputs import write_figure
+        from ocbounce.outputs import write_figure
 
         write_figure(path, fig, dpi=150)
         plt.close(fig)

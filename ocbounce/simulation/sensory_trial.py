@@ -1,20 +1,24 @@
 r"""The simulated trial on estimates, compiled: both layers with a sensory channel, cycle after
 cycle.
 
-The loop of :func:`ocbounce.simulation._trial_loop` (the ``lqg`` controller's compiled trial)
-with the brain's estimator of :mod:`ocbounce.sensory_loop` in it: the discrete layer plans on
+The loop of :func:`ocbounce.simulation.driver._trial_loop` (the ``lqg`` controller's compiled trial)
+with the brain's estimator of :mod:`ocbounce.simulation.sensory_loop` in it: the discrete layer
+plans on
 the grid from the **estimate** :math:`\hat x` of the racket state (the compiled planner of
-:func:`ocbounce.riccati.compiled_planner`), the continuous layer applies the plan's gains to the
+:func:`ocbounce.numerics.riccati.compiled_planner`), the continuous layer applies the plan's gains
+to the
 estimate (certainty equivalence, Eq 11 on :math:`\hat x`), the true plant takes its noisy ZOH
 step (Eq 10), and at every sample (each step's end, and the impact instant) the delayed noisy
-observation updates the estimator (the cycle of :func:`ocbounce.sensory_loop.run_cycle`, the
+observation updates the estimator (the cycle of :func:`ocbounce.simulation.sensory_loop.run_cycle`,
+the
 same compiled code the Python loop calls); at a contact the partial step to the impact instant
 enters the estimator with the step's command (its matrix exponential in compiled code, no
-BLAS: :func:`ocbounce.sensory_loop.push_partial`) and the impact follows Eq 3 with the true
+BLAS: :func:`ocbounce.simulation.sensory_loop.push_partial`) and the impact follows Eq 3 with the
+true
 racket velocity. A racket push (``push_on``) steps the true racket's velocity at a set step of
 the cycle after an impact; the estimator learns of it through the observations only.
 
-The random draws are those of the Python loop (``ocbounce.simulation._run_python``), in the
+The random draws are those of the Python loop (``ocbounce.simulation.driver._run_python``), in the
 same order: the motor and target noise of each cycle from the trial's generator, the
 observation and internal estimation noise from the channel's own stream. The impact sample's
 observation is drawn at the start of the next call of the loop, after Python has applied an
@@ -33,13 +37,19 @@ from typing import Any
 import numpy as np
 from numba import njit
 
-from .riccati import compiled_planner
-from .sensory_loop import cycle_3_1, cycle_3_2, cycle_any, observe_update, push_partial
-from .simulation import record_impact, state_at
+from ocbounce.numerics.riccati import compiled_planner
+from ocbounce.simulation.driver import record_impact, state_at
+from ocbounce.simulation.sensory_loop import (
+    cycle_3_1,
+    cycle_3_2,
+    cycle_any,
+    observe_update,
+    push_partial,
+)
 
 _, _plan_on_grid, _descending_time = compiled_planner()
 
-# Return codes: those of ocbounce.simulation._trial_loop
+# Return codes: those of ocbounce.simulation.driver._trial_loop
 _DONE, _PLAN_FAILED, _SERIES_FULL, _TABLES_SHORT, _TOO_MANY_REPLANS, _BAD_CONTACT = range(6)
 
 
@@ -87,10 +97,12 @@ def _est_trial_loop(cycle, rng, obs_rng, est, chan, AB, BB, Mi, Mf, S_imp, S_fre
                     L_free, par, ipar, pert_on, pert_dv, push_on, push_dv, push_done, fs, ist,
                     rows, ser):  # pragma: no cover - compiled
     """The whole trial on estimates with the ``lqg`` controller, compiled (``cycle``: the
-    estimator's cycle for the channel's sizes, :func:`ocbounce.sensory_loop.cycle`).
+    estimator's cycle for the channel's sizes, :func:`ocbounce.simulation.sensory_loop.cycle`).
 
-    The arguments and the state are those of :func:`ocbounce.simulation._trial_loop`, with the
-    estimator's arrays ``est`` and the channel's ``chan`` (:mod:`ocbounce.sensory_loop`), the
+    The arguments and the state are those of :func:`ocbounce.simulation.driver._trial_loop`, with
+    the
+    estimator's arrays ``est`` and the channel's ``chan``
+    (:mod:`ocbounce.simulation.sensory_loop`), the
     observation noise's generator ``obs_rng``, ``ist[5] = 1`` while the sample of the trial's
     start or of the last impact is still to be observed, and the series' rows ``n_x + 3 ..``
     holding the estimate; the plant's steps are stacked, ``AB = [A_imp, A_free]``, ``BB =

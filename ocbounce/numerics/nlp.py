@@ -44,9 +44,9 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from .errors import ProblemError
-from .problem import Constraint, CycleProblem
-from .problem import statement_key as _problem_statement_key
+from ocbounce.errors import ProblemError
+from ocbounce.statement.problem import Constraint, CycleProblem
+from ocbounce.statement.problem import statement_key as _problem_statement_key
 
 __all__ = [
     "statement_key",
@@ -66,7 +66,7 @@ __all__ = [
 
 def statement_key(problem: CycleProblem) -> tuple:
     """The identity of the symbolic statement of ``problem``
-    (:func:`ocbounce.problem.statement_key`): equal keys mean the same NLP up to parameter
+    (:func:`ocbounce.statement.problem.statement_key`): equal keys mean the same NLP up to parameter
     values."""
     return _problem_statement_key(problem)
 

@@ -13,7 +13,7 @@ value), internal estimation noise :math:`\eta_t` on the estimate of the plant st
 sensory delay of :math:`d` grid steps. The first equation is Todorov's (2005) observation with
 additive and state-dependent noise, applied to the delayed state; the second is the
 correction of his estimator with internal noise (the whole estimator, and the variant that
-corrects the current state, are in :mod:`ocbounce.estimation`). His covariances are
+corrects the current state, are in :mod:`ocbounce.numerics.estimation`). His covariances are
 :math:`\Omega^\omega` (``ObservationModel.observation_cov``) and :math:`\Omega^\eta`
 (``ObservationModel.estimation_cov``); the delay is not part of his statement. The delay is
 implemented on the grid by augmenting the state with delayed copies of the plant state
@@ -25,7 +25,7 @@ so the filter estimates the delayed copies too and the control law acts on the e
 current state through them.
 
 Absent (``None``) the channel is off and the ``lqg`` solution is today's fully observed one,
-bit for bit (:func:`ocbounce.estimation.solve_horizon` hands it to the existing kernels).
+bit for bit (:func:`ocbounce.numerics.estimation.solve_horizon` hands it to the existing kernels).
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .errors import ProblemError
+from ocbounce.errors import ProblemError
 
 __all__ = [
     "APPARATUS_DELAY",

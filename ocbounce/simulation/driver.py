@@ -26,8 +26,9 @@ same loop in Python, with the same random draws in the same order.
 With a sensory channel (the statement's ``observation``, e.g. ``sensory_delay=...``,
 ``sensory_noise=...``) the trial runs on estimates: the discrete layer plans from the brain's
 estimate of the racket state and the plan's gains act on it (certainty equivalence), the
-estimator being the delay-compensated Kalman filter of :mod:`ocbounce.sensory_loop`; with the
-``lqg`` controller this loop is compiled too (:mod:`ocbounce.sensory_trial`).
+estimator being the delay-compensated Kalman filter of :mod:`ocbounce.simulation.sensory_loop`;
+with the
+``lqg`` controller this loop is compiled too (:mod:`ocbounce.simulation.sensory_trial`).
 
 A racket push (``racket_pushes``) adds a velocity step to the true racket at a set time
 into the cycle that follows an impact, in every loop.
@@ -49,22 +50,22 @@ import pandas as pd
 from numba import njit
 from numpy.typing import NDArray
 
-from . import ball as ballmod
-from .backends import get_backend
-from .backends.base import DEFAULT_BACKEND, Controller, NoiseHandling, Plan
-from .backends.lqg import LQGController
-from .discretize import PlantSteps, plant_steps
-from .errors import (
+from ocbounce.backends import get_backend
+from ocbounce.backends.base import DEFAULT_BACKEND, Controller, NoiseHandling, Plan
+from ocbounce.backends.lqg import LQGController
+from ocbounce.errors import (
     BackendNotFound,
     OcbounceError,
     ProblemError,
     SolverFailed,
     UnsupportedProblem,
 )
-from .formulation import trial_problem
-from .problem import CycleProblem
-from .progress import progress_bar, should_show
-from .riccati import compiled_planner
+from ocbounce.numerics.discretize import PlantSteps, plant_steps
+from ocbounce.numerics.riccati import compiled_planner
+from ocbounce.progress import progress_bar, should_show
+from ocbounce.statement import ball as ballmod
+from ocbounce.statement.formulation import trial_problem
+from ocbounce.statement.problem import CycleProblem
 
 # the lqg controller's compiled planner, called from the compiled trial loop
 _, _plan_on_grid, _descending_time = compiled_planner()
@@ -168,7 +169,8 @@ def state_at(M, x, w, s, out):  # pragma: no cover - compiled
 
     The first ``n_x`` entries of :math:`e^{Ms}[x; w; 1]` with the ``(n_x + 2)``-square
     generator ``M = [[A, B, a], [0, 0, 0]]`` of the phase (the exact ZOH state, as
-    :func:`ocbounce.discretize.zoh` gives it), by its Taylor series on the vector: ``s`` is split
+    :func:`ocbounce.numerics.discretize.zoh` gives it), by its Taylor series on the vector: ``s``
+    is split
     into ``m`` pieces with :math:`\\|M\\|_1 s/m \\le 1/2` and the series of each piece is summed
     until a term falls below 1e-20 of the sum (no BLAS, no matrix exponential).
     """
@@ -290,7 +292,8 @@ def _trial_loop(rng, Ai, Bi, Af, Bf, Mi, Mf, S_imp, S_free, L_imp, L_free, par, 
 
     The same steps, in the same order and with the same random draws, as the Python loop of
     :func:`simulate` (``_run_python``): plan on the grid (the compiled planner of
-    :func:`ocbounce.riccati.compiled_planner`), draw the noise of the cycle, run the plant until
+    :func:`ocbounce.numerics.riccati.compiled_planner`), draw the noise of the cycle, run the plant
+    until
     contact or the plan's end, apply the impact (Eq 3) or re-plan. It stops when ``ipar[5]``
     impacts are recorded, or returns early with a code when Python has to act (grow a buffer or
     the gain tables, or report a loss); the state in ``fs``/``ist`` is then that of a cycle's
@@ -627,8 +630,8 @@ class Trial:
         return len(self.impacts) / self.wall_time if self.wall_time > 0 else float("nan")
 
     def metrics(self, drop_first: int = 6) -> dict[str, float]:
-        """The paper's measures of this trial (see :func:`ocbounce.metrics.summarize`)."""
-        from .metrics import summarize
+        """The paper's measures of this trial (see :func:`ocbounce.results.metrics.summarize`)."""
+        from ocbounce.results.metrics import summarize
 
         return summarize(self, drop_first=drop_first)
 
@@ -644,14 +647,14 @@ class Trial:
         ``directory`` may also be an :class:`ocbounce.outputs.Stage` of a larger run.
         Parquet needs ``pyarrow`` (``pip install "ocbounce[parquet]"``).
         """
-        from .outputs import OutputFolder, Stage
+        from ocbounce.outputs import OutputFolder, Stage
 
         if table not in ("csv", "parquet"):
             raise ProblemError("table", table, "must be 'csv' or 'parquet'")
         needs = [_PARQUET_NEED] if table == "parquet" else []
         if isinstance(directory, Stage):
             if needs:
-                from .outputs import require_module
+                from ocbounce.outputs import require_module
 
                 require_module(*_PARQUET_NEED)
             self._write(directory.path, table)
@@ -664,7 +667,7 @@ class Trial:
         return folder.path
 
     def _write(self, d: Path, table: str) -> None:
-        from .outputs import atomic_path, write_csv, write_text
+        from ocbounce.outputs import atomic_path, write_csv, write_text
 
         if table == "parquet":
             with atomic_path(d / "impacts.parquet") as tmp:
@@ -695,7 +698,7 @@ class Trial:
             When a file is missing, changed since it was written, or the folder holds two
             impact tables and no manifest says which is this trial's.
         """
-        from .outputs import read_manifest, verify_manifest
+        from ocbounce.outputs import read_manifest, verify_manifest
 
         d = Path(directory)
         doc = read_manifest(d)
@@ -751,13 +754,13 @@ class Trial:
         return xr.Dataset(data, coords=coords, attrs=attrs)
 
     def plot(self, **kwargs: Any) -> Any:
-        """A matplotlib figure of the trial (see :func:`ocbounce.trial_plot.plot_trial`)."""
-        from .trial_plot import plot_trial
+        """A matplotlib figure of the trial (see :func:`ocbounce.results.trial_plot.plot_trial`)."""
+        from ocbounce.results.trial_plot import plot_trial
 
         return plot_trial(self, **kwargs)
 
     def __repr__(self) -> str:
-        from .trial_plot import trial_repr
+        from ocbounce.results.trial_plot import trial_repr
 
         return trial_repr(self)
 
@@ -933,7 +936,7 @@ def simulate(
                         ("controller_options", controller_options)):
         if value is not None and not isinstance(value, Mapping):
             raise ProblemError(name, value, "must be a mapping (or None)")
-    from .backends.base import Backend
+    from ocbounce.backends.base import Backend
 
     if not (isinstance(controller, (str, Backend))
             or (isinstance(controller, type) and issubclass(controller, Backend))):
@@ -1033,7 +1036,8 @@ def simulate(
 
 _ESTIMATED_LOOP: Literal["compiled", "python"] = "compiled"
 """The loop of a trial with a sensory channel and the ``lqg`` controller: the compiled
-:func:`ocbounce.sensory_trial._est_trial_loop`, or ``"python"`` (:func:`_run_python`, the loop
+:func:`ocbounce.simulation.sensory_trial._est_trial_loop`, or ``"python"`` (:func:`_run_python`,
+the loop
 of the other controllers; the tests compare the two)."""
 
 
@@ -1118,7 +1122,7 @@ def _perturbation_steps(perturbations: Mapping[Any, Any], impacts: int
 @dataclass(frozen=True)
 class _Plant:
     """The true plant on the control grid and its noise (Eqs 10, 12), from the dynamics alone
-    (:func:`ocbounce.discretize.plant_steps`): whatever the controller and its cost."""
+    (:func:`ocbounce.numerics.discretize.plant_steps`): whatever the controller and its cost."""
 
     Ai: NDArray  # (n_x, n_z) impact-phase ZOH step on [x, target, 1] (target columns unused)
     Bi: NDArray  # (n_x,)
@@ -1222,7 +1226,8 @@ def _run_compiled(ctrl: LQGController, plant: _Plant, problem: CycleProblem,
                   bar: Any, show: bool, pushes: _Pushes | None = None,
                   estimator: tuple[Any, np.random.Generator] | None = None) -> _Run:
     """The trial in the compiled loop (:func:`_trial_loop`, or with a sensory channel
-    :func:`ocbounce.sensory_trial._est_trial_loop`); Python acts only between calls: growing
+    :func:`ocbounce.simulation.sensory_trial._est_trial_loop`); Python acts only between calls:
+    growing
     the buffers and gain tables, the ``on_impact`` hook, the progress bar, losses."""
     pushes = _Pushes.none(opts.impacts) if pushes is None else pushes
     p = problem.parameters
@@ -1248,7 +1253,7 @@ def _run_compiled(ctrl: LQGController, plant: _Plant, problem: CycleProblem,
         def seen() -> NDArray:  # the state the discrete layer plans from
             return fs[4:].copy()
     else:
-        from .sensory_trial import est_trial_loop
+        from ocbounce.simulation.sensory_trial import est_trial_loop
 
         est_loop, obs_rng = estimator
         _est_trial_loop = est_trial_loop(est_loop.chan)
@@ -1335,7 +1340,7 @@ def _estimator(problem: CycleProblem, plant: _Plant, ctrl: Controller,
     """
     if problem.observation is None:
         return None
-    from .sensory_loop import sensory_loop
+    from ocbounce.simulation.sensory_loop import sensory_loop
 
     if not isinstance(ctrl, LQGController):  # the compiled planner's linear plans
         raise UnsupportedProblem(
@@ -1359,10 +1364,10 @@ def _run_python(ctrl: Controller, plant: _Plant, problem: CycleProblem,
     """The trial loop in Python, for any controller (e.g. the ``osqp`` MPC): the same steps as
     :func:`_trial_loop`, each cycle's racket run by :func:`_run_cycle` (linear plans) or
     :func:`_run_cycle_policy`; with a sensory channel (``estimator``), by
-    :func:`ocbounce.sensory_loop.run_cycle`: the plan's gains act on the estimate of the
+    :func:`ocbounce.simulation.sensory_loop.run_cycle`: the plan's gains act on the estimate of the
     racket state (certainty equivalence), and the discrete layer plans from the estimate."""
     if estimator is not None:
-        from . import sensory_loop as _sl
+        from ocbounce.simulation import sensory_loop as _sl
 
         loop, obs_rng = estimator
     pushes = _Pushes.none(opts.impacts) if pushes is None else pushes

@@ -19,10 +19,10 @@ from typing import TYPE_CHECKING, Any, ClassVar, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import NDArray
 
-from .problem import STATE_NAMES
+from ocbounce.statement.problem import STATE_NAMES
 
 if TYPE_CHECKING:  # pragma: no cover
-    from .problem import CycleProblem
+    from ocbounce.statement.problem import CycleProblem
 
 __all__ = ["Status", "CycleSolution", "SolutionCheck", "CheckTolerances", "Interpolant",
            "LinearInterpolant", "ZOHInterpolant", "CollocationInterpolant"]
@@ -194,7 +194,7 @@ class ZOHInterpolant:
     def __call__(self, sol: CycleSolution, t: NDArray) -> tuple[NDArray, NDArray]:
         from scipy.linalg import expm
 
-        from .discretize import one_blas_thread
+        from ocbounce.numerics.discretize import one_blas_thread
 
         time = np.asarray(sol.time, float)
         X = np.asarray(sol.states, float)
@@ -243,7 +243,7 @@ class ZOHInterpolant:
 class CollocationInterpolant:
     """A collocation solution: on each interval, the state is the Lagrange polynomial through
     its start and its collocation points, the input the polynomial through its values there
-    (:func:`ocbounce.nlp.sample_collocation`).
+    (:func:`ocbounce.numerics.nlp.sample_collocation`).
 
     Attributes
     ----------
@@ -261,7 +261,7 @@ class CollocationInterpolant:
     kind: ClassVar[str] = "lagrange"
 
     def __call__(self, sol: CycleSolution, t: NDArray) -> tuple[NDArray, NDArray]:
-        from .nlp import sample_collocation
+        from ocbounce.numerics.nlp import sample_collocation
 
         X, U = sample_collocation(self.tau, np.asarray(sol.time, float),
                                   np.asarray(sol.states, float), self.points, self.input_points,
@@ -269,7 +269,7 @@ class CollocationInterpolant:
         return X, np.atleast_2d(U)
 
     def inputs(self, sol: CycleSolution, t: NDArray) -> NDArray:
-        from .nlp import sample_collocation_inputs
+        from ocbounce.numerics.nlp import sample_collocation_inputs
 
         return np.atleast_2d(sample_collocation_inputs(self.tau, np.asarray(sol.time, float),
                                                        self.input_points, t))
@@ -436,7 +436,7 @@ class CycleSolution:
         tolerances
             Default: those the backend states for its solutions.
         """
-        from .verify import check_solution
+        from ocbounce.results.check import check_solution
 
         prob = problem if problem is not None else self.problem
         if prob is None:
@@ -506,8 +506,8 @@ class CycleSolution:
     def save(self, path: Any) -> Any:
         """Save to one ``.npz`` file (trajectory, landscape, gains, extras, residuals and
         metadata; not the problem statement). Returns the path. See
-        :mod:`ocbounce.solution_io`."""
-        from .solution_io import save_solution
+        :mod:`ocbounce.results.solution_io`."""
+        from ocbounce.results.solution_io import save_solution
 
         sol = self
         if self.interpolant is not None:  # carried through the file's generic arrays
@@ -519,7 +519,7 @@ class CycleSolution:
     def load(cls, path: Any) -> CycleSolution:
         """A solution saved by :meth:`save` (equal to it field by field, without the
         problem)."""
-        from .solution_io import load_solution
+        from ocbounce.results.solution_io import load_solution
 
         sol = load_solution(path)
         extras = dict(sol.extras)
@@ -532,21 +532,21 @@ class CycleSolution:
 
     def to_time_response(self) -> Any:
         """The trajectory as a ``control.TimeResponseData`` (python-control), with names and
-        units; see :func:`ocbounce.control_interop.to_time_response`."""
-        from .control_interop import to_time_response
+        units; see :func:`ocbounce.results.control_interop.to_time_response`."""
+        from ocbounce.results.control_interop import to_time_response
 
         return to_time_response(self)
 
     def to_xarray(self):
         """The trajectory, Q(T) landscape and gains as an :class:`xarray.Dataset` with units."""
-        from .solution_io import solution_to_xarray
+        from ocbounce.results.solution_io import solution_to_xarray
 
         return solution_to_xarray(self)
 
     def plot(self, path: Any = None):
         """r, r_dot, f, u over the cycle and the Q(T) landscape (units on every axis); returns
         the matplotlib figure, saved when ``path`` is given."""
-        from .solution_io import plot_solution
+        from ocbounce.results.solution_io import plot_solution
 
         return plot_solution(self, path)
 

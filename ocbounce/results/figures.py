@@ -2,7 +2,7 @@
 
 All functions write each figure in the formats asked for (PNG by default; SVG or PDF for a
 manuscript) and return the paths of the first format; they use matplotlib's Agg backend. What
-is drawn beside the model comes from the formulation (:class:`ocbounce.formulation.Formulation`):
+is drawn beside the model comes from the formulation (:class:`ocbounce.statement.formulation.Formulation`):
 its reference data per condition (``reference``) and its annotations per measure
 (``figure_annotations``: reference points ``{"condition", "value", "marker", "label"}`` or a
 note), drawn only for the conditions that were run.
@@ -40,7 +40,7 @@ FORMATS = ("png", "svg", "pdf", "eps")
 
 def check_formats(formats: Sequence[str]) -> tuple[str, ...]:
     """Validated figure formats (lower case, without dots)."""
-    from .errors import ProblemError
+    from ocbounce.errors import ProblemError
 
     out = tuple(str(f).lower().lstrip(".") for f in formats)
     bad = [f for f in out if f not in FORMATS]

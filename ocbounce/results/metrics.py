@@ -18,7 +18,7 @@ flight that follows it; the height error of cycle ``k`` is its apex minus the ta
 
 The summary measures of a trial are a registry (:func:`register_metric`): one function of
 :class:`TrialData` and one entry each, read by :func:`summarize`, the reproduction's
-``summary.csv``, sweeps, :func:`ocbounce.sweep.to_xarray` and the reports.
+``summary.csv``, sweeps, :func:`ocbounce.studies.sweep.to_xarray` and the reports.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ import numpy as np
 import pandas as pd
 from numpy.typing import ArrayLike, NDArray
 
-from .errors import ProblemError
+from ocbounce.errors import ProblemError
 
 __all__ = [
     "height_error",
@@ -224,7 +224,7 @@ def sd_profile(profiles: ArrayLike) -> NDArray:
 @dataclass
 class TrialData:
     """What a metric reads: a trial's impacts after the dropped ones, its series, its gravity
-    and parameters (a simulated :class:`~ocbounce.simulation.Trial` or a user's recording,
+    and parameters (a simulated :class:`~ocbounce.simulation.driver.Trial` or a user's recording,
     see :meth:`of`).
 
     Attributes
@@ -319,7 +319,7 @@ def register_metric(name: str, unit: str, description: str
     """Decorator: register ``function(data: TrialData) -> float`` as the metric ``name``.
 
     It then appears in :func:`summarize`, the reproduction's ``summary.csv``, a sweep's runs
-    and summary, and :func:`ocbounce.sweep.to_xarray` (with its unit). A name already taken
+    and summary, and :func:`ocbounce.studies.sweep.to_xarray` (with its unit). A name already taken
     is refused (:func:`unregister_metric` first).
     """
     if not (isinstance(name, str) and name.isidentifier()):
@@ -390,7 +390,7 @@ def _vhe(d: TrialData) -> float:
 
 @register_metric("vhe_gain_eq13", "1/s", "V/HE of the optimal deterministic controller (Eq 13)")
 def _vhe_eq13(d: TrialData) -> float:
-    from .ball import vhe_gain_optimal
+    from ocbounce.statement.ball import vhe_gain_optimal
 
     # Eq 13 needs the mean impact below the target apex (a degenerate trial may not be)
     drop = d.parameters["target_apex"] - d.mean_impact_height
@@ -423,7 +423,7 @@ def _ap(d: TrialData) -> float:
 
 
 def summarize(trial: Any, drop_first: int = 6) -> dict[str, float]:
-    """The registered measures of a simulated :class:`~ocbounce.simulation.Trial`.
+    """The registered measures of a simulated :class:`~ocbounce.simulation.driver.Trial`.
 
     The first ``drop_first`` impacts are discarded (the paper drops 6 of 846). Returns
     ``n_impacts``, every registered metric (by default the columns of ``summary.csv``:

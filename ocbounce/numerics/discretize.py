@@ -28,8 +28,8 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from .errors import ProblemError, UnsupportedProblem
-from .problem import CycleProblem, statement_key
+from ocbounce.errors import ProblemError, UnsupportedProblem
+from ocbounce.statement.problem import CycleProblem, statement_key
 
 __all__ = [
     "AUGMENTED_STATE_NAMES",

@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from .discretize import CycleGrid
-from .problem import CycleProblem
+from ocbounce.numerics.discretize import CycleGrid
+from ocbounce.statement.problem import CycleProblem
 
 __all__ = ["psd_factor", "cvxpy_cycle_qp"]
 

@@ -69,11 +69,10 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from . import progress as _progress
-from .errors import OutputError, ProblemError
-from .formulation import get_formulation, trial_problem
-from .metrics import metric_names, registered_metrics
-from .outputs import (
+from ocbounce import progress as _progress
+from ocbounce._version import __version__
+from ocbounce.errors import OutputError, ProblemError
+from ocbounce.outputs import (
     MANIFEST,
     OutputWarning,
     append_line,
@@ -85,6 +84,8 @@ from .outputs import (
     write_manifest,
     write_text,
 )
+from ocbounce.results.metrics import metric_names, registered_metrics
+from ocbounce.statement.formulation import get_formulation, trial_problem
 
 __all__ = ["SweepSpec", "load_spec", "check_spec", "runs_of", "sweep", "read_runs",
            "to_xarray", "fit_noise", "FitResult", "RETRIED"]
@@ -92,7 +93,7 @@ __all__ = ["SweepSpec", "load_spec", "check_spec", "runs_of", "sweep", "read_run
 
 
 def __getattr__(name: str) -> Any:
-    # METRICS: the registered metrics now (ocbounce.metrics.metric_names), the columns of a
+    # METRICS: the registered metrics now (ocbounce.results.metrics.metric_names), the columns of a
     # sweep's measures
     if name == "METRICS":
         return metric_names()
@@ -298,14 +299,12 @@ def _key(obj: Any) -> str:
 
 def _record(spec: SweepSpec) -> dict[str, Any]:
     """What determines every result of a sweep: the spec and the model's version."""
-    from . import __version__
 
     return {"spec": canonical(asdict(spec)), "ocbounce": __version__}
 
 
 def _run_id(spec: SweepSpec, params: Mapping[str, float], gravity: float, replicate: int,
             spawn_key: Sequence[int]) -> str:
-    from . import __version__
 
     return _key({"formulation": spec.formulation, "impacts": spec.impacts,
                  "drop_first": spec.drop_first, "seed": spec.seed,
@@ -419,7 +418,7 @@ def _row(run: Mapping[str, Any], status: str, message: str, wall_time: float,
 
 def _execute(spec_data: Mapping[str, Any], run: Mapping[str, Any]) -> dict[str, Any]:
     """One run (in a worker): simulate and reduce to the paper's measures."""
-    from .reproduce import run_condition
+    from ocbounce.studies.reproduce import run_condition
 
     t0 = _time.perf_counter()
     opts = {**dict(spec_data["build_options"]), **dict(run["params"])}
@@ -938,7 +937,7 @@ def discrepancy(values: Mapping[str, float], gravities: Sequence[str], human: Ma
                 impacts: int, seed: int, build_options: Mapping[str, Any],
                 formulation: str = "ronsse2010", drop_first: int = 6) -> float:
     """``D(theta)`` of the module docstring for one seed (common random numbers)."""
-    from .reproduce import run_condition
+    from ocbounce.studies.reproduce import run_condition
 
     D = 0.0
     root = np.random.SeedSequence(seed)
@@ -961,7 +960,7 @@ def fit_noise(parameters: Sequence[str] = ("n_vel",), *,
         n_jobs: int | None = None, xatol: float = 0.02, maxiter: int = 60,
         formulation: str = "ronsse2010", progress: bool | None = None) -> FitResult:
     """Fit noise parameters to the reference SDs of HE and T (Table 3 for ronsse2010), per
-    seed. To fit a user's own recordings, see :func:`ocbounce.fitting.fit_data`.
+    seed. To fit a user's own recordings, see :func:`ocbounce.studies.fitting.fit_data`.
 
     Parameters
     ----------
@@ -1002,7 +1001,7 @@ def fit_noise(parameters: Sequence[str] = ("n_vel",), *,
     if not human:
         raise ProblemError("human", None, f"is needed: {form.name} has no reference data",
                            "pass human={condition: {gravity, sd_he_mm, sd_period_ms}}, or "
-                           "fit recordings with ocbounce.fitting.fit_data")
+                           "fit recordings with ocbounce.studies.fitting.fit_data")
     gravities = tuple(human) if gravities is None else tuple(gravities)
     missing = [g for g in gravities if g not in human]
     if missing:

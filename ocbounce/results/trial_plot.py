@@ -1,4 +1,4 @@
-"""A figure and a short summary of one simulated trial (:class:`ocbounce.simulation.Trial`).
+"""A figure and a short summary of one simulated trial (:class:`ocbounce.simulation.driver.Trial`).
 
 :func:`plot_trial` draws the racket and ball heights with every impact, the racket velocity
 against the velocity each plan aimed at (Eq 6), and the height error HE of each impact
@@ -14,12 +14,12 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .errors import ProblemError
+from ocbounce.errors import ProblemError
 
 if TYPE_CHECKING:  # pragma: no cover
     from matplotlib.figure import Figure
 
-    from .simulation import Trial
+    from ocbounce.simulation.driver import Trial
 
 __all__ = ["plot_trial", "trial_repr"]
 
@@ -149,7 +149,7 @@ def plot_trial(trial: Trial, *, time_range: Sequence[float] | None = None,
     fig.suptitle(f"simulated trial: g = {g:g} m/s^2, {len(imp)} impacts, seed {trial.seed}, "
                  f"{trial.status}")
     if path is not None:
-        from .outputs import atomic_path
+        from ocbounce.outputs import atomic_path
 
         target = Path(path)
         with atomic_path(target) as tmp:
@@ -185,7 +185,7 @@ def trial_repr(trial: Trial) -> str:
             f"feedback={opts.get('feedback', '?')}")
     drop = 6
     if n > drop + 2 and "height_error" in imp and "time" in imp:
-        from .metrics import periods
+        from ocbounce.results.metrics import periods
 
         he = np.asarray(imp["height_error"], dtype=float)[drop:]
         period = periods(np.asarray(imp["time"], dtype=float)[drop:])

@@ -30,9 +30,9 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from . import _validate as V
-from . import ball as ballmod
-from .errors import ProblemError
+from ocbounce import _validate as V
+from ocbounce.errors import ProblemError
+from ocbounce.statement import ball as ballmod
 
 __all__ = [
     "STATE_NAMES",
@@ -777,7 +777,7 @@ class CycleProblem:
         For each target entry, the parameter holding the internal noise of Eq 12 on it
         (default ``r_des -> n_pos``, ``r_dot_des -> n_vel``); entries not named are noiseless.
     observation
-        An optional sensory channel (:class:`~ocbounce.sensing.ObservationModel`: which
+        An optional sensory channel (:class:`~ocbounce.statement.sensing.ObservationModel`: which
         states are observed, observation and estimation noise, a sensory delay); ``None``
         (default): the state is observed exactly and at once, as in the paper. Backends
         declaring the ``observation`` capability solve it with an optimal estimator (Todorov
@@ -858,11 +858,11 @@ class CycleProblem:
     def _validate_fields(self) -> None:
         """Types of the fields (the values are checked by :meth:`_validate_values`)."""
         if self.observation is not None:
-            from .sensing import ObservationModel
+            from ocbounce.statement.sensing import ObservationModel
 
             if not isinstance(self.observation, ObservationModel):
                 raise ProblemError("observation", self.observation,
-                                   "must be an ocbounce.sensing.ObservationModel or None")
+                                   "must be an ocbounce.statement.sensing.ObservationModel or None")
             if self.observation.n_plant != self.symbols.n_x:
                 raise ProblemError("observation.H", self.observation.H.shape,
                                    f"must have one column per plant state ({self.symbols.n_x}: "
@@ -1219,18 +1219,10 @@ class CycleProblem:
             raise ProblemError("constraint", constraint, "must be a Constraint")
         return self.replace(constraints=(*self.constraints, constraint))
 
-    def as_statespace(self, phase: Literal["impact", "free"] = "free",
-                      dt: float | None = None) -> Any:
-        """The plant of one phase as a ``control.StateSpace`` (python-control): continuous,
-        or zero-order-hold discretized at ``dt`` (the grid backends' matrices); see
-        :func:`ocbounce.control_interop.as_statespace`."""
-        from .control_interop import as_statespace
-
-        return as_statespace(self, phase, dt)
-
     def with_observation(self, observation: Any) -> CycleProblem:
         """A copy with the sensory channel ``observation`` (an
-        :class:`~ocbounce.sensing.ObservationModel`, or ``None``: fully observed, the paper)."""
+        :class:`~ocbounce.statement.sensing.ObservationModel`, or ``None``: fully observed, the
+        paper)."""
         return self.replace(observation=observation)
 
     def with_impact_time_bounds(self, lower: float, upper: float) -> CycleProblem:

@@ -10,7 +10,7 @@ The racket plant of Eqs 8-9 in one phase is linear and time-invariant,
 
 (``gamma`` multiplied by ``impact_damping_factor`` in the impact phase), derived here from the
 symbolic statement exactly as the grid backends derive it
-(:func:`ocbounce.discretize.linear_quadratic`), so a custom plant is converted too. Every
+(:func:`ocbounce.numerics.discretize.linear_quadratic`), so a custom plant is converted too. Every
 dimension comes from the statement's matrices.
 
 Units: ``r`` in m, ``r_dot`` in m/s, ``f`` and ``u`` in N, time in s.
@@ -24,8 +24,8 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from .errors import ProblemError, UnsupportedProblem
-from .problem import STATE_NAMES, CycleProblem
+from ocbounce.errors import ProblemError, UnsupportedProblem
+from ocbounce.statement.problem import STATE_NAMES, CycleProblem
 
 __all__ = ["as_statespace", "to_time_response", "stage_weights", "STATE_UNITS", "INPUT_UNIT"]
 
@@ -48,7 +48,7 @@ def _names(n_x: int, problem: Any = None) -> tuple[str, ...]:
 
 def _plant(problem: CycleProblem, phase: str) -> tuple[NDArray, NDArray]:
     """The continuous ``(A, B)`` of the physical state in ``phase`` (no affine part)."""
-    from .discretize import linear_quadratic
+    from ocbounce.numerics.discretize import linear_quadratic
 
     if not isinstance(problem, CycleProblem):
         raise ProblemError("problem", problem, "must be a CycleProblem")
@@ -78,7 +78,7 @@ def as_statespace(problem: CycleProblem, phase: Literal["free", "impact"] = "fre
         ``impact_damping_factor``).
     dt
         None: the continuous-time system. A grid step (s): its zero-order-hold discretization,
-        the matrices :func:`ocbounce.discretize.zoh` gives the grid backends
+        the matrices :func:`ocbounce.numerics.discretize.zoh` gives the grid backends
         (``expm`` of the augmented matrix), with ``sys.dt == dt``.
 
     Returns
@@ -96,8 +96,8 @@ def as_statespace(problem: CycleProblem, phase: Literal["free", "impact"] = "fre
     """
     import control
 
-    from .backends.common import option_float
-    from .discretize import zoh
+    from ocbounce._validate import option_float
+    from ocbounce.numerics.discretize import zoh
 
     A, B = _plant(problem, phase)
     n_x, n_u = B.shape
@@ -129,7 +129,7 @@ def stage_weights(problem: CycleProblem, dt: float, phase: Literal["free", "impa
     (Q, R, N)
         ``(n_x, n_x)``, ``(n_u, n_u)`` and ``(n_x, n_u)``.
     """
-    from .discretize import cycle_grid
+    from ocbounce.numerics.discretize import cycle_grid
 
     if not isinstance(phase, str) or phase not in _PHASES:
         raise ProblemError("phase", phase, "must be 'free' or 'impact'")
@@ -147,7 +147,7 @@ def to_time_response(solution: Any) -> Any:
     Parameters
     ----------
     solution
-        A successful :class:`~ocbounce.solution.CycleSolution`.
+        A successful :class:`~ocbounce.results.solution.CycleSolution`.
 
     Returns
     -------
@@ -166,7 +166,7 @@ def to_time_response(solution: Any) -> Any:
     """
     import control
 
-    from .solution import CycleSolution
+    from ocbounce.results.solution import CycleSolution
 
     if not isinstance(solution, CycleSolution):
         raise ProblemError("solution", type(solution).__name__, "must be a CycleSolution")

@@ -58,9 +58,9 @@ import numpy as np
 import pandas as pd
 from numpy.typing import NDArray
 
-from . import progress as _progress
-from .errors import ProblemError
-from .formulation import Formulation, get_formulation, trial_problem
+from ocbounce import progress as _progress
+from ocbounce.errors import ProblemError
+from ocbounce.statement.formulation import Formulation, get_formulation, trial_problem
 
 __all__ = ["MEASURES", "Cycles", "read_impacts", "cycles_of", "fit_data", "DataFit",
            "FITTABLE_ALIASES"]
@@ -284,7 +284,7 @@ class _Model:
 def _simulate(model: _Model, log_theta: NDArray, stream: int) -> NDArray:
     """The measures (conditions x measures) at ``exp(log_theta)``, seeds of stream ``stream``
     (the same stream: common random numbers); NaN for a run that did not complete."""
-    from .simulation import one_blas_thread, simulate
+    from ocbounce.simulation.driver import one_blas_thread, simulate
 
     values = dict(zip(model.parameters, np.exp(log_theta).tolist(), strict=True))
     out = np.full((len(model.gravities), len(model.measures)), np.nan)
@@ -323,7 +323,7 @@ class _Pool:
 
         self.pool = None
         if n_jobs > 1 and sys.platform.startswith("linux") and not mp.current_process().daemon:
-            from .reproduce import pin_blas
+            from ocbounce.studies.reproduce import pin_blas
 
             self.pool = mp.get_context("fork").Pool(n_jobs, initializer=pin_blas)
 
@@ -468,7 +468,7 @@ def fit_data(data: pd.DataFrame | str | Path | Mapping[str, tuple[float, Cycles]
         "c")`` (``c`` = ``signal_noise``) or cost weights (``w_energy``,
         ``w_rest_coefficient``, ...).
     formulation
-        The model (a name or a :class:`~ocbounce.formulation.Formulation`).
+        The model (a name or a :class:`~ocbounce.statement.formulation.Formulation`).
     columns, gravity
         Column mapping and the recording's gravity (:func:`read_impacts`).
     measures

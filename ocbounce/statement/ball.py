@@ -19,8 +19,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from . import _validate as V
-from .errors import ProblemError
+from ocbounce import _validate as V
+from ocbounce.errors import ProblemError
 
 __all__ = [
     "flight",

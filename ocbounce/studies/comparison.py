@@ -68,12 +68,12 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from ._tables import markdown_table
-from .backends import get_backend, registered_backends
-from .backends.base import Backend, Capabilities, make_options
-from .errors import OcbounceError, ProblemError
-from .problem import STATE_NAMES, CycleProblem
-from .solution import CycleSolution
+from ocbounce._tables import markdown_table
+from ocbounce.backends import get_backend, registered_backends
+from ocbounce.backends.base import Backend, Capabilities, make_options
+from ocbounce.errors import OcbounceError, ProblemError
+from ocbounce.results.solution import CycleSolution
+from ocbounce.statement.problem import STATE_NAMES, CycleProblem
 
 NDArray = np.ndarray
 
@@ -315,7 +315,7 @@ GRID_COLLOCATION_INPUTS = 5e-2
 def _capabilities_of(s: CycleSolution) -> Capabilities:
     """The declared capabilities of the registered backend that produced ``s`` (the
     defaults, which claim nothing, for an unregistered one)."""
-    from .backends.base import _REGISTRY
+    from ocbounce.backends.base import _REGISTRY
 
     cls = _REGISTRY.get(s.backend)
     return cls.capabilities if cls is not None else Capabilities()
@@ -937,7 +937,7 @@ def write_report(comp: Comparison, out: Any, stem: str = "report", *,
     list of Path
         The four files, at their final place.
     """
-    from .outputs import OutputFolder, Stage, atomic_path, write_text
+    from ocbounce.outputs import OutputFolder, Stage, atomic_path, write_text
 
     if not isinstance(out, Stage):
         spec = {"problem": comp.problem.name, "backends": [*comp.solutions, *comp.refusals],

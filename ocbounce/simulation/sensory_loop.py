@@ -1,15 +1,15 @@
 r"""The brain's estimator in the simulated trial: a delay-compensated Kalman filter, compiled.
 
-The plant runs on the control grid as in :mod:`ocbounce.simulation` (ZOH steps of the impact
+The plant runs on the control grid as in :mod:`ocbounce.simulation.driver` (ZOH steps of the impact
 phase, then of the free phase, and at each impact a partial step to the contact instant). The
 controller knows the step matrices and its own commands ``u`` and receives, at every sample
 ``t`` (the step starts, and the impact instant), the delayed observation of the sensory
-channel (:class:`ocbounce.sensing.ObservationModel`)
+channel (:class:`ocbounce.statement.sensing.ObservationModel`)
 
 .. math::
     y_t = H x_{t-d} + \omega_t + \textstyle\sum_j s_j (H x_{t-d})_j\,\epsilon^j_t,
 
-``d`` the delay in samples (:func:`ocbounce.sensing.delay_steps`). It keeps
+``d`` the delay in samples (:func:`ocbounce.statement.sensing.delay_steps`). It keeps
 
 * a Kalman filter of the **delayed** state, :math:`m_t = E[x_{t-d} \mid y_0..y_t]` with
   covariance :math:`P_t`: the update with :math:`y_t` (gain
@@ -26,10 +26,11 @@ channel (:class:`ocbounce.sensing.ObservationModel`)
   :math:`\hat x_{t+1} = A_t \hat x_t + B_t u_t + a_t` after the step and
   :math:`\hat x_t \leftarrow \hat x_t + \Phi(K\nu_t + \eta_t)` after the update, which is
   :math:`\Phi m_t + \dots` again (the same conditional mean as a Kalman filter on the
-  delay-augmented state of :func:`ocbounce.sensing.delay_augmented_system`, whose first block
+  delay-augmented state of :func:`ocbounce.statement.sensing.delay_augmented_system`, whose first
+  block
   it is; ``tests/test_sensory_loop.py`` compares them step by step);
 * the **internal estimation noise** :math:`\eta_t \sim N(0, \Omega^\eta)` on the estimate
-  of the current state after each update, as :mod:`ocbounce.estimation` states it (Todorov
+  of the current state after each update, as :mod:`ocbounce.numerics.estimation` states it (Todorov
   2005: on the estimate of :math:`x_t` only): :math:`\hat x_t \leftarrow \hat x_t +
   \eta_t`. Without delay that is :math:`m \leftarrow m + \eta_t`, :math:`P \leftarrow P +
   \Omega^\eta`. With a delay, :math:`\eta_t` is also added to the affine term of the
@@ -42,7 +43,8 @@ Before the first sample the plant is taken at rest at its initial state (the aug
 system's default history): the window starts with ``d`` identity steps.
 
 The control is certainty-equivalent: :math:`u_t = -L_t [\hat x_t;\ \text{target};\ 1]` with
-the gains of the fully observed law (Eqs 10-11). ``ocbounce.estimation`` computes the optimal
+the gains of the fully observed law (Eqs 10-11). ``ocbounce.numerics.estimation`` computes the
+optimal
 law for the estimator instead; ``benchmarks/bench_sensory_loop.py`` prints the expected cost
 of both.
 
@@ -59,9 +61,9 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from .errors import ProblemError
-from .sensing import ObservationModel, delay_steps
-from .simulation import locate_contact
+from ocbounce.errors import ProblemError
+from ocbounce.simulation.driver import locate_contact
+from ocbounce.statement.sensing import ObservationModel, delay_steps
 
 __all__ = ["SensoryLoop", "sensory_loop", "run_cycle", "cycle", "observe_update", "push_step",
            "push_partial", "current_error_cov"]
@@ -692,7 +694,7 @@ def push_step(est, chan, A, c, gv, free, x_now):  # pragma: no cover - compiled
 
 def run_cycle(rng, est, chan, Ai, Bi, Af, Bf, n_imp, gains, target, eta, eps, sqrt_kappa, x0,
               ip, iv, b0, v0, g, dt, out_x, out_xh, out_u, kp=-1, dvp=0.0):
-    """One planned cycle on the estimates: :func:`ocbounce.simulation._run_cycle` with
+    """One planned cycle on the estimates: :func:`ocbounce.simulation.driver._run_cycle` with
     ``u = -L [x_hat; target + eta; 1]`` (certainty equivalence) and the estimator updated at
     every sample (the estimator must hold the update of the cycle's first sample); ``dvp`` is
     added to the true racket velocity at the start of step ``kp`` (a push).
@@ -759,7 +761,7 @@ def _matmul_scale(X, Y, a):  # pragma: no cover - compiled
 def push_partial(est, chan, M, s, u, sqrt_kappa, x_now):  # pragma: no cover - compiled
     """The partial step of ``s`` seconds to the contact instant with the held command ``u``:
     ``exp(M s)`` of the phase's generator ``M = [[A, B, a], 0]`` (``(n + 2)`` square, as
-    :func:`ocbounce.simulation.state_at` uses it) gives ``A(s)``, ``B(s)``, ``a(s)``."""
+    :func:`ocbounce.simulation.driver.state_at` uses it) gives ``A(s)``, ``B(s)``, ``a(s)``."""
     n = est[0].shape[0]
     E = _expm(M, s)
     A = np.ascontiguousarray(E[:n, :n])

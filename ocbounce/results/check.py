@@ -18,10 +18,10 @@ numpy, to the last bit): for each phase and substep count ``m`` one CasADi funct
 interval's start state, its ``2m + 1`` stage inputs, the substep length and the parameters
 writes out the ``m`` substeps in the plant's own operations, in the order of the formula
 (:func:`_substeps_function`); it is mapped over all the phase's intervals and called once
-through its buffer (:class:`ocbounce.nlp.BufferedCall`). The inputs are sampled once per
+through its buffer (:class:`ocbounce.numerics.nlp.BufferedCall`). The inputs are sampled once per
 stage time, a doubled substep count reusing the coarser one's. The functions are cached by
 the identity of the statement's symbols and plant (so a copy made by
-:meth:`~ocbounce.problem.CycleProblem.with_parameters` shares them, its own parameters passed
+:meth:`~ocbounce.statement.problem.CycleProblem.with_parameters` shares them, its own parameters passed
 at each call) and, once mapped, by the number of intervals; an entry keeps those objects alive,
 so that their ids stay unique while it lives.
 """
@@ -38,11 +38,11 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from .nlp import BufferedCall
+from ocbounce.numerics.nlp import BufferedCall
 
 if TYPE_CHECKING:  # pragma: no cover
-    from .problem import Constraint, CycleProblem
-    from .solution import CheckTolerances, CycleSolution, SolutionCheck
+    from ocbounce.statement.problem import Constraint, CycleProblem
+    from ocbounce.results.solution import CheckTolerances, CycleSolution, SolutionCheck
 
 __all__ = ["check_solution", "dynamics_residual", "constraint_violations"]
 
@@ -267,8 +267,8 @@ def constraint_violations(problem: CycleProblem, sol: CycleSolution) -> dict[str
 
 def check_solution(problem: CycleProblem, sol: CycleSolution,
                    tol: CheckTolerances) -> SolutionCheck:
-    """The :class:`~ocbounce.solution.SolutionCheck` of ``sol`` against ``tol``."""
-    from .solution import SolutionCheck
+    """The :class:`~ocbounce.results.solution.SolutionCheck` of ``sol`` against ``tol``."""
+    from ocbounce.results.solution import SolutionCheck
 
     T = float(sol.impact_time)
     if not (np.isfinite(T) and np.asarray(sol.time).size > 1
