@@ -32,7 +32,8 @@ if TYPE_CHECKING:  # pragma: no cover
     )
     from ocbounce.results.control_interop import as_statespace
     from ocbounce.results.solution import CycleSolution, Status
-    from ocbounce.simulation.driver import Trial, simulate
+    from ocbounce.results.trial import Trial
+    from ocbounce.simulation.driver import simulate
     from ocbounce.statement import ball
     from ocbounce.statement.problem import Constraint, CostTerm, CycleProblem, NoiseReadings
     from ocbounce.studies.comparison import compare
@@ -56,7 +57,7 @@ _LAZY: dict[str, tuple[str, str | None]] = {
     "solve": ("ocbounce.backends", "solve"),
     "simulate": ("ocbounce.simulation.driver", "simulate"),
     "compare": ("ocbounce.studies.comparison", "compare"),
-    "Trial": ("ocbounce.simulation.driver", "Trial"),
+    "Trial": ("ocbounce.results.trial", "Trial"),
     "as_statespace": ("ocbounce.results.control_interop", "as_statespace"),
 }
 

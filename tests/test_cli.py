@@ -135,7 +135,7 @@ def test_an_output_error_exits_output(tmp_path, monkeypatch):
     def refuse(self, *args, **kwargs):
         raise OutputError(f"{tmp_path} holds another run's files; use --overwrite")
 
-    monkeypatch.setattr(ocbounce.simulation.driver.Trial, "save", refuse)
+    monkeypatch.setattr(ocbounce.results.trial.Trial, "save", refuse)
     res = CliRunner().invoke(main, ["simulate", "-n", "3", "--out", str(tmp_path)])
     assert res.exit_code == ExitCode.OUTPUT
     assert res.output.strip().splitlines()[-1].startswith("Error: ")

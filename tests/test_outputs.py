@@ -12,7 +12,8 @@ from click.testing import CliRunner
 from ocbounce import outputs as O
 from ocbounce.cli import main
 from ocbounce.errors import OutputError, ProblemError
-from ocbounce.simulation.driver import Trial, simulate
+from ocbounce.results.trial import Trial
+from ocbounce.simulation.driver import simulate
 
 
 def _snapshot(folder):

@@ -12,8 +12,9 @@ import pytest
 import ocbounce
 from formulations import ronsse2010 as R
 from ocbounce.backends.lqg import MAX_HORIZON_STEPS, LQGController
+from ocbounce.results.trial import Trial
 from ocbounce.simulation import driver as S
-from ocbounce.simulation.driver import Trial, simulate
+from ocbounce.simulation.driver import simulate
 from ocbounce.statement import ball
 
 DATA = Path(__file__).parent / "data"

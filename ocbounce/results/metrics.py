@@ -224,7 +224,7 @@ def sd_profile(profiles: ArrayLike) -> NDArray:
 @dataclass
 class TrialData:
     """What a metric reads: a trial's impacts after the dropped ones, its series, its gravity
-    and parameters (a simulated :class:`~ocbounce.simulation.driver.Trial` or a user's recording,
+    and parameters (a simulated :class:`~ocbounce.results.trial.Trial` or a user's recording,
     see :meth:`of`).
 
     Attributes
@@ -423,7 +423,7 @@ def _ap(d: TrialData) -> float:
 
 
 def summarize(trial: Any, drop_first: int = 6) -> dict[str, float]:
-    """The registered measures of a simulated :class:`~ocbounce.simulation.driver.Trial`.
+    """The registered measures of a simulated :class:`~ocbounce.results.trial.Trial`.
 
     The first ``drop_first`` impacts are discarded (the paper drops 6 of 846). Returns
     ``n_impacts``, every registered metric (by default the columns of ``summary.csv``:

@@ -1,4 +1,4 @@
-"""A figure and a short summary of one simulated trial (:class:`ocbounce.simulation.driver.Trial`).
+"""A figure and a short summary of one simulated trial (:class:`ocbounce.results.trial.Trial`).
 
 :func:`plot_trial` draws the racket and ball heights with every impact, the racket velocity
 against the velocity each plan aimed at (Eq 6), and the height error HE of each impact
@@ -19,7 +19,7 @@ from ocbounce.errors import ProblemError
 if TYPE_CHECKING:  # pragma: no cover
     from matplotlib.figure import Figure
 
-    from ocbounce.simulation.driver import Trial
+    from ocbounce.results.trial import Trial
 
 __all__ = ["plot_trial", "trial_repr"]
 

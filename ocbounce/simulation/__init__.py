@@ -3,6 +3,7 @@ Python reference loop).
 
 Imports backends, results, numerics, the statement and the ground floor."""
 
-from ocbounce.simulation.driver import Trial, simulate
+from ocbounce.results.trial import Trial
+from ocbounce.simulation.driver import simulate
 
 __all__ = ["Trial", "simulate"]
