@@ -1,0 +1,266 @@
+"""The outcome of one simulated trial: the impact table, the sampled series and what produced
+them; saving, loading and xarray export with units."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import pandas as pd
+
+from ocbounce.errors import ProblemError
+
+__all__ = ["Trial"]
+
+
+@dataclass
+class Trial:
+    """The outcome of one simulated trial.
+
+    Attributes
+    ----------
+    impacts
+        One row per impact: ``impact`` (index), ``time`` (s), ``period`` (s since the previous
+        impact), ``ball_position``, ``ball_velocity_before``, ``ball_velocity_after``,
+        ``racket_position``, ``racket_velocity``, ``racket_force``, ``planned_time``
+        (planned impact time, s), ``target_position``, ``target_velocity`` (the plan's
+        ``r_des``, ``r_dot_des``), ``apex`` (of the flight that follows, Eq 2),
+        ``height_error`` (``apex - target_apex``, m), ``replans``; with a sensory channel
+        also the brain's estimate of the racket state when the impact's plan was made (the
+        last plan of the flight: at the previous impact, or at the last re-plan), the state
+        the discrete layer planned from: ``plan_racket_position``, ``plan_racket_velocity``,
+        ``plan_racket_force``.
+    series
+        Sampled time series on the control grid: ``time``, ``r``, ``r_dot``, ``f``, ``u``,
+        ``ball`` (empty if not recorded); with a sensory channel also the brain's estimate of
+        each state at the step starts (``r_hat``, ``r_dot_hat``, ``f_hat``: the state the
+        step's command acts on).
+    gravity, seed, options, parameters
+        What produced it.
+    status, message
+        ``"completed"``, ``"ball_lost"`` (no impact could be planned for the ball) or
+        ``"solver_failed"`` (the planner's solver broke down or refused), and why.
+    steps, wall_time
+        Simulated grid steps and the wall-clock time of the loop.
+    """
+
+    impacts: pd.DataFrame
+    series: pd.DataFrame
+    gravity: float
+    seed: Any
+    options: Mapping[str, Any]
+    parameters: Mapping[str, float]
+    status: str = "completed"
+    message: str = ""
+    steps: int = 0
+    wall_time: float = 0.0
+
+    @property
+    def steps_per_second(self) -> float:
+        return self.steps / self.wall_time if self.wall_time > 0 else float("nan")
+
+    @property
+    def impacts_per_second(self) -> float:
+        return len(self.impacts) / self.wall_time if self.wall_time > 0 else float("nan")
+
+    def metrics(self, drop_first: int = 6) -> dict[str, float]:
+        """The paper's measures of this trial (see :func:`ocbounce.results.metrics.summarize`)."""
+        from ocbounce.results.metrics import summarize
+
+        return summarize(self, drop_first=drop_first)
+
+    def save(self, directory: Any, table: Literal["csv", "parquet"] = "csv", *,
+             overwrite: bool = False) -> Path:
+        """Write the impact table (``impacts.csv`` or ``impacts.parquet``), ``series.npz``,
+        ``trial.json`` (what produced it) and ``manifest.json`` into ``directory``.
+
+        The folder is written whole or not at all (see :mod:`ocbounce.outputs`): the files go
+        to a hidden sibling folder that replaces ``directory`` when complete. A folder holding
+        another run's files is refused (:class:`~ocbounce.errors.OutputError`) unless
+        ``overwrite=True``, which replaces it whole; the same trial saved again replaces it.
+        ``directory`` may also be an :class:`ocbounce.outputs.Stage` of a larger run.
+        Parquet needs ``pyarrow`` (``pip install "ocbounce[parquet]"``).
+        """
+        from ocbounce.outputs import OutputFolder, Stage
+
+        if table not in ("csv", "parquet"):
+            raise ProblemError("table", table, "must be 'csv' or 'parquet'")
+        needs = [_PARQUET_NEED] if table == "parquet" else []
+        if isinstance(directory, Stage):
+            if needs:
+                from ocbounce.outputs import require_module
+
+                require_module(*_PARQUET_NEED)
+            self._write(directory.path, table)
+            return directory.final
+        spec = {**{k: v for k, v in self._meta().items() if k not in _OUTCOME}, "table": table}
+        folder = OutputFolder(directory, "trial", spec, seed=spec["seed"],
+                              overwrite=overwrite, needs=needs)
+        with folder.write() as stage:
+            self._write(stage.path, table)
+        return folder.path
+
+    def _write(self, d: Path, table: str) -> None:
+        from ocbounce.outputs import atomic_path, write_csv, write_text
+
+        if table == "parquet":
+            with atomic_path(d / "impacts.parquet") as tmp:
+                self.impacts.to_parquet(tmp, index=False)
+        else:
+            write_csv(d / "impacts.csv", self.impacts)
+        with atomic_path(d / "series.npz") as tmp:
+            np.savez_compressed(tmp, **{c: self.series[c].to_numpy()
+                                        for c in self.series.columns})
+        write_text(d / "trial.json", json.dumps(self._meta(), indent=2))
+
+    def _meta(self) -> dict[str, Any]:
+        return dict(gravity=self.gravity, seed=_jsonable(self.seed), status=self.status,
+                    message=self.message, steps=self.steps, wall_time=self.wall_time,
+                    options=_jsonable(dict(self.options)),
+                    parameters=dict(self.parameters))
+
+    @classmethod
+    def load(cls, directory: str | Path) -> Trial:
+        """Read a trial written by :meth:`save` (either table format).
+
+        The files are those its ``manifest.json`` lists, checked against their SHA-256; a
+        folder without a manifest (written by an older version) must hold one impact table.
+
+        Raises
+        ------
+        ProblemError
+            When a file is missing, changed since it was written, or the folder holds two
+            impact tables and no manifest says which is this trial's.
+        """
+        from ocbounce.outputs import read_manifest, verify_manifest
+
+        d = Path(directory)
+        doc = read_manifest(d)
+        if doc is not None:
+            problems = verify_manifest(d, complete=False)
+            if problems:
+                raise ProblemError("directory", str(d), "does not hold the trial its "
+                                   f"manifest lists: {'; '.join(problems)}")
+            tables = [n for n in ("impacts.parquet", "impacts.csv") if n in doc["files"]]
+        else:
+            tables = [n for n in ("impacts.parquet", "impacts.csv") if (d / n).is_file()]
+        if len(tables) != 1 or not (d / "trial.json").is_file():
+            raise ProblemError("directory", str(d), "must hold trial.json, series.npz and one "
+                               f"impact table (found {tables or 'none'}): a folder written by "
+                               "Trial.save", "a folder holding two tables mixes two runs")
+        meta = json.loads((d / "trial.json").read_text())
+        if tables[0] == "impacts.parquet":
+            _need_parquet()
+            impacts = pd.read_parquet(d / "impacts.parquet")
+        else:
+            impacts = pd.read_csv(d / "impacts.csv")
+        with np.load(d / "series.npz") as z:
+            series = pd.DataFrame({k: z[k] for k in z.files})
+        return cls(impacts=impacts, series=series, gravity=meta["gravity"], seed=meta["seed"],
+                   options=meta["options"], parameters=meta["parameters"],
+                   status=meta["status"], message=meta["message"], steps=meta["steps"],
+                   wall_time=meta["wall_time"])
+
+    def to_xarray(self):
+        """The trial as an :class:`xarray.Dataset`.
+
+        Two dimensions: ``impact`` (the columns of :attr:`impacts`, with ``time`` renamed
+        ``impact_time``) and ``time`` (the columns of :attr:`series`, if recorded). Every variable
+        carries ``units`` and ``long_name``; the dataset's attributes hold the gravity, seed,
+        status and message, the parameters (``param_<name>``) and the options (as JSON).
+        """
+        import xarray as xr
+
+        imp = self.impacts.set_index("impact").rename(columns={"time": "impact_time"})
+        data = {c: ("impact", imp[c].to_numpy(), _attrs(c)) for c in imp.columns}
+        coords: dict[str, Any] = {"impact": ("impact", imp.index.to_numpy(),
+                                             {"long_name": "impact index"})}
+        if len(self.series):
+            coords["time"] = ("time", self.series["time"].to_numpy(), _attrs("series_time"))
+            for c in self.series.columns:
+                if c != "time":
+                    data[c] = ("time", self.series[c].to_numpy(), _attrs(f"series_{c}"))
+        meta = self._meta()
+        attrs = {"gravity": self.gravity, "seed": json.dumps(meta["seed"]),
+                 "status": self.status, "message": self.message, "steps": self.steps,
+                 "options": json.dumps(meta["options"]),
+                 **{f"param_{k}": float(v) for k, v in self.parameters.items()}}
+        return xr.Dataset(data, coords=coords, attrs=attrs)
+
+    def plot(self, **kwargs: Any) -> Any:
+        """A matplotlib figure of the trial (see :func:`ocbounce.results.trial_plot.plot_trial`)."""
+        from ocbounce.results.trial_plot import plot_trial
+
+        return plot_trial(self, **kwargs)
+
+    def __repr__(self) -> str:
+        from ocbounce.results.trial_plot import trial_repr
+
+        return trial_repr(self)
+
+
+_VARIABLES = {
+    "impact_time": ("s", "impact time"),
+    "period": ("s", "cycle period T (time since the previous impact)"),
+    "ball_position": ("m", "ball height at impact"),
+    "ball_velocity_before": ("m/s", "ball velocity just before impact"),
+    "ball_velocity_after": ("m/s", "ball velocity just after impact (Eq 3)"),
+    "racket_position": ("m", "racket position at impact"),
+    "racket_velocity": ("m/s", "racket velocity at impact"),
+    "racket_force": ("N", "racket force f at impact"),
+    "planned_time": ("s", "impact time planned by the discrete layer"),
+    "target_position": ("m", "desired racket position at impact r_des"),
+    "target_velocity": ("m/s", "desired racket velocity at impact r_dot_des (Eq 6)"),
+    "apex": ("m", "apex of the following flight (Eq 2)"),
+    "height_error": ("m", "height error HE = apex - target apex"),
+    "replans": ("1", "re-plans during the flight before this impact"),
+    "series_time": ("s", "time"),
+    "series_r": ("m", "racket position r"),
+    "series_r_dot": ("m/s", "racket velocity r_dot"),
+    "series_f": ("N", "racket force f"),
+    "series_u": ("N", "control input u"),
+    "series_ball": ("m", "ball height b"),
+}
+
+
+def _attrs(name: str) -> dict[str, str]:
+    if name.startswith("series_") and name.endswith("_hat") and name[:-4] in _VARIABLES:
+        units, long_name = _VARIABLES[name[:-4]]  # the estimate of a state, in its units
+        return {"units": units, "long_name": f"estimate of the {long_name} (sensory channel)"}
+    if name.startswith("plan_") and name[5:] in _VARIABLES:
+        units, long_name = _VARIABLES[name[5:]]
+        return {"units": units, "long_name": "estimate of the " + long_name.replace(
+            " at impact", "") + " the impact's plan was made from (sensory channel)"}
+    units, long_name = _VARIABLES.get(name, ("", name))
+    return {"units": units, "long_name": long_name}
+
+
+_PARQUET_NEED = ("pyarrow", "parquet tables", 'pip install pyarrow (or "ocbounce[parquet]"), '
+                 'or use table="csv"')
+_OUTCOME = ("status", "message", "steps", "wall_time")  # results, not what produced them
+
+
+def _need_parquet() -> None:
+    import importlib.util
+
+    if importlib.util.find_spec("pyarrow") is None:
+        raise ProblemError("table", "parquet", "needs pyarrow",
+                           'pip install pyarrow (or "ocbounce[parquet]"), or use table="csv"')
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, Mapping):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.integer, np.floating)):
+        return x.item()
+    if isinstance(x, (int, float, str, bool)) or x is None:
+        return x
+    return repr(x)
+
+
