@@ -340,18 +340,16 @@ def test_dual_bounds_are_lower_bounds_and_tight_at_their_own_horizon(which):
     # weak duality: g_N(y) <= QP(N) for any multipliers; strong duality: g_M(y_M) = QP(M)
     # up to the QP's own accuracy (Clarabel, gap 1e-10 on the scaled objective: measured
     # 3e-11 to 2e-8 relative, tested at 1e-7); the comparison with QP(N) allows the same 1e-7
-    from ocbounce.backends.osqp import (
-        LagrangianBounds,
-        _constraint_functions,
-        _unconstrained_costs,
-    )
+    from ocbounce.backends.osqp import LagrangianBounds
+    from ocbounce.backends.osqp.bounds import unconstrained_costs
+    from ocbounce.backends.osqp.constraints import affine_functions
 
     p = R.build("g7", signal_noise=0.0)
     q = p.with_constraint(_constraint(p, which))
     grid = cycle_grid(q, 0.002, include_noise=False)
     Ns = np.arange(340, 361, 4)
-    unc, sweep = _unconstrained_costs(q, grid, Ns)
-    cf = _constraint_functions(q)
+    unc, sweep = unconstrained_costs(q, grid, Ns)
+    cf = affine_functions(q)
     lb = LagrangianBounds(q, grid, sweep, cf)
     be, o = OSQPBackend(), OSQPOptions()
     sols = {int(N): be._solve_qp_clarabel(build_cycle_qp(q, grid, int(N), constraint_functions=cf),
@@ -434,12 +432,13 @@ def test_statuses_stay_honest_with_clarabel():
 
 
 def _start(p, N):
-    from ocbounce.backends.osqp import _Sweep, riccati_start
+    from ocbounce.backends.osqp import riccati_start
+    from ocbounce.backends.osqp.bounds import Sweep
     from ocbounce.numerics.riccati import backward_sweep
 
     grid = cycle_grid(p, 0.002, include_noise=False)
     qp = build_cycle_qp(p, grid, N)
-    sweep = _Sweep(*backward_sweep(grid.free, grid.model.terminal_total, N - grid.n_impact))
+    sweep = Sweep(*backward_sweep(grid.free, grid.model.terminal_total, N - grid.n_impact))
     return qp, *riccati_start(grid, sweep, qp)
 
 

@@ -1,0 +1,88 @@
+"""The statement's constraints as affine rows on ``[x; u]`` of a horizon's grid nodes."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import casadi as ca
+import numpy as np
+from numpy.typing import NDArray
+
+from ocbounce.errors import ProblemError
+from ocbounce.statement.problem import CycleProblem
+
+_AFFINE_CACHE: dict[tuple, tuple[list, object]] = {}
+
+
+def affine_functions(problem: CycleProblem) -> list:
+    """Affine coefficients of each constraint: ``expr = a(t) . [x; u] + e0(t)``, compiled once
+    per statement (the cache keeps the expressions alive, so the ids in its key stay valid)."""
+    key = (id(problem.symbols), tuple(id(c) for c in problem.constraints))
+    hit = _AFFINE_CACHE.get(key)
+    if hit is not None:
+        return hit[0]
+    s = problem.symbols
+    xu = ca.vertcat(s.x, s.u)
+    out = []
+    for c in problem.constraints:
+        e = ca.SX(c.expr)
+        J = ca.jacobian(e, xu)
+        if ca.depends_on(J, xu):
+            raise NotAffine(c.name)
+        e0 = ca.substitute(e, xu, ca.DM.zeros(xu.shape))
+        out.append((c, ca.Function(f"aff_{c.name}", [s.t, s.T, s.target, s.p], [J, e0])))
+    if len(_AFFINE_CACHE) > 64:
+        _AFFINE_CACHE.clear()
+    _AFFINE_CACHE[key] = (out, (problem.symbols, problem.constraints))
+    return out
+
+
+class NotAffine(Exception):
+    pass
+
+
+def affine_rows(fn: ca.Function, t: NDArray, T: NDArray, target: NDArray, p: NDArray
+                 ) -> tuple[NDArray, NDArray]:
+    """Coefficients ``(n, n_x + 1)`` on ``[x; u]`` and offsets ``(n,)`` of a constraint at the
+    times ``t`` of horizons ending at ``T`` with targets ``target`` (``(n_target, n)``), in one
+    call."""
+    n = t.size
+    n_xu = fn.size1_out(0) * fn.size2_out(0)
+    if n == 0:
+        return np.zeros((0, n_xu)), np.zeros(0)
+    F = fn.map(n) if n > 1 else fn
+    Jm, e0m = F(t.reshape(1, n), np.broadcast_to(T, (n,)).reshape(1, n),
+                np.asarray(target, float).reshape(fn.size1_in(2), n), np.repeat(p[:, None], n, 1))
+    return np.array(Jm, float).reshape(n, n_xu), np.array(e0m, float).ravel()
+
+
+def path_nodes(problem: CycleProblem, con: Any, N: int, dt: float) -> NDArray:
+    """Grid indices of a path constraint's window ``[start, T - end]`` in a horizon of ``N``
+    steps, the impact instant ``x_N`` included when it lies in the window."""
+    start = problem.constraint_start(con)
+    t_all = dt * np.arange(N + 1)
+    return np.flatnonzero((t_all >= start - 1e-12) & (t_all <= N * dt - con.end + 1e-12))
+
+
+def constraint_rows(problem: CycleProblem, con: Any, fn: ca.Function, N: int, dt: float,
+                     c: NDArray, p: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+    """Grid indices, coefficients ``(n, n_x + 1)`` and offsets of a constraint's rows in a
+    horizon."""
+    T = N * dt
+    nt = c.size - 1
+    nx = problem.n_x
+    if con.kind == "terminal":
+        J, e0 = affine_rows(fn, np.array([T]), np.array([T]), c[:nt, None], p)
+        if abs(J[0, nx]) > 0:
+            raise ProblemError(f"constraint {con.name!r}", "depends on u",
+                               "a terminal constraint is a function of the impact state")
+        return np.array([N]), J, e0
+    ks = path_nodes(problem, con, N, dt)
+    Js, e0s = affine_rows(fn, dt * ks, np.full(ks.size, T),
+                           np.repeat(c[:nt, None], ks.size, 1), p)
+    if ks.size and ks[-1] == N and Js[-1, nx] != 0:
+        # u at the impact instant is u_{N-1}'s, already held at N-1
+        ks, Js, e0s = ks[:-1], Js[:-1], e0s[:-1]
+    return ks, Js, e0s
+
+

@@ -1,0 +1,110 @@
+"""The options of the ``osqp`` backend."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from ocbounce._validate import option_bool, option_choice, option_float, option_int, option_mapping
+from ocbounce.errors import ProblemError
+
+
+@dataclass(frozen=True)
+class OSQPOptions:
+    """Options of the ``osqp`` backend.
+
+    Parameters
+    ----------
+    dt
+        Time step of the ZOH grid (s), as in ``lqg``.
+    cost_discretization
+        ``"per_step"`` or ``"exact"``, as in ``lqg``.
+    impact_time
+        Solve for this fixed impact time (rounded to the grid) instead of searching.
+    search
+        ``"bound"`` (default): branch and bound over the grid horizons with the unconstrained
+        Riccati optimum and the Lagrangian dual bounds as lower bounds (exact over the grid,
+        see the module docstring); ``"coarse_to_fine"``: every ``max(stride, n/20)``-th of the
+        ``n`` grid horizons, then around the best one with strides shrinking fivefold (~40-60
+        QPs, not certified); ``"exhaustive"``: every horizon.
+    stride
+        Smallest coarse stride (grid steps).
+    eps_abs, eps_rel, max_iter, polishing
+        OSQP settings (see the module docstring for why these defaults). ``eps_abs`` and
+        ``eps_rel`` are also Clarabel's absolute and relative gap tolerances (``eps_abs`` its
+        feasibility tolerance); Clarabel's iteration limit is ``min(max_iter, 500)``.
+    qp_solver
+        ``"auto"`` (default): Clarabel (interior point) for a QP with inequality rows, OSQP
+        (ADMM, see the module docstring for its starts) for one without, and Clarabel for
+        a QP on which OSQP has not converged after ``switch_iter`` iterations and for every
+        later QP of the search; ``"osqp"`` or ``"clarabel"`` for every QP.
+    switch_iter
+        See ``qp_solver``. With ``max_iter <= switch_iter`` OSQP's own limit applies and a QP
+        that reaches it ends ``MAX_ITER``.
+    dual_bounds
+        Use the Lagrangian dual bounds in ``search="bound"`` (False: the unconstrained bounds
+        only, as a comparison).
+    objective_scale
+        Factor on ``P`` and ``q`` inside the QP solver; default: ``1 / max|P|``.
+    ignore_noise
+        Solve the deterministic problem although the statement has signal-dependent noise.
+    mpc_resolve_every
+        For the closed-loop controller: re-solve the MPC every this many steps.
+    max_time
+        Wall-time limit of the whole solve (s); a search that reaches it ends ``TIME_LIMIT``.
+    settings
+        Further OSQP settings, passed through (known OSQP setting names only; those set by
+        the options above are refused here).
+    """
+
+    dt: float = 0.002
+    cost_discretization: Literal["per_step", "exact"] = "per_step"
+    impact_time: float | None = None
+    search: Literal["bound", "coarse_to_fine", "exhaustive"] = "bound"
+    stride: int = 10
+    eps_abs: float = 1e-10
+    eps_rel: float = 1e-10
+    max_iter: int = 100000
+    polishing: bool = False
+    qp_solver: Literal["auto", "osqp", "clarabel"] = "auto"
+    switch_iter: int = 2000
+    dual_bounds: bool = True
+    objective_scale: float | None = None
+    ignore_noise: bool = False
+    mpc_resolve_every: int = 10
+    max_time: float = 60.0
+    settings: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        option_float("dt", self.dt, positive=True)
+        option_choice("cost_discretization", self.cost_discretization, ("per_step", "exact"))
+        option_float("impact_time", self.impact_time, positive=True, allow_none=True)
+        option_choice("search", self.search, ("bound", "coarse_to_fine", "exhaustive"))
+        option_int("stride", self.stride, minimum=1)
+        option_float("eps_abs", self.eps_abs, positive=True, maximum=1.0)
+        option_float("eps_rel", self.eps_rel, positive=True, maximum=1.0)
+        option_int("max_iter", self.max_iter, minimum=1)
+        option_bool("polishing", self.polishing)
+        option_choice("qp_solver", self.qp_solver, ("auto", "osqp", "clarabel"))
+        option_int("switch_iter", self.switch_iter, minimum=1)
+        option_bool("dual_bounds", self.dual_bounds)
+        option_float("objective_scale", self.objective_scale, positive=True, allow_none=True)
+        option_bool("ignore_noise", self.ignore_noise)
+        option_int("mpc_resolve_every", self.mpc_resolve_every, minimum=1)
+        option_float("max_time", self.max_time, positive=True)
+        owned = ("eps_abs", "eps_rel", "max_iter", "polishing", "time_limit", "verbose")
+        object.__setattr__(self, "settings", option_mapping(
+            "settings", self.settings, known=OSQP_SETTINGS, forbidden=owned))
+        for k, v in self.settings.items():
+            if isinstance(v, str) and k not in ("linsys_solver", "device"):
+                raise ProblemError(f"settings[{k!r}]", v, "must be a number or a flag")
+
+
+OSQP_SETTINGS = frozenset({
+    "adaptive_rho", "adaptive_rho_fraction", "adaptive_rho_interval", "adaptive_rho_tolerance",
+    "alpha", "cg_max_iter", "cg_precond", "cg_tol_fraction", "cg_tol_reduction",
+    "check_dualgap", "check_termination", "delta", "eps_dual_inf", "eps_prim_inf",
+    "linsys_solver", "polish_refine_iter", "rho", "scaled_termination", "scaling", "sigma",
+    "warm_starting", "eps_abs", "eps_rel", "max_iter", "polishing", "time_limit", "verbose"})
+"""The OSQP 1.x settings ``settings`` may name."""
