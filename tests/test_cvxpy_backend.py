@@ -257,9 +257,9 @@ def test_dual_bound_at_the_solved_horizon_is_its_optimum(g4_clearance):
     equals its optimum, so the multipliers' sign and scale are right (a wrong sign or scale
     would give a bound that is either useless or invalid). Tolerance: the multipliers are
     Clarabel's at a gap of 1e-10 of the scaled objective; 1e-6 relative."""
-    from ocbounce.backends.cvxpy_qp import _affine_functions, _unconstrained_bounds
-    from ocbounce.backends.osqp import LagrangianBounds
     from ocbounce.numerics.discretize import cycle_grid
+    from ocbounce.numerics.qp.bounds import LagrangianBounds, unconstrained_costs
+    from ocbounce.numerics.qp.constraints import affine_functions
 
     q = g4_clearance
     s = ocbounce.solve(q, "cvxpy", impact_time=1.818, **EXACT)
@@ -269,7 +269,7 @@ def test_dual_bound_at_the_solved_horizon_is_its_optimum(g4_clearance):
     grid = cycle_grid(q, 0.002, cost="exact", include_noise=False)
     N = s.extras["n_steps"]
     Ns = np.arange(N - 5, N + 6)
-    lb, sweep = _unconstrained_bounds(q, grid, Ns)
+    lb, sweep = unconstrained_costs(q, grid, Ns)
     assert lb[5] < s.cost * (1 - 1e-2)  # the unconstrained bound alone is far below
 
     class Shim:
@@ -277,7 +277,7 @@ def test_dual_bound_at_the_solved_horizon_is_its_optimum(g4_clearance):
         rows = {"no_early_contact": (0, y.size)}
         nodes = {"no_early_contact": s.extras["constraint_nodes"]["no_early_contact"]}
 
-    g = LagrangianBounds(q, grid, sweep, _affine_functions(q)).bounds(Shim(), y, Ns)
+    g = LagrangianBounds(q, grid, sweep, affine_functions(q)).bounds(Shim(), y, Ns)
     assert g[5] == pytest.approx(s.cost, rel=1e-6)
     # and every other horizon's bound is below its own optimum (weak duality)
     for k in (0, 10):

@@ -341,8 +341,8 @@ def test_dual_bounds_are_lower_bounds_and_tight_at_their_own_horizon(which):
     # up to the QP's own accuracy (Clarabel, gap 1e-10 on the scaled objective: measured
     # 3e-11 to 2e-8 relative, tested at 1e-7); the comparison with QP(N) allows the same 1e-7
     from ocbounce.backends.osqp import LagrangianBounds
-    from ocbounce.backends.osqp.bounds import unconstrained_costs
-    from ocbounce.backends.osqp.constraints import affine_functions
+    from ocbounce.numerics.qp.bounds import unconstrained_costs
+    from ocbounce.numerics.qp.constraints import affine_functions
 
     p = R.build("g7", signal_noise=0.0)
     q = p.with_constraint(_constraint(p, which))
@@ -433,7 +433,7 @@ def test_statuses_stay_honest_with_clarabel():
 
 def _start(p, N):
     from ocbounce.backends.osqp import riccati_start
-    from ocbounce.backends.osqp.bounds import Sweep
+    from ocbounce.numerics.qp.bounds import Sweep
     from ocbounce.numerics.riccati import backward_sweep
 
     grid = cycle_grid(p, 0.002, include_noise=False)

@@ -45,12 +45,12 @@ both paths against the osqp backend's ``CycleQPSolver``.
 **Free time.** ``search="bound"`` (default), exact over the grid: every grid horizon of the
 admissible range has two kinds of lower bounds of its QP, the unconstrained optimum (one
 Riccati sweep gives it for every horizon, :func:`ocbounce.numerics.riccati.horizon_costs`) and,
-once a
-QP with active constraints is solved, the Lagrangian dual bound of its multipliers carried to
-every other horizon (weak duality; computed for all horizons at once by the osqp backend's
-public :class:`~ocbounce.backends.osqp.LagrangianBounds`). Horizons are solved in increasing
-order of their best bound until the next bound is not below the best QP cost found (relative
-slack :data:`BOUND_RTOL`): every horizon left out provably costs more, and the result is
+once a QP with active constraints is solved, the Lagrangian dual bound of its multipliers
+carried to every other horizon (weak duality; computed for all horizons at once by
+:class:`~ocbounce.numerics.qp.bounds.LagrangianBounds`, shared with the osqp backend, as is the
+branch and bound, :func:`ocbounce.numerics.qp.search.branch_and_bound`). Horizons are solved in
+increasing order of their best bound until the next bound is not below the best QP cost found
+(relative slack :data:`BOUND_RTOL`): every horizon left out provably costs more, and the result is
 ``certified``. Without constraints one QP is solved; with the clearance "5 cm until 0.1 s
 before the impact" one or two (``dual_bounds=False``: the unconstrained bounds rule out few
 horizons and the search approaches a full scan). ``search="exhaustive"``: every horizon. The
@@ -73,33 +73,43 @@ import warnings
 from collections import OrderedDict
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from types import SimpleNamespace
 from typing import Any, Literal
 
-import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
 from ocbounce._validate import option_bool, option_choice, option_float, option_int, option_mapping
-from ocbounce.backends.base import Backend, Capabilities, NoiseHandling, register_backend
-from ocbounce.errors import ProblemError, UnsupportedProblem
+from ocbounce.backends.base import (
+    Backend,
+    Capabilities,
+    NoiseHandling,
+    make_options,
+    register_backend,
+)
+from ocbounce.errors import BackendUnavailable, ProblemError, UnsupportedProblem
 from ocbounce.numerics.discretize import (
     CycleGrid,
-    augmented_initial_state,
     cycle_grid,
+    linear_quadratic,
     psd_factor,
     trajectory_cost_terms,
 )
 from ocbounce.numerics.grid import check_impact_time, grid_horizons
+from ocbounce.numerics.qp.bounds import BOUND_RTOL, LagrangianBounds, unconstrained_costs
+from ocbounce.numerics.qp.constraints import (
+    ConstraintRows,
+    NotAffine,
+    affine_functions,
+    horizon_rows,
+)
+from ocbounce.numerics.qp.search import Tried, branch_and_bound
+from ocbounce.numerics.riccati import RiccatiBreakdown
 from ocbounce.results.solution import CheckTolerances, CycleSolution, Status, ZOHInterpolant
 from ocbounce.statement.problem import CycleProblem
 
 __all__ = ["CvxpyOptions", "CvxpyBackend", "HorizonInfo", "CycleModel", "cycle_model",
            "clear_cache", "installed_solvers", "cvxpy_status", "QP_SOLVERS", "BOUND_RTOL",
            "EXTRA_TOLERANCE"]
-
-BOUND_RTOL = 1e-9
-"""A horizon is ruled out when its lower bound is at least ``best * (1 - BOUND_RTOL)``."""
 
 EXTRA_TOLERANCE = 1e-6
 """Largest violation of an extra (cvxpy) constraint accepted in a success, relative to
@@ -160,7 +170,7 @@ class CvxpyOptions:
         ``"exhaustive"`` (every grid horizon).
     dual_bounds
         In ``search="bound"``, tighten the lower bounds with the Lagrangian dual bounds of
-        each solved QP's multipliers (:class:`ocbounce.backends.osqp.LagrangianBounds`);
+        each solved QP's multipliers (:class:`ocbounce.numerics.qp.bounds.LagrangianBounds`);
         False: the unconstrained bounds only.
     solver
         A cvxpy solver name from :data:`QP_SOLVERS` (case-insensitive) that is installed.
@@ -256,91 +266,6 @@ def cvxpy_status(status: str | None) -> Status:
 
 
 # --------------------------------------------------------------------------------------------
-# The statement's constraints as affine rows on [x; u]
-# --------------------------------------------------------------------------------------------
-
-
-_AFFINE_CACHE: dict[tuple, tuple[list, object]] = {}
-
-
-class _NotAffine(Exception):
-    pass
-
-
-def _affine_functions(problem: CycleProblem) -> list[tuple[Any, ca.Function]]:
-    """``expr = J(t, T, target, p) [x; u] + e0(t, T, target, p)`` of every constraint,
-    compiled once per statement (the entry keeps the expressions alive, so the ids in its key
-    stay valid)."""
-    key = (id(problem.symbols), tuple(id(c) for c in problem.constraints))
-    hit = _AFFINE_CACHE.get(key)
-    if hit is not None:
-        return hit[0]
-    s = problem.symbols
-    xu = ca.vertcat(s.x, s.u)
-    out = []
-    for c in problem.constraints:
-        e = ca.SX(c.expr)
-        J = ca.jacobian(e, xu)
-        if ca.depends_on(J, xu):
-            raise _NotAffine(c.name)
-        e0 = ca.substitute(e, xu, ca.DM.zeros(xu.shape))
-        out.append((c, ca.Function(f"cvx_{c.name}", [s.t, s.T, s.target, s.p], [J, e0])))
-    if len(_AFFINE_CACHE) > 64:
-        _AFFINE_CACHE.clear()
-    _AFFINE_CACHE[key] = (out, (problem.symbols, problem.constraints))
-    return out
-
-
-@dataclass(frozen=True)
-class _Rows:
-    """One constraint's rows in a horizon: grid indices, coefficients on ``[x; u]`` and the
-    bounds on ``J [x_k; u_k]`` (offsets moved to the bounds)."""
-
-    name: str
-    k: NDArray
-    J: NDArray
-    lower: NDArray
-    upper: NDArray
-
-
-def _rows(problem: CycleProblem, fns: list, N: int, dt: float, target: NDArray,
-          n_xu: int) -> list[_Rows]:
-    """The rows of every constraint in a horizon of ``N`` steps: path constraints at every
-    grid node of ``[start, T - end]`` (the impact instant ``x_N`` included, without an input
-    there: the input at ``T`` is ``u_{N-1}``'s, already constrained at ``N - 1``), terminal
-    constraints at ``x_N``."""
-    T = N * dt
-    p = problem.p
-    n_t = target.size
-    out = []
-    for con, fn in fns:
-        if con.kind == "terminal":
-            ks = np.array([N])
-        else:
-            start = problem.constraint_start(con)
-            t_all = dt * np.arange(N + 1)
-            ks = np.flatnonzero((t_all >= start - 1e-12) & (t_all <= T - con.end + 1e-12))
-        if ks.size == 0:
-            continue
-        n = ks.size
-        F = fn.map(n) if n > 1 else fn
-        Jm, e0m = F((dt * ks).reshape(1, n), np.full((1, n), T),
-                    np.repeat(target.reshape(n_t, 1), n, 1), np.repeat(p[:, None], n, 1))
-        J = np.array(Jm, float).reshape(n, n_xu)
-        e0 = np.array(e0m, float).ravel()
-        n_x = problem.symbols.x.numel()
-        if con.kind == "terminal" and np.any(J[:, n_x:] != 0):
-            raise ProblemError(f"constraint {con.name!r}", "depends on u",
-                               "a terminal constraint is a function of the impact state")
-        if ks[-1] == N and np.any(J[-1, n_x:] != 0):
-            ks, J, e0 = ks[:-1], J[:-1], e0[:-1]
-        if ks.size == 0:
-            continue
-        out.append(_Rows(con.name, ks, J, con.lower - e0, con.upper - e0))
-    return out
-
-
-# --------------------------------------------------------------------------------------------
 # One horizon's model
 # --------------------------------------------------------------------------------------------
 
@@ -349,7 +274,7 @@ class _Model:
     """The cvxpy problem of one horizon with the target, the initial state and the
     constraint offsets as Parameters (compiled by cvxpy on its first solve, reused after)."""
 
-    def __init__(self, grid: CycleGrid, N: int, n_x: int, rows: list[_Rows],
+    def __init__(self, grid: CycleGrid, N: int, n_x: int, rows: list[ConstraintRows],
                  o: CvxpyOptions, scale: float):
         import cvxpy as cp
 
@@ -440,7 +365,7 @@ class _Model:
                 "convex, or multiplies Parameters); see cvxpy's DCP and DPP rules")
         self.J = {r.name: r.J for r in rows}
 
-    def assign(self, c: NDArray, x0: NDArray, rows: list[_Rows]) -> None:
+    def assign(self, c: NDArray, x0: NDArray, rows: list[ConstraintRows]) -> None:
         """Write the data of one solve into the Parameters."""
         self.c.value = c
         self.x0.value = x0
@@ -467,7 +392,7 @@ _MODELS: OrderedDict[tuple, _Model] = OrderedDict()
 _MODELS_MAX = 32
 
 
-def _model_key(problem: CycleProblem, grid: CycleGrid, N: int, rows: list[_Rows],
+def _model_key(problem: CycleProblem, grid: CycleGrid, N: int, rows: list[ConstraintRows],
                o: CvxpyOptions, scale: float) -> tuple:
     mats = np.concatenate([np.ravel(a) for a in (
         grid.impact.A, grid.impact.B, grid.impact.W, grid.free.A, grid.free.B, grid.free.W,
@@ -479,7 +404,7 @@ def _model_key(problem: CycleProblem, grid: CycleGrid, N: int, rows: list[_Rows]
             id(o.extra_constraints) if o.extra_constraints is not None else None, scale)
 
 
-def _get_model(problem: CycleProblem, grid: CycleGrid, N: int, rows: list[_Rows],
+def _get_model(problem: CycleProblem, grid: CycleGrid, N: int, rows: list[ConstraintRows],
                o: CvxpyOptions, scale: float) -> tuple[_Model, bool]:
     """The cached model of a horizon, or a new one; and whether it was cached."""
     key = _model_key(problem, grid, N, rows, o, scale)
@@ -555,9 +480,6 @@ def cycle_model(problem: CycleProblem, impact_time: float, options: Any = None,
     BackendUnavailable, UnsupportedProblem, ProblemError
         As :meth:`CvxpyBackend.solve`.
     """
-    from ocbounce.backends.base import make_options
-    from ocbounce.errors import BackendUnavailable
-
     be = CvxpyBackend()
     if not be.is_available():
         raise BackendUnavailable("cycle_model needs cvxpy; install it with pip install "
@@ -573,8 +495,7 @@ def cycle_model(problem: CycleProblem, impact_time: float, options: Any = None,
     N = max(int(round(T / grid.dt)), grid.n_impact + 1)
     check_impact_time(problem, N * grid.dt, "impact_time (on the grid)")
     tg = np.asarray(problem.target_at(N * grid.dt), float).ravel()
-    rows = _rows(problem, _affine_functions(problem), N, grid.dt, tg,
-                 n_x + grid.free.B.shape[1])
+    rows = horizon_rows(problem, affine_functions(problem), N, grid.dt, np.r_[tg, 1.0])
     scale = CvxpyBackend._scale(grid, o)
     m, _ = _get_model(problem, grid, N, rows, o, scale)
     m.assign(np.r_[tg, 1.0], problem.initial_state, rows)
@@ -638,15 +559,13 @@ class CvxpyBackend(Backend):
         compare_options={"cost_discretization": "exact"})
 
     def unsupported_reason(self, problem: CycleProblem, options: Any = None) -> str | None:
-        from ocbounce.numerics.discretize import linear_quadratic
-
         o = options if isinstance(options, CvxpyOptions) else CvxpyOptions()
         try:
             linear_quadratic(problem)
-            _affine_functions(problem)
+            affine_functions(problem)
         except UnsupportedProblem as e:
             return str(e)
-        except _NotAffine as e:
+        except NotAffine as e:
             return (f"constraint {e.args[0]!r} is not affine in the racket state and input; "
                     "use the collocation backend for non-linear constraints, or state a "
                     "convex one through extra_constraints")
@@ -666,11 +585,9 @@ class CvxpyBackend(Backend):
                        fns: list, scale: float, time_left: float) -> _Result:
         t0 = _time.perf_counter()
         dt = grid.dt
-        n_x = problem.symbols.x.numel()
-        n_xu = n_x + grid.free.B.shape[1]
         tg = np.asarray(problem.target_at(N * dt), float).ravel()
         c = np.r_[tg, 1.0]
-        rows = _rows(problem, fns, N, dt, tg, n_xu)
+        rows = horizon_rows(problem, fns, N, dt, c)
         for r in rows:  # a row without a state or input term holds or not by its data alone
             if not np.any(r.J != 0):
                 tol = 1e-9 * np.maximum(1.0, np.abs(np.where(np.isfinite(r.lower), r.lower, 0)))
@@ -685,7 +602,7 @@ class CvxpyBackend(Backend):
                                      scale, time_left, t0)
 
     def _solve_model(self, model: _Model, cached: bool, grid: CycleGrid, N: int,
-                     o: CvxpyOptions, rows: list[_Rows], c: NDArray, x0: NDArray,
+                     o: CvxpyOptions, rows: list[ConstraintRows], c: NDArray, x0: NDArray,
                      scale: float, time_left: float, t0: float) -> _Result:
         """Assign the data, solve and read the answer (under the model's lock)."""
         import cvxpy as cp
@@ -751,127 +668,39 @@ class CvxpyBackend(Backend):
         t0 = _time.perf_counter()
         deadline = t0 + o.max_time
         grid = cycle_grid(problem, o.dt, cost=o.cost_discretization, include_noise=False)
-        n_x = problem.symbols.x.numel()
-        _check_constant_rows(grid, n_x)
+        _check_constant_rows(grid, problem.symbols.x.numel())
         lo, hi = problem.admissible_impact_times()
-        dt, n_imp = grid.dt, grid.n_impact
-        fixed = o.impact_time is not None
-        if fixed:
-            T_fix = check_impact_time(problem, o.impact_time)
-            N = max(int(round(T_fix / dt)), n_imp + 1)
-            check_impact_time(problem, N * dt, "impact_time (on the grid)")
-            Ns = np.array([N])
-        else:
-            Ns = grid_horizons(problem, dt, n_imp, lo, hi)
-        fns = _affine_functions(problem)
+        Ns = self._horizons(problem, o, grid, lo, hi)
+        fns = affine_functions(problem)
         scale = self._scale(grid, o)
-        lb = None
-        kind = o.search
-        duals = None
-        if len(Ns) > 1 and o.search == "bound":
-            got = _unconstrained_bounds(problem, grid, Ns)
-            if got is None:
-                kind = "exhaustive"
-            else:
-                lb, sweep = got
-                if o.dual_bounds and fns:
-                    from ocbounce.backends.osqp import LagrangianBounds
-
-                    duals = LagrangianBounds(problem, grid, sweep, fns)
+        lb, duals, kind = self._lower_bounds(problem, grid, Ns, o, fns)
         setup = _time.perf_counter() - t0
         t1 = _time.perf_counter()
-        results: dict[int, _Result] = {}
-        timed_out = False
-        best = math.inf
-        done = np.zeros(Ns.size, dtype=bool)
-        n_dual = 0
-        while not done.all():
-            if lb is None:
-                i = int(np.flatnonzero(~done)[0])
-            else:
-                open_ = ~done & ~(lb >= best * (1 - BOUND_RTOL))
-                if not open_.any():
-                    break
-                i = int(np.flatnonzero(open_)[np.argmin(lb[open_])])
-            left = deadline - _time.perf_counter()
-            if left <= 0:
-                timed_out = True
-                break
-            N = int(Ns[i])
-            r = self._solve_horizon(problem, grid, N, o, fns, scale, left)
-            results[N] = r
-            done[i] = True
-            if r.status is Status.TIME_LIMIT:
-                timed_out = True
-                break
-            if r.status.success:
-                best = min(best, r.cost)
-            if lb is None:
-                continue
-            if r.status is Status.INFEASIBLE:
-                lb[i] = math.inf
-            elif r.status.success:
-                lb[i] = max(lb[i], r.cost)
-                cand = np.flatnonzero(~done & ~(lb >= best * (1 - BOUND_RTOL)))
-                if duals is not None and cand.size >= 2 and r.duals:
-                    g = duals.bounds(_DualShim(r), _DualShim.multipliers(r), Ns[cand])
-                    lb[cand] = np.maximum(lb[cand], g)
-                    n_dual += 1
-        lb_of = dict(zip(Ns.tolist(), lb.tolist(), strict=True)) if lb is not None else {}
+        search = _CvxpySearch(self, problem, grid, o, fns, scale, Ns, deadline)
+        out = search.run(lb, duals)
+        results = search.results
         solve = _time.perf_counter() - t1
         evaluated = np.array(sorted(results), dtype=int)
         curve = np.array([results[N].cost for N in evaluated], float)
-        extras_base = {"impact_times": evaluated * dt, "cost_curve": curve,
-                       "n_qp": len(results), "admissible_impact_times": (lo, hi),
-                       "solver": o.solver}
+        base = {"impact_times": evaluated * grid.dt, "cost_curve": curve,
+                "n_qp": len(results), "admissible_impact_times": (lo, hi),
+                "solver": o.solver}
         feasible = [N for N in evaluated.tolist() if results[N].status.success]
         if not feasible:
-            if not results:
-                return CycleSolution.failure(self.name, problem, Status.TIME_LIMIT,
-                                             f"no horizon was solved within max_time="
-                                             f"{o.max_time:g} s", setup, solve, extras_base)
-            r0 = results[int(evaluated[0])]
-            status = Status.TIME_LIMIT if timed_out else r0.status
-            if status.success:
-                status = Status.FAILED
-            if all(results[N].status is Status.INFEASIBLE for N in evaluated.tolist()):
-                status = Status.INFEASIBLE
-            return CycleSolution.failure(self.name, problem, status,
-                                         f"no horizon was solved; {r0.message}", setup, solve,
-                                         extras_base)
+            return self._no_feasible_horizon(problem, o, results, evaluated, out.timed_out,
+                                             base, setup, solve)
         N_best = min(feasible, key=lambda N: results[N].cost)
         r = results[N_best]
-        # proven: every horizon not ruled out by its bound was solved to optimality (or proved
-        # infeasible)
-        unresolved = [N for N in Ns.tolist()
-                      if not (N in results and results[N].status in (Status.OPTIMAL,
-                                                                     Status.INFEASIBLE))
-                      and not (lb is not None and lb_of[N] >= r.cost * (1 - BOUND_RTOL))]
-        certified = not timed_out and not unresolved and r.status is Status.OPTIMAL
-        status = r.status
-        msg = r.message
+        fixed = o.impact_time is not None
         on_bound = not fixed and N_best in (int(Ns[0]), int(Ns[-1]))
-        if on_bound:
-            msg += (f"; T* lies on the bound of the admissible impact times "
-                    f"[{lo:.6g}, {hi:.6g}] s")
-        if timed_out:
-            status = Status.TIME_LIMIT
-            msg += (f"; the search stopped at max_time={o.max_time:g} s after {len(results)} "
-                    f"QPs (best so far T = {N_best * dt:.6g} s)")
-        elif len(Ns) > 1 and certified:
-            msg += (f"; T* global over the {len(Ns)} grid horizons"
-                    + (" (every other horizon's lower bound is higher)" if kind == "bound"
-                       else " (every horizon solved)"))
-        elif len(Ns) > 1:
-            status = Status.INACCURATE if status is Status.OPTIMAL else status
-            msg += (f"; T* not proven global over the grid: {len(unresolved)} horizon(s) "
-                    "neither solved to optimality nor ruled out by their bound")
+        status, msg, certified = self._verdict(o, Ns, results, r, lb, kind, out.timed_out,
+                                               grid.dt, lo, hi, on_bound)
         extras = {
-            **extras_base,
+            **base,
             "certified": certified,
             "search": kind,
-            "bound_updates": n_dual,
-            "lower_bound_curve": (Ns * dt, lb) if lb is not None else None,
+            "bound_updates": out.bound_updates,
+            "lower_bound_curve": (Ns * grid.dt, lb) if lb is not None else None,
             "n_steps": N_best,
             "iterations": r.iterations,
             "target": r.c[:-1].copy(),
@@ -882,21 +711,143 @@ class CvxpyBackend(Backend):
             "qp_solver": o.solver,
             "on_bound": on_bound,
         }
-        z = np.hstack([r.X.T, np.repeat(r.c[None, :], N_best + 1, axis=0)])
-        terms = trajectory_cost_terms(grid.steps(N_best), z, r.U[0], grid.model.terminal)
+        T = N_best * grid.dt
+        return self._solution(problem, grid, r, status, msg, extras, setup, solve,
+                              on_bound, (T, T) if fixed else (lo, hi))
+
+    @staticmethod
+    def _horizons(problem: CycleProblem, o: CvxpyOptions, grid: CycleGrid, lo: float,
+                  hi: float) -> NDArray:
+        """The grid horizons to search: the fixed impact time's, or the admissible range's."""
+        dt, n_imp = grid.dt, grid.n_impact
+        if o.impact_time is None:
+            return grid_horizons(problem, dt, n_imp, lo, hi)
+        T_fix = check_impact_time(problem, o.impact_time)
+        N = max(int(round(T_fix / dt)), n_imp + 1)
+        check_impact_time(problem, N * dt, "impact_time (on the grid)")
+        return np.array([N])
+
+    @staticmethod
+    def _lower_bounds(problem: CycleProblem, grid: CycleGrid, Ns: NDArray, o: CvxpyOptions,
+                      fns: list) -> tuple[NDArray | None, LagrangianBounds | None, str]:
+        """The unconstrained lower bound of every horizon and the dual bounds of the search
+        (None when not searched by bound), and the search's kind: ``"exhaustive"`` when the
+        Riccati recursion breaks down."""
+        if len(Ns) == 1 or o.search != "bound":
+            return None, None, o.search
+        try:
+            lb, sweep = unconstrained_costs(problem, grid, Ns)
+        except RiccatiBreakdown:
+            return None, None, "exhaustive"
+        duals = LagrangianBounds(problem, grid, sweep, fns) if o.dual_bounds and fns else None
+        return lb, duals, o.search
+
+    def _no_feasible_horizon(self, problem: CycleProblem, o: CvxpyOptions,
+                             results: dict[int, _Result], evaluated: NDArray, timed_out: bool,
+                             extras: dict[str, Any], setup: float,
+                             solve: float) -> CycleSolution:
+        """The failure when no horizon was solved: timed out, infeasible, or the first QP's
+        status."""
+        if not results:
+            return CycleSolution.failure(self.name, problem, Status.TIME_LIMIT,
+                                         f"no horizon was solved within max_time="
+                                         f"{o.max_time:g} s", setup, solve, extras)
+        r0 = results[int(evaluated[0])]
+        status = Status.TIME_LIMIT if timed_out else r0.status
+        if status.success:
+            status = Status.FAILED
+        if all(results[N].status is Status.INFEASIBLE for N in evaluated.tolist()):
+            status = Status.INFEASIBLE
+        return CycleSolution.failure(self.name, problem, status,
+                                     f"no horizon was solved; {r0.message}", setup, solve,
+                                     extras)
+
+    @staticmethod
+    def _verdict(o: CvxpyOptions, Ns: NDArray, results: dict[int, _Result], r: _Result,
+                 lb: NDArray | None, kind: str, timed_out: bool, dt: float, lo: float,
+                 hi: float, on_bound: bool) -> tuple[Status, str, bool]:
+        """The status, message and certificate of the best horizon: proven when every horizon
+        not ruled out by its bound was solved to optimality (or proved infeasible)."""
+        lb_of = dict(zip(Ns.tolist(), lb.tolist(), strict=True)) if lb is not None else {}
+        unresolved = [N for N in Ns.tolist()
+                      if not (N in results and results[N].status in (Status.OPTIMAL,
+                                                                     Status.INFEASIBLE))
+                      and not (lb is not None and lb_of[N] >= r.cost * (1 - BOUND_RTOL))]
+        certified = not timed_out and not unresolved and r.status is Status.OPTIMAL
+        status, msg = r.status, r.message
+        if on_bound:
+            msg += (f"; T* lies on the bound of the admissible impact times "
+                    f"[{lo:.6g}, {hi:.6g}] s")
+        if timed_out:
+            status = Status.TIME_LIMIT
+            msg += (f"; the search stopped at max_time={o.max_time:g} s after {len(results)} "
+                    f"QPs (best so far T = {r.N * dt:.6g} s)")
+        elif len(Ns) > 1 and certified:
+            msg += (f"; T* global over the {len(Ns)} grid horizons"
+                    + (" (every other horizon's lower bound is higher)" if kind == "bound"
+                       else " (every horizon solved)"))
+        elif len(Ns) > 1:
+            status = Status.INACCURATE if status is Status.OPTIMAL else status
+            msg += (f"; T* not proven global over the grid: {len(unresolved)} horizon(s) "
+                    "neither solved to optimality nor ruled out by their bound")
+        return status, msg, certified
+
+    def _solution(self, problem: CycleProblem, grid: CycleGrid, r: _Result, status: Status,
+                  msg: str, extras: dict[str, Any], setup: float, solve: float,
+                  on_bound: bool, rng: tuple[float, float]) -> CycleSolution:
+        """The :class:`CycleSolution` of the best horizon (cost by term on the stable form)."""
+        dt, N = grid.dt, r.N
+        z = np.hstack([r.X.T, np.repeat(r.c[None, :], N + 1, axis=0)])
+        terms = trajectory_cost_terms(grid.steps(N), z, r.U[0], grid.model.terminal)
         terms = {t.name: terms[t.name] for t in problem.cost_terms}
-        T = N_best * dt
-        rng = (T, T) if fixed else (lo, hi)
+        T = N * dt
         return CycleSolution(
             backend=self.name, status=status, message=msg, impact_time=T,
-            cost=float(sum(terms.values())), cost_terms=terms, time=dt * np.arange(N_best + 1),
+            cost=float(sum(terms.values())), cost_terms=terms, time=dt * np.arange(N + 1),
             states=r.X, inputs=r.U, setup_time=setup, solve_time=solve, extras=extras,
             problem_name=problem.name, dt=dt, grid_only=True, grid_impact_time=T,
-            target=r.c[:-1].copy(), landscape=(evaluated * dt, curve), on_bound=on_bound,
-            impact_time_range=rng, iterations=r.iterations,
+            target=r.c[:-1].copy(), landscape=(extras["impact_times"], extras["cost_curve"]),
+            on_bound=on_bound, impact_time_range=rng, iterations=r.iterations,
             interpolant=ZOHInterpolant.on_grid(grid.model.A, grid.model.B, grid.n_impact,
-                                               N_best, r.c),
+                                               N, r.c),
             problem=problem)
+
+
+class _CvxpySearch:
+    """The horizons of one solve, in the order of the branch and bound
+    (:func:`ocbounce.numerics.qp.search.branch_and_bound`; without bounds: every horizon in
+    turn)."""
+
+    def __init__(self, backend: CvxpyBackend, problem: CycleProblem, grid: CycleGrid,
+                 o: CvxpyOptions, fns: list, scale: float, Ns: NDArray, deadline: float):
+        self.backend, self.problem, self.grid, self.o = backend, problem, grid, o
+        self.fns, self.scale, self.Ns, self.deadline = fns, scale, Ns, deadline
+        self.results: dict[int, _Result] = {}
+
+    def left(self) -> float:
+        return self.deadline - _time.perf_counter()
+
+    def solve(self, i: int) -> Tried | None:
+        left = self.left()
+        if left <= 0:
+            return None
+        N = int(self.Ns[i])
+        r = self.backend._solve_horizon(self.problem, self.grid, N, self.o, self.fns,
+                                        self.scale, left)
+        self.results[N] = r
+        return Tried(r.status.success, r.cost, r.status is Status.INFEASIBLE,
+                     r.status is Status.TIME_LIMIT)
+
+    def run(self, lb: NDArray | None, duals: LagrangianBounds | None) -> Any:
+        def tighten(i: int, cand: NDArray) -> NDArray | None:
+            r = self.results[int(self.Ns[i])]
+            if not r.duals:
+                return None
+            return duals.bounds(_DualShim(r), _DualShim.multipliers(r), self.Ns[cand])
+
+        bounds = lb if lb is not None else np.full(self.Ns.size, -np.inf)
+        return branch_and_bound(bounds, self.solve, tighten if duals is not None else None,
+                                self.left)
 
 
 def _check_constant_rows(grid: CycleGrid, n_x: int) -> None:
@@ -907,26 +858,6 @@ def _check_constant_rows(grid: CycleGrid, n_x: int) -> None:
                 and np.allclose(st.A[n_x:, n_x:], np.eye(n_z - n_x))):
             raise UnsupportedProblem("the discretized plant changes the constant part of the "
                                      "augmented state; the cvxpy model needs it constant")
-
-
-def _unconstrained_bounds(problem: CycleProblem, grid: CycleGrid, Ns: NDArray
-                          ) -> tuple[NDArray, Any] | None:
-    """The unconstrained optimum of every horizon (one Riccati sweep, on the stable cost of
-    :func:`ocbounce.numerics.riccati.horizon_costs`), a lower bound of its QP, and the sweep; None
-    when the recursion breaks down."""
-    from ocbounce.numerics.riccati import RiccatiBreakdown, backward_sweep, horizon_costs
-
-    try:
-        S_free, L_free = backward_sweep(grid.free, grid.model.terminal_total,
-                                        int(Ns[-1]) - grid.n_impact + 1)
-        hc = horizon_costs(grid.impact, grid.free, grid.n_impact, S_free, L_free, Ns,
-                           augmented_initial_state(problem, Ns * grid.dt),
-                           grid.model.terminal_total, evaluate_all=False)
-    except RiccatiBreakdown:
-        return None
-    # where only a form was computed, form - its rounding bound is a safe lower bound
-    lb = np.where(hc.evaluated, hc.cost, hc.form - hc.form_error)
-    return lb, SimpleNamespace(S_free=S_free, L_free=L_free)
 
 
 class _DualShim:

@@ -85,13 +85,13 @@ rebuild) and warm-starting from the previous solution.
 
 
 from ocbounce.backends.osqp.backend import OSQPBackend
-from ocbounce.backends.osqp.bounds import BOUND_RTOL, LagrangianBounds
 from ocbounce.backends.osqp.controller import OSQPController
 from ocbounce.backends.osqp.mpc import ShrinkingHorizonMPC
 from ocbounce.backends.osqp.options import OSQPOptions
 from ocbounce.backends.osqp.parametric import CycleQPResult, CycleQPSolver
 from ocbounce.backends.osqp.qp import CycleQP, build_cycle_qp, riccati_start
 from ocbounce.backends.osqp.solvers import clarabel_status, osqp_status
+from ocbounce.numerics.qp.bounds import BOUND_RTOL, LagrangianBounds
 
 __all__ = ["OSQPOptions", "OSQPBackend", "CycleQP", "build_cycle_qp", "CycleQPSolver",
            "CycleQPResult", "LagrangianBounds", "ShrinkingHorizonMPC", "osqp_status",

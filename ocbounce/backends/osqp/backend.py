@@ -16,10 +16,6 @@ from ocbounce.backends.base import (
     on_bound_note,
     register_backend,
 )
-from ocbounce.backends.osqp.constraints import (
-    NotAffine,
-    affine_functions,
-)
 from ocbounce.backends.osqp.controller import OSQPController
 from ocbounce.backends.osqp.options import OSQPOptions
 from ocbounce.backends.osqp.qp import (
@@ -40,6 +36,10 @@ from ocbounce.numerics.discretize import (
     cycle_grid,
 )
 from ocbounce.numerics.grid import fixed_grid_horizon, grid_horizons
+from ocbounce.numerics.qp.constraints import (
+    NotAffine,
+    affine_functions,
+)
 from ocbounce.results.solution import CheckTolerances, CycleSolution, Status
 from ocbounce.statement.problem import CycleProblem
 

@@ -18,10 +18,6 @@ from ocbounce.backends.base import (
     make_options,
 )
 from ocbounce.backends.osqp.backend import OSQPBackend
-from ocbounce.backends.osqp.constraints import (
-    affine_functions,
-    affine_rows,
-)
 from ocbounce.backends.osqp.options import OSQPOptions
 from ocbounce.backends.osqp.qp import (
     build_cycle_qp,
@@ -38,6 +34,10 @@ from ocbounce.numerics.discretize import (
     psd_factor,
 )
 from ocbounce.numerics.grid import fixed_grid_horizon
+from ocbounce.numerics.qp.constraints import (
+    affine_functions,
+    affine_rows,
+)
 from ocbounce.results.solution import CycleSolution, Status
 from ocbounce.statement.problem import CycleProblem
 

@@ -9,11 +9,6 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from ocbounce.backends.osqp.bounds import Sweep
-from ocbounce.backends.osqp.constraints import (
-    affine_functions,
-    constraint_rows,
-)
 from ocbounce.numerics.discretize import (
     AugmentedLayout,
     CycleGrid,
@@ -21,6 +16,8 @@ from ocbounce.numerics.discretize import (
     augmented_layout,
     trajectory_cost_terms,
 )
+from ocbounce.numerics.qp.bounds import Sweep
+from ocbounce.numerics.qp.constraints import affine_functions, horizon_rows
 from ocbounce.numerics.riccati import RiccatiBreakdown, impact_phase
 from ocbounce.statement.problem import CycleProblem
 
@@ -253,28 +250,24 @@ class _QPRows:
     def add_constraints(self, problem: CycleProblem, constraint_functions: list | None,
                         dt: float, c: NDArray) -> dict[str, NDArray]:
         """The statement's constraints, each a block; returns the grid nodes of each."""
-        nx, N, nX = self.nx, self.N, self.nX
+        nx, nX = self.nx, self.nX
         nodes: dict[str, NDArray] = {}
         if constraint_functions is None:
             constraint_functions = affine_functions(problem)
-        p = problem.p
-        for con, fn in constraint_functions:
-            ks, Js, e0s = constraint_rows(problem, con, fn, N, dt, c, p)
-            if ks.size == 0:
-                continue
-            n = ks.size
+        for r in horizon_rows(problem, constraint_functions, self.N, dt, c):
+            n = r.k.size
             rws = self.n + np.arange(n)
             for j in range(nx + 1):
-                nz = Js[:, j] != 0
+                nz = r.J[:, j] != 0
                 if not np.any(nz):
                     continue
                 self.Ar.append(rws[nz])
-                self.Ac.append(nx * ks[nz] + j if j < nx else nX + ks[nz])
-                self.Av.append(Js[nz, j])
-            self.lo.append(con.lower - e0s)
-            self.hi.append(con.upper - e0s)
-            self.blocks[con.name] = (self.n, self.n + n)
-            nodes[con.name] = ks
+                self.Ac.append(nx * r.k[nz] + j if j < nx else nX + r.k[nz])
+                self.Av.append(r.J[nz, j])
+            self.lo.append(r.lower)
+            self.hi.append(r.upper)
+            self.blocks[r.name] = (self.n, self.n + n)
+            nodes[r.name] = r.k
             self.n += n
         return nodes
 

@@ -9,10 +9,6 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ocbounce.backends.osqp.bounds import BOUND_RTOL, LagrangianBounds, Sweep, unconstrained_costs
-from ocbounce.backends.osqp.constraints import (
-    affine_functions,
-)
 from ocbounce.backends.osqp.options import OSQPOptions
 from ocbounce.backends.osqp.qp import (
     EXACT_START_ITER,
@@ -29,6 +25,11 @@ from ocbounce.backends.osqp.solvers import (
 from ocbounce.numerics.discretize import (
     CycleGrid,
 )
+from ocbounce.numerics.qp.bounds import BOUND_RTOL, LagrangianBounds, Sweep, unconstrained_costs
+from ocbounce.numerics.qp.constraints import (
+    affine_functions,
+)
+from ocbounce.numerics.qp.search import Tried, branch_and_bound
 from ocbounce.numerics.riccati import RiccatiBreakdown, backward_sweep
 from ocbounce.results.solution import CycleSolution, Status
 from ocbounce.statement.problem import CycleProblem
@@ -197,40 +198,30 @@ class FreeTimeSearch:
 
     def branch_and_bound(self, sweep: Sweep) -> None:
         """Solve horizons in increasing order of their lower bound until the next bound is
-        not below the best cost; tighten the bounds with each QP's multipliers."""
+        not below the best cost; tighten the bounds with each QP's multipliers
+        (:func:`ocbounce.numerics.qp.search.branch_and_bound`)."""
         Ns, o = self.Ns, self.o
-        lb = self.lb
-        assert lb is not None
-        done = np.zeros(Ns.size, dtype=bool)
+        assert self.lb is not None
         duals = LagrangianBounds(self.problem, self.grid, sweep, self.cfuns) \
             if o.dual_bounds and self.cfuns else None
-        best = np.inf
-        while True:
-            open_ = ~done & ~(lb >= best * (1 - BOUND_RTOL) - 1e-300)
-            if not open_.any():
-                break
-            i = int(np.flatnonzero(open_)[np.argmin(lb[open_])])
+
+        def solve(i: int) -> Tried | None:
             r = self.run(Ns[i])
             if r is None:
-                break
-            done[i] = True
-            if r.status.success:
-                best = min(best, r.objective)
-                lb[i] = max(lb[i], r.objective)
-            elif r.status is Status.INFEASIBLE:
-                lb[i] = np.inf
-            if self.timed_out:
-                break
-            cand = np.flatnonzero(~done & ~(lb >= best * (1 - BOUND_RTOL)))
-            if duals is not None and r.status.success and cand.size >= 2 and r.y is not None:
-                if self.left() <= 0:
-                    self.timed_out = True
-                    break
-                tb = _time.perf_counter()
-                g = duals.bounds(r.qp, r.y, Ns[cand])
-                lb[cand] = np.maximum(lb[cand], g)
-                self.bound_updates += 1
-                self.bound_time += _time.perf_counter() - tb
+                return None
+            return Tried(r.status.success, r.objective, r.status is Status.INFEASIBLE,
+                         r.status is Status.TIME_LIMIT)
+
+        def tighten(i: int, cand: NDArray) -> NDArray | None:
+            r = self.results[int(Ns[i])]
+            return None if r.y is None else duals.bounds(r.qp, r.y, Ns[cand])
+
+        out = branch_and_bound(self.lb, solve, tighten if duals is not None else None,
+                               self.left)
+        self.timed_out |= out.timed_out
+        self.bound_updates += out.bound_updates
+        self.bound_time += out.bound_time
+        best = out.best
         unresolved = self._unresolved(best)
         self.certified = not self.timed_out and not unresolved
         if unresolved:

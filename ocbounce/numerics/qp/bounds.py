@@ -11,14 +11,14 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from ocbounce.backends.osqp.constraints import (
-    affine_rows,
-)
 from ocbounce.numerics.discretize import (
     CycleGrid,
     augmented_initial_state,
     augmented_layout,
     psd_factor,
+)
+from ocbounce.numerics.qp.constraints import (
+    affine_rows,
 )
 from ocbounce.numerics.riccati import backward_sweep, horizon_costs
 from ocbounce.statement.problem import CycleProblem
