@@ -281,11 +281,27 @@ class _Model:
         self.N, self.n_x = N, n_x
         n_z = grid.free.A.shape[0]
         n_u = grid.free.B.shape[1]
-        n_c = n_z - n_x
-        self.X = X = cp.Variable((n_x, N + 1), name="x")
-        self.U = U = cp.Variable((n_u, N), name="u")
-        self.c = cp.Parameter(n_c, name="c")
+        self.X = cp.Variable((n_x, N + 1), name="x")
+        self.U = cp.Variable((n_u, N), name="u")
+        self.c = cp.Parameter(n_z - n_x, name="c")
         self.x0 = cp.Parameter(n_x, name="x0")
+        cons, obj = self._dynamics_and_cost(cp, grid)
+        cons += self._row_constraints(cp, rows)
+        self.extra = self._extra_constraints(cp, grid, o)
+        cons += [c for _, c, _ in self.extra]
+        self.problem = cp.Problem(cp.Minimize(scale * obj), cons)
+        self.lock = threading.Lock()  # one solve at a time of this shared, cached object
+        if not self.problem.is_dcp(dpp=True):
+            raise UnsupportedProblem(
+                "the cvxpy model is not DPP-compliant convex (an extra constraint is not "
+                "convex, or multiplies Parameters); see cvxpy's DCP and DPP rules")
+        self.J = {r.name: r.J for r in rows}
+
+    def _dynamics_and_cost(self, cp: Any, grid: CycleGrid) -> tuple[list, Any]:
+        """The initial state and the dynamics of each phase (Eqs 8-9), and the cost of Eq 7
+        as sums of squares through the factors of the weights."""
+        N, n_x, X, U = self.N, self.n_x, self.X, self.U
+        n_z = grid.free.A.shape[0]
         cons = [X[:, 0] == self.x0]
         obj = 0
         n_imp = min(grid.n_impact, N)
@@ -305,8 +321,15 @@ class _Model:
         Ff = psd_factor(grid.model.terminal_total)
         if Ff.shape[0]:
             obj = obj + cp.sum_squares(Ff[:, :n_x] @ X[:, N] + Ff[:, n_x:] @ self.c)
+        return cons, obj
+
+    def _row_constraints(self, cp: Any, rows: list[ConstraintRows]) -> list:
+        """The statement's constraint rows, their bounds as Parameters."""
+        N, n_x, X, U = self.N, self.n_x, self.X, self.U
+        n_u = U.shape[0]
         self.bounds: list[tuple[str, Any, Any]] = []
         self.row_cons: dict[str, tuple] = {}
+        cons = []
         for r in rows:
             ku = np.minimum(r.k, N - 1)
             expr = 0
@@ -327,43 +350,43 @@ class _Model:
             self.bounds.append((r.name, lo, hi))
             self.row_cons[r.name] = made
             cons += [k for k in made if k is not None]
-        self.extra: list = []
+        return cons
+
+    def _extra_constraints(self, cp: Any, grid: CycleGrid, o: CvxpyOptions) -> list:
+        """The norm bounds of the options and the user's ``extra_constraints``, each as
+        ``(name, constraint, bound)``."""
+        X, U, N = self.X, self.U, self.N
+        extra: list = []
+        if o.input_l1_bound is not None:
+            extra.append(("input_l1_bound", grid.dt * cp.sum(cp.abs(U))
+                          <= o.input_l1_bound, o.input_l1_bound))
+        if o.input_max_bound is not None:
+            extra.append(("input_max_bound", cp.max(cp.abs(U)) <= o.input_max_bound,
+                          o.input_max_bound))
+        if o.extra_constraints is None:
+            return extra
         info = HorizonInfo(n_steps=N, dt=grid.dt, t=grid.dt * np.arange(N + 1),
                            n_impact=grid.n_impact)
-        if o.input_l1_bound is not None:
-            self.extra.append(("input_l1_bound", grid.dt * cp.sum(cp.abs(U))
-                               <= o.input_l1_bound, o.input_l1_bound))
-        if o.input_max_bound is not None:
-            self.extra.append(("input_max_bound", cp.max(cp.abs(U)) <= o.input_max_bound,
-                               o.input_max_bound))
-        if o.extra_constraints is not None:
-            try:
-                user = o.extra_constraints(X, U, info)
-            except Exception as e:  # the user's code: reported under the option's name
-                raise ProblemError("extra_constraints", o.extra_constraints,
-                                   f"raised {type(e).__name__}: {e}",
-                                   "it receives x (n_x, N + 1), u (n_u, N) and a "
-                                   "HorizonInfo") from None
-            if isinstance(user, cp.constraints.constraint.Constraint):
-                user = [user]
-            try:
-                user = list(user)
-            except TypeError:
-                raise ProblemError("extra_constraints", o.extra_constraints,
-                                   "must return a list of cvxpy constraints") from None
-            for i, con in enumerate(user):
-                if not isinstance(con, cp.constraints.constraint.Constraint):
-                    raise ProblemError("extra_constraints", type(con).__name__,
-                                       "must return cvxpy constraints (e.g. x[0] <= 0.1)")
-                self.extra.append((f"extra_constraints[{i}]", con, None))
-        cons += [c for _, c, _ in self.extra]
-        self.problem = cp.Problem(cp.Minimize(scale * obj), cons)
-        self.lock = threading.Lock()  # one solve at a time of this shared, cached object
-        if not self.problem.is_dcp(dpp=True):
-            raise UnsupportedProblem(
-                "the cvxpy model is not DPP-compliant convex (an extra constraint is not "
-                "convex, or multiplies Parameters); see cvxpy's DCP and DPP rules")
-        self.J = {r.name: r.J for r in rows}
+        try:
+            user = o.extra_constraints(X, U, info)
+        except Exception as e:  # the user's code: reported under the option's name
+            raise ProblemError("extra_constraints", o.extra_constraints,
+                               f"raised {type(e).__name__}: {e}",
+                               "it receives x (n_x, N + 1), u (n_u, N) and a "
+                               "HorizonInfo") from None
+        if isinstance(user, cp.constraints.constraint.Constraint):
+            user = [user]
+        try:
+            user = list(user)
+        except TypeError:
+            raise ProblemError("extra_constraints", o.extra_constraints,
+                               "must return a list of cvxpy constraints") from None
+        for i, con in enumerate(user):
+            if not isinstance(con, cp.constraints.constraint.Constraint):
+                raise ProblemError("extra_constraints", type(con).__name__,
+                                   "must return cvxpy constraints (e.g. x[0] <= 0.1)")
+            extra.append((f"extra_constraints[{i}]", con, None))
+        return extra
 
     def assign(self, c: NDArray, x0: NDArray, rows: list[ConstraintRows]) -> None:
         """Write the data of one solve into the Parameters."""

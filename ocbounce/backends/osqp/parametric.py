@@ -11,6 +11,7 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
+from scipy.sparse.linalg import splu
 
 from ocbounce import _validate as V
 from ocbounce._validate import option_bool
@@ -253,20 +254,60 @@ class CycleQPSolver:
             If a constraint's coefficients on the state and input change with the ball state
             (only its offsets may; build a new solver instead).
         """
-        par = dict(self._params)
-        changes: dict[str, float] = {}
         plant = self._base.plant
         nx = len(plant.initial)
-        if initial_state is not None:
-            x0 = V.pair("initial_state", initial_state, nx)
-            changes.update(zip(plant.initial, x0, strict=True))
+        changes, x0 = self._changes(initial_state, ball_position, ball_velocity)
         moved = ball_position is not None or ball_velocity is not None
+        tg = (V.pair("target", target, self._base.n_target) if target is not None else None)
+        par = dict(self._params)
+        par.update(changes)
+        self._check_state(par)
+        qp = self.qp
+        c = self._new_constants(par, tg, moved)
+        c_changed = not np.array_equal(c, qp.c)
+        l, u = qp.l, qp.u
+        pv = self._p.copy()
+        for k, v in changes.items():
+            if k in self._pidx:
+                pv[self._pidx[k]] = v
+        if c_changed:
+            qp.q = qp.q_map @ c
+            qp.const = float(c @ qp.const_map @ c)
+            a, b = qp.rows["dynamics"]
+            l[a:b] = u[a:b] = qp.dyn_map @ c
+        rows = self._moved_rows(c, pv, c_changed, bool(changes))
+        # every check passed: commit
+        qp.c = c
+        if x0 is not None:
+            l[0:nx] = u[0:nx] = np.array(x0)
+        for a, b, lo_, hi_ in rows:
+            l[a:b], u[a:b] = lo_, hi_
+        self._params, self._p = par, pv
+        if changes:
+            self._changed.update(changes)
+            self._problem = None
+        self._m.update(q=qp.q * self.scale, l=l, u=u)
+
+    def _changes(self, initial_state: Any, ball_position: Any, ball_velocity: Any
+                 ) -> tuple[dict[str, float], Any]:
+        """The parameters an :meth:`update` changes, checked, and the new initial state (or
+        None)."""
+        changes: dict[str, float] = {}
+        plant = self._base.plant
+        x0 = None
+        if initial_state is not None:
+            x0 = V.pair("initial_state", initial_state, len(plant.initial))
+            changes.update(zip(plant.initial, x0, strict=True))
         if ball_position is not None:
             changes["ball_position"] = V.real("ball_position", ball_position)
         if ball_velocity is not None:
             changes["ball_velocity"] = V.real("ball_velocity", ball_velocity)
-        tg = (V.pair("target", target, self._base.n_target) if target is not None else None)
-        par.update(changes)
+        return changes, x0
+
+    def _check_state(self, par: Mapping[str, float]) -> None:
+        """The racket below the ball and the target apex, the ball above the lowest impact
+        height."""
+        plant = self._base.plant
         pos = plant.initial[plant.position_index]
         if par[pos] > par["ball_position"] + 1e-9:
             raise ProblemError(pos, par[pos],
@@ -279,32 +320,28 @@ class CycleQPSolver:
             raise ProblemError("ball_position", par["ball_position"],
                                f"is below the lowest impact height (lowest_impact_height="
                                f"{par['lowest_impact_height']} m)")
+
+    def _new_constants(self, par: Mapping[str, float], tg: Any, moved: bool) -> NDArray:
+        """``c = [target, 1]`` of the next solve: imposed, Eq 6 for a moved ball, or kept."""
         T = self.impact_time
-        qp = self.qp
-        c_old = qp.c.copy()
         if tg is not None:
             c = np.r_[tg, 1.0]
             self._imposed = True
         elif moved and not self._imposed:
             c = np.r_[self._target(par, T), 1.0]
         else:
-            c = c_old
+            c = self.qp.c.copy()
         if moved and self._imposed:
             self._target(par, T)  # the flight must still allow T
-        c_changed = not np.array_equal(c, c_old)
-        l, u = qp.l, qp.u
-        pv = self._p.copy()
-        for k, v in changes.items():
-            if k in self._pidx:
-                pv[self._pidx[k]] = v
-        if c_changed:
-            qp.q = qp.q_map @ c
-            qp.const = float(c @ qp.const_map @ c)
-            a, b = qp.rows["dynamics"]
-            l[a:b] = u[a:b] = qp.dyn_map @ c
+        return c
+
+    def _moved_rows(self, c: NDArray, pv: NDArray, c_changed: bool, changed: bool
+                    ) -> list[tuple[int, int, NDArray, NDArray]]:
+        """The new bounds of the constraint rows whose offsets follow the target or the
+        changed parameters; refuses a change of their coefficients."""
         rows = []
         for con, fn, ks, (a, b), on_target, on_par in self._rows:
-            if not ((on_target and c_changed) or (on_par and changes)):
+            if not ((on_target and c_changed) or (on_par and changed)):
                 continue
             J, e0 = self._row_data(con, fn, ks, c, pv)
             if not np.array_equal(J, self._coef[con.name]):
@@ -312,17 +349,7 @@ class CycleQPSolver:
                     f"the coefficients of constraint {con.name!r} on the racket state and "
                     "input change with this update; build a new CycleQPSolver")
             rows.append((a, b, con.lower - e0, con.upper - e0))
-        # every check passed: commit
-        qp.c = c
-        if initial_state is not None:
-            l[0:nx] = u[0:nx] = np.array(x0)
-        for a, b, lo_, hi_ in rows:
-            l[a:b], u[a:b] = lo_, hi_
-        self._params, self._p = par, pv
-        if changes:
-            self._changed.update(changes)
-            self._problem = None
-        self._m.update(q=qp.q * self.scale, l=l, u=u)
+        return rows
 
     def _target(self, par: Mapping[str, float], T: float) -> NDArray:
         """The statement's target at ``T`` with the parameters ``par``."""
@@ -381,6 +408,30 @@ class CycleQPSolver:
                 self._resp[i] = cols[:, k]
         return np.column_stack([self._resp[int(i)] for i in rows])
 
+    def _factor_equalities(self) -> None:
+        """The sparse LU factorization of the equality rows' KKT matrix ``K0`` (False when it
+        is singular), and ``K0^{-1}`` of the right-hand sides of ``(c, x0)``."""
+        qp = self.qp
+        n, eq = qp.q.size, self._eq_rows
+        E = self._Arows[eq]
+        K = sp.bmat([[self._Pfull, E.T], [E, None]], format="csc")
+        try:
+            self._K0 = splu(K, permc_spec="COLAMD")
+        except RuntimeError:  # exactly singular: dependent equality rows
+            self._K0 = False
+        else:
+            # the equality-constrained optimum is linear in (c, x0) when the only
+            # equality rows are the initial state and the dynamics: K0^{-1} of its
+            # n_c + n_x right-hand sides, once
+            a, b = qp.rows["dynamics"]
+            nc, nx = qp.c.size, qp.n_state
+            if self._n_eq == b:
+                rhs = np.zeros((n + self._n_eq, nc + nx))
+                rhs[:n, :nc] = -(qp.q_map * self.scale).toarray()
+                rhs[n + a: n + b, :nc] = qp.dyn_map
+                rhs[n: n + nx, nc:] = np.eye(nx)
+                self._Z0 = self._K0.solve(rhs)
+
     def _predict(self, rounds: int = 50) -> tuple[NDArray, NDArray] | None:
         """The prediction of the optimum: the KKT solution of the QP with the last solution's
         active rows held at their bounds, corrected by primal-dual active-set steps (rows it
@@ -388,29 +439,10 @@ class CycleQPSolver:
         until it is consistent. The equality rows' KKT matrix ``K0`` is factorized once (sparse
         LU); active rows enter through their Schur complement, so a step that changes a few
         rows costs a few solves. None when a matrix is singular."""
-        from scipy.sparse.linalg import splu
-
         qp = self.qp
         n, eq = qp.q.size, self._eq_rows
         if self._K0 is None:
-            E = self._Arows[eq]
-            K = sp.bmat([[self._Pfull, E.T], [E, None]], format="csc")
-            try:
-                self._K0 = splu(K, permc_spec="COLAMD")
-            except RuntimeError:  # exactly singular: dependent equality rows
-                self._K0 = False
-            else:
-                # the equality-constrained optimum is linear in (c, x0) when the only
-                # equality rows are the initial state and the dynamics: K0^{-1} of its
-                # n_c + n_x right-hand sides, once
-                a, b = qp.rows["dynamics"]
-                nc, nx = qp.c.size, qp.n_state
-                if self._n_eq == b:
-                    rhs = np.zeros((n + self._n_eq, nc + nx))
-                    rhs[:n, :nc] = -(qp.q_map * self.scale).toarray()
-                    rhs[n + a: n + b, :nc] = qp.dyn_map
-                    rhs[n: n + nx, nc:] = np.eye(nx)
-                    self._Z0 = self._K0.solve(rhs)
+            self._factor_equalities()
         if self._K0 is False:
             return None
         if self._Z0 is not None:

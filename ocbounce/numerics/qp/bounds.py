@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -116,11 +116,24 @@ class LagrangianBounds:
         nearer end of its window (rows nearer the start at the same time, the others at the
         same time before the impact). Any alignment gives a valid bound; when no multiplier
         lies in the middle half of its window, the last one alone is used."""
-        dt, p = self.grid.dt, self.problem.p
-        M = qp.n_steps
-        nN = Ns.size
         out = []
         seen: set[bytes] = set()
+        aligns = ("time", "end", "nearer") if self._middle_active(qp, y) else ("nearer",)
+        for align in aligns:
+            parts = [self._carry(con, fn, qp, y, Ns, align) for con, fn in self.cfuns
+                     if con.name in qp.rows]
+            parts = [p for p in parts if p is not None]
+            if parts:
+                ev = tuple(np.concatenate(x) for x in zip(*parts, strict=True))
+                key = ev[0].tobytes() + ev[1].tobytes()
+                if key not in seen:  # an alignment that coincides with an earlier one
+                    seen.add(key)
+                    out.append(ev)
+        return out
+
+    def _middle_active(self, qp: HorizonRows, y: NDArray) -> bool:
+        """Whether a multiplier of a path constraint lies in the middle half of its
+        window."""
         middle = False
         for con, _ in self.cfuns:
             if con.kind == "terminal" or con.name not in qp.rows:
@@ -133,67 +146,63 @@ class LagrangianBounds:
                 w0, w1 = nodes[0], nodes[-1]
                 middle |= bool(np.any((k_act > w0 + (w1 - w0) / 4)
                                       & (k_act < w1 - (w1 - w0) / 4)))
-        for align in ("time", "end", "nearer") if middle else ("nearer",):
-            bs, ks, ys, Js, cst = [], [], [], [], []
-            for con, fn in self.cfuns:
-                if con.name not in qp.rows:
-                    continue
-                a, b = qp.rows[con.name]
-                yc = np.asarray(y[a:b], float)
-                if not math.isfinite(con.upper):
-                    yc = np.minimum(yc, 0.0)
-                if not math.isfinite(con.lower):
-                    yc = np.maximum(yc, 0.0)
-                big = np.abs(yc).max() if yc.size else 0.0
-                sel = np.flatnonzero(np.abs(yc) > 1e-9 * big) if big > 0 else np.zeros(0, int)
-                if sel.size == 0:
-                    continue
-                kM = qp.nodes[con.name][sel]
-                if con.kind == "terminal":
-                    kk = np.repeat(Ns[:, None], sel.size, 1)
-                else:
-                    nodes = qp.nodes[con.name]
-                    if align == "time":
-                        late = np.zeros(sel.size, dtype=bool)
-                    elif align == "end":
-                        late = np.ones(sel.size, dtype=bool)
-                    else:
-                        late = kM - nodes[0] > nodes[-1] - kM
-                    kk = kM[None, :] + np.where(late[None, :], (Ns - M)[:, None], 0)
-                bb = np.repeat(np.arange(nN)[:, None], sel.size, 1)
-                yy = np.broadcast_to(yc[sel][None, :], (nN, sel.size))
-                if con.kind != "terminal":
-                    start = self.problem.constraint_start(con)
-                    t = dt * kk
-                    inside = ((t >= start - 1e-12) & (t <= (Ns * dt)[:, None] - con.end + 1e-12)
-                              & (kk >= 0) & (kk <= Ns[:, None]))
-                else:
-                    inside = np.ones_like(kk, dtype=bool)
-                bb, kk, yy = bb[inside], kk[inside], yy[inside]
-                if bb.size == 0:
-                    continue
-                T = Ns[bb] * dt
-                J, e0 = affine_rows(fn, dt * kk, T, self.problem.target_at(T).reshape(
-                    self.layout.n_target, -1), p)
-                # no row at N with an input term
-                ok = ~((kk == Ns[bb]) & (J[:, self.layout.n_x] != 0))
-                bb, kk, yy, J, e0 = bb[ok], kk[ok], yy[ok], J[ok], e0[ok]
-                yp, ym = np.maximum(yy, 0.0), np.maximum(-yy, 0.0)
-                up = np.where(yp > 0, con.upper - e0, 0.0)
-                lw = np.where(ym > 0, con.lower - e0, 0.0)
-                bs.append(bb)
-                ks.append(kk)
-                ys.append(yy)
-                Js.append(J)
-                cst.append(-(yp * up) + ym * lw)
-            if bs:
-                ev = (np.concatenate(bs), np.concatenate(ks), np.concatenate(ys),
-                      np.concatenate(Js), np.concatenate(cst))
-                key = ev[0].tobytes() + ev[1].tobytes()
-                if key not in seen:  # an alignment that coincides with an earlier one
-                    seen.add(key)
-                    out.append(ev)
-        return out
+        return middle
+
+    def _carry(self, con: Any, fn: Any, qp: HorizonRows, y: NDArray, Ns: NDArray,
+               align: str) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray] | None:
+        """The events of one constraint's multipliers carried to the horizons ``Ns`` under
+        one alignment; None when none reaches a horizon."""
+        dt, p = self.grid.dt, self.problem.p
+        a, b = qp.rows[con.name]
+        yc = np.asarray(y[a:b], float)
+        if not math.isfinite(con.upper):
+            yc = np.minimum(yc, 0.0)
+        if not math.isfinite(con.lower):
+            yc = np.maximum(yc, 0.0)
+        big = np.abs(yc).max() if yc.size else 0.0
+        sel = np.flatnonzero(np.abs(yc) > 1e-9 * big) if big > 0 else np.zeros(0, int)
+        if sel.size == 0:
+            return None
+        nN = Ns.size
+        kk = self._carried_nodes(con, qp, sel, Ns, align)
+        bb = np.repeat(np.arange(nN)[:, None], sel.size, 1)
+        yy = np.broadcast_to(yc[sel][None, :], (nN, sel.size))
+        if con.kind != "terminal":
+            start = self.problem.constraint_start(con)
+            t = dt * kk
+            inside = ((t >= start - 1e-12) & (t <= (Ns * dt)[:, None] - con.end + 1e-12)
+                      & (kk >= 0) & (kk <= Ns[:, None]))
+        else:
+            inside = np.ones_like(kk, dtype=bool)
+        bb, kk, yy = bb[inside], kk[inside], yy[inside]
+        if bb.size == 0:
+            return None
+        T = Ns[bb] * dt
+        J, e0 = affine_rows(fn, dt * kk, T, self.problem.target_at(T).reshape(
+            self.layout.n_target, -1), p)
+        # no row at N with an input term
+        ok = ~((kk == Ns[bb]) & (J[:, self.layout.n_x] != 0))
+        bb, kk, yy, J, e0 = bb[ok], kk[ok], yy[ok], J[ok], e0[ok]
+        yp, ym = np.maximum(yy, 0.0), np.maximum(-yy, 0.0)
+        up = np.where(yp > 0, con.upper - e0, 0.0)
+        lw = np.where(ym > 0, con.lower - e0, 0.0)
+        return bb, kk, yy, J, -(yp * up) + ym * lw
+
+    @staticmethod
+    def _carried_nodes(con: Any, qp: HorizonRows, sel: NDArray, Ns: NDArray,
+                       align: str) -> NDArray:
+        """The grid nodes ``(len(Ns), sel.size)`` of the selected rows in each horizon."""
+        kM = qp.nodes[con.name][sel]
+        if con.kind == "terminal":
+            return np.repeat(Ns[:, None], sel.size, 1)
+        nodes = qp.nodes[con.name]
+        if align == "time":
+            late = np.zeros(sel.size, dtype=bool)
+        elif align == "end":
+            late = np.ones(sel.size, dtype=bool)
+        else:
+            late = kM - nodes[0] > nodes[-1] - kM
+        return kM[None, :] + np.where(late[None, :], (Ns - qp.n_steps)[:, None], 0)
 
     def bounds(self, qp: HorizonRows, y: NDArray, Ns: NDArray) -> NDArray:
         """``max`` over the alignments of :math:`g_N(y)` for each horizon of ``Ns`` (sorted);
@@ -225,43 +234,40 @@ class LagrangianBounds:
         same iteration; the impact phase (the first ``n_impact`` steps) is batched with per-
         horizon matrices.
         """
-        n_imp, dt = self.n_imp, self.grid.dt
+        ev = _Events(Ns, ev_b, ev_k, ev_h, self.n_imp)
+        s, sig, l5 = self._affine_backward(Ns, ev)
+        L_imp = self._impact_gains(Ns, ev, s, sig)
+        cost, lag = self._forward(Ns, ev, L_imp, l5)
+        out = cost + lag + np.bincount(ev_b, weights=ev_c, minlength=Ns.size)
+        return np.where(np.isfinite(out), out, -np.inf)
+
+    def _affine_backward(self, Ns: NDArray, ev: _Events
+                         ) -> tuple[NDArray, NDArray, NDArray]:
+        """The backward pass over the free steps: the affine part ``s = S[:one, one]``
+        (``(n_z - 1, nb)``) and ``sigma = S[one, one]`` of the cost-to-go at the end of the
+        impact phase, and the affine gain on the 1 at each number of steps remaining."""
         nx, one, nz = self.layout.n_x, self.layout.one, self.layout.n_z
         nb = Ns.size
-        R_max = int(Ns.max()) - n_imp
-        Wf = self.grid.model.terminal_total
-        fr, im = self.grid.free, self.grid.impact
-        r_ev = Ns[ev_b] - ev_k - 1  # steps remaining after the event's step, -1 at k = N
-        fin = np.flatnonzero(r_ev < 0)  # rows on the impact state x_N
-        free_ev = np.flatnonzero((r_ev >= 0) & (ev_k >= n_imp))
-        order = free_ev[np.argsort(r_ev[free_ev], kind="stable")]
-        r_sorted = r_ev[order]
-        starts = np.searchsorted(Ns, np.arange(R_max) + n_imp, side="right")  # active suffix
-
-        def events(r: int) -> NDArray:
-            e0, e1 = np.searchsorted(r_sorted, [r, r + 1])
-            return order[e0:e1]
-
-        # ---- backward: affine part s = S[:one, one], sigma = S[one, one] of the cost-to-go,
-        # (n_z - 1, nb)
+        Wf, fr = self.grid.model.terminal_total, self.grid.free
+        ev_b, ev_h, fin = ev.b, ev.h, ev.fin
         s = np.repeat(Wf[:one, one][:, None], nb, axis=1)
         sig = np.full(nb, Wf[one, one])
         np.add.at(s[:nx].T, ev_b[fin], 0.5 * ev_h[fin, :nx])
-        l5 = np.zeros((R_max, nb))  # affine gain on the 1 at steps remaining r, horizon b
+        l5 = np.zeros((ev.R_max, nb))  # affine gain on the 1 at steps remaining r, horizon b
         q_base, q55, n5_base = fr.W[:one, one], fr.W[one, one], fr.W[one, nz]
         a = self.a
-        for r in range(R_max):
-            i0 = int(starts[r])
+        for r in range(ev.R_max):
+            i0 = int(ev.starts[r])
             if i0 >= nb:
                 break
             ss = s[:, i0:]
             n5 = np.full(nb - i0, n5_base)
-            ev = events(r)
+            e = ev.at(r)
             s_add = None
-            if ev.size:
-                np.add.at(n5, ev_b[ev] - i0, 0.5 * ev_h[ev, nx])
+            if e.size:
+                np.add.at(n5, ev_b[e] - i0, 0.5 * ev_h[e, nx])
                 s_add = np.zeros((nb - i0, nx))
-                np.add.at(s_add, ev_b[ev] - i0, 0.5 * ev_h[ev, :nx])
+                np.add.at(s_add, ev_b[e] - i0, 0.5 * ev_h[e, :nx])
             w = ss + self.Sa[r][:, None]
             lr = (self.B5 @ w + n5) / self.H[r]
             l5[r, i0:] = lr
@@ -270,62 +276,103 @@ class LagrangianBounds:
             if s_add is not None:
                 s_new[:nx] += s_add.T
             s[:, i0:] = s_new
-        # ---- impact phase: full steps per horizon (their quadratic part depends on N)
+        return s, sig, l5
+
+    def _impact_gains(self, Ns: NDArray, ev: _Events, s: NDArray, sig: NDArray) -> NDArray:
+        """The gains ``(max(n_impact, 1), nb, n_z)`` of the impact phase: full steps per
+        horizon (their quadratic part depends on ``N``)."""
+        n_imp = self.n_imp
+        nx, one, nz = self.layout.n_x, self.layout.one, self.layout.n_z
+        nb = Ns.size
+        im = self.grid.impact
+        ev_b, ev_k, ev_h, imp_ev = ev.b, ev.k, ev.h, ev.imp
         L_imp = np.zeros((max(n_imp, 1), nb, nz))
-        imp_ev = np.flatnonzero((ev_k < n_imp) & (r_ev >= 0))
-        if n_imp:
-            S = self.S_free[Ns - n_imp].copy()
-            S[:, :one, one] = s.T
-            S[:, one, :one] = s.T
-            S[:, one, one] = sig
-            A, B = im.A, im.B
-            for k in range(n_imp - 1, -1, -1):
-                W = np.broadcast_to(im.W, (nb, nz + 1, nz + 1)).copy()
-                ev = imp_ev[ev_k[imp_ev] == k]
-                for j, col in (*((i, i) for i in range(nx)), (nx, nz)):
-                    np.add.at(W[:, col, one], ev_b[ev], 0.5 * ev_h[ev, j])
-                    np.add.at(W[:, one, col], ev_b[ev], 0.5 * ev_h[ev, j])
-                SA = S @ A
-                SB = (S @ B)[:, :, 0]
-                H = W[:, nz, nz] + SB @ B[:, 0]
-                G = B[:, 0] @ SA + W[:, :nz, nz]
-                L = G / H[:, None]
-                S = W[:, :nz, :nz] + np.swapaxes(SA, 1, 2) @ A - G[:, :, None] * L[:, None, :]
-                S = 0.5 * (S + np.swapaxes(S, 1, 2))
-                L_imp[k] = L
-        # ---- forward: the minimizing trajectory, its cost and the linear terms, (n_z, nb)
-        z = augmented_initial_state(self.problem, Ns * dt).T.copy()
+        if not n_imp:
+            return L_imp
+        S = self.S_free[Ns - n_imp].copy()
+        S[:, :one, one] = s.T
+        S[:, one, :one] = s.T
+        S[:, one, one] = sig
+        A, B = im.A, im.B
+        for k in range(n_imp - 1, -1, -1):
+            W = np.broadcast_to(im.W, (nb, nz + 1, nz + 1)).copy()
+            e = imp_ev[ev_k[imp_ev] == k]
+            for j, col in (*((i, i) for i in range(nx)), (nx, nz)):
+                np.add.at(W[:, col, one], ev_b[e], 0.5 * ev_h[e, j])
+                np.add.at(W[:, one, col], ev_b[e], 0.5 * ev_h[e, j])
+            SA = S @ A
+            SB = (S @ B)[:, :, 0]
+            H = W[:, nz, nz] + SB @ B[:, 0]
+            G = B[:, 0] @ SA + W[:, :nz, nz]
+            L = G / H[:, None]
+            S = W[:, :nz, :nz] + np.swapaxes(SA, 1, 2) @ A - G[:, :, None] * L[:, None, :]
+            S = 0.5 * (S + np.swapaxes(S, 1, 2))
+            L_imp[k] = L
+        return L_imp
+
+    def _forward(self, Ns: NDArray, ev: _Events, L_imp: NDArray, l5: NDArray
+                 ) -> tuple[NDArray, NDArray]:
+        """The forward pass: the minimizing trajectory's cost (non-negative stage costs
+        through their factors) and its linear terms, per horizon."""
+        n_imp = self.n_imp
+        nx, one, nz = self.layout.n_x, self.layout.one, self.layout.n_z
+        nb = Ns.size
+        fr, im = self.grid.free, self.grid.impact
+        ev_b, ev_k, ev_h, imp_ev, fin = ev.b, ev.k, ev.h, ev.imp, ev.fin
+        z = augmented_initial_state(self.problem, Ns * self.grid.dt).T.copy()  # (n_z, nb)
         cost = np.zeros(nb)
         lag = np.zeros(nb)
         Fi, Ff = self.F_imp, self.F_free
         for k in range(n_imp):
             u = -np.einsum("bi,ib->b", L_imp[k], z)
             cost += np.sum((Fi[:, :nz] @ z + Fi[:, nz:] * u) ** 2, axis=0)
-            ev = imp_ev[ev_k[imp_ev] == k]
-            if ev.size:
-                xu = np.vstack([z[:nx], u])[:, ev_b[ev]]
-                np.add.at(lag, ev_b[ev], np.einsum("ei,ie->e", ev_h[ev], xu))
+            e = imp_ev[ev_k[imp_ev] == k]
+            if e.size:
+                xu = np.vstack([z[:nx], u])[:, ev_b[e]]
+                np.add.at(lag, ev_b[e], np.einsum("ei,ie->e", ev_h[e], xu))
             z = im.A @ z + im.B * u
         A6, B6 = fr.A, fr.B
-        for r in range(R_max - 1, -1, -1):
-            i0 = int(starts[r])
+        for r in range(ev.R_max - 1, -1, -1):
+            i0 = int(ev.starts[r])
             if i0 >= nb:
                 continue
             zz = z[:, i0:]
             u = -(self.L1[r] @ zz[:one] + l5[r, i0:])
             cost[i0:] += np.sum((Ff[:, :nz] @ zz + Ff[:, nz:] * u) ** 2, axis=0)
-            ev = events(r)
-            if ev.size:
-                pos = ev_b[ev] - i0
+            e = ev.at(r)
+            if e.size:
+                pos = ev_b[e] - i0
                 xu = np.vstack([zz[:nx, pos], u[pos]])
-                np.add.at(lag, ev_b[ev], np.einsum("ei,ie->e", ev_h[ev], xu))
+                np.add.at(lag, ev_b[e], np.einsum("ei,ie->e", ev_h[e], xu))
             z[:, i0:] = A6 @ zz + B6 * u
         cost += np.sum((self.F_term @ z) ** 2, axis=0)
         # impact-instant rows (k = N): linear terms on the final state
         if fin.size:
             np.add.at(lag, ev_b[fin], np.einsum("ei,ie->e", ev_h[fin, :nx],
                                                 z[:nx, ev_b[fin]]))
-        out = cost + lag + np.bincount(ev_b, weights=ev_c, minlength=nb)
-        return np.where(np.isfinite(out), out, -np.inf)
+        return cost, lag
+
+
+class _Events:
+    """The linear terms of :meth:`LagrangianBounds.dual_values` indexed for its passes: by
+    steps remaining ``r`` after their step in the free phase, those of the impact phase, and
+    those on the impact state ``x_N``."""
+
+    def __init__(self, Ns: NDArray, ev_b: NDArray, ev_k: NDArray, ev_h: NDArray, n_imp: int):
+        self.b, self.k, self.h = ev_b, ev_k, ev_h
+        self.R_max = int(Ns.max()) - n_imp
+        r_ev = Ns[ev_b] - ev_k - 1  # steps remaining after the event's step, -1 at k = N
+        self.fin = np.flatnonzero(r_ev < 0)  # rows on the impact state x_N
+        free_ev = np.flatnonzero((r_ev >= 0) & (ev_k >= n_imp))
+        self.order = free_ev[np.argsort(r_ev[free_ev], kind="stable")]
+        self.r_sorted = r_ev[self.order]
+        self.imp = np.flatnonzero((ev_k < n_imp) & (r_ev >= 0))
+        # the horizons still in their free phase at r: a suffix of the sorted Ns
+        self.starts = np.searchsorted(Ns, np.arange(self.R_max) + n_imp, side="right")
+
+    def at(self, r: int) -> NDArray:
+        """The free-phase events with ``r`` steps remaining after their step."""
+        e0, e1 = np.searchsorted(self.r_sorted, [r, r + 1])
+        return self.order[e0:e1]
 
 
