@@ -99,7 +99,7 @@ def test_wide_bounds_can_end_in_the_spurious_short_T_minimum(backend):
 def test_a_local_minimum_is_never_reported_optimal(backend, monkeypatch):
     # when the scan shows an impact time cheaper than anything the NLP reaches, even after
     # re-solving from it, the answer is LOCAL_OPTIMUM (not a success) and names that time
-    import ocbounce.backends.collocation as C
+    import ocbounce.backends.collocation.backend as C
 
     p = R.build("g7", signal_noise=0.0)
     good = backend.solve(p)
@@ -227,7 +227,8 @@ def test_collocation_coefficients_integrate_and_differentiate_polynomials():
 
 # ------------------------------------------------------------------ the mapped transcription
 def _small_transcription(p, **kw):
-    from ocbounce.backends.collocation import CollocationOptions, _Transcription
+    from ocbounce.backends.collocation import CollocationOptions
+    from ocbounce.backends.collocation.transcription import _Transcription
 
     return _Transcription(p, CollocationOptions(impact_intervals=2, **kw), 4)
 
@@ -326,7 +327,7 @@ def test_zoh_scan_reuses_its_tables_and_decides_as_horizon_costs():
     # the scan's cached tables give what one fresh sweep + horizon_costs gives, bit for bit
     # (the same operations on the same matrices), for a new ball state without a new sweep;
     # a new plant builds new tables
-    import ocbounce.backends.collocation as C
+    import ocbounce.backends.collocation.scan as C
     from ocbounce.numerics.discretize import augmented_initial_state, cycle_grid
     from ocbounce.numerics.grid import grid_horizons
     from ocbounce.numerics.riccati import backward_sweep, horizon_costs
