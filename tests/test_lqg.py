@@ -639,7 +639,7 @@ def test_refined_impact_time_is_reproduced_by_an_independent_refinement(cond, co
 
 
 def test_the_cubic_polish_finds_the_minimum_on_one_side_of_a_kink():
-    from ocbounce.backends.lqg import POLISH_HALF_WIDTH, _cubic_minimum, _polish
+    from ocbounce.backends.lqg.refine import POLISH_HALF_WIDTH, _cubic_minimum, _polish
 
     s = np.linspace(-1, 1, 9)
     # an exact cubic with its local minimum at s = 0.3: recovered to rounding

@@ -11,7 +11,8 @@ import pytest
 
 import ocbounce
 from formulations import ronsse2010 as R
-from ocbounce.backends.lqg import MAX_HORIZON_STEPS, LQGController
+from ocbounce.backends.lqg import LQGController
+from ocbounce.backends.lqg.controller import MAX_PLAN_STEPS
 from ocbounce.results.trial import Trial
 from ocbounce.simulation import driver as S
 from ocbounce.simulation.driver import simulate
@@ -379,9 +380,10 @@ def test_the_planning_horizon_is_capped_with_a_clear_error(monkeypatch):
     # a gravity of 1e-9 would need ~2e7 steps per cycle: refused before any table is built
     import time
 
-    from ocbounce.backends import lqg
+    from ocbounce.backends.lqg import controller as lqg
+    from ocbounce.numerics.grid import MAX_HORIZON_STEPS
 
-    assert MAX_HORIZON_STEPS == 200_000
+    assert MAX_PLAN_STEPS == 2 * MAX_HORIZON_STEPS == 200_000
     t0 = time.perf_counter()
     with pytest.raises(ocbounce.ProblemError, match=r"gravity=1e-09.*MAX_HORIZON_STEPS") as e:
         simulate(gravity=1e-9, impacts=2)
@@ -389,7 +391,7 @@ def test_the_planning_horizon_is_capped_with_a_clear_error(monkeypatch):
     assert time.perf_counter() - t0 < 5.0
     # a trial whose plan needs a longer horizon than the cap ends with that reason: with a cap
     # of 1000 steps, a drop from 30 m at g7 (2.47 s to the floor, 1236 steps)
-    monkeypatch.setattr(lqg, "MAX_HORIZON_STEPS", 1000)
+    monkeypatch.setattr(lqg, "MAX_PLAN_STEPS", 1000)
     tr = simulate(gravity="g7", impacts=3, seed=0, drop_height=30.0)
     assert tr.status == "ball_lost" and len(tr.impacts) == 0
     assert "needs a planning horizon of 1,237 steps" in tr.message

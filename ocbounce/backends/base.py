@@ -28,7 +28,14 @@ from typing import Any, ClassVar
 import numpy as np
 from numpy.typing import NDArray
 
-from ocbounce.errors import BackendNotFound, BackendUnavailable, UnsupportedProblem
+from ocbounce.errors import (
+    BackendNotFound,
+    BackendUnavailable,
+    ProblemError,
+    UnknownOption,
+    UnsupportedProblem,
+)
+from ocbounce.numerics.discretize import linear_quadratic
 from ocbounce.results.solution import INTERPOLANTS, CheckTolerances, CycleSolution, Status
 from ocbounce.statement.problem import CycleProblem
 
@@ -357,8 +364,6 @@ class Backend(abc.ABC):
             raise UnsupportedProblem(f"backend {self.name!r} cannot solve {problem.name!r}: "
                                      f"{reason}")
         if warm_start is not None and not isinstance(warm_start, CycleSolution):
-            from ocbounce.errors import ProblemError
-
             raise ProblemError("warm_start", type(warm_start).__name__,
                                "must be a CycleSolution or None")
         sol = self._solve(problem, opts, warm_start)
@@ -486,8 +491,6 @@ def capability_refusal(caps: Capabilities, problem: CycleProblem, options: Any,
                     + _alternatives(lambda k: k.nonlinear_constraints, backend,
                                     "take non-linear constraints"))
     if not caps.nonquadratic_costs:
-        from ocbounce.numerics.discretize import linear_quadratic
-
         try:
             linear_quadratic(problem)
         except UnsupportedProblem as e:
@@ -590,8 +593,6 @@ def make_options(cls: type, options: Any, extra: Mapping[str, Any] | None = None
     fields = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(base) - fields)
     if unknown:
-        from ocbounce.errors import UnknownOption
-
         raise UnknownOption(f"unknown option(s) {', '.join(map(repr, unknown))} for "
                             f"{cls.__name__}; valid options: {', '.join(sorted(fields))}")
     return cls(**base)

@@ -13,11 +13,17 @@ from numpy.typing import NDArray
 
 from ocbounce.errors import ProblemError, UnsupportedProblem
 from ocbounce.numerics.discretize import (
+    augmented_initial_state,
     cycle_grid,
     impact_steps,
+    linear_quadratic,
 )
 from ocbounce.numerics.grid import MAX_HORIZON_STEPS, grid_horizons
 from ocbounce.numerics.riccati import (
+    FORM_ERROR_FACTOR,
+    RiccatiBreakdown,
+    backward_sweep,
+    expected_costs,
     impact_phase,
 )
 from ocbounce.results.solution import CycleSolution
@@ -74,8 +80,6 @@ def _scan_tables(problem: CycleProblem, model: Any, dt: float, n_needed: int) ->
     """The tables of ``problem``'s grid (``model`` its linear-quadratic data) reaching
     ``n_needed`` free steps (cached: a cycle whose plant and weights are unchanged, e.g. a new
     ball state, reuses them)."""
-    from ocbounce.numerics.riccati import backward_sweep
-
     n_imp = impact_steps(problem, dt)
     mats = [model.A["impact"], model.B["impact"], model.A["free"], model.B["free"],
             *model.running.values(), *model.terminal.values()]
@@ -110,9 +114,6 @@ def _zoh_scan(problem: CycleProblem, lo: float, hi: float
     The minimum is decided as :func:`ocbounce.numerics.riccati.horizon_costs` decides it: on the
     quadratic forms where their rounding bounds single one horizon out, else on the forward
     (cancellation-free) costs of the candidates."""
-    from ocbounce.numerics.discretize import augmented_initial_state, linear_quadratic
-    from ocbounce.numerics.riccati import FORM_ERROR_FACTOR, RiccatiBreakdown, expected_costs
-
     if problem.constraints:
         return None
     try:

@@ -34,6 +34,7 @@ from ocbounce.errors import UnsupportedProblem
 from ocbounce.numerics.discretize import (
     CycleGrid,
     cycle_grid,
+    linear_quadratic,
 )
 from ocbounce.numerics.grid import fixed_grid_horizon, grid_horizons
 from ocbounce.numerics.qp.constraints import (
@@ -60,8 +61,6 @@ class OSQPBackend(Backend):
         compare_options={"cost_discretization": "exact"})
 
     def unsupported_reason(self, problem: CycleProblem, options: Any = None) -> str | None:
-        from ocbounce.numerics.discretize import linear_quadratic
-
         o = options if isinstance(options, OSQPOptions) else OSQPOptions()
         try:
             linear_quadratic(problem)

@@ -12,7 +12,7 @@ from ocbounce.backends.base import (
 )
 from ocbounce.backends.osqp.mpc import ShrinkingHorizonMPC
 from ocbounce.backends.osqp.options import OSQPOptions
-from ocbounce.errors import ProblemError
+from ocbounce.errors import ProblemError, UnsupportedProblem
 from ocbounce.statement.problem import CycleProblem
 
 
@@ -31,8 +31,6 @@ class OSQPController(Controller):
              after_impact: bool = True, impact_time: float | None = None,
              target: NDArray | None = None,
              impact_time_bounds: tuple[float, float] | None = None) -> Plan:
-        from ocbounce.errors import UnsupportedProblem
-
         if target is not None:
             raise UnsupportedProblem("the osqp controller plans with the target of Eq 6; an "
                                      "imposed target (open-loop ablation) needs 'lqg'")

@@ -40,6 +40,7 @@ from ocbounce.numerics.qp.constraints import (
     affine_rows,
 )
 from ocbounce.results.solution import CycleSolution, Status
+from ocbounce.statement import ball as ballmod
 from ocbounce.statement.problem import CycleProblem
 
 
@@ -362,8 +363,6 @@ class CycleQPSolver:
         """Eq 6 at ``T`` for the flight of ``par``, refusing a ``T`` the flight does not allow
         (after the ball falls below ``lowest_impact_height``, or with the ball above the
         target apex)."""
-        from ocbounce.statement import ball as ballmod
-
         bp, bv, g = par["ball_position"], par["ball_velocity"], par["gravity"]
         t_low = ballmod.time_at_height(bp, bv, g, par["lowest_impact_height"], "descending")
         state = (bp, bv)
