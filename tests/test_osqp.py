@@ -512,3 +512,52 @@ def test_an_unconfirmed_riccati_start_falls_back_to_the_usual_start():
     assert sol.impact_time == ref.impact_time
     assert sol.cost == pytest.approx(ref.cost, rel=1e-8)
     assert "not confirmed" in sol.message
+
+
+def test_the_mpc_steers_to_the_perceived_target_as_the_lqg_controller_does():
+    """The internal target noise of Eq 12 enters the osqp controller as it enters lqg's: the
+    simulation hands every policy the planned target plus the same draw, and the MPC solves for
+    it. Re-solved at every step from the measured state, the MPC's first input is the optimum
+    of the remaining LQ problem for the perceived target, which is the Riccati feedback
+    ``-L_k [x_k; target_k; 1]`` (dynamic programming): the two trials agree to the QP's
+    accuracy (measured 3e-10 over 8 impacts), with the same seed and only target noise."""
+    from ocbounce.simulation.driver import simulate
+
+    kw = dict(gravity="g7", impacts=3, seed=1, signal_noise=0.0)
+    a = simulate(**kw)
+    b = simulate(controller="osqp", controller_options={"mpc_resolve_every": 1}, **kw)
+    cols = ["time", "height_error", "racket_velocity", "racket_force"]
+    assert a.impacts.height_error.abs().max() > 1e-3  # the premise: the noise shows
+    np.testing.assert_allclose(a.impacts[cols], b.impacts[cols], atol=1e-8)
+
+
+def test_the_osqp_controllers_apex_error_spread_is_of_the_order_of_lqgs():
+    """Same statement and seed, target noise only (redrawn every step). lqg's input responds
+    to every step's draw; the MPC (re-solved every m = 10 steps) holds the draw of its last
+    re-solve for m steps. A cycle's apex error is then ~ sum_k w_k eta_k for lqg and
+    ~ sum_blocks (sum_{k in block} w_k) eta_block for the MPC: with weights of one sign, its
+    variance is between 1 and m times lqg's (Cauchy-Schwarz), an SD ratio in [1, sqrt(10)]
+    (measured 2.8 at seed 1). Over 24 impacts each SD is known to ~15 % (1 / sqrt(2 (n - 1))),
+    so [0.5, 2 sqrt(10)] leaves more than three standard errors on either side; a controller
+    blind to the target noise gives a ratio of ~1e-5."""
+    from ocbounce.simulation.driver import simulate
+
+    kw = dict(gravity="g7", impacts=30, seed=1, signal_noise=0.0)
+    sd = {c: simulate(controller=c, **kw).impacts.height_error.iloc[6:].std()
+          for c in ("lqg", "osqp")}
+    assert 0.5 <= sd["osqp"] / sd["lqg"] <= 2 * np.sqrt(10), sd
+
+
+def test_a_perceived_target_moves_the_mpc_plan_and_the_planned_one_does_not():
+    p = R.build("g7", signal_noise=0.0)
+    sol = ocbounce.solve(p, "osqp")
+    mpc = ShrinkingHorizonMPC(p, sol.impact_time, resolve_every=10)
+    planned = mpc.qp.c[:-1].copy()
+    u0 = mpc.control(0, p.initial_state, planned)
+    assert len(mpc.iterations) == 1  # the planned target: no re-solve
+    u1 = mpc.control(0, p.initial_state, planned + [0.01, 0.0])
+    assert len(mpc.iterations) == 2 and u1 != u0
+    # the same as a fresh plan for that target (an imposed target, the same horizon)
+    qs = CycleQPSolver(p, sol.impact_time)
+    qs.update(target=planned + [0.01, 0.0])
+    assert u1 == pytest.approx(float(qs.solve().inputs[0]), rel=1e-6, abs=1e-9)

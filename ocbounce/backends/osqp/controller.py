@@ -20,8 +20,10 @@ class OSQPController(Controller):
     """Closed-loop control of repeated cycles with OSQP: the discrete layer plans the impact
     time by the backend's free-time QP search from the current ball and racket state, and the
     continuous layer is a :class:`ShrinkingHorizonMPC` to that impact, re-solved every
-    ``mpc_resolve_every`` steps from the measured racket state. The MPC uses the planned
-    target (the internal target noise of Eq 12 does not enter it)."""
+    ``mpc_resolve_every`` steps from the measured racket state. The MPC steers to the
+    perceived target the policy receives (the planned target plus the internal target noise of
+    Eq 12, drawn by the simulation in the same order for every controller), as the LQG
+    controller does."""
 
     def __init__(self, problem: CycleProblem, options: OSQPOptions, backend: Backend):
         self.problem, self.options, self.backend = problem, options, backend
@@ -53,7 +55,7 @@ class OSQPController(Controller):
         mpc = ShrinkingHorizonMPC(prob, impact_time, o, resolve_every=o.mpc_resolve_every)
         return Plan(n_steps=mpc.n_steps, impact_time=mpc.n_steps * o.dt,
                     target=mpc.qp.c[:-1].copy(), dt=o.dt,
-                    policy=lambda k, x, tgt: mpc.control(k, x))
+                    policy=lambda k, x, tgt: mpc.control(k, x, tgt))
 
 
 # --------------------------------------------------------------------------------------------
