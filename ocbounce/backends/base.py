@@ -191,6 +191,18 @@ class Capabilities:
                 "sensory channel": "yes" if self.observation else "no"}
 
 
+def grid_qp_capabilities(*, controller: bool) -> Capabilities:
+    """The capabilities of a QP on the lqg grid (the ``osqp`` and ``cvxpy`` backends): the
+    deterministic problem (noise ignorable), affine path and terminal constraints, a fixed
+    impact time by ``impact_time``, exact on the ``dt`` grid with a zero-order-hold input, and
+    compared with the exact cost of a ZOH input."""
+    return Capabilities(
+        noise=NoiseHandling.IGNORABLE, ignore_noise_option="ignore_noise",
+        constraints=frozenset({"path", "terminal"}), fixed_impact_time="impact_time",
+        controller=controller, grid_exact=True, grid_step_option="dt", interpolant="zoh",
+        compare_options={"cost_discretization": "exact"})
+
+
 CAPABILITY_COLUMNS = ("noise", "constraints", "non-quadratic terms", "impact time imposed by",
                       "controller", "grid-exact", "interpolant")
 """The columns of :func:`capability_table` (the keys of :meth:`Capabilities.summary`)."""

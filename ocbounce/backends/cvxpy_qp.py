@@ -81,8 +81,7 @@ from numpy.typing import NDArray
 from ocbounce._validate import option_bool, option_choice, option_float, option_int, option_mapping
 from ocbounce.backends.base import (
     Backend,
-    Capabilities,
-    NoiseHandling,
+    grid_qp_capabilities,
     make_options,
     register_backend,
 )
@@ -90,7 +89,6 @@ from ocbounce.errors import BackendUnavailable, ProblemError, UnsupportedProblem
 from ocbounce.numerics.discretize import (
     CycleGrid,
     cycle_grid,
-    linear_quadratic,
     psd_factor,
     trajectory_cost_terms,
 )
@@ -98,9 +96,9 @@ from ocbounce.numerics.grid import check_impact_time, grid_horizons
 from ocbounce.numerics.qp.bounds import BOUND_RTOL, LagrangianBounds, unconstrained_costs
 from ocbounce.numerics.qp.constraints import (
     ConstraintRows,
-    NotAffine,
     affine_functions,
     horizon_rows,
+    qp_refusal,
 )
 from ocbounce.numerics.qp.search import Tried, branch_and_bound
 from ocbounce.numerics.riccati import RiccatiBreakdown
@@ -575,23 +573,13 @@ class CvxpyBackend(Backend):
     Options = CvxpyOptions
     description = ("the osqp cycle QP in cvxpy (Clarabel, OSQP, SCS, ...): norm bounds and "
                    "user cvxpy constraints, Parameters for re-solves")
-    capabilities = Capabilities(
-        noise=NoiseHandling.IGNORABLE, ignore_noise_option="ignore_noise",
-        constraints=frozenset({"path", "terminal"}), fixed_impact_time="impact_time",
-        controller=False, grid_exact=True, grid_step_option="dt", interpolant="zoh",
-        compare_options={"cost_discretization": "exact"})
+    capabilities = grid_qp_capabilities(controller=False)
 
     def unsupported_reason(self, problem: CycleProblem, options: Any = None) -> str | None:
         o = options if isinstance(options, CvxpyOptions) else CvxpyOptions()
-        try:
-            linear_quadratic(problem)
-            affine_functions(problem)
-        except UnsupportedProblem as e:
-            return str(e)
-        except NotAffine as e:
-            return (f"constraint {e.args[0]!r} is not affine in the racket state and input; "
-                    "use the collocation backend for non-linear constraints, or state a "
-                    "convex one through extra_constraints")
+        reason = qp_refusal(problem, ", or state a convex one through extra_constraints")
+        if reason is not None:
+            return reason
         installed = installed_solvers()
         if o.solver not in installed:
             qp = [s for s in QP_SOLVERS if s in installed]

@@ -234,4 +234,3 @@ and cost: on the paper's cycles within 2e-14 s and 1e-13 relative (a cycle may t
 IPOPT iteration); with the racket velocity bounded at impact within 3e-11 s and 1e-11 relative
 (IPOPT's ``tol`` is 1e-10). A warm re-solve that does not end ``OPTIMAL`` is solved again by
 the cold solver (:meth:`CollocationBackend._solve_on_mesh`)."""
-

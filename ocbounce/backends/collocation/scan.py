@@ -178,4 +178,3 @@ def _predicted_impact_time(warm_start: CycleSolution, scan: tuple[float, float, 
         if abs(offset) > 0.004:  # not the same kind of estimate: do not trust it
             offset = 0.0
     return scan[2] + offset
-

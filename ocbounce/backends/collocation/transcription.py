@@ -273,4 +273,3 @@ def _hermite_guess(problem: CycleProblem, T: float, t: NDArray) -> tuple[NDArray
     X = np.repeat(x_init[:, None], s.size, axis=1)
     X[plant.position_index], X[plant.velocity_index] = r, rd
     return X, np.zeros_like(s)
-

@@ -58,10 +58,6 @@ from ocbounce.numerics.riccati import (
 from ocbounce.results.solution import CycleSolution, Status, ZOHInterpolant
 from ocbounce.statement.problem import CycleProblem
 
-# --------------------------------------------------------------------------------------------
-# The cycle on the grid
-# --------------------------------------------------------------------------------------------
-
 
 @register_backend
 class LQGBackend(Backend):
@@ -414,8 +410,6 @@ class LQGBackend(Backend):
                                                z0[lay.n_x:]), problem=problem)
 
 
-
-
 def _input_weights(problem: CycleProblem) -> str:
     """The weights of the cost terms on the input, for a message about a singular recursion."""
     s = problem.symbols
@@ -434,6 +428,4 @@ def _input_weights(problem: CycleProblem) -> str:
 
 
 def _replace_times(sol: CycleSolution, setup: float, solve: float) -> CycleSolution:
-
     return dataclasses.replace(sol, setup_time=setup, solve_time=solve)
-

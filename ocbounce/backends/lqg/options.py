@@ -67,5 +67,3 @@ class LQGOptions:
         option_bool("refine", self.refine)
         option_float("refine_tol", self.refine_tol, positive=True, maximum=1.0)
         option_float("impact_time", self.impact_time, positive=True, allow_none=True)
-
-

@@ -10,10 +10,6 @@ from numpy.typing import NDArray
 
 from ocbounce.statement.problem import CycleProblem
 
-# --------------------------------------------------------------------------------------------
-# Sub-grid refinement
-# --------------------------------------------------------------------------------------------
-
 _GOLDEN = 0.5 * (3.0 - math.sqrt(5.0))
 
 POLISH_HALF_WIDTH = 3e-5
@@ -159,4 +155,3 @@ def _target_function(problem: CycleProblem, T_check: float
     got = fast(T_check)
     same = all(abs(x - y) <= 4e-16 * max(abs(y), 1.0) for x, y in zip(got, ref, strict=True))
     return fast if same else slow
-

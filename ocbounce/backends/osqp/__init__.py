@@ -96,4 +96,3 @@ from ocbounce.numerics.qp.bounds import BOUND_RTOL, LagrangianBounds
 __all__ = ["OSQPOptions", "OSQPBackend", "CycleQP", "build_cycle_qp", "CycleQPSolver",
            "CycleQPResult", "LagrangianBounds", "ShrinkingHorizonMPC", "osqp_status",
            "clarabel_status", "OSQPController", "riccati_start", "BOUND_RTOL"]
-

@@ -10,10 +10,8 @@ from numpy.typing import NDArray
 
 from ocbounce.backends.base import (
     Backend,
-    Capabilities,
-    NoiseHandling,
+    grid_qp_capabilities,
     make_options,
-    on_bound_note,
     register_backend,
 )
 from ocbounce.backends.osqp.controller import OSQPController
@@ -34,12 +32,10 @@ from ocbounce.errors import UnsupportedProblem
 from ocbounce.numerics.discretize import (
     CycleGrid,
     cycle_grid,
-    linear_quadratic,
 )
 from ocbounce.numerics.grid import fixed_grid_horizon, grid_horizons
 from ocbounce.numerics.qp.constraints import (
-    NotAffine,
-    affine_functions,
+    qp_refusal,
 )
 from ocbounce.results.solution import CheckTolerances, CycleSolution, Status
 from ocbounce.statement.problem import CycleProblem
@@ -54,22 +50,13 @@ class OSQPBackend(Backend):
     requires = ("osqp", "scipy")
     Options = OSQPOptions
     description = "sparse QP on the lqg grid (OSQP): bounds, no early contact, MPC"
-    capabilities = Capabilities(
-        noise=NoiseHandling.IGNORABLE, ignore_noise_option="ignore_noise",
-        constraints=frozenset({"path", "terminal"}), fixed_impact_time="impact_time",
-        controller=True, grid_exact=True, grid_step_option="dt", interpolant="zoh",
-        compare_options={"cost_discretization": "exact"})
+    capabilities = grid_qp_capabilities(controller=True)
 
     def unsupported_reason(self, problem: CycleProblem, options: Any = None) -> str | None:
         o = options if isinstance(options, OSQPOptions) else OSQPOptions()
-        try:
-            linear_quadratic(problem)
-            affine_functions(problem)
-        except UnsupportedProblem as e:
-            return str(e)
-        except NotAffine as e:
-            return (f"constraint {e.args[0]!r} is not affine in the racket state and input; "
-                    "use the collocation backend for non-linear constraints")
+        reason = qp_refusal(problem)
+        if reason is not None:
+            return reason
         if o.qp_solver == "clarabel" and not clarabel_available():
             return "qp_solver='clarabel' needs the clarabel package (pip install clarabel)"
         return None
@@ -124,7 +111,7 @@ class OSQPBackend(Backend):
         N_best = int(min(feasible, key=lambda N: results[N].objective))
         r = results[N_best]
         on_bound = not fixed and N_best in (int(Ns[0]), int(Ns[-1]))
-        status, msg = self._verdict(o, search, r, Ns, N_best * grid.dt, lo, hi, on_bound)
+        status, msg = search.verdict(r, N_best * grid.dt, lo, hi, on_bound)
         extras = {
             "impact_times": evaluated * grid.dt,
             "cost_curve": curve,
@@ -169,26 +156,6 @@ class OSQPBackend(Backend):
         return self._no_solution(problem, status, f"no horizon was solved; {r0.message}",
                                  setup, solve, impact_times, curve)
 
-    @staticmethod
-    def _verdict(o: OSQPOptions, search: FreeTimeSearch, r: SolvedQP, Ns: NDArray, T_best: float,
-                 lo: float, hi: float, on_bound: bool) -> tuple[Status, str]:
-        """The status and message of the best horizon: on a bound, timed out, certified
-        global or not."""
-        msg = r.message + (on_bound_note(lo, hi) if on_bound else "")
-        status = r.status
-        if search.timed_out:
-            status = Status.TIME_LIMIT
-            msg += (f"; the search stopped at max_time={o.max_time:g} s after "
-                    f"{len(search.results)} QPs (best so far T = {T_best:.6g} s)")
-        elif len(Ns) > 1 and search.certified:
-            msg += (f"; T* global over the {len(Ns)} grid horizons"
-                    + (" (every other horizon's lower bound is higher)"
-                       if search.kind == "bound" else ""))
-        elif len(Ns) > 1:
-            msg += "; T* not certified global" + (
-                f" ({search.why_not})" if search.why_not else " (coarse-to-fine search)")
-        return status, msg
-
     def check_tolerances(self, options: Any) -> CheckTolerances:
         """OSQP's residuals: the states satisfy the ZOH dynamics rows to ``eps_abs``-level
         accuracy (relative 1e-7 allowed), constraints to 1e-6 relative."""
@@ -197,5 +164,3 @@ class OSQPBackend(Backend):
     def _no_solution(self, problem, status, msg, setup, solve, impact_times, curve):
         return self.failure(problem, status, msg, setup, solve,
                             landscape=(impact_times, curve))
-
-

@@ -56,10 +56,3 @@ class OSQPController(Controller):
         return Plan(n_steps=mpc.n_steps, impact_time=mpc.n_steps * o.dt,
                     target=mpc.qp.c[:-1].copy(), dt=o.dt,
                     policy=lambda k, x, tgt: mpc.control(k, x, tgt))
-
-
-# --------------------------------------------------------------------------------------------
-# Parametric re-solve of one horizon
-# --------------------------------------------------------------------------------------------
-
-

@@ -174,5 +174,3 @@ class ShrinkingHorizonMPC:
             xw[nx * k: nx * k + nx] = x
             self._m.warm_start(x=xw, y=y)
         self._solve()
-
-

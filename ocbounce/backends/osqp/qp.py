@@ -294,7 +294,6 @@ def qp_terms(qp: CycleQP, v: NDArray) -> dict[str, float]:
     return trajectory_cost_terms(qp.steps, z, U, qp.terminal)
 
 
-
 def _unit_lower_band(blocks: NDArray, nx: int) -> NDArray:
     """LAPACK lower band storage (``2 nx`` rows) of the unit lower block-bidiagonal matrix with
     identity diagonal blocks and ``-blocks[k]`` below the diagonal block ``k + 1`` (order

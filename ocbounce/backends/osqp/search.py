@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from ocbounce.backends.base import on_bound_note
 from ocbounce.backends.osqp.options import OSQPOptions
 from ocbounce.backends.osqp.qp import (
     EXACT_START_ITER,
@@ -46,7 +47,6 @@ def _pad(v: NDArray, N_old: int, N_new: int, nx: int) -> NDArray:
     else:
         X, U = X[: N_new + 1], U[:N_new]
     return np.r_[X.ravel(), U]
-
 
 
 class FreeTimeSearch:
@@ -244,8 +244,23 @@ class FreeTimeSearch:
             for N in range(max(lo_N, best_N - window + 1),
                            min(hi_N, best_N + window - 1) + 1, step):
                 self.run(N)
-# --------------------------------------------------------------------------------------------
-# Closed-loop MPC
-# --------------------------------------------------------------------------------------------
 
-
+    def verdict(self, r: SolvedQP, T_best: float, lo: float, hi: float, on_bound: bool
+                ) -> tuple[Status, str]:
+        """The status and message of the best horizon: on a bound, timed out, certified
+        global or not."""
+        search, o, Ns = self, self.o, self.Ns
+        msg = r.message + (on_bound_note(lo, hi) if on_bound else "")
+        status = r.status
+        if search.timed_out:
+            status = Status.TIME_LIMIT
+            msg += (f"; the search stopped at max_time={o.max_time:g} s after "
+                    f"{len(search.results)} QPs (best so far T = {T_best:.6g} s)")
+        elif len(Ns) > 1 and search.certified:
+            msg += (f"; T* global over the {len(Ns)} grid horizons"
+                    + (" (every other horizon's lower bound is higher)"
+                       if search.kind == "bound" else ""))
+        elif len(Ns) > 1:
+            msg += "; T* not certified global" + (
+                f" ({search.why_not})" if search.why_not else " (coarse-to-fine search)")
+        return status, msg

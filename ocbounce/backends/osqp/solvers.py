@@ -148,7 +148,6 @@ def grid_solution(backend: str, problem: CycleProblem, grid: CycleGrid, r: Solve
                                            r.qp.c), problem=problem)
 
 
-
 def qp_settings(o: OSQPOptions, qp: CycleQP) -> tuple[float, dict[str, Any]]:
     """Objective scale and OSQP settings for a QP."""
     scale = o.objective_scale

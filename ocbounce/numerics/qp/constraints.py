@@ -16,7 +16,8 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from ocbounce.errors import ProblemError
+from ocbounce.errors import ProblemError, UnsupportedProblem
+from ocbounce.numerics.discretize import linear_quadratic
 from ocbounce.statement.problem import CycleProblem
 
 _AFFINE_CACHE: dict[tuple, tuple[list, object]] = {}
@@ -48,6 +49,21 @@ def affine_functions(problem: CycleProblem) -> list:
 class NotAffine(Exception):
     """A constraint of the statement is not affine in the racket state and input (its name
     is the argument)."""
+
+
+def qp_refusal(problem: CycleProblem, alternative: str = "") -> str | None:
+    """Why a statement is not a QP on the grid (its cost not linear-quadratic, or a constraint
+    not affine in the racket state and input), or None; ``alternative`` is appended to the
+    advice for a non-affine constraint."""
+    try:
+        linear_quadratic(problem)
+        affine_functions(problem)
+    except UnsupportedProblem as e:
+        return str(e)
+    except NotAffine as e:
+        return (f"constraint {e.args[0]!r} is not affine in the racket state and input; "
+                f"use the collocation backend for non-linear constraints{alternative}")
+    return None
 
 
 def affine_rows(fn: ca.Function, t: NDArray, T: NDArray, target: NDArray, p: NDArray
@@ -96,8 +112,6 @@ def constraint_rows(problem: CycleProblem, con: Any, fn: ca.Function, N: int, dt
         # u at the impact instant is u_{N-1}'s, already held at N-1
         ks, Js, e0s = ks[:-1], Js[:-1], e0s[:-1]
     return ks, Js, e0s
-
-
 
 
 @dataclass(frozen=True)

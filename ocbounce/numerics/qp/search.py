@@ -25,19 +25,9 @@ __all__ = ["Tried", "BoundSearch", "branch_and_bound"]
 
 @dataclass(frozen=True)
 class Tried:
-    """What the search needs of one solved horizon.
-
-    Attributes
-    ----------
-    solved
-        The QP was solved (its cost is an optimum).
-    cost
-        Its cost (read only when ``solved``).
-    infeasible
-        The QP was proved infeasible (its bound becomes ``inf``).
-    time_up
-        The solver stopped at the time limit: the search stops.
-    """
+    """What the search needs of one solved horizon: whether its QP was ``solved`` (then
+    ``cost`` is its optimum), proved ``infeasible`` (its bound becomes ``inf``), or stopped at
+    the time limit (``time_up``: the search stops)."""
 
     solved: bool
     cost: float
