@@ -28,6 +28,7 @@ from ocbounce.backends.osqp.solvers import (
     grid_solution,
     new_osqp,
     osqp_status,
+    qp_settings,
 )
 from ocbounce.errors import BackendUnavailable, ProblemError, UnsupportedProblem
 from ocbounce.numerics.discretize import (
@@ -146,7 +147,6 @@ class CycleQPSolver:
 
     def __init__(self, problem: CycleProblem, impact_time: float, options: Any = None, *,
                  predict: bool = True, **kwargs: Any):
-
         backend = OSQPBackend()
         if not backend.is_available():
             raise BackendUnavailable("CycleQPSolver needs osqp and scipy (pip install osqp)")
@@ -170,7 +170,7 @@ class CycleQPSolver:
         self._cfuns = affine_functions(problem)
         self.qp = build_cycle_qp(problem, self.grid, N, constraint_functions=self._cfuns)
         qp = self.qp
-        self.scale, st = OSQPBackend.settings(o, qp)
+        self.scale, st = qp_settings(o, qp)
         st["check_termination"] = 1
         st["warm_starting"] = True
         self._m = new_osqp()
@@ -180,21 +180,10 @@ class CycleQPSolver:
         self._Arows = qp.A.tocsr()
         self._eq = qp.l == qp.u
         self._imposed = False
-        # constraint rows whose offsets follow the target or the parameters update() sets
-        s = problem.symbols
-        changeable = ca.vertcat(*(s[k] for k in _updatable(problem) if k in s))
-        self._rows = []
-        for con, fn in self._cfuns:
-            if con.name not in qp.rows:
-                continue
-            e = ca.SX(con.expr)
-            self._rows.append((con, fn, qp.nodes[con.name], qp.rows[con.name],
-                               bool(ca.depends_on(e, s.target)),
-                               bool(ca.depends_on(e, changeable))))
+        self._rows = self._moving_rows(problem)
         self._coef = {con.name: self._row_data(con, fn, ks, qp.c, problem.p)[0]
                       for con, fn, ks, _, _, _ in self._rows}
-        F = [psd_factor(self.grid.impact.W), psd_factor(self.grid.free.W)]
-        self._F = F
+        self._F = [psd_factor(self.grid.impact.W), psd_factor(self.grid.free.W)]
         self._F_term = psd_factor(self.grid.model.terminal_total)
         self._x: NDArray | None = None
         self._y: NDArray | None = None  # OSQP's (scaled) multipliers of the last success
@@ -208,6 +197,20 @@ class CycleQPSolver:
         self.setup_time = _time.perf_counter() - t0
 
     # ---------------------------------------------------------------- data
+    def _moving_rows(self, problem: CycleProblem) -> list[tuple]:
+        """The constraint blocks of the QP, each with whether its expression depends on the
+        target and on the parameters :meth:`update` sets (their offsets follow them)."""
+        s = problem.symbols
+        changeable = ca.vertcat(*(s[k] for k in _updatable(problem) if k in s))
+        rows = []
+        for con, fn in self._cfuns:
+            if con.name not in self.qp.rows:
+                continue
+            e = ca.SX(con.expr)
+            rows.append((con, fn, self.qp.nodes[con.name], self.qp.rows[con.name],
+                         bool(ca.depends_on(e, s.target)), bool(ca.depends_on(e, changeable))))
+        return rows
+
     def _row_data(self, con: Any, fn: ca.Function, ks: NDArray, c: NDArray, p: NDArray
                   ) -> tuple[NDArray, NDArray]:
         dt, T = self.grid.dt, self.impact_time
