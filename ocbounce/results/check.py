@@ -41,8 +41,8 @@ from numpy.typing import NDArray
 from ocbounce.numerics.nlp import BufferedCall
 
 if TYPE_CHECKING:  # pragma: no cover
-    from ocbounce.results.solution import CheckTolerances, CycleSolution, SolutionCheck
     from ocbounce.statement.problem import Constraint, CycleProblem
+    from ocbounce.results.solution import CheckTolerances, CycleSolution, SolutionCheck
 
 __all__ = ["check_solution", "dynamics_residual", "constraint_violations"]
 
