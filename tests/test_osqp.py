@@ -340,18 +340,16 @@ def test_dual_bounds_are_lower_bounds_and_tight_at_their_own_horizon(which):
     # weak duality: g_N(y) <= QP(N) for any multipliers; strong duality: g_M(y_M) = QP(M)
     # up to the QP's own accuracy (Clarabel, gap 1e-10 on the scaled objective: measured
     # 3e-11 to 2e-8 relative, tested at 1e-7); the comparison with QP(N) allows the same 1e-7
-    from ocbounce.backends.osqp import (
-        LagrangianBounds,
-        _constraint_functions,
-        _unconstrained_costs,
-    )
+    from ocbounce.backends.osqp import LagrangianBounds
+    from ocbounce.numerics.qp.bounds import unconstrained_costs
+    from ocbounce.numerics.qp.constraints import affine_functions
 
     p = R.build("g7", signal_noise=0.0)
     q = p.with_constraint(_constraint(p, which))
     grid = cycle_grid(q, 0.002, include_noise=False)
     Ns = np.arange(340, 361, 4)
-    unc, sweep = _unconstrained_costs(q, grid, Ns)
-    cf = _constraint_functions(q)
+    unc, sweep = unconstrained_costs(q, grid, Ns)
+    cf = affine_functions(q)
     lb = LagrangianBounds(q, grid, sweep, cf)
     be, o = OSQPBackend(), OSQPOptions()
     sols = {int(N): be._solve_qp_clarabel(build_cycle_qp(q, grid, int(N), constraint_functions=cf),
@@ -434,12 +432,13 @@ def test_statuses_stay_honest_with_clarabel():
 
 
 def _start(p, N):
-    from ocbounce.backends.osqp import _Sweep, riccati_start
+    from ocbounce.backends.osqp import riccati_start
+    from ocbounce.numerics.qp.bounds import Sweep
     from ocbounce.numerics.riccati import backward_sweep
 
     grid = cycle_grid(p, 0.002, include_noise=False)
     qp = build_cycle_qp(p, grid, N)
-    sweep = _Sweep(*backward_sweep(grid.free, grid.model.terminal_total, N - grid.n_impact))
+    sweep = Sweep(*backward_sweep(grid.free, grid.model.terminal_total, N - grid.n_impact))
     return qp, *riccati_start(grid, sweep, qp)
 
 
@@ -513,3 +512,52 @@ def test_an_unconfirmed_riccati_start_falls_back_to_the_usual_start():
     assert sol.impact_time == ref.impact_time
     assert sol.cost == pytest.approx(ref.cost, rel=1e-8)
     assert "not confirmed" in sol.message
+
+
+def test_the_mpc_steers_to_the_perceived_target_as_the_lqg_controller_does():
+    """The internal target noise of Eq 12 enters the osqp controller as it enters lqg's: the
+    simulation hands every policy the planned target plus the same draw, and the MPC solves for
+    it. Re-solved at every step from the measured state, the MPC's first input is the optimum
+    of the remaining LQ problem for the perceived target, which is the Riccati feedback
+    ``-L_k [x_k; target_k; 1]`` (dynamic programming): the two trials agree to the QP's
+    accuracy (measured 3e-10 over 8 impacts), with the same seed and only target noise."""
+    from ocbounce.simulation.driver import simulate
+
+    kw = dict(gravity="g7", impacts=3, seed=1, signal_noise=0.0)
+    a = simulate(**kw)
+    b = simulate(controller="osqp", controller_options={"mpc_resolve_every": 1}, **kw)
+    cols = ["time", "height_error", "racket_velocity", "racket_force"]
+    assert a.impacts.height_error.abs().max() > 1e-3  # the premise: the noise shows
+    np.testing.assert_allclose(a.impacts[cols], b.impacts[cols], atol=1e-8)
+
+
+def test_the_osqp_controllers_apex_error_spread_is_of_the_order_of_lqgs():
+    """Same statement and seed, target noise only (redrawn every step). lqg's input responds
+    to every step's draw; the MPC (re-solved every m = 10 steps) holds the draw of its last
+    re-solve for m steps. A cycle's apex error is then ~ sum_k w_k eta_k for lqg and
+    ~ sum_blocks (sum_{k in block} w_k) eta_block for the MPC: with weights of one sign, its
+    variance is between 1 and m times lqg's (Cauchy-Schwarz), an SD ratio in [1, sqrt(10)]
+    (measured 2.8 at seed 1). Over 24 impacts each SD is known to ~15 % (1 / sqrt(2 (n - 1))),
+    so [0.5, 2 sqrt(10)] leaves more than three standard errors on either side; a controller
+    blind to the target noise gives a ratio of ~1e-5."""
+    from ocbounce.simulation.driver import simulate
+
+    kw = dict(gravity="g7", impacts=30, seed=1, signal_noise=0.0)
+    sd = {c: simulate(controller=c, **kw).impacts.height_error.iloc[6:].std()
+          for c in ("lqg", "osqp")}
+    assert 0.5 <= sd["osqp"] / sd["lqg"] <= 2 * np.sqrt(10), sd
+
+
+def test_a_perceived_target_moves_the_mpc_plan_and_the_planned_one_does_not():
+    p = R.build("g7", signal_noise=0.0)
+    sol = ocbounce.solve(p, "osqp")
+    mpc = ShrinkingHorizonMPC(p, sol.impact_time, resolve_every=10)
+    planned = mpc.qp.c[:-1].copy()
+    u0 = mpc.control(0, p.initial_state, planned)
+    assert len(mpc.iterations) == 1  # the planned target: no re-solve
+    u1 = mpc.control(0, p.initial_state, planned + [0.01, 0.0])
+    assert len(mpc.iterations) == 2 and u1 != u0
+    # the same as a fresh plan for that target (an imposed target, the same horizon)
+    qs = CycleQPSolver(p, sol.impact_time)
+    qs.update(target=planned + [0.01, 0.0])
+    assert u1 == pytest.approx(float(qs.solve().inputs[0]), rel=1e-6, abs=1e-9)
