@@ -154,7 +154,8 @@ MUSCLE = Plant(
     parameters=MUSCLE_PARAMETERS,
     positive=("inertia", "force_time_constant", "activation_time_constant"),
     nonnegative=("damping", "impact_damping_factor"),
-    name="racket with a second-order muscle (Todorov 2005)", guess=muscle_guess)
+    name="racket with a second-order muscle (Todorov 2005)", guess=muscle_guess,
+    units=("m", "m/s", "N", "N"))
 """The plant: the racket of Eq 8 driven through activation and force."""
 
 _SYMBOLS: Symbols | None = None

@@ -54,6 +54,7 @@ from ocbounce.statement.problem import (
     Symbols,
     paper_cost_terms,
 )
+from ocbounce.statement.sensing import sensory_channel
 
 __all__ = [
     "Parameter",
@@ -455,8 +456,6 @@ def build(
 
 def _sensory_channel(delay: Any, noise: Any) -> Any:
     """The racket's sensory channel of :func:`build` (``None``: off)."""
-    from ocbounce.statement.sensing import sensory_channel
-
     if noise is None:
         pos = vel = None
     elif isinstance(noise, Mapping):

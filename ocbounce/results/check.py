@@ -21,9 +21,9 @@ writes out the ``m`` substeps in the plant's own operations, in the order of the
 through its buffer (:class:`ocbounce.numerics.nlp.BufferedCall`). The inputs are sampled once per
 stage time, a doubled substep count reusing the coarser one's. The functions are cached by
 the identity of the statement's symbols and plant (so a copy made by
-:meth:`~ocbounce.statement.problem.CycleProblem.with_parameters` shares them, its own parameters passed
-at each call) and, once mapped, by the number of intervals; an entry keeps those objects alive,
-so that their ids stay unique while it lives.
+:meth:`~ocbounce.statement.problem.CycleProblem.with_parameters` shares them, its own
+parameters passed at each call) and, once mapped, by the number of intervals; an entry keeps
+those objects alive, so that their ids stay unique while it lives.
 """
 
 from __future__ import annotations
@@ -32,17 +32,19 @@ import math
 import threading
 from collections import OrderedDict
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
 from ocbounce.numerics.nlp import BufferedCall
+from ocbounce.results.status import CheckTolerances, SolutionCheck
+from ocbounce.statement.problem import Constraint, CycleProblem
 
-if TYPE_CHECKING:  # pragma: no cover
-    from ocbounce.statement.problem import Constraint, CycleProblem
-    from ocbounce.results.solution import CheckTolerances, CycleSolution, SolutionCheck
+CycleSolution = Any
+"""A :class:`~ocbounce.results.solution.CycleSolution`, read here by its attributes (``time``,
+``states``, ``sample``, ...): this module sits below :mod:`ocbounce.results.solution`."""
 
 __all__ = ["check_solution", "dynamics_residual", "constraint_violations"]
 
@@ -267,9 +269,7 @@ def constraint_violations(problem: CycleProblem, sol: CycleSolution) -> dict[str
 
 def check_solution(problem: CycleProblem, sol: CycleSolution,
                    tol: CheckTolerances) -> SolutionCheck:
-    """The :class:`~ocbounce.results.solution.SolutionCheck` of ``sol`` against ``tol``."""
-    from ocbounce.results.solution import SolutionCheck
-
+    """The :class:`~ocbounce.results.status.SolutionCheck` of ``sol`` against ``tol``."""
     T = float(sol.impact_time)
     if not (np.isfinite(T) and np.asarray(sol.time).size > 1
             and np.all(np.isfinite(sol.states)) and np.all(np.isfinite(sol.inputs))):

@@ -13,7 +13,8 @@ symbolic statement exactly as the grid backends derive it
 (:func:`ocbounce.numerics.discretize.linear_quadratic`), so a custom plant is converted too. Every
 dimension comes from the statement's matrices.
 
-Units: ``r`` in m, ``r_dot`` in m/s, ``f`` and ``u`` in N, time in s.
+Names and units are the statement's (:attr:`~ocbounce.statement.problem.CycleProblem.signal_units`):
+for the racket ``r`` in m, ``r_dot`` in m/s, ``f`` and ``u`` in N, time in s.
 """
 
 from __future__ import annotations
@@ -24,13 +25,19 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from ocbounce._validate import option_float
 from ocbounce.errors import ProblemError, UnsupportedProblem
+from ocbounce.numerics.discretize import cycle_grid, linear_quadratic, zoh
+from ocbounce.results.status import signal_names
 from ocbounce.statement.problem import STATE_NAMES, CycleProblem
+from ocbounce.statement.problem import STATE_UNITS as _RACKET_UNITS
 
-__all__ = ["as_statespace", "to_time_response", "stage_weights", "STATE_UNITS", "INPUT_UNIT"]
+__all__ = ["as_statespace", "to_time_response", "stage_weights", "system_name",
+           "STATE_UNITS", "INPUT_UNIT"]
 
-STATE_UNITS: Mapping[str, str] = {"r": "m", "r_dot": "m/s", "f": "N"}
-"""Units of the racket state of Eqs 8-9."""
+STATE_UNITS: Mapping[str, str] = dict(zip(STATE_NAMES, _RACKET_UNITS, strict=True))
+"""Units of the racket state of Eqs 8-9 (a statement gives those of its plant:
+:attr:`~ocbounce.statement.problem.CycleProblem.signal_units`)."""
 
 INPUT_UNIT = "N"
 """Unit of the neural command ``u`` of Eq 9."""
@@ -38,18 +45,15 @@ INPUT_UNIT = "N"
 _PHASES = ("free", "impact")
 
 
-def _names(n_x: int, problem: Any = None) -> tuple[str, ...]:
-    """The statement's state names (``x0, x1, ...`` when they are not known)."""
-    names = tuple(getattr(getattr(problem, "symbols", None), "state_names", ()) or ())
-    if len(names) == n_x:
-        return names
-    return STATE_NAMES if n_x == len(STATE_NAMES) else tuple(f"x{i}" for i in range(n_x))
+def system_name(text: str) -> str:
+    """``text`` as a python-control system name: a ``.`` (which python-control reserves for
+    a subsystem's signals) becomes ``_`` (``"ronsse2010 g=9.5 free"`` ->
+    ``"ronsse2010 g=9_5 free"``); an empty name becomes ``"plant"``."""
+    return str(text).replace(".", "_") or "plant"
 
 
 def _plant(problem: CycleProblem, phase: str) -> tuple[NDArray, NDArray]:
     """The continuous ``(A, B)`` of the physical state in ``phase`` (no affine part)."""
-    from ocbounce.numerics.discretize import linear_quadratic
-
     if not isinstance(problem, CycleProblem):
         raise ProblemError("problem", problem, "must be a CycleProblem")
     if not isinstance(phase, str) or phase not in _PHASES:
@@ -84,8 +88,9 @@ def as_statespace(problem: CycleProblem, phase: Literal["free", "impact"] = "fre
     Returns
     -------
     control.StateSpace
-        States and outputs ``r, r_dot, f`` (``C = I``, ``D = 0``), input ``u``, named
-        ``"<problem name> <phase>"``.
+        States and outputs under the statement's names (``r, r_dot, f`` for the racket;
+        ``C = I``, ``D = 0``), its inputs (``u``), named ``"<problem name> <phase>"``
+        (:func:`system_name`: a ``.`` in it becomes ``_``).
 
     Raises
     ------
@@ -96,15 +101,11 @@ def as_statespace(problem: CycleProblem, phase: Literal["free", "impact"] = "fre
     """
     import control
 
-    from ocbounce._validate import option_float
-    from ocbounce.numerics.discretize import zoh
-
     A, B = _plant(problem, phase)
     n_x, n_u = B.shape
-    names = _names(n_x, problem)
-    kw = dict(states=list(names), outputs=list(names),
-              inputs=["u"] if n_u == 1 else [f"u{i}" for i in range(n_u)],
-              name=f"{problem.name} {phase}")
+    names, inputs, _ = signal_names(problem, n_x, n_u)
+    kw = dict(states=list(names), outputs=list(names), inputs=list(inputs),
+              name=system_name(f"{problem.name} {phase}"))
     C, D = np.eye(n_x), np.zeros((n_x, n_u))
     if dt is None:
         return control.ss(A, B, C, D, **kw)
@@ -129,8 +130,6 @@ def stage_weights(problem: CycleProblem, dt: float, phase: Literal["free", "impa
     (Q, R, N)
         ``(n_x, n_x)``, ``(n_u, n_u)`` and ``(n_x, n_u)``.
     """
-    from ocbounce.numerics.discretize import cycle_grid
-
     if not isinstance(phase, str) or phase not in _PHASES:
         raise ProblemError("phase", phase, "must be 'free' or 'impact'")
     grid = cycle_grid(problem, dt, cost=cost, include_noise=False)
@@ -147,17 +146,19 @@ def to_time_response(solution: Any) -> Any:
     Parameters
     ----------
     solution
-        A successful :class:`~ocbounce.results.solution.CycleSolution`.
+        A successful :class:`~ocbounce.results.solution.CycleSolution` (read by its
+        attributes: ``time``, ``states``, ``sample``, ``state_names``, ...).
 
     Returns
     -------
     control.TimeResponseData
-        ``time`` (s since the last impact), ``outputs`` and ``states`` ``r, r_dot, f`` (m,
-        m/s, N), ``inputs`` ``u`` (N) on the same time points: a grid backend's input is held
-        over each step, so the value at ``t_k`` is ``u_k`` and at the impact instant the last
-        step's; a collocation input is sampled where it is defined. The units are in
-        ``title`` and in the attribute ``units`` (a dict ``signal -> unit``, ``"time"``
-        included); ``message`` is the solver's, ``sysname`` the backend's.
+        ``time`` (s since the last impact), ``outputs`` and ``states`` under the statement's
+        names (``r, r_dot, f`` in m, m/s, N for the racket), ``inputs`` (``u``, N) on the same
+        time points: a grid backend's input is held over each step, so the value at ``t_k``
+        is ``u_k`` and at the impact instant the last step's; a collocation input is sampled
+        where it is defined. The units are in ``title`` and in the attribute ``units`` (a
+        dict ``signal -> unit``, ``"time"`` included); ``message`` is the solver's,
+        ``sysname`` the backend's.
 
     Raises
     ------
@@ -166,9 +167,9 @@ def to_time_response(solution: Any) -> Any:
     """
     import control
 
-    from ocbounce.results.solution import CycleSolution
-
-    if not isinstance(solution, CycleSolution):
+    needed = ("time", "states", "sample", "success", "state_names", "input_names",
+              "signal_units", "status")
+    if not all(hasattr(solution, a) for a in needed):
         raise ProblemError("solution", type(solution).__name__, "must be a CycleSolution")
     t = np.asarray(solution.time, float)
     X = np.asarray(solution.states, float)
@@ -178,12 +179,13 @@ def to_time_response(solution: Any) -> Any:
                            solution.message)
     _, u = solution.sample(t)
     U = np.atleast_2d(np.asarray(u, float))
-    names = _names(X.shape[0], solution.problem)
-    units = {"time": "s", **{n: STATE_UNITS.get(n, "") for n in names}, "u": INPUT_UNIT}
+    names, inputs = tuple(solution.state_names), tuple(solution.input_names)
+    units = {"time": "s", **{n: solution.signal_units.get(n, "") for n in (*names, *inputs)}}
     title = (f"{solution.backend}: {solution.problem_name}, T* = {solution.impact_time:.6g} s "
-             f"(" + ", ".join(f"{n} [{units[n]}]" for n in (*names, "u")) + ")")
+             f"(" + ", ".join(f"{n} [{units[n]}]" for n in (*names, *inputs)) + ")")
     resp = control.TimeResponseData(
         t, X, states=X, inputs=U, output_labels=list(names), state_labels=list(names),
-        input_labels=["u"], title=title, sysname=solution.backend, message=solution.message)
+        input_labels=list(inputs), title=title, sysname=solution.backend,
+        message=solution.message)
     resp.units = units
     return resp

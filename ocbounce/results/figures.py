@@ -2,7 +2,8 @@
 
 All functions write each figure in the formats asked for (PNG by default; SVG or PDF for a
 manuscript) and return the paths of the first format; they use matplotlib's Agg backend. What
-is drawn beside the model comes from the formulation (:class:`ocbounce.statement.formulation.Formulation`):
+is drawn beside the model comes from the formulation
+(:class:`ocbounce.statement.formulation.Formulation`):
 its reference data per condition (``reference``) and its annotations per measure
 (``figure_annotations``: reference points ``{"condition", "value", "marker", "label"}`` or a
 note), drawn only for the conditions that were run.
@@ -17,6 +18,8 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+
+from ocbounce.errors import ProblemError
 
 __all__ = ["reproduction_figures"]
 
@@ -40,8 +43,6 @@ FORMATS = ("png", "svg", "pdf", "eps")
 
 def check_formats(formats: Sequence[str]) -> tuple[str, ...]:
     """Validated figure formats (lower case, without dots)."""
-    from ocbounce.errors import ProblemError
-
     out = tuple(str(f).lower().lstrip(".") for f in formats)
     bad = [f for f in out if f not in FORMATS]
     if bad or not out:

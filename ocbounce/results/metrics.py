@@ -33,6 +33,7 @@ import pandas as pd
 from numpy.typing import ArrayLike, NDArray
 
 from ocbounce.errors import ProblemError
+from ocbounce.statement.ball import vhe_gain_optimal
 
 __all__ = [
     "height_error",
@@ -390,8 +391,6 @@ def _vhe(d: TrialData) -> float:
 
 @register_metric("vhe_gain_eq13", "1/s", "V/HE of the optimal deterministic controller (Eq 13)")
 def _vhe_eq13(d: TrialData) -> float:
-    from ocbounce.statement.ball import vhe_gain_optimal
-
     # Eq 13 needs the mean impact below the target apex (a degenerate trial may not be)
     drop = d.parameters["target_apex"] - d.mean_impact_height
     return float(vhe_gain_optimal(d.gravity, d.parameters["restitution"], drop)) \

@@ -10,98 +10,31 @@ the piecewise-linear plant between the nodes), :class:`CollocationInterpolant` f
 from __future__ import annotations
 
 import dataclasses
-import enum
 import json
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, ClassVar, Protocol, runtime_checkable
+from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.linalg import expm
 
-from ocbounce.statement.problem import STATE_NAMES
-
-if TYPE_CHECKING:  # pragma: no cover
-    from ocbounce.statement.problem import CycleProblem
+from ocbounce.numerics.discretize import one_blas_thread
+from ocbounce.numerics.nlp import sample_collocation, sample_collocation_inputs
+from ocbounce.results import control_interop, solution_io
+from ocbounce.results.check import check_solution
+from ocbounce.results.status import (
+    CheckTolerances,
+    SolutionCheck,
+    Status,
+    json_number,
+    signal_names,
+)
+from ocbounce.statement.problem import CycleProblem
 
 __all__ = ["Status", "CycleSolution", "SolutionCheck", "CheckTolerances", "Interpolant",
-           "LinearInterpolant", "ZOHInterpolant", "CollocationInterpolant"]
-
-
-@dataclass(frozen=True)
-class CheckTolerances:
-    """What a backend guarantees of its own solutions, checked by :meth:`CycleSolution.check`.
-
-    Attributes
-    ----------
-    dynamics
-        Largest defect of the plant (Eqs 8-9) over one sample interval, relative to each
-        state's peak magnitude: the state at the interval end against the plant integrated from
-        its start with the solution's own input.
-    constraints
-        Largest violation of a constraint, relative to ``max(1, |bound|)``.
-    target
-        Largest error of the reported impact target against Eq 6 at the reported T*.
-    """
-
-    dynamics: float = 1e-6
-    constraints: float = 1e-6
-    target: float = 1e-9
-
-
-@dataclass(frozen=True)
-class SolutionCheck:
-    """The residuals of a solution, recomputed from its own trajectory.
-
-    Attributes
-    ----------
-    dynamics
-        Largest relative defect of the plant over a sample interval (see
-        :class:`CheckTolerances`).
-    constraints
-        Worst relative violation of each constraint over every node in its window, the start
-        and the impact instant included (0 when satisfied).
-    target
-        Error of the reported target against Eq 6 at T* (NaN when the solution reports none).
-    admissible
-        T* lies in the range of impact times the backend was asked to search.
-    tolerances
-        The backend's tolerances the residuals were judged against.
-    """
-
-    dynamics: float
-    constraints: Mapping[str, float]
-    target: float
-    admissible: bool
-    tolerances: CheckTolerances
-
-    @property
-    def failures(self) -> list[str]:
-        """What failed, one phrase each (empty when the solution passes)."""
-        tol = self.tolerances
-        out = []
-        if not self.dynamics <= tol.dynamics:
-            out.append(f"dynamics residual {self.dynamics:.3g} > {tol.dynamics:.0e}")
-        for k, v in self.constraints.items():
-            if not v <= tol.constraints:
-                out.append(f"constraint {k!r} violated by {v:.3g} (> {tol.constraints:.0e})")
-        if np.isfinite(self.target) and not self.target <= tol.target:
-            out.append(f"target error {self.target:.3g} > {tol.target:.0e}")
-        if not self.admissible:
-            out.append("T* outside the admissible impact times")
-        return out
-
-    @property
-    def passed(self) -> bool:
-        """True when every residual is within its tolerance."""
-        return not self.failures
-
-    def summary(self) -> dict[str, Any]:
-        """JSON-serializable residuals."""
-        return {"passed": self.passed, "dynamics": _num(self.dynamics),
-                "constraints": {k: _num(v) for k, v in self.constraints.items()},
-                "target": _num(self.target), "admissible": self.admissible,
-                "failures": self.failures}
+           "LinearInterpolant", "ZOHInterpolant", "CollocationInterpolant", "load_solution",
+           "trajectory_table"]
 
 
 @runtime_checkable
@@ -192,10 +125,6 @@ class ZOHInterpolant:
                    phase=phase, constant=np.asarray(constant, float).ravel())
 
     def __call__(self, sol: CycleSolution, t: NDArray) -> tuple[NDArray, NDArray]:
-        from scipy.linalg import expm
-
-        from ocbounce.numerics.discretize import one_blas_thread
-
         time = np.asarray(sol.time, float)
         X = np.asarray(sol.states, float)
         k, U = _held_inputs(sol, t)
@@ -261,16 +190,12 @@ class CollocationInterpolant:
     kind: ClassVar[str] = "lagrange"
 
     def __call__(self, sol: CycleSolution, t: NDArray) -> tuple[NDArray, NDArray]:
-        from ocbounce.numerics.nlp import sample_collocation
-
         X, U = sample_collocation(self.tau, np.asarray(sol.time, float),
                                   np.asarray(sol.states, float), self.points, self.input_points,
                                   t)
         return X, np.atleast_2d(U)
 
     def inputs(self, sol: CycleSolution, t: NDArray) -> NDArray:
-        from ocbounce.numerics.nlp import sample_collocation_inputs
-
         return np.atleast_2d(sample_collocation_inputs(self.tau, np.asarray(sol.time, float),
                                                        self.input_points, t))
 
@@ -296,32 +221,13 @@ def interpolant_from_data(kind: str, data: Mapping[str, Any]) -> Interpolant:
 
 
 
-class Status(enum.Enum):
-    """Outcome of a solve, in one vocabulary for every backend; values are the messages."""
-
-    OPTIMAL = "solved to the requested tolerance"
-    INACCURATE = "solved, but not to the requested tolerance"
-    INFEASIBLE = "no trajectory satisfies the constraints"
-    MAX_ITER = "iteration limit reached; raise max_iter or improve the initial guess"
-    TIME_LIMIT = "wall-time limit reached; raise max_time or simplify the problem"
-    LOCAL_OPTIMUM = ("a local optimum: a better impact time was found (see message), so this "
-                     "answer is not the global one")
-    CHECK_FAILED = ("the solver reported success but the solution fails its own check "
-                    "(see message)")
-    FAILED = "the solver failed; see message"
-
-    @property
-    def success(self) -> bool:
-        """True for a usable answer (``OPTIMAL`` or ``INACCURATE``)."""
-        return self in (Status.OPTIMAL, Status.INACCURATE)
-
-
 @dataclass(frozen=True)
 class CycleSolution:
     """The solution of one cycle by one backend.
 
     Array shapes follow python-control: ``time`` is ``(n_t,)``, ``states`` is ``(n_x, n_t)``
-    (``r``, ``r_dot``, ``f``), ``inputs`` is ``(1, n_t - 1)`` (the input held over each step, or
+    (in the order of :attr:`state_names`: ``r``, ``r_dot``, ``f`` for the racket of Eqs 8-9),
+    ``inputs`` is ``(n_u, n_t - 1)`` (the input held over each step, or
     sampled at the step start for continuous-input backends).
 
     Attributes
@@ -372,6 +278,12 @@ class CycleSolution:
         ``None``: :class:`LinearInterpolant`).
     problem
         The problem solved (not serialized; lets :meth:`check` run without arguments).
+    state_names, input_names, signal_units
+        The statement's names of the states and inputs and ``name -> unit`` of each (taken
+        from :attr:`problem` when it is given; saved with the solution; without a problem,
+        ``r, r_dot, f`` for three states and ``x0, x1, ...`` otherwise, see
+        :func:`~ocbounce.results.status.signal_names`). Every output (:meth:`to_dataframe`,
+        :meth:`to_xarray`, :meth:`plot`, :meth:`to_time_response`) is written in them.
     """
 
     backend: str
@@ -400,6 +312,19 @@ class CycleSolution:
     residuals: SolutionCheck | None = None
     interpolant: Interpolant | None = field(default=None, repr=False, compare=False)
     problem: CycleProblem | None = field(default=None, repr=False, compare=False)
+    state_names: tuple[str, ...] = ()
+    input_names: tuple[str, ...] = ()
+    signal_units: Mapping[str, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.problem is None and self.state_names:
+            return
+        n_x = int(np.shape(self.states)[0]) if np.ndim(self.states) == 2 else 0
+        n_u = int(np.shape(self.inputs)[0]) if np.ndim(self.inputs) == 2 else 1
+        states, inputs, units = signal_names(self.problem, n_x, n_u)
+        object.__setattr__(self, "state_names", states)
+        object.__setattr__(self, "input_names", inputs)
+        object.__setattr__(self, "signal_units", units)
 
     @property
     def success(self) -> bool:
@@ -416,7 +341,8 @@ class CycleSolution:
         nan = float("nan")
         return cls(backend=backend, status=status, message=message, impact_time=nan,
                    cost=nan, cost_terms={t.name: nan for t in problem.cost_terms},
-                   time=np.zeros(0), states=np.zeros((problem.n_x, 0)), inputs=np.zeros((1, 0)),
+                   time=np.zeros(0), states=np.zeros((problem.n_x, 0)),
+                   inputs=np.zeros((problem.symbols.n_u, 0)),
                    setup_time=setup_time, solve_time=solve_time, extras=dict(extras or {}),
                    problem_name=problem.name, problem=problem, **fields)
 
@@ -436,8 +362,6 @@ class CycleSolution:
         tolerances
             Default: those the backend states for its solutions.
         """
-        from ocbounce.results.check import check_solution
-
         prob = problem if problem is not None else self.problem
         if prob is None:
             raise ValueError("this solution records no problem: pass check(problem)")
@@ -446,7 +370,7 @@ class CycleSolution:
 
     @property
     def impact_state(self) -> NDArray:
-        """Racket state ``[r, r_dot, f]`` at the planned impact."""
+        """The plant state at the planned impact (``[r, r_dot, f]`` for the racket)."""
         return np.asarray(self.states)[:, -1]
 
     def sample(self, t: Any) -> tuple[NDArray, NDArray]:
@@ -478,9 +402,9 @@ class CycleSolution:
             "status": self.status.name.lower(),
             "success": self.success,
             "message": self.message,
-            "impact_time": _num(self.impact_time),
-            "cost": _num(self.cost),
-            "cost_terms": {k: _num(v) for k, v in self.cost_terms.items()},
+            "impact_time": json_number(self.impact_time),
+            "cost": json_number(self.cost),
+            "cost_terms": {k: json_number(v) for k, v in self.cost_terms.items()},
             "setup_time": self.setup_time,
             "solve_time": self.solve_time,
             "problem": self.problem_name,
@@ -492,63 +416,49 @@ class CycleSolution:
         return json.dumps(self.summary(), **kw)
 
     def to_dataframe(self):
-        """The trajectory as a :class:`pandas.DataFrame` (``u`` is NaN at the last sample)."""
-        import pandas as pd
-
-        data = {"time": np.asarray(self.time)}
-        for i, n in enumerate(STATE_NAMES):
-            data[n] = np.asarray(self.states)[i]
-        u = np.full(len(self.time), np.nan)
-        u[:-1] = np.asarray(self.inputs)[0]
-        data["u"] = u
-        return pd.DataFrame(data)
+        """The trajectory as a :class:`pandas.DataFrame`: ``time``, then every state and input
+        under the statement's names (an input is NaN at the last sample); see
+        :func:`trajectory_table`."""
+        return solution_io.trajectory_table(self)
 
     def save(self, path: Any) -> Any:
-        """Save to one ``.npz`` file (trajectory, landscape, gains, extras, residuals and
-        metadata; not the problem statement). Returns the path. See
-        :mod:`ocbounce.results.solution_io`."""
-        from ocbounce.results.solution_io import save_solution
-
+        """Save to one ``.npz`` file (trajectory, landscape, gains, extras, residuals, the
+        signals' names and units and metadata; not the problem statement). Returns the path.
+        See :mod:`ocbounce.results.solution_io`."""
         sol = self
         if self.interpolant is not None:  # carried through the file's generic arrays
             saved = {"kind": self.interpolant.kind, **self.interpolant.data()}
             sol = dataclasses.replace(self, extras={**self.extras, _SAVED_INTERPOLANT: saved})
-        return save_solution(sol, path)
+        return solution_io.save_solution(sol, path)
 
     @classmethod
     def load(cls, path: Any) -> CycleSolution:
         """A solution saved by :meth:`save` (equal to it field by field, without the
         problem)."""
-        from ocbounce.results.solution_io import load_solution
-
-        sol = load_solution(path)
-        extras = dict(sol.extras)
+        kw = solution_io.load_solution_fields(path)
+        extras = dict(kw.get("extras") or {})
         saved = extras.pop(_SAVED_INTERPOLANT, None)
-        if saved is None:
-            return sol
-        saved = dict(saved)
-        return dataclasses.replace(sol, extras=extras,
-                                   interpolant=interpolant_from_data(saved.pop("kind"), saved))
+        if saved is not None:
+            saved = dict(saved)
+            kw.update(extras=extras,
+                      interpolant=interpolant_from_data(saved.pop("kind"), saved))
+        return cls(**kw)
 
     def to_time_response(self) -> Any:
         """The trajectory as a ``control.TimeResponseData`` (python-control), with names and
         units; see :func:`ocbounce.results.control_interop.to_time_response`."""
-        from ocbounce.results.control_interop import to_time_response
-
-        return to_time_response(self)
+        return control_interop.to_time_response(self)
 
     def to_xarray(self):
-        """The trajectory, Q(T) landscape and gains as an :class:`xarray.Dataset` with units."""
-        from ocbounce.results.solution_io import solution_to_xarray
-
-        return solution_to_xarray(self)
+        """The trajectory, Q(T) landscape and gains as an :class:`xarray.Dataset` with units
+        (every state and input under the statement's name)."""
+        return solution_io.solution_to_xarray(self)
 
     def plot(self, path: Any = None):
-        """r, r_dot, f, u over the cycle and the Q(T) landscape (units on every axis); returns
-        the matplotlib figure, saved when ``path`` is given."""
-        from ocbounce.results.solution_io import plot_solution
-
-        return plot_solution(self, path)
+        """Every state and input over the cycle (``r, r_dot, f, u`` for the racket) and the
+        Q(T) landscape, units on every axis; returns the matplotlib figure, saved when
+        ``path`` is given."""
+        return solution_io.plot_solution(self, path)
 
     def __repr__(self) -> str:
         grid = f", dt={self.dt:g} s" if self.dt is not None else ""
@@ -562,6 +472,16 @@ def _squeeze(U: Any) -> NDArray:
     return U[0] if U.ndim == 2 and U.shape[0] == 1 else U
 
 
-def _num(x: float) -> float | None:
-    x = float(x)
-    return x if np.isfinite(x) else None
+
+
+def load_solution(path: Any) -> CycleSolution:
+    """A solution saved by :meth:`CycleSolution.save` (:meth:`CycleSolution.load`)."""
+    return CycleSolution.load(path)
+
+
+def trajectory_table(solution: CycleSolution):
+    """The trajectory of ``solution`` as a :class:`pandas.DataFrame`: ``time`` (s), then one
+    column per state and per input under the statement's names (``time, r, r_dot, f, u`` for
+    the racket of Eqs 8-9, ``time, r, r_dot, f, a, u`` for ``muscle2005``), the units in
+    ``DataFrame.attrs["units"]``. What ``ocbounce solve --trajectory`` writes."""
+    return solution_io.trajectory_table(solution)

@@ -1,4 +1,12 @@
-"""Saving, loading, xarray conversion and plots of a :class:`~ocbounce.results.solution.CycleSolution`.
+"""Saving, loading, xarray conversion and plots of a solution
+(:class:`~ocbounce.results.solution.CycleSolution`).
+
+The functions read a solution by its attributes only (this module sits below
+:mod:`ocbounce.results.solution`); :func:`load_solution_fields` returns the fields a
+:class:`~ocbounce.results.solution.CycleSolution` is built from
+(:meth:`~ocbounce.results.solution.CycleSolution.load`). Every state and input is written under
+the statement's name with its unit (:attr:`CycleSolution.state_names`, ``signal_units``), for a
+plant of any size.
 
 A solution is saved as one ``.npz`` file: every array (trajectory, gains, the Q(T) landscape,
 collocation nodes, covariances — any NumPy array among the typed fields and ``extras``) under
@@ -15,17 +23,19 @@ import json
 import os
 from collections.abc import Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from ocbounce.errors import OutputError, ProblemError
+from ocbounce.outputs import atomic_path, write_figure
+from ocbounce.results.status import CheckTolerances, SolutionCheck, Status
 
-if TYPE_CHECKING:  # pragma: no cover
-    from ocbounce.results.solution import CycleSolution
+__all__ = ["save_solution", "load_solution_fields", "solution_to_xarray", "plot_solution",
+           "trajectory_table", "FORMAT_VERSION"]
 
-__all__ = ["save_solution", "load_solution", "solution_to_xarray", "plot_solution",
-           "FORMAT_VERSION"]
+CycleSolution = Any
+"""A :class:`~ocbounce.results.solution.CycleSolution` (read here by its attributes)."""
 
 FORMAT_VERSION = 1
 """Version of the saved layout (stored in the file, checked on load)."""
@@ -34,6 +44,7 @@ _ARRAY_FIELDS = ("time", "states", "inputs", "target", "nodes")
 _SCALAR_FIELDS = ("backend", "message", "impact_time", "cost", "setup_time", "solve_time",
                   "problem_name", "dt", "grid_only", "refined", "grid_impact_time", "on_bound",
                   "iterations")
+_SIGNAL_FIELDS = ("state_names", "input_names", "signal_units")  # absent from older files
 
 
 def _encode(value: Any, arrays: dict[str, np.ndarray], key: str) -> Any:
@@ -92,7 +103,7 @@ def save_solution(sol: CycleSolution, path: str | os.PathLike) -> Path:
                           "exist")
     arrays: dict[str, np.ndarray] = {}
     meta: dict[str, Any] = {"format": FORMAT_VERSION, "status": sol.status.name}
-    for f in _SCALAR_FIELDS:
+    for f in (*_SCALAR_FIELDS, *_SIGNAL_FIELDS):
         meta[f] = _encode(getattr(sol, f), arrays, f)
     for f in _ARRAY_FIELDS:
         v = getattr(sol, f)
@@ -108,8 +119,6 @@ def save_solution(sol: CycleSolution, path: str | os.PathLike) -> Path:
         "tolerances": dataclasses.asdict(sol.residuals.tolerances)}
     payload = {f"a/{k}": v for k, v in arrays.items()}
     payload["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
-    from ocbounce.outputs import atomic_path
-
     try:
         with atomic_path(p) as tmp, open(tmp, "wb") as fh:
             np.savez(fh, **payload)
@@ -118,16 +127,15 @@ def save_solution(sol: CycleSolution, path: str | os.PathLike) -> Path:
     return p
 
 
-def load_solution(path: str | os.PathLike) -> CycleSolution:
-    """Load a solution saved by :func:`save_solution`.
+def load_solution_fields(path: str | os.PathLike) -> dict[str, Any]:
+    """The fields of a solution saved by :func:`save_solution`, by name (the keyword arguments
+    of :class:`~ocbounce.results.solution.CycleSolution`).
 
     Raises
     ------
     ProblemError
         If the file is not a saved solution (or of a newer format).
     """
-    from ocbounce.results.solution import CheckTolerances, CycleSolution, SolutionCheck, Status
-
     p = Path(path)
     try:
         with np.load(p, allow_pickle=False) as z:
@@ -139,6 +147,7 @@ def load_solution(path: str | os.PathLike) -> CycleSolution:
         raise ProblemError("path", str(p), f"has format {meta.get('format')!r}; this version "
                            f"reads format {FORMAT_VERSION}")
     kw: dict[str, Any] = {f: _decode(meta[f], arrays) for f in _SCALAR_FIELDS}
+    kw.update({f: _decode(meta[f], arrays) for f in _SIGNAL_FIELDS if f in meta})
     for f in _ARRAY_FIELDS:
         kw[f] = None if meta[f] is None else _decode(meta[f], arrays)
     kw["status"] = Status[meta["status"]]
@@ -155,28 +164,64 @@ def load_solution(path: str | os.PathLike) -> CycleSolution:
             constraints=_decode(res["constraints"], arrays), target=_decode(res["target"],
                                                                                arrays),
             admissible=res["admissible"], tolerances=CheckTolerances(**res["tolerances"]))
-    return CycleSolution(**kw)
+    return kw
 
 
-_UNITS = {"r": "m", "r_dot": "m/s", "f": "N", "u": "N"}
+_LONG_NAMES = {"r": "racket position r", "r_dot": "racket velocity r_dot",
+               "f": "muscle force f", "a": "muscle activation a", "u": "neural command u"}
+"""Long names of the racket's signals (others are named by their symbol)."""
+
+
+def _series(sol: CycleSolution) -> dict[str, np.ndarray]:
+    """``time``, every state and every input over the nodes (an input NaN at the last node,
+    the impact: it is held over the steps before it)."""
+    t = np.asarray(sol.time, float)
+    X = np.asarray(sol.states, float).reshape(len(sol.state_names), t.size)
+    U = np.asarray(sol.inputs, float).reshape(len(sol.input_names), -1)
+    out = {"time": t, **{n: X[i] for i, n in enumerate(sol.state_names)}}
+    for i, n in enumerate(sol.input_names):
+        u = np.full(t.size, np.nan)
+        if t.size:
+            u[:-1] = U[i, :t.size - 1]
+        out[n] = u
+    return out
+
+
+def trajectory_table(sol: CycleSolution):
+    """The trajectory as a :class:`pandas.DataFrame`: ``time`` (s since the last impact), then
+    one column per state and per input under the statement's names (``time, r, r_dot, f, u``
+    for the racket of Eqs 8-9, ``time, r, r_dot, f, a, u`` for ``muscle2005``, ...). An input
+    is NaN at the last sample. The units are in ``DataFrame.attrs["units"]``
+    (:func:`trajectory_units`)."""
+    import pandas as pd
+
+    df = pd.DataFrame(_series(sol))
+    df.attrs["units"] = trajectory_units(sol)
+    return df
+
+
+def trajectory_units(sol: CycleSolution) -> dict[str, str]:
+    """``column -> unit`` of :func:`trajectory_table` (``time`` in s)."""
+    units = dict(sol.signal_units)
+    return {"time": "s", **{n: units.get(n, "") for n in (*sol.state_names,
+                                                          *sol.input_names)}}
 
 
 def solution_to_xarray(sol: CycleSolution):
-    """The trajectory as an :class:`xarray.Dataset`: ``r``, ``r_dot``, ``f``, ``u`` over
-    ``time`` (s since the last impact; ``u`` is NaN at the impact sample), the Q(T)
-    landscape over ``candidate_impact_time`` and the gains (when the backend has them) over
-    ``step`` x ``gain_entry``; status, T*, the cost and its terms as attributes."""
+    """The trajectory as an :class:`xarray.Dataset`: every state and input under the
+    statement's name and with its unit (``r``, ``r_dot``, ``f``, ``u`` for the racket of Eqs
+    8-9) over ``time`` (s since the last impact; an input is NaN at the impact sample), the
+    Q(T) landscape over ``candidate_impact_time`` and the gains (when the backend has them)
+    over ``step`` x ``gain_entry``; status, T*, the cost and its terms as attributes."""
     import xarray as xr
 
-    from ocbounce.statement.problem import STATE_NAMES
-
-    t = np.asarray(sol.time, float)
-    u = np.full(t.size, np.nan)
-    if t.size:
-        u[:-1] = np.asarray(sol.inputs, float)[0]
-    data = {n: ("time", np.asarray(sol.states, float)[i], {"units": _UNITS[n]})
-            for i, n in enumerate(STATE_NAMES)}
-    data["u"] = ("time", u, {"units": _UNITS["u"], "long_name": "neural command (Eq 9)"})
+    series = _series(sol)
+    t = series.pop("time")
+    units = trajectory_units(sol)
+    data = {n: ("time", v, {"units": units[n], "long_name": _LONG_NAMES.get(n, n)})
+            for n, v in series.items()}
+    if "u" in data:
+        data["u"][2]["long_name"] = "neural command (Eq 9)"
     coords: dict[str, Any] = {"time": ("time", t, {"units": "s",
                                                    "long_name": "time since the last impact"})}
     if sol.landscape is not None:
@@ -198,35 +243,60 @@ def solution_to_xarray(sol: CycleSolution):
     return xr.Dataset(data, coords=coords, attrs=attrs)
 
 
+def _label(name: str, unit: str) -> str:
+    return f"{_LONG_NAMES.get(name, name)} ({unit or '1'})"
+
+
+def _target_states(sol: CycleSolution) -> tuple[str, str]:
+    """The states the impact target ``[r_des, r_dot_des]`` is for: the plant's position and
+    velocity (``r``, ``r_dot`` when the statement is not at hand)."""
+    plant = getattr(sol.problem, "plant", None)
+    return (plant.position, plant.velocity) if plant is not None else ("r", "r_dot")
+
+
+def _plot_trajectory(sol: CycleSolution, axes: Any) -> None:
+    t = np.linspace(0.0, float(sol.impact_time), 600)
+    X, U = sol.sample(t)
+    U = np.atleast_2d(U)
+    units = trajectory_units(sol)
+    xlabel = "time since the last impact (s)"
+    for i, n in enumerate(sol.state_names):
+        axes[i].plot(t, X[i])
+        axes[i].set(xlabel=xlabel, ylabel=_label(n, units[n]))
+    n_x = len(sol.state_names)
+    for j, n in enumerate(sol.input_names):
+        axes[n_x + j].plot(t, U[j])
+        axes[n_x + j].set(xlabel=xlabel, ylabel=_label(n, units[n])
+                          + (", Eq 9" if n == "u" else ""))
+    if sol.target is not None:
+        for name, value in zip(_target_states(sol), np.asarray(sol.target, float)[:2],
+                               strict=False):
+            if name in sol.state_names:
+                axes[sol.state_names.index(name)].axhline(float(value), ls=":", color="0.4",
+                                                          lw=1)
+
+
 def plot_solution(sol: CycleSolution, path: str | os.PathLike | None = None):
-    """Racket position, velocity, force and command over the cycle, and the Q(T) landscape
-    with T* marked; units on every axis. Returns the matplotlib figure (saved when ``path``
-    is given)."""
+    """Every state and input over the cycle (one panel each, under the statement's names and
+    units), and the Q(T) landscape with T* marked. Returns the matplotlib figure (saved when
+    ``path`` is given)."""
     import matplotlib
 
     if path is not None:
         matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 5 if sol.landscape is not None else 4, figsize=(15, 3.2))
+    n = len(sol.state_names) + len(sol.input_names)
+    fig, axes = plt.subplots(1, n + (sol.landscape is not None), figsize=(3 * n + 3, 3.2),
+                             squeeze=False)
+    axes = axes[0]
     if sol.time.size < 2:
         fig.suptitle(f"{sol.backend}: {sol.status.name.lower()} (no trajectory)")
     else:
-        t = np.linspace(0.0, float(sol.impact_time), 600)
-        X, U = sol.sample(t)
-        labels = [("r", "racket position r (m)"), ("r_dot", "racket velocity (m/s)"),
-                  ("f", "muscle force f (N)")]
-        for i, (_, lab) in enumerate(labels):
-            axes[i].plot(t, X[i])
-            axes[i].set(xlabel="time since the last impact (s)", ylabel=lab)
-        axes[3].plot(t, U)
-        axes[3].set(xlabel="time since the last impact (s)", ylabel="command u (N, Eq 9)")
-        if sol.target is not None:
-            axes[0].axhline(float(sol.target[0]), ls=":", color="0.4", lw=1)
-            axes[1].axhline(float(sol.target[1]), ls=":", color="0.4", lw=1)
+        _plot_trajectory(sol, axes)
     if sol.landscape is not None:
         Ts, Q = (np.asarray(a, float) for a in sol.landscape)
-        ax = axes[4]
+        ax = axes[n]
         ax.plot(Ts, Q, ".-" if Ts.size < 40 else "-")
         if np.isfinite(sol.impact_time):
             ax.axvline(float(sol.impact_time), color="C3", lw=1, label="T*")
@@ -237,8 +307,6 @@ def plot_solution(sol: CycleSolution, path: str | os.PathLike | None = None):
                  f"T* = {sol.impact_time * 1e3:.1f} ms")
     fig.tight_layout()
     if path is not None:
-        from ocbounce.outputs import write_figure
-
         write_figure(path, fig, dpi=150)
         plt.close(fig)
     return fig

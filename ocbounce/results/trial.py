@@ -13,6 +13,18 @@ import numpy as np
 import pandas as pd
 
 from ocbounce.errors import ProblemError
+from ocbounce.outputs import (
+    OutputFolder,
+    Stage,
+    atomic_path,
+    read_manifest,
+    require_module,
+    verify_manifest,
+    write_csv,
+    write_text,
+)
+from ocbounce.results.metrics import summarize
+from ocbounce.results.trial_plot import plot_trial, trial_repr
 
 __all__ = ["Trial"]
 
@@ -69,8 +81,6 @@ class Trial:
 
     def metrics(self, drop_first: int = 6) -> dict[str, float]:
         """The paper's measures of this trial (see :func:`ocbounce.results.metrics.summarize`)."""
-        from ocbounce.results.metrics import summarize
-
         return summarize(self, drop_first=drop_first)
 
     def save(self, directory: Any, table: Literal["csv", "parquet"] = "csv", *,
@@ -85,15 +95,11 @@ class Trial:
         ``directory`` may also be an :class:`ocbounce.outputs.Stage` of a larger run.
         Parquet needs ``pyarrow`` (``pip install "ocbounce[parquet]"``).
         """
-        from ocbounce.outputs import OutputFolder, Stage
-
         if table not in ("csv", "parquet"):
             raise ProblemError("table", table, "must be 'csv' or 'parquet'")
         needs = [_PARQUET_NEED] if table == "parquet" else []
         if isinstance(directory, Stage):
             if needs:
-                from ocbounce.outputs import require_module
-
                 require_module(*_PARQUET_NEED)
             self._write(directory.path, table)
             return directory.final
@@ -105,8 +111,6 @@ class Trial:
         return folder.path
 
     def _write(self, d: Path, table: str) -> None:
-        from ocbounce.outputs import atomic_path, write_csv, write_text
-
         if table == "parquet":
             with atomic_path(d / "impacts.parquet") as tmp:
                 self.impacts.to_parquet(tmp, index=False)
@@ -136,8 +140,6 @@ class Trial:
             When a file is missing, changed since it was written, or the folder holds two
             impact tables and no manifest says which is this trial's.
         """
-        from ocbounce.outputs import read_manifest, verify_manifest
-
         d = Path(directory)
         doc = read_manifest(d)
         if doc is not None:
@@ -193,13 +195,9 @@ class Trial:
 
     def plot(self, **kwargs: Any) -> Any:
         """A matplotlib figure of the trial (see :func:`ocbounce.results.trial_plot.plot_trial`)."""
-        from ocbounce.results.trial_plot import plot_trial
-
         return plot_trial(self, **kwargs)
 
     def __repr__(self) -> str:
-        from ocbounce.results.trial_plot import trial_repr
-
         return trial_repr(self)
 
 

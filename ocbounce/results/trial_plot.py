@@ -15,11 +15,15 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ocbounce.errors import ProblemError
+from ocbounce.outputs import atomic_path
+from ocbounce.results.metrics import periods
 
 if TYPE_CHECKING:  # pragma: no cover
     from matplotlib.figure import Figure
 
-    from ocbounce.results.trial import Trial
+Trial = Any
+"""A :class:`~ocbounce.results.trial.Trial`, read here by its attributes (``impacts``,
+``series``, ...): this module sits below :mod:`ocbounce.results.trial`."""
 
 __all__ = ["plot_trial", "trial_repr"]
 
@@ -149,8 +153,6 @@ def plot_trial(trial: Trial, *, time_range: Sequence[float] | None = None,
     fig.suptitle(f"simulated trial: g = {g:g} m/s^2, {len(imp)} impacts, seed {trial.seed}, "
                  f"{trial.status}")
     if path is not None:
-        from ocbounce.outputs import atomic_path
-
         target = Path(path)
         with atomic_path(target) as tmp:
             fig.savefig(tmp, dpi=120, format=target.suffix.lstrip(".") or "png")
@@ -185,8 +187,6 @@ def trial_repr(trial: Trial) -> str:
             f"feedback={opts.get('feedback', '?')}")
     drop = 6
     if n > drop + 2 and "height_error" in imp and "time" in imp:
-        from ocbounce.results.metrics import periods
-
         he = np.asarray(imp["height_error"], dtype=float)[drop:]
         period = periods(np.asarray(imp["time"], dtype=float)[drop:])
         head += (f"; SD HE {_fmt(np.nanstd(he, ddof=1), '.3g')} m, mean period "

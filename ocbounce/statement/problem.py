@@ -33,9 +33,11 @@ from numpy.typing import NDArray
 from ocbounce import _validate as V
 from ocbounce.errors import ProblemError
 from ocbounce.statement import ball as ballmod
+from ocbounce.statement.sensing import ObservationModel
 
 __all__ = [
     "STATE_NAMES",
+    "STATE_UNITS",
     "TARGET_NAMES",
     "TASK_PARAMETERS",
     "RACKET_PARAMETERS",
@@ -58,6 +60,9 @@ __all__ = [
 
 STATE_NAMES: tuple[str, ...] = ("r", "r_dot", "f")
 """Racket state: position (m), velocity (m/s), muscle force (N) — Eqs 8-9."""
+
+STATE_UNITS: tuple[str, ...] = ("m", "m/s", "N")
+"""Units of the racket state :data:`STATE_NAMES`."""
 
 TARGET_NAMES: tuple[str, ...] = ("r_des", "r_dot_des")
 """Impact target: racket position and velocity to reach at the next impact (Eq 6)."""
@@ -123,6 +128,25 @@ def _names(what: str, names: Iterable[str]) -> tuple[str, ...]:
         raise ProblemError(what, out, "must be a non-empty sequence of identifiers")
     if len(set(out)) != len(out):
         raise ProblemError(what, out, "must be distinct")
+    return out
+
+
+def _units(what: str, units: Iterable[str], states: tuple[str, ...] | None = None
+           ) -> tuple[str, ...]:
+    """A tuple of unit strings; for ``states``, one per state (``()``: the racket's units for
+    the racket's states, no unit otherwise)."""
+    if isinstance(units, str) or not isinstance(units, Iterable):
+        raise ProblemError(what, units, "must be a sequence of unit strings")
+    out = tuple(units)
+    if not all(isinstance(u, str) for u in out):
+        raise ProblemError(what, out, "must be a sequence of unit strings")
+    if states is None:
+        return out
+    if not out:
+        racket = dict(zip(STATE_NAMES, STATE_UNITS, strict=True))
+        return tuple(racket.get(n, "") for n in states)
+    if len(out) != len(states):
+        raise ProblemError(what, out, f"must give one unit per state ({len(states)})")
     return out
 
 
@@ -498,6 +522,11 @@ class Plant:
         Optional ``guess(parameters, (r, r_dot, r_ddot, r_dddot, r_ddddot)) -> (X, u)``: the
         states ``(n_x, m)`` and input ``(m,)`` that move the racket along a given position
         profile (its inverse dynamics), for the initial guess of a transcription.
+    units
+        The unit of each state, in the order of ``states`` (default: those of the racket,
+        :data:`STATE_UNITS`, for its states; no unit, ``""``, otherwise).
+    input_units
+        The unit of each input (default ``("N",)``: the neural command of Eq 9, a force).
     """
 
     rhs: Callable[[Symbols, str], ca.SX]
@@ -510,6 +539,8 @@ class Plant:
     nonnegative: tuple[str, ...] = ()
     name: str = "plant"
     guess: Callable[[Mapping[str, float], tuple], tuple[Any, Any]] | None = None
+    units: tuple[str, ...] = ()
+    input_units: tuple[str, ...] = ("N",)
 
     def __post_init__(self) -> None:
         if not callable(self.rhs):
@@ -536,6 +567,8 @@ class Plant:
         _name("plant name", self.name)
         if self.guess is not None and not callable(self.guess):
             raise ProblemError("plant guess", self.guess, "must be callable or None")
+        object.__setattr__(self, "units", _units("plant units", self.units, states))
+        object.__setattr__(self, "input_units", _units("plant input_units", self.input_units))
 
     def __call__(self, sym: Symbols, phase: str) -> ca.SX:
         return self.rhs(sym, phase)
@@ -858,8 +891,6 @@ class CycleProblem:
     def _validate_fields(self) -> None:
         """Types of the fields (the values are checked by :meth:`_validate_values`)."""
         if self.observation is not None:
-            from ocbounce.statement.sensing import ObservationModel
-
             if not isinstance(self.observation, ObservationModel):
                 raise ProblemError("observation", self.observation,
                                    "must be an ocbounce.statement.sensing.ObservationModel or None")
@@ -1059,6 +1090,16 @@ class CycleProblem:
     def n_target(self) -> int:
         """Number of entries of the impact target."""
         return self.symbols.n_target
+
+    @property
+    def signal_units(self) -> dict[str, str]:
+        """The unit of each state and input, by name, in the order of the symbols (the
+        plant's :attr:`Plant.units` and :attr:`Plant.input_units`; ``""`` where none is
+        given)."""
+        s, plant = self.symbols, self.plant
+        ins = (*plant.input_units, *("",) * s.n_u)[:s.n_u]
+        return {**dict(zip(s.state_names, plant.units, strict=True)),
+                **dict(zip(s.input_names, ins, strict=True))}
 
     @property
     def target_is_eq6(self) -> bool:
