@@ -31,9 +31,8 @@ build
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
-from typing import Any, Literal
+from typing import Literal
 
 import casadi as ca
 import numpy as np
@@ -41,27 +40,22 @@ from numpy.typing import NDArray
 
 from formulations import ronsse2010 as _paper
 from formulations.ronsse2010 import (
+    DERIVED,
     GRAVITY_CONDITIONS,
     HUMAN_DATA,
     OPTIONS,
     QUALITATIVE_RESULTS,
     TABLE1_PERIODS,
     Parameter,
+    TaskPlant,
+    build_task,
     gravity_value,
     human_data,
     steady_state,
     w_rest,
 )
-from ocbounce import _validate as V
 from ocbounce.errors import ProblemError
-from ocbounce.statement.problem import (
-    TASK_PARAMETERS,
-    CycleProblem,
-    NoiseReadings,
-    Plant,
-    Symbols,
-    paper_cost_terms,
-)
+from ocbounce.statement.problem import TASK_PARAMETERS, CycleProblem, Plant, Symbols
 
 __all__ = [
     "Parameter",
@@ -79,6 +73,9 @@ __all__ = [
     "w_rest",
     "steady_state",
     "build",
+    "TASK",
+    "TaskPlant",
+    "build_task",
     "human_data",
 ]
 
@@ -159,7 +156,6 @@ MUSCLE = Plant(
 """The plant: the racket of Eq 8 driven through activation and force."""
 
 _SYMBOLS: Symbols | None = None
-_DERIVED = ("w_rest", "energy_weight_step", "rest_weight_step")
 
 
 def _symbols() -> Symbols:
@@ -167,44 +163,13 @@ def _symbols() -> Symbols:
     global _SYMBOLS
     if _SYMBOLS is None:
         names = [*TASK_PARAMETERS, *MUSCLE.required, "w_position", "w_velocity", "w_energy",
-                 *_DERIVED]
+                 *DERIVED]
         _SYMBOLS = Symbols(names, states=STATE_NAMES)
     return _SYMBOLS
 
 
-def _checked_overrides(overrides: Mapping[str, Any]) -> dict[str, float]:
-    """Known parameter names, each value a real number (checked under its own name)."""
-    known = {*PARAMETERS, *TASK_PARAMETERS, *MUSCLE.required, *_DERIVED} - {"gravity"}
-    unknown = sorted(set(overrides) - known)
-    if unknown:
-        raise ProblemError("overrides", unknown, "are not parameters of muscle2005",
-                           f"known parameters: {', '.join(sorted(known))}")
-    return {k: V.real(k, v) for k, v in overrides.items()}
-
-
-def _check_choices(**choices: Any) -> None:
-    for name, value in choices.items():
-        allowed = OPTIONS[name][1]
-        if not isinstance(value, str) or value not in allowed:
-            raise ProblemError(name, value, f"must be one of {allowed}")
-
-
-def _default_ball(values: Mapping[str, float], default_drop: float) -> dict[str, float]:
-    """The steady state of Eqs 2 and 4-6 for ``default_drop``, inside the workspace."""
-    try:
-        ss = steady_state(values["gravity"], default_drop, values["restitution"],
-                          values["target_apex"])
-    except ProblemError as e:
-        if e.parameter != "drop":
-            raise
-        raise ProblemError("default_drop", default_drop, e.requirement, e.hint) from None
-    if ss["ball_position"] < values["lowest_impact_height"]:
-        raise ProblemError("default_drop", default_drop,
-                           f"puts the default ball state below the ground (b = "
-                           f"{ss['ball_position']:g} m < lowest_impact_height="
-                           f"{values['lowest_impact_height']:g} m)",
-                           "pass ball=(position, velocity) or a smaller default_drop")
-    return ss
+TASK = TaskPlant("muscle2005", MUSCLE, PARAMETERS, _symbols)
+"""The paper's task with the muscle-driven racket (:func:`build`)."""
 
 
 def build(
@@ -219,9 +184,12 @@ def build(
     internal_noise_redraw: str = "step",
     default_drop: float = 0.6,
     impact_time_bounds: tuple[float, float] | None = None,
+    sensory_delay: float | str = 0.0,
+    sensory_noise: float | Mapping[str, float] | None = None,
     **overrides: float,
 ) -> CycleProblem:
-    """The cycle that starts right after an impact, with the muscle-driven racket.
+    """The cycle that starts right after an impact, with the muscle-driven racket
+    (:func:`formulations.ronsse2010.build_task` with :data:`MUSCLE`).
 
     Parameters
     ----------
@@ -238,6 +206,9 @@ def build(
         The paper's ambiguities, read as in :mod:`formulations.ronsse2010` (:data:`OPTIONS`).
     impact_time_bounds
         Optional bounds on the impact time (s).
+    sensory_delay, sensory_noise
+        The sensory channel of :func:`formulations.ronsse2010.build` (racket position and
+        velocity).
     **overrides
         Any parameter by name (those of :data:`PARAMETERS`, ``w_rest``, ...).
 
@@ -245,55 +216,9 @@ def build(
     -------
     CycleProblem
     """
-    _check_choices(energy_cost=energy_cost, rest_cost=rest_cost,
-                   signal_noise_scaling=signal_noise_scaling,
-                   internal_noise_scale=internal_noise_scale,
-                   internal_noise_redraw=internal_noise_redraw)
-    overrides = _checked_overrides(overrides)
-    g = gravity_value(gravity)
-    default_drop = V.real("default_drop", default_drop)
-    if not default_drop > 0:
-        raise ProblemError("default_drop", default_drop, "must be > 0 (m below the target apex)")
-    given_ball = None if ball is None else V.pair("ball", ball, 2)
-    if racket is not None:
-        racket = V.pair("racket", racket, 4)
-    values: dict[str, float] = {k: p.value for k, p in PARAMETERS.items()}
-    values["gravity"] = g
-    values.update({k: v for k, v in overrides.items() if k in PARAMETERS})
-    V.restitution(values["restitution"])
-    ss = (steady_state(g, default_drop, values["restitution"], values["target_apex"])
-          if given_ball is not None else _default_ball(values, default_drop))
-    ball = given_ball or (ss["ball_position"], ss["ball_velocity"])
-    if racket is None:
-        racket = (ball[0], ss["racket_velocity"], 0.0, 0.0)
-    values.update(ball_position=ball[0], ball_velocity=ball[1], racket_position=racket[0],
-                  racket_velocity=racket[1], racket_force=racket[2],
-                  racket_activation=racket[3])
-    dt = values["paper_dt"]
-    if not dt > 0:
-        raise ProblemError("paper_dt", dt, "must be > 0 (s)")
-    coefficient = values.pop("w_rest_coefficient")
-    if coefficient < 0:
-        raise ProblemError("w_rest_coefficient", coefficient, "must be >= 0")
-    values["w_rest"] = w_rest(g, coefficient)
-    values["energy_weight_step"] = dt if energy_cost == "per_step" else 1.0
-    values["rest_weight_step"] = dt if rest_cost == "per_step" else 1.0
-    values.update(overrides)
-    values.pop("w_rest_coefficient", None)
-    sym = _symbols()
-    terms = paper_cost_terms(sym, energy_weight=sym["w_energy"] / sym["energy_weight_step"],
-                             rest_weight=sym["w_rest"] / sym["rest_weight_step"])
-    units = {k: p.unit for k, p in PARAMETERS.items()}
-    units.update(gravity="m/s^2", ball_position="m", ball_velocity="m/s", racket_position="m",
-                 racket_velocity="m/s", racket_force="N", racket_activation="N",
-                 w_rest="m^-2 s^-1")
-    options = dict(formulation="muscle2005", energy_cost=energy_cost, rest_cost=rest_cost,
-                   signal_noise_scaling=signal_noise_scaling,
-                   internal_noise_scale=internal_noise_scale,
-                   internal_noise_redraw=internal_noise_redraw, default_drop=default_drop)
-    cond = next((c for c, v in GRAVITY_CONDITIONS.items() if math.isclose(v, g)), None)
-    return CycleProblem(
-        symbols=sym, parameters=values, cost_terms=terms, plant=MUSCLE,
-        noise=NoiseReadings(signal_noise_scaling, internal_noise_scale, internal_noise_redraw),
-        impact_time_bounds=impact_time_bounds, units=units, options=options,
-        name=f"muscle2005 {cond or f'g={g:g}'}")
+    return build_task(TASK, gravity, ball, racket, energy_cost=energy_cost,
+                      rest_cost=rest_cost, signal_noise_scaling=signal_noise_scaling,
+                      internal_noise_scale=internal_noise_scale,
+                      internal_noise_redraw=internal_noise_redraw, default_drop=default_drop,
+                      impact_time_bounds=impact_time_bounds, sensory_delay=sensory_delay,
+                      sensory_noise=sensory_noise, **overrides)

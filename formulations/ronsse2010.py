@@ -14,6 +14,9 @@ OPTIONS
     The paper's ambiguities (design notes section 6) as named options with their defaults.
 build
     A :class:`~ocbounce.statement.problem.CycleProblem` for one cycle.
+build_task, TaskPlant
+    The builder of :func:`build` with the plant as an argument (the paper's task, another
+    plant swapped in: :mod:`formulations.muscle2005`, :mod:`formulations.point_mass`).
 
 The ambiguities and the defaults chosen
 ---------------------------------------
@@ -38,7 +41,7 @@ The ambiguities and the defaults chosen
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -48,9 +51,12 @@ from ocbounce import _validate as V
 from ocbounce.errors import ProblemError
 from ocbounce.statement import ball as ballmod
 from ocbounce.statement.problem import (
+    RACKET,
     REQUIRED_PARAMETERS,
+    TASK_PARAMETERS,
     CycleProblem,
     NoiseReadings,
+    Plant,
     Symbols,
     paper_cost_terms,
 )
@@ -73,6 +79,9 @@ __all__ = [
     "w_rest",
     "steady_state",
     "build",
+    "build_task",
+    "TaskPlant",
+    "TASK",
     "human_data",
 ]
 
@@ -297,16 +306,57 @@ def _check_choices(**choices: Any) -> None:
             raise ProblemError(name, value, f"must be one of {allowed}")
 
 
-def _checked_overrides(overrides: Mapping[str, Any]) -> dict[str, float]:
-    """Known parameter names, each value a real number, checked under its own name before
-    any value is used (so ``target_apex=nan`` is reported as ``target_apex``)."""
-    known = {*PARAMETERS, *REQUIRED_PARAMETERS, "w_rest", "energy_weight_step",
-             "rest_weight_step"} - {"gravity"}
-    unknown = sorted(set(overrides) - known)
-    if unknown:
-        raise ProblemError("overrides", unknown, "are not parameters of ronsse2010",
-                           f"known parameters: {', '.join(sorted(known))}")
-    return {k: V.real(k, v) for k, v in overrides.items()}
+DERIVED = ("w_rest", "energy_weight_step", "rest_weight_step")
+"""Parameters :func:`build_task` derives from others (each may still be given by name)."""
+
+
+@dataclass(frozen=True)
+class TaskPlant:
+    """A plant on the paper's task: what a formulation built by :func:`build_task` swaps in
+    (the ball, the impact target of Eq 6, the cost of Eq 7 and the noise of Eqs 9-12 stay
+    the paper's).
+
+    Attributes
+    ----------
+    formulation
+        The formulation's name (``"ronsse2010"``, ``"muscle2005"``, ...), for the problem's
+        name, its options and the messages.
+    plant
+        The :class:`~ocbounce.statement.problem.Plant`; its ``initial`` parameters hold the
+        state at the start of the cycle (``racket`` of :func:`build_task`).
+    parameters
+        The formulation's table of parameters (Table 2, with the plant's own in place of the
+        racket's), with units.
+    symbols
+        ``symbols() -> Symbols``: one set of symbols for every build, so that problems share
+        their compiled statement.
+    """
+
+    formulation: str
+    plant: Plant
+    parameters: Mapping[str, Parameter]
+    symbols: Callable[[], Symbols]
+
+    def checked_overrides(self, overrides: Mapping[str, Any]) -> dict[str, float]:
+        """Known parameter names, each value a real number, checked under its own name before
+        any value is used (so ``target_apex=nan`` is reported as ``target_apex``)."""
+        known = {*self.parameters, *TASK_PARAMETERS, *self.plant.required, *DERIVED} - {
+            "gravity"}
+        unknown = sorted(set(overrides) - known)
+        if unknown:
+            raise ProblemError("overrides", unknown,
+                               f"are not parameters of {self.formulation}",
+                               f"known parameters: {', '.join(sorted(known))}")
+        return {k: V.real(k, v) for k, v in overrides.items()}
+
+    def units(self) -> dict[str, str]:
+        """The unit of every parameter (the initial state's are those of the plant's
+        states)."""
+        units = {k: p.unit for k, p in self.parameters.items()}
+        units.update(gravity="m/s^2", ball_position="m", ball_velocity="m/s")
+        units.update(zip(self.plant.initial, self.plant.units, strict=True))
+        units["w_rest"] = "m^-2 s^-1"
+        return units
 
 
 def _steady(values: Mapping[str, float], default_drop: float, derived_ball: bool
@@ -334,6 +384,126 @@ def _steady(values: Mapping[str, float], default_drop: float, derived_ball: bool
                            f"is too small for target_apex={values['target_apex']:g} m: the "
                            "default ball state would start at the apex")
     return ss
+
+
+def _initial_state(task: TaskPlant, values: dict[str, float], ball: tuple[float, ...] | None,
+                   racket: tuple[float, ...] | None, default_drop: float) -> None:
+    """The ball and plant state at the start of the cycle into ``values``: the plant at the
+    ball (its position state), with the steady-state impact velocity of Eq 6 (its velocity
+    state) and its other states 0, unless ``racket`` gives them."""
+    ss = _steady(values, default_drop, derived_ball=ball is None)
+    ball = ball or (ss["ball_position"], ss["ball_velocity"])
+    plant = task.plant
+    if racket is None:
+        default = {plant.position: ball[0], plant.velocity: ss["racket_velocity"]}
+        racket = tuple(default.get(n, 0.0) for n in plant.states)
+    values.update(ball_position=ball[0], ball_velocity=ball[1])
+    values.update(zip(plant.initial, racket, strict=True))
+
+
+def _task_values(task: TaskPlant, g: float, ball: tuple[float, ...] | None,
+                 racket: tuple[float, ...] | None, default_drop: float, energy_cost: str,
+                 rest_cost: str, overrides: Mapping[str, float]) -> dict[str, float]:
+    """Every parameter's value: the formulation's table, the initial state, the weights of
+    Eq 7 as ``energy_cost`` and ``rest_cost`` read them, and the ``overrides``."""
+    values: dict[str, float] = {k: p.value for k, p in task.parameters.items()}
+    values["gravity"] = g
+    values.update({k: v for k, v in overrides.items() if k in task.parameters})
+    V.restitution(values["restitution"])
+    _initial_state(task, values, ball, racket, default_drop)
+    dt = values["paper_dt"]
+    if not dt > 0:
+        raise ProblemError("paper_dt", dt, "must be > 0 (s)")
+    coefficient = values.pop("w_rest_coefficient")
+    if coefficient < 0:
+        raise ProblemError("w_rest_coefficient", coefficient, "must be >= 0")
+    values["w_rest"] = w_rest(g, coefficient)
+    values["energy_weight_step"] = dt if energy_cost == "per_step" else 1.0
+    values["rest_weight_step"] = dt if rest_cost == "per_step" else 1.0
+    values.update(overrides)
+    values.pop("w_rest_coefficient", None)
+    return values
+
+
+def build_task(
+    task: TaskPlant,
+    gravity: float | str = 9.81,
+    ball: tuple[float, float] | None = None,
+    racket: tuple[float, ...] | None = None,
+    *,
+    energy_cost: str = "per_step",
+    rest_cost: str = "integral",
+    signal_noise_scaling: str = "per_step",
+    internal_noise_scale: str = "std",
+    internal_noise_redraw: str = "step",
+    default_drop: float = 0.6,
+    impact_time_bounds: tuple[float, float] | None = None,
+    sensory_delay: float | str = 0.0,
+    sensory_noise: float | Mapping[str, float] | None = None,
+    **overrides: float,
+) -> CycleProblem:
+    """The cycle that starts right after an impact, with the paper's task and ``task``'s
+    plant: the builder of :func:`build` (the racket of Eqs 8-9) and of the formulations that
+    swap another plant in (:mod:`formulations.muscle2005`, :mod:`formulations.point_mass`).
+
+    The arguments are those of :func:`build`; ``racket`` gives the plant's whole state at the
+    start of the cycle, one value per state (default: at the ball, with the steady-state
+    impact velocity of Eq 6, every other state 0); the sensory channel observes the plant's
+    position and velocity states.
+    """
+    _check_choices(energy_cost=energy_cost, rest_cost=rest_cost,
+                   signal_noise_scaling=signal_noise_scaling,
+                   internal_noise_scale=internal_noise_scale,
+                   internal_noise_redraw=internal_noise_redraw)
+    overrides = task.checked_overrides(overrides)
+    g = gravity_value(gravity)
+    default_drop = V.real("default_drop", default_drop)
+    if not default_drop > 0:
+        raise ProblemError("default_drop", default_drop, "must be > 0 (m below the target apex)")
+    given_ball = None if ball is None else V.pair("ball", ball, 2)
+    if racket is not None:
+        racket = V.pair("racket", racket, len(task.plant.states))
+    values = _task_values(task, g, given_ball, racket, default_drop, energy_cost, rest_cost,
+                          overrides)
+    options = dict(formulation=task.formulation, energy_cost=energy_cost, rest_cost=rest_cost,
+                   signal_noise_scaling=signal_noise_scaling,
+                   internal_noise_scale=internal_noise_scale,
+                   internal_noise_redraw=internal_noise_redraw, default_drop=default_drop)
+    observation = _sensory_channel(sensory_delay, sensory_noise, task.plant)
+    if observation is not None:
+        options.update(sensory_delay=observation.delay,
+                       sensory_noise=dict(sensory_noise) if isinstance(sensory_noise, Mapping)
+                       else sensory_noise)
+    noise = NoiseReadings(signal_noise_scaling, internal_noise_scale, internal_noise_redraw)
+    try:
+        return _problem(task, values, noise, impact_time_bounds, options, observation)
+    except ProblemError as e:
+        derived = not ({"ball_position", "ball_velocity"} & set(overrides)) and given_ball is None
+        if e.parameter != "ball state" or not derived:
+            raise
+        raise ProblemError(
+            "gravity", gravity, f"gives a default ball state (the steady state for "
+            f"default_drop={default_drop:g} m) that would {e.requirement}",
+            "pass ball=(position, velocity), or values of physical size") from None
+
+
+def _problem(task: TaskPlant, values: dict[str, float], noise: NoiseReadings,
+             impact_time_bounds: tuple[float, float] | None, options: dict[str, Any],
+             observation: Any) -> CycleProblem:
+    """The :class:`CycleProblem` of :func:`build_task` from its values."""
+    sym = task.symbols()
+    terms = paper_cost_terms(sym, energy_weight=sym["w_energy"] / sym["energy_weight_step"],
+                             rest_weight=sym["w_rest"] / sym["rest_weight_step"])
+    g = values["gravity"]
+    cond = next((c for c, v in GRAVITY_CONDITIONS.items() if np.isclose(v, g)), None)
+    return CycleProblem(
+        symbols=sym, parameters=values, cost_terms=terms, noise=noise, plant=task.plant,
+        impact_time_bounds=impact_time_bounds, units=task.units(), options=options,
+        observation=observation, name=f"{task.formulation} {cond or f'g={g:g}'}")
+
+
+TASK = TaskPlant("ronsse2010", RACKET, PARAMETERS, _symbols)
+"""The paper's task with its racket (Eqs 8-9): what :func:`build` builds."""
 
 
 def build(
@@ -384,78 +554,17 @@ def build(
     -------
     CycleProblem
     """
-    _check_choices(energy_cost=energy_cost, rest_cost=rest_cost,
-                   signal_noise_scaling=signal_noise_scaling,
-                   internal_noise_scale=internal_noise_scale,
-                   internal_noise_redraw=internal_noise_redraw)
-    overrides = _checked_overrides(overrides)
-    g = gravity_value(gravity)
-    default_drop = V.real("default_drop", default_drop)
-    if not default_drop > 0:
-        raise ProblemError("default_drop", default_drop, "must be > 0 (m below the target apex)")
-    given_ball = None if ball is None else V.pair("ball", ball, 2)
-    if racket is not None:
-        racket = V.pair("racket", racket, 3)
-    values: dict[str, float] = {k: p.value for k, p in PARAMETERS.items()}
-    values["gravity"] = g
-    values.update({k: v for k, v in overrides.items() if k in PARAMETERS})
-    V.restitution(values["restitution"])
-    ss = _steady(values, default_drop, derived_ball=given_ball is None)
-    ball = given_ball or (ss["ball_position"], ss["ball_velocity"])
-    if racket is None:
-        racket = (ball[0], ss["racket_velocity"], 0.0)
-    values.update(ball_position=ball[0], ball_velocity=ball[1], racket_position=racket[0],
-                  racket_velocity=racket[1], racket_force=racket[2])
-    dt = values["paper_dt"]
-    if not dt > 0:
-        raise ProblemError("paper_dt", dt, "must be > 0 (s)")
-    coefficient = values.pop("w_rest_coefficient")
-    if coefficient < 0:
-        raise ProblemError("w_rest_coefficient", coefficient, "must be >= 0")
-    values["w_rest"] = w_rest(g, coefficient)
-    values["energy_weight_step"] = dt if energy_cost == "per_step" else 1.0
-    values["rest_weight_step"] = dt if rest_cost == "per_step" else 1.0
-    values.update(overrides)
-    values.pop("w_rest_coefficient", None)
-    sym = _symbols()
-    terms = paper_cost_terms(
-        sym,
-        energy_weight=sym["w_energy"] / sym["energy_weight_step"],
-        rest_weight=sym["w_rest"] / sym["rest_weight_step"],
-    )
-    noise = NoiseReadings(signal_noise_scaling, internal_noise_scale, internal_noise_redraw)
-    units = {k: p.unit for k, p in PARAMETERS.items()}
-    units.update(gravity="m/s^2", ball_position="m", ball_velocity="m/s", racket_position="m",
-                 racket_velocity="m/s", racket_force="N", w_rest="m^-2 s^-1")
-    options = dict(formulation="ronsse2010", energy_cost=energy_cost, rest_cost=rest_cost,
-                   signal_noise_scaling=signal_noise_scaling,
-                   internal_noise_scale=internal_noise_scale,
-                   internal_noise_redraw=internal_noise_redraw, default_drop=default_drop)
-    cond = next((c for c, v in GRAVITY_CONDITIONS.items() if np.isclose(v, g)), None)
-    observation = _sensory_channel(sensory_delay, sensory_noise)
-    if observation is not None:
-        options.update(sensory_delay=observation.delay,
-                       sensory_noise=dict(sensory_noise) if isinstance(sensory_noise, Mapping)
-                       else sensory_noise)
-    try:
-        return CycleProblem(
-            symbols=sym, parameters=values, cost_terms=terms, noise=noise,
-            impact_time_bounds=impact_time_bounds, units=units, options=options,
-            observation=observation,
-            name=f"ronsse2010 {cond or f'g={g:g}'}",
-        )
-    except ProblemError as e:
-        derived = not ({"ball_position", "ball_velocity"} & set(overrides)) and given_ball is None
-        if e.parameter != "ball state" or not derived:
-            raise
-        raise ProblemError(
-            "gravity", gravity, f"gives a default ball state (the steady state for "
-            f"default_drop={default_drop:g} m) that would {e.requirement}",
-            "pass ball=(position, velocity), or values of physical size") from None
+    return build_task(TASK, gravity, ball, racket, energy_cost=energy_cost,
+                      rest_cost=rest_cost, signal_noise_scaling=signal_noise_scaling,
+                      internal_noise_scale=internal_noise_scale,
+                      internal_noise_redraw=internal_noise_redraw, default_drop=default_drop,
+                      impact_time_bounds=impact_time_bounds, sensory_delay=sensory_delay,
+                      sensory_noise=sensory_noise, **overrides)
 
 
-def _sensory_channel(delay: Any, noise: Any) -> Any:
-    """The racket's sensory channel of :func:`build` (``None``: off)."""
+def _sensory_channel(delay: Any, noise: Any, plant: Plant) -> Any:
+    """The sensory channel of :func:`build_task` on ``plant``'s position and velocity
+    (``None``: off)."""
     if noise is None:
         pos = vel = None
     elif isinstance(noise, Mapping):
@@ -467,7 +576,7 @@ def _sensory_channel(delay: Any, noise: Any) -> Any:
     else:
         pos, vel = noise, None
     try:
-        return sensory_channel(delay, pos, vel)
+        return sensory_channel(delay, pos, vel, plant=plant)
     except ProblemError as e:  # named as build takes it (the channel's own fields otherwise)
         name = {"delay": "sensory_delay", "noise_sd": "sensory_noise"}.get(e.parameter)
         if name is None:

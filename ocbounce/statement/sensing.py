@@ -216,9 +216,10 @@ class ObservationModel:
     @classmethod
     def racket(cls, *, position_sd: float = 0.0, velocity_sd: float | None = None,
                state_noise: float = 0.0, estimation_noise: Any = 0.0,
-               delay: float = 0.0, delay_parameter: str = "delay") -> ObservationModel:
+               delay: float = 0.0, delay_parameter: str = "delay",
+               plant: Any = None) -> ObservationModel:
         """The racket position (and velocity, when ``velocity_sd`` is given) seen through the
-        channel; the plant state is ``[r, r_dot, f]``.
+        channel; the plant state is ``[r, r_dot, f]``, or that of ``plant``.
 
         Parameters
         ----------
@@ -229,13 +230,16 @@ class ObservationModel:
             unobserved.
         state_noise, estimation_noise, delay, delay_parameter
             As in :class:`ObservationModel`.
+        plant
+            A :class:`~ocbounce.statement.plant.Plant` whose position and velocity states are
+            observed (default: the racket of Eqs 8-9).
         """
-        if velocity_sd is None:
-            return cls(H=np.array([[1.0, 0.0, 0.0]]), outputs=("r",), noise_sd=position_sd,
-                       state_noise=state_noise, estimation_noise=estimation_noise, delay=delay,
-                       delay_parameter=delay_parameter)
-        return cls(H=np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]), outputs=("r", "r_dot"),
-                   noise_sd=(position_sd, velocity_sd), state_noise=state_noise,
+        states, pos, vel = (("r", "r_dot", "f"), "r", "r_dot") if plant is None else (
+            plant.states, plant.position, plant.velocity)
+        outputs = (pos,) if velocity_sd is None else (pos, vel)
+        H = np.array([[1.0 if s == o else 0.0 for s in states] for o in outputs])
+        noise_sd = position_sd if velocity_sd is None else (position_sd, velocity_sd)
+        return cls(H=H, outputs=outputs, noise_sd=noise_sd, state_noise=state_noise,
                    estimation_noise=estimation_noise, delay=delay,
                    delay_parameter=delay_parameter)
 
@@ -248,7 +252,7 @@ def apparatus_delay(extra: float = 0.0) -> float:
 
 def sensory_channel(delay: float | str = 0.0, position_sd: float | None = None,
                     velocity_sd: float | None = None, *, state_noise: float = 0.0,
-                    estimation_noise: Any = 0.0) -> ObservationModel | None:
+                    estimation_noise: Any = 0.0, plant: Any = None) -> ObservationModel | None:
     """The racket's sensory channel as a formulation option states it; ``None`` (off, the
     paper's fully observed model bit for bit) when there is no delay and no observed output.
 
@@ -263,6 +267,9 @@ def sensory_channel(delay: float | str = 0.0, position_sd: float | None = None,
         and the velocity without noise.
     state_noise, estimation_noise
         As in :class:`ObservationModel`.
+    plant
+        The plant whose position and velocity are observed (default: the racket of Eqs 8-9;
+        see :meth:`ObservationModel.racket`).
 
     Raises
     ------
@@ -293,7 +300,7 @@ def sensory_channel(delay: float | str = 0.0, position_sd: float | None = None,
     return ObservationModel.racket(
         position_sd=0.0 if position_sd is None else position_sd, velocity_sd=velocity_sd,
         state_noise=state_noise, estimation_noise=estimation_noise, delay=delay,
-        delay_parameter="sensory_delay")
+        delay_parameter="sensory_delay", plant=plant)
 
 
 def delay_steps(delay: float, dt: float, name: str = "delay") -> int:
@@ -399,6 +406,93 @@ class AugmentedSystem:
         return np.concatenate([z0, hist])
 
 
+def _grid_matrices(A: Any, B: Any, W: Any, Wf: Any
+                   ) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+    """The per-step matrices of :func:`delay_augmented_system` as float arrays of matching
+    shapes (``B`` ``(N, n_z)`` read as one input), all finite."""
+    A = np.asarray(A, dtype=float)
+    B = np.asarray(B, dtype=float)
+    W = np.asarray(W, dtype=float)
+    Wf = np.asarray(Wf, dtype=float)
+    if A.ndim != 3 or A.shape[1] != A.shape[2]:
+        raise ProblemError("A", A.shape, "must be (N, n, n) per-step matrices")
+    N, n_z, _ = A.shape
+    if B.ndim == 2:
+        B = B[:, :, None]
+    if B.ndim != 3 or B.shape[:2] != (N, n_z):
+        raise ProblemError("B", B.shape, f"must be ({N}, {n_z}, m)")
+    m = B.shape[2]
+    if W.shape != (N, n_z + m, n_z + m):
+        raise ProblemError("W", W.shape, f"must be ({N}, {n_z + m}, {n_z + m})")
+    if Wf.shape != (n_z, n_z):
+        raise ProblemError("Wf", Wf.shape, f"must be ({n_z}, {n_z})")
+    for name, M in (("A", A), ("B", B), ("W", W), ("Wf", Wf)):
+        if not np.all(np.isfinite(M)):
+            raise ProblemError(name, "non-finite entries", "must be finite")
+    return A, B, W, Wf
+
+
+def _delay_dynamics(A: NDArray, B: NDArray, n_x: int, d: int) -> tuple[NDArray, NDArray]:
+    """``A`` and ``B`` on ``X = [z; x_{t-1}; ...; x_{t-d}]``: the history shifted one step
+    (``x_{t-1} <- x_t``, ...), the input driving ``z`` alone."""
+    N, n_z, m = B.shape
+    n = n_z + d * n_x
+    Aa = np.zeros((N, n, n))
+    Aa[:, :n_z, :n_z] = A
+    if d:
+        Aa[:, n_z:n_z + n_x, :n_x] = np.eye(n_x)  # x_{t-1} <- x_t
+        for j in range(1, d):
+            r = n_z + j * n_x
+            Aa[:, r:r + n_x, r - n_x:r] = np.eye(n_x)
+    Ba = np.zeros((N, n, m))
+    Ba[:, :n_z] = B
+    return Aa, Ba
+
+
+def _delay_weights(W: NDArray, Wf: NDArray, n: int) -> tuple[NDArray, NDArray]:
+    """The stage weights on ``[X; u]`` and the terminal weight on ``X`` (the history
+    unweighted)."""
+    N, n_z = W.shape[0], Wf.shape[0]
+    m = W.shape[1] - n_z
+    Wa = np.zeros((N, n + m, n + m))
+    Wa[:, :n_z, :n_z] = W[:, :n_z, :n_z]
+    Wa[:, :n_z, n:] = W[:, :n_z, n_z:]
+    Wa[:, n:, :n_z] = W[:, n_z:, :n_z]
+    Wa[:, n:, n:] = W[:, n_z:, n_z:]
+    Wfa = np.zeros((n, n))
+    Wfa[:n_z, :n_z] = Wf
+    return Wa, Wfa
+
+
+def _process_cov(process_cov: NDArray | None, N: int, n: int, n_x: int) -> NDArray:
+    """The additive noise covariance per step ``(N, n, n)`` on the plant state."""
+    Q = np.zeros((N, n, n))
+    if process_cov is not None:
+        P = np.asarray(process_cov, dtype=float)
+        if P.shape != (n_x, n_x) or not np.all(np.isfinite(P)) or np.min(
+                np.linalg.eigvalsh(0.5 * (P + P.T))) < -1e-15 * max(1.0, np.abs(P).max()):
+            raise ProblemError("process_cov", process_cov,
+                               f"must be a ({n_x}, {n_x}) positive semidefinite matrix")
+        Q[:, :n_x, :n_x] = 0.5 * (P + P.T)
+    return Q
+
+
+def _delayed_observation(observation: ObservationModel, n_z: int, n: int, d: int
+                         ) -> tuple[NDArray, NDArray]:
+    """``H`` on ``X`` (reading the state ``d`` steps back, ``x_t`` without delay) and the
+    state-dependent observation noise ``D`` ``(k, k, n)``."""
+    n_x = observation.n_plant
+    k = observation.n_outputs
+    col = n_z + (d - 1) * n_x if d else 0
+    Ha = np.zeros((k, n))
+    Ha[:, col:col + n_x] = observation.H
+    s = observation.state_noise_scales
+    D = np.zeros((k, k, n))
+    for j in range(k):
+        D[j, j] = s[j] * Ha[j]
+    return Ha, D
+
+
 def delay_augmented_system(
     A: Sequence[NDArray] | NDArray,
     B: Sequence[NDArray] | NDArray,
@@ -438,25 +532,8 @@ def delay_augmented_system(
     -------
     AugmentedSystem
     """
-    A = np.asarray(A, dtype=float)
-    B = np.asarray(B, dtype=float)
-    W = np.asarray(W, dtype=float)
-    Wf = np.asarray(Wf, dtype=float)
-    if A.ndim != 3 or A.shape[1] != A.shape[2]:
-        raise ProblemError("A", A.shape, "must be (N, n, n) per-step matrices")
-    N, n_z, _ = A.shape
-    if B.ndim == 2:
-        B = B[:, :, None]
-    if B.ndim != 3 or B.shape[:2] != (N, n_z):
-        raise ProblemError("B", B.shape, f"must be ({N}, {n_z}, m)")
-    m = B.shape[2]
-    if W.shape != (N, n_z + m, n_z + m):
-        raise ProblemError("W", W.shape, f"must be ({N}, {n_z + m}, {n_z + m})")
-    if Wf.shape != (n_z, n_z):
-        raise ProblemError("Wf", Wf.shape, f"must be ({n_z}, {n_z})")
-    for name, M in (("A", A), ("B", B), ("W", W), ("Wf", Wf)):
-        if not np.all(np.isfinite(M)):
-            raise ProblemError(name, "non-finite entries", "must be finite")
+    A, B, W, Wf = _grid_matrices(A, B, W, Wf)
+    N, n_z, m = B.shape
     if not isinstance(observation, ObservationModel):
         raise ProblemError("observation", observation, "must be an ObservationModel")
     n_x = observation.n_plant
@@ -471,39 +548,11 @@ def delay_augmented_system(
         raise ProblemError("kappa", kappa, "must be finite and >= 0")
     d = delay_steps(observation.delay, dt, observation.delay_parameter)
     n = n_z + d * n_x
-    Aa = np.zeros((N, n, n))
-    Aa[:, :n_z, :n_z] = A
-    if d:
-        Aa[:, n_z:n_z + n_x, :n_x] = np.eye(n_x)  # x_{t-1} <- x_t
-        for j in range(1, d):
-            r = n_z + j * n_x
-            Aa[:, r:r + n_x, r - n_x:r] = np.eye(n_x)
-    Ba = np.zeros((N, n, m))
-    Ba[:, :n_z] = B
+    Aa, Ba = _delay_dynamics(A, B, n_x, d)
     C = (np.sqrt(kap)[:, None, None] * Ba)[:, None]  # (N, 1, n, m)
-    Wa = np.zeros((N, n + m, n + m))
-    Wa[:, :n_z, :n_z] = W[:, :n_z, :n_z]
-    Wa[:, :n_z, n:] = W[:, :n_z, n_z:]
-    Wa[:, n:, :n_z] = W[:, n_z:, :n_z]
-    Wa[:, n:, n:] = W[:, n_z:, n_z:]
-    Wfa = np.zeros((n, n))
-    Wfa[:n_z, :n_z] = Wf
-    Q = np.zeros((N, n, n))
-    if process_cov is not None:
-        P = np.asarray(process_cov, dtype=float)
-        if P.shape != (n_x, n_x) or not np.all(np.isfinite(P)) or np.min(
-                np.linalg.eigvalsh(0.5 * (P + P.T))) < -1e-15 * max(1.0, np.abs(P).max()):
-            raise ProblemError("process_cov", process_cov,
-                               f"must be a ({n_x}, {n_x}) positive semidefinite matrix")
-        Q[:, :n_x, :n_x] = 0.5 * (P + P.T)
-    k = observation.n_outputs
-    col = n_z + (d - 1) * n_x if d else 0
-    Ha = np.zeros((k, n))
-    Ha[:, col:col + n_x] = observation.H
-    s = observation.state_noise_scales
-    D = np.zeros((k, k, n))
-    for j in range(k):
-        D[j, j] = s[j] * Ha[j]
+    Wa, Wfa = _delay_weights(W, Wf, n)
+    Q = _process_cov(process_cov, N, n, n_x)
+    Ha, D = _delayed_observation(observation, n_z, n, d)
     E = np.zeros((n, n))
     E[:n_x, :n_x] = observation.estimation_cov
     return AugmentedSystem(A=Aa, B=Ba, C=C, W=Wa, Wf=Wfa, process_cov=Q, H=Ha, D=D,
