@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -58,6 +58,11 @@ class Trial:
         ``"solver_failed"`` (the planner's solver broke down or refused), and why.
     steps, wall_time
         Simulated grid steps and the wall-clock time of the loop.
+    signal_units
+        The unit of each of the plant's states and inputs, by name (the statement's
+        :attr:`~ocbounce.statement.problem.CycleProblem.signal_units`): the units of the
+        series' columns and of the impact table's ``racket_<state>`` columns in
+        :meth:`to_xarray` (default: those of the racket of Eqs 8-9, ``r, r_dot, f, u``).
     """
 
     impacts: pd.DataFrame
@@ -70,6 +75,7 @@ class Trial:
     message: str = ""
     steps: int = 0
     wall_time: float = 0.0
+    signal_units: Mapping[str, str] = field(default_factory=dict)
 
     @property
     def steps_per_second(self) -> float:
@@ -122,10 +128,13 @@ class Trial:
         write_text(d / "trial.json", json.dumps(self._meta(), indent=2))
 
     def _meta(self) -> dict[str, Any]:
-        return dict(gravity=self.gravity, seed=_jsonable(self.seed), status=self.status,
+        meta = dict(gravity=self.gravity, seed=_jsonable(self.seed), status=self.status,
                     message=self.message, steps=self.steps, wall_time=self.wall_time,
                     options=_jsonable(dict(self.options)),
                     parameters=dict(self.parameters))
+        if self.signal_units:  # absent for the racket's (and from older folders)
+            meta["signal_units"] = dict(self.signal_units)
+        return meta
 
     @classmethod
     def load(cls, directory: str | Path) -> Trial:
@@ -165,7 +174,7 @@ class Trial:
         return cls(impacts=impacts, series=series, gravity=meta["gravity"], seed=meta["seed"],
                    options=meta["options"], parameters=meta["parameters"],
                    status=meta["status"], message=meta["message"], steps=meta["steps"],
-                   wall_time=meta["wall_time"])
+                   wall_time=meta["wall_time"], signal_units=meta.get("signal_units", {}))
 
     def to_xarray(self):
         """The trial as an :class:`xarray.Dataset`.
@@ -178,14 +187,15 @@ class Trial:
         import xarray as xr
 
         imp = self.impacts.set_index("impact").rename(columns={"time": "impact_time"})
-        data = {c: ("impact", imp[c].to_numpy(), _attrs(c)) for c in imp.columns}
+        units = self.signal_units
+        data = {c: ("impact", imp[c].to_numpy(), _attrs(c, units)) for c in imp.columns}
         coords: dict[str, Any] = {"impact": ("impact", imp.index.to_numpy(),
                                              {"long_name": "impact index"})}
         if len(self.series):
             coords["time"] = ("time", self.series["time"].to_numpy(), _attrs("series_time"))
             for c in self.series.columns:
                 if c != "time":
-                    data[c] = ("time", self.series[c].to_numpy(), _attrs(f"series_{c}"))
+                    data[c] = ("time", self.series[c].to_numpy(), _attrs(f"series_{c}", units))
         meta = self._meta()
         attrs = {"gravity": self.gravity, "seed": json.dumps(meta["seed"]),
                  "status": self.status, "message": self.message, "steps": self.steps,
@@ -225,15 +235,30 @@ _VARIABLES = {
 }
 
 
-def _attrs(name: str) -> dict[str, str]:
-    if name.startswith("series_") and name.endswith("_hat") and name[:-4] in _VARIABLES:
-        units, long_name = _VARIABLES[name[:-4]]  # the estimate of a state, in its units
-        return {"units": units, "long_name": f"estimate of the {long_name} (sensory channel)"}
-    if name.startswith("plan_") and name[5:] in _VARIABLES:
-        units, long_name = _VARIABLES[name[5:]]
-        return {"units": units, "long_name": "estimate of the " + long_name.replace(
-            " at impact", "") + " the impact's plan was made from (sensory channel)"}
-    units, long_name = _VARIABLES.get(name, ("", name))
+def _variable(name: str, signal_units: Mapping[str, str]) -> tuple[str, str] | None:
+    """``(units, long_name)`` of a column: a state or input of the plant (``series_<name>``,
+    ``racket_<name>`` at impact) in the unit the statement gives, else :data:`_VARIABLES`."""
+    for prefix, what in (("series_", "{}"), ("racket_", "racket {} at impact")):
+        state = name[len(prefix):]
+        if name.startswith(prefix) and state in signal_units:
+            long_name = _VARIABLES.get(name, ("", what.format(state)))[1]
+            return signal_units[state], long_name
+    return _VARIABLES.get(name)
+
+
+def _attrs(name: str, signal_units: Mapping[str, str] | None = None) -> dict[str, str]:
+    signal_units = signal_units or {}
+    if name.startswith("series_") and name.endswith("_hat"):
+        found = _variable(name[:-4], signal_units)
+        if found is not None:  # the estimate of a state, in its units
+            return {"units": found[0],
+                    "long_name": f"estimate of the {found[1]} (sensory channel)"}
+    if name.startswith("plan_"):
+        found = _variable(name[5:], signal_units)
+        if found is not None:
+            return {"units": found[0], "long_name": "estimate of the " + found[1].replace(
+                " at impact", "") + " the impact's plan was made from (sensory channel)"}
+    units, long_name = _variable(name, signal_units) or ("", name)
     return {"units": units, "long_name": long_name}
 
 

@@ -98,47 +98,11 @@ def plot_trial(trial: Trial, *, time_range: Sequence[float] | None = None,
             or drop_first < 0:
         raise ProblemError("drop_first", drop_first, "must be an integer >= 0")
     lo, hi = _time_range(trial, time_range)
-    series, imp = trial.series, trial.impacts
     fig = Figure(figsize=(11, 7.5), layout="constrained")
     ax_h, ax_v, ax_he = fig.subplots(3, 1, sharex=True)
-
-    if len(series):
-        t = np.asarray(series["time"], dtype=float)
-        keep = (t >= lo) & (t <= hi)
-        if "ball" in series:
-            ax_h.plot(t[keep], np.asarray(series["ball"])[keep], color="C1", lw=1.2,
-                      label="ball")
-        ax_h.plot(t[keep], np.asarray(series["r"])[keep], color="C0", lw=1.2,
-                  label="racket r")
-        ax_v.plot(t[keep], np.asarray(series["r_dot"])[keep], color="C0", lw=1.0,
-                  label="racket velocity r_dot")
-    target_apex = trial.parameters.get("target_apex")
-    if target_apex is not None:
-        ax_h.axhline(float(target_apex), color="0.4", ls="--", lw=0.9,
-                     label=f"target apex ({float(target_apex):g} m)")
-    if len(imp):
-        ti = np.asarray(imp["time"], dtype=float)
-        sel = (ti >= lo) & (ti <= hi)
-        ax_h.plot(ti[sel], np.asarray(imp["ball_position"], dtype=float)[sel], ls="none",
-                  marker="v", color="k", ms=5, label="impact")
-        ax_v.plot(ti[sel], np.asarray(imp["racket_velocity"], dtype=float)[sel], ls="none",
-                  marker="o", color="C0", ms=4, label="racket velocity at impact")
-        if "target_velocity" in imp:
-            ax_v.plot(ti[sel], np.asarray(imp["target_velocity"], dtype=float)[sel],
-                      ls="none", marker="x", color="C3", ms=6,
-                      label="planned velocity at impact (Eq 6)")
-        he = np.asarray(imp["height_error"], dtype=float)
-        index = np.arange(len(imp))
-        early = sel & (index < drop_first)
-        late = sel & (index >= drop_first)
-        ax_he.vlines(ti[sel], 0.0, he[sel], color="C2", lw=1.0)
-        if late.any():
-            ax_he.plot(ti[late], he[late], ls="none", marker="o", color="C2", ms=5,
-                       label="HE of an impact")
-        if early.any():
-            ax_he.plot(ti[early], he[early], ls="none", marker="o", mfc="none", color="C2",
-                       ms=5, label=f"first {drop_first} impacts (not in the measures)")
-        ax_he.axhline(0.0, color="0.4", lw=0.8)
+    _plot_series(trial, ax_h, ax_v, lo, hi)
+    _plot_impacts(trial, ax_h, ax_v, lo, hi)
+    _plot_height_errors(trial, ax_he, lo, hi, drop_first)
     ax_h.set_ylabel(LABELS["height"])
     ax_v.set_ylabel(LABELS["velocity"])
     ax_he.set_ylabel(LABELS["he"])
@@ -150,13 +114,74 @@ def plot_trial(trial: Trial, *, time_range: Sequence[float] | None = None,
     if hi > lo:
         ax_he.set_xlim(lo, hi)
     g = float(trial.gravity)
-    fig.suptitle(f"simulated trial: g = {g:g} m/s^2, {len(imp)} impacts, seed {trial.seed}, "
-                 f"{trial.status}")
+    fig.suptitle(f"simulated trial: g = {g:g} m/s^2, {len(trial.impacts)} impacts, seed "
+                 f"{trial.seed}, {trial.status}")
     if path is not None:
         target = Path(path)
         with atomic_path(target) as tmp:
             fig.savefig(tmp, dpi=120, format=target.suffix.lstrip(".") or "png")
     return fig
+
+
+def _plot_series(trial: Trial, ax_h: Any, ax_v: Any, lo: float, hi: float) -> None:
+    """The ball and racket heights and the racket velocity over time (the series' position
+    and velocity columns, ``r`` and ``r_dot``, where it has them), the target apex dashed."""
+    series = trial.series
+    if len(series):
+        t = np.asarray(series["time"], dtype=float)
+        keep = (t >= lo) & (t <= hi)
+        if "ball" in series:
+            ax_h.plot(t[keep], np.asarray(series["ball"])[keep], color="C1", lw=1.2,
+                      label="ball")
+        if "r" in series:
+            ax_h.plot(t[keep], np.asarray(series["r"])[keep], color="C0", lw=1.2,
+                      label="racket r")
+        if "r_dot" in series:
+            ax_v.plot(t[keep], np.asarray(series["r_dot"])[keep], color="C0", lw=1.0,
+                      label="racket velocity r_dot")
+    target_apex = trial.parameters.get("target_apex")
+    if target_apex is not None:
+        ax_h.axhline(float(target_apex), color="0.4", ls="--", lw=0.9,
+                     label=f"target apex ({float(target_apex):g} m)")
+
+
+def _plot_impacts(trial: Trial, ax_h: Any, ax_v: Any, lo: float, hi: float) -> None:
+    """Each impact: the ball's height, the racket velocity and the velocity planned (Eq 6)."""
+    imp = trial.impacts
+    if not len(imp):
+        return
+    ti = np.asarray(imp["time"], dtype=float)
+    sel = (ti >= lo) & (ti <= hi)
+    ax_h.plot(ti[sel], np.asarray(imp["ball_position"], dtype=float)[sel], ls="none",
+              marker="v", color="k", ms=5, label="impact")
+    ax_v.plot(ti[sel], np.asarray(imp["racket_velocity"], dtype=float)[sel], ls="none",
+              marker="o", color="C0", ms=4, label="racket velocity at impact")
+    if "target_velocity" in imp:
+        ax_v.plot(ti[sel], np.asarray(imp["target_velocity"], dtype=float)[sel],
+                  ls="none", marker="x", color="C3", ms=6,
+                  label="planned velocity at impact (Eq 6)")
+
+
+def _plot_height_errors(trial: Trial, ax_he: Any, lo: float, hi: float,
+                        drop_first: int) -> None:
+    """HE of each impact (Eq 2); the first ``drop_first`` hollow."""
+    imp = trial.impacts
+    if not len(imp):
+        return
+    ti = np.asarray(imp["time"], dtype=float)
+    sel = (ti >= lo) & (ti <= hi)
+    he = np.asarray(imp["height_error"], dtype=float)
+    index = np.arange(len(imp))
+    early = sel & (index < drop_first)
+    late = sel & (index >= drop_first)
+    ax_he.vlines(ti[sel], 0.0, he[sel], color="C2", lw=1.0)
+    if late.any():
+        ax_he.plot(ti[late], he[late], ls="none", marker="o", color="C2", ms=5,
+                   label="HE of an impact")
+    if early.any():
+        ax_he.plot(ti[early], he[early], ls="none", marker="o", mfc="none", color="C2",
+                   ms=5, label=f"first {drop_first} impacts (not in the measures)")
+    ax_he.axhline(0.0, color="0.4", lw=0.8)
 
 
 def _fmt(v: Any, spec: str) -> str:
