@@ -143,3 +143,21 @@ def test_docs_page_code_runs(tmp_path, monkeypatch):
     ns: dict = {}
     for code in blocks:
         exec(compile(code, str(DOC), "exec"), ns)
+
+
+@pytest.mark.parametrize("problem", [
+    R.build(9.5), R.build(1.234567, signal_noise=0.5), R.build("g3", inertia=0.0625),
+    R.build(9.81).replace(name="a.b..c 0.5"), R.build(9.81).replace(name="")],
+    ids=["g=9.5", "g=1.23457", "g3", "dots", "empty"])
+@pytest.mark.parametrize("dt", [None, DT])
+def test_any_problem_name_makes_a_system(problem, dt):
+    # python-control refuses a '.' in a system name (it reserves it for subsystems' signals)
+    for phase in ("free", "impact"):
+        sys = as_statespace(problem, phase, dt)
+        assert "." not in sys.name
+        assert sys.name == (f"{problem.name} {phase}".replace(".", "_") or "plant")
+        assert sys.state_labels == ["r", "r_dot", "f"]
+        # the name does not change the system: the same matrices as under a plain name
+        plain = as_statespace(problem.replace(name="plain"), phase, dt)
+        np.testing.assert_array_equal(sys.A, plain.A)
+        np.testing.assert_array_equal(sys.B, plain.B)
