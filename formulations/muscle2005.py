@@ -39,45 +39,23 @@ import numpy as np
 from numpy.typing import NDArray
 
 from formulations import ronsse2010 as _paper
-from formulations.ronsse2010 import (
-    DERIVED,
-    GRAVITY_CONDITIONS,
-    HUMAN_DATA,
-    OPTIONS,
-    QUALITATIVE_RESULTS,
-    TABLE1_PERIODS,
-    Parameter,
-    TaskPlant,
-    build_task,
-    gravity_value,
-    human_data,
-    steady_state,
-    w_rest,
-)
+from formulations.ronsse2010 import Parameter, TaskPlant
 from ocbounce.errors import ProblemError
-from ocbounce.statement.problem import TASK_PARAMETERS, CycleProblem, Plant, Symbols
+from ocbounce.statement.problem import Plant, Symbols
 
 __all__ = [
-    "Parameter",
     "PARAMETERS",
-    "GRAVITY_CONDITIONS",
-    "TABLE1_PERIODS",
-    "HUMAN_DATA",
-    "QUALITATIVE_RESULTS",
-    "OPTIONS",
     "STATE_NAMES",
     "MUSCLE",
     "MUSCLE_PARAMETERS",
     "muscle_dynamics",
-    "gravity_value",
-    "w_rest",
-    "steady_state",
     "build",
     "TASK",
-    "TaskPlant",
-    "build_task",
-    "human_data",
+    *_paper.TASK_NAMES,
 ]
+
+__getattr__ = _paper.task_attributes(__name__)  # the task's tables: ronsse2010.TASK_NAMES
+
 
 REFERENCE = ("Ronsse R, Wei K, Sternad D (2010) J Neurophysiol 103:2482-2493, with the muscle "
              "of Todorov E (2005) Neural Comput 17:1084-1108 and Todorov E, Jordan MI (2002) "
@@ -155,70 +133,10 @@ MUSCLE = Plant(
     units=("m", "m/s", "N", "N"))
 """The plant: the racket of Eq 8 driven through activation and force."""
 
-_SYMBOLS: Symbols | None = None
-
-
-def _symbols() -> Symbols:
-    # one set of symbols for every build, so problems share their compiled statement
-    global _SYMBOLS
-    if _SYMBOLS is None:
-        names = [*TASK_PARAMETERS, *MUSCLE.required, "w_position", "w_velocity", "w_energy",
-                 *DERIVED]
-        _SYMBOLS = Symbols(names, states=STATE_NAMES)
-    return _SYMBOLS
-
-
-TASK = TaskPlant("muscle2005", MUSCLE, PARAMETERS, _symbols)
+TASK = TaskPlant("muscle2005", MUSCLE, PARAMETERS)
 """The paper's task with the muscle-driven racket (:func:`build`)."""
 
 
-def build(
-    gravity: float | str = 9.81,
-    ball: tuple[float, float] | None = None,
-    racket: tuple[float, float, float, float] | None = None,
-    *,
-    energy_cost: str = "per_step",
-    rest_cost: str = "integral",
-    signal_noise_scaling: str = "per_step",
-    internal_noise_scale: str = "std",
-    internal_noise_redraw: str = "step",
-    default_drop: float = 0.6,
-    impact_time_bounds: tuple[float, float] | None = None,
-    sensory_delay: float | str = 0.0,
-    sensory_noise: float | Mapping[str, float] | None = None,
-    **overrides: float,
-) -> CycleProblem:
-    """The cycle that starts right after an impact, with the muscle-driven racket
-    (:func:`formulations.ronsse2010.build_task` with :data:`MUSCLE`).
-
-    Parameters
-    ----------
-    gravity
-        m/s^2, or a condition name ``"g1"`` .. ``"g7"`` (Table 1).
-    ball
-        ``(b, b_dot)`` just after the last impact; default the steady state for
-        ``default_drop`` (as in :func:`formulations.ronsse2010.build`).
-    racket
-        ``(r, r_dot, f, a)`` at the start of the cycle; default at the ball, with the
-        steady-state impact velocity of Eq 6 and zero force and activation.
-    energy_cost, rest_cost, signal_noise_scaling, internal_noise_scale, internal_noise_redraw,
-    default_drop
-        The paper's ambiguities, read as in :mod:`formulations.ronsse2010` (:data:`OPTIONS`).
-    impact_time_bounds
-        Optional bounds on the impact time (s).
-    sensory_delay, sensory_noise
-        The sensory channel of :func:`formulations.ronsse2010.build` (racket position and
-        velocity).
-    **overrides
-        Any parameter by name (those of :data:`PARAMETERS`, ``w_rest``, ...).
-
-    Returns
-    -------
-    CycleProblem
-    """
-    return build_task(TASK, gravity, ball, racket, energy_cost=energy_cost,
-                      rest_cost=rest_cost, signal_noise_scaling=signal_noise_scaling,
-                      internal_noise_scale=internal_noise_scale,
-                      internal_noise_redraw=internal_noise_redraw, default_drop=default_drop,
-                      impact_time_bounds=impact_time_bounds, sensory_delay=sensory_delay,
-                      sensory_noise=sensory_noise, **overrides)
+build = _paper.task_builder(TASK, """\
+``(r, r_dot, f, a)`` at the start of the cycle; default at the ball, with the steady-state
+        impact velocity of Eq 6 and zero force and activation.""")

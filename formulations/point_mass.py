@@ -18,67 +18,29 @@ brakes the racket with the damping of the paper's impact phase (Table 2: 0.25 x 
 m^-1 s). The mass defaults to Table 2's inertia (0.05). The signal-dependent noise of Eq 9 is
 added to ``u``, as in the paper.
 
-Contents (the names of :mod:`formulations.ronsse2010`)
------------------------------------------------------
-PARAMETERS
-    Table 2 with the mass and the contact damping in place of the racket's arm and muscle.
-GRAVITY_CONDITIONS, TABLE1_PERIODS, HUMAN_DATA, QUALITATIVE_RESULTS, OPTIONS
-    Those of :mod:`formulations.ronsse2010` (the same task and the same human data).
-POINT_MASS
-    The plant, a :class:`~ocbounce.statement.problem.Plant` of two states.
-build
-    A :class:`~ocbounce.statement.problem.CycleProblem` for one cycle.
+The module has the names of :mod:`formulations.ronsse2010` (the task's tables, found there),
+with its own :data:`PARAMETERS` (Table 2 with the mass and the contact damping in place of the
+arm and the muscle), the plant :data:`POINT_MASS` and :func:`build`.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Literal
+from typing import Any, Literal
 
 import casadi as ca
 import numpy as np
-from numpy.typing import NDArray
 
 from formulations import ronsse2010 as _paper
-from formulations.ronsse2010 import (
-    DERIVED,
-    GRAVITY_CONDITIONS,
-    HUMAN_DATA,
-    OPTIONS,
-    QUALITATIVE_RESULTS,
-    TABLE1_PERIODS,
-    Parameter,
-    TaskPlant,
-    build_task,
-    gravity_value,
-    human_data,
-    steady_state,
-    w_rest,
-)
+from formulations.ronsse2010 import Parameter, TaskPlant
 from ocbounce.errors import ProblemError
-from ocbounce.statement.problem import TASK_PARAMETERS, CycleProblem, Plant, Symbols
+from ocbounce.statement.problem import Plant, Symbols
 
-__all__ = [
-    "Parameter",
-    "PARAMETERS",
-    "GRAVITY_CONDITIONS",
-    "TABLE1_PERIODS",
-    "HUMAN_DATA",
-    "QUALITATIVE_RESULTS",
-    "OPTIONS",
-    "STATE_NAMES",
-    "POINT_MASS",
-    "POINT_MASS_PARAMETERS",
-    "point_mass_dynamics",
-    "gravity_value",
-    "w_rest",
-    "steady_state",
-    "build",
-    "TASK",
-    "TaskPlant",
-    "build_task",
-    "human_data",
-]
+__all__ = ["PARAMETERS", "STATE_NAMES", "POINT_MASS", "POINT_MASS_PARAMETERS",
+           "point_mass_dynamics", "point_mass_guess", "build", "TASK", *_paper.TASK_NAMES]
+
+__getattr__ = _paper.task_attributes(__name__)  # the task's tables: ronsse2010.TASK_NAMES
+
 
 REFERENCE = ("Ronsse R, Wei K, Sternad D (2010) J Neurophysiol 103:2482-2493, with the racket a "
              "point mass driven by a force.")
@@ -117,7 +79,7 @@ def point_mass_dynamics(sym: Symbols, phase: Literal["impact", "free"]) -> ca.SX
     return ca.vertcat(r_dot, u / m)
 
 
-def point_mass_guess(parameters: Mapping[str, float], r: tuple) -> tuple[NDArray, NDArray]:
+def point_mass_guess(parameters: Mapping[str, float], r: tuple) -> tuple[np.ndarray, Any]:
     r"""States and input that move the racket along ``r = (r, r_dot, r_ddot, ...)`` in flight:
     :math:`u = m\ddot r` (the initial guess of a transcription)."""
     return np.vstack([r[0], r[1]]), parameters["mass"] * r[2]
@@ -130,70 +92,10 @@ POINT_MASS = Plant(
     units=("m", "m/s"), input_units=("N",))
 """The plant: a point mass, its position and velocity, driven by the force ``u``."""
 
-_SYMBOLS: Symbols | None = None
-
-
-def _symbols() -> Symbols:
-    # one set of symbols for every build, so problems share their compiled statement
-    global _SYMBOLS
-    if _SYMBOLS is None:
-        names = [*TASK_PARAMETERS, *POINT_MASS.required, "w_position", "w_velocity",
-                 "w_energy", *DERIVED]
-        _SYMBOLS = Symbols(names, states=STATE_NAMES)
-    return _SYMBOLS
-
-
-TASK = TaskPlant("point_mass", POINT_MASS, PARAMETERS, _symbols)
+TASK = TaskPlant("point_mass", POINT_MASS, PARAMETERS)
 """The paper's task with the point-mass racket (:func:`build`)."""
 
 
-def build(
-    gravity: float | str = 9.81,
-    ball: tuple[float, float] | None = None,
-    racket: tuple[float, float] | None = None,
-    *,
-    energy_cost: str = "per_step",
-    rest_cost: str = "integral",
-    signal_noise_scaling: str = "per_step",
-    internal_noise_scale: str = "std",
-    internal_noise_redraw: str = "step",
-    default_drop: float = 0.6,
-    impact_time_bounds: tuple[float, float] | None = None,
-    sensory_delay: float | str = 0.0,
-    sensory_noise: float | Mapping[str, float] | None = None,
-    **overrides: float,
-) -> CycleProblem:
-    """The cycle that starts right after an impact, with the point-mass racket
-    (:func:`formulations.ronsse2010.build_task` with :data:`POINT_MASS`).
-
-    Parameters
-    ----------
-    gravity
-        m/s^2, or a condition name ``"g1"`` .. ``"g7"`` (Table 1).
-    ball
-        ``(b, b_dot)`` just after the last impact; default the steady state for
-        ``default_drop`` (as in :func:`formulations.ronsse2010.build`).
-    racket
-        ``(r, r_dot)`` at the start of the cycle; default at the ball, with the steady-state
-        impact velocity of Eq 6.
-    energy_cost, rest_cost, signal_noise_scaling, internal_noise_scale, internal_noise_redraw,
-    default_drop
-        The paper's ambiguities, read as in :mod:`formulations.ronsse2010` (:data:`OPTIONS`).
-    impact_time_bounds
-        Optional bounds on the impact time (s).
-    sensory_delay, sensory_noise
-        The sensory channel of :func:`formulations.ronsse2010.build` (racket position and
-        velocity).
-    **overrides
-        Any parameter by name (those of :data:`PARAMETERS`, ``w_rest``, ...).
-
-    Returns
-    -------
-    CycleProblem
-    """
-    return build_task(TASK, gravity, ball, racket, energy_cost=energy_cost,
-                      rest_cost=rest_cost, signal_noise_scaling=signal_noise_scaling,
-                      internal_noise_scale=internal_noise_scale,
-                      internal_noise_redraw=internal_noise_redraw, default_drop=default_drop,
-                      impact_time_bounds=impact_time_bounds, sensory_delay=sensory_delay,
-                      sensory_noise=sensory_noise, **overrides)
+build = _paper.task_builder(TASK, """\
+``(r, r_dot)`` at the start of the cycle; default at the ball, with the steady-state
+        impact velocity of Eq 6.""")

@@ -40,6 +40,8 @@ The ambiguities and the defaults chosen
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -80,6 +82,7 @@ __all__ = [
     "steady_state",
     "build",
     "build_task",
+    "BuildOptions",
     "TaskPlant",
     "TASK",
     "human_data",
@@ -229,20 +232,6 @@ TRIAL: Mapping[str, Any] = {"default_drop": OPTIONS["default_drop"][0]}
 apex) does not fit the parameters, a trial moves it (see
 :meth:`ocbounce.statement.formulation.ModuleFormulation.trial_problem`)."""
 
-_SYMBOLS: Symbols | None = None
-
-
-def _symbols() -> Symbols:
-    # One set of symbols serves every build, so problems share expressions and a backend that
-    # compiled one statement can re-solve another with new numbers.
-    global _SYMBOLS
-    if _SYMBOLS is None:
-        names = [*REQUIRED_PARAMETERS, "w_position", "w_velocity", "w_rest", "w_energy",
-                 "energy_weight_step", "rest_weight_step"]
-        _SYMBOLS = Symbols(names)
-    return _SYMBOLS
-
-
 def gravity_value(gravity: float | str) -> float:
     """A gravity in m/s^2 from a number or a condition name (``"g1"`` .. ``"g7"``).
 
@@ -327,15 +316,23 @@ class TaskPlant:
     parameters
         The formulation's table of parameters (Table 2, with the plant's own in place of the
         racket's), with units.
-    symbols
-        ``symbols() -> Symbols``: one set of symbols for every build, so that problems share
-        their compiled statement.
+    symbol_names
+        The names of the parameter symbols, in order (default: the task's, the plant's, the
+        weights of Eq 7 and :data:`DERIVED`).
     """
 
     formulation: str
     plant: Plant
     parameters: Mapping[str, Parameter]
-    symbols: Callable[[], Symbols]
+    symbol_names: tuple[str, ...] | None = None
+
+    @functools.cached_property
+    def symbols(self) -> Symbols:
+        """One set of symbols for every build, so that problems share their compiled
+        statement."""
+        names = self.symbol_names or (*TASK_PARAMETERS, *self.plant.required, "w_position",
+                                      "w_velocity", "w_energy", *DERIVED)
+        return Symbols(names, states=self.plant.states)
 
     def checked_overrides(self, overrides: Mapping[str, Any]) -> dict[str, float]:
         """Known parameter names, each value a real number, checked under its own name before
@@ -425,58 +422,77 @@ def _task_values(task: TaskPlant, g: float, ball: tuple[float, ...] | None,
     return values
 
 
-def build_task(
-    task: TaskPlant,
-    gravity: float | str = 9.81,
-    ball: tuple[float, float] | None = None,
-    racket: tuple[float, ...] | None = None,
-    *,
-    energy_cost: str = "per_step",
-    rest_cost: str = "integral",
-    signal_noise_scaling: str = "per_step",
-    internal_noise_scale: str = "std",
-    internal_noise_redraw: str = "step",
-    default_drop: float = 0.6,
-    impact_time_bounds: tuple[float, float] | None = None,
-    sensory_delay: float | str = 0.0,
-    sensory_noise: float | Mapping[str, float] | None = None,
-    **overrides: float,
-) -> CycleProblem:
+@dataclass(frozen=True)
+class BuildOptions:
+    """The named options of :func:`build_task` (the paper's readings, :data:`OPTIONS`, the
+    impact-time bounds and the sensory channel); see :func:`build`."""
+
+    energy_cost: str = "per_step"
+    rest_cost: str = "integral"
+    signal_noise_scaling: str = "per_step"
+    internal_noise_scale: str = "std"
+    internal_noise_redraw: str = "step"
+    default_drop: float = 0.6
+    impact_time_bounds: tuple[float, float] | None = None
+    sensory_delay: float | str = 0.0
+    sensory_noise: float | Mapping[str, float] | None = None
+
+    @classmethod
+    def split(cls, keywords: Mapping[str, Any]) -> tuple[BuildOptions, dict[str, Any]]:
+        """The options among ``keywords``, and the rest (parameter overrides)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        return (cls(**{k: v for k, v in keywords.items() if k in names}),
+                {k: v for k, v in keywords.items() if k not in names})
+
+    def recorded(self, formulation: str, observation: Any) -> dict[str, Any]:
+        """The options a problem records (``CycleProblem.options``)."""
+        out = dict(formulation=formulation, energy_cost=self.energy_cost,
+                   rest_cost=self.rest_cost, signal_noise_scaling=self.signal_noise_scaling,
+                   internal_noise_scale=self.internal_noise_scale,
+                   internal_noise_redraw=self.internal_noise_redraw,
+                   default_drop=self.default_drop)
+        if observation is not None:
+            noise = self.sensory_noise
+            out.update(sensory_delay=observation.delay,
+                       sensory_noise=dict(noise) if isinstance(noise, Mapping) else noise)
+        return out
+
+
+def build_task(task: TaskPlant, gravity: float | str = 9.81,
+               ball: tuple[float, float] | None = None, racket: tuple[float, ...] | None = None,
+               **options: Any) -> CycleProblem:
     """The cycle that starts right after an impact, with the paper's task and ``task``'s
     plant: the builder of :func:`build` (the racket of Eqs 8-9) and of the formulations that
     swap another plant in (:mod:`formulations.muscle2005`, :mod:`formulations.point_mass`).
 
-    The arguments are those of :func:`build`; ``racket`` gives the plant's whole state at the
-    start of the cycle, one value per state (default: at the ball, with the steady-state
-    impact velocity of Eq 6, every other state 0); the sensory channel observes the plant's
-    position and velocity states.
+    The arguments are those of :func:`build` (``options``: those of :class:`BuildOptions`
+    and any parameter by name); ``racket`` gives the plant's whole state at the start of the
+    cycle, one value per state (default: at the ball, with the steady-state impact velocity
+    of Eq 6, every other state 0); the sensory channel observes the plant's position and
+    velocity states.
     """
-    _check_choices(energy_cost=energy_cost, rest_cost=rest_cost,
-                   signal_noise_scaling=signal_noise_scaling,
-                   internal_noise_scale=internal_noise_scale,
-                   internal_noise_redraw=internal_noise_redraw)
+    opts, overrides = BuildOptions.split(options)
+    _check_choices(energy_cost=opts.energy_cost, rest_cost=opts.rest_cost,
+                   signal_noise_scaling=opts.signal_noise_scaling,
+                   internal_noise_scale=opts.internal_noise_scale,
+                   internal_noise_redraw=opts.internal_noise_redraw)
     overrides = task.checked_overrides(overrides)
     g = gravity_value(gravity)
-    default_drop = V.real("default_drop", default_drop)
+    default_drop = V.real("default_drop", opts.default_drop)
     if not default_drop > 0:
         raise ProblemError("default_drop", default_drop, "must be > 0 (m below the target apex)")
+    opts = dataclasses.replace(opts, default_drop=default_drop)
     given_ball = None if ball is None else V.pair("ball", ball, 2)
     if racket is not None:
         racket = V.pair("racket", racket, len(task.plant.states))
-    values = _task_values(task, g, given_ball, racket, default_drop, energy_cost, rest_cost,
-                          overrides)
-    options = dict(formulation=task.formulation, energy_cost=energy_cost, rest_cost=rest_cost,
-                   signal_noise_scaling=signal_noise_scaling,
-                   internal_noise_scale=internal_noise_scale,
-                   internal_noise_redraw=internal_noise_redraw, default_drop=default_drop)
-    observation = _sensory_channel(sensory_delay, sensory_noise, task.plant)
-    if observation is not None:
-        options.update(sensory_delay=observation.delay,
-                       sensory_noise=dict(sensory_noise) if isinstance(sensory_noise, Mapping)
-                       else sensory_noise)
-    noise = NoiseReadings(signal_noise_scaling, internal_noise_scale, internal_noise_redraw)
+    values = _task_values(task, g, given_ball, racket, default_drop, opts.energy_cost,
+                          opts.rest_cost, overrides)
+    observation = _sensory_channel(opts.sensory_delay, opts.sensory_noise, task.plant)
+    noise = NoiseReadings(opts.signal_noise_scaling, opts.internal_noise_scale,
+                          opts.internal_noise_redraw)
     try:
-        return _problem(task, values, noise, impact_time_bounds, options, observation)
+        return _problem(task, values, noise, opts.impact_time_bounds,
+                        opts.recorded(task.formulation, observation), observation)
     except ProblemError as e:
         derived = not ({"ball_position", "ball_velocity"} & set(overrides)) and given_ball is None
         if e.parameter != "ball state" or not derived:
@@ -491,7 +507,7 @@ def _problem(task: TaskPlant, values: dict[str, float], noise: NoiseReadings,
              impact_time_bounds: tuple[float, float] | None, options: dict[str, Any],
              observation: Any) -> CycleProblem:
     """The :class:`CycleProblem` of :func:`build_task` from its values."""
-    sym = task.symbols()
+    sym = task.symbols
     terms = paper_cost_terms(sym, energy_weight=sym["w_energy"] / sym["energy_weight_step"],
                              rest_weight=sym["w_rest"] / sym["rest_weight_step"])
     g = values["gravity"]
@@ -502,7 +518,9 @@ def _problem(task: TaskPlant, values: dict[str, float], noise: NoiseReadings,
         observation=observation, name=f"{task.formulation} {cond or f'g={g:g}'}")
 
 
-TASK = TaskPlant("ronsse2010", RACKET, PARAMETERS, _symbols)
+TASK = TaskPlant("ronsse2010", RACKET, PARAMETERS, (
+    *REQUIRED_PARAMETERS, "w_position", "w_velocity", "w_rest", "w_energy",
+    "energy_weight_step", "rest_weight_step"))
 """The paper's task with its racket (Eqs 8-9): what :func:`build` builds."""
 
 
@@ -583,6 +601,60 @@ def _sensory_channel(delay: Any, noise: Any, plant: Plant) -> Any:
             raise
         value = delay if name == "sensory_delay" else noise
         raise ProblemError(name, value, e.requirement, e.hint) from None
+
+
+def task_builder(task: TaskPlant, racket: str) -> Callable[..., CycleProblem]:
+    """The ``build(gravity, ball, racket, **options)`` of a formulation on the paper's task:
+    :func:`build_task` with ``task``; ``racket`` describes the plant's initial state for the
+    docstring."""
+
+    def build(gravity: float | str = 9.81, ball: tuple[float, float] | None = None,
+              racket: tuple[float, ...] | None = None, **options: Any) -> CycleProblem:
+        return build_task(task, gravity, ball, racket, **options)
+
+    build.__module__ = f"formulations.{task.formulation}"
+    build.__doc__ = f"""The cycle that starts right after an impact, with the {task.plant.name}
+    (:func:`formulations.ronsse2010.build_task`).
+
+    Parameters
+    ----------
+    gravity, ball
+        As in :func:`formulations.ronsse2010.build` (the default ball state the steady state
+        for ``default_drop``).
+    racket
+        {racket}
+    **options
+        The options of :func:`formulations.ronsse2010.build` (the paper's readings, the
+        impact-time bounds, the sensory channel on the racket position and velocity: see
+        :class:`~formulations.ronsse2010.BuildOptions`) and any parameter by name (those of
+        the formulation's ``PARAMETERS``, ``w_rest``, ...).
+
+    Returns
+    -------
+    CycleProblem
+    """
+    return build
+
+
+TASK_NAMES: tuple[str, ...] = (
+    "Parameter", "GRAVITY_CONDITIONS", "TABLE1_PERIODS", "HUMAN_DATA", "QUALITATIVE_RESULTS",
+    "OPTIONS", "gravity_value", "w_rest", "steady_state", "human_data", "TaskPlant",
+    "BuildOptions", "build_task", "task_builder")
+"""The names of the task a formulation on another plant shares with this one (its module
+finds them here: :func:`task_attributes`)."""
+
+
+def task_attributes(module: str) -> Callable[[str], Any]:
+    """The module-level ``__getattr__`` (PEP 562) of a formulation ``module`` on the paper's
+    task: the names of :data:`TASK_NAMES` from this module, an ``AttributeError`` for any
+    other."""
+
+    def __getattr__(name: str) -> Any:
+        if name in TASK_NAMES:
+            return globals()[name]
+        raise AttributeError(f"module {module!r} has no attribute {name!r}")
+
+    return __getattr__
 
 
 def human_data():
