@@ -364,24 +364,24 @@ def metric_units() -> dict[str, str]:
     return {k: m.unit for k, m in _REGISTRY.items()}
 
 
-@register_metric("mean_he_mm", "mm", "mean height error HE = apex - target (Table 3)")
-def _mean_he(d: TrialData) -> float:
-    return 1e3 * d.height_errors.mean()
+def _in_thousandths(values: str, sd: bool) -> Callable[[TrialData], float]:
+    """The metric ``1000 x`` the mean (``sd``: the SD, ``ddof=1``) of ``TrialData.<values>``
+    (m -> mm, s -> ms)."""
+
+    def metric(d: TrialData) -> float:
+        x = getattr(d, values)
+        return 1e3 * (x.std(ddof=1) if sd else x.mean())
+
+    return metric
 
 
-@register_metric("sd_he_mm", "mm", "SD of the height error (Table 3, Fig 5)")
-def _sd_he(d: TrialData) -> float:
-    return 1e3 * d.height_errors.std(ddof=1)
-
-
-@register_metric("mean_period_ms", "ms", "mean period T between impacts (Table 3)")
-def _mean_period(d: TrialData) -> float:
-    return 1e3 * d.periods.mean()
-
-
-@register_metric("sd_period_ms", "ms", "SD of the period (Table 3)")
-def _sd_period(d: TrialData) -> float:
-    return 1e3 * d.periods.std(ddof=1)
+for _name, _unit, _values, _sd, _text in (
+        ("mean_he_mm", "mm", "height_errors", False,
+         "mean height error HE = apex - target (Table 3)"),
+        ("sd_he_mm", "mm", "height_errors", True, "SD of the height error (Table 3, Fig 5)"),
+        ("mean_period_ms", "ms", "periods", False, "mean period T between impacts (Table 3)"),
+        ("sd_period_ms", "ms", "periods", True, "SD of the period (Table 3)")):
+    register_metric(_name, _unit, _text)(_in_thousandths(_values, _sd))
 
 
 @register_metric("vhe_gain", "1/s", "V/HE: slope of the racket velocity at impact k+1 on HE_k")
