@@ -103,16 +103,7 @@ def plot_trial(trial: Trial, *, time_range: Sequence[float] | None = None,
     _plot_series(trial, ax_h, ax_v, lo, hi)
     _plot_impacts(trial, ax_h, ax_v, lo, hi)
     _plot_height_errors(trial, ax_he, lo, hi, drop_first)
-    ax_h.set_ylabel(LABELS["height"])
-    ax_v.set_ylabel(LABELS["velocity"])
-    ax_he.set_ylabel(LABELS["he"])
-    for ax in (ax_h, ax_v, ax_he):
-        ax.set_xlabel(LABELS["time"])  # shown under the lowest panel only (shared axis)
-        ax.xaxis.label.set_visible(ax is ax_he)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    if hi > lo:
-        ax_he.set_xlim(lo, hi)
+    _label_axes((ax_h, ax_v, ax_he), lo, hi)
     g = float(trial.gravity)
     fig.suptitle(f"simulated trial: g = {g:g} m/s^2, {len(trial.impacts)} impacts, seed "
                  f"{trial.seed}, {trial.status}")
@@ -121,6 +112,18 @@ def plot_trial(trial: Trial, *, time_range: Sequence[float] | None = None,
         with atomic_path(target) as tmp:
             fig.savefig(tmp, dpi=120, format=target.suffix.lstrip(".") or "png")
     return fig
+
+
+def _label_axes(axes: tuple[Any, Any, Any], lo: float, hi: float) -> None:
+    """Units on every axis, the time under the lowest panel, the legends beside them."""
+    for ax, key in zip(axes, ("height", "velocity", "he"), strict=True):
+        ax.set_ylabel(LABELS[key])
+        ax.set_xlabel(LABELS["time"])  # shown under the lowest panel only (shared axis)
+        ax.xaxis.label.set_visible(ax is axes[-1])
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    if hi > lo:
+        axes[-1].set_xlim(lo, hi)
 
 
 def _plot_series(trial: Trial, ax_h: Any, ax_v: Any, lo: float, hi: float) -> None:

@@ -432,6 +432,20 @@ def _grid_matrices(A: Any, B: Any, W: Any, Wf: Any
     return A, B, W, Wf
 
 
+def _check_plant_part(A: NDArray, B: NDArray, observation: Any) -> None:
+    """``observation`` is an :class:`ObservationModel` of at most the grid's states, and the
+    entries after its plant states (target, constant) are not driven by them."""
+    if not isinstance(observation, ObservationModel):
+        raise ProblemError("observation", observation, "must be an ObservationModel")
+    n_x, n_z = observation.n_plant, A.shape[1]
+    if n_x > n_z:
+        raise ProblemError("observation.H", observation.H.shape,
+                           f"observes {n_x} plant states, more than the {n_z} of the grid")
+    if np.any(A[:, n_x:, :n_x] != 0) or np.any(B[:, n_x:] != 0):
+        raise ProblemError("A", "known states driven by the plant",
+                           f"the entries after the {n_x} plant states must not depend on them")
+
+
 def _delay_dynamics(A: NDArray, B: NDArray, n_x: int, d: int) -> tuple[NDArray, NDArray]:
     """``A`` and ``B`` on ``X = [z; x_{t-1}; ...; x_{t-d}]``: the history shifted one step
     (``x_{t-1} <- x_t``, ...), the input driving ``z`` alone."""
@@ -534,15 +548,8 @@ def delay_augmented_system(
     """
     A, B, W, Wf = _grid_matrices(A, B, W, Wf)
     N, n_z, m = B.shape
-    if not isinstance(observation, ObservationModel):
-        raise ProblemError("observation", observation, "must be an ObservationModel")
+    _check_plant_part(A, B, observation)
     n_x = observation.n_plant
-    if n_x > n_z:
-        raise ProblemError("observation.H", observation.H.shape,
-                           f"observes {n_x} plant states, more than the {n_z} of the grid")
-    if np.any(A[:, n_x:, :n_x] != 0) or np.any(B[:, n_x:] != 0):
-        raise ProblemError("A", "known states driven by the plant",
-                           f"the entries after the {n_x} plant states must not depend on them")
     kap = np.broadcast_to(np.asarray(kappa, dtype=float), (N,))
     if not np.all(np.isfinite(kap)) or np.any(kap < 0):
         raise ProblemError("kappa", kappa, "must be finite and >= 0")
