@@ -32,6 +32,7 @@ import numpy as np
 import pandas as pd
 from numpy.typing import ArrayLike, NDArray
 
+from ocbounce._validate import option_int
 from ocbounce.errors import ProblemError
 from ocbounce.statement.ball import vhe_gain_optimal
 
@@ -168,8 +169,7 @@ def time_normalized(time: ArrayLike, signal: ArrayLike, impact_times: ArrayLike,
         (linear interpolation of the signal).
     """
     t, y, ti = _arr("time", time), _arr("signal", signal), _arr("impact_times", impact_times)
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise ProblemError("n", n, "must be a positive whole number of samples")
+    n = option_int("n", n, minimum=1)
     if t.size != y.size:
         raise ProblemError("signal", y.size, f"must have as many samples as time ({t.size})")
     if t.size == 0 or ti.size < 2:
@@ -250,9 +250,7 @@ class TrialData:
     def of(cls, trial: Any, drop_first: int = 6) -> TrialData:
         """The data of a trial (anything with ``impacts``, ``series``, ``gravity`` and
         ``parameters``), without its first ``drop_first`` impacts."""
-        if isinstance(drop_first, bool) or not isinstance(drop_first, (int, np.integer)) \
-                or drop_first < 0:
-            raise ProblemError("drop_first", drop_first, "must be a whole number >= 0")
+        drop_first = option_int("drop_first", drop_first, minimum=0)
         d = trial.impacts.iloc[drop_first:]
         if len(d) < 4:
             raise ProblemError("trial", len(trial.impacts), f"has too few impacts after "

@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ocbounce._validate import option_int
 from ocbounce.errors import ProblemError
 from ocbounce.outputs import atomic_path
 from ocbounce.results.metrics import periods
@@ -94,9 +95,7 @@ def plot_trial(trial: Trial, *, time_range: Sequence[float] | None = None,
     """
     from matplotlib.figure import Figure
 
-    if isinstance(drop_first, bool) or not isinstance(drop_first, (int, np.integer)) \
-            or drop_first < 0:
-        raise ProblemError("drop_first", drop_first, "must be an integer >= 0")
+    drop_first = option_int("drop_first", drop_first, minimum=0)
     lo, hi = _time_range(trial, time_range)
     fig = Figure(figsize=(11, 7.5), layout="constrained")
     ax_h, ax_v, ax_he = fig.subplots(3, 1, sharex=True)
