@@ -1,5 +1,7 @@
 """Saving, loading, xarray conversion and plots of a CycleSolution, for every backend."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -71,3 +73,30 @@ def test_plot_has_units_on_every_axis(solutions, tmp_path):
     assert all("(" in lab and ")" in lab for lab in labels), labels
     out = solutions["osqp"].plot(tmp_path / "cycle.png")
     assert (tmp_path / "cycle.png").stat().st_size > 0 and out is not None
+
+
+def test_a_file_written_before_the_signal_names_loads_with_the_racket_names(solutions,
+                                                                           tmp_path):
+    # files of format 1 written before the names were saved: the racket's names and units
+    s = solutions["lqg"]
+    path = s.save(tmp_path / "new")
+    with np.load(path) as z:
+        payload = {k: z[k] for k in z.files}
+    meta = json.loads(bytes(payload["meta"]).decode())
+    for f in ("state_names", "input_names", "signal_units"):
+        del meta[f]
+    payload["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+    old = tmp_path / "old.npz"
+    np.savez(old, **payload)
+    back = CycleSolution.load(old)
+    assert back.state_names == ("r", "r_dot", "f") and back.input_names == ("u",)
+    assert dict(back.signal_units) == {"r": "m", "r_dot": "m/s", "f": "N", "u": "N"}
+    assert dict(back.signal_units) == s.problem.signal_units
+
+
+def test_the_names_and_units_are_saved_with_the_solution(solutions, tmp_path):
+    for s in solutions.values():
+        assert s.state_names == s.problem.symbols.state_names
+        back = CycleSolution.load(s.save(tmp_path / s.backend))
+        assert (back.state_names, back.input_names) == (s.state_names, s.input_names)
+        assert dict(back.signal_units) == dict(s.signal_units) == s.problem.signal_units

@@ -23,6 +23,7 @@ from ocbounce.numerics.discretize import one_blas_thread
 from ocbounce.numerics.nlp import sample_collocation, sample_collocation_inputs
 from ocbounce.results import control_interop, solution_io
 from ocbounce.results.check import check_solution
+from ocbounce.results.solution_io import trajectory_table
 from ocbounce.results.status import (
     CheckTolerances,
     SolutionCheck,
@@ -478,10 +479,3 @@ def load_solution(path: Any) -> CycleSolution:
     """A solution saved by :meth:`CycleSolution.save` (:meth:`CycleSolution.load`)."""
     return CycleSolution.load(path)
 
-
-def trajectory_table(solution: CycleSolution):
-    """The trajectory of ``solution`` as a :class:`pandas.DataFrame`: ``time`` (s), then one
-    column per state and per input under the statement's names (``time, r, r_dot, f, u`` for
-    the racket of Eqs 8-9, ``time, r, r_dot, f, a, u`` for ``muscle2005``), the units in
-    ``DataFrame.attrs["units"]``. What ``ocbounce solve --trajectory`` writes."""
-    return solution_io.trajectory_table(solution)
