@@ -57,6 +57,13 @@ from ocbounce.statement.symbols import (
     Symbols,
     checked_name,
 )
+from ocbounce.statement.validation import (
+    check_constraints,
+    check_free_symbols,
+    check_scale,
+    check_terms,
+    check_values,
+)
 
 __all__ = [
     "STATE_NAMES",
@@ -105,9 +112,7 @@ REQUIRED_PARAMETERS: dict[str, str] = {
         "racket_force", "lowest_impact_height")}
 """The parameters of the paper's statement: :data:`TASK_PARAMETERS` and those of
 :data:`RACKET`."""
-_POSITIVE = ("gravity",)
 
-_NONNEGATIVE = ("impact_duration", "signal_noise", "n_pos", "n_vel")
 
 @dataclass(frozen=True)
 class NoiseReadings:
@@ -244,35 +249,12 @@ class CycleProblem:
         if req:
             raise ProblemError("parameters", req, "are required",
                                "; ".join(f"{k}: {required[k]}" for k in req))
-        self._validate_values()
-        self._validate_terms()
-        self._validate_constraints()
+        check_values(self)
+        check_terms(self)
+        check_constraints(self)
         for phase in ("impact", "free"):
-            self._check_free_symbols(f"plant ({phase} phase)", self.dynamics(phase), "running")
-        self._check_scale()
-
-    def _check_scale(self) -> None:
-        """The admissible range is not empty and the target of Eq 6 is finite over it: values
-        so large or small that the ball flight overflows are named here, not in a backend."""
-        lo, hi = self.admissible_impact_times()  # raises if empty
-        p = self.parameters
-        names = ("gravity", "ball_position", "ball_velocity", "target_apex", "restitution")
-        if not self.target_is_eq6:
-            try:
-                self.target_at(np.array([lo, hi]))
-            except ProblemError:
-                raise ProblemError(
-                    "target_law", self.target_law,
-                    f"gives a target that is not finite at the admissible impact times "
-                    f"[{lo:.6g}, {hi:.6g}] s",
-                    "e.g. Eq 6's square root at the apex, negative by rounding: clamp the "
-                    "height with casadi.fmin(b, target_apex)") from None
-            return
-        try:
-            target = self.target_at(np.array([lo, hi]))
-        except ProblemError:
-            target = np.array([math.inf])
-        V.finite_result(target, {k: p[k] for k in names})
+            check_free_symbols(self, f"plant ({phase} phase)", self.dynamics(phase), "running")
+        check_scale(self)
 
     def _validate_fields(self) -> None:
         """Types of the fields (the values are checked by :meth:`_validate_values`)."""
@@ -327,105 +309,6 @@ class CycleProblem:
         if stray:
             raise ProblemError("target_noise", stray, "names no target entry",
                                f"targets: {', '.join(self.symbols.target_names)}")
-
-    def _validate_values(self) -> None:
-        p = self.parameters
-        V.gravity(p["gravity"])
-        V.restitution(p["restitution"])
-        for k in (*_POSITIVE, *self.plant.positive):
-            V.positive(k, p[k])
-        for k in (*_NONNEGATIVE, *self.plant.nonnegative):
-            V.nonnegative(k, p[k])
-        for k in self.target_noise.values():
-            V.nonnegative(k, p[k])
-        apex = p["target_apex"]
-        start = self.plant.initial[self.plant.position_index]
-        if not apex > p[start]:
-            raise ProblemError("target_apex", apex,
-                               f"must be above the racket ({start}={p[start]!r})",
-                               "the ball must be sent up to a target above the impact")
-        if p[start] > p["ball_position"] + 1e-9:
-            raise ProblemError(start, p[start],
-                               f"must not be above the ball (ball_position={p['ball_position']})")
-        if not p["lowest_impact_height"] < apex:
-            raise ProblemError("lowest_impact_height", p["lowest_impact_height"],
-                               f"must be below target_apex={apex}")
-        if p["ball_position"] < p["lowest_impact_height"]:
-            raise ProblemError("ball_position", p["ball_position"],
-                               f"is below the lowest impact height (lowest_impact_height="
-                               f"{p['lowest_impact_height']} m)",
-                               "the last impact cannot have happened below the ground")
-        if self.impact_time_bounds is not None:
-            lo, hi = self.impact_time_bounds
-            if lo < 0:
-                raise ProblemError("impact_time_bounds", self.impact_time_bounds,
-                                   "must not start before the last impact (lower >= 0)")
-            if not lo < hi:
-                raise ProblemError("impact_time_bounds", self.impact_time_bounds,
-                                   "must be an increasing pair (lower, upper)")
-            if hi <= p["impact_duration"]:
-                raise ProblemError(
-                    "impact_time_bounds", self.impact_time_bounds,
-                    f"must end after the impact phase (impact_duration={p['impact_duration']} s)",
-                    "a cycle cannot be shorter than the impact phase",
-                )
-
-    def _allowed(self, kind: str) -> list[ca.SX]:
-        s = self.symbols
-        base = [s.x, s.t, s.T, s.target, s.p]
-        return base if kind == "terminal" else base + [s.u]
-
-    def _validate_terms(self) -> None:
-        names = [t.name for t in self.cost_terms]
-        dup = {n for n in names if names.count(n) > 1}
-        if dup:
-            raise ProblemError("cost_terms", sorted(dup), "names must be unique")
-        for term in self.cost_terms:
-            if term.kind not in ("terminal", "running"):
-                raise ProblemError(f"cost term {term.name!r} kind", term.kind,
-                                   "must be 'terminal' or 'running'")
-            expr = ca.SX(term.expr)
-            if expr.shape != (1, 1):
-                raise ProblemError(f"cost term {term.name!r}", expr.shape, "must be scalar")
-            if term.kind == "terminal" and ca.depends_on(expr, self.symbols.u):
-                raise ProblemError(f"cost term {term.name!r}", "depends on u",
-                                   "a terminal term is a function of the impact state only")
-            if isinstance(term.weight, str) and term.weight not in self.parameters:
-                raise ProblemError(f"cost term {term.name!r} weight", term.weight,
-                                   "names no parameter", "add it to the parameters")
-            self._check_free_symbols(f"cost term {term.name!r}", expr, "running")
-            w = self.evaluate(term.weight_expr(self.symbols))
-            if not (np.isfinite(w) and w >= 0):
-                if isinstance(term.weight, str):
-                    raise ProblemError(term.weight, self.parameters[term.weight],
-                                       f"must be >= 0 (weight of cost term {term.name!r})")
-                used = [v.name() for v in ca.symvar(term.weight_expr(self.symbols))]
-                values = ", ".join(f"{k}={self.parameters[k]!r}" for k in used
-                                   if k in self.parameters)
-                raise ProblemError(f"weight of cost term {term.name!r}", w,
-                                   f"must be a finite number >= 0 (from {values})")
-
-    def _validate_constraints(self) -> None:
-        names = [c.name for c in self.constraints]
-        if len(set(names)) != len(names):
-            raise ProblemError("constraints", names, "names must be unique")
-        for c in self.constraints:
-            self._check_free_symbols(f"constraint {c.name!r}", ca.SX(c.expr), "running")
-            if not c.lower <= c.upper:
-                raise ProblemError(f"constraint {c.name!r} bounds", (c.lower, c.upper),
-                                   "lower must not exceed upper")
-            if c.kind not in ("path", "terminal"):
-                raise ProblemError(f"constraint {c.name!r} kind", c.kind,
-                                   "must be 'path' or 'terminal'")
-            V.nonnegative(f"constraint {c.name!r} end", c.end)
-
-    def _check_free_symbols(self, what: str, expr: ca.SX, kind: str) -> None:
-        allowed = ca.vertcat(*[ca.vec(a) for a in self._allowed(kind)])
-        allowed_names = {allowed[i].name() for i in range(allowed.numel())}
-        stray = [s.name() for s in ca.symvar(expr) if s.name() not in allowed_names]
-        if stray:
-            raise ProblemError(what, stray, "uses symbols that are not part of the problem",
-                               "build expressions from problem.symbols")
 
     # ---------------------------------------------------------------- numeric access
     @property
