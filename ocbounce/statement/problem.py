@@ -257,7 +257,8 @@ class CycleProblem:
         check_scale(self)
 
     def _validate_fields(self) -> None:
-        """Types of the fields (the values are checked by :meth:`_validate_values`)."""
+        """Types of the fields (the values are checked by
+        :func:`ocbounce.statement.validation.check_values`)."""
         if self.observation is not None:
             if not isinstance(self.observation, ObservationModel):
                 raise ProblemError("observation", self.observation,
