@@ -31,56 +31,31 @@ build
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
-from typing import Any, Literal
+from typing import Literal
 
 import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
 from formulations import ronsse2010 as _paper
-from formulations.ronsse2010 import (
-    GRAVITY_CONDITIONS,
-    HUMAN_DATA,
-    OPTIONS,
-    QUALITATIVE_RESULTS,
-    TABLE1_PERIODS,
-    Parameter,
-    gravity_value,
-    human_data,
-    steady_state,
-    w_rest,
-)
-from ocbounce import _validate as V
+from formulations.ronsse2010 import Parameter, TaskPlant
 from ocbounce.errors import ProblemError
-from ocbounce.statement.problem import (
-    TASK_PARAMETERS,
-    CycleProblem,
-    NoiseReadings,
-    Plant,
-    Symbols,
-    paper_cost_terms,
-)
+from ocbounce.statement.problem import Plant, Symbols
 
 __all__ = [
-    "Parameter",
     "PARAMETERS",
-    "GRAVITY_CONDITIONS",
-    "TABLE1_PERIODS",
-    "HUMAN_DATA",
-    "QUALITATIVE_RESULTS",
-    "OPTIONS",
     "STATE_NAMES",
     "MUSCLE",
     "MUSCLE_PARAMETERS",
     "muscle_dynamics",
-    "gravity_value",
-    "w_rest",
-    "steady_state",
     "build",
-    "human_data",
+    "TASK",
+    *_paper.TASK_NAMES,
 ]
+
+__getattr__ = _paper.task_attributes(__name__)  # the task's tables: ronsse2010.TASK_NAMES
+
 
 REFERENCE = ("Ronsse R, Wei K, Sternad D (2010) J Neurophysiol 103:2482-2493, with the muscle "
              "of Todorov E (2005) Neural Comput 17:1084-1108 and Todorov E, Jordan MI (2002) "
@@ -154,145 +129,14 @@ MUSCLE = Plant(
     parameters=MUSCLE_PARAMETERS,
     positive=("inertia", "force_time_constant", "activation_time_constant"),
     nonnegative=("damping", "impact_damping_factor"),
-    name="racket with a second-order muscle (Todorov 2005)", guess=muscle_guess)
+    name="racket with a second-order muscle (Todorov 2005)", guess=muscle_guess,
+    units=("m", "m/s", "N", "N"))
 """The plant: the racket of Eq 8 driven through activation and force."""
 
-_SYMBOLS: Symbols | None = None
-_DERIVED = ("w_rest", "energy_weight_step", "rest_weight_step")
+TASK = TaskPlant("muscle2005", MUSCLE, PARAMETERS)
+"""The paper's task with the muscle-driven racket (:func:`build`)."""
 
 
-def _symbols() -> Symbols:
-    # one set of symbols for every build, so problems share their compiled statement
-    global _SYMBOLS
-    if _SYMBOLS is None:
-        names = [*TASK_PARAMETERS, *MUSCLE.required, "w_position", "w_velocity", "w_energy",
-                 *_DERIVED]
-        _SYMBOLS = Symbols(names, states=STATE_NAMES)
-    return _SYMBOLS
-
-
-def _checked_overrides(overrides: Mapping[str, Any]) -> dict[str, float]:
-    """Known parameter names, each value a real number (checked under its own name)."""
-    known = {*PARAMETERS, *TASK_PARAMETERS, *MUSCLE.required, *_DERIVED} - {"gravity"}
-    unknown = sorted(set(overrides) - known)
-    if unknown:
-        raise ProblemError("overrides", unknown, "are not parameters of muscle2005",
-                           f"known parameters: {', '.join(sorted(known))}")
-    return {k: V.real(k, v) for k, v in overrides.items()}
-
-
-def _check_choices(**choices: Any) -> None:
-    for name, value in choices.items():
-        allowed = OPTIONS[name][1]
-        if not isinstance(value, str) or value not in allowed:
-            raise ProblemError(name, value, f"must be one of {allowed}")
-
-
-def _default_ball(values: Mapping[str, float], default_drop: float) -> dict[str, float]:
-    """The steady state of Eqs 2 and 4-6 for ``default_drop``, inside the workspace."""
-    try:
-        ss = steady_state(values["gravity"], default_drop, values["restitution"],
-                          values["target_apex"])
-    except ProblemError as e:
-        if e.parameter != "drop":
-            raise
-        raise ProblemError("default_drop", default_drop, e.requirement, e.hint) from None
-    if ss["ball_position"] < values["lowest_impact_height"]:
-        raise ProblemError("default_drop", default_drop,
-                           f"puts the default ball state below the ground (b = "
-                           f"{ss['ball_position']:g} m < lowest_impact_height="
-                           f"{values['lowest_impact_height']:g} m)",
-                           "pass ball=(position, velocity) or a smaller default_drop")
-    return ss
-
-
-def build(
-    gravity: float | str = 9.81,
-    ball: tuple[float, float] | None = None,
-    racket: tuple[float, float, float, float] | None = None,
-    *,
-    energy_cost: str = "per_step",
-    rest_cost: str = "integral",
-    signal_noise_scaling: str = "per_step",
-    internal_noise_scale: str = "std",
-    internal_noise_redraw: str = "step",
-    default_drop: float = 0.6,
-    impact_time_bounds: tuple[float, float] | None = None,
-    **overrides: float,
-) -> CycleProblem:
-    """The cycle that starts right after an impact, with the muscle-driven racket.
-
-    Parameters
-    ----------
-    gravity
-        m/s^2, or a condition name ``"g1"`` .. ``"g7"`` (Table 1).
-    ball
-        ``(b, b_dot)`` just after the last impact; default the steady state for
-        ``default_drop`` (as in :func:`formulations.ronsse2010.build`).
-    racket
-        ``(r, r_dot, f, a)`` at the start of the cycle; default at the ball, with the
-        steady-state impact velocity of Eq 6 and zero force and activation.
-    energy_cost, rest_cost, signal_noise_scaling, internal_noise_scale, internal_noise_redraw,
-    default_drop
-        The paper's ambiguities, read as in :mod:`formulations.ronsse2010` (:data:`OPTIONS`).
-    impact_time_bounds
-        Optional bounds on the impact time (s).
-    **overrides
-        Any parameter by name (those of :data:`PARAMETERS`, ``w_rest``, ...).
-
-    Returns
-    -------
-    CycleProblem
-    """
-    _check_choices(energy_cost=energy_cost, rest_cost=rest_cost,
-                   signal_noise_scaling=signal_noise_scaling,
-                   internal_noise_scale=internal_noise_scale,
-                   internal_noise_redraw=internal_noise_redraw)
-    overrides = _checked_overrides(overrides)
-    g = gravity_value(gravity)
-    default_drop = V.real("default_drop", default_drop)
-    if not default_drop > 0:
-        raise ProblemError("default_drop", default_drop, "must be > 0 (m below the target apex)")
-    given_ball = None if ball is None else V.pair("ball", ball, 2)
-    if racket is not None:
-        racket = V.pair("racket", racket, 4)
-    values: dict[str, float] = {k: p.value for k, p in PARAMETERS.items()}
-    values["gravity"] = g
-    values.update({k: v for k, v in overrides.items() if k in PARAMETERS})
-    V.restitution(values["restitution"])
-    ss = (steady_state(g, default_drop, values["restitution"], values["target_apex"])
-          if given_ball is not None else _default_ball(values, default_drop))
-    ball = given_ball or (ss["ball_position"], ss["ball_velocity"])
-    if racket is None:
-        racket = (ball[0], ss["racket_velocity"], 0.0, 0.0)
-    values.update(ball_position=ball[0], ball_velocity=ball[1], racket_position=racket[0],
-                  racket_velocity=racket[1], racket_force=racket[2],
-                  racket_activation=racket[3])
-    dt = values["paper_dt"]
-    if not dt > 0:
-        raise ProblemError("paper_dt", dt, "must be > 0 (s)")
-    coefficient = values.pop("w_rest_coefficient")
-    if coefficient < 0:
-        raise ProblemError("w_rest_coefficient", coefficient, "must be >= 0")
-    values["w_rest"] = w_rest(g, coefficient)
-    values["energy_weight_step"] = dt if energy_cost == "per_step" else 1.0
-    values["rest_weight_step"] = dt if rest_cost == "per_step" else 1.0
-    values.update(overrides)
-    values.pop("w_rest_coefficient", None)
-    sym = _symbols()
-    terms = paper_cost_terms(sym, energy_weight=sym["w_energy"] / sym["energy_weight_step"],
-                             rest_weight=sym["w_rest"] / sym["rest_weight_step"])
-    units = {k: p.unit for k, p in PARAMETERS.items()}
-    units.update(gravity="m/s^2", ball_position="m", ball_velocity="m/s", racket_position="m",
-                 racket_velocity="m/s", racket_force="N", racket_activation="N",
-                 w_rest="m^-2 s^-1")
-    options = dict(formulation="muscle2005", energy_cost=energy_cost, rest_cost=rest_cost,
-                   signal_noise_scaling=signal_noise_scaling,
-                   internal_noise_scale=internal_noise_scale,
-                   internal_noise_redraw=internal_noise_redraw, default_drop=default_drop)
-    cond = next((c for c, v in GRAVITY_CONDITIONS.items() if math.isclose(v, g)), None)
-    return CycleProblem(
-        symbols=sym, parameters=values, cost_terms=terms, plant=MUSCLE,
-        noise=NoiseReadings(signal_noise_scaling, internal_noise_scale, internal_noise_redraw),
-        impact_time_bounds=impact_time_bounds, units=units, options=options,
-        name=f"muscle2005 {cond or f'g={g:g}'}")
+build = _paper.task_builder(TASK, """\
+``(r, r_dot, f, a)`` at the start of the cycle; default at the ball, with the steady-state
+        impact velocity of Eq 6 and zero force and activation.""")

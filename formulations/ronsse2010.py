@@ -14,6 +14,9 @@ OPTIONS
     The paper's ambiguities (design notes section 6) as named options with their defaults.
 build
     A :class:`~ocbounce.statement.problem.CycleProblem` for one cycle.
+build_task, TaskPlant
+    The builder of :func:`build` with the plant as an argument (the paper's task, another
+    plant swapped in: :mod:`formulations.muscle2005`, :mod:`formulations.point_mass`).
 
 The ambiguities and the defaults chosen
 ---------------------------------------
@@ -37,8 +40,10 @@ The ambiguities and the defaults chosen
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -48,12 +53,16 @@ from ocbounce import _validate as V
 from ocbounce.errors import ProblemError
 from ocbounce.statement import ball as ballmod
 from ocbounce.statement.problem import (
+    RACKET,
     REQUIRED_PARAMETERS,
+    TASK_PARAMETERS,
     CycleProblem,
     NoiseReadings,
+    Plant,
     Symbols,
     paper_cost_terms,
 )
+from ocbounce.statement.sensing import sensory_channel
 
 __all__ = [
     "Parameter",
@@ -72,6 +81,10 @@ __all__ = [
     "w_rest",
     "steady_state",
     "build",
+    "build_task",
+    "BuildOptions",
+    "TaskPlant",
+    "TASK",
     "human_data",
 ]
 
@@ -219,20 +232,6 @@ TRIAL: Mapping[str, Any] = {"default_drop": OPTIONS["default_drop"][0]}
 apex) does not fit the parameters, a trial moves it (see
 :meth:`ocbounce.statement.formulation.ModuleFormulation.trial_problem`)."""
 
-_SYMBOLS: Symbols | None = None
-
-
-def _symbols() -> Symbols:
-    # One set of symbols serves every build, so problems share expressions and a backend that
-    # compiled one statement can re-solve another with new numbers.
-    global _SYMBOLS
-    if _SYMBOLS is None:
-        names = [*REQUIRED_PARAMETERS, "w_position", "w_velocity", "w_rest", "w_energy",
-                 "energy_weight_step", "rest_weight_step"]
-        _SYMBOLS = Symbols(names)
-    return _SYMBOLS
-
-
 def gravity_value(gravity: float | str) -> float:
     """A gravity in m/s^2 from a number or a condition name (``"g1"`` .. ``"g7"``).
 
@@ -296,16 +295,65 @@ def _check_choices(**choices: Any) -> None:
             raise ProblemError(name, value, f"must be one of {allowed}")
 
 
-def _checked_overrides(overrides: Mapping[str, Any]) -> dict[str, float]:
-    """Known parameter names, each value a real number, checked under its own name before
-    any value is used (so ``target_apex=nan`` is reported as ``target_apex``)."""
-    known = {*PARAMETERS, *REQUIRED_PARAMETERS, "w_rest", "energy_weight_step",
-             "rest_weight_step"} - {"gravity"}
-    unknown = sorted(set(overrides) - known)
-    if unknown:
-        raise ProblemError("overrides", unknown, "are not parameters of ronsse2010",
-                           f"known parameters: {', '.join(sorted(known))}")
-    return {k: V.real(k, v) for k, v in overrides.items()}
+DERIVED = ("w_rest", "energy_weight_step", "rest_weight_step")
+"""Parameters :func:`build_task` derives from others (each may still be given by name)."""
+
+
+@dataclass(frozen=True)
+class TaskPlant:
+    """A plant on the paper's task: what a formulation built by :func:`build_task` swaps in
+    (the ball, the impact target of Eq 6, the cost of Eq 7 and the noise of Eqs 9-12 stay
+    the paper's).
+
+    Attributes
+    ----------
+    formulation
+        The formulation's name (``"ronsse2010"``, ``"muscle2005"``, ...), for the problem's
+        name, its options and the messages.
+    plant
+        The :class:`~ocbounce.statement.problem.Plant`; its ``initial`` parameters hold the
+        state at the start of the cycle (``racket`` of :func:`build_task`).
+    parameters
+        The formulation's table of parameters (Table 2, with the plant's own in place of the
+        racket's), with units.
+    symbol_names
+        The names of the parameter symbols, in order (default: the task's, the plant's, the
+        weights of Eq 7 and :data:`DERIVED`).
+    """
+
+    formulation: str
+    plant: Plant
+    parameters: Mapping[str, Parameter]
+    symbol_names: tuple[str, ...] | None = None
+
+    @functools.cached_property
+    def symbols(self) -> Symbols:
+        """One set of symbols for every build, so that problems share their compiled
+        statement."""
+        names = self.symbol_names or (*TASK_PARAMETERS, *self.plant.required, "w_position",
+                                      "w_velocity", "w_energy", *DERIVED)
+        return Symbols(names, states=self.plant.states)
+
+    def checked_overrides(self, overrides: Mapping[str, Any]) -> dict[str, float]:
+        """Known parameter names, each value a real number, checked under its own name before
+        any value is used (so ``target_apex=nan`` is reported as ``target_apex``)."""
+        known = {*self.parameters, *TASK_PARAMETERS, *self.plant.required, *DERIVED} - {
+            "gravity"}
+        unknown = sorted(set(overrides) - known)
+        if unknown:
+            raise ProblemError("overrides", unknown,
+                               f"are not parameters of {self.formulation}",
+                               f"known parameters: {', '.join(sorted(known))}")
+        return {k: V.real(k, v) for k, v in overrides.items()}
+
+    def units(self) -> dict[str, str]:
+        """The unit of every parameter (the initial state's are those of the plant's
+        states)."""
+        units = {k: p.unit for k, p in self.parameters.items()}
+        units.update(gravity="m/s^2", ball_position="m", ball_velocity="m/s")
+        units.update(zip(self.plant.initial, self.plant.units, strict=True))
+        units["w_rest"] = "m^-2 s^-1"
+        return units
 
 
 def _steady(values: Mapping[str, float], default_drop: float, derived_ball: bool
@@ -333,6 +381,147 @@ def _steady(values: Mapping[str, float], default_drop: float, derived_ball: bool
                            f"is too small for target_apex={values['target_apex']:g} m: the "
                            "default ball state would start at the apex")
     return ss
+
+
+def _initial_state(task: TaskPlant, values: dict[str, float], ball: tuple[float, ...] | None,
+                   racket: tuple[float, ...] | None, default_drop: float) -> None:
+    """The ball and plant state at the start of the cycle into ``values``: the plant at the
+    ball (its position state), with the steady-state impact velocity of Eq 6 (its velocity
+    state) and its other states 0, unless ``racket`` gives them."""
+    ss = _steady(values, default_drop, derived_ball=ball is None)
+    ball = ball or (ss["ball_position"], ss["ball_velocity"])
+    plant = task.plant
+    if racket is None:
+        default = {plant.position: ball[0], plant.velocity: ss["racket_velocity"]}
+        racket = tuple(default.get(n, 0.0) for n in plant.states)
+    values.update(ball_position=ball[0], ball_velocity=ball[1])
+    values.update(zip(plant.initial, racket, strict=True))
+
+
+def _task_values(task: TaskPlant, g: float, ball: tuple[float, ...] | None,
+                 racket: tuple[float, ...] | None, default_drop: float, energy_cost: str,
+                 rest_cost: str, overrides: Mapping[str, float]) -> dict[str, float]:
+    """Every parameter's value: the formulation's table, the initial state, the weights of
+    Eq 7 as ``energy_cost`` and ``rest_cost`` read them, and the ``overrides``."""
+    values: dict[str, float] = {k: p.value for k, p in task.parameters.items()}
+    values["gravity"] = g
+    values.update({k: v for k, v in overrides.items() if k in task.parameters})
+    V.restitution(values["restitution"])
+    _initial_state(task, values, ball, racket, default_drop)
+    dt = values["paper_dt"]
+    if not dt > 0:
+        raise ProblemError("paper_dt", dt, "must be > 0 (s)")
+    coefficient = values.pop("w_rest_coefficient")
+    if coefficient < 0:
+        raise ProblemError("w_rest_coefficient", coefficient, "must be >= 0")
+    values["w_rest"] = w_rest(g, coefficient)
+    values["energy_weight_step"] = dt if energy_cost == "per_step" else 1.0
+    values["rest_weight_step"] = dt if rest_cost == "per_step" else 1.0
+    values.update(overrides)
+    values.pop("w_rest_coefficient", None)
+    return values
+
+
+@dataclass(frozen=True)
+class BuildOptions:
+    """The named options of :func:`build_task` (the paper's readings, :data:`OPTIONS`, the
+    impact-time bounds and the sensory channel); see :func:`build`."""
+
+    energy_cost: str = "per_step"
+    rest_cost: str = "integral"
+    signal_noise_scaling: str = "per_step"
+    internal_noise_scale: str = "std"
+    internal_noise_redraw: str = "step"
+    default_drop: float = 0.6
+    impact_time_bounds: tuple[float, float] | None = None
+    sensory_delay: float | str = 0.0
+    sensory_noise: float | Mapping[str, float] | None = None
+
+    @classmethod
+    def split(cls, keywords: Mapping[str, Any]) -> tuple[BuildOptions, dict[str, Any]]:
+        """The options among ``keywords``, and the rest (parameter overrides)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        return (cls(**{k: v for k, v in keywords.items() if k in names}),
+                {k: v for k, v in keywords.items() if k not in names})
+
+    def recorded(self, formulation: str, observation: Any) -> dict[str, Any]:
+        """The options a problem records (``CycleProblem.options``)."""
+        out = dict(formulation=formulation, energy_cost=self.energy_cost,
+                   rest_cost=self.rest_cost, signal_noise_scaling=self.signal_noise_scaling,
+                   internal_noise_scale=self.internal_noise_scale,
+                   internal_noise_redraw=self.internal_noise_redraw,
+                   default_drop=self.default_drop)
+        if observation is not None:
+            noise = self.sensory_noise
+            out.update(sensory_delay=observation.delay,
+                       sensory_noise=dict(noise) if isinstance(noise, Mapping) else noise)
+        return out
+
+
+def build_task(task: TaskPlant, gravity: float | str = 9.81,
+               ball: tuple[float, float] | None = None, racket: tuple[float, ...] | None = None,
+               **options: Any) -> CycleProblem:
+    """The cycle that starts right after an impact, with the paper's task and ``task``'s
+    plant: the builder of :func:`build` (the racket of Eqs 8-9) and of the formulations that
+    swap another plant in (:mod:`formulations.muscle2005`, :mod:`formulations.point_mass`).
+
+    The arguments are those of :func:`build` (``options``: those of :class:`BuildOptions`
+    and any parameter by name); ``racket`` gives the plant's whole state at the start of the
+    cycle, one value per state (default: at the ball, with the steady-state impact velocity
+    of Eq 6, every other state 0); the sensory channel observes the plant's position and
+    velocity states.
+    """
+    opts, overrides = BuildOptions.split(options)
+    _check_choices(energy_cost=opts.energy_cost, rest_cost=opts.rest_cost,
+                   signal_noise_scaling=opts.signal_noise_scaling,
+                   internal_noise_scale=opts.internal_noise_scale,
+                   internal_noise_redraw=opts.internal_noise_redraw)
+    overrides = task.checked_overrides(overrides)
+    g = gravity_value(gravity)
+    default_drop = V.real("default_drop", opts.default_drop)
+    if not default_drop > 0:
+        raise ProblemError("default_drop", default_drop, "must be > 0 (m below the target apex)")
+    opts = dataclasses.replace(opts, default_drop=default_drop)
+    given_ball = None if ball is None else V.pair("ball", ball, 2)
+    if racket is not None:
+        racket = V.pair("racket", racket, len(task.plant.states))
+    values = _task_values(task, g, given_ball, racket, default_drop, opts.energy_cost,
+                          opts.rest_cost, overrides)
+    observation = _sensory_channel(opts.sensory_delay, opts.sensory_noise, task.plant)
+    noise = NoiseReadings(opts.signal_noise_scaling, opts.internal_noise_scale,
+                          opts.internal_noise_redraw)
+    try:
+        return _problem(task, values, noise, opts.impact_time_bounds,
+                        opts.recorded(task.formulation, observation), observation)
+    except ProblemError as e:
+        derived = not ({"ball_position", "ball_velocity"} & set(overrides)) and given_ball is None
+        if e.parameter != "ball state" or not derived:
+            raise
+        raise ProblemError(
+            "gravity", gravity, f"gives a default ball state (the steady state for "
+            f"default_drop={default_drop:g} m) that would {e.requirement}",
+            "pass ball=(position, velocity), or values of physical size") from None
+
+
+def _problem(task: TaskPlant, values: dict[str, float], noise: NoiseReadings,
+             impact_time_bounds: tuple[float, float] | None, options: dict[str, Any],
+             observation: Any) -> CycleProblem:
+    """The :class:`CycleProblem` of :func:`build_task` from its values."""
+    sym = task.symbols
+    terms = paper_cost_terms(sym, energy_weight=sym["w_energy"] / sym["energy_weight_step"],
+                             rest_weight=sym["w_rest"] / sym["rest_weight_step"])
+    g = values["gravity"]
+    cond = next((c for c, v in GRAVITY_CONDITIONS.items() if np.isclose(v, g)), None)
+    return CycleProblem(
+        symbols=sym, parameters=values, cost_terms=terms, noise=noise, plant=task.plant,
+        impact_time_bounds=impact_time_bounds, units=task.units(), options=options,
+        observation=observation, name=f"{task.formulation} {cond or f'g={g:g}'}")
+
+
+TASK = TaskPlant("ronsse2010", RACKET, PARAMETERS, (
+    *REQUIRED_PARAMETERS, "w_position", "w_velocity", "w_rest", "w_energy",
+    "energy_weight_step", "rest_weight_step"))
+"""The paper's task with its racket (Eqs 8-9): what :func:`build` builds."""
 
 
 def build(
@@ -383,80 +572,17 @@ def build(
     -------
     CycleProblem
     """
-    _check_choices(energy_cost=energy_cost, rest_cost=rest_cost,
-                   signal_noise_scaling=signal_noise_scaling,
-                   internal_noise_scale=internal_noise_scale,
-                   internal_noise_redraw=internal_noise_redraw)
-    overrides = _checked_overrides(overrides)
-    g = gravity_value(gravity)
-    default_drop = V.real("default_drop", default_drop)
-    if not default_drop > 0:
-        raise ProblemError("default_drop", default_drop, "must be > 0 (m below the target apex)")
-    given_ball = None if ball is None else V.pair("ball", ball, 2)
-    if racket is not None:
-        racket = V.pair("racket", racket, 3)
-    values: dict[str, float] = {k: p.value for k, p in PARAMETERS.items()}
-    values["gravity"] = g
-    values.update({k: v for k, v in overrides.items() if k in PARAMETERS})
-    V.restitution(values["restitution"])
-    ss = _steady(values, default_drop, derived_ball=given_ball is None)
-    ball = given_ball or (ss["ball_position"], ss["ball_velocity"])
-    if racket is None:
-        racket = (ball[0], ss["racket_velocity"], 0.0)
-    values.update(ball_position=ball[0], ball_velocity=ball[1], racket_position=racket[0],
-                  racket_velocity=racket[1], racket_force=racket[2])
-    dt = values["paper_dt"]
-    if not dt > 0:
-        raise ProblemError("paper_dt", dt, "must be > 0 (s)")
-    coefficient = values.pop("w_rest_coefficient")
-    if coefficient < 0:
-        raise ProblemError("w_rest_coefficient", coefficient, "must be >= 0")
-    values["w_rest"] = w_rest(g, coefficient)
-    values["energy_weight_step"] = dt if energy_cost == "per_step" else 1.0
-    values["rest_weight_step"] = dt if rest_cost == "per_step" else 1.0
-    values.update(overrides)
-    values.pop("w_rest_coefficient", None)
-    sym = _symbols()
-    terms = paper_cost_terms(
-        sym,
-        energy_weight=sym["w_energy"] / sym["energy_weight_step"],
-        rest_weight=sym["w_rest"] / sym["rest_weight_step"],
-    )
-    noise = NoiseReadings(signal_noise_scaling, internal_noise_scale, internal_noise_redraw)
-    units = {k: p.unit for k, p in PARAMETERS.items()}
-    units.update(gravity="m/s^2", ball_position="m", ball_velocity="m/s", racket_position="m",
-                 racket_velocity="m/s", racket_force="N", w_rest="m^-2 s^-1")
-    options = dict(formulation="ronsse2010", energy_cost=energy_cost, rest_cost=rest_cost,
-                   signal_noise_scaling=signal_noise_scaling,
-                   internal_noise_scale=internal_noise_scale,
-                   internal_noise_redraw=internal_noise_redraw, default_drop=default_drop)
-    cond = next((c for c, v in GRAVITY_CONDITIONS.items() if np.isclose(v, g)), None)
-    observation = _sensory_channel(sensory_delay, sensory_noise)
-    if observation is not None:
-        options.update(sensory_delay=observation.delay,
-                       sensory_noise=dict(sensory_noise) if isinstance(sensory_noise, Mapping)
-                       else sensory_noise)
-    try:
-        return CycleProblem(
-            symbols=sym, parameters=values, cost_terms=terms, noise=noise,
-            impact_time_bounds=impact_time_bounds, units=units, options=options,
-            observation=observation,
-            name=f"ronsse2010 {cond or f'g={g:g}'}",
-        )
-    except ProblemError as e:
-        derived = not ({"ball_position", "ball_velocity"} & set(overrides)) and given_ball is None
-        if e.parameter != "ball state" or not derived:
-            raise
-        raise ProblemError(
-            "gravity", gravity, f"gives a default ball state (the steady state for "
-            f"default_drop={default_drop:g} m) that would {e.requirement}",
-            "pass ball=(position, velocity), or values of physical size") from None
+    return build_task(TASK, gravity, ball, racket, energy_cost=energy_cost,
+                      rest_cost=rest_cost, signal_noise_scaling=signal_noise_scaling,
+                      internal_noise_scale=internal_noise_scale,
+                      internal_noise_redraw=internal_noise_redraw, default_drop=default_drop,
+                      impact_time_bounds=impact_time_bounds, sensory_delay=sensory_delay,
+                      sensory_noise=sensory_noise, **overrides)
 
 
-def _sensory_channel(delay: Any, noise: Any) -> Any:
-    """The racket's sensory channel of :func:`build` (``None``: off)."""
-    from ocbounce.statement.sensing import sensory_channel
-
+def _sensory_channel(delay: Any, noise: Any, plant: Plant) -> Any:
+    """The sensory channel of :func:`build_task` on ``plant``'s position and velocity
+    (``None``: off)."""
     if noise is None:
         pos = vel = None
     elif isinstance(noise, Mapping):
@@ -468,13 +594,67 @@ def _sensory_channel(delay: Any, noise: Any) -> Any:
     else:
         pos, vel = noise, None
     try:
-        return sensory_channel(delay, pos, vel)
+        return sensory_channel(delay, pos, vel, plant=plant)
     except ProblemError as e:  # named as build takes it (the channel's own fields otherwise)
         name = {"delay": "sensory_delay", "noise_sd": "sensory_noise"}.get(e.parameter)
         if name is None:
             raise
         value = delay if name == "sensory_delay" else noise
         raise ProblemError(name, value, e.requirement, e.hint) from None
+
+
+def task_builder(task: TaskPlant, racket: str) -> Callable[..., CycleProblem]:
+    """The ``build(gravity, ball, racket, **options)`` of a formulation on the paper's task:
+    :func:`build_task` with ``task``; ``racket`` describes the plant's initial state for the
+    docstring."""
+
+    def build(gravity: float | str = 9.81, ball: tuple[float, float] | None = None,
+              racket: tuple[float, ...] | None = None, **options: Any) -> CycleProblem:
+        return build_task(task, gravity, ball, racket, **options)
+
+    build.__module__ = f"formulations.{task.formulation}"
+    build.__doc__ = f"""The cycle that starts right after an impact, with the {task.plant.name}
+    (:func:`formulations.ronsse2010.build_task`).
+
+    Parameters
+    ----------
+    gravity, ball
+        As in :func:`formulations.ronsse2010.build` (the default ball state the steady state
+        for ``default_drop``).
+    racket
+        {racket}
+    **options
+        The options of :func:`formulations.ronsse2010.build` (the paper's readings, the
+        impact-time bounds, the sensory channel on the racket position and velocity: see
+        :class:`~formulations.ronsse2010.BuildOptions`) and any parameter by name (those of
+        the formulation's ``PARAMETERS``, ``w_rest``, ...).
+
+    Returns
+    -------
+    CycleProblem
+    """
+    return build
+
+
+TASK_NAMES: tuple[str, ...] = (
+    "Parameter", "GRAVITY_CONDITIONS", "TABLE1_PERIODS", "HUMAN_DATA", "QUALITATIVE_RESULTS",
+    "OPTIONS", "gravity_value", "w_rest", "steady_state", "human_data", "TaskPlant",
+    "BuildOptions", "build_task", "task_builder")
+"""The names of the task a formulation on another plant shares with this one (its module
+finds them here: :func:`task_attributes`)."""
+
+
+def task_attributes(module: str) -> Callable[[str], Any]:
+    """The module-level ``__getattr__`` (PEP 562) of a formulation ``module`` on the paper's
+    task: the names of :data:`TASK_NAMES` from this module, an ``AttributeError`` for any
+    other."""
+
+    def __getattr__(name: str) -> Any:
+        if name in TASK_NAMES:
+            return globals()[name]
+        raise AttributeError(f"module {module!r} has no attribute {name!r}")
+
+    return __getattr__
 
 
 def human_data():

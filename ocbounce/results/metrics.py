@@ -32,7 +32,9 @@ import numpy as np
 import pandas as pd
 from numpy.typing import ArrayLike, NDArray
 
+from ocbounce._validate import option_int
 from ocbounce.errors import ProblemError
+from ocbounce.statement.ball import vhe_gain_optimal
 
 __all__ = [
     "height_error",
@@ -167,8 +169,7 @@ def time_normalized(time: ArrayLike, signal: ArrayLike, impact_times: ArrayLike,
         (linear interpolation of the signal).
     """
     t, y, ti = _arr("time", time), _arr("signal", signal), _arr("impact_times", impact_times)
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise ProblemError("n", n, "must be a positive whole number of samples")
+    n = option_int("n", n, minimum=1)
     if t.size != y.size:
         raise ProblemError("signal", y.size, f"must have as many samples as time ({t.size})")
     if t.size == 0 or ti.size < 2:
@@ -249,9 +250,7 @@ class TrialData:
     def of(cls, trial: Any, drop_first: int = 6) -> TrialData:
         """The data of a trial (anything with ``impacts``, ``series``, ``gravity`` and
         ``parameters``), without its first ``drop_first`` impacts."""
-        if isinstance(drop_first, bool) or not isinstance(drop_first, (int, np.integer)) \
-                or drop_first < 0:
-            raise ProblemError("drop_first", drop_first, "must be a whole number >= 0")
+        drop_first = option_int("drop_first", drop_first, minimum=0)
         d = trial.impacts.iloc[drop_first:]
         if len(d) < 4:
             raise ProblemError("trial", len(trial.impacts), f"has too few impacts after "
@@ -363,24 +362,24 @@ def metric_units() -> dict[str, str]:
     return {k: m.unit for k, m in _REGISTRY.items()}
 
 
-@register_metric("mean_he_mm", "mm", "mean height error HE = apex - target (Table 3)")
-def _mean_he(d: TrialData) -> float:
-    return 1e3 * d.height_errors.mean()
+def _in_thousandths(values: str, sd: bool) -> Callable[[TrialData], float]:
+    """The metric ``1000 x`` the mean (``sd``: the SD, ``ddof=1``) of ``TrialData.<values>``
+    (m -> mm, s -> ms)."""
+
+    def metric(d: TrialData) -> float:
+        x = getattr(d, values)
+        return 1e3 * (x.std(ddof=1) if sd else x.mean())
+
+    return metric
 
 
-@register_metric("sd_he_mm", "mm", "SD of the height error (Table 3, Fig 5)")
-def _sd_he(d: TrialData) -> float:
-    return 1e3 * d.height_errors.std(ddof=1)
-
-
-@register_metric("mean_period_ms", "ms", "mean period T between impacts (Table 3)")
-def _mean_period(d: TrialData) -> float:
-    return 1e3 * d.periods.mean()
-
-
-@register_metric("sd_period_ms", "ms", "SD of the period (Table 3)")
-def _sd_period(d: TrialData) -> float:
-    return 1e3 * d.periods.std(ddof=1)
+for _name, _unit, _values, _sd, _text in (
+        ("mean_he_mm", "mm", "height_errors", False,
+         "mean height error HE = apex - target (Table 3)"),
+        ("sd_he_mm", "mm", "height_errors", True, "SD of the height error (Table 3, Fig 5)"),
+        ("mean_period_ms", "ms", "periods", False, "mean period T between impacts (Table 3)"),
+        ("sd_period_ms", "ms", "periods", True, "SD of the period (Table 3)")):
+    register_metric(_name, _unit, _text)(_in_thousandths(_values, _sd))
 
 
 @register_metric("vhe_gain", "1/s", "V/HE: slope of the racket velocity at impact k+1 on HE_k")
@@ -390,8 +389,6 @@ def _vhe(d: TrialData) -> float:
 
 @register_metric("vhe_gain_eq13", "1/s", "V/HE of the optimal deterministic controller (Eq 13)")
 def _vhe_eq13(d: TrialData) -> float:
-    from ocbounce.statement.ball import vhe_gain_optimal
-
     # Eq 13 needs the mean impact below the target apex (a degenerate trial may not be)
     drop = d.parameters["target_apex"] - d.mean_impact_height
     return float(vhe_gain_optimal(d.gravity, d.parameters["restitution"], drop)) \
