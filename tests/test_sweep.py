@@ -419,7 +419,7 @@ def test_a_missing_or_unreachable_scheduler_is_one_named_line(tmp_path, monkeypa
     cfg = tmp_path / "s.toml"
     cfg.write_text('gravities = ["g7"]\nimpacts = 20\n[parameters]\nn_vel = [0.04]\n')
     pytest.importorskip("distributed")
-    monkeypatch.setattr(S, "_SCHEDULER_TIMEOUT_S", 1)
+    monkeypatch.setattr(S.engines, "SCHEDULER_TIMEOUT_S", 1)
     r = CliRunner().invoke(main, ["sweep", str(cfg), "--out", str(tmp_path / "a"),
                                   "--scheduler", "tcp://127.0.0.1:1"])
     assert r.exit_code != 0 and "Traceback" not in r.output

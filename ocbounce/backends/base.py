@@ -28,6 +28,7 @@ from typing import Any, ClassVar
 import numpy as np
 from numpy.typing import NDArray
 
+from ocbounce import registry
 from ocbounce.errors import BackendNotFound, BackendUnavailable, UnsupportedProblem
 from ocbounce.results.solution import INTERPOLANTS, CheckTolerances, CycleSolution, Status
 from ocbounce.statement.problem import CycleProblem
@@ -598,6 +599,8 @@ def make_options(cls: type, options: Any, extra: Mapping[str, Any] | None = None
 
 
 _REGISTRY: dict[str, type[Backend]] = {}
+_ORIGIN: dict[str, str] = {}
+"""The module that registered each backend (see :func:`ocbounce.registry.reach`)."""
 
 
 def register_backend(cls: type[Backend]) -> type[Backend]:
@@ -620,6 +623,7 @@ def register_backend(cls: type[Backend]) -> type[Backend]:
             raise TypeError(f"backend {cls.name!r}: its capabilities name option(s) "
                             f"{', '.join(absent)} that {opts.__name__} does not have")
     _REGISTRY[cls.name] = cls
+    _ORIGIN[cls.name] = registry.caller_module()
     return cls
 
 
@@ -628,8 +632,32 @@ RESERVED_OPTION_NAMES = frozenset({"problem", "backend", "warm_start", "options"
 
 
 def registered_backends() -> list[str]:
-    """Names of every registered backend, available or not."""
-    return list(_REGISTRY)
+    """Names of every registered backend, available or not, then those of the entry points of
+    the group ``ocbounce.backends`` not loaded yet."""
+    return [*_REGISTRY, *(n for n in registry.entry_points("backend") if n not in _REGISTRY)]
+
+
+def _lookup(name: str) -> type[Backend]:
+    """The backend class ``name``: registered, or loaded from its entry point."""
+    if name not in _REGISTRY and name in registry.entry_points("backend"):
+        cls = registry.load_entry_point("backend", name)
+        if not (isinstance(cls, type) and issubclass(cls, Backend)):
+            raise BackendNotFound(f"the entry point of backend {name!r} is not a Backend "
+                                  f"class: {cls!r}")
+        if name not in _REGISTRY:
+            register_backend(cls)
+        _ORIGIN[name] = registry.ENTRY_POINT
+    try:
+        return _REGISTRY[name]
+    except KeyError:
+        raise BackendNotFound(f"no backend named {name!r}; registered backends: "
+                              f"{', '.join(registered_backends()) or 'none'}") from None
+
+
+def backend_origin(name: str) -> str:
+    """The module that registered the backend ``name`` (looked up first)."""
+    _lookup(name)
+    return _ORIGIN.get(name, registry.ENTRY_POINT)
 
 
 def available_backends() -> list[str]:
@@ -650,12 +678,7 @@ def get_backend(backend: str | Backend | type[Backend]) -> Backend:
     if isinstance(backend, type) and issubclass(backend, Backend):
         return backend()
     if isinstance(backend, str):
-        try:
-            return _REGISTRY[backend]()
-        except KeyError:
-            raise BackendNotFound(
-                f"no backend named {backend!r}; registered backends: "
-                f"{', '.join(_REGISTRY) or 'none'}") from None
+        return _lookup(backend)()
     raise TypeError(f"backend must be a name, a Backend or a Backend class, not {backend!r}")
 
 

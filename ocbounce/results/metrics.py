@@ -32,6 +32,7 @@ import numpy as np
 import pandas as pd
 from numpy.typing import ArrayLike, NDArray
 
+from ocbounce import registry
 from ocbounce.errors import ProblemError
 
 __all__ = [
@@ -52,6 +53,7 @@ __all__ = [
     "registered_metrics",
     "metric_names",
     "metric_units",
+    "metric_origins",
 ]
 
 
@@ -312,6 +314,10 @@ class Metric:
 
 
 _REGISTRY: dict[str, Metric] = {}
+_ORIGIN: dict[str, str] = {}
+"""The module that registered each metric (:data:`ocbounce.registry.ENTRY_POINT` for one of
+an entry point)."""
+_ENTRY_POINTS_LOADED = False
 
 
 def register_metric(name: str, unit: str, description: str
@@ -320,8 +326,11 @@ def register_metric(name: str, unit: str, description: str
 
     It then appears in :func:`summarize`, the reproduction's ``summary.csv``, a sweep's runs
     and summary, and :func:`ocbounce.studies.sweep.to_xarray` (with its unit). A name already taken
-    is refused (:func:`unregister_metric` first).
+    is refused (:func:`unregister_metric` first). A metric registered in a script reaches the
+    workers of a parallel study through its ``plugins``; an installed one declares an entry
+    point in the group ``ocbounce.metrics`` (see :mod:`ocbounce.registry`).
     """
+    origin = registry.caller_module()
     if not (isinstance(name, str) and name.isidentifier()):
         raise ProblemError("name", name, "must be an identifier (a column name)")
     if name in _REGISTRY:
@@ -335,32 +344,62 @@ def register_metric(name: str, unit: str, description: str
         if not callable(function):
             raise ProblemError("function", function, "must be callable")
         _REGISTRY[name] = Metric(name, unit, description, function)
+        _ORIGIN[name] = origin
         return function
 
     return deco
 
 
+def _load_entry_points() -> None:
+    """Load the metrics of the group ``ocbounce.metrics`` (once): each entry point is a
+    function decorated with :func:`register_metric` (importing it registers it) or a
+    :class:`Metric`."""
+    global _ENTRY_POINTS_LOADED
+    if _ENTRY_POINTS_LOADED:
+        return
+    _ENTRY_POINTS_LOADED = True
+    for name in registry.entry_points("metric"):
+        if name not in _REGISTRY:
+            obj = registry.load_entry_point("metric", name)
+            if isinstance(obj, Metric) and obj.name not in _REGISTRY:
+                _REGISTRY[obj.name] = obj
+        if name not in _REGISTRY:
+            raise ProblemError("metric", name, "is declared by an entry point that registers "
+                               "no metric of that name", "point it at a function decorated "
+                               f"with register_metric({name!r}, ...) or at a Metric")
+        _ORIGIN[name] = registry.ENTRY_POINT
+
+
 def unregister_metric(name: str) -> Metric:
     """Remove a metric from the registry (and return it)."""
+    _load_entry_points()
     if name not in _REGISTRY:
         raise ProblemError("name", name, "is not a registered metric",
                            f"registered: {', '.join(_REGISTRY)}")
+    _ORIGIN.pop(name, None)
     return _REGISTRY.pop(name)
 
 
 def registered_metrics() -> dict[str, Metric]:
-    """The registry, in its order: ``name -> Metric``."""
+    """The registry, in its order: ``name -> Metric`` (the entry points' loaded first)."""
+    _load_entry_points()
     return dict(_REGISTRY)
+
+
+def metric_origins() -> dict[str, str]:
+    """``name -> module`` that registered each metric (see :func:`ocbounce.registry.reach`)."""
+    _load_entry_points()
+    return {k: _ORIGIN.get(k, registry.ENTRY_POINT) for k in _REGISTRY}
 
 
 def metric_names() -> list[str]:
     """Names of the registered metrics, in order."""
-    return list(_REGISTRY)
+    return list(registered_metrics())
 
 
 def metric_units() -> dict[str, str]:
     """``name -> unit`` of the registered metrics."""
-    return {k: m.unit for k, m in _REGISTRY.items()}
+    return {k: m.unit for k, m in registered_metrics().items()}
 
 
 @register_metric("mean_he_mm", "mm", "mean height error HE = apex - target (Table 3)")
@@ -432,7 +471,7 @@ def summarize(trial: Any, drop_first: int = 6) -> dict[str, float]:
     """
     d = TrialData.of(trial, drop_first)
     out: dict[str, float] = {"n_impacts": len(d.impacts)}
-    for name, m in _REGISTRY.items():
+    for name, m in registered_metrics().items():
         out[name] = m.function(d)
     out["mean_impact_height"] = d.mean_impact_height
     return out

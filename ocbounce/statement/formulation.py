@@ -5,10 +5,11 @@ reproduction, a fit or a sweep needs to know about it: its named gravity conditi
 reference (human) data if it has any, its fidelity targets, its figure annotations and report
 text, and how to build the problem of a trial.
 
-Any module of the ``formulations`` package that defines ``build(gravity=..., **options) ->
-CycleProblem`` is a formulation, found by its name (``"ronsse2010"`` ->
-``formulations.ronsse2010``) and wrapped by :class:`ModuleFormulation`, which reads the
-module-level names it defines (all optional but ``build``):
+A module that defines ``build(gravity=..., **options) -> CycleProblem`` is a formulation,
+declared by an entry point of the group ``ocbounce.formulations`` (the built-in ones in
+ocbounce's ``pyproject.toml``: ``ronsse2010 = "formulations.ronsse2010"``), found by that name
+and wrapped by :class:`ModuleFormulation`, which reads the module-level names it defines (all
+optional but ``build``):
 
 - ``GRAVITY_CONDITIONS``: ``{name: m/s^2}``, the named conditions (default: none);
 - ``HUMAN_DATA``: ``{condition: {measure: value}}``, the reference data (default: none);
@@ -26,26 +27,26 @@ module-level names it defines (all optional but ``build``):
   :meth:`ModuleFormulation.trial_problem`);
 - ``REFERENCE``: the citation; ``gravity_value(number or name) -> m/s^2``.
 
-So adding a formulation is one new file in ``formulations/``; an object that implements the
-protocol itself can also be registered with :func:`register_formulation`.
+So adding a formulation is one new file plus its entry-point line; a module or an object that
+implements the protocol itself can also be registered with :func:`register_formulation`
+(which a parallel study's workers see through its ``plugins``, :mod:`ocbounce.registry`).
 """
 
 from __future__ import annotations
 
 import difflib
-import importlib
-import importlib.util
 import math
-import pkgutil
 from collections.abc import Mapping, Sequence
 from types import ModuleType
 from typing import Any, Protocol, runtime_checkable
 
 from ocbounce import _validate as V
+from ocbounce import registry
 from ocbounce.errors import ProblemError
 from ocbounce.statement.problem import CycleProblem
 
 __all__ = ["Formulation", "ModuleFormulation", "register_formulation", "available_formulations",
+           "formulation_origin",
            "get_formulation", "load_formulation", "trial_problem", "select_conditions",
            "ablation_target"]
 
@@ -178,11 +179,24 @@ class ModuleFormulation:
 
 
 _REGISTRY: dict[str, Formulation] = {}
+_ORIGIN: dict[str, str] = {}
+"""The module that registered each formulation (:data:`ocbounce.registry.ENTRY_POINT` for
+one loaded from an entry point)."""
 
 
 def register_formulation(formulation: Formulation | ModuleType, name: str | None = None
                          ) -> Formulation:
-    """Register a formulation (a :class:`Formulation` or a module with ``build``) by name."""
+    """Register a formulation (a :class:`Formulation` or a module with ``build``) by name.
+
+    A formulation registered in a script reaches the workers of a parallel study only through
+    its ``plugins`` (see :mod:`ocbounce.registry`); an installed one declares an entry point
+    in the group ``ocbounce.formulations``.
+    """
+    return _register(formulation, name, registry.caller_module())
+
+
+def _register(formulation: Formulation | ModuleType, name: str | None, origin: str
+              ) -> Formulation:
     form = formulation if not isinstance(formulation, ModuleType) else ModuleFormulation(
         formulation, name)
     if not isinstance(form, Formulation):
@@ -192,20 +206,20 @@ def register_formulation(formulation: Formulation | ModuleType, name: str | None
     if not (isinstance(key, str) and key.isidentifier()):
         raise ProblemError("name", key, "must be an identifier")
     _REGISTRY[key] = form
+    _ORIGIN[key] = origin
     return form
 
 
-def _package_modules() -> list[str]:
-    spec = importlib.util.find_spec("formulations")
-    if spec is None or not spec.submodule_search_locations:  # pragma: no cover - shipped
-        return []
-    return sorted(m.name for m in pkgutil.iter_modules(spec.submodule_search_locations)
-                  if not m.name.startswith("_"))
+def formulation_origin(name: str) -> str:
+    """The module that registered the formulation ``name`` (looked up first)."""
+    get_formulation(name)
+    return _ORIGIN[name]
 
 
 def available_formulations() -> list[str]:
-    """Names of the registered formulations and the modules of the ``formulations`` package."""
-    return sorted(set(_REGISTRY) | set(_package_modules()))
+    """Names of the registered formulations and of the entry points of the group
+    ``ocbounce.formulations`` (the built-in ones are declared there)."""
+    return sorted(set(_REGISTRY) | set(registry.entry_points("formulation")))
 
 
 def _unknown(name: str) -> ProblemError:
@@ -219,26 +233,28 @@ def _unknown(name: str) -> ProblemError:
 def get_formulation(formulation: str | ModuleType | Formulation) -> Formulation:
     """The formulation named ``formulation`` (or the object itself, a module wrapped).
 
+    A name is looked up among the registered formulations, then among the entry points of the
+    group ``ocbounce.formulations`` (a module with ``build``, whose ``FORMULATION`` is used
+    when it defines one, or a :class:`Formulation`).
+
     Raises
     ------
     ProblemError
-        For an unknown name (with the closest known name), a module without ``build``, or
-        anything else.
+        For an unknown name (with the closest known name), an entry point that cannot be
+        loaded or has no ``build``, or anything else.
     """
     if isinstance(formulation, str):
         if formulation in _REGISTRY:
             return _REGISTRY[formulation]
-        if not formulation.isidentifier():
+        if formulation not in registry.entry_points("formulation"):
             raise _unknown(formulation)
-        try:
-            module = importlib.import_module(f"formulations.{formulation}")
-        except ImportError:
-            raise _unknown(formulation) from None
-        if not callable(getattr(module, "build", None)):
-            raise ProblemError("formulation", formulation, "has no build() function")
-        form = getattr(module, "FORMULATION", None)
-        return register_formulation(form if isinstance(form, Formulation) else module,
-                                    formulation)
+        obj = registry.load_entry_point("formulation", formulation)
+        if isinstance(obj, ModuleType):
+            if not callable(getattr(obj, "build", None)):
+                raise ProblemError("formulation", formulation, "has no build() function")
+            form = getattr(obj, "FORMULATION", None)
+            obj = form if isinstance(form, Formulation) else obj
+        return _register(obj, formulation, registry.ENTRY_POINT)
     if isinstance(formulation, ModuleType):
         return ModuleFormulation(formulation)
     if isinstance(formulation, Formulation):

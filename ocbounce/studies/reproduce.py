@@ -42,6 +42,7 @@ import numpy as np
 import pandas as pd
 
 from ocbounce import progress as _progress
+from ocbounce import registry
 from ocbounce._tables import markdown_table
 from ocbounce.errors import ProblemError
 from ocbounce.outputs import OutputFolder, write_csv, write_text
@@ -53,6 +54,7 @@ from ocbounce.statement.formulation import (
     select_conditions,
     trial_problem,
 )
+from ocbounce.studies.engines import check_reach, prepare
 
 __all__ = ["reproduce", "Reproduction", "run_condition", "summary_columns",
            "evaluate_targets", "SUMMARY_COLUMNS"]
@@ -71,26 +73,28 @@ def run_condition(formulation: str, gravity: float, impacts: int, seed_entropy: 
                   spawn_key: Sequence[int], build_options: Mapping[str, Any],
                   drop_first: int = 6, feedback: str = "full",
                   open_loop_target: tuple[float, float] | None = None,
-                  n_bins: int = 500) -> dict[str, Any]:
+                  n_bins: int = 500, controller: str | None = None) -> dict[str, Any]:
     """Simulate one gravity condition and reduce it to plain data (runs in a worker).
 
     Returns the metrics, the mean and SD time-normalized profiles of the racket position and
     rescaled velocity (Figs 7, 10), the gains of the steady cycle (Fig 9), and timings. BLAS
     runs on one thread meanwhile (the runs are the parallel units), so the numbers and the
-    speed do not depend on the machine's BLAS settings.
+    speed do not depend on the machine's BLAS settings. ``controller``: the backend whose
+    controller plans the cycles (default: :func:`ocbounce.simulate`'s).
     """
     from ocbounce.simulation.driver import one_blas_thread
 
     with one_blas_thread():
         return _run_condition(formulation, gravity, impacts, seed_entropy, spawn_key,
-                              build_options, drop_first, feedback, open_loop_target, n_bins)
+                              build_options, drop_first, feedback, open_loop_target, n_bins,
+                              controller)
 
 
 def _run_condition(formulation: str, gravity: float, impacts: int, seed_entropy: Any,
                    spawn_key: Sequence[int], build_options: Mapping[str, Any],
                    drop_first: int, feedback: str,
                    open_loop_target: tuple[float, float] | None,
-                   n_bins: int) -> dict[str, Any]:
+                   n_bins: int, controller: str | None) -> dict[str, Any]:
     from ocbounce.backends.lqg import LQGController
     from ocbounce.results import metrics as M
     from ocbounce.simulation.driver import simulate
@@ -98,8 +102,9 @@ def _run_condition(formulation: str, gravity: float, impacts: int, seed_entropy:
     form = get_formulation(formulation)
     problem = trial_problem(form, dict(build_options, gravity=gravity))
     seed = np.random.SeedSequence(seed_entropy, spawn_key=tuple(spawn_key))
+    chosen = {} if controller is None else {"controller": controller}
     tr = simulate(problem, impacts=impacts, seed=seed, feedback=feedback,
-                  open_loop_target=open_loop_target, progress=False)
+                  open_loop_target=open_loop_target, progress=False, **chosen)
     out: dict[str, Any] = {"gravity": gravity, "feedback": feedback, "status": tr.status,
                            "message": tr.message, "steps": tr.steps, "wall_time": tr.wall_time,
                            "impacts": len(tr.impacts)}
@@ -165,7 +170,8 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
               ablation: bool = True, figures: bool = True,
               figure_formats: Sequence[str] = ("png",),
               formulation: str | Formulation = "ronsse2010",
-              overwrite: bool = False, **build_options: Any) -> Reproduction:
+              overwrite: bool = False, plugins: Sequence[str] = (),
+              **build_options: Any) -> Reproduction:
     """Reproduce Table 3 and Figs 5-10 and write them into ``out``.
 
     The folder is written whole when every run is done (see :mod:`ocbounce.outputs`): the
@@ -203,6 +209,12 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
         the first.
     overwrite
         Replace a folder that holds another run's files, whole.
+    plugins
+        Modules imported here and by every worker before its first run: where the
+        formulation or a metric is registered when it is not ocbounce's own nor an entry
+        point's (see :mod:`ocbounce.registry`). Workers forked from this process (Linux) know
+        this process's registrations anyway; fresh ones (elsewhere) know only these, and a
+        registration they would not make is refused before the first run.
     formulation, **build_options
         The formulation (a name, e.g. ``"ronsse2010"``, or a
         :class:`~ocbounce.statement.formulation.Formulation`) and its ``build`` options (parameters,
@@ -210,9 +222,13 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
         annotations and report text come from it; without reference data the tables have no
         human columns and the targets that need them are skipped with a note.
     """
+    plugins = registry.check_plugins(plugins)
+    registry.import_plugins(plugins)
     form = get_formulation(formulation)
     conds = select_conditions(form, gravity)
     n_jobs = _n_jobs(n_jobs, 2 * len(conds) if ablation else len(conds))
+    if n_jobs > 1 and not _can_fork():  # pragma: no cover - fresh workers (no fork)
+        check_reach(form.name, plugins)
     if figures:
         from ocbounce.results.figures import check_formats
 
@@ -231,7 +247,7 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
     show = _progress.wanted(progress)
     args = [(form.name, g, impacts, root.entropy, children[i].spawn_key, build_options,
              drop_first) for i, (_, g) in enumerate(conds)]
-    runs, abl_runs = _run(args, ablation, n_jobs, show)
+    runs, abl_runs = _run(args, ablation, n_jobs, show, plugins)
     wall = _time.perf_counter() - t0
     with folder.write() as stage:
         rep = _tables(conds, runs, abl_runs, form, stage.path)
@@ -258,8 +274,8 @@ def _n_jobs(n_jobs: Any, n_runs: int) -> int:
     return int(min(n_jobs, n_runs))
 
 
-def _run(args: Sequence[tuple], ablation: bool, n_jobs: int, show: bool
-         ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+def _run(args: Sequence[tuple], ablation: bool, n_jobs: int, show: bool,
+         plugins: Sequence[str] = ()) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     """Run every condition, and its ablation once the full run has given its target.
 
     ``n_jobs`` runs go at once: one in a thread of this process, the others in
@@ -296,7 +312,7 @@ def _run(args: Sequence[tuple], ablation: bool, n_jobs: int, show: bool
         heapq.heapify(ready)
         _, _, i, feedback, target = light
         done.put(((i, feedback), run_condition(*args[i], feedback, target), None, True))
-    workers = _Workers(n_jobs - 1, done) if n_jobs > 1 else None
+    workers = _Workers(n_jobs - 1, done, plugins) if n_jobs > 1 else None
     local = None
     if workers is not None:  # a thread only after the fork
         from concurrent.futures import ThreadPoolExecutor
@@ -349,7 +365,7 @@ class _Workers:
     """Worker processes that put ``(key, result, error, False)`` into ``done`` as each run
     ends."""
 
-    def __init__(self, n_jobs: int, done: Any) -> None:
+    def __init__(self, n_jobs: int, done: Any, plugins: Sequence[str] = ()) -> None:
         import multiprocessing as mp
 
         self.done = done
@@ -360,13 +376,15 @@ class _Workers:
 
             gc.freeze()  # the collector then leaves the inherited objects (and pages) alone
             try:
-                self.pool = mp.get_context("fork").Pool(n_jobs, initializer=pin_blas)
+                self.pool = mp.get_context("fork").Pool(n_jobs, initializer=_start_worker,
+                                                        initargs=(tuple(plugins),))
             finally:
                 gc.unfreeze()
         else:  # pragma: no cover - no fork: fresh interpreters
             from joblib.externals.loky import get_reusable_executor
 
-            self.loky = get_reusable_executor(max_workers=n_jobs, initializer=pin_blas)
+            self.loky = get_reusable_executor(max_workers=n_jobs, initializer=_start_worker,
+                                              initargs=(tuple(plugins),))
 
     def submit(self, key: Any, task: tuple) -> None:
         if self.pool is not None:
@@ -398,6 +416,12 @@ def pin_blas() -> None:
 
 
 _BLAS_LIMIT: Any = None
+
+
+def _start_worker(plugins: Sequence[str]) -> None:
+    """Worker initializer: :func:`pin_blas`, and the study's plug-in modules imported."""
+    pin_blas()
+    prepare(plugins)
 
 
 def _can_fork() -> bool:

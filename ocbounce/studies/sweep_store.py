@@ -1,0 +1,149 @@
+"""The store of a sweep's finished runs: ``runs/RUN_ID.json`` and the ``runs.csv`` table
+(see :mod:`ocbounce.studies.sweep`), read strictly: partial rows are dropped, never kept with
+NaN measures."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import warnings
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from ocbounce.errors import OutputError
+from ocbounce.outputs import OutputWarning
+
+__all__ = ["read_runs", "RUN_FORMAT"]
+
+RUN_FORMAT = "ocbounce-sweep-run/1"
+
+
+def _from_json(value: Any, column: str) -> Any:
+    if value is None and column not in ("run_id", "status", "message"):
+        return float("nan")
+    return value
+
+
+def _load_store(store: Path, runs: Sequence[Mapping[str, Any]], spec_hash: str,
+                columns: Sequence[str]) -> tuple[dict[str, dict], list[str]]:
+    """The stored rows (``run_id -> row``) and the damaged files (dropped, to be redone)."""
+    ids = {r["run_id"] for r in runs}
+    rows: dict[str, dict] = {}
+    damaged: list[str] = []
+    for p in sorted(store.glob("*.json")):
+        if p.stem not in ids:
+            raise OutputError(f"{p} is not a run of this sweep (its id is not one of the "
+                              "spec's runs); pass overwrite=True (--overwrite) to replace the "
+                              "folder whole, or choose another folder")
+        try:
+            doc = json.loads(p.read_text(encoding="utf-8"))
+            row = doc["row"]
+            ok = (doc.get("format") == RUN_FORMAT and doc.get("spec_hash") == spec_hash
+                  and row.get("run_id") == p.stem and set(columns) <= set(row)
+                  and isinstance(row.get("status"), str))
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
+            ok = False
+        if not ok:
+            damaged.append(p.name)
+            p.unlink(missing_ok=True)
+            continue
+        rows[p.stem] = {c: _from_json(row[c], c) for c in columns}
+    return rows, damaged
+
+
+def _frame(rows: Mapping[str, dict], runs: Sequence[Mapping[str, Any]],
+           columns: Sequence[str]) -> pd.DataFrame:
+    return pd.DataFrame([rows[r["run_id"]] for r in runs if r["run_id"] in rows],
+                        columns=list(columns))
+
+
+def _csv_line(row: Mapping[str, Any], columns: Sequence[str]) -> str:
+    buf = io.StringIO()
+    cells = []
+    for c in columns:
+        v = row.get(c)
+        if v is None or (isinstance(v, float) and math.isnan(v)):
+            cells.append("")
+        else:
+            cells.append(v)
+    csv.writer(buf, lineterminator="\n").writerow(cells)
+    return buf.getvalue()
+
+
+def _strict_csv(path: Path, columns: Sequence[str] | None = None
+                ) -> tuple[pd.DataFrame | None, list[str]]:
+    """The complete rows of a runs table and what was wrong with the others.
+
+    Dropped: a last line without its line end (cut while it was written), any line with the
+    wrong number of fields (truncated), and completed runs without their measures. ``None``
+    when the file cannot be read at all (or its header is not a sweep's).
+    """
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except OSError as e:
+        return None, [f"cannot be read ({e.strerror or e})"]
+    except UnicodeDecodeError:
+        return None, ["is not UTF-8 text"]
+    lines = text.splitlines(keepends=True)
+    if not lines:
+        return None, ["is empty"]
+    problems = []
+    if not lines[-1].endswith("\n"):
+        problems.append(f"its last line is cut (no line end): {lines[-1][:40]!r}")
+        lines = lines[:-1]
+    if not lines:
+        return None, problems
+    header = next(csv.reader([lines[0]]))
+    if columns is not None and header != list(columns):
+        return None, problems + ["its header is not this sweep's"]
+    if "run_id" not in header or "status" not in header:
+        return None, problems + ["its header is not a sweep's (no run_id, status)"]
+    keep = [lines[0]]
+    for i, line in enumerate(lines[1:], start=2):
+        try:
+            fields = next(csv.reader([line]))
+        except (csv.Error, StopIteration):
+            fields = []
+        if len(fields) != len(header):
+            problems.append(f"line {i} has {len(fields)} of {len(header)} fields")
+            continue
+        keep.append(line)
+    df = pd.read_csv(io.StringIO("".join(keep)), dtype={"run_id": str, "status": str,
+                                                        "message": str})
+    df["message"] = df["message"].fillna("") if "message" in df else ""
+    if "sd_he_mm" in df:
+        bad = (df.status == "completed") & pd.to_numeric(df.sd_he_mm, errors="coerce").isna()
+        for i in np.flatnonzero(bad.to_numpy()):
+            problems.append(f"run {df.run_id.iloc[i]} is completed but has no measures")
+        df = df[~bad].reset_index(drop=True)
+    return df, problems
+
+
+def read_runs(path: str | Path) -> pd.DataFrame:
+    """The complete rows of a sweep's ``runs.csv`` (or of the one in folder ``path``).
+
+    Partial rows (a cut last line, a truncated row, a completed run without its measures)
+    are dropped with a warning, never kept with NaN measures.
+
+    Raises
+    ------
+    OutputError
+        When the file cannot be read at all; rerunning the sweep rebuilds it from the store.
+    """
+    p = Path(path)
+    if p.is_dir():
+        p = p / "runs.csv"
+    df, problems = _strict_csv(p)
+    if df is None:
+        raise OutputError(f"{p} {'; '.join(problems)}; rerun the sweep with the same spec "
+                          "and --out to rebuild it from the store")
+    if problems:
+        warnings.warn(f"{p}: dropped partial rows: {'; '.join(problems)}", OutputWarning,
+                      stacklevel=2)
+    return df
