@@ -278,3 +278,20 @@ def test_json_says_deterministic_whenever_the_cycle_has_no_noise():
         res = CliRunner().invoke(main, ["solve", "--json", *args])
         assert res.exit_code == 0, res.output
         assert json.loads(res.stdout)["deterministic"] is expected
+
+
+def test_solve_reports_its_time_without_the_compilation_of_the_kernels():
+    from types import SimpleNamespace
+
+    from ocbounce.cli.solving import _timings
+
+    sol = SimpleNamespace(setup_time=0.5, solve_time=2.0)
+    # compiled during the solve: taken from the solve time
+    assert _timings(sol, 1.5) == pytest.approx((0.5, 0.5))
+    # more than the solve took: the rest from the set-up
+    assert _timings(sol, 2.25) == pytest.approx((0.25, 0.0))
+    assert _timings(sol, 0.0) == (0.5, 2.0)
+    r = CliRunner().invoke(main, ["solve", "--gravity", "g7"])
+    assert r.exit_code == 0, r.output
+    line = [x for x in r.output.splitlines() if x.startswith("setup/solve")][0]
+    assert line.endswith(" ms") or "compiling kernels once)" in line

@@ -35,3 +35,12 @@ def test_an_unknown_name_is_an_attribute_error():
 
     with pytest.raises(AttributeError, match="no attribute 'nope'"):
         ocbounce.nope  # noqa: B018
+
+
+def test_the_command_line_starts_without_the_solvers():
+    # `ocbounce --help` and a command's --help load click and the ground floor only; each
+    # command imports what it needs when it runs
+    loaded = _modules_after("from click.testing import CliRunner\nfrom ocbounce.cli import main\n"
+                            "CliRunner().invoke(main, ['--help'])\n"
+                            "CliRunner().invoke(main, ['solve', '--help'])")
+    assert not loaded & {*HEAVY, "numpy"}, sorted(loaded & {*HEAVY, "numpy"})

@@ -11,8 +11,13 @@ import casadi as ca
 
 from formulations import ronsse2010
 from ocbounce.statement.formulation import register_formulation
-from ocbounce.statement.problem import TASK_PARAMETERS, CycleProblem, Plant, Symbols, \
-    paper_cost_terms
+from ocbounce.statement.problem import (
+    TASK_PARAMETERS,
+    CycleProblem,
+    Plant,
+    Symbols,
+    paper_cost_terms,
+)
 
 GRAVITY_CONDITIONS = dict(ronsse2010.GRAVITY_CONDITIONS)
 PARAMETERS = ronsse2010.PARAMETERS
