@@ -10,7 +10,7 @@ nav:
   - The model: model.md
   - Backends: backends.md
   - python-control: python_control.md
-  - Extending the cost function: extending.md
+  - Extending (cost, plug-ins): extending.md
   - Other plants: plants.md
   - Reproducing the paper: reproduction.md
   - Fitting your own data: fitting.md
