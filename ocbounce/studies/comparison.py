@@ -58,7 +58,6 @@ import html
 import itertools
 import json
 import math
-import numbers
 import textwrap
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -69,9 +68,11 @@ import numpy as np
 import pandas as pd
 
 from ocbounce._tables import markdown_table
+from ocbounce._validate import _is_real
 from ocbounce.backends import get_backend, registered_backends
 from ocbounce.backends.base import Backend, Capabilities, make_options
 from ocbounce.errors import OcbounceError, ProblemError
+from ocbounce.outputs import OutputFolder, Stage, atomic_path, write_text
 from ocbounce.results.solution import CycleSolution
 from ocbounce.statement.problem import STATE_NAMES, CycleProblem
 
@@ -99,10 +100,6 @@ class Verdict(str, enum.Enum):
 
     def __str__(self) -> str:
         return self.value
-
-
-def _is_real(v: Any) -> bool:
-    return isinstance(v, numbers.Real) and not isinstance(v, (bool, np.bool_))
 
 
 def _nonnegative(name: str, v: Any) -> float:
@@ -315,10 +312,9 @@ GRID_COLLOCATION_INPUTS = 5e-2
 def _capabilities_of(s: CycleSolution) -> Capabilities:
     """The declared capabilities of the registered backend that produced ``s`` (the
     defaults, which claim nothing, for an unregistered one)."""
-    from ocbounce.backends.base import _REGISTRY
-
-    cls = _REGISTRY.get(s.backend)
-    return cls.capabilities if cls is not None else Capabilities()
+    if s.backend not in registered_backends():
+        return Capabilities()
+    return get_backend(s.backend).capabilities
 
 
 def default_tolerance(sa: CycleSolution, sb: CycleSolution,
@@ -937,8 +933,6 @@ def write_report(comp: Comparison, out: Any, stem: str = "report", *,
     list of Path
         The four files, at their final place.
     """
-    from ocbounce.outputs import OutputFolder, Stage, atomic_path, write_text
-
     if not isinstance(out, Stage):
         spec = {"problem": comp.problem.name, "backends": [*comp.solutions, *comp.refusals],
                 "stem": stem}

@@ -60,7 +60,9 @@ from numpy.typing import NDArray
 
 from ocbounce import progress as _progress
 from ocbounce.errors import ProblemError
+from ocbounce.simulation.driver import one_blas_thread, simulate
 from ocbounce.statement.formulation import Formulation, get_formulation, trial_problem
+from ocbounce.studies.reproduce import pin_blas
 
 __all__ = ["MEASURES", "Cycles", "read_impacts", "cycles_of", "fit_data", "DataFit",
            "FITTABLE_ALIASES"]
@@ -284,8 +286,6 @@ class _Model:
 def _simulate(model: _Model, log_theta: NDArray, stream: int) -> NDArray:
     """The measures (conditions x measures) at ``exp(log_theta)``, seeds of stream ``stream``
     (the same stream: common random numbers); NaN for a run that did not complete."""
-    from ocbounce.simulation.driver import one_blas_thread, simulate
-
     values = dict(zip(model.parameters, np.exp(log_theta).tolist(), strict=True))
     out = np.full((len(model.gravities), len(model.measures)), np.nan)
     with one_blas_thread():
@@ -323,8 +323,6 @@ class _Pool:
 
         self.pool = None
         if n_jobs > 1 and sys.platform.startswith("linux") and not mp.current_process().daemon:
-            from ocbounce.studies.reproduce import pin_blas
-
             self.pool = mp.get_context("fork").Pool(n_jobs, initializer=pin_blas)
 
     def map(self, fn: Callable[[Any], NDArray], tasks: Sequence[Any], bar: Any

@@ -44,9 +44,13 @@ import pandas as pd
 from ocbounce import progress as _progress
 from ocbounce import registry
 from ocbounce._tables import markdown_table
+from ocbounce.backends.lqg import LQGController
 from ocbounce.errors import ProblemError
 from ocbounce.outputs import OutputFolder, write_csv, write_text
+from ocbounce.results import figures as F
+from ocbounce.results import metrics as M
 from ocbounce.results.metrics import metric_names, metric_units
+from ocbounce.simulation.driver import one_blas_thread, simulate
 from ocbounce.statement.formulation import (
     Formulation,
     ablation_target,
@@ -82,8 +86,6 @@ def run_condition(formulation: str, gravity: float, impacts: int, seed_entropy: 
     speed do not depend on the machine's BLAS settings. ``controller``: the backend whose
     controller plans the cycles (default: :func:`ocbounce.simulate`'s).
     """
-    from ocbounce.simulation.driver import one_blas_thread
-
     with one_blas_thread():
         return _run_condition(formulation, gravity, impacts, seed_entropy, spawn_key,
                               build_options, drop_first, feedback, open_loop_target, n_bins,
@@ -95,10 +97,6 @@ def _run_condition(formulation: str, gravity: float, impacts: int, seed_entropy:
                    drop_first: int, feedback: str,
                    open_loop_target: tuple[float, float] | None,
                    n_bins: int, controller: str | None) -> dict[str, Any]:
-    from ocbounce.backends.lqg import LQGController
-    from ocbounce.results import metrics as M
-    from ocbounce.simulation.driver import simulate
-
     form = get_formulation(formulation)
     problem = trial_problem(form, dict(build_options, gravity=gravity))
     seed = np.random.SeedSequence(seed_entropy, spawn_key=tuple(spawn_key))
@@ -230,9 +228,7 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
     if n_jobs > 1 and not _can_fork():  # pragma: no cover - fresh workers (no fork)
         check_reach(form.name, plugins)
     if figures:
-        from ocbounce.results.figures import check_formats
-
-        figure_formats = check_formats(figure_formats)  # before hours of simulation
+        figure_formats = F.check_formats(figure_formats)  # before hours of simulation
     outdir = Path(out)
     spec = {"gravity": [[c, g] for c, g in conds], "impacts": impacts,
             "drop_first": drop_first, "seed": seed, "ablation": ablation, "figures": figures,
@@ -254,8 +250,6 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
         rep.wall_time = wall
         rep.runs = runs + abl_runs
         if figures:
-            from ocbounce.results import figures as F
-
             rep.figures = [outdir / p.name for p in F.reproduction_figures(
                 conds, runs, form, stage.path, figure_formats, n_jobs=n_jobs)]
         _report(rep, conds, form, build_options, impacts, drop_first, seed, stage.path)

@@ -82,19 +82,19 @@ from ocbounce.studies.reproduce import run_condition
 from ocbounce.studies.sweep_spec import (
     MAX_COUNT,
     SweepSpec,
-    _key,
-    _record,
     check_spec,
     load_spec,
     runs_of,
+    spec_key,
+    spec_record,
 )
 from ocbounce.studies.sweep_store import (
     RUN_FORMAT,
-    _csv_line,
-    _frame,
-    _load_store,
-    _strict_csv,
+    csv_line,
+    load_store,
     read_runs,
+    runs_frame,
+    strict_csv,
 )
 
 __all__ = ["SweepSpec", "load_spec", "check_spec", "runs_of", "sweep", "read_runs",
@@ -243,7 +243,7 @@ def sweep(spec: SweepSpec, out: str | Path, *, scheduler: str | Any | None = Non
         # the workers are fresh interpreters: what they cannot register is refused now
         check_reach(spec.formulation, spec.plugins, (spec.controller,))
     outdir = Path(out)
-    record = _record(spec)
+    record = spec_record(spec)
     client, opened = engines.connect(scheduler)
     try:
         return _sweep(spec, runs, outdir, record, client, n_jobs, progress, report, overwrite)
@@ -261,21 +261,21 @@ def _sweep(spec: SweepSpec, runs: list[dict[str, Any]], outdir: Path, record: di
         store.mkdir(exist_ok=True)
     except OSError as e:
         raise OutputError(f"cannot create {store}: {e.strerror}") from None
-    spec_hash = _key(record)
+    spec_hash = spec_key(record)
     columns = _columns(spec)
-    rows, damaged = _load_store(store, runs, spec_hash, columns)
+    rows, damaged = load_store(store, runs, spec_hash, columns)
     if damaged:
         warnings.warn(f"{store}: {len(damaged)} damaged run file(s) dropped and their runs "
                       f"redone ({_some(damaged)})", OutputWarning, stacklevel=3)
     path = outdir / "runs.csv"
     if path.exists():
-        _, problems = _strict_csv(path, columns)
+        _, problems = strict_csv(path, columns)
         if problems:
             warnings.warn(f"{path} was damaged ({'; '.join(problems)}); rebuilt from the "
                           f"{len(rows)} runs in {store}", OutputWarning, stacklevel=3)
     todo = [r for r in runs if r["run_id"] not in rows or rows[r["run_id"]]["status"] in RETRIED]
     redo = {r["run_id"] for r in todo}
-    write_csv(path, _frame({k: v for k, v in rows.items() if k not in redo}, runs, columns))
+    write_csv(path, runs_frame({k: v for k, v in rows.items() if k not in redo}, runs, columns))
     spec_data = {"formulation": spec.formulation, "impacts": spec.impacts,
                  "drop_first": spec.drop_first, "feedback": spec.feedback, "seed": spec.seed,
                  "build_options": dict(spec.build_options), "controller": spec.controller,
@@ -290,11 +290,11 @@ def _sweep(spec: SweepSpec, runs: list[dict[str, Any]], outdir: Path, record: di
                 raise OutputError(f"{e}; the {len(rows)} runs stored so far are kept: rerun "
                                   "the sweep to resume") from None
             rows[row["run_id"]] = row
-            append_line(path, _csv_line(row, columns))
+            append_line(path, csv_line(row, columns))
             bar.update(1)
     finally:
         bar.close()
-    df = _frame(rows, runs, columns)
+    df = runs_frame(rows, runs, columns)
     df.attrs.update(ran=len(todo), resumed=len(runs) - len(todo), damaged=len(damaged))
     write_csv(path, df)
     if report and len(df):

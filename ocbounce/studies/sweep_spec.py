@@ -30,7 +30,8 @@ from ocbounce.errors import BackendNotFound, ProblemError
 from ocbounce.outputs import canonical
 from ocbounce.statement.formulation import get_formulation, trial_problem
 
-__all__ = ["SweepSpec", "load_spec", "check_spec", "runs_of", "MAX_COUNT"]
+__all__ = ["SweepSpec", "load_spec", "check_spec", "runs_of", "MAX_COUNT", "spec_key",
+           "spec_record"]
 
 
 def _is_list(x: Any) -> bool:
@@ -213,11 +214,11 @@ def _gravities(spec: SweepSpec, form: Any) -> list[float]:
     return out
 
 
-def _key(obj: Any) -> str:
+def spec_key(obj: Any) -> str:
     return hashlib.sha256(json.dumps(canonical(obj), sort_keys=True).encode()).hexdigest()
 
 
-def _record(spec: SweepSpec) -> dict[str, Any]:
+def spec_record(spec: SweepSpec) -> dict[str, Any]:
     """What determines every result of a sweep: the spec and the model's version."""
 
     data = asdict(spec)
@@ -242,7 +243,7 @@ def _run_id(spec: SweepSpec, params: Mapping[str, float], gravity: float, replic
             "spawn_key": [int(k) for k in spawn_key]}
     if spec.controller != _LATER_FIELDS["controller"]:
         what["controller"] = spec.controller
-    return _key(what)[:16]
+    return spec_key(what)[:16]
 
 
 def runs_of(spec: SweepSpec) -> list[dict[str, Any]]:

@@ -19,7 +19,7 @@ import pandas as pd
 from ocbounce.errors import OutputError
 from ocbounce.outputs import OutputWarning
 
-__all__ = ["read_runs", "RUN_FORMAT"]
+__all__ = ["read_runs", "RUN_FORMAT", "load_store", "runs_frame", "csv_line", "strict_csv"]
 
 RUN_FORMAT = "ocbounce-sweep-run/1"
 
@@ -30,7 +30,7 @@ def _from_json(value: Any, column: str) -> Any:
     return value
 
 
-def _load_store(store: Path, runs: Sequence[Mapping[str, Any]], spec_hash: str,
+def load_store(store: Path, runs: Sequence[Mapping[str, Any]], spec_hash: str,
                 columns: Sequence[str]) -> tuple[dict[str, dict], list[str]]:
     """The stored rows (``run_id -> row``) and the damaged files (dropped, to be redone)."""
     ids = {r["run_id"] for r in runs}
@@ -57,13 +57,13 @@ def _load_store(store: Path, runs: Sequence[Mapping[str, Any]], spec_hash: str,
     return rows, damaged
 
 
-def _frame(rows: Mapping[str, dict], runs: Sequence[Mapping[str, Any]],
+def runs_frame(rows: Mapping[str, dict], runs: Sequence[Mapping[str, Any]],
            columns: Sequence[str]) -> pd.DataFrame:
     return pd.DataFrame([rows[r["run_id"]] for r in runs if r["run_id"] in rows],
                         columns=list(columns))
 
 
-def _csv_line(row: Mapping[str, Any], columns: Sequence[str]) -> str:
+def csv_line(row: Mapping[str, Any], columns: Sequence[str]) -> str:
     buf = io.StringIO()
     cells = []
     for c in columns:
@@ -76,7 +76,7 @@ def _csv_line(row: Mapping[str, Any], columns: Sequence[str]) -> str:
     return buf.getvalue()
 
 
-def _strict_csv(path: Path, columns: Sequence[str] | None = None
+def strict_csv(path: Path, columns: Sequence[str] | None = None
                 ) -> tuple[pd.DataFrame | None, list[str]]:
     """The complete rows of a runs table and what was wrong with the others.
 
@@ -139,7 +139,7 @@ def read_runs(path: str | Path) -> pd.DataFrame:
     p = Path(path)
     if p.is_dir():
         p = p / "runs.csv"
-    df, problems = _strict_csv(p)
+    df, problems = strict_csv(p)
     if df is None:
         raise OutputError(f"{p} {'; '.join(problems)}; rerun the sweep with the same spec "
                           "and --out to rebuild it from the store")
