@@ -522,44 +522,90 @@ def fit_data(data: pd.DataFrame | str | Path | Mapping[str, tuple[float, Cycles]
         raise ProblemError("build_options", clash, "are also fitted parameters")
     measures = _measure_names(measures, conds)
     w = _weights(weights, measures)
-    drop_first = _check_int("drop_first", drop_first, 0)
-    bootstrap = _check_int("bootstrap", bootstrap, 2)
-    n_max = max(len(c) for _, c in conds.values())
-    impacts = _check_int("impacts", impacts, drop_first + 5) if impacts is not None else max(
-        200, 2 * n_max + drop_first)
-    _check_options(confidence, refit, fd_step)
-    seed = _check_int("seed", seed, 0)
-    n_jobs = _check_int("n_jobs", n_jobs, 1) if n_jobs is not None else 2
+    o = _FitSettings.checked(conds, len(names), drop_first=drop_first, bootstrap=bootstrap,
+                             impacts=impacts, confidence=confidence, refit=refit,
+                             fd_step=fd_step, seed=seed, n_jobs=n_jobs, maxiter=maxiter)
     show = _progress.wanted(progress)
-    maxiter = _check_int("maxiter", maxiter, 1) if maxiter is not None else 60 * len(names)
-    d, d_boot, blocks = _resampled_measures(conds, measures, bootstrap, block, seed)
+    d, d_boot, blocks = _resampled_measures(conds, measures, o.bootstrap, block, o.seed)
     sigma = _sigmas(d, d_boot, conds, measures)
     model = _Model(form.name, tuple(float(g) for g, _ in conds.values()), names, measures,
-                   impacts, drop_first, build, seed)
-    fit = _Fitter(model, d, sigma, w, x0, maxiter, show)
+                   o.impacts, o.drop_first, build, o.seed)
+    fit = _Fitter(model, d, sigma, w, x0, o.maxiter, show)
     est = fit.run()
-    boot = np.full((bootstrap, len(names)), np.nan)
-    if est.x is not None:
-        boot = _bootstrap(fit, est.x, d_boot, refit, fd_step, n_jobs, show)
-    table = _parameter_table(names, est, boot, confidence, starts, units)
-    message = est.message
-    n_bad = int((~np.isfinite(boot).all(axis=1)).sum())
-    if n_bad and est.status == "fitted":
-        message = f"{n_bad} of {bootstrap} replicates could not be refitted"
-    at_est = est.s if est.s is not None else np.full_like(d, np.nan)
-    mrows = [{"condition": k, "gravity": g, "measure": m, "unit": MEASURES[m][0],
-              "data": d[i, j], "data_bootstrap_sd": sigma[i, j], "model": at_est[i, j],
-              "weight": w[j]}
-             for i, (k, (g, _)) in enumerate(conds.items()) for j, m in enumerate(measures)]
+    boot, message = _replicates(fit, est, d_boot, o, show)
     settings = {"formulation": form.name, "parameters": list(names), "measures": list(measures),
-                "impacts": impacts, "drop_first": drop_first, "bootstrap": bootstrap,
-                "block": blocks, "confidence": confidence, "refit": refit, "fd_step": fd_step,
-                "seed": seed, "conditions": {k: len(c) for k, (_, c) in conds.items()},
+                **o.record(blocks), "conditions": {k: len(c) for k, (_, c) in conds.items()},
                 "build_options": build}
-    return DataFit(table=table, measures=pd.DataFrame(mrows),
+    return DataFit(table=_parameter_table(names, est, boot, o.confidence, starts, units),
+                   measures=_measure_table(conds, measures, d, sigma, est, w),
                    bootstrap=pd.DataFrame(np.exp(boot), columns=list(names)),
                    objective=est.fun, evaluations=fit.evaluations, status=est.status,
                    message=message, settings=settings)
+
+
+def _replicates(fit: _Fitter, est: Any, d_boot: NDArray, o: _FitSettings, show: bool
+                ) -> tuple[NDArray, str]:
+    """The bootstrap estimates (log parameters; NaN rows for replicates not refitted) and
+    the fit's message (naming the replicates that could not be refitted)."""
+    boot = np.full((o.bootstrap, len(fit.model.parameters)), np.nan)
+    if est.x is not None:
+        boot = _bootstrap(fit, est.x, d_boot, o.refit, o.fd_step, o.n_jobs, show)
+    message = est.message
+    n_bad = int((~np.isfinite(boot).all(axis=1)).sum())
+    if n_bad and est.status == "fitted":
+        message = f"{n_bad} of {o.bootstrap} replicates could not be refitted"
+    return boot, message
+
+
+@dataclass(frozen=True)
+class _FitSettings:
+    """The checked numeric settings of :func:`fit_data`."""
+
+    drop_first: int
+    bootstrap: int
+    impacts: int
+    confidence: float
+    refit: str
+    fd_step: float
+    seed: int
+    n_jobs: int
+    maxiter: int
+
+    @classmethod
+    def checked(cls, conds: Mapping[str, tuple[float, Cycles]], n_parameters: int, *,
+                drop_first: Any, bootstrap: Any, impacts: Any, confidence: Any, refit: Any,
+                fd_step: Any, seed: Any, n_jobs: Any, maxiter: Any) -> _FitSettings:
+        """The settings, each checked (and the defaults of ``impacts``, ``n_jobs`` and
+        ``maxiter`` filled in)."""
+        drop_first = _check_int("drop_first", drop_first, 0)
+        bootstrap = _check_int("bootstrap", bootstrap, 2)
+        n_max = max(len(c) for _, c in conds.values())
+        impacts = _check_int("impacts", impacts, drop_first + 5) if impacts is not None else max(
+            200, 2 * n_max + drop_first)
+        _check_options(confidence, refit, fd_step)
+        return cls(drop_first=drop_first, bootstrap=bootstrap, impacts=impacts,
+                   confidence=confidence, refit=refit, fd_step=fd_step,
+                   seed=_check_int("seed", seed, 0),
+                   n_jobs=_check_int("n_jobs", n_jobs, 1) if n_jobs is not None else 2,
+                   maxiter=_check_int("maxiter", maxiter, 1) if maxiter is not None
+                   else 60 * n_parameters)
+
+    def record(self, block: Any) -> dict[str, Any]:
+        """The settings as the fit's ``settings`` records them (with the ``block`` length)."""
+        return {"impacts": self.impacts, "drop_first": self.drop_first,
+                "bootstrap": self.bootstrap, "block": block, "confidence": self.confidence,
+                "refit": self.refit, "fd_step": self.fd_step, "seed": self.seed}
+
+
+def _measure_table(conds: Mapping[str, tuple[float, Cycles]], measures: Sequence[str],
+                   d: NDArray, sigma: NDArray, est: Any, w: NDArray) -> pd.DataFrame:
+    """One row per condition and measure: the data, their bootstrap SD, the model at the
+    estimate and the weight."""
+    at_est = est.s if est.s is not None else np.full_like(d, np.nan)
+    return pd.DataFrame([
+        {"condition": k, "gravity": g, "measure": m, "unit": MEASURES[m][0], "data": d[i, j],
+         "data_bootstrap_sd": sigma[i, j], "model": at_est[i, j], "weight": w[j]}
+        for i, (k, (g, _)) in enumerate(conds.items()) for j, m in enumerate(measures)])
 
 
 def _measure_names(measures: Sequence[str] | None, conds: Mapping[str, tuple[float, Cycles]]
