@@ -31,9 +31,13 @@ objects themselves.
 
 from __future__ import annotations
 
+import heapq
 import json
+import multiprocessing
+import queue
 import time as _time
 from collections.abc import Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -233,17 +237,12 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
     spec = {"gravity": [[c, g] for c, g in conds], "impacts": impacts,
             "drop_first": drop_first, "seed": seed, "ablation": ablation, "figures": figures,
             "figure_formats": list(figure_formats) if figures else [],
-            "formulation": form.name, "build_options": build_options}
+            "formulation": form.name, "build_options": build_options,
+            **({"plugins": list(plugins)} if plugins else {})}
     folder = OutputFolder(outdir, "reproduce", spec, seed=seed, overwrite=overwrite)
-    root = np.random.SeedSequence(seed)
-    # one stream per condition, shared by the full model and its ablation (common random
-    # numbers: their difference is the feedback's, not the noise draw's)
-    children = root.spawn(len(conds))
     t0 = _time.perf_counter()
-    show = _progress.wanted(progress)
-    args = [(form.name, g, impacts, root.entropy, children[i].spawn_key, build_options,
-             drop_first) for i, (_, g) in enumerate(conds)]
-    runs, abl_runs = _run(args, ablation, n_jobs, show, plugins)
+    args = _run_args(form, conds, impacts, seed, build_options, drop_first)
+    runs, abl_runs = _run(args, ablation, n_jobs, _progress.wanted(progress), plugins)
     wall = _time.perf_counter() - t0
     with folder.write() as stage:
         rep = _tables(conds, runs, abl_runs, form, stage.path)
@@ -255,6 +254,18 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
         _report(rep, conds, form, build_options, impacts, drop_first, seed, stage.path)
     rep.out = outdir
     return rep
+
+
+def _run_args(form: Formulation, conds: Sequence[tuple[str, float]], impacts: int, seed: int,
+              build_options: Mapping[str, Any], drop_first: int) -> list[tuple]:
+    """The arguments of :func:`run_condition` for each condition: condition ``i`` uses
+    ``SeedSequence(seed).spawn(n)[i]``."""
+    root = np.random.SeedSequence(seed)
+    # one stream per condition, shared by the full model and its ablation (common random
+    # numbers: their difference is the feedback's, not the noise draw's)
+    children = root.spawn(len(conds))
+    return [(form.name, g, impacts, root.entropy, children[i].spawn_key, build_options,
+             drop_first) for i, (_, g) in enumerate(conds)]
 
 
 def _n_jobs(n_jobs: Any, n_runs: int) -> int:
@@ -284,10 +295,6 @@ def _run(args: Sequence[tuple], ablation: bool, n_jobs: int, show: bool,
     (runs, abl_runs)
         The full-model runs and the ablation runs, in the order of ``args``.
     """
-    import heapq
-    import multiprocessing
-    import queue
-
     if multiprocessing.current_process().daemon:  # a daemonic worker may not have children
         n_jobs = 1
     n = len(args)
@@ -299,34 +306,17 @@ def _run(args: Sequence[tuple], ablation: bool, n_jobs: int, show: bool,
     heapq.heapify(ready)
     done: queue.Queue = queue.Queue()
     if n_jobs > 1 and _can_fork():
-        # the lightest run first, here: it loads the compiled kernels and the imports, which
-        # the workers forked next inherit
-        light = max(ready)
-        ready.remove(light)
-        heapq.heapify(ready)
-        _, _, i, feedback, target = light
-        done.put(((i, feedback), run_condition(*args[i], feedback, target), None, True))
+        _lightest_here(ready, args, done)
     workers = _Workers(n_jobs - 1, done, plugins) if n_jobs > 1 else None
     local = None
     if workers is not None:  # a thread only after the fork
-        from concurrent.futures import ThreadPoolExecutor
-
         local = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ocbounce-run")
     bar = _progress.bar(n + len(abl), show, "runs", "run")
     busy_here, busy_there = done.qsize(), 0
     try:
         while ready or busy_here or busy_there:
             while ready and (busy_here < 1 or (workers and busy_there < n_jobs - 1)):
-                _, _, i, feedback, target = heapq.heappop(ready)
-                task, key = (*args[i], feedback, target), (i, feedback)
-                if local is None:
-                    done.put((key, run_condition(*task), None, True))
-                elif busy_here < 1:
-                    fut = local.submit(run_condition, *task)
-                    fut.add_done_callback(lambda f, key=key: done.put(
-                        (key, None if f.exception() else f.result(), f.exception(), True)))
-                else:
-                    workers.submit(key, task)  # type: ignore[union-attr]
+                _start_next(ready, args, done, local, workers, here=busy_here < 1)
                 if busy_here < 1:
                     busy_here += 1
                 else:
@@ -353,6 +343,32 @@ def _run(args: Sequence[tuple], ablation: bool, n_jobs: int, show: bool,
         if workers is not None:
             workers.close()
     return full, abl
+
+
+def _lightest_here(ready: list, args: Sequence[tuple], done: Any) -> None:
+    """Run the lightest ready run here, first: it loads the compiled kernels and the imports,
+    which the workers forked next inherit."""
+    light = max(ready)
+    ready.remove(light)
+    heapq.heapify(ready)
+    _, _, i, feedback, target = light
+    done.put(((i, feedback), run_condition(*args[i], feedback, target), None, True))
+
+
+def _start_next(ready: list, args: Sequence[tuple], done: Any, local: Any, workers: Any,
+                here: bool) -> None:
+    """Start the next ready run: in this process (in turn without a thread), in its thread
+    when ``here``, else in a worker; its result goes to ``done``."""
+    _, _, i, feedback, target = heapq.heappop(ready)
+    task, key = (*args[i], feedback, target), (i, feedback)
+    if local is None:
+        done.put((key, run_condition(*task), None, True))
+    elif here:
+        fut = local.submit(run_condition, *task)
+        fut.add_done_callback(lambda f, key=key: done.put(
+            (key, None if f.exception() else f.result(), f.exception(), True)))
+    else:
+        workers.submit(key, task)
 
 
 class _Workers:
