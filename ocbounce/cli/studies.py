@@ -93,21 +93,47 @@ def compare_cmd(gravity: str, backends: str | None, deterministic: bool, out: Pa
     folder = None
     if out is not None:
         try:  # before the solves
-            folder = api("OutputFolder")(out, "compare", {"gravity": gravity, "backends": backends,
-                                                   "formulation": form.name,
-                                                   "deterministic": deterministic,
-                                                   "params": list(params)},
-                                  overwrite=overwrite)
+            spec = {"gravity": gravity, "backends": backends, "formulation": form.name,
+                    "deterministic": deterministic, "params": list(params)}
+            folder = api("OutputFolder")(out, "compare", spec, overwrite=overwrite)
         except OcbounceError as e:
             raise _error(e) from e
-    results = []
+    results = _compare_conditions(form, conds, names, deterministic, params, as_json)
+    if folder is not None:
+        try:
+            with folder.write() as stage:
+                for cname, _, comp in results:
+                    stem = f"report_{cname}" if len(conds) > 1 else "report"
+                    api("write_report")(comp, stage, stem=stem)
+                if len(conds) > 1:
+                    _write_index(stage, results, api("write_text"))
+            log.info("wrote %s", out)
+        except OcbounceError as e:
+            raise _error(e) from e
+    if as_json:
+        click.echo(json.dumps({c: compare_json(c, g, deterministic, k)
+                               for c, g, k in results}))
+    else:
+        _print_comparisons(results, out)
+    verdicts = [_verdict(c) for _, _, c in results]
+    if "disagree" in verdicts:
+        sys.exit(ExitCode.DISAGREEMENT)
+    if "inconclusive" in verdicts:
+        sys.exit(ExitCode.INCONCLUSIVE)
+
+
+def _compare_conditions(form: Any, conds: list, names: list[str] | None, deterministic: bool,
+                        params: tuple[str, ...], as_json: bool) -> list:
+    """``[(condition, gravity, Comparison), ...]``: the backends compared at each condition
+    (a progress bar over several on a terminal)."""
     from tqdm.auto import tqdm
 
+    results = []
     for cname, g in tqdm(conds, desc="compare",
                          disable=len(conds) < 2 or as_json or is_quiet()):
         try:
-            comp = api("compare")(form.build(gravity=g, **_key_values(params, "--param")), names,
-                           deterministic=deterministic)
+            comp = api("compare")(form.build(gravity=g, **_key_values(params, "--param")),
+                                  names, deterministic=deterministic)
         except _INPUT_ERRORS as e:
             raise _error(_noise_hint(e)) from e
         # compare takes no backend options: the refusal names the switch it has
@@ -118,43 +144,29 @@ def compare_cmd(gravity: str, backends: str | None, deterministic: bool, out: Pa
             log.info("  %s: %s, T* = %.6f s, setup %.3f s, solve %.3f s", name,
                      sol.status.name.lower(), sol.impact_time, sol.setup_time, sol.solve_time)
         results.append((cname, g, comp))
-    if folder is not None:
-        try:
-            with folder.write() as stage:
-                for cname, _, comp in results:
-                    api("write_report")(comp, stage, stem=f"report_{cname}" if len(conds) > 1
-                                 else "report")
-                if len(conds) > 1:
-                    _write_index(stage, results, api("write_text"))
-            log.info("wrote %s", out)
-        except OcbounceError as e:
-            raise _error(e) from e
-    if as_json:
-        click.echo(json.dumps({c: compare_json(c, g, deterministic, k)
-                               for c, g, k in results}))
-    else:
-        for cname, g, comp in results:
-            click.echo(f"{cname} (g = {g:g} m/s^2): "
-                       f"{'all pairs agree' if comp.ok else 'DISAGREEMENT'}"
-                       if comp.ok or len(comp.pairs) else
-                       f"{cname} (g = {g:g} m/s^2): {comp.verdict}: {comp.reason}")
-            if len(comp.solutions):
-                click.echo(comp.table()[["backend", "status", "impact_time_s", "solve_s"]]
-                           .to_string(index=False))
-            if len(comp.pairs):
-                click.echo(comp.pairs[["pair", "dT_s", "dcost_rel", "ok", "failed"]]
-                           .to_string(index=False))
-            for k, v in comp.refusals.items():
-                click.echo(f"  not run: {k}: {v}")
-            for k, v in comp.failures.items():
-                click.echo(f"  failed: {k}: {v}")
-        if out is not None:
-            click.echo(f"wrote {out / 'report.md'}")
-    verdicts = [_verdict(c) for _, _, c in results]
-    if "disagree" in verdicts:
-        sys.exit(ExitCode.DISAGREEMENT)
-    if "inconclusive" in verdicts:
-        sys.exit(ExitCode.INCONCLUSIVE)
+    return results
+
+
+def _print_comparisons(results: list, out: Path | None) -> None:
+    """The text report of ``compare``: per condition, the verdict, the backends, the pairs,
+    and what was not run or failed."""
+    for cname, g, comp in results:
+        click.echo(f"{cname} (g = {g:g} m/s^2): "
+                   f"{'all pairs agree' if comp.ok else 'DISAGREEMENT'}"
+                   if comp.ok or len(comp.pairs) else
+                   f"{cname} (g = {g:g} m/s^2): {comp.verdict}: {comp.reason}")
+        if len(comp.solutions):
+            click.echo(comp.table()[["backend", "status", "impact_time_s", "solve_s"]]
+                       .to_string(index=False))
+        if len(comp.pairs):
+            click.echo(comp.pairs[["pair", "dT_s", "dcost_rel", "ok", "failed"]]
+                       .to_string(index=False))
+        for k, v in comp.refusals.items():
+            click.echo(f"  not run: {k}: {v}")
+        for k, v in comp.failures.items():
+            click.echo(f"  failed: {k}: {v}")
+    if out is not None:
+        click.echo(f"wrote {out / 'report.md'}")
 
 
 def _write_index(stage: Any, results: list, write_text: Callable[..., Any]) -> None:
@@ -251,6 +263,12 @@ def sweep_cmd(config: Path, out: Path, scheduler: str | None, jobs: int | None,
     click.echo(f"{len(df)} runs ({n_ok} completed); {df.attrs.get('ran', 0)} run now, "
                f"{df.attrs.get('resumed', 0)} already stored; wrote {out / 'runs.csv'} and "
                f"{out / 'report.md'}")
+    _sweep_failures(df, n_ok)
+
+
+def _sweep_failures(df: Any, n_ok: int) -> None:
+    """Exit with ``NOT_SUCCESSFUL`` when no run completed or some run errored, naming the
+    first such run."""
     retry = df[df.status.isin(api("RETRIED"))] if len(df) else df
     if n_ok == 0 or len(retry):
         bad = retry if len(retry) else df[df.status != "completed"]

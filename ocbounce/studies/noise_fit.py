@@ -104,20 +104,7 @@ def fit_noise(parameters: Sequence[str] = ("n_vel",), *,
     from joblib import Parallel, delayed
 
     form = get_formulation(formulation)
-    allowed = {"n_vel", "n_pos", "signal_noise"}
-    bad = set(parameters) - allowed
-    if bad:
-        raise ProblemError("parameters", sorted(bad), f"must be among {sorted(allowed)}")
-    human = human or form.reference
-    if not human:
-        raise ProblemError("human", None, f"is needed: {form.name} has no reference data",
-                           "pass human={condition: {gravity, sd_he_mm, sd_period_ms}}, or "
-                           "fit recordings with ocbounce.studies.fitting.fit_data")
-    gravities = tuple(human) if gravities is None else tuple(gravities)
-    missing = [g for g in gravities if g not in human]
-    if missing:
-        raise ProblemError("gravities", missing, "are not conditions of the target data: "
-                           f"{', '.join(human)}")
+    human, gravities = _targets(form, parameters, human, gravities)
     defaults = {p: form.parameter(p) for p in parameters}
     x0 = {p: (start or {}).get(p, defaults[p][0]) for p in parameters}
     check_jobs(n_jobs)
@@ -138,6 +125,26 @@ def fit_noise(parameters: Sequence[str] = ("n_vel",), *,
                            else float("nan"), "table2": defaults[p][0],
                            "unit": defaults[p][1]} for p in parameters])
     return FitResult(table=table, fits=fits)
+
+
+def _targets(form: Any, parameters: Sequence[str], human: Mapping | None,
+             gravities: Sequence[str] | None) -> tuple[Mapping, tuple[str, ...]]:
+    """The target data and the conditions fitted, checked (with the parameters)."""
+    allowed = {"n_vel", "n_pos", "signal_noise"}
+    bad = set(parameters) - allowed
+    if bad:
+        raise ProblemError("parameters", sorted(bad), f"must be among {sorted(allowed)}")
+    human = human or form.reference
+    if not human:
+        raise ProblemError("human", None, f"is needed: {form.name} has no reference data",
+                           "pass human={condition: {gravity, sd_he_mm, sd_period_ms}}, or "
+                           "fit recordings with ocbounce.studies.fitting.fit_data")
+    gravities = tuple(human) if gravities is None else tuple(gravities)
+    missing = [g for g in gravities if g not in human]
+    if missing:
+        raise ProblemError("gravities", missing, "are not conditions of the target data: "
+                           f"{', '.join(human)}")
+    return human, gravities
 
 
 def _fit_one(parameters, x0, gravities, human, impacts, seed, build_options, xatol, maxiter,

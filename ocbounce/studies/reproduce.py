@@ -577,6 +577,17 @@ def _check_ablation(t: Mapping[str, Any], ablation: pd.DataFrame) -> tuple[bool,
             text.format(label=t.get("label", t["measure"]), min=x.min(), max=x.max()))
 
 
+_CHECKS: dict[str, Any] = {
+    "reference": lambda t, s, c, a: _check_reference(t, s, c),
+    "relative": lambda t, s, c, a: _check_relative(t, s),
+    "abs_below": lambda t, s, c, a: _check_abs_below(t, s),
+    "at_conditions": lambda t, s, c, a: _check_at_conditions(t, s),
+    "ratio": lambda t, s, c, a: _check_ratio(t, s),
+    "ablation": lambda t, s, c, a: _check_ablation(t, a),
+}
+"""The check of each kind of fidelity target: ``(target, summary, comparison, ablation)``."""
+
+
 def evaluate_targets(targets: Mapping[str, Mapping[str, Any]], conds: Sequence[tuple[str, float]],
                      summary: pd.DataFrame, comparison: pd.DataFrame, ablation: pd.DataFrame
                      ) -> tuple[dict[str, tuple[bool, str]], dict[str, str]]:
@@ -618,21 +629,10 @@ def evaluate_targets(targets: Mapping[str, Mapping[str, Any]], conds: Sequence[t
         if missing:
             skipped[name] = f"the summary has no {', '.join(missing)}"
             continue
-        if kind == "reference":
-            res = _check_reference(t, s, c)
-        elif kind == "relative":
-            res = _check_relative(t, s)
-        elif kind == "abs_below":
-            res = _check_abs_below(t, s)
-        elif kind == "at_conditions":
-            res = _check_at_conditions(t, s)
-        elif kind == "ratio":
-            res = _check_ratio(t, s)
-        elif kind == "ablation":
-            res = _check_ablation(t, ablation)
-        else:
+        if kind not in _CHECKS:
             raise ProblemError(f"fidelity_targets.{name}.kind", kind, "must be one of "
                                "reference, relative, abs_below, at_conditions, ratio, ablation")
+        res = _CHECKS[kind](t, s, c, ablation)
         if isinstance(res, str):
             skipped[name] = res
         else:
@@ -677,15 +677,7 @@ def _report(rep: Reproduction, conds, form: Formulation, build_options, impacts,
                   "steady-state velocity of Eq 6), V/HE forced to zero. "
                   + text.get("ablation", ""), "", markdown_table(rep.ablation), ""]
     targets = form.fidelity_targets
-    lines += ["## Fidelity checks", "", "| target | met | measured |", "|---|---|---|"]
-    for k, (ok, msg) in rep.checks.items():
-        target = targets.get(k, {}).get("text", k).replace("|", "\\|")
-        lines.append(f"| {target} | {'yes' if ok else 'NO'} | {msg.replace('|', chr(92) + '|')} |")
-    if not targets:
-        lines.append("| (the formulation declares no fidelity targets) | | |")
-    for k, why in rep.skipped.items():
-        lines.append(f"| {targets[k].get('text', k).replace('|', chr(92) + '|')} | skipped | "
-                     f"{why} |")
+    lines += _check_lines(rep, targets)
     lines += ["", "## Timings", "",
               f"{steps:,} simulated 2-ms steps, {n_imp:,} impacts; wall time {rep.wall_time:.1f}"
               f" s; in the workers {cpu:.1f} s: {steps / cpu if cpu else float('nan'):,.0f} "
@@ -698,6 +690,26 @@ def _report(rep: Reproduction, conds, form: Formulation, build_options, impacts,
     if statuses:
         lines += ["", "## Runs that did not complete", ""] + [f"- {s}" for s in statuses]
     write_text(outdir / "report.md", "\n".join(lines) + "\n")
+    _write_checks(rep, targets, outdir)
+
+
+def _check_lines(rep: Reproduction, targets: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """The report's table of the fidelity checks (met, not met, skipped)."""
+    lines = ["## Fidelity checks", "", "| target | met | measured |", "|---|---|---|"]
+    for k, (ok, msg) in rep.checks.items():
+        target = targets.get(k, {}).get("text", k).replace("|", "\\|")
+        lines.append(f"| {target} | {'yes' if ok else 'NO'} | {msg.replace('|', chr(92) + '|')} |")
+    if not targets:
+        lines.append("| (the formulation declares no fidelity targets) | | |")
+    for k, why in rep.skipped.items():
+        lines.append(f"| {targets[k].get('text', k).replace('|', chr(92) + '|')} | skipped | "
+                     f"{why} |")
+    return lines
+
+
+def _write_checks(rep: Reproduction, targets: Mapping[str, Mapping[str, Any]],
+                  outdir: Path) -> None:
+    """``checks.json``: every fidelity target, met or not or skipped (and why)."""
     checks = {k: {"met": ok, "measured": msg, "target": targets.get(k, {}).get("text", k)}
               for k, (ok, msg) in rep.checks.items()}
     checks.update({k: {"met": None, "skipped": why, "target": targets[k].get("text", k)}
