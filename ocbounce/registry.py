@@ -84,13 +84,17 @@ def entry_points(kind: str) -> dict[str, importlib.metadata.EntryPoint]:
     The installed distributions' entry points; ocbounce's own come from its metadata, or from
     its ``pyproject.toml`` when the installed metadata lacks the group.
     """
-    if kind not in _CACHE:
-        group = GROUPS[kind]
-        found = {ep.name: ep for ep in importlib.metadata.entry_points(group=group)}
-        if group not in _own_groups():
-            for name, value in _source_entry_points().get(group, {}).items():
-                found.setdefault(name, importlib.metadata.EntryPoint(name, value, group))
-        _CACHE[kind] = found
+    if not _CACHE:  # one scan of the installed distributions for the three groups
+        everything = importlib.metadata.entry_points()
+        own = _own_groups()
+        source = None
+        for k, group in GROUPS.items():
+            found = {ep.name: ep for ep in everything.select(group=group)}
+            if group not in own:
+                source = _source_entry_points() if source is None else source
+                for name, value in source.get(group, {}).items():
+                    found.setdefault(name, importlib.metadata.EntryPoint(name, value, group))
+            _CACHE[k] = found
     return dict(_CACHE[kind])
 
 

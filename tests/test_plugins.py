@@ -98,6 +98,7 @@ ep_impacts = ep_demo:ep_impacts
 
 [ocbounce.backends]
 ep_lqg = ep_demo:EntryLQG
+ep_gone = no_such_module_xyz:Backend
 
 [ocbounce.formulations]
 ep_paper = formulations.ronsse2010
@@ -150,6 +151,11 @@ def test_entry_points_are_loaded_on_lookup(distribution):
     # an entry point whose module is missing is an error only when its name is asked for
     with pytest.raises(ProblemError, match="ep_missing.*no_such_module_xyz.*cannot be loaded"):
         F.get_formulation("ep_missing")
+    # a backend's likewise: listed, not available, named when asked for
+    assert "ep_gone" in B.registered_backends() and "ep_gone" not in B.available_backends()
+    assert "ep_lqg" in B.available_backends()
+    with pytest.raises(ProblemError, match="backend='ep_gone'.*cannot be loaded"):
+        B.get_backend("ep_gone")
 
 
 def test_the_built_in_formulations_are_entry_points():

@@ -661,8 +661,17 @@ def backend_origin(name: str) -> str:
 
 
 def available_backends() -> list[str]:
-    """Names of the registered backends whose dependencies are installed."""
-    return [n for n, c in _REGISTRY.items() if c.is_available()]
+    """Names of the registered backends (and of the entry points, loaded now) whose
+    dependencies are installed; an entry point that cannot be loaded is not available."""
+    out = []
+    for name in registered_backends():
+        try:
+            cls = _lookup(name)
+        except (BackendNotFound, ValueError):  # an entry point that cannot be loaded
+            continue
+        if cls.is_available():
+            out.append(name)
+    return out
 
 
 def get_backend(backend: str | Backend | type[Backend]) -> Backend:

@@ -43,7 +43,11 @@ def backends_cmd() -> None:
     avail = set(api("available_backends")())
     option_table = api("option_table")
     for name in api("registered_backends")():
-        be = api("get_backend")(name)
+        try:
+            be = api("get_backend")(name)
+        except ProblemError as e:  # an entry point that cannot be loaded
+            click.echo(f"{name:12s} {'unloadable':12s} {e}")
+            continue
         state = "available" if name in avail else f"missing {', '.join(be.missing())}"
         click.echo(f"{name:12s} {state:12s} {be.description}")
         caps = be.capabilities.summary()
