@@ -120,11 +120,16 @@ def fit_noise(parameters: Sequence[str] = ("n_vel",), *,
     finally:
         bar.close()
     fits = pd.DataFrame(rows)
-    table = pd.DataFrame([{"parameter": p, "fitted_mean": fits[p].mean(),
-                           "fitted_sd_across_seeds": fits[p].std(ddof=1) if len(fits) > 1
-                           else float("nan"), "table2": defaults[p][0],
-                           "unit": defaults[p][1]} for p in parameters])
-    return FitResult(table=table, fits=fits)
+    return FitResult(table=_table(fits, parameters, defaults), fits=fits)
+
+
+def _table(fits: pd.DataFrame, parameters: Sequence[str],
+           defaults: Mapping[str, tuple[float, str]]) -> pd.DataFrame:
+    """One row per parameter: the mean and SD of its fits across seeds, its Table 2 value."""
+    return pd.DataFrame([{"parameter": p, "fitted_mean": fits[p].mean(),
+                          "fitted_sd_across_seeds": fits[p].std(ddof=1) if len(fits) > 1
+                          else float("nan"), "table2": defaults[p][0],
+                          "unit": defaults[p][1]} for p in parameters])
 
 
 def _targets(form: Any, parameters: Sequence[str], human: Mapping | None,

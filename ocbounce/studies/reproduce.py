@@ -329,13 +329,7 @@ def _run(args: Sequence[tuple], ablation: bool, n_jobs: int, show: bool,
             if error is not None:
                 raise error
             bar.update(1)
-            if feedback == "full":
-                full[i] = result
-                if ablation:
-                    heapq.heappush(ready, (args[i][1], n + i, i, "open_loop",
-                                           result["ablation_target"]))
-            else:
-                abl[i] = result
+            _record(i, feedback, result, full, abl, ready, args, ablation)
     finally:
         bar.close()
         if local is not None:
@@ -343,6 +337,18 @@ def _run(args: Sequence[tuple], ablation: bool, n_jobs: int, show: bool,
         if workers is not None:
             workers.close()
     return full, abl
+
+
+def _record(i: int, feedback: str, result: dict[str, Any], full: list, abl: list, ready: list,
+            args: Sequence[tuple], ablation: bool) -> None:
+    """Keep a finished run; a full run makes its ablation ready (with the target it gave)."""
+    if feedback == "full":
+        full[i] = result
+        if ablation:
+            heapq.heappush(ready, (args[i][1], len(args) + i, i, "open_loop",
+                                   result["ablation_target"]))
+    else:
+        abl[i] = result
 
 
 def _lightest_here(ready: list, args: Sequence[tuple], done: Any) -> None:
