@@ -45,8 +45,8 @@ GROUPS = {"formulation": "ocbounce.formulations", "backend": "ocbounce.backends"
 ENTRY_POINT = "<entry point>"
 """The origin of a registration loaded from an entry point (every process finds it)."""
 
-BUILTIN = ("ocbounce", "formulations")
-"""Packages whose registrations every worker makes (it imports them to run at all)."""
+BUILTIN = ("ocbounce",)
+"""The package whose registrations every worker makes (it imports it to run at all)."""
 
 
 def _source_entry_points() -> dict[str, dict[str, str]]:

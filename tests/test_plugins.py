@@ -206,3 +206,26 @@ def test_a_reproduction_takes_plugins(tmp_path, plugin_metric):
     rep = reproduce(tmp_path / "r", gravity="g7", impacts=20, n_jobs=1, progress=False,
                     figures=False, ablation=False, plugins=[plugin_metric])
     assert rep.summary["impacts_used"].tolist() == [14.0]
+
+
+def test_the_command_line_takes_plugins(tmp_path):
+    from click.testing import CliRunner
+
+    from ocbounce.cli import main
+
+    cfg = tmp_path / "s.toml"
+    cfg.write_text('gravities = ["g7"]\nimpacts = 20\n[parameters]\nn_vel = [0.08]\n')
+    try:
+        r = CliRunner().invoke(main, ["sweep", str(cfg), "--out", str(tmp_path / "s"),
+                                      "--jobs", "1", "--plugin", "plugin_metrics"])
+        assert r.exit_code == 0, r.output
+        runs = (tmp_path / "s" / "runs.csv").read_text().splitlines()
+        header = runs[0].split(",")
+        assert "impacts_used" in header
+        assert runs[1].split(",")[header.index("impacts_used")] == "14.0"
+        r = CliRunner().invoke(main, ["sweep", str(cfg), "--out", str(tmp_path / "t"),
+                                      "--plugin", "no_such_plugin_xyz"])
+        assert r.exit_code != 0 and "no_such_plugin_xyz" in r.output
+        assert "Traceback" not in r.output
+    finally:
+        _forget("plugin_metrics", metrics=["impacts_used"])

@@ -13,6 +13,7 @@ import sys
 from collections import deque
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, CancelledError, wait
+from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -21,7 +22,7 @@ from ocbounce import registry
 from ocbounce.backends.base import backend_origin
 from ocbounce.errors import ProblemError
 from ocbounce.results.metrics import metric_origins
-from ocbounce.statement.formulation import formulation_origin
+from ocbounce.statement.formulation import formulation_origin, get_formulation
 
 __all__ = ["check_reach", "prepare", "local_engine", "dask_engine", "connect",
            "check_scheduler", "check_jobs", "SCHEDULER_TIMEOUT_S"]
@@ -70,7 +71,10 @@ def check_reach(formulation: str, plugins: Sequence[str], backends: Sequence[str
     used = [("formulation", formulation, formulation_origin(formulation)),
             *(("backend", b, backend_origin(b)) for b in backends),
             *(("metric", m, o) for m, o in metric_origins().items())]
-    registry.reach(used, plugins)
+    # the workers import the formulation's module too, when they look the formulation up
+    module = getattr(get_formulation(formulation), "module", None)
+    imported = (module.__name__,) if isinstance(module, ModuleType) else ()
+    registry.reach(used, (*plugins, *imported))
 
 
 def check_scheduler(scheduler: Any) -> None:
