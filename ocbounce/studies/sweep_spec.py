@@ -25,7 +25,7 @@ import numpy as np
 from ocbounce import registry
 from ocbounce._validate import _is_real
 from ocbounce._version import __version__
-from ocbounce.backends.base import get_backend
+from ocbounce.backends.base import DEFAULT_BACKEND, get_backend
 from ocbounce.errors import BackendNotFound, ProblemError
 from ocbounce.outputs import canonical
 from ocbounce.statement.formulation import get_formulation, trial_problem
@@ -105,7 +105,7 @@ class SweepSpec:
     formulation: str = "ronsse2010"
     build_options: Mapping[str, Any] = field(default_factory=dict)
     feedback: str = "full"
-    controller: str = "lqg"
+    controller: str = DEFAULT_BACKEND
     plugins: Sequence[str] = ()
 
     def __post_init__(self) -> None:
@@ -229,7 +229,7 @@ def spec_record(spec: SweepSpec) -> dict[str, Any]:
     return {"spec": canonical(data), "ocbounce": __version__}
 
 
-_LATER_FIELDS: dict[str, Any] = {"controller": "lqg", "plugins": ()}
+_LATER_FIELDS: dict[str, Any] = {"controller": DEFAULT_BACKEND, "plugins": ()}
 
 
 def _run_id(spec: SweepSpec, params: Mapping[str, float], gravity: float, replicate: int,
