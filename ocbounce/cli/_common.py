@@ -11,7 +11,6 @@ from __future__ import annotations
 import functools
 import importlib
 import logging
-import sys
 from collections.abc import Callable
 from typing import Any
 
@@ -41,6 +40,7 @@ API: dict[str, str] = {
     "sweep": "ocbounce.studies.sweep", "load_spec": "ocbounce.studies.sweep",
     "RETRIED": "ocbounce.studies.sweep", "fit_noise": "ocbounce.studies.sweep",
     "fit_data": "ocbounce.studies.fitting", "reproduce": "ocbounce.studies.reproduce",
+    "compile_seconds": "ocbounce.numerics.jit",
 }
 """The library names the commands use, and the module of each (imported on first use)."""
 
@@ -52,10 +52,10 @@ def api(name: str) -> Any:
 
 
 def compile_seconds() -> float:
-    """Seconds this process has spent compiling kernels (0 when no kernel module is loaded;
-    see :func:`ocbounce.numerics.jit.compile_seconds`)."""
-    jit = sys.modules.get("ocbounce.numerics.jit")
-    return float(jit.compile_seconds()) if jit is not None else 0.0
+    """Seconds this process has spent compiling kernels
+    (:func:`ocbounce.numerics.jit.compile_seconds`). The first call imports the account, which
+    counts from then on: call it before the work whose compilation it is to measure."""
+    return float(api("compile_seconds")())
 
 
 _INPUT_ERRORS = (ProblemError, BackendNotFound, BackendUnavailable, UnsupportedProblem,
