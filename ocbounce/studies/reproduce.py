@@ -31,9 +31,13 @@ objects themselves.
 
 from __future__ import annotations
 
+import heapq
 import json
+import multiprocessing
+import queue
 import time as _time
 from collections.abc import Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -42,10 +46,15 @@ import numpy as np
 import pandas as pd
 
 from ocbounce import progress as _progress
+from ocbounce import registry
 from ocbounce._tables import markdown_table
+from ocbounce.backends.lqg import LQGController
 from ocbounce.errors import ProblemError
 from ocbounce.outputs import OutputFolder, write_csv, write_text
+from ocbounce.results import figures as F
+from ocbounce.results import metrics as M
 from ocbounce.results.metrics import metric_names, metric_units
+from ocbounce.simulation.driver import one_blas_thread, simulate
 from ocbounce.statement.formulation import (
     Formulation,
     ablation_target,
@@ -53,6 +62,7 @@ from ocbounce.statement.formulation import (
     select_conditions,
     trial_problem,
 )
+from ocbounce.studies.engines import check_reach, prepare
 
 __all__ = ["reproduce", "Reproduction", "run_condition", "summary_columns",
            "evaluate_targets", "SUMMARY_COLUMNS"]
@@ -71,35 +81,32 @@ def run_condition(formulation: str, gravity: float, impacts: int, seed_entropy: 
                   spawn_key: Sequence[int], build_options: Mapping[str, Any],
                   drop_first: int = 6, feedback: str = "full",
                   open_loop_target: tuple[float, float] | None = None,
-                  n_bins: int = 500) -> dict[str, Any]:
+                  n_bins: int = 500, controller: str | None = None) -> dict[str, Any]:
     """Simulate one gravity condition and reduce it to plain data (runs in a worker).
 
     Returns the metrics, the mean and SD time-normalized profiles of the racket position and
     rescaled velocity (Figs 7, 10), the gains of the steady cycle (Fig 9), and timings. BLAS
     runs on one thread meanwhile (the runs are the parallel units), so the numbers and the
-    speed do not depend on the machine's BLAS settings.
+    speed do not depend on the machine's BLAS settings. ``controller``: the backend whose
+    controller plans the cycles (default: :func:`ocbounce.simulate`'s).
     """
-    from ocbounce.simulation.driver import one_blas_thread
-
     with one_blas_thread():
         return _run_condition(formulation, gravity, impacts, seed_entropy, spawn_key,
-                              build_options, drop_first, feedback, open_loop_target, n_bins)
+                              build_options, drop_first, feedback, open_loop_target, n_bins,
+                              controller)
 
 
 def _run_condition(formulation: str, gravity: float, impacts: int, seed_entropy: Any,
                    spawn_key: Sequence[int], build_options: Mapping[str, Any],
                    drop_first: int, feedback: str,
                    open_loop_target: tuple[float, float] | None,
-                   n_bins: int) -> dict[str, Any]:
-    from ocbounce.backends.lqg import LQGController
-    from ocbounce.results import metrics as M
-    from ocbounce.simulation.driver import simulate
-
+                   n_bins: int, controller: str | None) -> dict[str, Any]:
     form = get_formulation(formulation)
     problem = trial_problem(form, dict(build_options, gravity=gravity))
     seed = np.random.SeedSequence(seed_entropy, spawn_key=tuple(spawn_key))
+    chosen = {} if controller is None else {"controller": controller}
     tr = simulate(problem, impacts=impacts, seed=seed, feedback=feedback,
-                  open_loop_target=open_loop_target, progress=False)
+                  open_loop_target=open_loop_target, progress=False, **chosen)
     out: dict[str, Any] = {"gravity": gravity, "feedback": feedback, "status": tr.status,
                            "message": tr.message, "steps": tr.steps, "wall_time": tr.wall_time,
                            "impacts": len(tr.impacts)}
@@ -165,7 +172,8 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
               ablation: bool = True, figures: bool = True,
               figure_formats: Sequence[str] = ("png",),
               formulation: str | Formulation = "ronsse2010",
-              overwrite: bool = False, **build_options: Any) -> Reproduction:
+              overwrite: bool = False, plugins: Sequence[str] = (),
+              **build_options: Any) -> Reproduction:
     """Reproduce Table 3 and Figs 5-10 and write them into ``out``.
 
     The folder is written whole when every run is done (see :mod:`ocbounce.outputs`): the
@@ -203,6 +211,12 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
         the first.
     overwrite
         Replace a folder that holds another run's files, whole.
+    plugins
+        Modules imported here and by every worker before its first run: where the
+        formulation or a metric is registered when it is not ocbounce's own nor an entry
+        point's (see :mod:`ocbounce.registry`). Workers forked from this process (Linux) know
+        this process's registrations anyway; fresh ones (elsewhere) know only these, and a
+        registration they would not make is refused before the first run.
     formulation, **build_options
         The formulation (a name, e.g. ``"ronsse2010"``, or a
         :class:`~ocbounce.statement.formulation.Formulation`) and its ``build`` options (parameters,
@@ -210,41 +224,48 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
         annotations and report text come from it; without reference data the tables have no
         human columns and the targets that need them are skipped with a note.
     """
+    plugins = registry.check_plugins(plugins)
+    registry.import_plugins(plugins)
     form = get_formulation(formulation)
     conds = select_conditions(form, gravity)
     n_jobs = _n_jobs(n_jobs, 2 * len(conds) if ablation else len(conds))
+    if n_jobs > 1 and not _can_fork():  # pragma: no cover - fresh workers (no fork)
+        check_reach(form.name, plugins)
     if figures:
-        from ocbounce.results.figures import check_formats
-
-        figure_formats = check_formats(figure_formats)  # before hours of simulation
+        figure_formats = F.check_formats(figure_formats)  # before hours of simulation
     outdir = Path(out)
     spec = {"gravity": [[c, g] for c, g in conds], "impacts": impacts,
             "drop_first": drop_first, "seed": seed, "ablation": ablation, "figures": figures,
             "figure_formats": list(figure_formats) if figures else [],
-            "formulation": form.name, "build_options": build_options}
+            "formulation": form.name, "build_options": build_options,
+            **({"plugins": list(plugins)} if plugins else {})}
     folder = OutputFolder(outdir, "reproduce", spec, seed=seed, overwrite=overwrite)
-    root = np.random.SeedSequence(seed)
-    # one stream per condition, shared by the full model and its ablation (common random
-    # numbers: their difference is the feedback's, not the noise draw's)
-    children = root.spawn(len(conds))
     t0 = _time.perf_counter()
-    show = _progress.wanted(progress)
-    args = [(form.name, g, impacts, root.entropy, children[i].spawn_key, build_options,
-             drop_first) for i, (_, g) in enumerate(conds)]
-    runs, abl_runs = _run(args, ablation, n_jobs, show)
+    args = _run_args(form, conds, impacts, seed, build_options, drop_first)
+    runs, abl_runs = _run(args, ablation, n_jobs, _progress.wanted(progress), plugins)
     wall = _time.perf_counter() - t0
     with folder.write() as stage:
         rep = _tables(conds, runs, abl_runs, form, stage.path)
         rep.wall_time = wall
         rep.runs = runs + abl_runs
         if figures:
-            from ocbounce.results import figures as F
-
             rep.figures = [outdir / p.name for p in F.reproduction_figures(
                 conds, runs, form, stage.path, figure_formats, n_jobs=n_jobs)]
         _report(rep, conds, form, build_options, impacts, drop_first, seed, stage.path)
     rep.out = outdir
     return rep
+
+
+def _run_args(form: Formulation, conds: Sequence[tuple[str, float]], impacts: int, seed: int,
+              build_options: Mapping[str, Any], drop_first: int) -> list[tuple]:
+    """The arguments of :func:`run_condition` for each condition: condition ``i`` uses
+    ``SeedSequence(seed).spawn(n)[i]``."""
+    root = np.random.SeedSequence(seed)
+    # one stream per condition, shared by the full model and its ablation (common random
+    # numbers: their difference is the feedback's, not the noise draw's)
+    children = root.spawn(len(conds))
+    return [(form.name, g, impacts, root.entropy, children[i].spawn_key, build_options,
+             drop_first) for i, (_, g) in enumerate(conds)]
 
 
 def _n_jobs(n_jobs: Any, n_runs: int) -> int:
@@ -258,8 +279,8 @@ def _n_jobs(n_jobs: Any, n_runs: int) -> int:
     return int(min(n_jobs, n_runs))
 
 
-def _run(args: Sequence[tuple], ablation: bool, n_jobs: int, show: bool
-         ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+def _run(args: Sequence[tuple], ablation: bool, n_jobs: int, show: bool,
+         plugins: Sequence[str] = ()) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     """Run every condition, and its ablation once the full run has given its target.
 
     ``n_jobs`` runs go at once: one in a thread of this process, the others in
@@ -274,10 +295,6 @@ def _run(args: Sequence[tuple], ablation: bool, n_jobs: int, show: bool
     (runs, abl_runs)
         The full-model runs and the ablation runs, in the order of ``args``.
     """
-    import heapq
-    import multiprocessing
-    import queue
-
     if multiprocessing.current_process().daemon:  # a daemonic worker may not have children
         n_jobs = 1
     n = len(args)
@@ -289,34 +306,17 @@ def _run(args: Sequence[tuple], ablation: bool, n_jobs: int, show: bool
     heapq.heapify(ready)
     done: queue.Queue = queue.Queue()
     if n_jobs > 1 and _can_fork():
-        # the lightest run first, here: it loads the compiled kernels and the imports, which
-        # the workers forked next inherit
-        light = max(ready)
-        ready.remove(light)
-        heapq.heapify(ready)
-        _, _, i, feedback, target = light
-        done.put(((i, feedback), run_condition(*args[i], feedback, target), None, True))
-    workers = _Workers(n_jobs - 1, done) if n_jobs > 1 else None
+        _lightest_here(ready, args, done)
+    workers = _Workers(n_jobs - 1, done, plugins) if n_jobs > 1 else None
     local = None
     if workers is not None:  # a thread only after the fork
-        from concurrent.futures import ThreadPoolExecutor
-
         local = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ocbounce-run")
     bar = _progress.bar(n + len(abl), show, "runs", "run")
     busy_here, busy_there = done.qsize(), 0
     try:
         while ready or busy_here or busy_there:
             while ready and (busy_here < 1 or (workers and busy_there < n_jobs - 1)):
-                _, _, i, feedback, target = heapq.heappop(ready)
-                task, key = (*args[i], feedback, target), (i, feedback)
-                if local is None:
-                    done.put((key, run_condition(*task), None, True))
-                elif busy_here < 1:
-                    fut = local.submit(run_condition, *task)
-                    fut.add_done_callback(lambda f, key=key: done.put(
-                        (key, None if f.exception() else f.result(), f.exception(), True)))
-                else:
-                    workers.submit(key, task)  # type: ignore[union-attr]
+                _start_next(ready, args, done, local, workers, here=busy_here < 1)
                 if busy_here < 1:
                     busy_here += 1
                 else:
@@ -329,13 +329,7 @@ def _run(args: Sequence[tuple], ablation: bool, n_jobs: int, show: bool
             if error is not None:
                 raise error
             bar.update(1)
-            if feedback == "full":
-                full[i] = result
-                if ablation:
-                    heapq.heappush(ready, (args[i][1], n + i, i, "open_loop",
-                                           result["ablation_target"]))
-            else:
-                abl[i] = result
+            _record(i, feedback, result, full, abl, ready, args, ablation)
     finally:
         bar.close()
         if local is not None:
@@ -345,11 +339,49 @@ def _run(args: Sequence[tuple], ablation: bool, n_jobs: int, show: bool
     return full, abl
 
 
+def _record(i: int, feedback: str, result: dict[str, Any], full: list, abl: list, ready: list,
+            args: Sequence[tuple], ablation: bool) -> None:
+    """Keep a finished run; a full run makes its ablation ready (with the target it gave)."""
+    if feedback == "full":
+        full[i] = result
+        if ablation:
+            heapq.heappush(ready, (args[i][1], len(args) + i, i, "open_loop",
+                                   result["ablation_target"]))
+    else:
+        abl[i] = result
+
+
+def _lightest_here(ready: list, args: Sequence[tuple], done: Any) -> None:
+    """Run the lightest ready run here, first: it loads the compiled kernels and the imports,
+    which the workers forked next inherit."""
+    light = max(ready)
+    ready.remove(light)
+    heapq.heapify(ready)
+    _, _, i, feedback, target = light
+    done.put(((i, feedback), run_condition(*args[i], feedback, target), None, True))
+
+
+def _start_next(ready: list, args: Sequence[tuple], done: Any, local: Any, workers: Any,
+                here: bool) -> None:
+    """Start the next ready run: in this process (in turn without a thread), in its thread
+    when ``here``, else in a worker; its result goes to ``done``."""
+    _, _, i, feedback, target = heapq.heappop(ready)
+    task, key = (*args[i], feedback, target), (i, feedback)
+    if local is None:
+        done.put((key, run_condition(*task), None, True))
+    elif here:
+        fut = local.submit(run_condition, *task)
+        fut.add_done_callback(lambda f, key=key: done.put(
+            (key, None if f.exception() else f.result(), f.exception(), True)))
+    else:
+        workers.submit(key, task)
+
+
 class _Workers:
     """Worker processes that put ``(key, result, error, False)`` into ``done`` as each run
     ends."""
 
-    def __init__(self, n_jobs: int, done: Any) -> None:
+    def __init__(self, n_jobs: int, done: Any, plugins: Sequence[str] = ()) -> None:
         import multiprocessing as mp
 
         self.done = done
@@ -360,13 +392,15 @@ class _Workers:
 
             gc.freeze()  # the collector then leaves the inherited objects (and pages) alone
             try:
-                self.pool = mp.get_context("fork").Pool(n_jobs, initializer=pin_blas)
+                self.pool = mp.get_context("fork").Pool(n_jobs, initializer=_start_worker,
+                                                        initargs=(tuple(plugins),))
             finally:
                 gc.unfreeze()
         else:  # pragma: no cover - no fork: fresh interpreters
             from joblib.externals.loky import get_reusable_executor
 
-            self.loky = get_reusable_executor(max_workers=n_jobs, initializer=pin_blas)
+            self.loky = get_reusable_executor(max_workers=n_jobs, initializer=_start_worker,
+                                              initargs=(tuple(plugins),))
 
     def submit(self, key: Any, task: tuple) -> None:
         if self.pool is not None:
@@ -398,6 +432,12 @@ def pin_blas() -> None:
 
 
 _BLAS_LIMIT: Any = None
+
+
+def _start_worker(plugins: Sequence[str]) -> None:
+    """Worker initializer: :func:`pin_blas`, and the study's plug-in modules imported."""
+    pin_blas()
+    prepare(plugins)
 
 
 def _can_fork() -> bool:
@@ -543,6 +583,17 @@ def _check_ablation(t: Mapping[str, Any], ablation: pd.DataFrame) -> tuple[bool,
             text.format(label=t.get("label", t["measure"]), min=x.min(), max=x.max()))
 
 
+_CHECKS: dict[str, Any] = {
+    "reference": lambda t, s, c, a: _check_reference(t, s, c),
+    "relative": lambda t, s, c, a: _check_relative(t, s),
+    "abs_below": lambda t, s, c, a: _check_abs_below(t, s),
+    "at_conditions": lambda t, s, c, a: _check_at_conditions(t, s),
+    "ratio": lambda t, s, c, a: _check_ratio(t, s),
+    "ablation": lambda t, s, c, a: _check_ablation(t, a),
+}
+"""The check of each kind of fidelity target: ``(target, summary, comparison, ablation)``."""
+
+
 def evaluate_targets(targets: Mapping[str, Mapping[str, Any]], conds: Sequence[tuple[str, float]],
                      summary: pd.DataFrame, comparison: pd.DataFrame, ablation: pd.DataFrame
                      ) -> tuple[dict[str, tuple[bool, str]], dict[str, str]]:
@@ -584,21 +635,10 @@ def evaluate_targets(targets: Mapping[str, Mapping[str, Any]], conds: Sequence[t
         if missing:
             skipped[name] = f"the summary has no {', '.join(missing)}"
             continue
-        if kind == "reference":
-            res = _check_reference(t, s, c)
-        elif kind == "relative":
-            res = _check_relative(t, s)
-        elif kind == "abs_below":
-            res = _check_abs_below(t, s)
-        elif kind == "at_conditions":
-            res = _check_at_conditions(t, s)
-        elif kind == "ratio":
-            res = _check_ratio(t, s)
-        elif kind == "ablation":
-            res = _check_ablation(t, ablation)
-        else:
+        if kind not in _CHECKS:
             raise ProblemError(f"fidelity_targets.{name}.kind", kind, "must be one of "
                                "reference, relative, abs_below, at_conditions, ratio, ablation")
+        res = _CHECKS[kind](t, s, c, ablation)
         if isinstance(res, str):
             skipped[name] = res
         else:
@@ -643,15 +683,7 @@ def _report(rep: Reproduction, conds, form: Formulation, build_options, impacts,
                   "steady-state velocity of Eq 6), V/HE forced to zero. "
                   + text.get("ablation", ""), "", markdown_table(rep.ablation), ""]
     targets = form.fidelity_targets
-    lines += ["## Fidelity checks", "", "| target | met | measured |", "|---|---|---|"]
-    for k, (ok, msg) in rep.checks.items():
-        target = targets.get(k, {}).get("text", k).replace("|", "\\|")
-        lines.append(f"| {target} | {'yes' if ok else 'NO'} | {msg.replace('|', chr(92) + '|')} |")
-    if not targets:
-        lines.append("| (the formulation declares no fidelity targets) | | |")
-    for k, why in rep.skipped.items():
-        lines.append(f"| {targets[k].get('text', k).replace('|', chr(92) + '|')} | skipped | "
-                     f"{why} |")
+    lines += _check_lines(rep, targets)
     lines += ["", "## Timings", "",
               f"{steps:,} simulated 2-ms steps, {n_imp:,} impacts; wall time {rep.wall_time:.1f}"
               f" s; in the workers {cpu:.1f} s: {steps / cpu if cpu else float('nan'):,.0f} "
@@ -664,6 +696,26 @@ def _report(rep: Reproduction, conds, form: Formulation, build_options, impacts,
     if statuses:
         lines += ["", "## Runs that did not complete", ""] + [f"- {s}" for s in statuses]
     write_text(outdir / "report.md", "\n".join(lines) + "\n")
+    _write_checks(rep, targets, outdir)
+
+
+def _check_lines(rep: Reproduction, targets: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """The report's table of the fidelity checks (met, not met, skipped)."""
+    lines = ["## Fidelity checks", "", "| target | met | measured |", "|---|---|---|"]
+    for k, (ok, msg) in rep.checks.items():
+        target = targets.get(k, {}).get("text", k).replace("|", "\\|")
+        lines.append(f"| {target} | {'yes' if ok else 'NO'} | {msg.replace('|', chr(92) + '|')} |")
+    if not targets:
+        lines.append("| (the formulation declares no fidelity targets) | | |")
+    for k, why in rep.skipped.items():
+        lines.append(f"| {targets[k].get('text', k).replace('|', chr(92) + '|')} | skipped | "
+                     f"{why} |")
+    return lines
+
+
+def _write_checks(rep: Reproduction, targets: Mapping[str, Mapping[str, Any]],
+                  outdir: Path) -> None:
+    """``checks.json``: every fidelity target, met or not or skipped (and why)."""
     checks = {k: {"met": ok, "measured": msg, "target": targets.get(k, {}).get("text", k)}
               for k, (ok, msg) in rep.checks.items()}
     checks.update({k: {"met": None, "skipped": why, "target": targets[k].get("text", k)}
