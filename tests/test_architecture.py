@@ -18,7 +18,7 @@ PACKAGES = ("ocbounce", "formulations")
 LAYERS: dict[str, int] = {
     "ocbounce.errors": 0, "ocbounce.exitcodes": 0, "ocbounce._validate": 0,
     "ocbounce._tables": 0, "ocbounce.progress": 0, "ocbounce.outputs": 0,
-    "ocbounce._version": 0, "ocbounce.plugins": 0,
+    "ocbounce._version": 0, "ocbounce.registry": 0,
     "ocbounce.statement": 1,
     "formulations": 2,
     "ocbounce.numerics": 3,
