@@ -495,19 +495,19 @@ def test_compiled_sweep_and_impact_phase_equal_the_numpy_recursion(grid_g7):
 
 @pytest.mark.parametrize("cost", ["per_step", "exact"])
 def test_partial_step_kernel_equals_the_discretization(cost):
-    # The refinement discretizes its partial step by a Taylor series (no BLAS); the grid uses
-    # scipy's expm. Both are accurate to a few ulps of these well-scaled matrices (1e-14).
-    from ocbounce.numerics.riccati import _k_partial_step, _kernels
+    # The refinement discretizes its partial step from the continuous-time model (zoh and the
+    # Van Loan integral of the total weight); the grid discretizes each term. Both are
+    # accurate to a few ulps of these well-scaled matrices (1e-14).
+    from ocbounce.numerics.riccati import PartialStepModel, _partial_step
 
-    _kernels()
     p = R.build("g4")
     grid = LQGBackend().grid(p, LQGOptions(cost_discretization=cost))
     m = grid.model
+    partial = PartialStepModel(A=m.A["free"], B=m.B["free"][:, 0], W=m.running_total,
+                               exact=cost == "exact", c2=0.0, dt=grid.dt, brownian=False)
     for h in (1e-7, 3.3e-4, 0.0019999):
         st = grid.partial(h)
-        Ad, Bd, Wd = np.empty((6, 6)), np.empty(6), np.empty((7, 7))
-        _k_partial_step(m.A["free"], np.ascontiguousarray(m.B["free"][:, 0]), m.running_total,
-                        h, cost == "exact", Ad, Bd, Wd)
+        Ad, Bd, Wd, _ = _partial_step(partial, h)
         np.testing.assert_allclose(Ad, st.A, rtol=1e-14, atol=1e-14)
         np.testing.assert_allclose(Bd, st.B[:, 0], rtol=1e-14, atol=1e-14 * np.abs(st.B).max())
         np.testing.assert_allclose(Wd, st.W, rtol=1e-13, atol=1e-14 * np.abs(st.W).max())
@@ -547,7 +547,6 @@ def test_plain_python_kernels_equal_the_compiled_ones(grid_g7):
     # Without numba the kernels run as Python; that code path must give the same numbers.
     from ocbounce.numerics import riccati as rc
 
-    rc._kernels()
     p, grid = grid_g7
     st = grid.free
     args = (np.ascontiguousarray(st.A), np.ascontiguousarray(st.B[:, 0]), st.W, st.kappa,
@@ -571,7 +570,7 @@ def test_plain_python_kernels_equal_the_compiled_ones(grid_g7):
     m, P = np.empty((31, 6)), np.empty((31, 6, 6))
     exp, nom = np.empty(len(names) + 2), np.empty(len(names) + 2)
     rc._k_moments.py_func(Ak, Bk, kap, idx, gains[:, 0], z0, np.zeros(30), Fs, rs, w66,
-                          Ft[:, 0], rt[:, 0], True, rc._k_noise_states(Ak, Bk), True, m, P,
+                          Ft[:, 0], rt[:, 0], True, rc._noise_states(Ak, Bk), True, m, P,
                           exp, nom)
     np.testing.assert_array_equal(m, ev.mean)
     np.testing.assert_array_equal(P, ev.cov)

@@ -79,7 +79,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ocbounce.errors import ProblemError, SolverFailed
+from ocbounce.numerics import estimation_kernels as ek
 from ocbounce.numerics.discretize import CycleGrid, augmented_initial_state, psd_factor
+from ocbounce.numerics.grid import grid_horizons
+from ocbounce.numerics.riccati import backward_sweep, evaluate_policy, head_recursion, horizon_costs
 from ocbounce.statement.sensing import AugmentedSystem, ObservationModel, delay_augmented_system
 
 __all__ = [
@@ -226,9 +229,6 @@ def forward_pass(sys: AugmentedSystem, L: NDArray, X0: NDArray, pattern: Pattern
     estimate ``X0`` of the initial state (before any observation); ``data`` is
     ``_pass_data(sys)`` when the caller reuses it.
     """
-    from ocbounce.numerics import estimation_kernels as ek
-
-    ek._kernels()
     n, N = sys.n, sys.N
     k = sys.H.shape[0]
     d = data if data is not None else _pass_data(sys)
@@ -282,9 +282,6 @@ def backward_pass(sys: AugmentedSystem, K: NDArray, pattern: Pattern = "current"
     EstimationBreakdown
         If the curvature of a step is not positive definite.
     """
-    from ocbounce.numerics import estimation_kernels as ek
-
-    ek._kernels()
     n, m, N = sys.n, sys.m, sys.N
     d = data if data is not None else _pass_data(sys)
     L = np.empty((N, m, n))
@@ -569,8 +566,6 @@ def fully_observed_lower_bounds(problem: Any, grid: CycleGrid, horizons: NDArray
     randomness), so its exact expected cost is at least the fully observed optimum; where only
     the quadratic form was computed, the form minus its rounding bound is used.
     """
-    from ocbounce.numerics.riccati import backward_sweep, horizon_costs
-
     Ns = np.asarray(horizons, dtype=int)
     Wf = grid.model.terminal_total
     S_free, L_free = backward_sweep(grid.free, Wf, int(Ns.max()) - grid.n_impact + 1)
@@ -679,13 +674,6 @@ class CycleEstimate:
 def _fully_observed_cycle(problem: Any, grid: CycleGrid, Ns: NDArray) -> CycleEstimate:
     """The ``lqg`` backend's grid scan and policy evaluation (refine off), by the same calls of
     :mod:`ocbounce.numerics.riccati` in the same order, so the numbers are the same bits."""
-    from ocbounce.numerics.riccati import (
-        backward_sweep,
-        evaluate_policy,
-        head_recursion,
-        horizon_costs,
-    )
-
     dt, n_imp = grid.dt, grid.n_impact
     Wf = grid.model.terminal_total
     S_free, L_free = backward_sweep(grid.free, Wf, int(Ns[-1]) - n_imp + 1)
@@ -737,8 +725,6 @@ def solve_cycle(problem: Any, grid: CycleGrid, observation: ObservationModel | N
         ``costs`` are NaN); ``"scan"``: solve every horizon (:func:`scan_horizons`).
     """
     if horizons is None:
-        from ocbounce.numerics.grid import grid_horizons
-
         lo, hi = problem.admissible_impact_times()
         Ns = grid_horizons(problem, grid.dt, grid.n_impact, lo, hi)
     else:

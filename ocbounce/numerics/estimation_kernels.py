@@ -28,23 +28,24 @@ same trajectories in every process.
 
 from __future__ import annotations
 
-import threading
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from ocbounce.errors import ProblemError
+from ocbounce.numerics.jit import kernel
 from ocbounce.statement.sensing import AugmentedSystem
 
 __all__ = ["CycleNoise", "cycle_noise", "closed_loop_cycle", "closed_loop_batch"]
 
 
 # --------------------------------------------------------------------------------------------
-# Kernels (plain Python until _kernels() compiles them)
+# Kernels (compiled on first call, cached on disk)
 # --------------------------------------------------------------------------------------------
 
 
+@kernel(inline=True)
 def _k_spmv(idx: NDArray, val: NDArray, cnt: NDArray, x: NDArray, out: NDArray,
             add: bool) -> None:
     """``out (+)= M x`` for a row-sparse ``M`` (``idx[i, :cnt[i]]``, ``val[i, :cnt[i]]``)."""
@@ -58,6 +59,7 @@ def _k_spmv(idx: NDArray, val: NDArray, cnt: NDArray, x: NDArray, out: NDArray,
             out[i] = acc
 
 
+@kernel(inline=True)
 def _k_noise(rng: Any, F: Any, w: NDArray, out: NDArray) -> None:
     """``out += F w`` with ``w`` standard normal: ``F = (idx, val, cnt, n_cols)`` row-sparse on
     its ``n_cols`` nonzero columns (``w`` a work vector of at least that size)."""
@@ -66,6 +68,7 @@ def _k_noise(rng: Any, F: Any, w: NDArray, out: NDArray) -> None:
     _k_spmv(F[0], F[1], F[2], w, out, True)
 
 
+@kernel(inline=True)
 def _k_observe(rng: Any, Hs: Any, Ds: Any, Os: Any, x: NDArray, y: NDArray, w: NDArray,
                tmp: NDArray) -> None:
     """``y = H x + omega + sum_j eps_j D_j x`` (Todorov 2005, his observation equation)."""
@@ -78,6 +81,7 @@ def _k_observe(rng: Any, Hs: Any, Ds: Any, Os: Any, x: NDArray, y: NDArray, w: N
             y[i] += e * tmp[i]
 
 
+@kernel
 def _k_cycle(rng: Any, As: Any, Bt: NDArray, Cs: NDArray, Ps: Any, has_proc: bool, Hs: Any,
              Ds: Any, Os: Any, Es: Any, has_est: bool, L: NDArray, K: NDArray, Ws: Any,
              Wfs: Any, x0: NDArray, xh0: NDArray, current: bool, store: bool, X: NDArray,
@@ -194,6 +198,7 @@ def _k_cycle(rng: Any, As: Any, Bt: NDArray, Cs: NDArray, Ps: Any, has_proc: boo
     return cost
 
 
+@kernel
 def _k_batch(rng: Any, As: Any, Bt: NDArray, Cs: NDArray, Ps: Any, has_proc: bool, Hs: Any,
              Ds: Any, Os: Any, Es: Any, has_est: bool, L: NDArray, K: NDArray, Ws: Any,
              Wfs: Any, x0: NDArray, xh0: NDArray, current: bool, costs: NDArray,
@@ -210,6 +215,7 @@ def _k_batch(rng: Any, As: Any, Bt: NDArray, Cs: NDArray, Ps: Any, has_proc: boo
                                 xh_end[trial])
 
 
+@kernel
 def _k_one(rng: Any, As: Any, Bt: NDArray, Cs: NDArray, Ps: Any, has_proc: bool, Hs: Any,
            Ds: Any, Os: Any, Es: Any, has_est: bool, L: NDArray, K: NDArray, Ws: Any,
            Wfs: Any, x0: NDArray, xh0: NDArray, current: bool, X: NDArray, XH: NDArray,
@@ -227,6 +233,7 @@ def _k_one(rng: Any, As: Any, Bt: NDArray, Cs: NDArray, Ps: Any, has_proc: bool,
 # --------------------------------------------------------------------------------------------
 
 
+@kernel
 def _k_psd_solve(S: NDArray, R: NDArray) -> NDArray:
     """``X`` with ``X S = R`` for a symmetric positive semidefinite ``S`` (its pseudo-inverse
     on the null space, where the gain does not matter)."""
@@ -242,6 +249,7 @@ def _k_psd_solve(S: NDArray, R: NDArray) -> NDArray:
     return RV @ V.T
 
 
+@kernel
 def _k_sym(X: NDArray) -> None:
     n = X.shape[0]
     for i in range(n):
@@ -251,6 +259,7 @@ def _k_sym(X: NDArray) -> None:
             X[j, i] = s
 
 
+@kernel
 def _k_gain(H: NDArray, D: NDArray, R: NDArray, S22: NDArray, Exx: NDArray) -> NDArray:
     """``S22 H' (H S22 H' + R + sum_j D_j Exx D_j')^{-1}``: Todorov's (2005) filter gain (his
     filter given the controller) without its leading ``A``, from the prior error covariance
@@ -264,6 +273,7 @@ def _k_gain(H: NDArray, D: NDArray, R: NDArray, S22: NDArray, Exx: NDArray) -> N
     return _k_psd_solve(Sn, SH)
 
 
+@kernel
 def _k_update_noise(K: NDArray, D: NDArray, R: NDArray, E: NDArray, Exx: NDArray) -> NDArray:
     """``K (R + sum_j D_j Exx D_j') K' + E``: the noise an update adds to the estimate (the
     observation noise through the gain, and the internal noise ``E``, his ``Omega^eta``)."""
@@ -276,6 +286,7 @@ def _k_update_noise(K: NDArray, D: NDArray, R: NDArray, E: NDArray, Exx: NDArray
     return V
 
 
+@kernel
 def _k_exx(mu1: NDArray, S11: NDArray, S12: NDArray, S22: NDArray) -> NDArray:
     """``E[x x']`` with ``x = x_hat + e`` (``e`` zero-mean)."""
     X = S11 + S12 + S12.T + S22 + np.outer(mu1, mu1)
@@ -283,6 +294,7 @@ def _k_exx(mu1: NDArray, S11: NDArray, S12: NDArray, S22: NDArray) -> NDArray:
     return X
 
 
+@kernel
 def _k_forward(A: NDArray, B: NDArray, C: NDArray, Pc: NDArray, H: NDArray, D: NDArray,
                R: NDArray, E: NDArray, L: NDArray, Fx: NDArray, Fu: NDArray, Ffx: NDArray,
                x0: NDArray, S0: NDArray, current: bool, K_out: NDArray, mu_out: NDArray,
@@ -388,6 +400,7 @@ def _k_forward(A: NDArray, B: NDArray, C: NDArray, Pc: NDArray, H: NDArray, D: N
     cost_out[N] = c
 
 
+@kernel
 def _k_update_adjoint(K: NDArray, H: NDArray, D: NDArray, R: NDArray, E: NDArray,
                       P11: NDArray, P12: NDArray, P22: NDArray) -> float:
     """The cost-to-go before an update from the one after it, in place; returns the constant
@@ -418,6 +431,7 @@ def _k_update_adjoint(K: NDArray, H: NDArray, D: NDArray, R: NDArray, E: NDArray
     return ds
 
 
+@kernel
 def _k_backward(A: NDArray, B: NDArray, C: NDArray, Pc: NDArray, H: NDArray, D: NDArray,
                 R: NDArray, E: NDArray, K: NDArray, Wxx: NDArray, Wxu: NDArray, Wuu: NDArray,
                 Wf: NDArray, current: bool, L_out: NDArray, P_out: NDArray) -> float:
@@ -497,35 +511,6 @@ def _k_backward(A: NDArray, B: NDArray, C: NDArray, Pc: NDArray, H: NDArray, D: 
     P_out[n:, :n] = P12.T
     P_out[n:, n:] = P22
     return s
-
-
-_KERNELS = ("_k_spmv", "_k_noise", "_k_observe", "_k_cycle", "_k_batch", "_k_one", "_k_psd_solve",
-            "_k_sym", "_k_gain", "_k_update_noise", "_k_exx", "_k_forward",
-            "_k_update_adjoint", "_k_backward")
-_INLINE = ("_k_spmv", "_k_noise", "_k_observe")
-"""The small kernels of the closed loop, inlined into it (numba's inliner)."""
-_compiled = False
-_lock = threading.Lock()
-
-
-def _kernels() -> None:
-    """Compile the kernels on first use (numba's disk cache makes later processes load them)."""
-    global _compiled
-    if _compiled:
-        return
-    with _lock:
-        if _compiled:
-            return
-        try:
-            from numba import njit
-        except ImportError:  # pragma: no cover - numba is a dependency
-            _compiled = True
-            return
-        g = globals()
-        for name in _KERNELS:
-            inline = "always" if name in _INLINE else "never"
-            g[name] = njit(cache=True, nogil=True, error_model="numpy", inline=inline)(g[name])
-        _compiled = True
 
 
 # --------------------------------------------------------------------------------------------
@@ -656,7 +641,6 @@ def closed_loop_cycle(sys: AugmentedSystem, L: NDArray, K: NDArray, x0: NDArray,
         ``(N + 1, n)`` states and estimates (the estimate after the update of each time for
         ``current``), ``(N, m)`` inputs and the realized cost.
     """
-    _kernels()
     args = _args(sys, L, K, noise, x0, xhat0, pattern)
     N, n, m = sys.N, sys.n, sys.m
     X = np.empty((N + 1, n))
@@ -672,7 +656,6 @@ def closed_loop_batch(sys: AugmentedSystem, L: NDArray, K: NDArray, x0: NDArray,
                       ) -> tuple[NDArray, NDArray, NDArray]:
     """``n_trials`` independent cycles (compiled): their realized costs ``(n_trials,)``, final
     states and final estimates ``(n_trials, n)``."""
-    _kernels()
     if isinstance(n_trials, (bool, np.bool_)) or not isinstance(n_trials, (int, np.integer)) \
             or n_trials < 1:
         raise ProblemError("n_trials", n_trials, "must be an integer >= 1")

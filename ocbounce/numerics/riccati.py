@@ -32,7 +32,6 @@ plain Python.
 from __future__ import annotations
 
 import math
-import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -42,6 +41,7 @@ from numpy.typing import NDArray
 
 from ocbounce.errors import SolverFailed
 from ocbounce.numerics.discretize import DiscreteStep, psd_factor
+from ocbounce.numerics.jit import kernel
 
 __all__ = [
     "RiccatiBreakdown",
@@ -67,38 +67,12 @@ __all__ = [
 # --------------------------------------------------------------------------------------------
 
 
-def _k_nonzeros(A: NDArray) -> tuple[NDArray, NDArray]:
-    """Row indices of the nonzero entries of each column of ``A`` (``idx[j, :cnt[j]]``)."""
-    n = A.shape[0]
-    idx = np.zeros((A.shape[1], n), dtype=np.int64)
-    cnt = np.zeros(A.shape[1], dtype=np.int64)
-    for j in range(A.shape[1]):
-        for k in range(n):
-            if A[k, j] != 0.0:
-                idx[j, cnt[j]] = k
-                cnt[j] += 1
-    return idx, cnt
-
-
-def _k_vec_nonzeros(b: NDArray) -> tuple[NDArray, int]:
-    """Indices of the nonzero entries of a vector (``idx[:count]``) and their count."""
-    idx = np.zeros(b.shape[0], dtype=np.int64)
-    c = 0
-    for k in range(b.shape[0]):
-        if b[k] != 0.0:
-            idx[c] = k
-            c += 1
-    return idx, c
-
-
+@kernel
 def _k_step(S: NDArray, A: NDArray, B: NDArray, W: NDArray, kappa: float, SA: NDArray,
             X: NDArray, G: NDArray, S_out: NDArray, L_out: NDArray) -> float:
     """One Riccati step ``S_{t+1} -> (S_t, L_t)`` into ``S_out``, ``L_out``; returns ``H_t``.
     ``SA``, ``X`` (``n_z x n_z``) and ``G`` (``n_z``) are work arrays. (Dense loops: faster
-    than skipping the zeros of ``A``, and the same bits. The racket's ``n_z = 6`` runs on loops
-    of that literal size, which the compiler unrolls: measured 2x faster than the same loops
-    over a size known only at run time, with the same arithmetic: the callers choose
-    :func:`_k_step6` for it.)"""
+    than skipping the zeros of ``A``, and the same bits.)"""
     n = S.shape[0]
     for i in range(n):
         for j in range(n):
@@ -131,95 +105,36 @@ def _k_step(S: NDArray, A: NDArray, B: NDArray, W: NDArray, kappa: float, SA: ND
     return H
 
 
-def _k_step6(S: NDArray, A: NDArray, B: NDArray, W: NDArray, kappa: float, SA: NDArray,
-             X: NDArray, G: NDArray, S_out: NDArray, L_out: NDArray) -> float:
-    """:func:`_k_step` for ``n_z = 6`` (the racket of Eqs 8-9), on loops of literal size."""
-    for i in range(6):
-        for j in range(6):
-            acc = 0.0
-            for k in range(6):
-                acc += S[i, k] * A[k, j]
-            SA[i, j] = acc
-    bsb = 0.0
-    for k in range(6):
-        sb = 0.0
-        for q in range(6):
-            sb += S[k, q] * B[q]
-        bsb += B[k] * sb
-    H = W[6, 6] + (1.0 + kappa) * bsb
-    for j in range(6):
-        acc = 0.0
-        for k in range(6):
-            acc += B[k] * SA[k, j]
-        G[j] = acc + W[j, 6]
-        L_out[j] = G[j] / H
-    for i in range(6):
-        for j in range(6):
-            acc = 0.0
-            for k in range(6):
-                acc += A[k, i] * SA[k, j]
-            X[i, j] = W[i, j] + acc - G[i] * L_out[j]
-    for i in range(6):
-        for j in range(6):
-            S_out[i, j] = 0.5 * (X[i, j] + X[j, i])
-    return H
-
-
+@kernel
 def _k_sweep(A: NDArray, B: NDArray, W: NDArray, kappa: float, S_T: NDArray, n_steps: int,
              S_all: NDArray, L_all: NDArray) -> int:
     """``n_steps`` backward steps from ``S_T`` into ``S_all`` ``(n+1, n_z, n_z)`` and ``L_all``
     ``(n, n_z)``; returns the index of the first step whose curvature is not positive, or -1."""
     nz = S_T.shape[0]
-    six = nz == 6  # the literal-size step (see _k_step)
     SA = np.empty((nz, nz))
     X = np.empty((nz, nz))
     G = np.empty(nz)
-    S_all[0] = S_T
+    for i in range(nz):
+        for k in range(nz):
+            S_all[0, i, k] = S_T[i, k]
     for j in range(n_steps):
-        if six:
-            H = _k_step6(S_all[j], A, B, W, kappa, SA, X, G, S_all[j + 1], L_all[j])
-        else:
-            H = _k_step(S_all[j], A, B, W, kappa, SA, X, G, S_all[j + 1], L_all[j])
+        H = _k_step(S_all[j], A, B, W, kappa, SA, X, G, S_all[j + 1], L_all[j])
         if not H > 0.0:
             return j
     return -1
 
 
-def _k_head(S_start: NDArray, Ak: NDArray, Bk: NDArray, Wk: NDArray, kapk: NDArray,
-            seq: NDArray, gains: NDArray, S_out: NDArray) -> int:
-    """Backward recursion over the head steps ``seq`` (kind of each step, in time order) from
-    ``S_start``: the gains ``(m, n_z)`` and ``S_0`` into ``S_out``; returns -1 or the failing
-    step."""
-    nz = S_start.shape[0]
-    six = nz == 6  # the literal-size step (see _k_step)
-    SA = np.empty((nz, nz))
-    X = np.empty((nz, nz))
-    G = np.empty(nz)
-    S = S_start.copy()
-    for t in range(seq.shape[0] - 1, -1, -1):
-        k = seq[t]
-        if six:
-            H = _k_step6(S, Ak[k], Bk[k], Wk[k], kapk[k], SA, X, G, S_out, gains[t])
-        else:
-            H = _k_step(S, Ak[k], Bk[k], Wk[k], kapk[k], SA, X, G, S_out, gains[t])
-        if not H > 0.0:
-            return t
-        S[:, :] = S_out
-    S_out[:, :] = S
-    return -1
-
-
+@kernel
 def _k_impact_batch(A: NDArray, B: NDArray, W: NDArray, kappa: float, S: NDArray, n_imp: int,
-                    L_out: NDArray) -> int:
+                    nzA: NDArray, cA: NDArray, nzB: NDArray, cB: int, L_out: NDArray) -> int:
     """``n_imp`` Riccati steps applied to ``C`` cost-to-go matrices at once.
 
     ``S`` is ``(6, 6, C)`` (candidates last, so the inner loops run over contiguous memory) and
-    is overwritten with the result; ``L_out`` is ``(n_imp, 6, C)``. Returns -1, or the step at
-    which a curvature is not positive."""
+    is overwritten with the result; ``L_out`` is ``(n_imp, 6, C)``. ``nzA[j, :cA[j]]`` are the
+    rows of the nonzero entries of column ``j`` of ``A``, ``nzB[:cB]`` those of ``B``
+    (:func:`_nonzeros`). Returns -1, or the step at which a curvature is not positive."""
     n = S.shape[0]
     C = S.shape[2]
-    nzA, cA = _k_nonzeros(A)
-    nzB, cB = _k_vec_nonzeros(B)
     SA = np.empty((n, n, C))
     X = np.empty((n, n, C))
     G = np.empty((n, C))
@@ -301,6 +216,7 @@ def _k_impact_batch(A: NDArray, B: NDArray, W: NDArray, kappa: float, S: NDArray
     return -1
 
 
+@kernel
 def _k_sqrt_update(Mt: NDArray, nr: int, U: NDArray) -> None:
     """Square-root covariance update: ``U`` (lower triangular, its leading ``nr x nr`` block)
     with ``U U^T = M M^T`` from the Householder QR of ``Mt[:nr + 1, :nr] = M^T`` (overwritten).
@@ -334,6 +250,103 @@ def _k_sqrt_update(Mt: NDArray, nr: int, U: NDArray) -> None:
             U[i, j] = Mt[j, i] if j <= i else 0.0
 
 
+@kernel
+def _k_term_cost(F: NDArray, rows: int, m: NDArray, u: float, L: NDArray, U: NDArray, nr: int,
+                 noisy: bool, FK: NDArray) -> tuple[float, float]:
+    """The cost of the mean, :math:`|F [m; u]|^2`, and of the spread, :math:`|F K U|^2` with
+    :math:`K = [I; -L]`, of the first ``rows`` rows of a running-term factor ``F``."""
+    nz = m.shape[0]
+    e_nom = 0.0
+    e_cov = 0.0
+    for r in range(rows):
+        fz = F[r, nz] * u
+        for i in range(nz):
+            fz += F[r, i] * m[i]
+        e_nom += fz * fz
+        if noisy:
+            for i in range(nr):
+                FK[i] = F[r, i] - F[r, nz] * L[i]
+            for c in range(nr):
+                acc = 0.0
+                for i in range(c, nr):  # U is lower triangular
+                    acc += FK[i] * U[i, c]
+                e_cov += acc * acc
+    return e_nom, e_cov
+
+
+@kernel
+def _k_terminal_cost(F: NDArray, rows: int, m: NDArray, U: NDArray, nr: int, noisy: bool
+                     ) -> tuple[float, float]:
+    """:math:`|F m|^2` and :math:`|F U|^2` of the first ``rows`` rows of a terminal factor."""
+    nz = m.shape[0]
+    e_nom = 0.0
+    e_cov = 0.0
+    for r in range(rows):
+        fz = 0.0
+        for i in range(nz):
+            fz += F[r, i] * m[i]
+        e_nom += fz * fz
+        if noisy:
+            for c in range(nr):
+                acc = 0.0
+                for i in range(c, nr):
+                    acc += F[r, i] * U[i, c]
+                e_cov += acc * acc
+    return e_nom, e_cov
+
+
+@kernel
+def _k_propagate(A: NDArray, B: NDArray, L: NDArray, u: float, kappa: float, fe: float,
+                 nr: int, noisy: bool, m: NDArray, U: NDArray, Acl: NDArray, Mt: NDArray,
+                 mn: NDArray) -> None:
+    """One step of the mean ``m`` and of the square root ``U`` of the covariance under
+    ``u = -L (z + e)`` (in place; ``Acl``, ``Mt``, ``mn`` are work arrays)."""
+    nz = m.shape[0]
+    for i in range(nz):
+        acc = 0.0
+        for j in range(nz):
+            Acl[i, j] = A[i, j] - B[i] * L[j]
+            acc += Acl[i, j] * m[j]
+        mn[i] = acc
+    if noisy:
+        Eu2 = u * u + fe
+        for c in range(nr):
+            acc = 0.0
+            for i in range(c, nr):
+                acc += L[i] * U[i, c]
+            Eu2 += acc * acc
+        for c in range(nr):
+            for i in range(nr):
+                acc = 0.0
+                for j in range(c, nr):
+                    acc += Acl[i, j] * U[j, c]
+                Mt[c, i] = acc
+        col = math.sqrt(kappa * Eu2 + fe)
+        for i in range(nr):
+            Mt[nr, i] = col * B[i]
+        _k_sqrt_update(Mt, nr, U)
+    for i in range(nz):
+        m[i] = mn[i]
+
+
+@kernel
+def _k_store(m: NDArray, U: NDArray, nr: int, m_row: NDArray, P: NDArray) -> None:
+    """``m_row = m`` and ``P = U U^T`` (its leading ``nr x nr`` block; zeros elsewhere)."""
+    nz = m.shape[0]
+    for i in range(nz):
+        m_row[i] = m[i]
+        for j in range(nz):
+            P[i, j] = 0.0
+    for i in range(nr):
+        for j in range(i + 1):
+            acc = 0.0
+            for c in range(j + 1):
+                acc += U[i, c] * U[j, c]
+            P[i, j] = acc
+            P[j, i] = acc
+
+
+@kernel
 def _k_moments(Ak: NDArray, Bk: NDArray, kapk: NDArray, idx: NDArray, G: NDArray, z0: NDArray,
                feL: NDArray, Fs: NDArray, rs: NDArray, w66: NDArray, Ft: NDArray, rt: NDArray,
                noisy: bool, nr: int, store: bool, m_out: NDArray, P_out: NDArray,
@@ -362,110 +375,40 @@ def _k_moments(Ak: NDArray, Bk: NDArray, kapk: NDArray, idx: NDArray, G: NDArray
         exp_out[a] = 0.0
         nom_out[a] = 0.0
     if store:
-        m_out[0] = m
-        P_out[0] = 0.0
+        _k_store(m, U, nr, m_out[0], P_out[0])  # U = 0: P_0 = 0
     for t in range(n):
         k = idx[t]
-        A = Ak[k]
-        B = Bk[k]
         L = G[t]
         u = 0.0
         for i in range(nz):
             u -= L[i] * m[i]
         for term in range(n_terms):
-            F = Fs[term, k]
-            e_nom = 0.0
-            e_cov = 0.0
-            for r in range(rs[term, k]):
-                fz = F[r, nz] * u
-                for i in range(nz):
-                    fz += F[r, i] * m[i]
-                e_nom += fz * fz
-                if noisy:
-                    for i in range(nr):
-                        FK[i] = F[r, i] - F[r, nz] * L[i]
-                    for c in range(nr):
-                        acc = 0.0
-                        for i in range(c, nr):  # U is lower triangular
-                            acc += FK[i] * U[i, c]
-                        e_cov += acc * acc
+            e_nom, e_cov = _k_term_cost(Fs[term, k], rs[term, k], m, u, L, U, nr, noisy, FK)
             nom_out[term] += e_nom
             exp_out[term] += e_nom + e_cov + w66[term, k] * feL[t]
-        for i in range(nz):
-            acc = 0.0
-            for j in range(nz):
-                Acl[i, j] = A[i, j] - B[i] * L[j]
-                acc += Acl[i, j] * m[j]
-            mn[i] = acc
-        if noisy:
-            Eu2 = u * u + feL[t]
-            for c in range(nr):
-                acc = 0.0
-                for i in range(c, nr):
-                    acc += L[i] * U[i, c]
-                Eu2 += acc * acc
-            for c in range(nr):
-                for i in range(nr):
-                    acc = 0.0
-                    for j in range(c, nr):
-                        acc += Acl[i, j] * U[j, c]
-                    Mt[c, i] = acc
-            col = math.sqrt(kapk[k] * Eu2 + feL[t])
-            for i in range(nr):
-                Mt[nr, i] = col * B[i]
-            _k_sqrt_update(Mt, nr, U)
-        for i in range(nz):
-            m[i] = mn[i]
+        _k_propagate(Ak[k], Bk[k], L, u, kapk[k], feL[t], nr, noisy, m, U, Acl, Mt, mn)
         if store:
-            m_out[t + 1] = m
-            P = P_out[t + 1]
-            P[:, :] = 0.0
-            for i in range(nr):
-                for j in range(i + 1):
-                    acc = 0.0
-                    for c in range(j + 1):
-                        acc += U[i, c] * U[j, c]
-                    P[i, j] = acc
-                    P[j, i] = acc
+            _k_store(m, U, nr, m_out[t + 1], P_out[t + 1])
     for term in range(Ft.shape[0]):
-        e_nom = 0.0
-        e_cov = 0.0
-        for r in range(rt[term]):
-            fz = 0.0
-            for i in range(nz):
-                fz += Ft[term, r, i] * m[i]
-            e_nom += fz * fz
-            if noisy:
-                for c in range(nr):
-                    acc = 0.0
-                    for i in range(c, nr):
-                        acc += Ft[term, r, i] * U[i, c]
-                    e_cov += acc * acc
+        e_nom, e_cov = _k_terminal_cost(Ft[term], rt[term], m, U, nr, noisy)
         nom_out[n_terms + term] = e_nom
         exp_out[n_terms + term] = e_nom + e_cov
 
 
-def _k_noise_states(Ak: NDArray, Bk: NDArray) -> int:
+def _noise_states(Ak: NDArray, Bk: NDArray) -> int:
     """The number ``nr`` of leading states the noise can reach: the smallest with
     ``A[nr:, :nr] = 0`` and ``B[nr:] = 0`` in every step."""
     nz = Bk.shape[1]
     for nr in range(1, nz):
-        ok = True
-        for k in range(Ak.shape[0]):
-            for i in range(nr, nz):
-                if Bk[k, i] != 0.0:
-                    ok = False
-                for j in range(nr):
-                    if Ak[k, i, j] != 0.0:
-                        ok = False
-        if ok:
+        if not np.any(Bk[:, nr:]) and not np.any(Ak[:, nr:, :nr]):
             return nr
     return nz
 
 
+@kernel
 def _k_expected_costs(Ak: NDArray, Bk: NDArray, kapk: NDArray, n_imp: int, L_imp: NDArray,
                       L_free: NDArray, Ns: NDArray, Z0: NDArray, Fs: NDArray, rs: NDArray,
-                      Ft: NDArray, rt: NDArray, noisy: bool, out: NDArray) -> None:
+                      Ft: NDArray, rt: NDArray, noisy: bool, nr: int, out: NDArray) -> None:
     """Expected cost of each candidate horizon ``Ns[c]`` (kind 0 = impact, 1 = free) with the
     impact-phase gains ``L_imp[:, c]`` and the free-phase gains by steps remaining."""
     C = Ns.shape[0]
@@ -476,167 +419,22 @@ def _k_expected_costs(Ak: NDArray, Bk: NDArray, kapk: NDArray, n_imp: int, L_imp
     dm = np.empty((1, nz))
     dP = np.empty((1, nz, nz))
     J = L_free.shape[0]
-    nr = _k_noise_states(Ak, Bk)
     for c in range(C):
         N = Ns[c]
         idx = np.empty(N, dtype=np.int64)
         G = np.empty((N, nz))
         for t in range(N):
-            if t < n_imp:
-                idx[t] = 0
-                G[t] = L_imp[t, c]
-            else:
-                idx[t] = 1
-                j = min(max(N - 1 - t, 0), J - 1)
-                G[t] = L_free[j]
+            idx[t] = 0 if t < n_imp else 1
+            j = min(max(N - 1 - t, 0), J - 1)
+            for i in range(nz):
+                G[t, i] = L_imp[t, c, i] if t < n_imp else L_free[j, i]
         feL = np.zeros(N)
         _k_moments(Ak, Bk, kapk, idx, G, Z0[c], feL, Fs, rs, w66, Ft, rt, noisy, nr, False, dm,
                    dP, exp, nom)
         out[c] = exp[0] + exp[1]
 
 
-def _k_expm(M: NDArray, out: NDArray) -> None:
-    """``expm(M)`` by scaling and squaring of the Taylor series (no BLAS)."""
-    n = M.shape[0]
-    nrm = 0.0
-    for j in range(n):
-        s = 0.0
-        for i in range(n):
-            s += abs(M[i, j])
-        nrm = max(nrm, s)
-    sq = 0
-    while nrm > 0.25 and sq < 1074:
-        nrm *= 0.5
-        sq += 1
-    scale = 0.5 ** sq
-    X = M * scale
-    term = np.eye(n)
-    E = np.eye(n)
-    tmp = np.empty((n, n))
-    for k in range(1, 30):
-        big = 0.0
-        for i in range(n):
-            for j in range(n):
-                acc = 0.0
-                for p in range(n):
-                    acc += term[i, p] * X[p, j]
-                tmp[i, j] = acc / k
-        for i in range(n):
-            for j in range(n):
-                term[i, j] = tmp[i, j]
-                E[i, j] += tmp[i, j]
-                big = max(big, abs(tmp[i, j]))
-        if big <= 1e-18 * max(1.0, np.abs(E).max()):
-            break
-    for _ in range(sq):
-        for i in range(n):
-            for j in range(n):
-                acc = 0.0
-                for p in range(n):
-                    acc += E[i, p] * E[p, j]
-                tmp[i, j] = acc
-        E[:, :] = tmp
-    out[:, :] = E
-
-
-def _k_partial_step(Ac: NDArray, Bc: NDArray, Wc: NDArray, h: float, exact: bool, Ad: NDArray,
-                    Bd: NDArray, Wd: NDArray) -> None:
-    """Zero-order hold of the free phase over ``h`` (``Ad``, ``Bd``) and its stage weight
-    ``Wd``: ``Wc h`` (per step) or the Van Loan integral of ``Wc`` (``exact``)."""
-    n = Ac.shape[0]
-    k = n + 1
-    F = np.zeros((k, k))
-    F[:n, :n] = Ac
-    F[:n, n] = Bc
-    E = np.empty((k, k))
-    _k_expm(F * h, E)
-    Ad[:, :] = E[:n, :n]
-    Bd[:] = E[:n, n]
-    if not exact:
-        for i in range(k):
-            for j in range(k):
-                Wd[i, j] = Wc[i, j] * h
-        return
-    M = np.zeros((2 * k, 2 * k))
-    M[:k, :k] = -F.T
-    M[:k, k:] = Wc
-    M[k:, k:] = F
-    E2 = np.empty((2 * k, 2 * k))
-    _k_expm(M * h, E2)
-    for i in range(k):
-        for j in range(k):
-            acc = 0.0
-            for p in range(k):
-                acc += E2[k + p, k + i] * E2[p, k + j]
-            Wd[i, j] = acc
-    for i in range(k):
-        for j in range(i + 1, k):
-            s = 0.5 * (Wd[i, j] + Wd[j, i])
-            Wd[i, j] = s
-            Wd[j, i] = s
-
-
-def _k_horizon_forms(js: NDArray, deltas: NDArray, Z: NDArray, S_free: NDArray, Ac: NDArray,
-                     Bc: NDArray, Wc: NDArray, exact: bool, c2: float, dt: float,
-                     brownian: bool, Ai: NDArray, Bi: NDArray, Wi: NDArray, kapi: float,
-                     n_imp: int, out: NDArray) -> None:
-    """Quadratic form ``z^T S_0 z`` of sub-grid horizons: ``js[p]`` free grid steps after a
-    partial free step of ``deltas[p]`` (none when 0) after the ``n_imp`` impact steps; NaN
-    where a curvature is not positive."""
-    n = S_free.shape[1]
-    six = n == 6  # the literal-size step (see _k_step)
-    Ad = np.empty((n, n))
-    Bd = np.empty(n)
-    Wd = np.empty((n + 1, n + 1))
-    SA = np.empty((n, n))
-    X = np.empty((n, n))
-    G = np.empty(n)
-    L = np.empty(n)
-    S = np.empty((n, n))
-    S2 = np.empty((n, n))
-    for p in range(js.shape[0]):
-        S[:, :] = S_free[js[p]]
-        ok = True
-        h = deltas[p]
-        if h > 0.0:
-            _k_partial_step(Ac, Bc, Wc, h, exact, Ad, Bd, Wd)
-            kap = c2 / h if brownian else c2 * h / dt
-            if six:
-                H = _k_step6(S, Ad, Bd, Wd, kap, SA, X, G, S2, L)
-            else:
-                H = _k_step(S, Ad, Bd, Wd, kap, SA, X, G, S2, L)
-            ok = H > 0.0
-            S[:, :] = S2
-        for _ in range(n_imp):
-            if not ok:
-                break
-            if six:
-                H = _k_step6(S, Ai, Bi, Wi, kapi, SA, X, G, S2, L)
-            else:
-                H = _k_step(S, Ai, Bi, Wi, kapi, SA, X, G, S2, L)
-            ok = H > 0.0
-            S[:, :] = S2
-        if not ok:
-            out[p] = np.nan
-            continue
-        acc = 0.0
-        for i in range(n):
-            for j in range(n):
-                acc += Z[p, i] * S[i, j] * Z[p, j]
-        out[p] = acc
-
-
-def _k_cummax_abs(S: NDArray, out: NDArray) -> None:
-    """``out[j] = max_{i <= j} |S[i]|`` elementwise, for ``S`` of shape ``(J, 6, 6)``."""
-    for i in range(S.shape[1]):
-        for j in range(S.shape[2]):
-            out[0, i, j] = abs(S[0, i, j])
-    for t in range(1, S.shape[0]):
-        for i in range(S.shape[1]):
-            for j in range(S.shape[2]):
-                out[t, i, j] = max(out[t - 1, i, j], abs(S[t, i, j]))
-
-
+@kernel
 def _k_forms(Z: NDArray, S: NDArray, Sabs: NDArray, out: NDArray, err: NDArray) -> None:
     """``z^T S z`` and ``|z|^T Sabs |z|`` of each candidate (``Z`` ``(C, 6)``, ``S`` and
     ``Sabs`` ``(C, 6, 6)``)."""
@@ -654,6 +452,7 @@ def _k_forms(Z: NDArray, S: NDArray, Sabs: NDArray, out: NDArray, err: NDArray) 
         err[c] = e
 
 
+@kernel
 def _k_riccati_tables(Af: NDArray, Bf: NDArray, Wf: NDArray, Ai: NDArray, Bi: NDArray,
                       Wi: NDArray, S_terminal: NDArray, kf: float, ki: float, n_imp: int,
                       J0: int, S_free: NDArray, L_free: NDArray, S_imp: NDArray,
@@ -665,39 +464,38 @@ def _k_riccati_tables(Af: NDArray, Bf: NDArray, Wf: NDArray, Ai: NDArray, Bi: ND
     (``j`` free steps before the impact, or ``-(j + 1)`` in the impact phase)."""
     J = S_free.shape[0] - 1
     nz = S_terminal.shape[0]
-    six = nz == 6  # the literal-size step (see _k_step)
     S = np.empty((nz, nz))
     S_next = np.empty((nz, nz))
     SA = np.empty((nz, nz))
     X = np.empty((nz, nz))
     G = np.empty(nz)
     for j in range(J0, J + 1):
-        if j == 0:
-            S[:, :] = S_terminal
-            S_free[0] = S
-        else:
-            S[:, :] = S_free[j - 1]
+        src = S_terminal if j == 0 else S_free[j - 1]
+        for a in range(nz):
+            for b in range(nz):
+                S[a, b] = src[a, b]
+                if j == 0:
+                    S_free[0, a, b] = src[a, b]
         # stage 0: the free step that makes S_free[j]; stages 1..n_imp: the impact phase
         for stage in range(0 if j > 0 else 1, n_imp + 1):
             if stage == 0:
-                if six:
-                    H = _k_step6(S, Af, Bf, Wf, kf, SA, X, G, S_next, L_free[j - 1])
-                else:
-                    H = _k_step(S, Af, Bf, Wf, kf, SA, X, G, S_next, L_free[j - 1])
+                H = _k_step(S, Af, Bf, Wf, kf, SA, X, G, S_next, L_free[j - 1])
             else:
-                if six:
-                    H = _k_step6(S, Ai, Bi, Wi, ki, SA, X, G, S_next, L_imp[j, n_imp - stage])
-                else:
-                    H = _k_step(S, Ai, Bi, Wi, ki, SA, X, G, S_next, L_imp[j, n_imp - stage])
+                H = _k_step(S, Ai, Bi, Wi, ki, SA, X, G, S_next, L_imp[j, n_imp - stage])
             if not H > 0:
                 return j if stage == 0 else -(j + 1)
-            S[:, :] = S_next
-            if stage == 0:
-                S_free[j] = S
-        S_imp[j] = S
+            for a in range(nz):
+                for b in range(nz):
+                    S[a, b] = S_next[a, b]
+                    if stage == 0:
+                        S_free[j, a, b] = S_next[a, b]
+        for a in range(nz):
+            for b in range(nz):
+                S_imp[j, a, b] = S[a, b]
     return 0
 
 
+@kernel
 def _k_descending_time(b: float, v: float, g: float, height: float) -> float:
     """:func:`ocbounce.statement.ball.time_at_height` on the descending branch (nan if never)."""
     disc = v * v + 2.0 * g * (b - height)
@@ -707,6 +505,7 @@ def _k_descending_time(b: float, v: float, g: float, height: float) -> float:
     return t if t >= 0 else np.nan
 
 
+@kernel
 def _k_plan_on_grid(S_imp: NDArray, S_free: NDArray, b: float, v: float, x: NDArray, g: float,
                     alpha: float, apex: float, floor: float, t_imp: float, dt: float,
                     n_imp: int, after_impact: bool, impact_time: float, fixed: bool,
@@ -803,49 +602,27 @@ def _k_plan_on_grid(S_imp: NDArray, S_free: NDArray, b: float, v: float, x: NDAr
     return 0, best, r_best, rd_best
 
 
-_KERNELS = ("_k_nonzeros", "_k_vec_nonzeros", "_k_step6", "_k_step", "_k_sweep", "_k_head",
-            "_k_impact_batch", "_k_sqrt_update", "_k_moments", "_k_noise_states",
-            "_k_expected_costs", "_k_expm", "_k_partial_step", "_k_horizon_forms", "_k_cummax_abs",
-            "_k_forms", "_k_riccati_tables", "_k_descending_time", "_k_plan_on_grid")
-"""The kernels. Each is typed and compiled on its first call, when the kernels it calls are
-already numba functions in this namespace."""
-
-_compiled = False
-_compile_lock = threading.Lock()
-
-
-def _kernels() -> None:
-    """Make the kernels numba functions on first use (compiled on their first call, or loaded
-    from numba's on-disk cache when a previous process compiled them); without numba they stay
-    plain Python. ``error_model="numpy"``: a division by zero gives inf/NaN, which the callers
-    check (a curvature that is not positive), instead of raising."""
-    global _compiled
-    if _compiled:
-        return
-    with _compile_lock:
-        if _compiled:
-            return
-        try:
-            from numba import njit
-        except ImportError:  # pragma: no cover - numba is a dependency
-            _compiled = True
-            return
-        g = globals()
-        for name in _KERNELS:
-            g[name] = njit(cache=True, nogil=True, error_model="numpy")(g[name])
-        _compiled = True
-
-
 def compiled_planner() -> tuple[Any, Any, Any]:
     """The compiled kernels of the grid planner, for a compiled caller (the simulation loop):
     ``(riccati_tables, plan_on_grid, descending_time)``, the kernels of
     :class:`ocbounce.backends.lqg.LQGController`."""
-    _kernels()
     return _k_riccati_tables, _k_plan_on_grid, _k_descending_time
 
 
 def _c(a: NDArray, dtype: type = float) -> NDArray:
     return np.ascontiguousarray(a, dtype=dtype)
+
+
+def _nonzeros(A: NDArray) -> tuple[NDArray, NDArray]:
+    """Row indices of the nonzero entries of each column of ``A`` (``idx[j, :cnt[j]]``, in
+    increasing order), for :func:`_k_impact_batch`."""
+    nz = np.asarray(A) != 0.0
+    cnt = nz.sum(axis=0).astype(np.int64)
+    idx = np.zeros((A.shape[1], A.shape[0]), dtype=np.int64)
+    for j in range(A.shape[1]):
+        rows = np.flatnonzero(nz[:, j])
+        idx[j, : rows.size] = rows
+    return idx, cnt
 
 
 # --------------------------------------------------------------------------------------------
@@ -898,7 +675,6 @@ def backward_sweep(step: DiscreteStep, S_terminal: NDArray, n: int) -> tuple[NDA
         If a curvature ``H`` is not positive.
     """
     nz = step.A.shape[0]
-    _kernels()
     n = int(n)
     S = np.empty((n + 1, nz, nz))
     L = np.empty((n, nz))
@@ -969,17 +745,29 @@ def head_recursion(S_start: NDArray, steps: Sequence[DiscreteStep]) -> tuple[NDA
         If a curvature is not positive.
     """
     nz = np.shape(S_start)[-1]
-    _kernels()
-    kinds, seq = _pack_steps(steps)
     gains = np.empty((len(steps), nz))
-    S0 = np.array(S_start, dtype=float, copy=True)
-    if not len(steps):
-        return S0, gains
-    Ak, Bk, Wk, kap = _step_arrays(kinds)
-    out = np.empty((nz, nz))
-    if _k_head(_c(S_start), Ak, Bk, Wk, kap, seq, gains, out) >= 0:
+    arrays = {id(st): (_c(st.A), _c(st.B[:, 0]), _c(st.W), float(st.kappa)) for st in steps}
+    S = _c(S_start).copy()
+    if not _steps_back(S, [arrays[id(st)] for st in steps], gains):
         raise RiccatiBreakdown("the Riccati curvature is not positive")
-    return out, gains
+    return S, gains
+
+
+def _steps_back(S: NDArray, steps: Sequence[tuple[NDArray, NDArray, NDArray, float]],
+                gains: NDArray) -> bool:
+    """Riccati steps (:func:`_k_step`) over ``steps`` ``(A, B, W, kappa)``, in time order, from
+    the last to the first, on ``S`` in place with the gain of step ``t`` into ``gains[t]``;
+    False if a curvature is not positive (``S`` is then the cost-to-go before the failing
+    step)."""
+    nz = S.shape[0]
+    SA, X, S_out = np.empty((nz, nz)), np.empty((nz, nz)), np.empty((nz, nz))
+    G = np.empty(nz)
+    for t in range(len(steps) - 1, -1, -1):
+        A, B, W, kappa = steps[t]
+        if not _k_step(S, A, B, W, kappa, SA, X, G, S_out, gains[t]) > 0.0:
+            return False
+        S[:, :] = S_out
+    return True
 
 
 # --------------------------------------------------------------------------------------------
@@ -1054,7 +842,6 @@ def evaluate_policy(
         internal target noise of Eq 12 acts on the target entries).
     """
     nz = np.size(z0)
-    _kernels()
     n = len(steps)
     G = np.ascontiguousarray(np.asarray(gains, float).reshape(n, nz))
     if estimate_cov is None:
@@ -1081,7 +868,7 @@ def evaluate_policy(
         _k_moments(Ak, Bk, kap, idx, G, _c(z0), feL,
                    Fs.reshape(len(names), len(kinds), nz + 1, nz + 1),
                    rs.reshape(len(names), len(kinds)), w66, Ft.reshape(len(term_names), nz, nz),
-                   rt.reshape(len(term_names)), noisy, _k_noise_states(Ak, Bk), True, m, P,
+                   rt.reshape(len(term_names)), noisy, _noise_states(Ak, Bk), True, m, P,
                    exp, nom)
     else:
         m[0] = z0
@@ -1157,13 +944,15 @@ def impact_phase(S_end: NDArray, impact: DiscreteStep, n_impact: int
         If a curvature is not positive.
     """
     nz = impact.A.shape[0]
-    _kernels()
     S_end = np.asarray(S_end, dtype=float)
     C = S_end.shape[0]
     S = np.ascontiguousarray(np.moveaxis(S_end, 0, -1))  # (6, 6, C)
     L = np.empty((n_impact, nz, C))
-    if _k_impact_batch(_c(impact.A), _c(impact.B[:, 0]), _c(impact.W), float(impact.kappa),
-                       S, int(n_impact), L) >= 0:
+    A, B = _c(impact.A), _c(impact.B[:, 0])
+    nzA, cA = _nonzeros(A)
+    nzB, cB = _nonzeros(B[:, None])
+    if _k_impact_batch(A, B, _c(impact.W), float(impact.kappa), S, int(n_impact), nzA, cA,
+                       _c(nzB[0], np.int64), int(cB[0]), L) >= 0:
         raise RiccatiBreakdown("the Riccati curvature is not positive in the impact phase")
     return np.ascontiguousarray(np.moveaxis(S, -1, 0)), np.ascontiguousarray(np.moveaxis(L, 1, 2))
 
@@ -1202,7 +991,6 @@ def expected_costs(impact: DiscreteStep, free: DiscreteStep, n_impact: int, L_im
         ``(C,)`` expected costs.
     """
     nz = impact.A.shape[0]
-    _kernels()
     Ns = np.asarray(Ns, dtype=np.int64)
     Lf = _c(np.asarray(L_free, float).reshape(-1, nz))
     Ak, Bk, _, kap = _step_arrays([impact, free])
@@ -1211,7 +999,7 @@ def expected_costs(impact: DiscreteStep, free: DiscreteStep, n_impact: int, L_im
     Ft, rt = _factors([[terminal]], nz)
     out = np.empty(Ns.size)
     _k_expected_costs(Ak, Bk, kap, int(n_impact), _c(L_imp), Lf, Ns, _c(Z0), Fs, rs,
-                      Ft[:, 0], rt[:, 0], noisy, out)
+                      Ft[:, 0], rt[:, 0], noisy, _noise_states(Ak, Bk), out)
     return out
 
 
@@ -1265,13 +1053,11 @@ def horizon_costs(impact: DiscreteStep, free: DiscreteStep, n_impact: int, S_fre
     RiccatiBreakdown
         If a curvature is not positive or a cost is not finite.
     """
-    nz = impact.A.shape[0]
     Ns = np.asarray(Ns, dtype=int)
     S0, L_imp = impact_phase(S_free[Ns - n_impact], impact, n_impact)
     # the recursion subtracts matrices as large as the largest cost-to-go met on the way, so
     # the rounding of S is bounded by that magnitude, not by |S| itself
-    running = np.empty((int(np.max(Ns)) - n_impact + 1, nz, nz))
-    _k_cummax_abs(_c(S_free[: running.shape[0]]), running)
+    running = np.maximum.accumulate(np.abs(S_free[: int(np.max(Ns)) - n_impact + 1]), axis=0)
     big = np.maximum(running[Ns - n_impact], np.abs(S0))
     form = np.empty(Ns.size)
     err = np.empty(Ns.size)
@@ -1347,11 +1133,82 @@ def horizon_forms(js: NDArray, deltas: NDArray, Z: NDArray, S_free: NDArray,
     ndarray
         The forms; NaN where a curvature is not positive.
     """
-    _kernels()
-    js = np.asarray(js, dtype=np.int64)
-    out = np.empty(js.size)
-    _k_horizon_forms(js, _c(deltas), _c(Z), S_free, _c(partial.A), _c(partial.B),
-                     _c(partial.W), bool(partial.exact), float(partial.c2), float(partial.dt),
-                     bool(partial.brownian), _c(impact.A), _c(impact.B[:, 0]), _c(impact.W),
-                     float(impact.kappa), int(n_impact), out)
+    n_z = S_free.shape[1]
+    impact_arrays = (_c(impact.A), _c(impact.B[:, 0]), _c(impact.W), float(impact.kappa))
+    S0 = np.empty((len(js), n_z, n_z))
+    ok = np.ones(len(js), dtype=bool)
+    gains = np.empty((n_impact + 1, n_z))
+    for p, (j, h) in enumerate(zip(np.asarray(js, dtype=np.int64).tolist(),
+                                   np.asarray(deltas, dtype=float).tolist(), strict=True)):
+        steps = [impact_arrays] * int(n_impact)
+        if h > 0.0:
+            steps.append(_partial_step(partial, h))
+        S = _c(S_free[j]).copy()
+        ok[p] = _steps_back(S, steps, gains)
+        S0[p] = S
+    out = np.empty(len(js))
+    _k_forms(_c(Z), S0, np.abs(S0), out, np.empty(len(js)))
+    out[~ok] = np.nan
     return out
+
+
+def _partial_step(partial: PartialStepModel, h: float) -> tuple[NDArray, NDArray, NDArray, float]:
+    """The free step of duration ``h`` as :func:`_k_step` takes it: zero-order hold (``A``,
+    ``B``), its stage weight (``W h``, or the Van Loan integral of ``W``) and its noise factor.
+
+    Discretized by :func:`_taylor_expm`, the refinement's own exponential since it was first
+    written (a compiled loop then): its numbers, which the refined impact times depend on,
+    are kept to the last bit.
+    """
+    n = partial.A.shape[0]
+    k = n + 1
+    F = np.zeros((k, k))
+    F[:n, :n] = partial.A
+    F[:n, n] = partial.B
+    E = _taylor_expm(F * h)
+    if partial.exact:
+        M = np.zeros((2 * k, 2 * k))
+        M[:k, :k] = -F.T
+        M[:k, k:] = partial.W
+        M[k:, k:] = F
+        E2 = _taylor_expm(M * h)
+        Wd = _ordered_matmul(E2[k:, k:].T, E2[:k, k:])
+        Wd = 0.5 * (Wd + Wd.T)
+    else:
+        Wd = partial.W * h
+    kappa = partial.c2 / h if partial.brownian else partial.c2 * h / partial.dt
+    return _c(E[:n, :n]), _c(E[:n, n]), _c(Wd), float(kappa)
+
+
+def _ordered_matmul(X: NDArray, Y: NDArray) -> NDArray:
+    """``X @ Y`` summed in the order of the plain loop ``acc += X[i, p] * Y[p, j]``, ``p``
+    ascending from 0.0 (no BLAS, no fused multiply-add): the same bits as that loop."""
+    out = np.zeros((X.shape[0], Y.shape[1]))
+    for p in range(X.shape[1]):
+        out += np.multiply.outer(X[:, p], Y[p])
+    return out
+
+
+def _taylor_expm(M: NDArray) -> NDArray:
+    """``expm(M)`` by scaling and squaring of the Taylor series, for small ``M``: the norm is
+    scaled below 1/4 and the series summed until a term falls below 1e-18 of the sum."""
+    nrm = 0.0
+    col = np.zeros(M.shape[1])
+    for i in range(M.shape[0]):
+        col += np.abs(M[i])
+    nrm = float(np.max(col))
+    sq = 0
+    while nrm > 0.25 and sq < 1074:
+        nrm *= 0.5
+        sq += 1
+    X = M * 0.5 ** sq
+    term = np.eye(M.shape[0])
+    E = np.eye(M.shape[0])
+    for k in range(1, 30):
+        term = _ordered_matmul(term, X) / k
+        E += term
+        if np.abs(term).max() <= 1e-18 * max(1.0, np.abs(E).max()):
+            break
+    for _ in range(sq):
+        E = _ordered_matmul(E, E)
+    return E
