@@ -124,99 +124,7 @@ def _k_sweep(A: NDArray, B: NDArray, W: NDArray, kappa: float, S_T: NDArray, n_s
     return -1
 
 
-@kernel
-def _k_impact_batch(A: NDArray, B: NDArray, W: NDArray, kappa: float, S: NDArray, n_imp: int,
-                    nzA: NDArray, cA: NDArray, nzB: NDArray, cB: int, L_out: NDArray) -> int:
-    """``n_imp`` Riccati steps applied to ``C`` cost-to-go matrices at once.
-
-    ``S`` is ``(6, 6, C)`` (candidates last, so the inner loops run over contiguous memory) and
-    is overwritten with the result; ``L_out`` is ``(n_imp, 6, C)``. ``nzA[j, :cA[j]]`` are the
-    rows of the nonzero entries of column ``j`` of ``A``, ``nzB[:cB]`` those of ``B``
-    (:func:`_nonzeros`). Returns -1, or the step at which a curvature is not positive."""
-    n = S.shape[0]
-    C = S.shape[2]
-    SA = np.empty((n, n, C))
-    X = np.empty((n, n, C))
-    G = np.empty((n, C))
-    H = np.empty(C)
-    sb = np.empty(C)
-    for step in range(n_imp - 1, -1, -1):
-        for i in range(n):
-            for j in range(n):
-                row = SA[i, j]
-                for c in range(C):
-                    row[c] = 0.0
-                for q in range(cA[j]):
-                    k = nzA[j, q]
-                    a = A[k, j]
-                    src = S[i, k]
-                    for c in range(C):
-                        row[c] += src[c] * a
-        for c in range(C):
-            H[c] = 0.0
-        for q in range(cB):
-            k = nzB[q]
-            for c in range(C):
-                sb[c] = 0.0
-            for p in range(cB):
-                kp = nzB[p]
-                bp = B[kp]
-                src = S[k, kp]
-                for c in range(C):
-                    sb[c] += src[c] * bp
-            bk = B[k]
-            for c in range(C):
-                H[c] += bk * sb[c]
-        for c in range(C):
-            H[c] = W[n, n] + (1.0 + kappa) * H[c]
-        bad = False
-        for c in range(C):
-            if not H[c] > 0.0:
-                bad = True
-        if bad:
-            return step
-        for j in range(n):
-            g = G[j]
-            for c in range(C):
-                g[c] = 0.0
-            for q in range(cB):
-                k = nzB[q]
-                bk = B[k]
-                src = SA[k, j]
-                for c in range(C):
-                    g[c] += bk * src[c]
-            wj = W[j, n]
-            lo = L_out[step, j]
-            for c in range(C):
-                g[c] = g[c] + wj
-                lo[c] = g[c] / H[c]
-        for i in range(n):
-            for j in range(n):
-                row = X[i, j]
-                for c in range(C):
-                    row[c] = 0.0
-                for q in range(cA[i]):
-                    k = nzA[i, q]
-                    a = A[k, i]
-                    src = SA[k, j]
-                    for c in range(C):
-                        row[c] += a * src[c]
-                wij = W[i, j]
-                gi = G[i]
-                lj = L_out[step, j]
-                for c in range(C):
-                    row[c] = wij + row[c] - gi[c] * lj[c]
-        for i in range(n):
-            for j in range(n):
-                dst = S[i, j]
-                a = X[i, j]
-                b = X[j, i]
-                for c in range(C):
-                    dst[c] = 0.5 * (a[c] + b[c])
-    return -1
-
-
-@kernel
+@kernel(inline=True)
 def _k_sqrt_update(Mt: NDArray, nr: int, U: NDArray) -> None:
     """Square-root covariance update: ``U`` (lower triangular, its leading ``nr x nr`` block)
     with ``U U^T = M M^T`` from the Householder QR of ``Mt[:nr + 1, :nr] = M^T`` (overwritten).
@@ -250,7 +158,7 @@ def _k_sqrt_update(Mt: NDArray, nr: int, U: NDArray) -> None:
             U[i, j] = Mt[j, i] if j <= i else 0.0
 
 
-@kernel
+@kernel(inline=True)
 def _k_term_cost(F: NDArray, rows: int, m: NDArray, u: float, L: NDArray, U: NDArray, nr: int,
                  noisy: bool, FK: NDArray) -> tuple[float, float]:
     """The cost of the mean, :math:`|F [m; u]|^2`, and of the spread, :math:`|F K U|^2` with
@@ -274,7 +182,7 @@ def _k_term_cost(F: NDArray, rows: int, m: NDArray, u: float, L: NDArray, U: NDA
     return e_nom, e_cov
 
 
-@kernel
+@kernel(inline=True)
 def _k_terminal_cost(F: NDArray, rows: int, m: NDArray, U: NDArray, nr: int, noisy: bool
                      ) -> tuple[float, float]:
     """:math:`|F m|^2` and :math:`|F U|^2` of the first ``rows`` rows of a terminal factor."""
@@ -295,7 +203,7 @@ def _k_terminal_cost(F: NDArray, rows: int, m: NDArray, U: NDArray, nr: int, noi
     return e_nom, e_cov
 
 
-@kernel
+@kernel(inline=True)
 def _k_propagate(A: NDArray, B: NDArray, L: NDArray, u: float, kappa: float, fe: float,
                  nr: int, noisy: bool, m: NDArray, U: NDArray, Acl: NDArray, Mt: NDArray,
                  mn: NDArray) -> None:
@@ -329,7 +237,7 @@ def _k_propagate(A: NDArray, B: NDArray, L: NDArray, u: float, kappa: float, fe:
         m[i] = mn[i]
 
 
-@kernel
+@kernel(inline=True)
 def _k_store(m: NDArray, U: NDArray, nr: int, m_row: NDArray, P: NDArray) -> None:
     """``m_row = m`` and ``P = U U^T`` (its leading ``nr x nr`` block; zeros elsewhere)."""
     nz = m.shape[0]
@@ -611,18 +519,6 @@ def compiled_planner() -> tuple[Any, Any, Any]:
 
 def _c(a: NDArray, dtype: type = float) -> NDArray:
     return np.ascontiguousarray(a, dtype=dtype)
-
-
-def _nonzeros(A: NDArray) -> tuple[NDArray, NDArray]:
-    """Row indices of the nonzero entries of each column of ``A`` (``idx[j, :cnt[j]]``, in
-    increasing order), for :func:`_k_impact_batch`."""
-    nz = np.asarray(A) != 0.0
-    cnt = nz.sum(axis=0).astype(np.int64)
-    idx = np.zeros((A.shape[1], A.shape[0]), dtype=np.int64)
-    for j in range(A.shape[1]):
-        rows = np.flatnonzero(nz[:, j])
-        idx[j, : rows.size] = rows
-    return idx, cnt
 
 
 # --------------------------------------------------------------------------------------------
@@ -943,18 +839,13 @@ def impact_phase(S_end: NDArray, impact: DiscreteStep, n_impact: int
     RiccatiBreakdown
         If a curvature is not positive.
     """
-    nz = impact.A.shape[0]
-    S_end = np.asarray(S_end, dtype=float)
-    C = S_end.shape[0]
-    S = np.ascontiguousarray(np.moveaxis(S_end, 0, -1))  # (6, 6, C)
-    L = np.empty((n_impact, nz, C))
-    A, B = _c(impact.A), _c(impact.B[:, 0])
-    nzA, cA = _nonzeros(A)
-    nzB, cB = _nonzeros(B[:, None])
-    if _k_impact_batch(A, B, _c(impact.W), float(impact.kappa), S, int(n_impact), nzA, cA,
-                       _c(nzB[0], np.int64), int(cB[0]), L) >= 0:
-        raise RiccatiBreakdown("the Riccati curvature is not positive in the impact phase")
-    return np.ascontiguousarray(np.moveaxis(S, -1, 0)), np.ascontiguousarray(np.moveaxis(L, 1, 2))
+    S0 = np.array(S_end, dtype=float, order="C")  # a copy, overwritten candidate by candidate
+    steps = [(_c(impact.A), _c(impact.B[:, 0]), _c(impact.W), float(impact.kappa))] * n_impact
+    L = np.empty((S0.shape[0], n_impact, S0.shape[-1]))
+    for c in range(S0.shape[0]):
+        if not _steps_back(S0[c], steps, L[c]):
+            raise RiccatiBreakdown("the Riccati curvature is not positive in the impact phase")
+    return S0, np.ascontiguousarray(np.moveaxis(L, 0, 1))
 
 
 def expected_costs(impact: DiscreteStep, free: DiscreteStep, n_impact: int, L_imp: NDArray,
