@@ -498,7 +498,7 @@ def test_partial_step_kernel_equals_the_discretization(cost):
     # The refinement discretizes its partial step from the continuous-time model (zoh and the
     # Van Loan integral of the total weight); the grid discretizes each term. Both are
     # accurate to a few ulps of these well-scaled matrices (1e-14).
-    from ocbounce.numerics.riccati import PartialStepModel, _partial_step
+    from ocbounce.numerics.horizons import PartialStepModel, _partial_step
 
     p = R.build("g4")
     grid = LQGBackend().grid(p, LQGOptions(cost_discretization=cost))
@@ -545,7 +545,8 @@ def test_subgrid_forms_equal_a_separate_recursion_with_the_partial_step(cost):
 
 def test_plain_python_kernels_equal_the_compiled_ones(grid_g7):
     # Without numba the kernels run as Python; that code path must give the same numbers.
-    from ocbounce.numerics import riccati as rc
+    from ocbounce.numerics import lq_kernels as rc
+    from ocbounce.numerics.policy import evaluate_policy
 
     p, grid = grid_g7
     st = grid.free
@@ -560,7 +561,7 @@ def test_plain_python_kernels_equal_the_compiled_ones(grid_g7):
     steps = grid.steps(30)
     gains = np.tile(L1[-1], (30, 1, 1))
     z0 = LQGBackend.initial_state(p, 0.06)[0]
-    ev = rc.evaluate_policy(steps, gains, z0, grid.model.terminal)
+    ev = evaluate_policy(steps, gains, z0, grid.model.terminal)
     kinds, idx = rc._pack_steps(steps)
     Ak, Bk, _, kap = rc._step_arrays(kinds)
     names = list(steps[0].W_terms)
