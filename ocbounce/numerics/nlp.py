@@ -209,13 +209,7 @@ def collocation_interval(problem: CycleProblem, phase: str, degree: int, scheme:
     t0, h, T = ca.SX.sym("t0"), ca.SX.sym("h"), ca.SX.sym("T")
     tgt = ca.SX.sym("target", s.n_target)
     p = ca.SX.sym("p", s.p.numel())
-    args = [s.x, s.u, s.t, s.T, s.target, s.p]
-    f = ca.Function("f", [s.x, s.u, s.p], [problem.dynamics(phase)])
-    running = [ca.Function(f"l_{t.name}", args, [t.weighted(s)])
-               for t in problem.terms("running")]
-    path: list[tuple[int, Constraint, ca.Function]] = [
-        (i, c, ca.Function(f"c_{c.name}", args, [ca.SX(c.expr)]))
-        for i, c in enumerate(c for c in problem.constraints if c.kind == "path")]
+    f, running, path = _interval_functions(problem, phase)
     pts = [X] + [Xc[nx * j:nx * j + nx] for j in range(d)]
 
     def u_at(theta: Any) -> Any:
@@ -223,55 +217,85 @@ def collocation_interval(problem: CycleProblem, phase: str, degree: int, scheme:
             return sum(lagrange_basis(tau[1:], r, theta) * U[r] for r in range(d))
         return U[0]
 
-    rows: list[Any] = []
-    prow: list[int] = []
-    pfrac: list[float] = []
-    pidx: list[int] = []
-    erow: list[int] = []
-    eidx: list[int] = []
-    n = 0
-
-    def add(expr: Any, size: int = 1) -> int:
-        nonlocal n
-        rows.append(expr)
-        n += size
-        return n - size
-
-    def add_path(x: Any, u: Any, t: Any, frac: float) -> None:
-        for i, _, fn in path:
-            prow.append(add(fn(x, u, t, T, tgt, p)))
-            pfrac.append(frac)
-            pidx.append(i)
-
-    add_path(X, u_at(0.0), t0, 0.0)
+    rows = _Rows(path, (T, tgt, p))
+    rows.add_path(X, u_at(0.0), t0, 0.0)
     q = [0.0] * len(running)
     for j in range(1, d + 1):
         xp = sum(C[r, j] * pts[r] for r in range(d + 1))
         uj = U[j - 1] if nu == d else U[0]
-        add(h * f(pts[j], uj, p) - xp, nx)
+        rows.add(h * f(pts[j], uj, p) - xp, nx)
         tj = t0 + tau[j] * h
         for i, fn in enumerate(running):
             q[i] = q[i] + Bq[j - 1] * h * fn(pts[j], uj, tj, T, tgt, p)
-        add_path(pts[j], uj, tj, float(tau[j]))
+        rows.add_path(pts[j], uj, tj, float(tau[j]))
     if with_impact_instant:
         x_end = sum(D[r] * pts[r] for r in range(d + 1))
-        add_path(x_end, u_at(1.0), T, 1.0)
+        rows.add_path(x_end, u_at(1.0), T, 1.0)
     if with_end:
         for i, c, fn in path:
             if c.end > 0:
                 theta = (T - c.end - t0) / h
                 xs = sum(lagrange_basis(tau, r, theta) * pts[r] for r in range(d + 1))
-                erow.append(add(fn(xs, u_at(theta), T - c.end, T, tgt, p)))
-                eidx.append(i)
-    add(sum(D[r] * pts[r] for r in range(d + 1)) - Xn, nx)
-    g = ca.vertcat(*rows) if rows else ca.SX(0, 1)
+                rows.erow.append(rows.add(fn(xs, u_at(theta), T - c.end, T, tgt, p)))
+                rows.eidx.append(i)
+    rows.add(sum(D[r] * pts[r] for r in range(d + 1)) - Xn, nx)
+    g = ca.vertcat(*rows.rows) if rows.rows else ca.SX(0, 1)
     qv = ca.vertcat(*q) if q else ca.SX(0, 1)
     fn = ca.Function(name, [X, Xc, U, Xn, t0, h, T, tgt, p], [g, qv],
                      ["X", "Xc", "U", "Xn", "t0", "h", "T", "target", "p"], ["g", "q"])
-    layout = IntervalLayout(n_rows=n, path_rows=np.array(prow, int),
-                            path_fracs=np.array(pfrac, float), path_index=np.array(pidx, int),
-                            end_rows=np.array(erow, int), end_index=np.array(eidx, int))
-    return fn, layout
+    return fn, rows.layout()
+
+
+def _interval_functions(problem: CycleProblem, phase: str
+                        ) -> tuple[ca.Function, list[ca.Function],
+                                   list[tuple[int, Constraint, ca.Function]]]:
+    """The dynamics ``f(x, u, p)`` of ``phase``, the weighted running terms and the path
+    constraints (with their index among the path constraints) as functions of
+    ``(x, u, t, T, target, p)``."""
+    s = problem.symbols
+    args = [s.x, s.u, s.t, s.T, s.target, s.p]
+    f = ca.Function("f", [s.x, s.u, s.p], [problem.dynamics(phase)])
+    running = [ca.Function(f"l_{t.name}", args, [t.weighted(s)])
+               for t in problem.terms("running")]
+    path = [(i, c, ca.Function(f"c_{c.name}", args, [ca.SX(c.expr)]))
+            for i, c in enumerate(c for c in problem.constraints if c.kind == "path")]
+    return f, running, path
+
+
+class _Rows:
+    """The rows of an interval's function as they are added, and where its path-constraint
+    rows are (:class:`IntervalLayout`)."""
+
+    def __init__(self, path: list[tuple[int, Constraint, ca.Function]], common: tuple) -> None:
+        self.path = path
+        self.common = common  # (T, target, p), the trailing arguments of the path functions
+        self.rows: list[Any] = []
+        self.prow: list[int] = []
+        self.pfrac: list[float] = []
+        self.pidx: list[int] = []
+        self.erow: list[int] = []
+        self.eidx: list[int] = []
+        self.n = 0
+
+    def add(self, expr: Any, size: int = 1) -> int:
+        """Append ``size`` rows; returns the index of the first."""
+        self.rows.append(expr)
+        self.n += size
+        return self.n - size
+
+    def add_path(self, x: Any, u: Any, t: Any, frac: float) -> None:
+        """Every path constraint at ``(x, u, t)``, the fraction ``frac`` into the interval."""
+        for i, _, fn in self.path:
+            self.prow.append(self.add(fn(x, u, t, *self.common)))
+            self.pfrac.append(frac)
+            self.pidx.append(i)
+
+    def layout(self) -> IntervalLayout:
+        return IntervalLayout(n_rows=self.n, path_rows=np.array(self.prow, int),
+                              path_fracs=np.array(self.pfrac, float),
+                              path_index=np.array(self.pidx, int),
+                              end_rows=np.array(self.erow, int),
+                              end_index=np.array(self.eidx, int))
 
 
 def sample_collocation(tau: NDArray, starts: NDArray, states: NDArray, points: NDArray,
