@@ -81,6 +81,64 @@ def _k_observe(rng: Any, Hs: Any, Ds: Any, Os: Any, x: NDArray, y: NDArray, w: N
             y[i] += e * tmp[i]
 
 
+@kernel(inline=True)
+def _k_correct(Kt: NDArray, y: NDArray, r: NDArray, base: NDArray, xh: NDArray) -> None:
+    """``xh = base + Kt (y - r)``, with ``r`` the predicted observation (overwritten by the
+    innovation)."""
+    for i in range(r.shape[0]):
+        r[i] = y[i] - r[i]
+    for i in range(xh.shape[0]):
+        acc = 0.0
+        for j in range(r.shape[0]):
+            acc += Kt[i, j] * r[j]
+        xh[i] = base[i] + acc
+
+
+@kernel(inline=True)
+def _k_copy(src: NDArray, dst: NDArray) -> None:
+    for i in range(src.shape[0]):
+        dst[i] = src[i]
+
+
+@kernel(inline=True)
+def _k_stage_cost(Wi: NDArray, Wv: NDArray, Wc: NDArray, x: NDArray, u: NDArray, xu: NDArray,
+                  wu: NDArray) -> float:
+    """``[x; u]' W [x; u]`` for a row-sparse ``W``."""
+    n = x.shape[0]
+    for i in range(n):
+        xu[i] = x[i]
+    for a in range(u.shape[0]):
+        xu[n + a] = u[a]
+    _k_spmv(Wi, Wv, Wc, xu, wu, False)
+    c = 0.0
+    for i in range(xu.shape[0]):
+        c += xu[i] * wu[i]
+    return c
+
+
+@kernel(inline=True)
+def _k_plant_step(rng: Any, Ai: NDArray, Av: NDArray, Ac: NDArray, Bs: NDArray, Ct: NDArray,
+                  u: NDArray, x: NDArray, xh: NDArray, xn: NDArray, xb: NDArray) -> None:
+    """The plant's step with its control-multiplicative noise, ``xn = A x + B u + sum_q e_q
+    C_q u``, and the prior of the estimate, ``xb = A xh + B u``."""
+    _k_spmv(Ai, Av, Ac, x, xn, False)
+    _k_spmv(Ai, Av, Ac, xh, xb, False)
+    for i in range(x.shape[0]):
+        acc = 0.0
+        for a in range(u.shape[0]):
+            acc += Bs[i, a] * u[a]
+        xn[i] += acc
+        xb[i] += acc
+    for q in range(Ct.shape[0]):
+        e = rng.standard_normal()
+        Cq = Ct[q]
+        for i in range(x.shape[0]):
+            acc = 0.0
+            for a in range(u.shape[0]):
+                acc += Cq[i, a] * u[a]
+            xn[i] += e * acc
+
+
 @kernel
 def _k_cycle(rng: Any, As: Any, Bt: NDArray, Cs: NDArray, Ps: Any, has_proc: bool, Hs: Any,
              Ds: Any, Os: Any, Es: Any, has_est: bool, L: NDArray, K: NDArray, Ws: Any,
@@ -95,34 +153,18 @@ def _k_cycle(rng: Any, As: Any, Bt: NDArray, Cs: NDArray, Ps: Any, has_proc: boo
     k = Hs[2].shape[0]
     x = x0.copy()
     xh = xh0.copy()
-    xn = np.empty(n)
-    xb = np.empty(n)
-    xu = np.empty(n + m)
-    wu = np.empty(n + m)
+    xn, xb, wn = np.empty(n), np.empty(n), np.empty(n)
+    xu, wu = np.empty(n + m), np.empty(n + m)
     u = np.empty(m)
-    y = np.empty(k)
-    r = np.empty(k)
-    tmp = np.empty(k)
-    wk = np.empty(k)
-    wn = np.empty(n)
+    y, r, tmp, wk = np.empty(k), np.empty(k), np.empty(k), np.empty(k)
     cost = 0.0
     if current:
         _k_observe(rng, Hs, Ds, Os, x, y, wk, tmp)
         _k_spmv(Hs[0], Hs[1], Hs[2], xh, r, False)
-        for i in range(k):
-            r[i] = y[i] - r[i]
-        K0 = K[0]
-        for i in range(n):
-            acc = 0.0
-            for j in range(k):
-                acc += K0[i, j] * r[j]
-            xh[i] += acc
+        _k_correct(K[0], y, r, xh, xh)
         if has_est:
             _k_noise(rng, Es, wn, xh)
     for t in range(N):
-        if store:
-            X[t] = x
-            XH[t] = xh
         Lt = L[t]
         for a in range(m):
             acc = 0.0
@@ -130,36 +172,13 @@ def _k_cycle(rng: Any, As: Any, Bt: NDArray, Cs: NDArray, Ps: Any, has_proc: boo
                 acc -= Lt[a, p] * xh[p]
             u[a] = acc
         if store:
-            U[t] = u
-        # stage cost [x; u]' W [x; u]
-        for i in range(n):
-            xu[i] = x[i]
-        for a in range(m):
-            xu[n + a] = u[a]
-        _k_spmv(Ws[0][t], Ws[1][t], Ws[2][t], xu, wu, False)
-        c = 0.0
-        for i in range(n + m):
-            c += xu[i] * wu[i]
-        cost += c
+            _k_copy(x, X[t])
+            _k_copy(xh, XH[t])
+            _k_copy(u, U[t])
+        cost += _k_stage_cost(Ws[0][t], Ws[1][t], Ws[2][t], x, u, xu, wu)
         if not current:
             _k_observe(rng, Hs, Ds, Os, x, y, wk, tmp)
-        _k_spmv(As[0][t], As[1][t], As[2][t], x, xn, False)
-        _k_spmv(As[0][t], As[1][t], As[2][t], xh, xb, False)
-        Bs = Bt[t]
-        for i in range(n):
-            acc = 0.0
-            for a in range(m):
-                acc += Bs[i, a] * u[a]
-            xn[i] += acc
-            xb[i] += acc
-        for q in range(Cs.shape[1]):
-            e = rng.standard_normal()
-            Cq = Cs[t, q]
-            for i in range(n):
-                acc = 0.0
-                for a in range(m):
-                    acc += Cq[i, a] * u[a]
-                xn[i] += e * acc
+        _k_plant_step(rng, As[0][t], As[1][t], As[2][t], Bt[t], Cs[t], u, x, xh, xn, xb)
         if has_proc:
             _k_noise(rng, (Ps[0][t], Ps[1][t], Ps[2][t], Ps[3]), wn, xn)
         if current:
@@ -174,27 +193,20 @@ def _k_cycle(rng: Any, As: Any, Bt: NDArray, Cs: NDArray, Ps: Any, has_proc: boo
         else:
             _k_spmv(Hs[0], Hs[1], Hs[2], xh, r, False)
             Kt = K[t]
-        for i in range(k):
-            r[i] = y[i] - r[i]
-        for i in range(n):
-            acc = 0.0
-            for j in range(k):
-                acc += Kt[i, j] * r[j]
-            xh[i] = xb[i] + acc
+        _k_correct(Kt, y, r, xb, xh)
         if has_est and (t + 1 < N or not current):
             _k_noise(rng, Es, wn, xh)
-        for i in range(n):
-            x[i] = xn[i]
+        _k_copy(xn, x)
     _k_spmv(Wfs[0], Wfs[1], Wfs[2], x, xn, False)
     c = 0.0
     for i in range(n):
         c += x[i] * xn[i]
     cost += c
     if store:
-        X[N] = x
-        XH[N] = xh
-    x_end[:] = x
-    xh_end[:] = xh
+        _k_copy(x, X[N])
+        _k_copy(xh, XH[N])
+    _k_copy(x, x_end)
+    _k_copy(xh, xh_end)
     return cost
 
 
@@ -295,54 +307,112 @@ def _k_exx(mu1: NDArray, S11: NDArray, S12: NDArray, S22: NDArray) -> NDArray:
 
 
 @kernel
+def _k_correct_moments(H: NDArray, D: NDArray, R: NDArray, E: NDArray, mu: NDArray,
+                       S11: NDArray, S12: NDArray, S22: NDArray
+                       ) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+    """The ``current`` update of the moments by the observation: the gain ``K`` and the new
+    ``S11``, ``S12``, ``S22`` (not yet symmetrized)."""
+    n = S11.shape[0]
+    Exx = _k_exx(mu, S11, S12, S22)
+    K = _k_gain(H, D, R, S22, Exx)
+    G = K @ H
+    V = _k_update_noise(K, D, R, E, Exx)
+    IG = np.eye(n) - G
+    S11n = S11 + G @ S12.T + S12 @ G.T + G @ S22 @ G.T + V
+    S12n = (S12 + G @ S22) @ IG.T - V
+    S22n = IG @ S22 @ IG.T + V
+    return K, S11n, S12n, S22n
+
+
+@kernel
+def _k_copy2(src: NDArray, dst: NDArray) -> None:
+    """``dst[:, :] = src`` (a loop: numba's slice assignment compiles string formatting)."""
+    for i in range(src.shape[0]):
+        for j in range(src.shape[1]):
+            dst[i, j] = src[i, j]
+
+
+@kernel
+def _k_blocks(S11: NDArray, S12: NDArray, S22: NDArray, S_blk: NDArray) -> None:
+    """``S_blk = [[S11, S12], [S12', S22]]``."""
+    n = S11.shape[0]
+    for i in range(n):
+        for j in range(n):
+            S_blk[i, j] = S11[i, j]
+            S_blk[i, n + j] = S12[i, j]
+            S_blk[n + i, j] = S12[j, i]
+            S_blk[n + i, n + j] = S22[i, j]
+
+
+@kernel
+def _k_store_moments(mu: NDArray, S11: NDArray, S12: NDArray, S22: NDArray, mu_row: NDArray,
+                     S_blk: NDArray) -> None:
+    """``mu_row = [mu; 0]`` and ``S_blk = [[S11, S12], [S12', S22]]``."""
+    n = mu.shape[0]
+    for i in range(n):
+        mu_row[i] = mu[i]
+        mu_row[n + i] = 0.0
+    _k_blocks(S11, S12, S22, S_blk)
+
+
+@kernel
+def _k_expected_stage(Fxt: NDArray, P: NDArray, mu: NDArray, S11: NDArray, S12: NDArray,
+                      S22: NDArray) -> float:
+    r"""The expected stage cost :math:`|F [\hat x + e; -L\hat x]|^2` with ``P = Fx - Fu L``:
+    ``|P mu|^2 + tr(P S11 P') + 2 tr(P S12 Fx') + tr(Fx S22 Fx')``."""
+    Pm = P @ mu
+    c = 0.0
+    for i in range(Pm.shape[0]):
+        c += Pm[i] * Pm[i]
+    PS = P @ S11
+    QS = Fxt @ S22
+    PS12 = P @ S12
+    for i in range(P.shape[0]):
+        for j in range(S11.shape[0]):
+            c += PS[i, j] * P[i, j] + 2.0 * PS12[i, j] * Fxt[i, j] + QS[i, j] * Fxt[i, j]
+    return c
+
+
+@kernel
+def _k_terminal_moments(Ffx: NDArray, mu: NDArray, S11: NDArray, S12: NDArray,
+                        S22: NDArray) -> float:
+    r"""The expected terminal cost :math:`|F_f(\hat x + e)|^2`."""
+    Fm = Ffx @ mu
+    c = 0.0
+    for i in range(Fm.shape[0]):
+        c += Fm[i] * Fm[i]
+    FS = Ffx @ (S11 + S12 + S12.T + S22)
+    for i in range(Ffx.shape[0]):
+        for j in range(mu.shape[0]):
+            c += FS[i, j] * Ffx[i, j]
+    return c
+
+
+@kernel
 def _k_forward(A: NDArray, B: NDArray, C: NDArray, Pc: NDArray, H: NDArray, D: NDArray,
                R: NDArray, E: NDArray, L: NDArray, Fx: NDArray, Fu: NDArray, Ffx: NDArray,
                x0: NDArray, S0: NDArray, current: bool, K_out: NDArray, mu_out: NDArray,
                S_out: NDArray, cost_out: NDArray) -> None:
     """The filter given the law and the moments of ``w``: see :func:`forward_pass`."""
     N, n, m = B.shape
-    I = np.eye(n)
     mu = x0.copy()
     S11 = np.zeros((n, n))
     S12 = np.zeros((n, n))
     S22 = S0.copy()
     if current:
-        Exx = _k_exx(mu, S11, S12, S22)
-        K = _k_gain(H, D, R, S22, Exx)
-        K_out[0] = K
-        G = K @ H
-        V = _k_update_noise(K, D, R, E, Exx)
-        IG = I - G
-        S11n = S11 + G @ S12.T + S12 @ G.T + G @ S22 @ G.T + V
-        S12 = (S12 + G @ S22) @ IG.T - V
-        S22 = IG @ S22 @ IG.T + V
-        S11 = S11n
+        K, S11, S12, S22 = _k_correct_moments(H, D, R, E, mu, S11, S12, S22)
+        _k_copy2(K, K_out[0])
         _k_sym(S11)
         _k_sym(S22)
     for t in range(N):
         At = np.ascontiguousarray(A[t])
         Bt = np.ascontiguousarray(B[t])
         Lt = np.ascontiguousarray(L[t])
-        mu_out[t, :n] = mu
-        mu_out[t, n:] = 0.0
-        S_out[t, :n, :n] = S11
-        S_out[t, :n, n:] = S12
-        S_out[t, n:, :n] = S12.T
-        S_out[t, n:, n:] = S22
+        _k_store_moments(mu, S11, S12, S22, mu_out[t], S_out[t])
         # the stage cost: F [x_hat + e; -L x_hat] = (Fx - Fu L) x_hat + Fx e
         Fxt = np.ascontiguousarray(Fx[t])
-        P = Fxt - np.ascontiguousarray(Fu[t]) @ Lt
-        Pm = P @ mu
-        c = 0.0
-        for i in range(Pm.shape[0]):
-            c += Pm[i] * Pm[i]
-        PS = P @ S11
-        QS = Fxt @ S22
-        PS12 = P @ S12
-        for i in range(P.shape[0]):
-            for j in range(n):
-                c += PS[i, j] * P[i, j] + 2.0 * PS12[i, j] * Fxt[i, j] + QS[i, j] * Fxt[i, j]
-        cost_out[t] = c
+        cost_out[t] = _k_expected_stage(Fxt, Fxt - np.ascontiguousarray(Fu[t]) @ Lt, mu, S11,
+                                        S12, S22)
         Mx = S11 + np.outer(mu, mu)
         uu = Lt @ Mx @ Lt.T
         motor = np.ascontiguousarray(Pc[t]).copy()
@@ -356,20 +426,12 @@ def _k_forward(A: NDArray, B: NDArray, C: NDArray, Pc: NDArray, H: NDArray, D: N
             S22 = At @ S22 @ At.T + motor
             mu = Acl @ mu
             if t + 1 < N:
-                Exx = _k_exx(mu, S11, S12, S22)
-                K = _k_gain(H, D, R, S22, Exx)
-                K_out[t + 1] = K
-                G = K @ H
-                V = _k_update_noise(K, D, R, E, Exx)
-                IG = I - G
-                S11n = S11 + G @ S12.T + S12 @ G.T + G @ S22 @ G.T + V
-                S12 = (S12 + G @ S22) @ IG.T - V
-                S22 = IG @ S22 @ IG.T + V
-                S11 = S11n
+                K, S11, S12, S22 = _k_correct_moments(H, D, R, E, mu, S11, S12, S22)
+                _k_copy2(K, K_out[t + 1])
         else:
             Exx = _k_exx(mu, S11, S12, S22)
             K = At @ _k_gain(H, D, R, S22, Exx)
-            K_out[t] = K
+            _k_copy2(K, K_out[t])
             G = K @ H
             V = _k_update_noise(K, D, R, E, Exx)
             AG = At - G
@@ -381,23 +443,8 @@ def _k_forward(A: NDArray, B: NDArray, C: NDArray, Pc: NDArray, H: NDArray, D: N
             mu = Acl @ mu
         _k_sym(S11)
         _k_sym(S22)
-    mu_out[N, :n] = mu
-    mu_out[N, n:] = 0.0
-    S_out[N, :n, :n] = S11
-    S_out[N, :n, n:] = S12
-    S_out[N, n:, :n] = S12.T
-    S_out[N, n:, n:] = S22
-    # terminal: Ff (x_hat + e)
-    Fm = Ffx @ mu
-    c = 0.0
-    for i in range(Fm.shape[0]):
-        c += Fm[i] * Fm[i]
-    Sx = S11 + S12 + S12.T + S22
-    FS = Ffx @ Sx
-    for i in range(Ffx.shape[0]):
-        for j in range(n):
-            c += FS[i, j] * Ffx[i, j]
-    cost_out[N] = c
+    _k_store_moments(mu, S11, S12, S22, mu_out[N], S_out[N])
+    cost_out[N] = _k_terminal_moments(Ffx, mu, S11, S12, S22)
 
 
 @kernel
@@ -424,8 +471,8 @@ def _k_update_adjoint(K: NDArray, H: NDArray, D: NDArray, R: NDArray, E: NDArray
         P11 += X
         P12n += X
         P22n += X
-    P12[:, :] = P12n
-    P22[:, :] = P22n
+    _k_copy2(P12n, P12)
+    _k_copy2(P22n, P22)
     _k_sym(P11)
     _k_sym(P22)
     return ds
@@ -498,7 +545,7 @@ def _k_backward(A: NDArray, B: NDArray, C: NDArray, Pc: NDArray, H: NDArray, D: 
             L_out[0, 0, 0] = t
             return np.nan
         Lt = np.linalg.solve(Zuu, np.ascontiguousarray(Zhu.T))
-        L_out[t] = Lt
+        _k_copy2(Lt, L_out[t])
         P11 = Zhh - Zhu @ Lt
         P12 = Zhe - Lt.T @ Zeu.T
         P22 = Zee
@@ -506,10 +553,7 @@ def _k_backward(A: NDArray, B: NDArray, C: NDArray, Pc: NDArray, H: NDArray, D: 
         _k_sym(P22)
     if current:
         s += _k_update_adjoint(np.ascontiguousarray(K[0]), H, D, R, E, P11, P12, P22)
-    P_out[:n, :n] = P11
-    P_out[:n, n:] = P12
-    P_out[n:, :n] = P12.T
-    P_out[n:, n:] = P22
+    _k_blocks(P11, P12, P22, P_out)
     return s
 
 
