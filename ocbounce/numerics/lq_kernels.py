@@ -377,6 +377,76 @@ def _k_descending_time(b: float, v: float, g: float, height: float) -> float:
     return t if t >= 0 else np.nan
 
 
+@kernel(inline=True)
+def _k_grid_range(b: float, v: float, g: float, apex: float, floor: float, t_imp: float,
+                  dt: float, n0: int, after_impact: bool, impact_time: float, bounded: bool,
+                  lo_b: float, hi_b: float) -> tuple[int, int, int]:
+    """``(status, N_lo, N_hi)``: the grid horizons the planner searches, the one of a fixed
+    ``impact_time``, else those of the admissible range (status 1 if it is empty, 2 if it holds
+    no grid horizon)."""
+    if not np.isnan(impact_time):
+        N_lo = max(int(np.rint(impact_time / dt)), n0 + 1)
+        return 0, N_lo, N_lo
+    # ocbounce.statement.problem.admissible_range, with the same operations
+    lo = v / g
+    if 0.0 > lo:
+        lo = 0.0
+    min_time = t_imp if after_impact else dt
+    if min_time > lo:
+        lo = min_time
+    # ocbounce.statement.ball.time_at_height (descending) of the target apex and of the floor
+    disc = v * v + 2.0 * g * (b - apex)
+    if disc >= 0:
+        t_apex = (v + np.sqrt(disc)) / g
+        if t_apex >= 0 and t_apex > lo:
+            lo = t_apex
+    hi = 0.0
+    disc = v * v + 2.0 * g * (b - floor)
+    if disc >= 0:
+        t_floor = (v + np.sqrt(disc)) / g
+        if t_floor >= 0:
+            hi = t_floor
+    if bounded:
+        if lo_b > lo:
+            lo = lo_b
+        if hi_b < hi:
+            hi = hi_b
+    if not hi > lo:
+        return 1, 0, 0
+    N_lo = max(int(np.ceil(lo / dt - 1e-9)), n0 + 1)
+    N_hi = int(np.floor(hi / dt + 1e-9))
+    if N_hi < N_lo:
+        return 2, 0, 0
+    return 0, N_lo, N_hi
+
+
+@kernel(inline=True)
+def _k_form_z(tab: NDArray, i: int, z: NDArray, nz: int) -> float:
+    """``z' tab[i] z`` over the first ``nz`` entries, for a symmetric ``tab[i]``: the diagonal,
+    then twice the upper triangle row by row (written out for the racket's ``n_z = 6`` with
+    ``z[5] = 1``: the same operations, on loops the compiler need not run)."""
+    if nz == 6:  # the racket, z = [r, r_dot, f, r_des, r_dot_des, 1]
+        z0, z1, z2, z3, z4 = z[0], z[1], z[2], z[3], z[4]
+        return (tab[i, 0, 0] * z0 * z0 + tab[i, 1, 1] * z1 * z1 + tab[i, 2, 2] * z2 * z2
+                + tab[i, 3, 3] * z3 * z3 + tab[i, 4, 4] * z4 * z4 + tab[i, 5, 5]
+                + 2.0 * (z0 * (tab[i, 0, 1] * z1 + tab[i, 0, 2] * z2 + tab[i, 0, 3] * z3
+                               + tab[i, 0, 4] * z4 + tab[i, 0, 5])
+                         + z1 * (tab[i, 1, 2] * z2 + tab[i, 1, 3] * z3 + tab[i, 1, 4] * z4
+                                 + tab[i, 1, 5])
+                         + z2 * (tab[i, 2, 3] * z3 + tab[i, 2, 4] * z4 + tab[i, 2, 5])
+                         + z3 * (tab[i, 3, 4] * z4 + tab[i, 3, 5]) + z4 * tab[i, 4, 5]))
+    diag = 0.0
+    for r in range(nz):
+        diag += tab[i, r, r] * z[r] * z[r]
+    off = 0.0
+    for r in range(nz - 1):
+        row = 0.0
+        for c in range(r + 1, nz):
+            row += tab[i, r, c] * z[c]
+        off += z[r] * row
+    return diag + 2.0 * off
+
+
 @kernel
 def _k_plan_on_grid(S_imp: NDArray, S_free: NDArray, b: float, v: float, x: NDArray, g: float,
                     alpha: float, apex: float, floor: float, t_imp: float, dt: float,
@@ -391,40 +461,10 @@ def _k_plan_on_grid(S_imp: NDArray, S_free: NDArray, b: float, v: float, x: NDAr
     grid horizon in it, 3 the tables must cover ``N`` free steps, 4 a target above the apex.
     """
     n0 = n_imp if after_impact else 0
-    if not np.isnan(impact_time):
-        N_lo = max(int(np.rint(impact_time / dt)), n0 + 1)
-        N_hi = N_lo
-    else:
-        # ocbounce.statement.problem.admissible_range, with the same operations
-        lo = v / g
-        if 0.0 > lo:
-            lo = 0.0
-        min_time = t_imp if after_impact else dt
-        if min_time > lo:
-            lo = min_time
-        # ocbounce.statement.ball.time_at_height (descending) of the target apex and of the floor
-        disc = v * v + 2.0 * g * (b - apex)
-        if disc >= 0:
-            t_apex = (v + np.sqrt(disc)) / g
-            if t_apex >= 0 and t_apex > lo:
-                lo = t_apex
-        hi = 0.0
-        disc = v * v + 2.0 * g * (b - floor)
-        if disc >= 0:
-            t_floor = (v + np.sqrt(disc)) / g
-            if t_floor >= 0:
-                hi = t_floor
-        if bounded:
-            if lo_b > lo:
-                lo = lo_b
-            if hi_b < hi:
-                hi = hi_b
-        if not hi > lo:
-            return 1, 0, 0.0, 0.0
-        N_lo = max(int(np.ceil(lo / dt - 1e-9)), n0 + 1)
-        N_hi = int(np.floor(hi / dt + 1e-9))
-        if N_hi < N_lo:
-            return 2, 0, 0.0, 0.0
+    status, N_lo, N_hi = _k_grid_range(b, v, g, apex, floor, t_imp, dt, n0, after_impact,
+                                       impact_time, bounded, lo_b, hi_b)
+    if status:
+        return status, 0, 0.0, 0.0
     if N_hi + 1 > S_free.shape[0] - 1:
         return 3, N_hi + 1, 0.0, 0.0
     tol = apex + 1e-9 * (1.0 + abs(apex))
@@ -445,28 +485,7 @@ def _k_plan_on_grid(S_imp: NDArray, S_free: NDArray, b: float, v: float, x: NDAr
             z[nx] = bT
             z[nx + 1] = (alpha * (v - g * T) + np.sqrt(2.0 * g * (apex - b6))) / (1.0 + alpha)
         i = N - n0
-        if nz == 6:  # the racket, z = [r, r_dot, f, r_des, r_dot_des, 1]: _k_form written out
-            z0, z1, z2, z3, z4 = z[0], z[1], z[2], z[3], z[4]
-            q = (tab[i, 0, 0] * z0 * z0 + tab[i, 1, 1] * z1 * z1 + tab[i, 2, 2] * z2 * z2
-                 + tab[i, 3, 3] * z3 * z3 + tab[i, 4, 4] * z4 * z4 + tab[i, 5, 5]
-                 + 2.0 * (z0 * (tab[i, 0, 1] * z1 + tab[i, 0, 2] * z2 + tab[i, 0, 3] * z3
-                                + tab[i, 0, 4] * z4 + tab[i, 0, 5])
-                          + z1 * (tab[i, 1, 2] * z2 + tab[i, 1, 3] * z3 + tab[i, 1, 4] * z4
-                                  + tab[i, 1, 5])
-                          + z2 * (tab[i, 2, 3] * z3 + tab[i, 2, 4] * z4 + tab[i, 2, 5])
-                          + z3 * (tab[i, 3, 4] * z4 + tab[i, 3, 5]) + z4 * tab[i, 4, 5]))
-        else:
-            # z' S z, S symmetric: the diagonal, then twice the upper triangle row by row
-            diag = 0.0
-            for r in range(nz):
-                diag += tab[i, r, r] * z[r] * z[r]
-            off = 0.0
-            for r in range(nz - 1):
-                row = 0.0
-                for c in range(r + 1, nz):
-                    row += tab[i, r, c] * z[c]
-                off += z[r] * row
-            q = diag + 2.0 * off
+        q = _k_form_z(tab, i, z, nz)
         if best < 0 or q < q_best or np.isnan(q):  # numpy's argmin: first minimum or nan
             best, q_best, r_best, rd_best = N, q, z[nx], z[nx + 1]
             if np.isnan(q):
