@@ -392,17 +392,7 @@ def solve_estimation(sys: AugmentedSystem, X0: NDArray, *, pattern: Pattern = "c
     EstimationBreakdown
         If the law's curvature is not positive definite.
     """
-    pattern = _check_pattern(pattern)
-    if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not 0 < tol < 1:
-        raise ProblemError("tol", tol, "must be a number in (0, 1)")
-    if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
-        raise ProblemError("max_iter", max_iter, "must be an integer >= 1")
-    X0 = np.asarray(X0, float)
-    if X0.shape != (sys.n,) or not np.all(np.isfinite(X0)):
-        raise ProblemError("X0", X0, f"must be {sys.n} finite numbers")
-    L = fully_observed_gains(sys)[0] if L_init is None else np.array(L_init, float)
-    if L.shape != (sys.N, sys.m, sys.n):
-        raise ProblemError("L_init", L.shape, f"must be ({sys.N}, {sys.m}, {sys.n})")
+    pattern, X0, L = _check_estimation_args(sys, X0, pattern, tol, max_iter, L_init)
     history: list[float] = []
     converged = False
     data = _pass_data(sys)
@@ -428,6 +418,24 @@ def solve_estimation(sys: AugmentedSystem, X0: NDArray, *, pattern: Pattern = "c
                                                       initial_error_cov),
                             iterations=it, converged=converged, cost_history=tuple(history),
                             forward=fw, pattern=pattern)
+
+
+def _check_estimation_args(sys: AugmentedSystem, X0: NDArray, pattern: Any, tol: Any,
+                           max_iter: Any, L_init: NDArray | None
+                           ) -> tuple[Pattern, NDArray, NDArray]:
+    """The checked ``pattern`` and ``X0`` of :func:`solve_estimation` and its initial law."""
+    pattern = _check_pattern(pattern)
+    if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not 0 < tol < 1:
+        raise ProblemError("tol", tol, "must be a number in (0, 1)")
+    if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
+        raise ProblemError("max_iter", max_iter, "must be an integer >= 1")
+    X0 = np.asarray(X0, float)
+    if X0.shape != (sys.n,) or not np.all(np.isfinite(X0)):
+        raise ProblemError("X0", X0, f"must be {sys.n} finite numbers")
+    L = fully_observed_gains(sys)[0] if L_init is None else np.array(L_init, float)
+    if L.shape != (sys.N, sys.m, sys.n):
+        raise ProblemError("L_init", L.shape, f"must be ({sys.N}, {sys.m}, {sys.n})")
+    return pattern, X0, L
 
 
 def _form(bw: BackwardPass, X0: NDArray, n: int, pattern: str, sys: AugmentedSystem,

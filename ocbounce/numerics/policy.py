@@ -109,7 +109,6 @@ def evaluate_policy(
         Se = np.asarray(estimate_cov, float)
         feL = np.einsum("ti,ij,tj->t", G, Se, G)
         has_e = bool(np.any(Se != 0))
-    kinds, idx = _pack_steps(steps)
     names = list(steps[0].W_terms) if n else []
     term_names = list(terminal_terms)
     m = np.empty((n + 1, nz))
@@ -117,17 +116,8 @@ def evaluate_policy(
     exp = np.zeros(len(names) + len(term_names))
     nom = np.zeros_like(exp)
     if n:
-        Fs, rs = _factors([[st.W_terms[k] for st in kinds] for k in names], nz + 1)
-        w66 = np.array([[st.W_terms[k][nz, nz] for st in kinds] for k in names],
-                       dtype=float).reshape(len(names), len(kinds))
-        Ft, rt = _factors([[terminal_terms[k]] for k in term_names], nz)
-        Ak, Bk, _, kap = _step_arrays(kinds)
-        noisy = bool(np.any(kap > 0) or has_e)
-        _k_moments(Ak, Bk, kap, idx, G, _c(z0), feL,
-                   Fs.reshape(len(names), len(kinds), nz + 1, nz + 1),
-                   rs.reshape(len(names), len(kinds)), w66, Ft.reshape(len(term_names), nz, nz),
-                   rt.reshape(len(term_names)), noisy, _noise_states(Ak, Bk), True, m, P,
-                   exp, nom)
+        _moments(steps, names, [terminal_terms[k] for k in term_names], G, _c(z0), feL, has_e,
+                 m, P, exp, nom)
     else:
         m[0] = z0
         P[0] = 0.0
@@ -139,6 +129,25 @@ def evaluate_policy(
     return PolicyEvaluation(mean=m, cov=P, inputs=u,
                             expected_terms={k: float(exp[a]) for a, k in enumerate(keys)},
                             nominal_terms={k: float(nom[a]) for a, k in enumerate(keys)})
+
+
+def _moments(steps: Sequence[DiscreteStep], names: list[str], terminal: list[NDArray],
+             G: NDArray, z0: NDArray, feL: NDArray, has_e: bool, m: NDArray, P: NDArray,
+             exp: NDArray, nom: NDArray) -> None:
+    """:func:`_k_moments` of the policy ``G`` on ``steps``: the factors of the running terms
+    ``names`` and of the ``terminal`` weights, the moments into ``m``, ``P`` and the costs by
+    term into ``exp``, ``nom``."""
+    nz = z0.size
+    kinds, idx = _pack_steps(steps)
+    Fs, rs = _factors([[st.W_terms[k] for st in kinds] for k in names], nz + 1)
+    w66 = np.array([[st.W_terms[k][nz, nz] for st in kinds] for k in names],
+                   dtype=float).reshape(len(names), len(kinds))
+    Ft, rt = _factors([[W] for W in terminal], nz)
+    Ak, Bk, _, kap = _step_arrays(kinds)
+    noisy = bool(np.any(kap > 0) or has_e)
+    _k_moments(Ak, Bk, kap, idx, G, z0, feL, Fs.reshape(len(names), len(kinds), nz + 1, nz + 1),
+               rs.reshape(len(names), len(kinds)), w66, Ft.reshape(len(terminal), nz, nz),
+               rt.reshape(len(terminal)), noisy, _noise_states(Ak, Bk), True, m, P, exp, nom)
 
 
 def monte_carlo_cost(
