@@ -45,8 +45,8 @@ by the (contractive) recursion, measured below 10 eps on the paper's cycles."""
 
 def impact_phase(S_end: NDArray, impact: DiscreteStep, n_impact: int
                  ) -> tuple[NDArray, NDArray]:
-    """The ``n_impact`` impact-phase steps applied to a batch of cost-to-go matrices (compiled,
-    all candidates at once).
+    """The ``n_impact`` impact-phase steps applied to a batch of cost-to-go matrices (the
+    compiled Riccati step, candidate by candidate).
 
     Returns
     -------
@@ -233,7 +233,7 @@ class PartialStepModel:
 
 def horizon_forms(js: NDArray, deltas: NDArray, Z: NDArray, S_free: NDArray,
                   partial: PartialStepModel, impact: DiscreteStep, n_impact: int) -> NDArray:
-    """Quadratic forms ``z^T S_0 z`` of sub-grid horizons (compiled).
+    """Quadratic forms ``z^T S_0 z`` of sub-grid horizons (by the compiled Riccati step).
 
     Horizon ``p`` is the ``n_impact`` impact-phase steps, a partial free step of
     ``deltas[p]`` seconds (none when 0) discretized from ``partial``, then ``js[p]`` free grid

@@ -134,7 +134,8 @@ def backward_sweep(step: DiscreteStep, S_terminal: NDArray, n: int) -> tuple[NDA
 
 
 def head_recursion(S_start: NDArray, steps: Sequence[DiscreteStep]) -> tuple[NDArray, NDArray]:
-    """The backward recursion over ``steps`` (in time order) from ``S_start`` (compiled).
+    """The backward recursion over ``steps`` (in time order) from ``S_start`` (by the compiled
+    Riccati step).
 
     Returns
     -------
