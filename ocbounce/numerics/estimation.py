@@ -79,7 +79,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ocbounce.errors import ProblemError, SolverFailed
+from ocbounce.numerics import estimation_kernels as ek
 from ocbounce.numerics.discretize import CycleGrid, augmented_initial_state, psd_factor
+from ocbounce.numerics.grid import grid_horizons
+from ocbounce.numerics.riccati import backward_sweep, evaluate_policy, head_recursion, horizon_costs
 from ocbounce.statement.sensing import AugmentedSystem, ObservationModel, delay_augmented_system
 
 __all__ = [
@@ -226,9 +229,6 @@ def forward_pass(sys: AugmentedSystem, L: NDArray, X0: NDArray, pattern: Pattern
     estimate ``X0`` of the initial state (before any observation); ``data`` is
     ``_pass_data(sys)`` when the caller reuses it.
     """
-    from ocbounce.numerics import estimation_kernels as ek
-
-    ek._kernels()
     n, N = sys.n, sys.N
     k = sys.H.shape[0]
     d = data if data is not None else _pass_data(sys)
@@ -282,9 +282,6 @@ def backward_pass(sys: AugmentedSystem, K: NDArray, pattern: Pattern = "current"
     EstimationBreakdown
         If the curvature of a step is not positive definite.
     """
-    from ocbounce.numerics import estimation_kernels as ek
-
-    ek._kernels()
     n, m, N = sys.n, sys.m, sys.N
     d = data if data is not None else _pass_data(sys)
     L = np.empty((N, m, n))
@@ -395,17 +392,7 @@ def solve_estimation(sys: AugmentedSystem, X0: NDArray, *, pattern: Pattern = "c
     EstimationBreakdown
         If the law's curvature is not positive definite.
     """
-    pattern = _check_pattern(pattern)
-    if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not 0 < tol < 1:
-        raise ProblemError("tol", tol, "must be a number in (0, 1)")
-    if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
-        raise ProblemError("max_iter", max_iter, "must be an integer >= 1")
-    X0 = np.asarray(X0, float)
-    if X0.shape != (sys.n,) or not np.all(np.isfinite(X0)):
-        raise ProblemError("X0", X0, f"must be {sys.n} finite numbers")
-    L = fully_observed_gains(sys)[0] if L_init is None else np.array(L_init, float)
-    if L.shape != (sys.N, sys.m, sys.n):
-        raise ProblemError("L_init", L.shape, f"must be ({sys.N}, {sys.m}, {sys.n})")
+    pattern, X0, L = _check_estimation_args(sys, X0, pattern, tol, max_iter, L_init)
     history: list[float] = []
     converged = False
     data = _pass_data(sys)
@@ -431,6 +418,24 @@ def solve_estimation(sys: AugmentedSystem, X0: NDArray, *, pattern: Pattern = "c
                                                       initial_error_cov),
                             iterations=it, converged=converged, cost_history=tuple(history),
                             forward=fw, pattern=pattern)
+
+
+def _check_estimation_args(sys: AugmentedSystem, X0: NDArray, pattern: Any, tol: Any,
+                           max_iter: Any, L_init: NDArray | None
+                           ) -> tuple[Pattern, NDArray, NDArray]:
+    """The checked ``pattern`` and ``X0`` of :func:`solve_estimation` and its initial law."""
+    pattern = _check_pattern(pattern)
+    if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not 0 < tol < 1:
+        raise ProblemError("tol", tol, "must be a number in (0, 1)")
+    if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
+        raise ProblemError("max_iter", max_iter, "must be an integer >= 1")
+    X0 = np.asarray(X0, float)
+    if X0.shape != (sys.n,) or not np.all(np.isfinite(X0)):
+        raise ProblemError("X0", X0, f"must be {sys.n} finite numbers")
+    L = fully_observed_gains(sys)[0] if L_init is None else np.array(L_init, float)
+    if L.shape != (sys.N, sys.m, sys.n):
+        raise ProblemError("L_init", L.shape, f"must be ({sys.N}, {sys.m}, {sys.n})")
+    return pattern, X0, L
 
 
 def _form(bw: BackwardPass, X0: NDArray, n: int, pattern: str, sys: AugmentedSystem,
@@ -569,8 +574,6 @@ def fully_observed_lower_bounds(problem: Any, grid: CycleGrid, horizons: NDArray
     randomness), so its exact expected cost is at least the fully observed optimum; where only
     the quadratic form was computed, the form minus its rounding bound is used.
     """
-    from ocbounce.numerics.riccati import backward_sweep, horizon_costs
-
     Ns = np.asarray(horizons, dtype=int)
     Wf = grid.model.terminal_total
     S_free, L_free = backward_sweep(grid.free, Wf, int(Ns.max()) - grid.n_impact + 1)
@@ -679,13 +682,6 @@ class CycleEstimate:
 def _fully_observed_cycle(problem: Any, grid: CycleGrid, Ns: NDArray) -> CycleEstimate:
     """The ``lqg`` backend's grid scan and policy evaluation (refine off), by the same calls of
     :mod:`ocbounce.numerics.riccati` in the same order, so the numbers are the same bits."""
-    from ocbounce.numerics.riccati import (
-        backward_sweep,
-        evaluate_policy,
-        head_recursion,
-        horizon_costs,
-    )
-
     dt, n_imp = grid.dt, grid.n_impact
     Wf = grid.model.terminal_total
     S_free, L_free = backward_sweep(grid.free, Wf, int(Ns[-1]) - n_imp + 1)
@@ -737,8 +733,6 @@ def solve_cycle(problem: Any, grid: CycleGrid, observation: ObservationModel | N
         ``costs`` are NaN); ``"scan"``: solve every horizon (:func:`scan_horizons`).
     """
     if horizons is None:
-        from ocbounce.numerics.grid import grid_horizons
-
         lo, hi = problem.admissible_impact_times()
         Ns = grid_horizons(problem, grid.dt, grid.n_impact, lo, hi)
     else:

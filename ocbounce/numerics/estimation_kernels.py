@@ -28,23 +28,24 @@ same trajectories in every process.
 
 from __future__ import annotations
 
-import threading
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from ocbounce.errors import ProblemError
+from ocbounce.numerics.jit import kernel
 from ocbounce.statement.sensing import AugmentedSystem
 
 __all__ = ["CycleNoise", "cycle_noise", "closed_loop_cycle", "closed_loop_batch"]
 
 
 # --------------------------------------------------------------------------------------------
-# Kernels (plain Python until _kernels() compiles them)
+# Kernels (compiled on first call, cached on disk)
 # --------------------------------------------------------------------------------------------
 
 
+@kernel(inline=True)
 def _k_spmv(idx: NDArray, val: NDArray, cnt: NDArray, x: NDArray, out: NDArray,
             add: bool) -> None:
     """``out (+)= M x`` for a row-sparse ``M`` (``idx[i, :cnt[i]]``, ``val[i, :cnt[i]]``)."""
@@ -58,6 +59,7 @@ def _k_spmv(idx: NDArray, val: NDArray, cnt: NDArray, x: NDArray, out: NDArray,
             out[i] = acc
 
 
+@kernel(inline=True)
 def _k_noise(rng: Any, F: Any, w: NDArray, out: NDArray) -> None:
     """``out += F w`` with ``w`` standard normal: ``F = (idx, val, cnt, n_cols)`` row-sparse on
     its ``n_cols`` nonzero columns (``w`` a work vector of at least that size)."""
@@ -66,6 +68,7 @@ def _k_noise(rng: Any, F: Any, w: NDArray, out: NDArray) -> None:
     _k_spmv(F[0], F[1], F[2], w, out, True)
 
 
+@kernel(inline=True)
 def _k_observe(rng: Any, Hs: Any, Ds: Any, Os: Any, x: NDArray, y: NDArray, w: NDArray,
                tmp: NDArray) -> None:
     """``y = H x + omega + sum_j eps_j D_j x`` (Todorov 2005, his observation equation)."""
@@ -78,6 +81,65 @@ def _k_observe(rng: Any, Hs: Any, Ds: Any, Os: Any, x: NDArray, y: NDArray, w: N
             y[i] += e * tmp[i]
 
 
+@kernel(inline=True)
+def _k_correct(Kt: NDArray, y: NDArray, r: NDArray, base: NDArray, xh: NDArray) -> None:
+    """``xh = base + Kt (y - r)``, with ``r`` the predicted observation (overwritten by the
+    innovation)."""
+    for i in range(r.shape[0]):
+        r[i] = y[i] - r[i]
+    for i in range(xh.shape[0]):
+        acc = 0.0
+        for j in range(r.shape[0]):
+            acc += Kt[i, j] * r[j]
+        xh[i] = base[i] + acc
+
+
+@kernel(inline=True)
+def _k_copy(src: NDArray, dst: NDArray) -> None:
+    for i in range(src.shape[0]):
+        dst[i] = src[i]
+
+
+@kernel(inline=True)
+def _k_stage_cost(Wi: NDArray, Wv: NDArray, Wc: NDArray, x: NDArray, u: NDArray, xu: NDArray,
+                  wu: NDArray) -> float:
+    """``[x; u]' W [x; u]`` for a row-sparse ``W``."""
+    n = x.shape[0]
+    for i in range(n):
+        xu[i] = x[i]
+    for a in range(u.shape[0]):
+        xu[n + a] = u[a]
+    _k_spmv(Wi, Wv, Wc, xu, wu, False)
+    c = 0.0
+    for i in range(xu.shape[0]):
+        c += xu[i] * wu[i]
+    return c
+
+
+@kernel(inline=True)
+def _k_plant_step(rng: Any, Ai: NDArray, Av: NDArray, Ac: NDArray, Bs: NDArray, Ct: NDArray,
+                  u: NDArray, x: NDArray, xh: NDArray, xn: NDArray, xb: NDArray) -> None:
+    """The plant's step with its control-multiplicative noise, ``xn = A x + B u + sum_q e_q
+    C_q u``, and the prior of the estimate, ``xb = A xh + B u``."""
+    _k_spmv(Ai, Av, Ac, x, xn, False)
+    _k_spmv(Ai, Av, Ac, xh, xb, False)
+    for i in range(x.shape[0]):
+        acc = 0.0
+        for a in range(u.shape[0]):
+            acc += Bs[i, a] * u[a]
+        xn[i] += acc
+        xb[i] += acc
+    for q in range(Ct.shape[0]):
+        e = rng.standard_normal()
+        Cq = Ct[q]
+        for i in range(x.shape[0]):
+            acc = 0.0
+            for a in range(u.shape[0]):
+                acc += Cq[i, a] * u[a]
+            xn[i] += e * acc
+
+
+@kernel
 def _k_cycle(rng: Any, As: Any, Bt: NDArray, Cs: NDArray, Ps: Any, has_proc: bool, Hs: Any,
              Ds: Any, Os: Any, Es: Any, has_est: bool, L: NDArray, K: NDArray, Ws: Any,
              Wfs: Any, x0: NDArray, xh0: NDArray, current: bool, store: bool, X: NDArray,
@@ -91,34 +153,18 @@ def _k_cycle(rng: Any, As: Any, Bt: NDArray, Cs: NDArray, Ps: Any, has_proc: boo
     k = Hs[2].shape[0]
     x = x0.copy()
     xh = xh0.copy()
-    xn = np.empty(n)
-    xb = np.empty(n)
-    xu = np.empty(n + m)
-    wu = np.empty(n + m)
+    xn, xb, wn = np.empty(n), np.empty(n), np.empty(n)
+    xu, wu = np.empty(n + m), np.empty(n + m)
     u = np.empty(m)
-    y = np.empty(k)
-    r = np.empty(k)
-    tmp = np.empty(k)
-    wk = np.empty(k)
-    wn = np.empty(n)
+    y, r, tmp, wk = np.empty(k), np.empty(k), np.empty(k), np.empty(k)
     cost = 0.0
     if current:
         _k_observe(rng, Hs, Ds, Os, x, y, wk, tmp)
         _k_spmv(Hs[0], Hs[1], Hs[2], xh, r, False)
-        for i in range(k):
-            r[i] = y[i] - r[i]
-        K0 = K[0]
-        for i in range(n):
-            acc = 0.0
-            for j in range(k):
-                acc += K0[i, j] * r[j]
-            xh[i] += acc
+        _k_correct(K[0], y, r, xh, xh)
         if has_est:
             _k_noise(rng, Es, wn, xh)
     for t in range(N):
-        if store:
-            X[t] = x
-            XH[t] = xh
         Lt = L[t]
         for a in range(m):
             acc = 0.0
@@ -126,36 +172,13 @@ def _k_cycle(rng: Any, As: Any, Bt: NDArray, Cs: NDArray, Ps: Any, has_proc: boo
                 acc -= Lt[a, p] * xh[p]
             u[a] = acc
         if store:
-            U[t] = u
-        # stage cost [x; u]' W [x; u]
-        for i in range(n):
-            xu[i] = x[i]
-        for a in range(m):
-            xu[n + a] = u[a]
-        _k_spmv(Ws[0][t], Ws[1][t], Ws[2][t], xu, wu, False)
-        c = 0.0
-        for i in range(n + m):
-            c += xu[i] * wu[i]
-        cost += c
+            _k_copy(x, X[t])
+            _k_copy(xh, XH[t])
+            _k_copy(u, U[t])
+        cost += _k_stage_cost(Ws[0][t], Ws[1][t], Ws[2][t], x, u, xu, wu)
         if not current:
             _k_observe(rng, Hs, Ds, Os, x, y, wk, tmp)
-        _k_spmv(As[0][t], As[1][t], As[2][t], x, xn, False)
-        _k_spmv(As[0][t], As[1][t], As[2][t], xh, xb, False)
-        Bs = Bt[t]
-        for i in range(n):
-            acc = 0.0
-            for a in range(m):
-                acc += Bs[i, a] * u[a]
-            xn[i] += acc
-            xb[i] += acc
-        for q in range(Cs.shape[1]):
-            e = rng.standard_normal()
-            Cq = Cs[t, q]
-            for i in range(n):
-                acc = 0.0
-                for a in range(m):
-                    acc += Cq[i, a] * u[a]
-                xn[i] += e * acc
+        _k_plant_step(rng, As[0][t], As[1][t], As[2][t], Bt[t], Cs[t], u, x, xh, xn, xb)
         if has_proc:
             _k_noise(rng, (Ps[0][t], Ps[1][t], Ps[2][t], Ps[3]), wn, xn)
         if current:
@@ -170,30 +193,24 @@ def _k_cycle(rng: Any, As: Any, Bt: NDArray, Cs: NDArray, Ps: Any, has_proc: boo
         else:
             _k_spmv(Hs[0], Hs[1], Hs[2], xh, r, False)
             Kt = K[t]
-        for i in range(k):
-            r[i] = y[i] - r[i]
-        for i in range(n):
-            acc = 0.0
-            for j in range(k):
-                acc += Kt[i, j] * r[j]
-            xh[i] = xb[i] + acc
+        _k_correct(Kt, y, r, xb, xh)
         if has_est and (t + 1 < N or not current):
             _k_noise(rng, Es, wn, xh)
-        for i in range(n):
-            x[i] = xn[i]
+        _k_copy(xn, x)
     _k_spmv(Wfs[0], Wfs[1], Wfs[2], x, xn, False)
     c = 0.0
     for i in range(n):
         c += x[i] * xn[i]
     cost += c
     if store:
-        X[N] = x
-        XH[N] = xh
-    x_end[:] = x
-    xh_end[:] = xh
+        _k_copy(x, X[N])
+        _k_copy(xh, XH[N])
+    _k_copy(x, x_end)
+    _k_copy(xh, xh_end)
     return cost
 
 
+@kernel
 def _k_batch(rng: Any, As: Any, Bt: NDArray, Cs: NDArray, Ps: Any, has_proc: bool, Hs: Any,
              Ds: Any, Os: Any, Es: Any, has_est: bool, L: NDArray, K: NDArray, Ws: Any,
              Wfs: Any, x0: NDArray, xh0: NDArray, current: bool, costs: NDArray,
@@ -210,6 +227,7 @@ def _k_batch(rng: Any, As: Any, Bt: NDArray, Cs: NDArray, Ps: Any, has_proc: boo
                                 xh_end[trial])
 
 
+@kernel
 def _k_one(rng: Any, As: Any, Bt: NDArray, Cs: NDArray, Ps: Any, has_proc: bool, Hs: Any,
            Ds: Any, Os: Any, Es: Any, has_est: bool, L: NDArray, K: NDArray, Ws: Any,
            Wfs: Any, x0: NDArray, xh0: NDArray, current: bool, X: NDArray, XH: NDArray,
@@ -227,6 +245,7 @@ def _k_one(rng: Any, As: Any, Bt: NDArray, Cs: NDArray, Ps: Any, has_proc: bool,
 # --------------------------------------------------------------------------------------------
 
 
+@kernel
 def _k_psd_solve(S: NDArray, R: NDArray) -> NDArray:
     """``X`` with ``X S = R`` for a symmetric positive semidefinite ``S`` (its pseudo-inverse
     on the null space, where the gain does not matter)."""
@@ -242,6 +261,7 @@ def _k_psd_solve(S: NDArray, R: NDArray) -> NDArray:
     return RV @ V.T
 
 
+@kernel
 def _k_sym(X: NDArray) -> None:
     n = X.shape[0]
     for i in range(n):
@@ -251,6 +271,7 @@ def _k_sym(X: NDArray) -> None:
             X[j, i] = s
 
 
+@kernel
 def _k_gain(H: NDArray, D: NDArray, R: NDArray, S22: NDArray, Exx: NDArray) -> NDArray:
     """``S22 H' (H S22 H' + R + sum_j D_j Exx D_j')^{-1}``: Todorov's (2005) filter gain (his
     filter given the controller) without its leading ``A``, from the prior error covariance
@@ -264,6 +285,7 @@ def _k_gain(H: NDArray, D: NDArray, R: NDArray, S22: NDArray, Exx: NDArray) -> N
     return _k_psd_solve(Sn, SH)
 
 
+@kernel
 def _k_update_noise(K: NDArray, D: NDArray, R: NDArray, E: NDArray, Exx: NDArray) -> NDArray:
     """``K (R + sum_j D_j Exx D_j') K' + E``: the noise an update adds to the estimate (the
     observation noise through the gain, and the internal noise ``E``, his ``Omega^eta``)."""
@@ -276,6 +298,7 @@ def _k_update_noise(K: NDArray, D: NDArray, R: NDArray, E: NDArray, Exx: NDArray
     return V
 
 
+@kernel
 def _k_exx(mu1: NDArray, S11: NDArray, S12: NDArray, S22: NDArray) -> NDArray:
     """``E[x x']`` with ``x = x_hat + e`` (``e`` zero-mean)."""
     X = S11 + S12 + S12.T + S22 + np.outer(mu1, mu1)
@@ -283,54 +306,113 @@ def _k_exx(mu1: NDArray, S11: NDArray, S12: NDArray, S22: NDArray) -> NDArray:
     return X
 
 
+@kernel
+def _k_correct_moments(H: NDArray, D: NDArray, R: NDArray, E: NDArray, mu: NDArray,
+                       S11: NDArray, S12: NDArray, S22: NDArray
+                       ) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+    """The ``current`` update of the moments by the observation: the gain ``K`` and the new
+    ``S11``, ``S12``, ``S22`` (not yet symmetrized)."""
+    n = S11.shape[0]
+    Exx = _k_exx(mu, S11, S12, S22)
+    K = _k_gain(H, D, R, S22, Exx)
+    G = K @ H
+    V = _k_update_noise(K, D, R, E, Exx)
+    IG = np.eye(n) - G
+    S11n = S11 + G @ S12.T + S12 @ G.T + G @ S22 @ G.T + V
+    S12n = (S12 + G @ S22) @ IG.T - V
+    S22n = IG @ S22 @ IG.T + V
+    return K, S11n, S12n, S22n
+
+
+@kernel
+def _k_copy2(src: NDArray, dst: NDArray) -> None:
+    """``dst[:, :] = src`` (a loop: numba's slice assignment compiles string formatting)."""
+    for i in range(src.shape[0]):
+        for j in range(src.shape[1]):
+            dst[i, j] = src[i, j]
+
+
+@kernel
+def _k_blocks(S11: NDArray, S12: NDArray, S22: NDArray, S_blk: NDArray) -> None:
+    """``S_blk = [[S11, S12], [S12', S22]]``."""
+    n = S11.shape[0]
+    for i in range(n):
+        for j in range(n):
+            S_blk[i, j] = S11[i, j]
+            S_blk[i, n + j] = S12[i, j]
+            S_blk[n + i, j] = S12[j, i]
+            S_blk[n + i, n + j] = S22[i, j]
+
+
+@kernel
+def _k_store_moments(mu: NDArray, S11: NDArray, S12: NDArray, S22: NDArray, mu_row: NDArray,
+                     S_blk: NDArray) -> None:
+    """``mu_row = [mu; 0]`` and ``S_blk = [[S11, S12], [S12', S22]]``."""
+    n = mu.shape[0]
+    for i in range(n):
+        mu_row[i] = mu[i]
+        mu_row[n + i] = 0.0
+    _k_blocks(S11, S12, S22, S_blk)
+
+
+@kernel
+def _k_expected_stage(Fxt: NDArray, P: NDArray, mu: NDArray, S11: NDArray, S12: NDArray,
+                      S22: NDArray) -> float:
+    r"""The expected stage cost :math:`|F [\hat x + e; -L\hat x]|^2` with ``P = Fx - Fu L``:
+    ``|P mu|^2 + tr(P S11 P') + 2 tr(P S12 Fx') + tr(Fx S22 Fx')``."""
+    Pm = P @ mu
+    c = 0.0
+    for i in range(Pm.shape[0]):
+        c += Pm[i] * Pm[i]
+    PS = P @ S11
+    QS = Fxt @ S22
+    PS12 = P @ S12
+    for i in range(P.shape[0]):
+        for j in range(S11.shape[0]):
+            c += PS[i, j] * P[i, j] + 2.0 * PS12[i, j] * Fxt[i, j] + QS[i, j] * Fxt[i, j]
+    return c
+
+
+@kernel
+def _k_terminal_moments(Ffx: NDArray, mu: NDArray, S11: NDArray, S12: NDArray,
+                        S22: NDArray) -> float:
+    r"""The expected terminal cost :math:`|F_f(\hat x + e)|^2`."""
+    Fm = Ffx @ mu
+    c = 0.0
+    for i in range(Fm.shape[0]):
+        c += Fm[i] * Fm[i]
+    FS = Ffx @ (S11 + S12 + S12.T + S22)
+    for i in range(Ffx.shape[0]):
+        for j in range(mu.shape[0]):
+            c += FS[i, j] * Ffx[i, j]
+    return c
+
+
+@kernel
 def _k_forward(A: NDArray, B: NDArray, C: NDArray, Pc: NDArray, H: NDArray, D: NDArray,
                R: NDArray, E: NDArray, L: NDArray, Fx: NDArray, Fu: NDArray, Ffx: NDArray,
                x0: NDArray, S0: NDArray, current: bool, K_out: NDArray, mu_out: NDArray,
                S_out: NDArray, cost_out: NDArray) -> None:
     """The filter given the law and the moments of ``w``: see :func:`forward_pass`."""
     N, n, m = B.shape
-    I = np.eye(n)
     mu = x0.copy()
     S11 = np.zeros((n, n))
     S12 = np.zeros((n, n))
     S22 = S0.copy()
     if current:
-        Exx = _k_exx(mu, S11, S12, S22)
-        K = _k_gain(H, D, R, S22, Exx)
-        K_out[0] = K
-        G = K @ H
-        V = _k_update_noise(K, D, R, E, Exx)
-        IG = I - G
-        S11n = S11 + G @ S12.T + S12 @ G.T + G @ S22 @ G.T + V
-        S12 = (S12 + G @ S22) @ IG.T - V
-        S22 = IG @ S22 @ IG.T + V
-        S11 = S11n
+        K, S11, S12, S22 = _k_correct_moments(H, D, R, E, mu, S11, S12, S22)
+        _k_copy2(K, K_out[0])
         _k_sym(S11)
         _k_sym(S22)
     for t in range(N):
         At = np.ascontiguousarray(A[t])
         Bt = np.ascontiguousarray(B[t])
         Lt = np.ascontiguousarray(L[t])
-        mu_out[t, :n] = mu
-        mu_out[t, n:] = 0.0
-        S_out[t, :n, :n] = S11
-        S_out[t, :n, n:] = S12
-        S_out[t, n:, :n] = S12.T
-        S_out[t, n:, n:] = S22
+        _k_store_moments(mu, S11, S12, S22, mu_out[t], S_out[t])
         # the stage cost: F [x_hat + e; -L x_hat] = (Fx - Fu L) x_hat + Fx e
         Fxt = np.ascontiguousarray(Fx[t])
-        P = Fxt - np.ascontiguousarray(Fu[t]) @ Lt
-        Pm = P @ mu
-        c = 0.0
-        for i in range(Pm.shape[0]):
-            c += Pm[i] * Pm[i]
-        PS = P @ S11
-        QS = Fxt @ S22
-        PS12 = P @ S12
-        for i in range(P.shape[0]):
-            for j in range(n):
-                c += PS[i, j] * P[i, j] + 2.0 * PS12[i, j] * Fxt[i, j] + QS[i, j] * Fxt[i, j]
-        cost_out[t] = c
+        cost_out[t] = _k_expected_stage(Fxt, Fxt - np.ascontiguousarray(Fu[t]) @ Lt, mu, S11,
+                                        S12, S22)
         Mx = S11 + np.outer(mu, mu)
         uu = Lt @ Mx @ Lt.T
         motor = np.ascontiguousarray(Pc[t]).copy()
@@ -344,20 +426,12 @@ def _k_forward(A: NDArray, B: NDArray, C: NDArray, Pc: NDArray, H: NDArray, D: N
             S22 = At @ S22 @ At.T + motor
             mu = Acl @ mu
             if t + 1 < N:
-                Exx = _k_exx(mu, S11, S12, S22)
-                K = _k_gain(H, D, R, S22, Exx)
-                K_out[t + 1] = K
-                G = K @ H
-                V = _k_update_noise(K, D, R, E, Exx)
-                IG = I - G
-                S11n = S11 + G @ S12.T + S12 @ G.T + G @ S22 @ G.T + V
-                S12 = (S12 + G @ S22) @ IG.T - V
-                S22 = IG @ S22 @ IG.T + V
-                S11 = S11n
+                K, S11, S12, S22 = _k_correct_moments(H, D, R, E, mu, S11, S12, S22)
+                _k_copy2(K, K_out[t + 1])
         else:
             Exx = _k_exx(mu, S11, S12, S22)
             K = At @ _k_gain(H, D, R, S22, Exx)
-            K_out[t] = K
+            _k_copy2(K, K_out[t])
             G = K @ H
             V = _k_update_noise(K, D, R, E, Exx)
             AG = At - G
@@ -369,25 +443,11 @@ def _k_forward(A: NDArray, B: NDArray, C: NDArray, Pc: NDArray, H: NDArray, D: N
             mu = Acl @ mu
         _k_sym(S11)
         _k_sym(S22)
-    mu_out[N, :n] = mu
-    mu_out[N, n:] = 0.0
-    S_out[N, :n, :n] = S11
-    S_out[N, :n, n:] = S12
-    S_out[N, n:, :n] = S12.T
-    S_out[N, n:, n:] = S22
-    # terminal: Ff (x_hat + e)
-    Fm = Ffx @ mu
-    c = 0.0
-    for i in range(Fm.shape[0]):
-        c += Fm[i] * Fm[i]
-    Sx = S11 + S12 + S12.T + S22
-    FS = Ffx @ Sx
-    for i in range(Ffx.shape[0]):
-        for j in range(n):
-            c += FS[i, j] * Ffx[i, j]
-    cost_out[N] = c
+    _k_store_moments(mu, S11, S12, S22, mu_out[N], S_out[N])
+    cost_out[N] = _k_terminal_moments(Ffx, mu, S11, S12, S22)
 
 
+@kernel
 def _k_update_adjoint(K: NDArray, H: NDArray, D: NDArray, R: NDArray, E: NDArray,
                       P11: NDArray, P12: NDArray, P22: NDArray) -> float:
     """The cost-to-go before an update from the one after it, in place; returns the constant
@@ -411,13 +471,14 @@ def _k_update_adjoint(K: NDArray, H: NDArray, D: NDArray, R: NDArray, E: NDArray
         P11 += X
         P12n += X
         P22n += X
-    P12[:, :] = P12n
-    P22[:, :] = P22n
+    _k_copy2(P12n, P12)
+    _k_copy2(P22n, P22)
     _k_sym(P11)
     _k_sym(P22)
     return ds
 
 
+@kernel
 def _k_backward(A: NDArray, B: NDArray, C: NDArray, Pc: NDArray, H: NDArray, D: NDArray,
                 R: NDArray, E: NDArray, K: NDArray, Wxx: NDArray, Wxu: NDArray, Wuu: NDArray,
                 Wf: NDArray, current: bool, L_out: NDArray, P_out: NDArray) -> float:
@@ -484,7 +545,7 @@ def _k_backward(A: NDArray, B: NDArray, C: NDArray, Pc: NDArray, H: NDArray, D: 
             L_out[0, 0, 0] = t
             return np.nan
         Lt = np.linalg.solve(Zuu, np.ascontiguousarray(Zhu.T))
-        L_out[t] = Lt
+        _k_copy2(Lt, L_out[t])
         P11 = Zhh - Zhu @ Lt
         P12 = Zhe - Lt.T @ Zeu.T
         P22 = Zee
@@ -492,40 +553,8 @@ def _k_backward(A: NDArray, B: NDArray, C: NDArray, Pc: NDArray, H: NDArray, D: 
         _k_sym(P22)
     if current:
         s += _k_update_adjoint(np.ascontiguousarray(K[0]), H, D, R, E, P11, P12, P22)
-    P_out[:n, :n] = P11
-    P_out[:n, n:] = P12
-    P_out[n:, :n] = P12.T
-    P_out[n:, n:] = P22
+    _k_blocks(P11, P12, P22, P_out)
     return s
-
-
-_KERNELS = ("_k_spmv", "_k_noise", "_k_observe", "_k_cycle", "_k_batch", "_k_one", "_k_psd_solve",
-            "_k_sym", "_k_gain", "_k_update_noise", "_k_exx", "_k_forward",
-            "_k_update_adjoint", "_k_backward")
-_INLINE = ("_k_spmv", "_k_noise", "_k_observe")
-"""The small kernels of the closed loop, inlined into it (numba's inliner)."""
-_compiled = False
-_lock = threading.Lock()
-
-
-def _kernels() -> None:
-    """Compile the kernels on first use (numba's disk cache makes later processes load them)."""
-    global _compiled
-    if _compiled:
-        return
-    with _lock:
-        if _compiled:
-            return
-        try:
-            from numba import njit
-        except ImportError:  # pragma: no cover - numba is a dependency
-            _compiled = True
-            return
-        g = globals()
-        for name in _KERNELS:
-            inline = "always" if name in _INLINE else "never"
-            g[name] = njit(cache=True, nogil=True, error_model="numpy", inline=inline)(g[name])
-        _compiled = True
 
 
 # --------------------------------------------------------------------------------------------
@@ -656,7 +685,6 @@ def closed_loop_cycle(sys: AugmentedSystem, L: NDArray, K: NDArray, x0: NDArray,
         ``(N + 1, n)`` states and estimates (the estimate after the update of each time for
         ``current``), ``(N, m)`` inputs and the realized cost.
     """
-    _kernels()
     args = _args(sys, L, K, noise, x0, xhat0, pattern)
     N, n, m = sys.N, sys.n, sys.m
     X = np.empty((N + 1, n))
@@ -672,7 +700,6 @@ def closed_loop_batch(sys: AugmentedSystem, L: NDArray, K: NDArray, x0: NDArray,
                       ) -> tuple[NDArray, NDArray, NDArray]:
     """``n_trials`` independent cycles (compiled): their realized costs ``(n_trials,)``, final
     states and final estimates ``(n_trials, n)``."""
-    _kernels()
     if isinstance(n_trials, (bool, np.bool_)) or not isinstance(n_trials, (int, np.integer)) \
             or n_trials < 1:
         raise ProblemError("n_trials", n_trials, "must be an integer >= 1")
