@@ -57,7 +57,7 @@ from pathlib import Path
 from typing import Any
 
 from ocbounce._version import __version__
-from ocbounce.errors import OutputError
+from ocbounce.errors import OutputError, ProblemError
 
 __all__ = ["MANIFEST", "OutputWarning", "OutputFolder", "Stage", "atomic_path", "write_text",
            "write_bytes", "write_json", "write_csv", "write_figure", "append_line",
@@ -529,8 +529,6 @@ class OutputFolder:
                  seed: Any = None, overwrite: bool = False,
                  needs: Sequence[tuple[str, str, str]] = ()) -> None:
         if not isinstance(overwrite, bool):
-            from ocbounce.errors import ProblemError
-
             raise ProblemError("overwrite", overwrite, "must be True or False")
         self.path = Path(path)
         self.kind = kind
@@ -656,8 +654,6 @@ def open_store(path: str | Path, kind: str, record: Mapping[str, Any], *,
         cannot be written.
     """
     if not isinstance(overwrite, bool):
-        from ocbounce.errors import ProblemError
-
         raise ProblemError("overwrite", overwrite, "must be True or False")
     dest = Path(path)
     doc = {"format": f"ocbounce-{kind}-store/1", "kind": kind, **canonical(dict(record))}

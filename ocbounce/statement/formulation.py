@@ -43,6 +43,7 @@ from typing import Any, Protocol, runtime_checkable
 from ocbounce import _validate as V
 from ocbounce import registry
 from ocbounce.errors import ProblemError
+from ocbounce.statement.ball import desired_racket_velocity
 from ocbounce.statement.problem import CycleProblem
 
 __all__ = ["Formulation", "ModuleFormulation", "register_formulation", "available_formulations",
@@ -322,8 +323,6 @@ def ablation_target(problem: CycleProblem, impact_height: float
     """The open-loop ablation's constant desired impact state for an impact height ``b``:
     ``(b, r_dot)`` with ``r_dot`` the steady-state racket velocity of Eq 6 there; ``None``
     when ``b`` is not below the target apex (no steady state)."""
-    from ocbounce.statement.ball import desired_racket_velocity
-
     p = problem.parameters
     b = float(impact_height)
     if not b < p["target_apex"]:
