@@ -42,8 +42,6 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from formulations import ronsse2010  # noqa: E402
-from ocbounce import sensory_loop as sl  # noqa: E402
-from ocbounce import simulation as sim  # noqa: E402
 from ocbounce.backends import get_backend  # noqa: E402
 from ocbounce.numerics.discretize import augmented_initial_state, cycle_grid, plant_steps  # noqa: E402
 from ocbounce.numerics.estimation import (  # noqa: E402
@@ -53,6 +51,9 @@ from ocbounce.numerics.estimation import (  # noqa: E402
     solve_cycle,
     solve_estimation,
 )
+from ocbounce.simulation import driver as sim  # noqa: E402
+from ocbounce.simulation import kernels  # noqa: E402
+from ocbounce.simulation import sensory_loop as sl  # noqa: E402
 from ocbounce.statement.sensing import ObservationModel  # noqa: E402
 
 CHANNELS = {
@@ -131,7 +132,7 @@ def _batch_plain(rng, Ai, Bi, Af, Bf, n_imp, gains, target, sqrt_kappa, x0, b0, 
         eps = np.empty(N)
         for k in range(N):
             eps[k] = rng.standard_normal()
-        sim._run_cycle(Ai, Bi, Af, Bf, n_imp, gains, target, eta, eps, sqrt_kappa, x0, 0, 1,
+        kernels.run_cycle(Ai, Bi, Af, Bf, n_imp, gains, target, eta, eps, sqrt_kappa, x0, 0, 1,
                        b0, v0, g, dt, ox, ou)
 
 

@@ -14,6 +14,7 @@ import pytest
 
 from ocbounce.errors import ProblemError
 from ocbounce.simulation import driver as sim
+from ocbounce.simulation import kernels
 from ocbounce.simulation import sensory_loop as sl
 from ocbounce.statement.sensing import ObservationModel
 
@@ -65,7 +66,7 @@ def test_noise_free_channel_without_delay_is_the_fully_observed_cycle(g7, H):
     rng = np.random.default_rng(3)
     eps, eta = rng.standard_normal(N), 1e-3 * rng.standard_normal((N, 2))
     rx, ru = np.empty((N + 1, N_X)), np.empty(N)
-    k_ref, s_ref, _ = sim._run_cycle(p.Ai, p.Bi, p.Af, p.Bf, p.n_imp, plan.gains,
+    k_ref, s_ref, _ = kernels.run_cycle(p.Ai, p.Bi, p.Af, p.Bf, p.n_imp, plan.gains,
                                      plan.target, eta, eps, p.sqrt_kappa, x0, p.ip, p.iv,
                                      g7["b0"], g7["v0"], g7["g"], p.dt, rx, ru)
     loop = sl.sensory_loop(ObservationModel(H=H), p.Af, p.dt, x0)

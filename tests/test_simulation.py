@@ -14,6 +14,7 @@ from formulations import ronsse2010 as R
 from ocbounce.backends.lqg import MAX_HORIZON_STEPS, LQGController
 from ocbounce.results.trial import Trial
 from ocbounce.simulation import driver as S
+from ocbounce.simulation import kernels as K
 from ocbounce.simulation.driver import simulate
 from ocbounce.statement import ball
 
@@ -404,7 +405,7 @@ def test_the_compiled_kernels_are_cached_on_disk():
     from ocbounce.simulation import sensory_loop as SL
     from ocbounce.simulation import sensory_trial as ST
 
-    for f in (S._trial_loop, S.state_at, S.locate_contact, S._run_cycle, *compiled_planner(),
+    for f in (S._trial_loop, K.state_at, K.locate_contact, K.run_cycle, *compiled_planner(),
               ST._est_trial_loop_3_2, ST._est_trial_loop_3_1, ST._est_trial_loop_any,
               SL.cycle_3_2, SL.cycle_3_1, SL.cycle_any, SL.observe_update, SL.push_partial):
         assert not isinstance(f._cache, NullCache), f
@@ -421,7 +422,7 @@ def test_the_contact_state_is_the_exact_zoh_state():
     for M in (plant.Mi, plant.Mf, 1e3 * plant.Mf):
         for s in (0.0, 1e-7, 0.0013, 0.002):
             x, w = rng.normal(size=3), rng.normal()
-            S.state_at(M, x, w, s, out)
+            K.state_at(M, x, w, s, out)
             A, B = zoh(M[:3, :3], M[:3, 3:], s)
             exact = A @ x + B @ np.array([w, 1.0])
             np.testing.assert_allclose(out, exact, rtol=1e-13, atol=1e-15 * np.abs(exact).max())

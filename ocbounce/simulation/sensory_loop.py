@@ -62,7 +62,7 @@ from numba import njit
 from numpy.typing import NDArray
 
 from ocbounce.errors import ProblemError
-from ocbounce.simulation.driver import locate_contact
+from ocbounce.simulation.kernels import locate_contact
 from ocbounce.statement.sensing import ObservationModel, delay_steps
 
 __all__ = ["SensoryLoop", "sensory_loop", "run_cycle", "cycle", "observe_update", "push_step",

@@ -38,7 +38,7 @@ import numpy as np
 from numba import njit
 
 from ocbounce.numerics.riccati import compiled_planner
-from ocbounce.simulation.driver import record_impact, state_at
+from ocbounce.simulation.kernels import record_impact, state_at
 from ocbounce.simulation.sensory_loop import (
     cycle_3_1,
     cycle_3_2,

@@ -1,0 +1,61 @@
+"""The options of a simulated trial (:func:`ocbounce.simulation.driver.simulate`), checked once."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from ocbounce._validate import _is_real
+from ocbounce.backends.base import DEFAULT_BACKEND
+from ocbounce.errors import ProblemError
+
+__all__ = ["SimulationOptions"]
+
+
+@dataclass(frozen=True)
+class SimulationOptions:
+    """Options of :func:`simulate` (see there)."""
+
+    impacts: int = 846
+    controller: str = DEFAULT_BACKEND
+    feedback: Literal["full", "open_loop"] = "full"
+    replan: Literal["horizon_end", "hold"] = "horizon_end"
+    replan_window: float | None = 0.05
+    drop_height: float = 0.8
+    open_loop_target: tuple[float, float] | None = None
+    perturbations: Mapping[int, float] = field(default_factory=dict)
+    record_series: bool = True
+    controller_options: Mapping[str, Any] = field(default_factory=dict)
+    max_replans: int = 20
+
+    def __post_init__(self) -> None:
+        if not (_is_int(self.impacts) and self.impacts >= 1):
+            raise ProblemError("impacts", self.impacts, "must be a positive integer")
+        if self.feedback not in ("full", "open_loop"):
+            raise ProblemError("feedback", self.feedback, "must be 'full' or 'open_loop'")
+        if self.replan not in ("horizon_end", "hold"):
+            raise ProblemError("replan", self.replan, "must be 'horizon_end' or 'hold'")
+        if not (_is_real(self.drop_height) and math.isfinite(self.drop_height)):
+            raise ProblemError("drop_height", self.drop_height, "must be a finite height (m)")
+        if self.replan_window is not None and not (
+                _is_real(self.replan_window) and math.isfinite(self.replan_window)
+                and self.replan_window > 0):
+            raise ProblemError("replan_window", self.replan_window,
+                               "must be a positive time (s) or None")
+        if not isinstance(self.record_series, (bool, np.bool_)):
+            raise ProblemError("record_series", self.record_series, "must be True or False")
+        if not (_is_int(self.max_replans) and self.max_replans >= 0):
+            raise ProblemError("max_replans", self.max_replans, "must be a whole number >= 0")
+
+
+# --------------------------------------------------------------------------------------------
+
+
+def _is_int(x: Any) -> bool:
+    """A whole number, not a bool."""
+    return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
+
