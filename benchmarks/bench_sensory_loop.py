@@ -15,12 +15,12 @@ Printed:
 * whole trials (``simulate``, ``--impacts`` impacts at g1 and g7, the channel observing r and
   r_dot with 2 mm and 2 cm/s noise, no delay and the 22-ms delay): steps/s and impacts/s of
   the fully observed compiled loop, of the trial on estimates in the Python loop
-  (``simulation._run_python``, the loop of the other controllers) and in the compiled loop
-  (``ocbounce.simulation.sensory_trial``), side by side;
-* the speed of the estimator's cycle loop (``sensory_loop.run_cycle``: true plant with its
-  motor noise, delayed noisy observations, filter update, prediction through the window,
-  u on the estimate), in simulated 2-ms steps per second, without delay and with 22 and
-  100 ms, against the fully observed cycle (``simulation._run_cycle``) on the same plan; best
+  (``ocbounce.simulation.reference``, the loop of the other controllers) and in the compiled loop
+  (``ocbounce.simulation.loop``), side by side;
+* the speed of the cycle on estimates (``ocbounce.simulation.cycle.cycle`` with an estimator:
+  true plant with its motor noise, delayed noisy observations, filter update, prediction
+  through the window, u on the estimate), in simulated 2-ms steps per second, without delay
+  and with 22 and 100 ms, against the same kernel fully observed on the same plan; best
   of ``--repeat`` batches of ``--trials`` cycles of the lqg plan (the ball out of reach, so
   every cycle runs the plan's whole horizon).
 
@@ -51,8 +51,8 @@ from ocbounce.numerics.estimation import (  # noqa: E402
     solve_cycle,
     solve_estimation,
 )
+from ocbounce.simulation import cycle as cyc  # noqa: E402
 from ocbounce.simulation import driver as sim  # noqa: E402
-from ocbounce.simulation import kernels  # noqa: E402
 from ocbounce.simulation import sensory_loop as sl  # noqa: E402
 from ocbounce.statement.sensing import ObservationModel  # noqa: E402
 
@@ -119,21 +119,21 @@ def _batch_est(rng, est, chan, AB, BB, n_imp, gains, target, sqrt_kappa, x0, b0,
         for k in range(N):
             eps[k] = rng.standard_normal()
         sl.observe_update(rng, est, chan, x0)
-        sl.cycle(rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa,
-                 x0.copy(), 0, 1, b0, v0, g, dt, ox, oxh, ou, -1, 0.0)
+        cyc.cycle(rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa,
+                  x0.copy(), 0, 1, b0, v0, g, dt, ox, oxh, ou, -1, 0.0)
 
 
 @njit(cache=False)
-def _batch_plain(rng, Ai, Bi, Af, Bf, n_imp, gains, target, sqrt_kappa, x0, b0, v0, g, dt,
-                 trials, ox, ou):
+def _batch_plain(rng, AB, BB, n_imp, gains, target, sqrt_kappa, x0, b0, v0, g, dt, trials, ox,
+                 oxh, ou):
     N = gains.shape[0]
     eta = np.zeros((N, 2))
     for _ in range(trials):
         eps = np.empty(N)
         for k in range(N):
             eps[k] = rng.standard_normal()
-        kernels.run_cycle(Ai, Bi, Af, Bf, n_imp, gains, target, eta, eps, sqrt_kappa, x0, 0, 1,
-                       b0, v0, g, dt, ox, ou)
+        cyc.cycle(None, None, None, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa,
+                  x0.copy(), 0, 1, b0, v0, g, dt, ox, oxh, ou, -1, 0.0)
 
 
 def speed(trials: int, repeat: int) -> None:
@@ -152,10 +152,10 @@ def speed(trials: int, repeat: int) -> None:
         fn(2)
         return min(_timed(fn, trials) for _ in range(repeat))
 
-    t = best(lambda n: _batch_plain(np.random.default_rng(0), p.Ai, p.Bi, p.Af, p.Bf, p.n_imp,
+    t = best(lambda n: _batch_plain(np.random.default_rng(0), AB, BB, p.n_imp,
                                     plan.gains, plan.target, p.sqrt_kappa, x0, 100.0, 0.0, g,
-                                    p.dt, n, ox, ou))
-    print(f"  fully observed cycle (_run_cycle):      {trials * N / t / 1e6:6.2f} M steps/s")
+                                    p.dt, n, ox, oxh, ou))
+    print(f"  fully observed cycle (cycle):           {trials * N / t / 1e6:6.2f} M steps/s")
     for delay in (0.0, 0.022, 0.100):
         loop = sl.sensory_loop(channel("additive", delay), p.Af, p.dt, x0)
 
@@ -171,8 +171,8 @@ def speed(trials: int, repeat: int) -> None:
 
 def trial_speed(impacts: int, repeat: int, seed: int) -> None:
     """Whole trials: the fully observed compiled loop, the trial on estimates in the Python loop
-    (``simulation._run_python``: per-cycle planning and bookkeeping in Python, the cycle
-    compiled) and in the compiled loop (``ocbounce.simulation.sensory_trial``), side by side."""
+    (``ocbounce.simulation.reference``: per-cycle planning and bookkeeping in Python, the cycle
+    compiled) and in the compiled loop (``ocbounce.simulation.loop``), side by side."""
     import ocbounce
 
     noise = {"position": 0.002, "velocity": 0.02}

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from ocbounce.errors import ProblemError
+from ocbounce.simulation import cycle as cyc
 from ocbounce.simulation import driver as sim
-from ocbounce.simulation import kernels
 from ocbounce.simulation import sensory_loop as sl
 from ocbounce.statement.sensing import ObservationModel
 
@@ -41,15 +41,17 @@ def g7():
 
 
 def _cycle(g7, loop, rng, eps, eta, b0=None):
-    """The estimator's cycle (``sl.run_cycle``) after the update of the first sample."""
+    """The estimator's cycle (``cyc.run_cycle_on_estimates``) after the update of the first
+    sample."""
     p, plan, x0 = g7["plant"], g7["plan"], g7["x0"]
     N = plan.n_steps
     ox, oxh, ou = np.empty((N + 1, N_X)), np.empty((N + 1, N_X)), np.empty(N)
     sl.observe_update(rng, loop.est, loop.chan, x0)
-    k, s, w = sl.run_cycle(rng, loop.est, loop.chan, p.Ai, p.Bi, p.Af, p.Bf, p.n_imp,
-                           plan.gains, plan.target, eta, eps, p.sqrt_kappa, x0, 0, 1,
-                           g7["b0"] if b0 is None else b0, g7["v0"], g7["g"], p.dt, ox, oxh,
-                           ou)
+    k, s, w = cyc.run_cycle_on_estimates(rng, loop.est, loop.chan, p.Ai, p.Bi, p.Af, p.Bf,
+                                         p.n_imp, plan.gains, plan.target, eta, eps,
+                                         p.sqrt_kappa, x0, 0, 1,
+                                         g7["b0"] if b0 is None else b0, g7["v0"], g7["g"],
+                                         p.dt, ox, oxh, ou)
     return int(k), s, ox, oxh, ou
 
 
@@ -57,7 +59,7 @@ def _cycle(g7, loop, rng, eps, eta, b0=None):
 def test_noise_free_channel_without_delay_is_the_fully_observed_cycle(g7, H):
     """No observation noise, no delay, every direction the motor noise moves observed: the
     estimate is the state (the filter's prior variance lies along ``B`` alone, which the
-    observation pins), so the cycle is the simulation's ``_run_cycle`` on the state.
+    observation pins), so the cycle is the simulation's ``cyc.run_cycle`` on the state.
 
     Tolerance 1e-12 (relative to the state's size): the two differ by the rounding of the
     filter's gain (a few ulps a step, carried through one cycle of ~360 stable steps)."""
@@ -66,7 +68,7 @@ def test_noise_free_channel_without_delay_is_the_fully_observed_cycle(g7, H):
     rng = np.random.default_rng(3)
     eps, eta = rng.standard_normal(N), 1e-3 * rng.standard_normal((N, 2))
     rx, ru = np.empty((N + 1, N_X)), np.empty(N)
-    k_ref, s_ref, _ = kernels.run_cycle(p.Ai, p.Bi, p.Af, p.Bf, p.n_imp, plan.gains,
+    k_ref, s_ref, _ = cyc.run_cycle(p.Ai, p.Bi, p.Af, p.Bf, p.n_imp, plan.gains,
                                      plan.target, eta, eps, p.sqrt_kappa, x0, p.ip, p.iv,
                                      g7["b0"], g7["v0"], g7["g"], p.dt, rx, ru)
     loop = sl.sensory_loop(ObservationModel(H=H), p.Af, p.dt, x0)

@@ -402,12 +402,12 @@ def test_the_compiled_kernels_are_cached_on_disk():
     from numba.core.caching import NullCache
 
     from ocbounce.numerics.riccati import compiled_planner
+    from ocbounce.simulation import cycle as C
+    from ocbounce.simulation import loop as L
     from ocbounce.simulation import sensory_loop as SL
-    from ocbounce.simulation import sensory_trial as ST
 
-    for f in (S._trial_loop, K.state_at, K.locate_contact, K.run_cycle, *compiled_planner(),
-              ST._est_trial_loop_3_2, ST._est_trial_loop_3_1, ST._est_trial_loop_any,
-              SL.cycle_3_2, SL.cycle_3_1, SL.cycle_any, SL.observe_update, SL.push_partial):
+    for f in (L.trial_loop, K.state_at, K.locate_contact, C.cycle, *compiled_planner(),
+              SL.observe_update, SL.push_partial):
         assert not isinstance(f._cache, NullCache), f
 
 

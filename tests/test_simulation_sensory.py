@@ -1,6 +1,6 @@
-"""The trial on estimates: the compiled loop (ocbounce.simulation.sensory_trial) against the Python
+"""The trial on estimates: the compiled loop (ocbounce.simulation.loop) against the Python
 loop of
-the other controllers (ocbounce.simulation.driver._run_python), the estimate in the series, and
+the other controllers (ocbounce.simulation.reference.run_python), the estimate in the series, and
 what a
 saved trial keeps of it.
 

@@ -18,20 +18,29 @@ The loop, per cycle (METHODS, "In summary, the simulations were performed as fol
    unrestricted re-plan was seen to pick a far, low impact and lose the ball once in ~30
    trials), or keeps the last gain until contact (``replan="hold"``).
 
-With the ``lqg`` controller the whole trial runs compiled (numba, cached on disk): the grid
-planning of step 1, the racket steps, the contact and the impact; Python only validates the
-inputs once, grows buffers and builds the tables. Other controllers (the ``osqp`` MPC) run the
-same loop in Python, with the same random draws in the same order.
+With a controller that offers compiled plans (its Riccati tables, ``gain_tables()``; the
+``lqg`` controller: :func:`ocbounce.simulation.common.offers_compiled_plans`) the whole trial
+runs compiled (:mod:`ocbounce.simulation.loop`; numba, cached on disk): the grid planning of
+step 1, the racket steps, the contact and the impact; Python only validates the inputs once,
+grows buffers and builds the tables. Other controllers (the ``osqp`` MPC) run the same loop in
+Python (:mod:`ocbounce.simulation.reference`), with the same random draws in the same order.
 
 With a sensory channel (the statement's ``observation``, e.g. ``sensory_delay=...``,
 ``sensory_noise=...``) the trial runs on estimates: the discrete layer plans from the brain's
 estimate of the racket state and the plan's gains act on it (certainty equivalence), the
 estimator being the delay-compensated Kalman filter of :mod:`ocbounce.simulation.sensory_loop`;
-with the
-``lqg`` controller this loop is compiled too (:mod:`ocbounce.simulation.sensory_trial`).
+the same compiled loop runs it (the fully observed trial is the one whose estimate is the
+state).
 
 A racket push (``racket_pushes``) adds a velocity step to the true racket at a set time
 into the cycle that follows an impact, in every loop.
+
+Modules, importing only downward: :mod:`~ocbounce.simulation.kernels` (contact, exact state,
+impact) and :mod:`~ocbounce.simulation.sensory_loop` (the estimator's kernels) <
+:mod:`~ocbounce.simulation.cycle` (one planned cycle) < :mod:`~ocbounce.simulation.options`,
+:mod:`~ocbounce.simulation.common` (plant, pushes, tables, the controller protocol) <
+:mod:`~ocbounce.simulation.loop` (the compiled trial) and
+:mod:`~ocbounce.simulation.reference` (the Python loop) < this module (:func:`simulate`).
 """
 
 from __future__ import annotations
@@ -57,6 +66,7 @@ from ocbounce.simulation.common import (
     _perturbation_steps,
     _Plant,
     _Pushes,
+    _Run,
     offers_compiled_plans,
 )
 from ocbounce.simulation.loop import run_compiled as _run_compiled
@@ -191,15 +201,8 @@ def simulate(
     -------
     Trial
     """
-    for name, value in (("perturbations", perturbations), ("racket_pushes", racket_pushes),
-                        ("controller_options", controller_options)):
-        if value is not None and not isinstance(value, Mapping):
-            raise ProblemError(name, value, "must be a mapping (or None)")
-    if not (isinstance(controller, (str, Backend))
-            or (isinstance(controller, type) and issubclass(controller, Backend))):
-        raise ProblemError("controller", controller,
-                           "must be a backend name (see `ocbounce backends`), a Backend or a "
-                           "Backend class")
+    _check_arguments(perturbations, racket_pushes, controller_options, controller, on_impact,
+                     progress)
     opts = SimulationOptions(impacts=impacts, controller=controller, feedback=feedback,
                              replan=replan, replan_window=replan_window,
                              drop_height=drop_height,
@@ -214,44 +217,16 @@ def simulate(
         raise ProblemError("seed", seed, "must be None, a non-negative int, a "
                            "numpy.random.SeedSequence or a numpy.random.Generator") from None
     p = problem.parameters
-    g = p["gravity"]
     if not opts.drop_height > p["rest_position"]:
         raise ProblemError("drop_height", opts.drop_height,
                            f"must be above the racket at rest (rest_position="
                            f"{p['rest_position']} m)", "the ball is dropped onto the racket")
     kicks = _perturbation_steps(opts.perturbations, opts.impacts)
-    if on_impact is not None and not callable(on_impact):
-        raise ProblemError("on_impact", on_impact, "must be a function (k, b, v) -> (b, v)")
-    if progress is not None and not isinstance(progress, (bool, np.bool_)):
-        raise ProblemError("progress", progress, "must be True, False or None")
-    try:
-        backend = get_backend(controller)
-    except BackendNotFound as e:  # the error names the argument it came through
-        raise BackendNotFound(f"invalid controller={controller!r}: {e}") from None
-    c_opts = dict(opts.controller_options)
-    planned = problem  # the statement the controller plans on (the plant keeps the noise)
-    caps = backend.capabilities
-    if caps.noise is not NoiseHandling.MODELLED:
-        if caps.ignore_noise_option is not None:
-            c_opts.setdefault(caps.ignore_noise_option, True)
-        else:
-            planned = problem.with_parameters(signal_noise=0.0)
-    with one_blas_thread():  # the set-up's few LAPACK calls (expm, eigvalsh)
-        ctrl: Controller = backend.controller(planned, **c_opts)
-        plant = _Plant.of(problem, plant_steps(problem, ctrl.dt))  # the true plant
+    ctrl, plant, c_opts = _controller_and_plant(problem, opts)
     pushes = _Pushes.of(racket_pushes or {}, push_delay, opts.impacts, plant.dt)
-    # open-loop ablation: a constant desired impact state
-    fixed_target = None
-    if opts.feedback == "open_loop":
-        if opts.open_loop_target is not None:
-            fixed_target = np.asarray(opts.open_loop_target, float)
-            if fixed_target.shape != (2,) or not np.all(np.isfinite(fixed_target)):
-                raise ProblemError("open_loop_target", opts.open_loop_target,
-                                   "must be (position, velocity), finite")
-        else:
-            fixed_target = steady_impact_target(problem, controller, c_opts)
+    fixed_target = _fixed_target(problem, opts, c_opts)
     show = should_show(progress, long_enough=opts.impacts >= 200)
-    bar = progress_bar(opts.impacts, show, f"g={g:g}", "impact", leave=False)
+    bar = progress_bar(opts.impacts, show, f"g={p['gravity']:g}", "impact", leave=False)
     t_wall = _time.perf_counter()
     estimator = _estimator(problem, plant, ctrl, rng)
     try:
@@ -266,8 +241,70 @@ def simulate(
                               bar, estimator, pushes=pushes)
     finally:
         bar.close()
-    wall = _time.perf_counter() - t_wall
-    impacts_df = pd.DataFrame(run.rows, columns=_impact_columns(problem, estimator is not None))
+    return _trial(run, problem, opts, plant, pushes, seed, estimator is not None,
+                  _time.perf_counter() - t_wall)
+
+
+def _check_arguments(perturbations: Any, racket_pushes: Any, controller_options: Any,
+                     controller: Any, on_impact: Any, progress: Any) -> None:
+    """The checks of :func:`simulate`'s arguments that :class:`SimulationOptions` does not
+    make."""
+    for name, value in (("perturbations", perturbations), ("racket_pushes", racket_pushes),
+                        ("controller_options", controller_options)):
+        if value is not None and not isinstance(value, Mapping):
+            raise ProblemError(name, value, "must be a mapping (or None)")
+    if not (isinstance(controller, (str, Backend))
+            or (isinstance(controller, type) and issubclass(controller, Backend))):
+        raise ProblemError("controller", controller,
+                           "must be a backend name (see `ocbounce backends`), a Backend or a "
+                           "Backend class")
+    if on_impact is not None and not callable(on_impact):
+        raise ProblemError("on_impact", on_impact, "must be a function (k, b, v) -> (b, v)")
+    if progress is not None and not isinstance(progress, (bool, np.bool_)):
+        raise ProblemError("progress", progress, "must be True, False or None")
+
+
+def _controller_and_plant(problem: CycleProblem, opts: SimulationOptions
+                          ) -> tuple[Controller, _Plant, dict[str, Any]]:
+    """The controller of the backend ``opts.controller`` (planning the deterministic cycle
+    when it does not model the signal-dependent noise), the true plant on its grid, and the
+    controller's options."""
+    try:
+        backend = get_backend(opts.controller)
+    except BackendNotFound as e:  # the error names the argument it came through
+        raise BackendNotFound(f"invalid controller={opts.controller!r}: {e}") from None
+    c_opts = dict(opts.controller_options)
+    planned = problem  # the statement the controller plans on (the plant keeps the noise)
+    caps = backend.capabilities
+    if caps.noise is not NoiseHandling.MODELLED:
+        if caps.ignore_noise_option is not None:
+            c_opts.setdefault(caps.ignore_noise_option, True)
+        else:
+            planned = problem.with_parameters(signal_noise=0.0)
+    with one_blas_thread():  # the set-up's few LAPACK calls (expm, eigvalsh)
+        ctrl: Controller = backend.controller(planned, **c_opts)
+        plant = _Plant.of(problem, plant_steps(problem, ctrl.dt))  # the true plant
+    return ctrl, plant, c_opts
+
+
+def _fixed_target(problem: CycleProblem, opts: SimulationOptions, c_opts: dict[str, Any]
+                  ) -> NDArray | None:
+    """The open-loop ablation's constant desired impact state (``None`` with feedback)."""
+    if opts.feedback != "open_loop":
+        return None
+    if opts.open_loop_target is None:
+        return steady_impact_target(problem, opts.controller, c_opts)
+    fixed_target = np.asarray(opts.open_loop_target, float)
+    if fixed_target.shape != (2,) or not np.all(np.isfinite(fixed_target)):
+        raise ProblemError("open_loop_target", opts.open_loop_target,
+                           "must be (position, velocity), finite")
+    return fixed_target
+
+
+def _trial(run: _Run, problem: CycleProblem, opts: SimulationOptions, plant: _Plant,
+           pushes: _Pushes, seed: Any, estimate: bool, wall: float) -> Trial:
+    """The :class:`Trial` of a loop's run."""
+    impacts_df = pd.DataFrame(run.rows, columns=_impact_columns(problem, estimate))
     impacts_df["impact"] = impacts_df["impact"].astype(np.int64)
     impacts_df["replans"] = impacts_df["replans"].astype(np.int64)
     series = run.series if opts.record_series else pd.DataFrame()
@@ -277,7 +314,8 @@ def simulate(
         note = (f"racket pushes after impacts {dropped} not applied: the cycle ended before "
                 f"step {pushes.step} (push_delay={pushes.delay:g} s)")
         message = f"{message}; {note}" if message else note
-    return Trial(impacts=impacts_df, series=series, gravity=g, seed=_seed_repr(seed),
+    return Trial(impacts=impacts_df, series=series, gravity=problem.parameters["gravity"],
+                 seed=_seed_repr(seed),
                  options={**{k: getattr(opts, k) for k in (
                      "impacts", "controller", "feedback", "replan", "replan_window",
                      "drop_height")},
@@ -287,15 +325,16 @@ def simulate(
                           "controller_options": dict(opts.controller_options),
                           "formulation_options": dict(problem.options),
                           "dt": plant.dt},
-                 parameters=dict(p), status=run.status, message=message, steps=run.steps,
-                 wall_time=wall)
+                 parameters=dict(problem.parameters), status=run.status, message=message,
+                 steps=run.steps, wall_time=wall)
 
 
 _ESTIMATED_LOOP: Literal["compiled", "python"] = "compiled"
-"""The loop of a trial with a sensory channel and the ``lqg`` controller: the compiled
-:func:`ocbounce.simulation.sensory_trial._est_trial_loop`, or ``"python"`` (:func:`_run_python`,
-the loop
-of the other controllers; the tests compare the two)."""
+"""The loop of a trial with a sensory channel and a controller of compiled plans: the compiled
+:func:`ocbounce.simulation.loop.trial_loop`, or ``"python"``
+(:func:`ocbounce.simulation.reference.run_python`, the loop of the other controllers; the tests
+compare the two)."""
+
 
 def _seed_repr(seed: Any) -> Any:
     if isinstance(seed, (int, np.integer)) or seed is None:

@@ -1,7 +1,6 @@
-r"""The compiled kernels of the simulated trial's steps: the plant's ZOH step (Eq 10), the
-command of a linear plan (Eq 11), the contact of the ball (Eq 1) with the racket and its
-instant inside a step, the exact plant state at that instant, and the impact (Eq 3) written
-into the impacts table.
+r"""The compiled kernels of the simulated trial's steps: the contact of the ball (Eq 1) with
+the racket and its instant inside a step, the exact plant state at that instant, and the
+impact (Eq 3) written into the impacts table.
 
 The plant state ``x`` has ``n_x`` entries (the statement's); ``ip`` and ``iv`` locate the
 racket position and velocity in it. The ZOH matrices are ``(n_x, n_z)`` rows of the augmented
@@ -16,7 +15,7 @@ import numpy as np
 
 from ocbounce.numerics.jit import kernel
 
-__all__ = ["locate_contact", "plant_step", "command", "contact", "run_cycle", "state_at",
+__all__ = ["locate_contact", "contact", "state_at",
            "record_impact", "DONE", "PLAN_FAILED", "SERIES_FULL", "TABLES_SHORT",
            "TOO_MANY_REPLANS", "BAD_CONTACT"]
 
@@ -41,68 +40,11 @@ def locate_contact(x, xn, ip, iv, b0, v0, g, t0, dt):  # pragma: no cover - comp
     return 0.5 * (lo + hi)
 
 
-@kernel
-def plant_step(A, B, x, w, out):  # pragma: no cover - compiled
-    """One ZOH step of the plant (Eq 10) with the held, noisy input ``w``."""
-    nx = x.shape[0]
-    one = A.shape[1] - 1
-    for i in range(nx):
-        acc = A[i, 0] * x[0]
-        for c in range(1, nx):
-            acc += A[i, c] * x[c]
-        out[i] = acc + A[i, one] + B[i] * w
-
-
-@kernel
-def command(L, x, t0, t1):  # pragma: no cover - compiled
-    """``u = -L z`` with ``z = [x, t0, t1, 1]`` (Eq 11)."""
-    nx = x.shape[0]
-    acc = L[0] * x[0]
-    for c in range(1, nx):
-        acc += L[c] * x[c]
-    return -(acc + L[nx] * t0 + L[nx + 1] * t1 + L[nx + 2])
-
-
-@kernel
+@kernel(inline=True)
 def contact(b0, v0, g, t1, xn, ip, iv, gap_old):  # pragma: no cover - compiled
     """Gap ball - racket at ``t1`` and whether the descending ball has met the racket."""
     gap = b0 + v0 * t1 - 0.5 * g * t1 * t1 - xn[ip]
     return gap, gap <= 0.0 and gap_old > 0.0 and (v0 - g * t1) < xn[iv]
-
-
-@kernel
-def run_cycle(Ai, Bi, Af, Bf, n_imp, gains, target, eta, eps, sqrt_kappa, x0, ip, iv, b0,
-               v0, g, dt, out_x, out_u, kp=-1, dvp=0.0):  # pragma: no cover - compiled
-    """Run one planned cycle with a linear policy (Eq 11) until contact or the plan's end.
-
-    Returns ``(k, s, w)``: the impact lies in step ``k`` at ``s`` seconds after its start,
-    with the held input ``w``; ``k = -1`` if the plan ended first. ``out_x[: k + 1]`` holds the
-    plant states at the step starts, ``out_u`` the commands. ``dvp`` is added to the racket
-    velocity at the start of step ``kp`` (a racket push, before the step's command).
-    """
-    n = gains.shape[0]
-    x = x0.copy()
-    xn = np.empty(x0.shape[0])
-    out_x[0, :] = x
-    gap_old = b0 - x0[ip]  # 0 right after an impact; > 0 for a re-plan during the flight
-    for k in range(n):
-        if k == kp:
-            x[iv] += dvp
-            out_x[k, iv] = x[iv]
-        u = command(gains[k], x, target[0] + eta[k, 0], target[1] + eta[k, 1])
-        w = u * (1.0 + sqrt_kappa * eps[k])
-        if k < n_imp:
-            plant_step(Ai, Bi, x, w, xn)
-        else:
-            plant_step(Af, Bf, x, w, xn)
-        out_u[k] = u
-        gap, hit = contact(b0, v0, g, (k + 1) * dt, xn, ip, iv, gap_old)
-        if hit:
-            return k, locate_contact(x, xn, ip, iv, b0, v0, g, k * dt, dt), w
-        gap_old = gap
-        x[:] = xn
-        out_x[k + 1, :] = x
-    return -1, 0.0, 0.0
 
 
 @kernel

@@ -62,10 +62,9 @@ from numba import njit
 from numpy.typing import NDArray
 
 from ocbounce.errors import ProblemError
-from ocbounce.simulation.kernels import locate_contact
 from ocbounce.statement.sensing import ObservationModel, delay_steps
 
-__all__ = ["SensoryLoop", "sensory_loop", "run_cycle", "cycle", "observe_update", "push_step",
+__all__ = ["SensoryLoop", "sensory_loop", "estimator_arrays", "observe_update", "push_step",
            "push_partial", "current_error_cov"]
 
 PIVOT_TOLERANCE = 1e-13
@@ -374,285 +373,6 @@ def _k_push(m, P, xh, WA, Wc, Wg, Wfree, Weta, esd, iw, Xr, tn, AP, A, c, gv, fr
         iw[2] = (hr + 1) % d
 
 
-@njit(cache=True, inline="always", error_model="numpy")
-def _k_cycle(rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa, x, ip, iv, b0,
-             v0, g, dt, out_x, out_xh, out_u, kp, dvp, n, k_out):  # pragma: no cover
-    """The loop of :func:`run_cycle` on the arrays and the sizes ``n``, ``k_out``: the plant's
-    steps ``AB[0]``, ``BB[0]`` (impact phase, the first ``n_imp`` steps) and ``AB[1]``,
-    ``BB[1]`` (free phase); ``x`` is the state (advanced in place); ``dvp`` is added to the
-    racket velocity ``x[iv]`` at the start of step ``kp`` (a push of the true plant, before the
-    step's command). Returns ``(k, s, w)``.
-
-    The step is that of the kernels ``_k_push``, ``_k_observe``, ``_k_update`` (the same
-    operations in the same order; ``tests/test_sensory_loop.py`` compares them), written out
-    here on arrays bound once per cycle: an inlined kernel re-binds its array arguments at
-    every call, and their reference counting would cost more than the arithmetic. Inlined by
-    the callers with literal sizes, so that the small loops unroll.
-    """
-    m, P, xh, WA, Wc, Wg, Wfree, iw, Weta = est
-    H, sd, sdep, esd, Phi, Xr, flags, y, wk = chan
-    PH, S, Sw, Lf, K, tk, nu, dm, out, tn, AP, order, used, c, gv = wk
-    d = WA.shape[0]
-    k = k_out
-    one = AB.shape[2] - 1
-    nsteps = gains.shape[0]
-    xn = np.empty(n)
-    for r in range(n):
-        out_x[0, r] = x[r]
-        out_xh[0, r] = xh[r]
-    gap_old = b0 - x[ip]
-    hit, s, w_hit = -1, 0.0, 0.0
-    for t in range(nsteps):
-        if t == kp:
-            x[iv] += dvp
-            out_x[t, iv] = x[iv]
-        acc = gains[t, 0] * xh[0]
-        for q in range(1, n):
-            acc += gains[t, q] * xh[q]
-        u = -(acc + gains[t, n] * (target[0] + eta[t, 0])
-              + gains[t, n + 1] * (target[1] + eta[t, 1]) + gains[t, n + 2])
-        w = u * (1.0 + sqrt_kappa * eps[t])
-        out_u[t] = u
-        t1 = (t + 1) * dt
-        ph = 1 if t >= n_imp else 0
-        for r in range(n):  # the true plant's step (the estimator's after the contact test)
-            acc = AB[ph, r, 0] * x[0]
-            for q in range(1, n):
-                acc += AB[ph, r, q] * x[q]
-            xn[r] = acc + AB[ph, r, one] + BB[ph, r] * w
-            c[r] = AB[ph, r, one] + BB[ph, r] * u
-            gv[r] = sqrt_kappa * abs(u) * BB[ph, r]
-        gap = b0 + v0 * t1 - 0.5 * g * t1 * t1 - xn[ip]
-        if gap <= 0.0 and gap_old > 0.0 and (v0 - g * t1) < xn[iv]:
-            # the contact inside step t: the estimator has not taken it (push_partial does)
-            hit, s, w_hit = t, locate_contact(x, xn, ip, iv, b0, v0, g, t * dt, dt), w
-            break
-        gap_old = gap
-        # ---- the step into the estimator (_k_push)
-        if d == 0:
-            for r in range(n):
-                acc = c[r]
-                for q in range(n):
-                    acc += AB[ph, r, q] * m[q]
-                tn[r] = acc
-                for q in range(n):
-                    a = 0.0
-                    for p in range(n):
-                        a += AB[ph, r, p] * P[p, q]
-                    AP[r, q] = a
-            for r in range(n):
-                m[r] = tn[r]
-            for r in range(n):
-                for q in range(r, n):
-                    a = gv[r] * gv[q]
-                    for p in range(n):
-                        a += AP[r, p] * AB[ph, q, p]
-                    P[r, q] = a
-                    P[q, r] = a
-            for r in range(n):
-                xh[r] = m[r]
-        else:
-            h = iw[0]
-            for r in range(n):
-                acc = Wc[h, r]
-                for q in range(n):
-                    acc += WA[h, r, q] * m[q]
-                tn[r] = acc
-                for q in range(n):
-                    a = 0.0
-                    for p in range(n):
-                        a += WA[h, r, p] * P[p, q]
-                    AP[r, q] = a
-            for r in range(n):
-                m[r] = tn[r]
-            for r in range(n):
-                for q in range(r, n):
-                    a = Wg[h, r] * Wg[h, q]
-                    for p in range(n):
-                        a += AP[r, p] * WA[h, q, p]
-                    P[r, q] = a
-                    P[q, r] = a
-            if Weta[h]:
-                for r in range(n):
-                    P[r, r] += esd[r] * esd[r]
-            Weta[h] = 0
-            if Wfree[h] == 0:
-                iw[1] -= 1
-            for r in range(n):
-                for q in range(n):
-                    WA[h, r, q] = AB[ph, r, q]
-                Wc[h, r] = c[r]
-                Wg[h, r] = gv[r]
-            Wfree[h] = ph
-            if ph == 0:
-                iw[1] += 1
-            iw[0] = (h + 1) % d
-            for r in range(n):
-                acc = c[r]
-                for q in range(n):
-                    acc += AB[ph, r, q] * xh[q]
-                tn[r] = acc
-            for r in range(n):
-                xh[r] = tn[r]
-            hr = iw[2]
-            for r in range(n):
-                Xr[hr, r] = x[r]
-            iw[2] = (hr + 1) % d
-        for r in range(n):
-            x[r] = xn[r]
-        # ---- the observation of the sample (_k_observe)
-        hr = iw[2]
-        for j in range(k):
-            acc = 0.0
-            for q in range(n):
-                acc += H[j, q] * (Xr[hr, q] if d > 0 else x[q])
-            hx = acc
-            if flags[2]:
-                acc += sd[j] * rng.standard_normal()
-            if flags[0]:
-                acc += sdep[j] * hx * rng.standard_normal()
-            y[j] = acc
-        # ---- the update (_k_update)
-        for r in range(n):
-            for j in range(k):
-                acc = 0.0
-                for q in range(n):
-                    acc += P[r, q] * H[j, q]
-                PH[r, j] = acc
-        for i in range(k):
-            hm = 0.0
-            for q in range(n):
-                hm += H[i, q] * m[q]
-            nu[i] = y[i] - hm
-            for j in range(k):
-                acc = 0.0
-                for q in range(n):
-                    acc += H[i, q] * PH[q, j]
-                S[i, j] = acc
-            if flags[0]:
-                S[i, i] += sdep[i] * sdep[i] * (hm * hm + S[i, i])
-            S[i, i] += sd[i] * sd[i]
-        if k == 1:
-            s0 = S[0, 0]
-            for r in range(n):
-                K[r, 0] = PH[r, 0] / s0 if s0 > 0.0 else 0.0
-        elif k == 2:
-            p0 = 0 if S[0, 0] >= S[1, 1] else 1
-            q0 = 1 - p0
-            d0 = S[p0, p0]
-            d1 = S[q0, q0] - S[q0, p0] * S[q0, p0] / d0 if d0 > 0.0 else 0.0
-            if d0 > 0.0 and d1 > PIVOT_TOLERANCE * d0:
-                det = d0 * d1
-                i00, i11, i01 = S[1, 1] / det, S[0, 0] / det, -S[0, 1] / det
-                for r in range(n):
-                    a0, a1 = PH[r, 0], PH[r, 1]
-                    K[r, 0] = a0 * i00 + a1 * i01
-                    K[r, 1] = a0 * i01 + a1 * i11
-            else:
-                for r in range(n):
-                    K[r, p0] = PH[r, p0] / d0 if d0 > 0.0 else 0.0
-                    K[r, q0] = 0.0
-        else:
-            _gain_general(S, PH, K, Sw, Lf, order, used, tk)
-        for r in range(n):
-            acc = 0.0
-            for j in range(k):
-                acc += K[r, j] * nu[j]
-            dm[r] = acc
-        for r in range(n):
-            for q in range(r, n):
-                a1 = 0.0
-                a2 = 0.0
-                for j in range(k):
-                    a1 += K[r, j] * PH[q, j]
-                    a2 += K[q, j] * PH[r, j]
-                vv = 0.5 * ((P[r, q] - a1) + (P[q, r] - a2))
-                P[r, q] = vv
-                P[q, r] = vv
-        if d == 0:
-            if flags[1]:
-                for r in range(n):
-                    dm[r] += esd[r] * rng.standard_normal()
-                    P[r, r] += esd[r] * esd[r]
-            for r in range(n):
-                m[r] += dm[r]
-                xh[r] = m[r]
-        else:
-            for r in range(n):
-                m[r] += dm[r]
-            if iw[1] == 0:  # the window's product: A_free^d, or its steps one by one
-                for r in range(n):
-                    acc = 0.0
-                    for q in range(n):
-                        acc += Phi[r, q] * dm[q]
-                    out[r] = acc
-            else:
-                for r in range(n):
-                    out[r] = dm[r]
-                for jj in range(d):
-                    hh = (iw[0] + jj) % d
-                    for r in range(n):
-                        acc = 0.0
-                        for q in range(n):
-                            acc += WA[hh, r, q] * out[q]
-                        tn[r] = acc
-                    for r in range(n):
-                        out[r] = tn[r]
-            for r in range(n):
-                xh[r] += out[r]
-            if flags[1]:
-                hn = (iw[0] + d - 1) % d
-                for r in range(n):
-                    e = esd[r] * rng.standard_normal()
-                    xh[r] += e
-                    Wc[hn, r] += e
-                Weta[hn] = 1
-        for r in range(n):
-            out_x[t + 1, r] = x[r]
-            out_xh[t + 1, r] = xh[r]
-    return hit, s, w_hit
-
-
-@njit(cache=True, error_model="numpy")
-def cycle_3_1(rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa, x, ip, iv,
-               b0, v0, g, dt, out_x, out_xh, out_u, kp, dvp):  # pragma: no cover - compiled
-    """:func:`_k_cycle` for the racket (3 states) and one output (literal sizes)."""
-    return _k_cycle(rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa, x, ip,
-                    iv, b0, v0, g, dt, out_x, out_xh, out_u, kp, dvp, 3, 1)
-
-
-@njit(cache=True, error_model="numpy")
-def cycle_3_2(rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa, x, ip, iv,
-               b0, v0, g, dt, out_x, out_xh, out_u, kp, dvp):  # pragma: no cover - compiled
-    """:func:`_k_cycle` for the racket and two outputs (literal sizes)."""
-    return _k_cycle(rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa, x, ip,
-                    iv, b0, v0, g, dt, out_x, out_xh, out_u, kp, dvp, 3, 2)
-
-
-@njit(cache=True, error_model="numpy")
-def cycle_any(rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa, x, ip, iv,
-               b0, v0, g, dt, out_x, out_xh, out_u, kp, dvp):  # pragma: no cover - compiled
-    """:func:`_k_cycle` on the sizes of the arrays."""
-    return _k_cycle(rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa, x, ip,
-                    iv, b0, v0, g, dt, out_x, out_xh, out_u, kp, dvp, x.shape[0],
-                    chan[0].shape[0])
-
-
-@njit(cache=True)
-def cycle(rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa, x, ip, iv, b0,
-          v0, g, dt, out_x, out_xh, out_u, kp, dvp):  # pragma: no cover - compiled
-    """The cycle of :func:`run_cycle` for compiled callers: the loop compiled for the racket's
-    literal sizes (3 states, 1 or 2 outputs) or, for other sizes, on the arrays' shapes."""
-    if x.shape[0] == 3 and chan[0].shape[0] == 2:
-        return cycle_3_2(rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa,
-                          x, ip, iv, b0, v0, g, dt, out_x, out_xh, out_u, kp, dvp)
-    if x.shape[0] == 3 and chan[0].shape[0] == 1:
-        return cycle_3_1(rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa,
-                          x, ip, iv, b0, v0, g, dt, out_x, out_xh, out_u, kp, dvp)
-    return cycle_any(rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa, x, ip,
-                      iv, b0, v0, g, dt, out_x, out_xh, out_u, kp, dvp)
-
-
 # Entry points of one step (the sizes from the shapes), for tests and Python loops; the cycle's
 # loop (:func:`_k_cycle`) binds the arrays once and is compiled for literal sizes
 
@@ -690,31 +410,6 @@ def push_step(est, chan, A, c, gv, free, x_now):  # pragma: no cover - compiled
     tn, AP = wk[9], wk[10]
     _k_push(m, P, xh, WA, Wc, Wg, Wfree, Weta, esd, iw, Xr, tn, AP, A, c, gv, free, x_now,
             m.shape[0])
-
-
-def run_cycle(rng, est, chan, Ai, Bi, Af, Bf, n_imp, gains, target, eta, eps, sqrt_kappa, x0,
-              ip, iv, b0, v0, g, dt, out_x, out_xh, out_u, kp=-1, dvp=0.0):
-    """One planned cycle on the estimates: :func:`ocbounce.simulation.driver._run_cycle` with
-    ``u = -L [x_hat; target + eta; 1]`` (certainty equivalence) and the estimator updated at
-    every sample (the estimator must hold the update of the cycle's first sample); ``dvp`` is
-    added to the true racket velocity at the start of step ``kp`` (a push).
-
-    Returns ``(k, s, w)`` as ``_run_cycle``: the contact in step ``k`` at ``s`` seconds with
-    the held input ``w`` (``k = -1``: the plan ended first; the estimator then holds the update
-    of the sample after the last step). At a contact the partial step is not yet in the
-    estimator (:func:`push_partial`, then :func:`observe_update` at the impact sample).
-
-    The loop (:func:`_k_cycle`) is compiled for the literal sizes of the racket (:func:`cycle`,
-    which compiled callers call with the phases' steps stacked, ``AB = [A_imp, A_free]``,
-    ``BB = [B_imp, B_free]``).
-    """
-    AB = np.ascontiguousarray(np.stack([Ai, Af]))
-    BB = np.ascontiguousarray(np.stack([Bi, Bf]))
-    n, k = int(est[0].shape[0]), int(chan[0].shape[0])
-    loop = (cycle_3_2 if k == 2 else cycle_3_1) if n == 3 and k in (1, 2) else cycle_any
-    return loop(rng, est, chan, AB, BB, int(n_imp), gains, target, eta, eps, float(sqrt_kappa),
-                 np.array(x0, dtype=float), int(ip), int(iv), float(b0), float(v0), float(g),
-                 float(dt), out_x, out_xh, out_u, int(kp), float(dvp))
 
 
 @njit(cache=True)
@@ -851,10 +546,21 @@ def sensory_loop(observation: ObservationModel, A_free: NDArray, dt: float,
         raise ProblemError("observation.H", observation.H.shape,
                            f"must observe the plant's {n} states")
     d = delay_steps(observation.delay, dt, observation.delay_parameter)
-    k = observation.n_outputs
-    sd, sdep, esd = (np.array(v, dtype=float) for v in observation._sd)
-    flags = np.array([bool(np.any(sdep)), bool(np.any(esd)), bool(np.any(sd))])
-    Phi = np.linalg.matrix_power(np.ascontiguousarray(A_free[:, :n]), d)
+    est, chan = estimator_arrays(n, observation.n_outputs, d)
+    H, sd, sdep, esd, Phi, _, flags, _, _ = chan
+    H[:] = observation.H
+    for dst, src in zip((sd, sdep, esd), observation._sd, strict=True):
+        dst[:] = np.asarray(src, dtype=float)
+    flags[:] = (bool(np.any(sdep)), bool(np.any(esd)), bool(np.any(sd)))
+    Phi[:] = np.linalg.matrix_power(np.ascontiguousarray(A_free[:, :n]), d)
+    loop = SensoryLoop(observation=observation, d=d, est=est, chan=chan)
+    loop.reset(np.zeros(n) if x0 is None else x0)
+    return loop
+
+
+def estimator_arrays(n: int, k: int, d: int) -> tuple[tuple, tuple]:
+    """The kernels' tuples ``(est, chan)`` (module notes) for ``n`` states, ``k`` outputs and a
+    delay of ``d`` samples, all zero (no noise, ``H = 0``)."""
     est = (np.zeros(n), np.zeros((n, n)), np.zeros(n), np.zeros((d, n, n)), np.zeros((d, n)),
            np.zeros((d, n)), np.zeros(d, dtype=np.int64), np.zeros(3, dtype=np.int64),
            np.zeros(d, dtype=np.int64))
@@ -862,11 +568,9 @@ def sensory_loop(observation: ObservationModel, A_free: NDArray, dt: float,
             np.zeros((n, k)), np.zeros(k), np.zeros(k), np.zeros(n), np.zeros(n),
             np.zeros(n), np.zeros((n, n)), np.zeros(k, dtype=np.int64),
             np.zeros(k, dtype=np.int64), np.zeros(n), np.zeros(n))  # see the kernels' notes
-    chan = (np.ascontiguousarray(observation.H), sd, sdep, esd, np.ascontiguousarray(Phi),
-            np.zeros((d, n)), flags, np.zeros(k), work)
-    loop = SensoryLoop(observation=observation, d=d, est=est, chan=chan)
-    loop.reset(np.zeros(n) if x0 is None else x0)
-    return loop
+    chan = (np.zeros((k, n)), np.zeros(k), np.zeros(k), np.zeros(n), np.zeros((n, n)),
+            np.zeros((d, n)), np.zeros(3, dtype=np.bool_), np.zeros(k), work)
+    return est, chan
 
 
 def current_error_cov(loop: SensoryLoop) -> NDArray:
