@@ -15,7 +15,7 @@ import numpy as np
 
 from ocbounce.numerics.jit import kernel
 
-__all__ = ["locate_contact", "contact", "state_at",
+__all__ = ["locate_contact", "contact", "norm_1", "state_at",
            "record_impact", "DONE", "PLAN_FAILED", "SERIES_FULL", "TABLES_SHORT",
            "TOO_MANY_REPLANS", "BAD_CONTACT"]
 
@@ -47,6 +47,19 @@ def contact(b0, v0, g, t1, xn, ip, iv, gap_old):  # pragma: no cover - compiled
     return gap, gap <= 0.0 and gap_old > 0.0 and (v0 - g * t1) < xn[iv]
 
 
+@kernel(inline=True)
+def norm_1(M):  # pragma: no cover - compiled
+    """The 1-norm of the square matrix ``M`` (its largest absolute column sum)."""
+    n = M.shape[0]
+    norm = 0.0
+    for c in range(n):
+        col = 0.0
+        for r in range(n):
+            col += abs(M[r, c])
+        norm = max(norm, col)
+    return norm
+
+
 @kernel
 def state_at(M, x, w, s, out):  # pragma: no cover - compiled
     """The plant state ``s`` seconds into a ZOH step from ``x`` with the held input ``w``.
@@ -60,13 +73,7 @@ def state_at(M, x, w, s, out):  # pragma: no cover - compiled
     """
     n = M.shape[0]
     nx = n - 2
-    norm = 0.0
-    for c in range(n):
-        col = 0.0
-        for r in range(n):
-            col += abs(M[r, c])
-        norm = max(norm, col)
-    m = max(1, int(np.ceil(norm * s / 0.5)))
+    m = max(1, int(np.ceil(norm_1(M) * s / 0.5)))
     h = s / m
     y = np.empty(n)
     for r in range(nx):

@@ -18,16 +18,8 @@ from numpy.typing import NDArray
 
 from ocbounce.backends.base import Controller, Plan
 from ocbounce.errors import OcbounceError
-from ocbounce.simulation.common import (
-    _held_at_apex,
-    _impact_columns,
-    _loss_status,
-    _plan,
-    _Plant,
-    _Pushes,
-    _Run,
-    _series,
-)
+from ocbounce.simulation import common
+from ocbounce.simulation.common import _Plant, _Pushes, _Run
 from ocbounce.simulation.cycle import plant_step, run_cycle, run_cycle_on_estimates
 from ocbounce.simulation.kernels import contact, locate_contact, state_at
 from ocbounce.simulation.options import SimulationOptions
@@ -104,11 +96,11 @@ def run_python(ctrl: Controller, plant: _Plant, problem: CycleProblem,
         # ---- discrete layer: plan the cycle (from the estimate with a sensory channel)
         seen = st.x if estimator is None else estimator[0].x_hat.copy()
         try:
-            plan = _plan(ctrl, st.b, st.v, seen, st.after_impact, st.replans, fixed_target,
+            plan = common._plan(ctrl, st.b, st.v, seen, st.after_impact, st.replans, fixed_target,
                          opts.replan_window, p["gravity"])
         except OcbounceError as e:
-            status, message = (_loss_status(e), f"after {len(rows)} impacts: {e}"
-                               + _held_at_apex([r[3] for r in rows], p["target_apex"]))
+            status, message = (common._loss_status(e), f"after {len(rows)} impacts: {e}"
+                               + common._held_at_apex([r[3] for r in rows], p["target_apex"]))
             break
         plan, N = _held(plan, st, opts, p, plant.dt)
         k, s, w, n_imp = _run_plan(plan, N, st, plant, buf, rng, estimator, pushes, len(rows),
@@ -122,7 +114,7 @@ def run_python(ctrl: Controller, plant: _Plant, problem: CycleProblem,
             if st.replans > opts.max_replans:
                 status, message = "ball_lost", (f"after {len(rows)} impacts: {st.replans} "
                                                 "re-plans without contact"
-                                                + _held_at_apex([r[3] for r in rows],
+                                                + common._held_at_apex([r[3] for r in rows],
                                                                 p["target_apex"]))
                 break
             continue
@@ -130,8 +122,8 @@ def run_python(ctrl: Controller, plant: _Plant, problem: CycleProblem,
                             estimator, len(rows), seen))
         bar.update(1)
     table = np.array(rows, dtype=float).reshape(
-        -1, len(_impact_columns(problem, estimator is not None)))
-    return _Run(rows=table, series=_series(chunks, problem, estimator is not None),
+        -1, len(common._impact_columns(problem, estimator is not None)))
+    return _Run(rows=table, series=common._series(chunks, problem, estimator is not None),
                 steps=st.steps, status=status, message=message)
 
 

@@ -1,6 +1,6 @@
 r"""The brain's estimator in the simulated trial: a delay-compensated Kalman filter, compiled.
 
-The plant runs on the control grid as in :mod:`ocbounce.simulation.driver` (ZOH steps of the impact
+The plant runs on the control grid as in :mod:`ocbounce.simulation.cycle` (ZOH steps of the impact
 phase, then of the free phase, and at each impact a partial step to the contact instant). The
 controller knows the step matrices and its own commands ``u`` and receives, at every sample
 ``t`` (the step starts, and the impact instant), the delayed observation of the sensory
@@ -58,10 +58,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
 from ocbounce.errors import ProblemError
+from ocbounce.numerics.jit import kernel
+from ocbounce.simulation.kernels import norm_1
 from ocbounce.statement.sensing import ObservationModel, delay_steps
 
 __all__ = ["SensoryLoop", "sensory_loop", "estimator_arrays", "observe_update", "push_step",
@@ -86,16 +87,13 @@ no variance (dropped from the generalized inverse)."""
 # work = (PH (n, k), S (k, k), Sw (k, k), Lf (k, k), K (n, k), tk (k,), nu (k,), dm (n,),
 #         out (n,), tn (n,), AP (n, n), order (k,), used (k,), c (n,), gv (n,)) scratch arrays.
 #
-# The step's kernels (``_k_*``) take the arrays themselves and the sizes ``n`` (states) and
-# ``k`` (outputs); they are the entry points of one step (observe_update, update, push_step).
-# The cycle's loop (``_k_cycle``) performs the same operations written out in one function:
-# an inlined kernel re-binds each of its array arguments at every call, and the reference
-# counting of some 40 arrays a step cost ~0.5 us, several times the arithmetic. The cycle is
-# compiled for the racket's literal sizes (n = 3, k = 1 or 2), so that the small loops unroll.
+# The step's kernels (``_k_*``, inlined) take the arrays themselves and the sizes ``n``
+# (states) and ``k`` (outputs); the cycle of :func:`ocbounce.simulation.cycle.cycle` and the
+# entry points of one step (observe_update, update, push_step) call them.
 # --------------------------------------------------------------------------------------------
 
 
-@njit(cache=True, inline="always")
+@kernel(inline=True)
 def _k_apply_window(WA, iw, Phi, v, out, tn, n):  # pragma: no cover - compiled
     """``out = Phi v``: the product of the window's ``A`` (oldest first), or ``A_free^d``
     when the window holds free-phase steps only."""
@@ -120,7 +118,7 @@ def _k_apply_window(WA, iw, Phi, v, out, tn, n):  # pragma: no cover - compiled
                 out[r] = tn[r]
 
 
-@njit(cache=True, inline="always")
+@kernel(inline=True)
 def _k_observe(rng, H, sd, sdep, flags, Xr, iw, x_now, y, n, k):  # pragma: no cover
     """``y = H x_{t-d} + omega + sum_j s_j (H x_{t-d})_j eps_j`` (the oldest sample of the
     true state's ring, or ``x_now`` without delay)."""
@@ -138,7 +136,7 @@ def _k_observe(rng, H, sd, sdep, flags, Xr, iw, x_now, y, n, k):  # pragma: no c
         y[j] = acc
 
 
-@njit(cache=True, inline="always")
+@kernel(inline=True)
 def _k_gain(S, PH, K, Sw, Lf, order, used, tk, n, k):  # pragma: no cover - compiled
     """``K = P H' S^-`` (``n x k``): the outputs of the largest Schur pivots of ``S`` are kept
     until the rest carry (numerically) no variance of their own; the others are combinations
@@ -168,7 +166,7 @@ def _k_gain(S, PH, K, Sw, Lf, order, used, tk, n, k):  # pragma: no cover - comp
         _gain_general(S, PH, K, Sw, Lf, order, used, tk)
 
 
-@njit(cache=True)
+@kernel
 def _gain_general(S, PH, K, Sw, Lf, order, used, tk):  # pragma: no cover - compiled
     """:func:`_k_gain` for three or more outputs: a pivoted Cholesky factorization of ``S``."""
     n, k = PH.shape
@@ -216,7 +214,7 @@ def _gain_general(S, PH, K, Sw, Lf, order, used, tk):  # pragma: no cover - comp
             K[r, order[j]] = tk[j]
 
 
-@njit(cache=True, inline="always")
+@kernel(inline=True)
 def _k_update(rng, m, P, xh, WA, Wc, Weta, iw, H, sd, sdep, esd, Phi, flags, y, PH, S, Sw, Lf,
               K, tk, nu, dm, out, tn, order, used, n, k):  # pragma: no cover - compiled
     """The measurement update of the delayed filter with ``y``, the same correction carried to
@@ -282,7 +280,7 @@ def _k_update(rng, m, P, xh, WA, Wc, Weta, iw, H, sd, sdep, esd, Phi, flags, y, 
             Weta[h] = 1
 
 
-@njit(cache=True, inline="always")
+@kernel(inline=True)
 def _k_time_update(m, P, A, c, gv, tn, AP, n):  # pragma: no cover - compiled
     """``m <- A m + c``, ``P <- A P A' + g g'`` (the first ``n`` columns of ``A``)."""
     for r in range(n):
@@ -306,7 +304,7 @@ def _k_time_update(m, P, A, c, gv, tn, AP, n):  # pragma: no cover - compiled
             P[q, r] = a
 
 
-@njit(cache=True, inline="always")
+@kernel(inline=True)
 def _k_time_update_slot(m, P, WA, Wc, Wg, Weta, esd, h, tn, AP, n):  # pragma: no cover
     """:func:`_k_time_update` with the step of the window's slot ``h`` (and the variance of
     the internal estimation noise its affine term carries, if any)."""
@@ -334,7 +332,7 @@ def _k_time_update_slot(m, P, WA, Wc, Wg, Weta, esd, h, tn, AP, n):  # pragma: n
             P[r, r] += esd[r] * esd[r]
 
 
-@njit(cache=True, inline="always")
+@kernel(inline=True)
 def _k_push(m, P, xh, WA, Wc, Wg, Wfree, Weta, esd, iw, Xr, tn, AP, A, c, gv, free, x_now,
             n):  # pragma: no cover - compiled
     """The step just taken (``x+ = A x + c``, motor-noise column ``g``) into the estimator:
@@ -373,11 +371,10 @@ def _k_push(m, P, xh, WA, Wc, Wg, Wfree, Weta, esd, iw, Xr, tn, AP, A, c, gv, fr
         iw[2] = (hr + 1) % d
 
 
-# Entry points of one step (the sizes from the shapes), for tests and Python loops; the cycle's
-# loop (:func:`_k_cycle`) binds the arrays once and is compiled for literal sizes
+# Entry points of one step (the sizes from the shapes), for the trial loops and the tests
 
 
-@njit(cache=True)
+@kernel
 def observe_update(rng, est, chan, x_now):  # pragma: no cover - compiled
     """Draw the observation of the sample (of the true state ``d`` samples back, or ``x_now``
     without delay), left in ``chan[7]``, and update the estimator with it."""
@@ -387,7 +384,7 @@ def observe_update(rng, est, chan, x_now):  # pragma: no cover - compiled
     update(rng, est, chan, y)
 
 
-@njit(cache=True)
+@kernel
 def update(rng, est, chan, y):  # pragma: no cover - compiled
     """The measurement update of the estimator with the observation ``y`` (then its internal
     estimation noise, drawn from ``rng``)."""
@@ -399,7 +396,7 @@ def update(rng, est, chan, y):  # pragma: no cover - compiled
               K, tk, nu, dm, out, tn, order, used, n, k)
 
 
-@njit(cache=True)
+@kernel
 def push_step(est, chan, A, c, gv, free, x_now):  # pragma: no cover - compiled
     """The step just taken, ``x+ = A x + c`` with the motor-noise column ``g`` (``c = B u +
     a``, ``g = sqrt(kappa) |u| B``; ``A`` ``(n, >= n)``, its first ``n`` columns used; ``free``
@@ -412,16 +409,11 @@ def push_step(est, chan, A, c, gv, free, x_now):  # pragma: no cover - compiled
             m.shape[0])
 
 
-@njit(cache=True)
+@kernel
 def _expm(M, s):  # pragma: no cover - compiled
     """``exp(M s)`` by scaling and squaring of its Taylor series (small ``M``)."""
     n = M.shape[0]
-    norm = 0.0
-    for c in range(n):
-        col = 0.0
-        for r in range(n):
-            col += abs(M[r, c])
-        norm = max(norm, col)
+    norm = norm_1(M)
     sq = 0
     h = s
     while norm * h > 0.25:
@@ -439,7 +431,7 @@ def _expm(M, s):  # pragma: no cover - compiled
     return E
 
 
-@njit(cache=True)
+@kernel
 def _matmul_scale(X, Y, a):  # pragma: no cover - compiled
     n, p = X.shape[0], Y.shape[1]
     out = np.empty((n, p))
@@ -452,7 +444,7 @@ def _matmul_scale(X, Y, a):  # pragma: no cover - compiled
     return out
 
 
-@njit(cache=True)
+@kernel
 def push_partial(est, chan, M, s, u, sqrt_kappa, x_now):  # pragma: no cover - compiled
     """The partial step of ``s`` seconds to the contact instant with the held command ``u``:
     ``exp(M s)`` of the phase's generator ``M = [[A, B, a], 0]`` (``(n + 2)`` square, as
