@@ -93,14 +93,15 @@ def cycle(obs_rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa
     velocity ``x[iv]`` at the start of step ``kp`` (a push of the true plant, before the step's
     command). The impact lies in step ``k`` at ``s`` seconds after its start, with the held
     input ``w``; ``k = -1`` if the plan ended first. ``out_x``, ``out_xh`` and ``out_u`` receive
-    the states, the estimates (the states without an estimator) at the step starts and the
-    commands.
+    the states at the step starts, the estimates (with an estimator; the first row also without)
+    and the commands.
     """
     xh = x if est is None else est[2]  # the state the gains act on
     n = x.shape[0]
     xn = np.empty(n)
-    out_x[0, :] = x
-    out_xh[0, :] = xh
+    for r in range(n):  # element by element: in the step loop a slice costs more than a step
+        out_x[0, r] = x[r]
+        out_xh[0, r] = xh[r]
     gap_old = b0 - x[ip]  # 0 right after an impact; > 0 for a re-plan during the flight
     for t in range(gains.shape[0]):
         if t == kp:
@@ -117,9 +118,12 @@ def cycle(obs_rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa
         gap_old = gap
         if est is not None:  # (compiled only with an estimator)
             _estimator_step(obs_rng, est, chan, AB, BB, ph, u, sqrt_kappa, x, xn)
-        x[:] = xn
-        out_x[t + 1, :] = x
-        out_xh[t + 1, :] = xh
+        for r in range(n):
+            x[r] = xn[r]
+            out_x[t + 1, r] = xn[r]
+        if est is not None:
+            for r in range(n):
+                out_xh[t + 1, r] = xh[r]
     return -1, 0.0, 0.0
 
 

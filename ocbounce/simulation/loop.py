@@ -115,11 +115,14 @@ def _draw_noise(rng, eps, eta, n_run, per_step_eta, sd_pos, sd_vel):  # pragma: 
 def _fill_gains(gains, L_imp, L_free, N, n0, n_run):  # pragma: no cover - compiled
     """The plan's gains step by step (the last one held beyond the horizon ``N``)."""
     j = N - n0
-    for k in range(n_run):
+    for k in range(n_run):  # element by element: a slice assignment costs more than the copy
         if k < n0:
-            gains[k, :] = L_imp[j, k]
+            for q in range(gains.shape[1]):
+                gains[k, q] = L_imp[j, k, q]
         else:
-            gains[k, :] = L_free[N - 1 - k if k < N else 0]
+            i = N - 1 - k if k < N else 0
+            for q in range(gains.shape[1]):
+                gains[k, q] = L_free[i, q]
 
 
 @kernel(inline=True)
