@@ -1,6 +1,6 @@
 r"""The brain's estimator in the simulated trial: a delay-compensated Kalman filter, compiled.
 
-The plant runs on the control grid as in :mod:`ocbounce.simulation.driver` (ZOH steps of the impact
+The plant runs on the control grid as in :mod:`ocbounce.simulation.cycle` (ZOH steps of the impact
 phase, then of the free phase, and at each impact a partial step to the contact instant). The
 controller knows the step matrices and its own commands ``u`` and receives, at every sample
 ``t`` (the step starts, and the impact instant), the delayed observation of the sensory
@@ -58,14 +58,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
 from ocbounce.errors import ProblemError
-from ocbounce.simulation.driver import locate_contact
+from ocbounce.numerics.jit import kernel
+from ocbounce.simulation.kernels import norm_1
 from ocbounce.statement.sensing import ObservationModel, delay_steps
 
-__all__ = ["SensoryLoop", "sensory_loop", "run_cycle", "cycle", "observe_update", "push_step",
+__all__ = ["SensoryLoop", "sensory_loop", "estimator_arrays", "observe_update", "push_step",
            "push_partial", "current_error_cov"]
 
 PIVOT_TOLERANCE = 1e-13
@@ -87,16 +87,13 @@ no variance (dropped from the generalized inverse)."""
 # work = (PH (n, k), S (k, k), Sw (k, k), Lf (k, k), K (n, k), tk (k,), nu (k,), dm (n,),
 #         out (n,), tn (n,), AP (n, n), order (k,), used (k,), c (n,), gv (n,)) scratch arrays.
 #
-# The step's kernels (``_k_*``) take the arrays themselves and the sizes ``n`` (states) and
-# ``k`` (outputs); they are the entry points of one step (observe_update, update, push_step).
-# The cycle's loop (``_k_cycle``) performs the same operations written out in one function:
-# an inlined kernel re-binds each of its array arguments at every call, and the reference
-# counting of some 40 arrays a step cost ~0.5 us, several times the arithmetic. The cycle is
-# compiled for the racket's literal sizes (n = 3, k = 1 or 2), so that the small loops unroll.
+# The step's kernels (``_k_*``, inlined) take the arrays themselves and the sizes ``n``
+# (states) and ``k`` (outputs); the cycle of :func:`ocbounce.simulation.cycle.cycle` and the
+# entry points of one step (observe_update, update, push_step) call them.
 # --------------------------------------------------------------------------------------------
 
 
-@njit(cache=True, inline="always")
+@kernel(inline=True)
 def _k_apply_window(WA, iw, Phi, v, out, tn, n):  # pragma: no cover - compiled
     """``out = Phi v``: the product of the window's ``A`` (oldest first), or ``A_free^d``
     when the window holds free-phase steps only."""
@@ -121,7 +118,7 @@ def _k_apply_window(WA, iw, Phi, v, out, tn, n):  # pragma: no cover - compiled
                 out[r] = tn[r]
 
 
-@njit(cache=True, inline="always")
+@kernel(inline=True)
 def _k_observe(rng, H, sd, sdep, flags, Xr, iw, x_now, y, n, k):  # pragma: no cover
     """``y = H x_{t-d} + omega + sum_j s_j (H x_{t-d})_j eps_j`` (the oldest sample of the
     true state's ring, or ``x_now`` without delay)."""
@@ -139,7 +136,7 @@ def _k_observe(rng, H, sd, sdep, flags, Xr, iw, x_now, y, n, k):  # pragma: no c
         y[j] = acc
 
 
-@njit(cache=True, inline="always")
+@kernel(inline=True)
 def _k_gain(S, PH, K, Sw, Lf, order, used, tk, n, k):  # pragma: no cover - compiled
     """``K = P H' S^-`` (``n x k``): the outputs of the largest Schur pivots of ``S`` are kept
     until the rest carry (numerically) no variance of their own; the others are combinations
@@ -169,7 +166,7 @@ def _k_gain(S, PH, K, Sw, Lf, order, used, tk, n, k):  # pragma: no cover - comp
         _gain_general(S, PH, K, Sw, Lf, order, used, tk)
 
 
-@njit(cache=True)
+@kernel
 def _gain_general(S, PH, K, Sw, Lf, order, used, tk):  # pragma: no cover - compiled
     """:func:`_k_gain` for three or more outputs: a pivoted Cholesky factorization of ``S``."""
     n, k = PH.shape
@@ -217,7 +214,7 @@ def _gain_general(S, PH, K, Sw, Lf, order, used, tk):  # pragma: no cover - comp
             K[r, order[j]] = tk[j]
 
 
-@njit(cache=True, inline="always")
+@kernel(inline=True)
 def _k_update(rng, m, P, xh, WA, Wc, Weta, iw, H, sd, sdep, esd, Phi, flags, y, PH, S, Sw, Lf,
               K, tk, nu, dm, out, tn, order, used, n, k):  # pragma: no cover - compiled
     """The measurement update of the delayed filter with ``y``, the same correction carried to
@@ -283,7 +280,7 @@ def _k_update(rng, m, P, xh, WA, Wc, Weta, iw, H, sd, sdep, esd, Phi, flags, y, 
             Weta[h] = 1
 
 
-@njit(cache=True, inline="always")
+@kernel(inline=True)
 def _k_time_update(m, P, A, c, gv, tn, AP, n):  # pragma: no cover - compiled
     """``m <- A m + c``, ``P <- A P A' + g g'`` (the first ``n`` columns of ``A``)."""
     for r in range(n):
@@ -307,7 +304,7 @@ def _k_time_update(m, P, A, c, gv, tn, AP, n):  # pragma: no cover - compiled
             P[q, r] = a
 
 
-@njit(cache=True, inline="always")
+@kernel(inline=True)
 def _k_time_update_slot(m, P, WA, Wc, Wg, Weta, esd, h, tn, AP, n):  # pragma: no cover
     """:func:`_k_time_update` with the step of the window's slot ``h`` (and the variance of
     the internal estimation noise its affine term carries, if any)."""
@@ -335,7 +332,7 @@ def _k_time_update_slot(m, P, WA, Wc, Wg, Weta, esd, h, tn, AP, n):  # pragma: n
             P[r, r] += esd[r] * esd[r]
 
 
-@njit(cache=True, inline="always")
+@kernel(inline=True)
 def _k_push(m, P, xh, WA, Wc, Wg, Wfree, Weta, esd, iw, Xr, tn, AP, A, c, gv, free, x_now,
             n):  # pragma: no cover - compiled
     """The step just taken (``x+ = A x + c``, motor-noise column ``g``) into the estimator:
@@ -374,290 +371,10 @@ def _k_push(m, P, xh, WA, Wc, Wg, Wfree, Weta, esd, iw, Xr, tn, AP, A, c, gv, fr
         iw[2] = (hr + 1) % d
 
 
-@njit(cache=True, inline="always", error_model="numpy")
-def _k_cycle(rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa, x, ip, iv, b0,
-             v0, g, dt, out_x, out_xh, out_u, kp, dvp, n, k_out):  # pragma: no cover
-    """The loop of :func:`run_cycle` on the arrays and the sizes ``n``, ``k_out``: the plant's
-    steps ``AB[0]``, ``BB[0]`` (impact phase, the first ``n_imp`` steps) and ``AB[1]``,
-    ``BB[1]`` (free phase); ``x`` is the state (advanced in place); ``dvp`` is added to the
-    racket velocity ``x[iv]`` at the start of step ``kp`` (a push of the true plant, before the
-    step's command). Returns ``(k, s, w)``.
-
-    The step is that of the kernels ``_k_push``, ``_k_observe``, ``_k_update`` (the same
-    operations in the same order; ``tests/test_sensory_loop.py`` compares them), written out
-    here on arrays bound once per cycle: an inlined kernel re-binds its array arguments at
-    every call, and their reference counting would cost more than the arithmetic. Inlined by
-    the callers with literal sizes, so that the small loops unroll.
-    """
-    m, P, xh, WA, Wc, Wg, Wfree, iw, Weta = est
-    H, sd, sdep, esd, Phi, Xr, flags, y, wk = chan
-    PH, S, Sw, Lf, K, tk, nu, dm, out, tn, AP, order, used, c, gv = wk
-    d = WA.shape[0]
-    k = k_out
-    one = AB.shape[2] - 1
-    nsteps = gains.shape[0]
-    xn = np.empty(n)
-    for r in range(n):
-        out_x[0, r] = x[r]
-        out_xh[0, r] = xh[r]
-    gap_old = b0 - x[ip]
-    hit, s, w_hit = -1, 0.0, 0.0
-    for t in range(nsteps):
-        if t == kp:
-            x[iv] += dvp
-            out_x[t, iv] = x[iv]
-        acc = gains[t, 0] * xh[0]
-        for q in range(1, n):
-            acc += gains[t, q] * xh[q]
-        u = -(acc + gains[t, n] * (target[0] + eta[t, 0])
-              + gains[t, n + 1] * (target[1] + eta[t, 1]) + gains[t, n + 2])
-        w = u * (1.0 + sqrt_kappa * eps[t])
-        out_u[t] = u
-        t1 = (t + 1) * dt
-        ph = 1 if t >= n_imp else 0
-        for r in range(n):  # the true plant's step (the estimator's after the contact test)
-            acc = AB[ph, r, 0] * x[0]
-            for q in range(1, n):
-                acc += AB[ph, r, q] * x[q]
-            xn[r] = acc + AB[ph, r, one] + BB[ph, r] * w
-            c[r] = AB[ph, r, one] + BB[ph, r] * u
-            gv[r] = sqrt_kappa * abs(u) * BB[ph, r]
-        gap = b0 + v0 * t1 - 0.5 * g * t1 * t1 - xn[ip]
-        if gap <= 0.0 and gap_old > 0.0 and (v0 - g * t1) < xn[iv]:
-            # the contact inside step t: the estimator has not taken it (push_partial does)
-            hit, s, w_hit = t, locate_contact(x, xn, ip, iv, b0, v0, g, t * dt, dt), w
-            break
-        gap_old = gap
-        # ---- the step into the estimator (_k_push)
-        if d == 0:
-            for r in range(n):
-                acc = c[r]
-                for q in range(n):
-                    acc += AB[ph, r, q] * m[q]
-                tn[r] = acc
-                for q in range(n):
-                    a = 0.0
-                    for p in range(n):
-                        a += AB[ph, r, p] * P[p, q]
-                    AP[r, q] = a
-            for r in range(n):
-                m[r] = tn[r]
-            for r in range(n):
-                for q in range(r, n):
-                    a = gv[r] * gv[q]
-                    for p in range(n):
-                        a += AP[r, p] * AB[ph, q, p]
-                    P[r, q] = a
-                    P[q, r] = a
-            for r in range(n):
-                xh[r] = m[r]
-        else:
-            h = iw[0]
-            for r in range(n):
-                acc = Wc[h, r]
-                for q in range(n):
-                    acc += WA[h, r, q] * m[q]
-                tn[r] = acc
-                for q in range(n):
-                    a = 0.0
-                    for p in range(n):
-                        a += WA[h, r, p] * P[p, q]
-                    AP[r, q] = a
-            for r in range(n):
-                m[r] = tn[r]
-            for r in range(n):
-                for q in range(r, n):
-                    a = Wg[h, r] * Wg[h, q]
-                    for p in range(n):
-                        a += AP[r, p] * WA[h, q, p]
-                    P[r, q] = a
-                    P[q, r] = a
-            if Weta[h]:
-                for r in range(n):
-                    P[r, r] += esd[r] * esd[r]
-            Weta[h] = 0
-            if Wfree[h] == 0:
-                iw[1] -= 1
-            for r in range(n):
-                for q in range(n):
-                    WA[h, r, q] = AB[ph, r, q]
-                Wc[h, r] = c[r]
-                Wg[h, r] = gv[r]
-            Wfree[h] = ph
-            if ph == 0:
-                iw[1] += 1
-            iw[0] = (h + 1) % d
-            for r in range(n):
-                acc = c[r]
-                for q in range(n):
-                    acc += AB[ph, r, q] * xh[q]
-                tn[r] = acc
-            for r in range(n):
-                xh[r] = tn[r]
-            hr = iw[2]
-            for r in range(n):
-                Xr[hr, r] = x[r]
-            iw[2] = (hr + 1) % d
-        for r in range(n):
-            x[r] = xn[r]
-        # ---- the observation of the sample (_k_observe)
-        hr = iw[2]
-        for j in range(k):
-            acc = 0.0
-            for q in range(n):
-                acc += H[j, q] * (Xr[hr, q] if d > 0 else x[q])
-            hx = acc
-            if flags[2]:
-                acc += sd[j] * rng.standard_normal()
-            if flags[0]:
-                acc += sdep[j] * hx * rng.standard_normal()
-            y[j] = acc
-        # ---- the update (_k_update)
-        for r in range(n):
-            for j in range(k):
-                acc = 0.0
-                for q in range(n):
-                    acc += P[r, q] * H[j, q]
-                PH[r, j] = acc
-        for i in range(k):
-            hm = 0.0
-            for q in range(n):
-                hm += H[i, q] * m[q]
-            nu[i] = y[i] - hm
-            for j in range(k):
-                acc = 0.0
-                for q in range(n):
-                    acc += H[i, q] * PH[q, j]
-                S[i, j] = acc
-            if flags[0]:
-                S[i, i] += sdep[i] * sdep[i] * (hm * hm + S[i, i])
-            S[i, i] += sd[i] * sd[i]
-        if k == 1:
-            s0 = S[0, 0]
-            for r in range(n):
-                K[r, 0] = PH[r, 0] / s0 if s0 > 0.0 else 0.0
-        elif k == 2:
-            p0 = 0 if S[0, 0] >= S[1, 1] else 1
-            q0 = 1 - p0
-            d0 = S[p0, p0]
-            d1 = S[q0, q0] - S[q0, p0] * S[q0, p0] / d0 if d0 > 0.0 else 0.0
-            if d0 > 0.0 and d1 > PIVOT_TOLERANCE * d0:
-                det = d0 * d1
-                i00, i11, i01 = S[1, 1] / det, S[0, 0] / det, -S[0, 1] / det
-                for r in range(n):
-                    a0, a1 = PH[r, 0], PH[r, 1]
-                    K[r, 0] = a0 * i00 + a1 * i01
-                    K[r, 1] = a0 * i01 + a1 * i11
-            else:
-                for r in range(n):
-                    K[r, p0] = PH[r, p0] / d0 if d0 > 0.0 else 0.0
-                    K[r, q0] = 0.0
-        else:
-            _gain_general(S, PH, K, Sw, Lf, order, used, tk)
-        for r in range(n):
-            acc = 0.0
-            for j in range(k):
-                acc += K[r, j] * nu[j]
-            dm[r] = acc
-        for r in range(n):
-            for q in range(r, n):
-                a1 = 0.0
-                a2 = 0.0
-                for j in range(k):
-                    a1 += K[r, j] * PH[q, j]
-                    a2 += K[q, j] * PH[r, j]
-                vv = 0.5 * ((P[r, q] - a1) + (P[q, r] - a2))
-                P[r, q] = vv
-                P[q, r] = vv
-        if d == 0:
-            if flags[1]:
-                for r in range(n):
-                    dm[r] += esd[r] * rng.standard_normal()
-                    P[r, r] += esd[r] * esd[r]
-            for r in range(n):
-                m[r] += dm[r]
-                xh[r] = m[r]
-        else:
-            for r in range(n):
-                m[r] += dm[r]
-            if iw[1] == 0:  # the window's product: A_free^d, or its steps one by one
-                for r in range(n):
-                    acc = 0.0
-                    for q in range(n):
-                        acc += Phi[r, q] * dm[q]
-                    out[r] = acc
-            else:
-                for r in range(n):
-                    out[r] = dm[r]
-                for jj in range(d):
-                    hh = (iw[0] + jj) % d
-                    for r in range(n):
-                        acc = 0.0
-                        for q in range(n):
-                            acc += WA[hh, r, q] * out[q]
-                        tn[r] = acc
-                    for r in range(n):
-                        out[r] = tn[r]
-            for r in range(n):
-                xh[r] += out[r]
-            if flags[1]:
-                hn = (iw[0] + d - 1) % d
-                for r in range(n):
-                    e = esd[r] * rng.standard_normal()
-                    xh[r] += e
-                    Wc[hn, r] += e
-                Weta[hn] = 1
-        for r in range(n):
-            out_x[t + 1, r] = x[r]
-            out_xh[t + 1, r] = xh[r]
-    return hit, s, w_hit
+# Entry points of one step (the sizes from the shapes), for the trial loops and the tests
 
 
-@njit(cache=True, error_model="numpy")
-def cycle_3_1(rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa, x, ip, iv,
-               b0, v0, g, dt, out_x, out_xh, out_u, kp, dvp):  # pragma: no cover - compiled
-    """:func:`_k_cycle` for the racket (3 states) and one output (literal sizes)."""
-    return _k_cycle(rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa, x, ip,
-                    iv, b0, v0, g, dt, out_x, out_xh, out_u, kp, dvp, 3, 1)
-
-
-@njit(cache=True, error_model="numpy")
-def cycle_3_2(rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa, x, ip, iv,
-               b0, v0, g, dt, out_x, out_xh, out_u, kp, dvp):  # pragma: no cover - compiled
-    """:func:`_k_cycle` for the racket and two outputs (literal sizes)."""
-    return _k_cycle(rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa, x, ip,
-                    iv, b0, v0, g, dt, out_x, out_xh, out_u, kp, dvp, 3, 2)
-
-
-@njit(cache=True, error_model="numpy")
-def cycle_any(rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa, x, ip, iv,
-               b0, v0, g, dt, out_x, out_xh, out_u, kp, dvp):  # pragma: no cover - compiled
-    """:func:`_k_cycle` on the sizes of the arrays."""
-    return _k_cycle(rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa, x, ip,
-                    iv, b0, v0, g, dt, out_x, out_xh, out_u, kp, dvp, x.shape[0],
-                    chan[0].shape[0])
-
-
-@njit(cache=True)
-def cycle(rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa, x, ip, iv, b0,
-          v0, g, dt, out_x, out_xh, out_u, kp, dvp):  # pragma: no cover - compiled
-    """The cycle of :func:`run_cycle` for compiled callers: the loop compiled for the racket's
-    literal sizes (3 states, 1 or 2 outputs) or, for other sizes, on the arrays' shapes."""
-    if x.shape[0] == 3 and chan[0].shape[0] == 2:
-        return cycle_3_2(rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa,
-                          x, ip, iv, b0, v0, g, dt, out_x, out_xh, out_u, kp, dvp)
-    if x.shape[0] == 3 and chan[0].shape[0] == 1:
-        return cycle_3_1(rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa,
-                          x, ip, iv, b0, v0, g, dt, out_x, out_xh, out_u, kp, dvp)
-    return cycle_any(rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa, x, ip,
-                      iv, b0, v0, g, dt, out_x, out_xh, out_u, kp, dvp)
-
-
-# Entry points of one step (the sizes from the shapes), for tests and Python loops; the cycle's
-# loop (:func:`_k_cycle`) binds the arrays once and is compiled for literal sizes
-
-
-@njit(cache=True)
+@kernel
 def observe_update(rng, est, chan, x_now):  # pragma: no cover - compiled
     """Draw the observation of the sample (of the true state ``d`` samples back, or ``x_now``
     without delay), left in ``chan[7]``, and update the estimator with it."""
@@ -667,7 +384,7 @@ def observe_update(rng, est, chan, x_now):  # pragma: no cover - compiled
     update(rng, est, chan, y)
 
 
-@njit(cache=True)
+@kernel
 def update(rng, est, chan, y):  # pragma: no cover - compiled
     """The measurement update of the estimator with the observation ``y`` (then its internal
     estimation noise, drawn from ``rng``)."""
@@ -679,7 +396,7 @@ def update(rng, est, chan, y):  # pragma: no cover - compiled
               K, tk, nu, dm, out, tn, order, used, n, k)
 
 
-@njit(cache=True)
+@kernel
 def push_step(est, chan, A, c, gv, free, x_now):  # pragma: no cover - compiled
     """The step just taken, ``x+ = A x + c`` with the motor-noise column ``g`` (``c = B u +
     a``, ``g = sqrt(kappa) |u| B``; ``A`` ``(n, >= n)``, its first ``n`` columns used; ``free``
@@ -692,41 +409,11 @@ def push_step(est, chan, A, c, gv, free, x_now):  # pragma: no cover - compiled
             m.shape[0])
 
 
-def run_cycle(rng, est, chan, Ai, Bi, Af, Bf, n_imp, gains, target, eta, eps, sqrt_kappa, x0,
-              ip, iv, b0, v0, g, dt, out_x, out_xh, out_u, kp=-1, dvp=0.0):
-    """One planned cycle on the estimates: :func:`ocbounce.simulation.driver._run_cycle` with
-    ``u = -L [x_hat; target + eta; 1]`` (certainty equivalence) and the estimator updated at
-    every sample (the estimator must hold the update of the cycle's first sample); ``dvp`` is
-    added to the true racket velocity at the start of step ``kp`` (a push).
-
-    Returns ``(k, s, w)`` as ``_run_cycle``: the contact in step ``k`` at ``s`` seconds with
-    the held input ``w`` (``k = -1``: the plan ended first; the estimator then holds the update
-    of the sample after the last step). At a contact the partial step is not yet in the
-    estimator (:func:`push_partial`, then :func:`observe_update` at the impact sample).
-
-    The loop (:func:`_k_cycle`) is compiled for the literal sizes of the racket (:func:`cycle`,
-    which compiled callers call with the phases' steps stacked, ``AB = [A_imp, A_free]``,
-    ``BB = [B_imp, B_free]``).
-    """
-    AB = np.ascontiguousarray(np.stack([Ai, Af]))
-    BB = np.ascontiguousarray(np.stack([Bi, Bf]))
-    n, k = int(est[0].shape[0]), int(chan[0].shape[0])
-    loop = (cycle_3_2 if k == 2 else cycle_3_1) if n == 3 and k in (1, 2) else cycle_any
-    return loop(rng, est, chan, AB, BB, int(n_imp), gains, target, eta, eps, float(sqrt_kappa),
-                 np.array(x0, dtype=float), int(ip), int(iv), float(b0), float(v0), float(g),
-                 float(dt), out_x, out_xh, out_u, int(kp), float(dvp))
-
-
-@njit(cache=True)
+@kernel
 def _expm(M, s):  # pragma: no cover - compiled
     """``exp(M s)`` by scaling and squaring of its Taylor series (small ``M``)."""
     n = M.shape[0]
-    norm = 0.0
-    for c in range(n):
-        col = 0.0
-        for r in range(n):
-            col += abs(M[r, c])
-        norm = max(norm, col)
+    norm = norm_1(M)
     sq = 0
     h = s
     while norm * h > 0.25:
@@ -744,7 +431,7 @@ def _expm(M, s):  # pragma: no cover - compiled
     return E
 
 
-@njit(cache=True)
+@kernel
 def _matmul_scale(X, Y, a):  # pragma: no cover - compiled
     n, p = X.shape[0], Y.shape[1]
     out = np.empty((n, p))
@@ -757,7 +444,7 @@ def _matmul_scale(X, Y, a):  # pragma: no cover - compiled
     return out
 
 
-@njit(cache=True)
+@kernel
 def push_partial(est, chan, M, s, u, sqrt_kappa, x_now):  # pragma: no cover - compiled
     """The partial step of ``s`` seconds to the contact instant with the held command ``u``:
     ``exp(M s)`` of the phase's generator ``M = [[A, B, a], 0]`` (``(n + 2)`` square, as
@@ -851,10 +538,21 @@ def sensory_loop(observation: ObservationModel, A_free: NDArray, dt: float,
         raise ProblemError("observation.H", observation.H.shape,
                            f"must observe the plant's {n} states")
     d = delay_steps(observation.delay, dt, observation.delay_parameter)
-    k = observation.n_outputs
-    sd, sdep, esd = (np.array(v, dtype=float) for v in observation._sd)
-    flags = np.array([bool(np.any(sdep)), bool(np.any(esd)), bool(np.any(sd))])
-    Phi = np.linalg.matrix_power(np.ascontiguousarray(A_free[:, :n]), d)
+    est, chan = estimator_arrays(n, observation.n_outputs, d)
+    H, sd, sdep, esd, Phi, _, flags, _, _ = chan
+    H[:] = observation.H
+    for dst, src in zip((sd, sdep, esd), observation._sd, strict=True):
+        dst[:] = np.asarray(src, dtype=float)
+    flags[:] = (bool(np.any(sdep)), bool(np.any(esd)), bool(np.any(sd)))
+    Phi[:] = np.linalg.matrix_power(np.ascontiguousarray(A_free[:, :n]), d)
+    loop = SensoryLoop(observation=observation, d=d, est=est, chan=chan)
+    loop.reset(np.zeros(n) if x0 is None else x0)
+    return loop
+
+
+def estimator_arrays(n: int, k: int, d: int) -> tuple[tuple, tuple]:
+    """The kernels' tuples ``(est, chan)`` (module notes) for ``n`` states, ``k`` outputs and a
+    delay of ``d`` samples, all zero (no noise, ``H = 0``)."""
     est = (np.zeros(n), np.zeros((n, n)), np.zeros(n), np.zeros((d, n, n)), np.zeros((d, n)),
            np.zeros((d, n)), np.zeros(d, dtype=np.int64), np.zeros(3, dtype=np.int64),
            np.zeros(d, dtype=np.int64))
@@ -862,11 +560,9 @@ def sensory_loop(observation: ObservationModel, A_free: NDArray, dt: float,
             np.zeros((n, k)), np.zeros(k), np.zeros(k), np.zeros(n), np.zeros(n),
             np.zeros(n), np.zeros((n, n)), np.zeros(k, dtype=np.int64),
             np.zeros(k, dtype=np.int64), np.zeros(n), np.zeros(n))  # see the kernels' notes
-    chan = (np.ascontiguousarray(observation.H), sd, sdep, esd, np.ascontiguousarray(Phi),
-            np.zeros((d, n)), flags, np.zeros(k), work)
-    loop = SensoryLoop(observation=observation, d=d, est=est, chan=chan)
-    loop.reset(np.zeros(n) if x0 is None else x0)
-    return loop
+    chan = (np.zeros((k, n)), np.zeros(k), np.zeros(k), np.zeros(n), np.zeros((n, n)),
+            np.zeros((d, n)), np.zeros(3, dtype=np.bool_), np.zeros(k), work)
+    return est, chan
 
 
 def current_error_cov(loop: SensoryLoop) -> NDArray:
