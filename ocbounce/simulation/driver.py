@@ -138,23 +138,19 @@ def simulate(
 
     Parameters
     ----------
-    problem_or_formulation
-        A :class:`CycleProblem` (its parameters are used; its ball and racket state are not), or
-        a formulation name / module with ``build()`` (default ``"ronsse2010"``).
-    gravity
-        Passed to the formulation's ``build`` (m/s^2 or ``"g1"``..``"g7"``).
+    problem_or_formulation, gravity, **build_options
+        A :class:`CycleProblem` (its parameters are used, not its ball and racket state), or a
+        formulation (name or module) and what its ``build`` takes (gravity in m/s^2 or
+        ``"g1"``..``"g7"``, parameters, ambiguous readings); default ``"ronsse2010"``.
     impacts
         Number of impacts to simulate (the paper: 846, of which the first 6 are discarded).
     seed
-        Seed, :class:`numpy.random.SeedSequence` or :class:`numpy.random.Generator`; the same
-        seed gives the same trial.
+        Seed, ``SeedSequence`` or ``Generator``: the same seed gives the same trial.
     controller
         Backend whose controller plans the cycles: any backend whose capabilities declare a
-        controller (``ocbounce backends`` lists them); default
-        :data:`~ocbounce.backends.base.DEFAULT_BACKEND` (compiled loop). A controller that does
-        not model the signal-dependent noise plans the deterministic cycle (its
-        ``ignore_noise_option`` is set, or it is given the statement with ``signal_noise=0``);
-        the simulated plant keeps the noise.
+        controller (``ocbounce backends`` lists them); default ``DEFAULT_BACKEND`` (compiled
+        loop). One that does not model the signal-dependent noise plans the deterministic
+        cycle; the simulated plant keeps the noise.
     feedback
         ``"full"``: the target follows the ball (Eq 6); ``"open_loop"``: the ablation of RESULTS
         — a constant desired impact position and velocity (``open_loop_target``, default
@@ -170,8 +166,7 @@ def simulate(
         Upper bound (s) on the impact time of a re-plan during the flight (default 50 ms: the
         contact is imminent); ``None`` lets it range over the whole descending branch.
     drop_height
-        The trial starts with the ball dropped from rest at this height (m; the paper: 0.8) and
-        the racket at rest at its rest position.
+        The ball is dropped from rest at this height (m; the paper: 0.8), the racket at rest.
     perturbations
         ``{impact index: velocity step (m/s)}`` added to the ball just after those impacts (the
         perturbation experiment the paper leaves for future work).
@@ -185,8 +180,8 @@ def simulate(
     push_delay
         Time (s, >= 0) from the impact to the racket push (default 0.1).
     on_impact
-        ``on_impact(k, ball_position, ball_velocity) -> (ball_position, ball_velocity)``, called
-        after each impact (after ``perturbations``) to modify the ball state.
+        ``on_impact(k, b, v) -> (b, v)``, called after each impact (after ``perturbations``)
+        to modify the ball state.
     record_series
         Keep the sampled time series (racket, input, ball; with a sensory channel also the
         estimate of each state, ``<name>_hat``, at the step starts).
@@ -194,8 +189,6 @@ def simulate(
         Show a progress bar (default: when the run is long and stderr is a terminal).
     controller_options
         Options of the controller's backend (e.g. ``{"dt": 0.001}``).
-    **build_options
-        Further options of the formulation's ``build`` (parameters, ambiguous readings).
 
     Returns
     -------
@@ -205,17 +198,30 @@ def simulate(
                      progress)
     opts = SimulationOptions(impacts=impacts, controller=controller, feedback=feedback,
                              replan=replan, replan_window=replan_window,
-                             drop_height=drop_height,
-                             open_loop_target=open_loop_target,
+                             drop_height=drop_height, open_loop_target=open_loop_target,
                              perturbations=dict(perturbations or {}),
                              record_series=record_series,
                              controller_options=dict(controller_options or {}))
     problem = _problem_from(problem_or_formulation, gravity, build_options)
+    return _run_trial(problem, opts, seed, racket_pushes or {}, push_delay, on_impact, progress)
+
+
+def _generator(seed: Any) -> np.random.Generator:
     try:
-        rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+        return seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     except (TypeError, ValueError):
         raise ProblemError("seed", seed, "must be None, a non-negative int, a "
                            "numpy.random.SeedSequence or a numpy.random.Generator") from None
+
+
+def _run_trial(problem: CycleProblem, opts: SimulationOptions, seed: Any,
+               racket_pushes: Mapping[int, float], push_delay: float,
+               on_impact: Callable[[int, float, float], tuple[float, float]] | None,
+               progress: bool | None) -> Trial:
+    """The trial of :func:`simulate` once its arguments are checked: the controller, the
+    plant, the estimator, and the compiled loop or (a controller without compiled plans, or
+    the Python estimated loop) the reference loop."""
+    rng = _generator(seed)
     p = problem.parameters
     if not opts.drop_height > p["rest_position"]:
         raise ProblemError("drop_height", opts.drop_height,
@@ -223,7 +229,7 @@ def simulate(
                            f"{p['rest_position']} m)", "the ball is dropped onto the racket")
     kicks = _perturbation_steps(opts.perturbations, opts.impacts)
     ctrl, plant, c_opts = _controller_and_plant(problem, opts)
-    pushes = _Pushes.of(racket_pushes or {}, push_delay, opts.impacts, plant.dt)
+    pushes = _Pushes.of(racket_pushes, push_delay, opts.impacts, plant.dt)
     fixed_target = _fixed_target(problem, opts, c_opts)
     show = should_show(progress, long_enough=opts.impacts >= 200)
     bar = progress_bar(opts.impacts, show, f"g={p['gravity']:g}", "impact", leave=False)

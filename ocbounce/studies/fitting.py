@@ -60,7 +60,8 @@ from numpy.typing import NDArray
 
 from ocbounce import progress as _progress
 from ocbounce.errors import ProblemError
-from ocbounce.simulation.driver import one_blas_thread, simulate
+from ocbounce.numerics.discretize import one_blas_thread
+from ocbounce.simulation.driver import simulate
 from ocbounce.statement.formulation import Formulation, get_formulation, trial_problem
 from ocbounce.studies.reproduce import pin_blas
 

@@ -50,11 +50,12 @@ from ocbounce import registry
 from ocbounce._tables import markdown_table
 from ocbounce.backends.lqg import LQGController
 from ocbounce.errors import ProblemError
+from ocbounce.numerics.discretize import one_blas_thread
 from ocbounce.outputs import OutputFolder, write_csv, write_text
 from ocbounce.results import figures as F
 from ocbounce.results import metrics as M
 from ocbounce.results.metrics import metric_names, metric_units
-from ocbounce.simulation.driver import one_blas_thread, simulate
+from ocbounce.simulation.driver import simulate
 from ocbounce.statement.formulation import (
     Formulation,
     ablation_target,
@@ -424,7 +425,7 @@ class _Workers:
 
 def pin_blas() -> None:
     """Worker initializer: BLAS and LAPACK on one thread for the worker's life (the runs are
-    the parallel units; see :func:`ocbounce.simulation.driver.one_blas_thread`)."""
+    the parallel units; see :func:`ocbounce.numerics.discretize.one_blas_thread`)."""
     global _BLAS_LIMIT
     from threadpoolctl import threadpool_limits
 
