@@ -224,8 +224,6 @@ def test_a_point_mass_trial_is_simulated_and_written(tmp_path):
     assert list(back.series.columns) == list(tr.series.columns)
 
 
-@pytest.mark.xfail(strict=False, reason="ocbounce.simulation.driver.simulate does not yet pass "
-                   "the statement's signal_units to the Trial it returns")
 def test_a_trial_carries_the_statements_units():
     p = M.build("g7")
     tr = simulate(p, impacts=8, seed=0, progress=False)

@@ -321,7 +321,7 @@ def _trial(run: _Run, problem: CycleProblem, opts: SimulationOptions, plant: _Pl
                 f"step {pushes.step} (push_delay={pushes.delay:g} s)")
         message = f"{message}; {note}" if message else note
     return Trial(impacts=impacts_df, series=series, gravity=problem.parameters["gravity"],
-                 seed=_seed_repr(seed),
+                 seed=_seed_repr(seed), signal_units=dict(problem.signal_units),
                  options={**{k: getattr(opts, k) for k in (
                      "impacts", "controller", "feedback", "replan", "replan_window",
                      "drop_height")},
