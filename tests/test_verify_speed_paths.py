@@ -193,14 +193,15 @@ def test_another_plant_is_never_served_the_functions_of_a_previous_one(g7, solut
 
 
 def test_the_caches_are_bounded_and_keep_their_keys_objects(g7, solutions, monkeypatch):
-    monkeypatch.setattr(verify, "_CACHE_SIZE", 3)
+    for cache in (verify._PLANTS, verify._SUBSTEPS, verify._MAPPED):
+        monkeypatch.setattr(cache, "maxsize", 3)
     sol = solutions["osqp"]
     for k in range(5):
         q = g7.replace(plant=_scaled_plant(1.0 + 0.001 * k))
         verify.check_solution(q, sol, sol.residuals.tolerances)
     for cache in (verify._PLANTS, verify._SUBSTEPS, verify._MAPPED):
         assert 0 < len(cache) <= 3
-        for key, (_, owners) in cache.items():
+        for key, (_, owners) in cache._entries.items():
             ids = key[1:3] if key[0] == "constraint" else key[:2]
             assert ids == tuple(id(o) for o in owners)  # the ids stay those of live objects
 

@@ -29,6 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ocbounce.errors import ProblemError, UnsupportedProblem
+from ocbounce.numerics.cache import StatementCache
 from ocbounce.statement.problem import CycleProblem, statement_key
 
 __all__ = [
@@ -187,8 +188,7 @@ class LinearQuadraticModel:
 # Compiled CasADi functions p -> matrices, one per symbolic statement (plant + terms), so a new
 # cycle with new numbers only evaluates them. The values keep the expressions alive, so the
 # ids in the key cannot be reused while the entry exists.
-_CACHE: dict[tuple, tuple[ca.Function, tuple[str, ...], tuple[str, ...], object,
-                          tuple[tuple[int, int], ...]]] = {}
+_LQ_FUNCTIONS: StatementCache[tuple] = StatementCache()
 
 
 def _quadratic_check(name: str, expr: ca.SX, v: ca.SX, forbidden: ca.SX) -> None:
@@ -276,10 +276,10 @@ def _unpacked(fn: ca.Function, shapes: tuple[tuple[int, int], ...], p: NDArray) 
 
 
 def _compile(problem: CycleProblem):
-    key = statement_key(problem)
-    hit = _CACHE.get(key)
-    if hit is not None:
-        return hit
+    return _LQ_FUNCTIONS.get(statement_key(problem), lambda: _derive(problem), problem)
+
+
+def _derive(problem: CycleProblem):
     s = problem.symbols
     lay = augmented_layout(problem)
     n_w = lay.n_x + lay.n_target
@@ -317,11 +317,7 @@ def _compile(problem: CycleProblem):
             terminal_names.append(term.name)
     outs.append(_signal_noise_gain(problem))
     fn, shapes = _packed(outs, s.p, "lq_data")
-    entry = (fn, tuple(running_names), tuple(terminal_names), problem.cost_terms, shapes)
-    if len(_CACHE) > 64:
-        _CACHE.clear()
-    _CACHE[key] = entry
-    return entry
+    return fn, tuple(running_names), tuple(terminal_names), problem.cost_terms, shapes
 
 
 def linear_quadratic(problem: CycleProblem) -> LinearQuadraticModel:
@@ -376,7 +372,7 @@ class LinearPlant:
     layout: AugmentedLayout
 
 
-_PLANT_CACHE: dict[tuple, tuple[ca.Function, tuple[tuple[int, int], ...], object]] = {}
+_PLANT_FUNCTIONS: StatementCache[tuple] = StatementCache()
 
 
 def linear_plant(problem: CycleProblem) -> LinearPlant:
@@ -388,14 +384,12 @@ def linear_plant(problem: CycleProblem) -> LinearPlant:
     UnsupportedProblem
         If the plant is not linear and time-invariant.
     """
-    key = (id(problem.symbols), id(problem.plant))
-    hit = _PLANT_CACHE.get(key)
-    if hit is None:
+    def make() -> tuple:
         outs = [*_plant_matrices(problem), _signal_noise_gain(problem)]
-        fn, shapes = _packed(outs, problem.symbols.p, "plant_data")
-        if len(_PLANT_CACHE) > 64:
-            _PLANT_CACHE.clear()
-        hit = _PLANT_CACHE[key] = (fn, shapes, (problem.symbols, problem.plant))
+        return _packed(outs, problem.symbols.p, "plant_data")
+
+    hit = _PLANT_FUNCTIONS.get((id(problem.symbols), id(problem.plant)), make,
+                               (problem.symbols, problem.plant))
     vals = _unpacked(hit[0], hit[1], problem.p)
     return LinearPlant(A={"impact": vals[0], "free": vals[2]},
                        B={"impact": vals[1], "free": vals[3]},

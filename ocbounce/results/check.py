@@ -29,8 +29,6 @@ those objects alive, so that their ids stay unique while it lives.
 from __future__ import annotations
 
 import math
-import threading
-from collections import OrderedDict
 from collections.abc import Callable
 from typing import Any
 
@@ -38,6 +36,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
+from ocbounce.numerics.cache import StatementCache
 from ocbounce.numerics.nlp import BufferedCall
 from ocbounce.results.status import CheckTolerances, SolutionCheck
 from ocbounce.statement.problem import Constraint, CycleProblem
@@ -48,14 +47,10 @@ CycleSolution = Any
 
 __all__ = ["check_solution", "dynamics_residual", "constraint_violations"]
 
-_CACHE_SIZE = 256
-"""Entries of each cache below (least recently used dropped first)."""
-
-_PLANTS: OrderedDict[tuple, tuple[ca.Function, object]] = OrderedDict()
-_SUBSTEPS: OrderedDict[tuple, tuple[ca.Function, object]] = OrderedDict()
-_CONSTRAINTS: OrderedDict[tuple, tuple[ca.Function, object]] = OrderedDict()
-_MAPPED: OrderedDict[tuple, tuple[BufferedCall, object]] = OrderedDict()
-_LOCK = threading.Lock()
+_PLANTS: StatementCache[ca.Function] = StatementCache(256)
+_SUBSTEPS: StatementCache[ca.Function] = StatementCache(256)
+_CONSTRAINTS: StatementCache[ca.Function] = StatementCache(256)
+_MAPPED: StatementCache[BufferedCall] = StatementCache(256)
 
 
 def _plant_key(problem: CycleProblem) -> tuple[tuple, tuple]:
@@ -64,19 +59,10 @@ def _plant_key(problem: CycleProblem) -> tuple[tuple, tuple]:
     return (id(problem.symbols), id(problem.plant)), (problem.symbols, problem.plant)
 
 
-def _cached(cache: OrderedDict, key: tuple, owners: object, make: Callable[[], Any]) -> Any:
+def _cached(cache: StatementCache, key: tuple, owners: object, make: Callable[[], Any]
+            ) -> Any:
     """``cache[key]`` (made by ``make`` on a miss, stored with ``owners`` kept alive)."""
-    with _LOCK:
-        hit = cache.get(key)
-        if hit is not None:
-            cache.move_to_end(key)
-            return hit[0]
-    value = make()
-    with _LOCK:
-        cache[key] = (value, owners)
-        while len(cache) > _CACHE_SIZE:
-            cache.popitem(last=False)
-    return value
+    return cache.get(key, make, owners)
 
 
 def _plant_function(problem: CycleProblem, phase: str) -> ca.Function:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import threading
-from collections import OrderedDict
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -16,6 +15,7 @@ from ocbounce.backends.cvxpy_qp.options import (
     HorizonInfo,
 )
 from ocbounce.errors import ProblemError, UnsupportedProblem
+from ocbounce.numerics.cache import StatementCache
 from ocbounce.numerics.discretize import (
     CycleGrid,
     psd_factor,
@@ -167,8 +167,7 @@ class _Model:
         return out
 
 
-_MODELS: OrderedDict[tuple, _Model] = OrderedDict()
-_MODELS_MAX = 32
+_MODELS: StatementCache[_Model] = StatementCache(32)
 
 
 def _model_key(problem: CycleProblem, grid: CycleGrid, N: int, rows: list[ConstraintRows],
@@ -187,16 +186,10 @@ def _get_model(problem: CycleProblem, grid: CycleGrid, N: int, rows: list[Constr
                o: CvxpyOptions, scale: float) -> tuple[_Model, bool]:
     """The cached model of a horizon, or a new one; and whether it was cached."""
     key = _model_key(problem, grid, N, rows, o, scale)
-    m = _MODELS.get(key)
-    if m is not None:
-        _MODELS.move_to_end(key)
-        return m, True
-    m = _Model(grid, N, problem.symbols.x.numel(), rows, o, scale)
-    m.key_alive = (problem.symbols, problem.constraints, o.extra_constraints)
-    _MODELS[key] = m
-    while len(_MODELS) > _MODELS_MAX:
-        _MODELS.popitem(last=False)
-    return m, False
+    cached = key in _MODELS
+    m = _MODELS.get(key, lambda: _Model(grid, N, problem.symbols.x.numel(), rows, o, scale),
+                    (problem.symbols, problem.constraints, o.extra_constraints))
+    return m, cached
 
 
 def clear_cache() -> None:

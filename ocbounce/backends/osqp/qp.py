@@ -89,9 +89,6 @@ class CycleQP:
         return float(0.5 * v @ Pv + self.q @ v + self.const)
 
 
-_AFFINE_CACHE: dict[tuple, tuple[list, object]] = {}
-
-
 def _phases(grid: CycleGrid, N: int) -> NDArray:
     """The kind of each step of a horizon: 0 in the impact phase, then 1 (free)."""
     ph = np.ones(N, dtype=np.intp)

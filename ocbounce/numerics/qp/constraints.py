@@ -17,19 +17,21 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ocbounce.errors import ProblemError, UnsupportedProblem
+from ocbounce.numerics.cache import StatementCache
 from ocbounce.numerics.discretize import linear_quadratic
 from ocbounce.statement.problem import CycleProblem
 
-_AFFINE_CACHE: dict[tuple, tuple[list, object]] = {}
+_AFFINE: StatementCache[list] = StatementCache()
 
 
 def affine_functions(problem: CycleProblem) -> list:
     """Affine coefficients of each constraint: ``expr = a(t) . [x; u] + e0(t)``, compiled once
     per statement (the cache keeps the expressions alive, so the ids in its key stay valid)."""
     key = (id(problem.symbols), tuple(id(c) for c in problem.constraints))
-    hit = _AFFINE_CACHE.get(key)
-    if hit is not None:
-        return hit[0]
+    return _AFFINE.get(key, lambda: _affine(problem), (problem.symbols, problem.constraints))
+
+
+def _affine(problem: CycleProblem) -> list:
     s = problem.symbols
     xu = ca.vertcat(s.x, s.u)
     out = []
@@ -40,9 +42,6 @@ def affine_functions(problem: CycleProblem) -> list:
             raise NotAffine(c.name)
         e0 = ca.substitute(e, xu, ca.DM.zeros(xu.shape))
         out.append((c, ca.Function(f"aff_{c.name}", [s.t, s.T, s.target, s.p], [J, e0])))
-    if len(_AFFINE_CACHE) > 64:
-        _AFFINE_CACHE.clear()
-    _AFFINE_CACHE[key] = (out, (problem.symbols, problem.constraints))
     return out
 
 
