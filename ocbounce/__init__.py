@@ -11,15 +11,14 @@ import importlib
 import logging
 from typing import TYPE_CHECKING, Any
 
+from ocbounce import errors as _errors
 from ocbounce._version import __version__
-from ocbounce.errors import (
-    BackendNotFound,
-    BackendUnavailable,
-    OcbounceError,
-    ProblemError,
-    SolverFailed,
-    UnsupportedProblem,
-)
+from ocbounce.errors import BackendNotFound as BackendNotFound
+from ocbounce.errors import BackendUnavailable as BackendUnavailable
+from ocbounce.errors import OcbounceError as OcbounceError
+from ocbounce.errors import ProblemError as ProblemError
+from ocbounce.errors import SolverFailed as SolverFailed
+from ocbounce.errors import UnsupportedProblem as UnsupportedProblem
 
 if TYPE_CHECKING:  # pragma: no cover
     from ocbounce.backends import (
@@ -100,10 +99,5 @@ __all__ = [
     "CostTerm",
     "Constraint",
     "NoiseReadings",
-    "OcbounceError",
-    "ProblemError",
-    "BackendNotFound",
-    "BackendUnavailable",
-    "UnsupportedProblem",
-    "SolverFailed",
 ]
+__all__ += [name for name in _errors.__all__ if name in globals()]  # the exceptions imported above

@@ -185,26 +185,14 @@ class Symbols:
                               f"targets: {', '.join(self.target_names)}")
         return self.target[self.target_names.index(name)]
 
-    # convenient names from the paper
-    @property
-    def r(self) -> ca.SX:
-        return self.state("r")
-
-    @property
-    def r_dot(self) -> ca.SX:
-        return self.state("r_dot")
-
-    @property
-    def f(self) -> ca.SX:
-        return self.state("f")
-
-    @property
-    def r_des(self) -> ca.SX:
-        return self.target_entry("r_des")
-
-    @property
-    def r_dot_des(self) -> ca.SX:
-        return self.target_entry("r_dot_des")
+    # convenient names from the paper: the racket's states (Eqs 8-9) and the target (Eq 6)
+    r = property(lambda self: self.state("r"), doc="The racket position r (Eq 8).")
+    r_dot = property(lambda self: self.state("r_dot"), doc="The racket velocity (Eq 8).")
+    f = property(lambda self: self.state("f"), doc="The racket force f (Eq 9).")
+    r_des = property(lambda self: self.target_entry("r_des"),
+                     doc="The desired racket position at impact (Eq 6).")
+    r_dot_des = property(lambda self: self.target_entry("r_dot_des"),
+                         doc="The desired racket velocity at impact (Eq 6).")
 
     def __getitem__(self, name: str) -> ca.SX:
         if name in self._p:
