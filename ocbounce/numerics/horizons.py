@@ -17,12 +17,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ocbounce.numerics.discretize import DiscreteStep
+from ocbounce.numerics.jit import kernel
 from ocbounce.numerics.lq_kernels import (
     RiccatiBreakdown,
     _c,
     _factors,
     _k_expected_costs,
     _k_forms,
+    _k_impact_batch,
     _noise_states,
     _step_arrays,
     _steps_back,
@@ -59,13 +61,14 @@ def impact_phase(S_end: NDArray, impact: DiscreteStep, n_impact: int
     RiccatiBreakdown
         If a curvature is not positive.
     """
-    S0 = np.array(S_end, dtype=float, order="C")  # a copy, overwritten candidate by candidate
-    steps = [(_c(impact.A), _c(impact.B[:, 0]), _c(impact.W), float(impact.kappa))] * n_impact
-    L = np.empty((S0.shape[0], n_impact, S0.shape[-1]))
-    for c in range(S0.shape[0]):
-        if not _steps_back(S0[c], steps, L[c]):
-            raise RiccatiBreakdown("the Riccati curvature is not positive in the impact phase")
-    return S0, np.ascontiguousarray(np.moveaxis(L, 0, 1))
+    nz = impact.A.shape[0]
+    S_end = np.asarray(S_end, dtype=float)
+    S = np.ascontiguousarray(np.moveaxis(S_end, 0, -1))  # (6, 6, C): candidates innermost
+    L = np.empty((n_impact, nz, S_end.shape[0]))
+    if _k_impact_batch(_c(impact.A), _c(impact.B[:, 0]), _c(impact.W), float(impact.kappa),
+                       S, int(n_impact), L) >= 0:
+        raise RiccatiBreakdown("the Riccati curvature is not positive in the impact phase")
+    return np.ascontiguousarray(np.moveaxis(S, -1, 0)), np.ascontiguousarray(np.moveaxis(L, 1, 2))
 
 
 def expected_costs(impact: DiscreteStep, free: DiscreteStep, n_impact: int, L_imp: NDArray,
@@ -291,30 +294,39 @@ def _partial_step(partial: PartialStepModel, h: float) -> tuple[NDArray, NDArray
     return _c(E[:n, :n]), _c(E[:n, n]), _c(Wd), float(kappa)
 
 
+@kernel
 def _ordered_matmul(X: NDArray, Y: NDArray) -> NDArray:
     """``X @ Y`` summed in the order of the plain loop ``acc += X[i, p] * Y[p, j]``, ``p``
     ascending from 0.0 (no BLAS, no fused multiply-add): the same bits as that loop."""
     out = np.zeros((X.shape[0], Y.shape[1]))
-    for p in range(X.shape[1]):
-        out += np.multiply.outer(X[:, p], Y[p])
+    for i in range(X.shape[0]):
+        for j in range(Y.shape[1]):
+            acc = 0.0
+            for p in range(X.shape[1]):
+                acc += X[i, p] * Y[p, j]
+            out[i, j] = acc
     return out
 
 
+@kernel
 def _taylor_expm(M: NDArray) -> NDArray:
     """``expm(M)`` by scaling and squaring of the Taylor series, for small ``M``: the norm is
-    scaled below 1/4 and the series summed until a term falls below 1e-18 of the sum."""
+    scaled below 1/4 and the series summed until a term falls below 1e-18 of the sum. Compiled:
+    the sub-grid refinement discretizes a partial step for each horizon it tries."""
+    n = M.shape[0]
     nrm = 0.0
-    col = np.zeros(M.shape[1])
-    for i in range(M.shape[0]):
-        col += np.abs(M[i])
-    nrm = float(np.max(col))
+    for j in range(n):
+        col = 0.0
+        for i in range(n):
+            col += abs(M[i, j])
+        nrm = max(nrm, col)
     sq = 0
     while nrm > 0.25 and sq < 1074:
         nrm *= 0.5
         sq += 1
     X = M * 0.5 ** sq
-    term = np.eye(M.shape[0])
-    E = np.eye(M.shape[0])
+    term = np.eye(n)
+    E = np.eye(n)
     for k in range(1, 30):
         term = _ordered_matmul(term, X) / k
         E += term
@@ -323,4 +335,3 @@ def _taylor_expm(M: NDArray) -> NDArray:
     for _ in range(sq):
         E = _ordered_matmul(E, E)
     return E
-

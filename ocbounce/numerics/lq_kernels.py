@@ -540,6 +540,129 @@ def _factors(weights: Sequence[Sequence[NDArray]], size: int) -> tuple[NDArray, 
     return F, r
 
 
+@kernel(inline=True)
+def _k_nonzeros(A: NDArray) -> tuple[NDArray, NDArray]:
+    """Row indices of the nonzero entries of each column of ``A`` (``idx[j, :cnt[j]]``)."""
+    n = A.shape[0]
+    idx = np.zeros((A.shape[1], n), dtype=np.int64)
+    cnt = np.zeros(A.shape[1], dtype=np.int64)
+    for j in range(A.shape[1]):
+        for k in range(n):
+            if A[k, j] != 0.0:
+                idx[j, cnt[j]] = k
+                cnt[j] += 1
+    return idx, cnt
+
+
+@kernel(inline=True)
+def _k_vec_nonzeros(b: NDArray) -> tuple[NDArray, int]:
+    """Indices of the nonzero entries of a vector (``idx[:count]``) and their count."""
+    idx = np.zeros(b.shape[0], dtype=np.int64)
+    c = 0
+    for k in range(b.shape[0]):
+        if b[k] != 0.0:
+            idx[c] = k
+            c += 1
+    return idx, c
+
+
+@kernel
+def _k_impact_batch(A: NDArray, B: NDArray, W: NDArray, kappa: float, S: NDArray, n_imp: int,
+                    L_out: NDArray) -> int:
+    """``n_imp`` Riccati steps applied to ``C`` cost-to-go matrices at once: the operations of
+    :func:`_k_step` (skipping the exact zeros of ``A`` and ``B``: the same sums), with the
+    candidates innermost so that the loops run over contiguous memory. It pays for itself:
+    the impact phase of the g1 scan (about 830 candidates x 15 steps) takes 0.9 ms against
+    5.7 ms for :func:`_k_step` candidate by candidate (``benchmarks/bench_lqg.py``).
+
+    ``S`` is ``(6, 6, C)`` (candidates last, so the inner loops run over contiguous memory) and
+    is overwritten with the result; ``L_out`` is ``(n_imp, 6, C)``. Returns -1, or the step at
+    which a curvature is not positive."""
+    n = S.shape[0]
+    C = S.shape[2]
+    nzA, cA = _k_nonzeros(A)
+    nzB, cB = _k_vec_nonzeros(B)
+    SA = np.empty((n, n, C))
+    X = np.empty((n, n, C))
+    G = np.empty((n, C))
+    H = np.empty(C)
+    sb = np.empty(C)
+    for step in range(n_imp - 1, -1, -1):
+        for i in range(n):
+            for j in range(n):
+                row = SA[i, j]
+                for c in range(C):
+                    row[c] = 0.0
+                for q in range(cA[j]):
+                    k = nzA[j, q]
+                    a = A[k, j]
+                    src = S[i, k]
+                    for c in range(C):
+                        row[c] += src[c] * a
+        for c in range(C):
+            H[c] = 0.0
+        for q in range(cB):
+            k = nzB[q]
+            for c in range(C):
+                sb[c] = 0.0
+            for p in range(cB):
+                kp = nzB[p]
+                bp = B[kp]
+                src = S[k, kp]
+                for c in range(C):
+                    sb[c] += src[c] * bp
+            bk = B[k]
+            for c in range(C):
+                H[c] += bk * sb[c]
+        for c in range(C):
+            H[c] = W[n, n] + (1.0 + kappa) * H[c]
+        bad = False
+        for c in range(C):
+            if not H[c] > 0.0:
+                bad = True
+        if bad:
+            return step
+        for j in range(n):
+            g = G[j]
+            for c in range(C):
+                g[c] = 0.0
+            for q in range(cB):
+                k = nzB[q]
+                bk = B[k]
+                src = SA[k, j]
+                for c in range(C):
+                    g[c] += bk * src[c]
+            wj = W[j, n]
+            lo = L_out[step, j]
+            for c in range(C):
+                g[c] = g[c] + wj
+                lo[c] = g[c] / H[c]
+        for i in range(n):
+            for j in range(n):
+                row = X[i, j]
+                for c in range(C):
+                    row[c] = 0.0
+                for q in range(cA[i]):
+                    k = nzA[i, q]
+                    a = A[k, i]
+                    src = SA[k, j]
+                    for c in range(C):
+                        row[c] += a * src[c]
+                wij = W[i, j]
+                gi = G[i]
+                lj = L_out[step, j]
+                for c in range(C):
+                    row[c] = wij + row[c] - gi[c] * lj[c]
+        for i in range(n):
+            for j in range(n):
+                dst = S[i, j]
+                a = X[i, j]
+                b = X[j, i]
+                for c in range(C):
+                    dst[c] = 0.5 * (a[c] + b[c])
+    return -1
+
+
 def _steps_back(S: NDArray, steps: Sequence[tuple[NDArray, NDArray, NDArray, float]],
                 gains: NDArray) -> bool:
     """Riccati steps (:func:`_k_step`) over ``steps`` ``(A, B, W, kappa)``, in time order, from
