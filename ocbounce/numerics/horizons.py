@@ -25,9 +25,9 @@ from ocbounce.numerics.lq_kernels import (
     _k_expected_costs,
     _k_forms,
     _k_impact_batch,
+    _k_step,
     _noise_states,
     _step_arrays,
-    _steps_back,
 )
 
 __all__ = ["FORM_ERROR_FACTOR", "impact_phase", "expected_costs", "HorizonCosts",
@@ -248,22 +248,54 @@ def horizon_forms(js: NDArray, deltas: NDArray, Z: NDArray, S_free: NDArray,
         The forms; NaN where a curvature is not positive.
     """
     n_z = S_free.shape[1]
-    impact_arrays = (_c(impact.A), _c(impact.B[:, 0]), _c(impact.W), float(impact.kappa))
-    S0 = np.empty((len(js), n_z, n_z))
-    ok = np.ones(len(js), dtype=bool)
-    gains = np.empty((n_impact + 1, n_z))
-    for p, (j, h) in enumerate(zip(np.asarray(js, dtype=np.int64).tolist(),
-                                   np.asarray(deltas, dtype=float).tolist(), strict=True)):
-        steps = [impact_arrays] * int(n_impact)
-        if h > 0.0:
-            steps.append(_partial_step(partial, h))
-        S = _c(S_free[j]).copy()
-        ok[p] = _steps_back(S, steps, gains)
-        S0[p] = S
-    out = np.empty(len(js))
+    P = len(js)
+    hs = np.asarray(deltas, dtype=float)
+    Ap, Bp = np.zeros((P, n_z, n_z)), np.zeros((P, n_z))
+    Wp, kp = np.zeros((P, n_z + 1, n_z + 1)), np.zeros(P)
+    for p in np.flatnonzero(hs > 0.0):
+        Ap[p], Bp[p], Wp[p], kp[p] = _partial_step(partial, float(hs[p]))
+    S0 = np.empty((P, n_z, n_z))
+    ok = np.ones(P, dtype=bool)
+    _k_sub_grid_heads(_c(S_free), np.asarray(js, dtype=np.int64), hs > 0.0, Ap, Bp, Wp, kp,
+                      _c(impact.A), _c(impact.B[:, 0]), _c(impact.W), float(impact.kappa),
+                      int(n_impact), S0, ok)
+    out = np.empty(P)
     _k_forms(_c(Z), S0, np.abs(S0), out, np.empty(len(js)))
     out[~ok] = np.nan
     return out
+
+
+@kernel
+def _k_sub_grid_heads(S_free: NDArray, js: NDArray, has_partial: NDArray, Ap: NDArray,
+                      Bp: NDArray, Wp: NDArray, kp: NDArray, Ai: NDArray, Bi: NDArray,
+                      Wi: NDArray, ki: float, n_impact: int, S0: NDArray, ok: NDArray) -> None:
+    """The cost-to-go ``S0[p]`` at the start of sub-grid horizon ``p``: from ``S_free[js[p]]``
+    back through its partial free step (where ``has_partial[p]``: ``Ap[p]``, ``Bp[p]``,
+    ``Wp[p]``, ``kp[p]``) and the ``n_impact`` impact-phase steps, by :func:`_k_step`;
+    ``ok[p]`` False where a curvature is not positive."""
+    n = S0.shape[1]
+    S, S_out, SA, X = np.empty((n, n)), np.empty((n, n)), np.empty((n, n)), np.empty((n, n))
+    G, gain = np.empty(n), np.empty(n)
+    for p in range(js.shape[0]):
+        for a in range(n):
+            for b in range(n):
+                S[a, b] = S_free[js[p], a, b]
+        for t in range(n_impact, -1, -1):
+            if t == n_impact:
+                if not has_partial[p]:
+                    continue
+                H = _k_step(S, Ap[p], Bp[p], Wp[p], kp[p], SA, X, G, S_out, gain)
+            else:
+                H = _k_step(S, Ai, Bi, Wi, ki, SA, X, G, S_out, gain)
+            if not H > 0.0:
+                ok[p] = False
+                break
+            for a in range(n):
+                for b in range(n):
+                    S[a, b] = S_out[a, b]
+        for a in range(n):
+            for b in range(n):
+                S0[p, a, b] = S[a, b]
 
 
 def _partial_step(partial: PartialStepModel, h: float) -> tuple[NDArray, NDArray, NDArray, float]:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -31,42 +32,56 @@ __all__ = ["RiccatiBreakdown"]
 # --------------------------------------------------------------------------------------------
 
 
-@kernel
-def _k_step(S: NDArray, A: NDArray, B: NDArray, W: NDArray, kappa: float, SA: NDArray,
-            X: NDArray, G: NDArray, S_out: NDArray, L_out: NDArray) -> float:
-    """One Riccati step ``S_{t+1} -> (S_t, L_t)`` into ``S_out``, ``L_out``; returns ``H_t``.
-    ``SA``, ``X`` (``n_z x n_z``) and ``G`` (``n_z``) are work arrays. (Dense loops: faster
-    than skipping the zeros of ``A``, and the same bits.)"""
-    n = S.shape[0]
-    for i in range(n):
-        for j in range(n):
-            acc = 0.0
-            for k in range(n):
-                acc += S[i, k] * A[k, j]
-            SA[i, j] = acc
-    bsb = 0.0
-    for k in range(n):
-        sb = 0.0
-        for q in range(n):
-            sb += S[k, q] * B[q]
-        bsb += B[k] * sb
-    H = W[n, n] + (1.0 + kappa) * bsb
-    for j in range(n):
-        acc = 0.0
+def _step_kernel(size: int) -> Any:
+    """The Riccati step kernel, for any ``n_z`` (``size=0``) or on loops of the literal size
+    ``size`` (the racket's ``n_z = 6``: the compiler unrolls them, 2x faster; the same
+    arithmetic, so the same bits). The code is written once; ``size`` is a constant of the
+    closure, which numba freezes (and keys the disk cache on)."""
+
+    @kernel
+    def step(S: NDArray, A: NDArray, B: NDArray, W: NDArray, kappa: float, SA: NDArray,
+             X: NDArray, G: NDArray, S_out: NDArray, L_out: NDArray) -> float:
+        """One Riccati step ``S_{t+1} -> (S_t, L_t)`` (Eqs 10-11) into ``S_out``, ``L_out``;
+        returns ``H_t``. ``SA``, ``X`` (``n_z x n_z``) and ``G`` (``n_z``) are work arrays.
+        (Dense loops: faster than skipping the zeros of ``A``, and the same bits.)"""
+        n = S.shape[0] if size == 0 else size
+        for i in range(n):
+            for j in range(n):
+                acc = 0.0
+                for k in range(n):
+                    acc += S[i, k] * A[k, j]
+                SA[i, j] = acc
+        bsb = 0.0
         for k in range(n):
-            acc += B[k] * SA[k, j]
-        G[j] = acc + W[j, n]
-        L_out[j] = G[j] / H
-    for i in range(n):
+            sb = 0.0
+            for q in range(n):
+                sb += S[k, q] * B[q]
+            bsb += B[k] * sb
+        H = W[n, n] + (1.0 + kappa) * bsb
         for j in range(n):
             acc = 0.0
             for k in range(n):
-                acc += A[k, i] * SA[k, j]
-            X[i, j] = W[i, j] + acc - G[i] * L_out[j]
-    for i in range(n):
-        for j in range(n):
-            S_out[i, j] = 0.5 * (X[i, j] + X[j, i])
-    return H
+                acc += B[k] * SA[k, j]
+            G[j] = acc + W[j, n]
+            L_out[j] = G[j] / H
+        for i in range(n):
+            for j in range(n):
+                acc = 0.0
+                for k in range(n):
+                    acc += A[k, i] * SA[k, j]
+                X[i, j] = W[i, j] + acc - G[i] * L_out[j]
+        for i in range(n):
+            for j in range(n):
+                S_out[i, j] = 0.5 * (X[i, j] + X[j, i])
+        return H
+
+    return step
+
+
+_k_step = _step_kernel(0)
+"""One Riccati step for any size of the augmented state."""
+_k_step6 = _step_kernel(6)
+"""One Riccati step for ``n_z = 6`` (the racket of Eqs 8-9 with its target), unrolled."""
 
 
 @kernel
@@ -82,7 +97,10 @@ def _k_sweep(A: NDArray, B: NDArray, W: NDArray, kappa: float, S_T: NDArray, n_s
         for k in range(nz):
             S_all[0, i, k] = S_T[i, k]
     for j in range(n_steps):
-        H = _k_step(S_all[j], A, B, W, kappa, SA, X, G, S_all[j + 1], L_all[j])
+        if nz == 6:
+            H = _k_step6(S_all[j], A, B, W, kappa, SA, X, G, S_all[j + 1], L_all[j])
+        else:
+            H = _k_step(S_all[j], A, B, W, kappa, SA, X, G, S_all[j + 1], L_all[j])
         if not H > 0.0:
             return j
     return -1
