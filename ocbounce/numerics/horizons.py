@@ -326,25 +326,32 @@ def _partial_step(partial: PartialStepModel, h: float) -> tuple[NDArray, NDArray
     return _c(E[:n, :n]), _c(E[:n, n]), _c(Wd), float(kappa)
 
 
-@kernel
-def _ordered_matmul(X: NDArray, Y: NDArray) -> NDArray:
-    """``X @ Y`` summed in the order of the plain loop ``acc += X[i, p] * Y[p, j]``, ``p``
+@kernel(inline=True)
+def _matmul_into(X: NDArray, Y: NDArray, out: NDArray) -> None:
+    """``out = X @ Y`` summed in the order of the plain loop ``acc += X[i, p] * Y[p, j]``, ``p``
     ascending from 0.0 (no BLAS, no fused multiply-add): the same bits as that loop."""
-    out = np.zeros((X.shape[0], Y.shape[1]))
     for i in range(X.shape[0]):
         for j in range(Y.shape[1]):
             acc = 0.0
             for p in range(X.shape[1]):
                 acc += X[i, p] * Y[p, j]
             out[i, j] = acc
+
+
+@kernel
+def _ordered_matmul(X: NDArray, Y: NDArray) -> NDArray:
+    """``X @ Y`` in the order of :func:`_matmul_into`."""
+    out = np.empty((X.shape[0], Y.shape[1]))
+    _matmul_into(X, Y, out)
     return out
 
 
 @kernel
 def _taylor_expm(M: NDArray) -> NDArray:
     """``expm(M)`` by scaling and squaring of the Taylor series, for small ``M``: the norm is
-    scaled below 1/4 and the series summed until a term falls below 1e-18 of the sum. Compiled:
-    the sub-grid refinement discretizes a partial step for each horizon it tries."""
+    scaled below 1/4 and the series summed until a term falls below 1e-18 of the sum. Compiled
+    (plain loops, which compile fast): the sub-grid refinement discretizes a partial step for
+    each horizon it tries."""
     n = M.shape[0]
     nrm = 0.0
     for j in range(n):
@@ -356,14 +363,27 @@ def _taylor_expm(M: NDArray) -> NDArray:
     while nrm > 0.25 and sq < 1074:
         nrm *= 0.5
         sq += 1
-    X = M * 0.5 ** sq
-    term = np.eye(n)
-    E = np.eye(n)
+    scale = 0.5 ** sq
+    X, term, E, nxt = np.empty((n, n)), np.zeros((n, n)), np.zeros((n, n)), np.empty((n, n))
+    for i in range(n):
+        term[i, i] = 1.0
+        E[i, i] = 1.0
+        for j in range(n):
+            X[i, j] = M[i, j] * scale
     for k in range(1, 30):
-        term = _ordered_matmul(term, X) / k
-        E += term
-        if np.abs(term).max() <= 1e-18 * max(1.0, np.abs(E).max()):
+        _matmul_into(term, X, nxt)
+        t_max, e_max = 0.0, 0.0
+        for i in range(n):
+            for j in range(n):
+                term[i, j] = nxt[i, j] / k
+                E[i, j] += term[i, j]
+                t_max = max(t_max, abs(term[i, j]))
+                e_max = max(e_max, abs(E[i, j]))
+        if t_max <= 1e-18 * max(1.0, e_max):
             break
     for _ in range(sq):
-        E = _ordered_matmul(E, E)
+        _matmul_into(E, E, nxt)
+        for i in range(n):
+            for j in range(n):
+                E[i, j] = nxt[i, j]
     return E
