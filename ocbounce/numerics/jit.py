@@ -26,7 +26,7 @@ from typing import Any, TypeVar
 import numba
 from numba.core import event
 
-__all__ = ["kernel", "cache_dir", "compile_seconds", "compile_breakdown", "announce"]
+__all__ = ["kernel", "cache_dir", "cache_place", "compile_seconds", "compile_breakdown", "announce"]
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -53,13 +53,20 @@ def kernel(fn: F | None = None, *, inline: bool = False) -> Any:
     return wrap if fn is None else wrap(fn)
 
 
-def cache_dir() -> Path:
-    """Where numba keeps the compiled kernels: ``NUMBA_CACHE_DIR`` if set, else the
-    ``__pycache__`` folders beside the package's modules."""
+def cache_dir() -> Path | None:
+    """Where numba keeps the compiled kernels: ``NUMBA_CACHE_DIR`` if set, else ``None``: the
+    ``__pycache__`` folders beside the package's modules (:func:`cache_place` says it in
+    words)."""
     configured = os.environ.get("NUMBA_CACHE_DIR") or numba.config.CACHE_DIR
-    if configured:
-        return Path(configured)
-    return Path(__file__).resolve().parent.parent / "**" / "__pycache__"
+    return Path(configured) if configured else None
+
+
+def cache_place() -> str:
+    """:func:`cache_dir` in words, for messages."""
+    where = cache_dir()
+    if where is not None:
+        return str(where)
+    return f"the __pycache__ folders of {Path(__file__).resolve().parent.parent}"
 
 
 class _Account(event.Listener):
@@ -114,7 +121,7 @@ event.register("numba:compile", _ACCOUNT)
 
 def announce() -> None:
     """Say once that the kernels compile now (log record and a line on standard error)."""
-    msg = f"compiling numerical kernels once, cached in {cache_dir()}"
+    msg = f"compiling numerical kernels once, cached in {cache_place()}"
     log.info(msg)
     if os.environ.get("OCBOUNCE_QUIET_COMPILE", "") not in ("1", "true", "yes"):
         print(msg, file=sys.stderr, flush=True)
