@@ -367,6 +367,9 @@ class Backend(abc.ABC):
         TypeError
             An unknown option.
         """
+        if not isinstance(problem, CycleProblem):
+            raise ProblemError("problem", problem, "must be a CycleProblem",
+                               "build one, e.g. formulations.ronsse2010.build(gravity='g7')")
         if not self.is_available():
             raise BackendUnavailable(
                 f"backend {self.name!r} needs {', '.join(self.missing())}; install it with "

@@ -140,7 +140,8 @@ def _solve_text(problem: Any, sol: Any, condition: str | None, compiled: float =
                    "backend, status, impact_time (s from the last impact), cost, cost_terms, "
                    "setup_time and solve_time (s), and the units of each.")
 @click.option("--trajectory", type=click.Path(dir_okay=False, path_type=Path),
-              help="Also write the optimal trajectory (time, r, r_dot, f, u) to this CSV.")
+              help="Also write the optimal trajectory (time, the plant's states and inputs) to "
+                   "this CSV.")
 @_formulation_option()
 @_library_errors
 def solve_cmd(backend: str, gravity: str, deterministic: bool, params: tuple[str, ...],

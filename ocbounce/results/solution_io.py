@@ -168,8 +168,10 @@ def load_solution_fields(path: str | os.PathLike) -> dict[str, Any]:
 
 
 _LONG_NAMES = {"r": "racket position r", "r_dot": "racket velocity r_dot",
-               "f": "muscle force f", "a": "muscle activation a", "u": "neural command u"}
-"""Long names of the racket's signals (others are named by their symbol)."""
+               "f": "muscle force f", "a": "muscle activation a", "u": "control input u"}
+"""Long names of the signals of the formulations that ship (others are named by their symbol;
+the input ``u`` is the neural command of Eq 9 for the paper's racket, the force on the mass
+for the point mass)."""
 
 
 def _series(sol: CycleSolution) -> dict[str, np.ndarray]:
@@ -220,8 +222,6 @@ def solution_to_xarray(sol: CycleSolution):
     units = trajectory_units(sol)
     data = {n: ("time", v, {"units": units[n], "long_name": _LONG_NAMES.get(n, n)})
             for n, v in series.items()}
-    if "u" in data:
-        data["u"][2]["long_name"] = "neural command (Eq 9)"
     coords: dict[str, Any] = {"time": ("time", t, {"units": "s",
                                                    "long_name": "time since the last impact"})}
     if sol.landscape is not None:
@@ -266,8 +266,7 @@ def _plot_trajectory(sol: CycleSolution, axes: Any) -> None:
     n_x = len(sol.state_names)
     for j, n in enumerate(sol.input_names):
         axes[n_x + j].plot(t, U[j])
-        axes[n_x + j].set(xlabel=xlabel, ylabel=_label(n, units[n])
-                          + (", Eq 9" if n == "u" else ""))
+        axes[n_x + j].set(xlabel=xlabel, ylabel=_label(n, units[n]))
     if sol.target is not None:
         for name, value in zip(_target_states(sol), np.asarray(sol.target, float)[:2],
                                strict=False):
