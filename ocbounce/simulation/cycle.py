@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 
 from ocbounce.numerics.jit import kernel
 from ocbounce.simulation.kernels import contact, locate_contact
-from ocbounce.simulation.sensory_loop import _k_observe, _k_push, _k_update
+from ocbounce.simulation.sensory_loop import borrowed, estimator_step
 
 __all__ = ["cycle", "plant_step", "run_cycle", "run_cycle_on_estimates"]
 
@@ -61,27 +61,6 @@ def plant_step(AB, BB, ph, x, w, xn):  # pragma: no cover - compiled
         xn[r] = acc + AB[ph, r, one] + BB[ph, r] * w
 
 
-@kernel(inline=True)
-def _estimator_step(obs_rng, est, chan, AB, BB, ph, u, sqrt_kappa, x_start,
-                    x_end):  # pragma: no cover - compiled
-    """The step just taken into the estimator (with the command ``u`` and its motor noise,
-    ``x_start`` into the true state's ring), then the observation of the sample and the
-    measurement update."""
-    m, P, xh, WA, Wc, Wg, Wfree, iw, Weta = est
-    H, sd, sdep, esd, Phi, Xr, flags, y, wk = chan
-    PH, S, Sw, Lf, K, tk, nu, dm, out, tn, AP, order, used, c, gv = wk
-    n, k = m.shape[0], H.shape[0]
-    one = AB.shape[2] - 1
-    for r in range(n):
-        c[r] = AB[ph, r, one] + BB[ph, r] * u
-        gv[r] = sqrt_kappa * abs(u) * BB[ph, r]
-    _k_push(m, P, xh, WA, Wc, Wg, Wfree, Weta, esd, iw, Xr, tn, AP, AB[ph], c, gv, ph == 1,
-            x_start, n)
-    _k_observe(obs_rng, H, sd, sdep, flags, Xr, iw, x_end, y, n, k)
-    _k_update(obs_rng, m, P, xh, WA, Wc, Weta, iw, H, sd, sdep, esd, Phi, flags, y, PH, S, Sw,
-              Lf, K, tk, nu, dm, out, tn, order, used, n, k)
-
-
 @kernel
 def cycle(obs_rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa, x,
           ip, iv, b0, v0, g, dt, out_x, out_xh, out_u, kp, dvp):  # pragma: no cover - compiled
@@ -95,9 +74,32 @@ def cycle(obs_rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa
     input ``w``; ``k = -1`` if the plan ended first. ``out_x``, ``out_xh`` and ``out_u`` receive
     the states at the step starts, the estimates (with an estimator; the first row also without)
     and the commands.
+
+    With an estimator the loop takes its arrays as views that hold no references
+    (:func:`ocbounce.simulation.sensory_loop.borrowed`, bound once per cycle) and is compiled
+    for the racket's literal sizes (3 states, 1 or 2 outputs; other sizes on the shapes), so
+    that the estimator's small loops unroll.
     """
+    if est is None:
+        return _k_cycle(obs_rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa,
+                        x, ip, iv, b0, v0, g, dt, out_x, out_xh, out_u, kp, dvp, x.shape[0], 0)
+    n, k = x.shape[0], chan[0].shape[0]
+    e, ch = borrowed(est, chan)
+    if n == 3 and k == 2:
+        return _k_cycle(obs_rng, e, ch, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa,
+                        x, ip, iv, b0, v0, g, dt, out_x, out_xh, out_u, kp, dvp, 3, 2)
+    if n == 3 and k == 1:
+        return _k_cycle(obs_rng, e, ch, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa,
+                        x, ip, iv, b0, v0, g, dt, out_x, out_xh, out_u, kp, dvp, 3, 1)
+    return _k_cycle(obs_rng, e, ch, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa, x, ip,
+                    iv, b0, v0, g, dt, out_x, out_xh, out_u, kp, dvp, n, k)
+
+
+@kernel(inline=True)
+def _k_cycle(obs_rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa, x, ip, iv,
+             b0, v0, g, dt, out_x, out_xh, out_u, kp, dvp, n, k):  # pragma: no cover - compiled
+    """The loop of :func:`cycle` for ``n`` states (``k`` outputs of the channel)."""
     xh = x if est is None else est[2]  # the state the gains act on
-    n = x.shape[0]
     xn = np.empty(n)
     for r in range(n):  # element by element: in the step loop a slice costs more than a step
         out_x[0, r] = x[r]
@@ -117,7 +119,7 @@ def cycle(obs_rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa
             return t, locate_contact(x, xn, ip, iv, b0, v0, g, t * dt, dt), w
         gap_old = gap
         if est is not None:  # (compiled only with an estimator)
-            _estimator_step(obs_rng, est, chan, AB, BB, ph, u, sqrt_kappa, x, xn)
+            estimator_step(obs_rng, est, chan, AB, BB, ph, u, sqrt_kappa, x, xn, n, k)
         for r in range(n):
             x[r] = xn[r]
             out_x[t + 1, r] = xn[r]

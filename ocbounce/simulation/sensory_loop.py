@@ -58,6 +58,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba.extending import intrinsic
 from numpy.typing import NDArray
 
 from ocbounce.errors import ProblemError
@@ -66,7 +67,7 @@ from ocbounce.simulation.kernels import norm_1
 from ocbounce.statement.sensing import ObservationModel, delay_steps
 
 __all__ = ["SensoryLoop", "sensory_loop", "estimator_arrays", "observe_update", "push_step",
-           "push_partial", "current_error_cov"]
+           "push_partial", "current_error_cov", "estimator_step", "borrowed"]
 
 PIVOT_TOLERANCE = 1e-13
 """Relative size of an innovation-covariance pivot under which the direction is taken to carry
@@ -88,8 +89,11 @@ no variance (dropped from the generalized inverse)."""
 #         out (n,), tn (n,), AP (n, n), order (k,), used (k,), c (n,), gv (n,)) scratch arrays.
 #
 # The step's kernels (``_k_*``, inlined) take the arrays themselves and the sizes ``n``
-# (states) and ``k`` (outputs); the cycle of :func:`ocbounce.simulation.cycle.cycle` and the
-# entry points of one step (observe_update, update, push_step) call them.
+# (states) and ``k`` (outputs); the entry points of one step (observe_update, update,
+# push_step) and the cycle's step (estimator_step) call them. The cycle of
+# :func:`ocbounce.simulation.cycle.cycle` binds the arrays once per cycle as views that hold
+# no references (borrowed) and passes the racket's literal sizes, so that the small loops
+# unroll.
 # --------------------------------------------------------------------------------------------
 
 
@@ -281,17 +285,17 @@ def _k_update(rng, m, P, xh, WA, Wc, Weta, iw, H, sd, sdep, esd, Phi, flags, y, 
 
 
 @kernel(inline=True)
-def _k_time_update(m, P, A, c, gv, tn, AP, n):  # pragma: no cover - compiled
-    """``m <- A m + c``, ``P <- A P A' + g g'`` (the first ``n`` columns of ``A``)."""
+def _k_time_update(m, P, AB, ph, c, gv, tn, AP, n):  # pragma: no cover - compiled
+    """``m <- A m + c``, ``P <- A P A' + g g'`` (``A = AB[ph]``, its first ``n`` columns)."""
     for r in range(n):
         acc = c[r]
         for q in range(n):
-            acc += A[r, q] * m[q]
+            acc += AB[ph, r, q] * m[q]
         tn[r] = acc
         for q in range(n):
             a = 0.0
             for p in range(n):
-                a += A[r, p] * P[p, q]
+                a += AB[ph, r, p] * P[p, q]
             AP[r, q] = a
     for r in range(n):
         m[r] = tn[r]
@@ -299,7 +303,7 @@ def _k_time_update(m, P, A, c, gv, tn, AP, n):  # pragma: no cover - compiled
         for q in range(r, n):
             a = gv[r] * gv[q]
             for p in range(n):
-                a += AP[r, p] * A[q, p]
+                a += AP[r, p] * AB[ph, q, p]
             P[r, q] = a
             P[q, r] = a
 
@@ -333,14 +337,14 @@ def _k_time_update_slot(m, P, WA, Wc, Wg, Weta, esd, h, tn, AP, n):  # pragma: n
 
 
 @kernel(inline=True)
-def _k_push(m, P, xh, WA, Wc, Wg, Wfree, Weta, esd, iw, Xr, tn, AP, A, c, gv, free, x_now,
+def _k_push(m, P, xh, WA, Wc, Wg, Wfree, Weta, esd, iw, Xr, tn, AP, AB, ph, c, gv, free, x_now,
             n):  # pragma: no cover - compiled
-    """The step just taken (``x+ = A x + c``, motor-noise column ``g``) into the estimator:
-    the oldest step of the window moves the delayed filter on, the new one enters the window
-    and the current estimate; ``x_now`` enters the true state's ring."""
+    """The step just taken (``x+ = A x + c``, ``A = AB[ph]``, motor-noise column ``g``) into
+    the estimator: the oldest step of the window moves the delayed filter on, the new one
+    enters the window and the current estimate; ``x_now`` enters the true state's ring."""
     d = WA.shape[0]
     if d == 0:
-        _k_time_update(m, P, A, c, gv, tn, AP, n)
+        _k_time_update(m, P, AB, ph, c, gv, tn, AP, n)
         for r in range(n):
             xh[r] = m[r]
     else:
@@ -351,7 +355,7 @@ def _k_push(m, P, xh, WA, Wc, Wg, Wfree, Weta, esd, iw, Xr, tn, AP, A, c, gv, fr
             iw[1] -= 1
         for r in range(n):
             for q in range(n):
-                WA[h, r, q] = A[r, q]
+                WA[h, r, q] = AB[ph, r, q]
             Wc[h, r] = c[r]
             Wg[h, r] = gv[r]
         Wfree[h] = 1 if free else 0
@@ -361,7 +365,7 @@ def _k_push(m, P, xh, WA, Wc, Wg, Wfree, Weta, esd, iw, Xr, tn, AP, A, c, gv, fr
         for r in range(n):
             acc = c[r]
             for q in range(n):
-                acc += A[r, q] * xh[q]
+                acc += AB[ph, r, q] * xh[q]
             tn[r] = acc
         for r in range(n):
             xh[r] = tn[r]
@@ -369,6 +373,62 @@ def _k_push(m, P, xh, WA, Wc, Wg, Wfree, Weta, esd, iw, Xr, tn, AP, A, c, gv, fr
         for r in range(n):
             Xr[hr, r] = x_now[r]
         iw[2] = (hr + 1) % d
+
+
+@kernel(inline=True)
+def estimator_step(rng, est, chan, AB, BB, ph, u, sqrt_kappa, x_start, x_end, n,
+                   k):  # pragma: no cover - compiled
+    """The step just taken, ``x_end = A x_start + a + B w`` of phase ``ph`` (``A = AB[ph]``,
+    ``B = BB[ph]``) with the command ``u``, into the estimator (its motor noise
+    ``sqrt_kappa |u| B``, ``x_start`` into the true state's ring), then the observation of the
+    sample and the measurement update: :func:`push_step` and :func:`observe_update` for ``n``
+    states and ``k`` outputs, on the arrays of :func:`borrowed` in the cycle's step loop."""
+    m, P, xh, WA, Wc, Wg, Wfree, iw, Weta = est
+    H, sd, sdep, esd, Phi, Xr, flags, y, wk = chan
+    PH, S, Sw, Lf, K, tk, nu, dm, out, tn, AP, order, used, c, gv = wk
+    one = AB.shape[2] - 1
+    for r in range(n):
+        c[r] = AB[ph, r, one] + BB[ph, r] * u
+        gv[r] = sqrt_kappa * abs(u) * BB[ph, r]
+    _k_push(m, P, xh, WA, Wc, Wg, Wfree, Weta, esd, iw, Xr, tn, AP, AB, ph, c, gv, ph == 1,
+            x_start, n)
+    _k_observe(rng, H, sd, sdep, flags, Xr, iw, x_end, y, n, k)
+    _k_update(rng, m, P, xh, WA, Wc, Weta, iw, H, sd, sdep, esd, Phi, flags, y, PH, S, Sw, Lf,
+              K, tk, nu, dm, out, tn, order, used, n, k)
+
+
+@intrinsic
+def _borrow(typingctx, arr):  # pragma: no cover - compiled
+    """A view of the array ``arr`` that holds no reference to its memory (no meminfo): binding
+    it to a variable or an inlined kernel's argument costs no reference counting. Valid while
+    ``arr`` lives."""
+
+    def codegen(context, builder, sig, args):
+        src = context.make_array(sig.args[0])(context, builder, args[0])
+        view = context.make_array(sig.return_type)(context, builder)
+        context.populate_array(view, data=src.data, shape=src.shape, strides=src.strides,
+                               itemsize=src.itemsize, meminfo=None, parent=None)
+        return view._getvalue()
+
+    return arr(arr), codegen
+
+
+@kernel(inline=True)
+def borrowed(est, chan):  # pragma: no cover - compiled
+    """``(est, chan)`` as views that hold no references (:func:`_borrow`), for a loop that
+    passes them to the step's kernels at every step: each array argument of an inlined kernel
+    is otherwise re-bound, with its (atomic) reference counting, at every call, which cost
+    several times the step's arithmetic. Valid while ``est`` and ``chan`` live (the cycle)."""
+    m, P, xh, WA, Wc, Wg, Wfree, iw, Weta = est
+    H, sd, sdep, esd, Phi, Xr, flags, y, wk = chan
+    PH, S, Sw, Lf, K, tk, nu, dm, out, tn, AP, order, used, c, gv = wk
+    work = (_borrow(PH), _borrow(S), _borrow(Sw), _borrow(Lf), _borrow(K), _borrow(tk),
+            _borrow(nu), _borrow(dm), _borrow(out), _borrow(tn), _borrow(AP), _borrow(order),
+            _borrow(used), _borrow(c), _borrow(gv))
+    return ((_borrow(m), _borrow(P), _borrow(xh), _borrow(WA), _borrow(Wc), _borrow(Wg),
+             _borrow(Wfree), _borrow(iw), _borrow(Weta)),
+            (_borrow(H), _borrow(sd), _borrow(sdep), _borrow(esd), _borrow(Phi), _borrow(Xr),
+             _borrow(flags), _borrow(y), work))
 
 
 # Entry points of one step (the sizes from the shapes), for the trial loops and the tests
@@ -405,7 +465,8 @@ def push_step(est, chan, A, c, gv, free, x_now):  # pragma: no cover - compiled
     m, P, xh, WA, Wc, Wg, Wfree, iw, Weta = est
     esd, Xr, wk = chan[3], chan[5], chan[8]
     tn, AP = wk[9], wk[10]
-    _k_push(m, P, xh, WA, Wc, Wg, Wfree, Weta, esd, iw, Xr, tn, AP, A, c, gv, free, x_now,
+    AB = np.ascontiguousarray(A).reshape((1, A.shape[0], A.shape[1]))
+    _k_push(m, P, xh, WA, Wc, Wg, Wfree, Weta, esd, iw, Xr, tn, AP, AB, 0, c, gv, free, x_now,
             m.shape[0])
 
 
