@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 
 from ocbounce.numerics.jit import kernel
 from ocbounce.simulation.kernels import contact, locate_contact
-from ocbounce.simulation.sensory_loop import borrowed, estimator_step
+from ocbounce.simulation.sensory_loop import borrow, borrowed, estimator_step
 
 __all__ = ["cycle", "plant_step", "run_cycle", "run_cycle_on_estimates"]
 
@@ -75,11 +75,15 @@ def cycle(obs_rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa
     the states at the step starts, the estimates (with an estimator; the first row also without)
     and the commands.
 
-    With an estimator the loop takes its arrays as views that hold no references
-    (:func:`ocbounce.simulation.sensory_loop.borrowed`, bound once per cycle) and is compiled
+    The step loop takes the arrays as views that hold no references
+    (:func:`ocbounce.simulation.sensory_loop.borrow`, bound once per cycle: the step's inlined
+    kernels re-bind their array arguments at every call), and with an estimator it is compiled
     for the racket's literal sizes (3 states, 1 or 2 outputs; other sizes on the shapes), so
     that the estimator's small loops unroll.
     """
+    AB, BB, gains, target, eta, eps = borrow(AB), borrow(BB), borrow(gains), borrow(target), \
+        borrow(eta), borrow(eps)
+    x, out_x, out_xh, out_u = borrow(x), borrow(out_x), borrow(out_xh), borrow(out_u)
     if est is None:
         return _k_cycle(obs_rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa,
                         x, ip, iv, b0, v0, g, dt, out_x, out_xh, out_u, kp, dvp, x.shape[0], 0)

@@ -67,7 +67,7 @@ from ocbounce.simulation.kernels import norm_1
 from ocbounce.statement.sensing import ObservationModel, delay_steps
 
 __all__ = ["SensoryLoop", "sensory_loop", "estimator_arrays", "observe_update", "push_step",
-           "push_partial", "current_error_cov", "estimator_step", "borrowed"]
+           "push_partial", "current_error_cov", "estimator_step", "borrow", "borrowed"]
 
 PIVOT_TOLERANCE = 1e-13
 """Relative size of an innovation-covariance pivot under which the direction is taken to carry
@@ -398,7 +398,7 @@ def estimator_step(rng, est, chan, AB, BB, ph, u, sqrt_kappa, x_start, x_end, n,
 
 
 @intrinsic
-def _borrow(typingctx, arr):  # pragma: no cover - compiled
+def borrow(typingctx, arr):  # pragma: no cover - compiled
     """A view of the array ``arr`` that holds no reference to its memory (no meminfo): binding
     it to a variable or an inlined kernel's argument costs no reference counting. Valid while
     ``arr`` lives."""
@@ -415,20 +415,20 @@ def _borrow(typingctx, arr):  # pragma: no cover - compiled
 
 @kernel(inline=True)
 def borrowed(est, chan):  # pragma: no cover - compiled
-    """``(est, chan)`` as views that hold no references (:func:`_borrow`), for a loop that
+    """``(est, chan)`` as views that hold no references (:func:`borrow`), for a loop that
     passes them to the step's kernels at every step: each array argument of an inlined kernel
     is otherwise re-bound, with its (atomic) reference counting, at every call, which cost
     several times the step's arithmetic. Valid while ``est`` and ``chan`` live (the cycle)."""
     m, P, xh, WA, Wc, Wg, Wfree, iw, Weta = est
     H, sd, sdep, esd, Phi, Xr, flags, y, wk = chan
     PH, S, Sw, Lf, K, tk, nu, dm, out, tn, AP, order, used, c, gv = wk
-    work = (_borrow(PH), _borrow(S), _borrow(Sw), _borrow(Lf), _borrow(K), _borrow(tk),
-            _borrow(nu), _borrow(dm), _borrow(out), _borrow(tn), _borrow(AP), _borrow(order),
-            _borrow(used), _borrow(c), _borrow(gv))
-    return ((_borrow(m), _borrow(P), _borrow(xh), _borrow(WA), _borrow(Wc), _borrow(Wg),
-             _borrow(Wfree), _borrow(iw), _borrow(Weta)),
-            (_borrow(H), _borrow(sd), _borrow(sdep), _borrow(esd), _borrow(Phi), _borrow(Xr),
-             _borrow(flags), _borrow(y), work))
+    work = (borrow(PH), borrow(S), borrow(Sw), borrow(Lf), borrow(K), borrow(tk),
+            borrow(nu), borrow(dm), borrow(out), borrow(tn), borrow(AP), borrow(order),
+            borrow(used), borrow(c), borrow(gv))
+    return ((borrow(m), borrow(P), borrow(xh), borrow(WA), borrow(Wc), borrow(Wg),
+             borrow(Wfree), borrow(iw), borrow(Weta)),
+            (borrow(H), borrow(sd), borrow(sdep), borrow(esd), borrow(Phi), borrow(Xr),
+             borrow(flags), borrow(y), work))
 
 
 # Entry points of one step (the sizes from the shapes), for the trial loops and the tests
