@@ -104,7 +104,6 @@ def _k_cycle(obs_rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_ka
              b0, v0, g, dt, out_x, out_xh, out_u, kp, dvp, n, k):  # pragma: no cover - compiled
     """The loop of :func:`cycle` for ``n`` states (``k`` outputs of the channel)."""
     xh = x if est is None else est[2]  # the state the gains act on
-    xn = np.empty(n)
     for r in range(n):  # element by element: in the step loop a slice costs more than a step
         out_x[0, r] = x[r]
         out_xh[0, r] = xh[r]
@@ -117,6 +116,7 @@ def _k_cycle(obs_rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_ka
         w = u * (1.0 + sqrt_kappa * eps[t])
         out_u[t] = u
         ph = 1 if t >= n_imp else 0
+        xn = out_x[t + 1]  # the step's end, written in place (a borrowed view)
         plant_step(AB, BB, ph, x, w, xn)
         gap, hit = contact(b0, v0, g, (t + 1) * dt, xn, ip, iv, gap_old)
         if hit:
@@ -126,7 +126,6 @@ def _k_cycle(obs_rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_ka
             estimator_step(obs_rng, est, chan, AB, BB, ph, u, sqrt_kappa, x, xn, n, k)
         for r in range(n):
             x[r] = xn[r]
-            out_x[t + 1, r] = xn[r]
         if est is not None:
             for r in range(n):
                 out_xh[t + 1, r] = xh[r]
