@@ -28,6 +28,7 @@ from ocbounce.numerics.lq_kernels import (
     _k_step,
     _noise_states,
     _step_arrays,
+    norm_1,
 )
 
 __all__ = ["FORM_ERROR_FACTOR", "impact_phase", "expected_costs", "HorizonCosts",
@@ -353,12 +354,7 @@ def _taylor_expm(M: NDArray) -> NDArray:
     (plain loops, which compile fast): the sub-grid refinement discretizes a partial step for
     each horizon it tries."""
     n = M.shape[0]
-    nrm = 0.0
-    for j in range(n):
-        col = 0.0
-        for i in range(n):
-            col += abs(M[i, j])
-        nrm = max(nrm, col)
+    nrm = norm_1(M)
     sq = 0
     while nrm > 0.25 and sq < 1074:
         nrm *= 0.5

@@ -24,12 +24,25 @@ from ocbounce.errors import SolverFailed
 from ocbounce.numerics.discretize import DiscreteStep, psd_factor
 from ocbounce.numerics.jit import kernel
 
-__all__ = ["RiccatiBreakdown"]
+__all__ = ["RiccatiBreakdown", "norm_1"]
 
 
 # --------------------------------------------------------------------------------------------
 # The Riccati step and the sweep
 # --------------------------------------------------------------------------------------------
+
+
+@kernel(inline=True)
+def norm_1(M):  # pragma: no cover - compiled
+    """The 1-norm of the square matrix ``M`` (its largest absolute column sum)."""
+    n = M.shape[0]
+    norm = 0.0
+    for c in range(n):
+        col = 0.0
+        for r in range(n):
+            col += abs(M[r, c])
+        norm = max(norm, col)
+    return norm
 
 
 def _step_kernel(size: int) -> Any:

@@ -14,8 +14,9 @@ from __future__ import annotations
 import numpy as np
 
 from ocbounce.numerics.jit import kernel
+from ocbounce.numerics.lq_kernels import norm_1
 
-__all__ = ["locate_contact", "contact", "norm_1", "state_at",
+__all__ = ["locate_contact", "contact", "state_at",
            "record_impact", "DONE", "PLAN_FAILED", "SERIES_FULL", "TABLES_SHORT",
            "TOO_MANY_REPLANS", "BAD_CONTACT"]
 
@@ -45,19 +46,6 @@ def contact(b0, v0, g, t1, xn, ip, iv, gap_old):  # pragma: no cover - compiled
     """Gap ball - racket at ``t1`` and whether the descending ball has met the racket."""
     gap = b0 + v0 * t1 - 0.5 * g * t1 * t1 - xn[ip]
     return gap, gap <= 0.0 and gap_old > 0.0 and (v0 - g * t1) < xn[iv]
-
-
-@kernel(inline=True)
-def norm_1(M):  # pragma: no cover - compiled
-    """The 1-norm of the square matrix ``M`` (its largest absolute column sum)."""
-    n = M.shape[0]
-    norm = 0.0
-    for c in range(n):
-        col = 0.0
-        for r in range(n):
-            col += abs(M[r, c])
-        norm = max(norm, col)
-    return norm
 
 
 @kernel

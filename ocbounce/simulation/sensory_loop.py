@@ -63,7 +63,7 @@ from numpy.typing import NDArray
 
 from ocbounce.errors import ProblemError
 from ocbounce.numerics.jit import kernel
-from ocbounce.simulation.kernels import norm_1
+from ocbounce.numerics.lq_kernels import norm_1
 from ocbounce.statement.sensing import ObservationModel, delay_steps
 
 __all__ = ["SensoryLoop", "sensory_loop", "estimator_arrays", "observe_update", "push_step",
