@@ -77,9 +77,10 @@ def cycle(obs_rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa
 
     The step loop takes the arrays as views that hold no references
     (:func:`ocbounce.simulation.sensory_loop.borrow`, bound once per cycle: the step's inlined
-    kernels re-bind their array arguments at every call), and with an estimator it is compiled
-    for the racket's literal sizes (3 states, 1 or 2 outputs; other sizes on the shapes), so
-    that the estimator's small loops unroll.
+    kernels re-bind their array arguments at every call), on the sizes of the shapes. (Compiled
+    variants for the racket's literal sizes, 3 states and 1 or 2 outputs, ran the cycle on
+    estimates 1.6x faster but tripled the inlined cycle: the first sensory trial then compiled
+    for 123 s against 78 s.)
     """
     AB, BB, gains, target, eta, eps = borrow(AB), borrow(BB), borrow(gains), borrow(target), \
         borrow(eta), borrow(eps)
@@ -87,16 +88,10 @@ def cycle(obs_rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa
     if est is None:
         return _k_cycle(obs_rng, est, chan, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa,
                         x, ip, iv, b0, v0, g, dt, out_x, out_xh, out_u, kp, dvp, x.shape[0], 0)
-    n, k = x.shape[0], chan[0].shape[0]
     e, ch = borrowed(est, chan)
-    if n == 3 and k == 2:
-        return _k_cycle(obs_rng, e, ch, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa,
-                        x, ip, iv, b0, v0, g, dt, out_x, out_xh, out_u, kp, dvp, 3, 2)
-    if n == 3 and k == 1:
-        return _k_cycle(obs_rng, e, ch, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa,
-                        x, ip, iv, b0, v0, g, dt, out_x, out_xh, out_u, kp, dvp, 3, 1)
     return _k_cycle(obs_rng, e, ch, AB, BB, n_imp, gains, target, eta, eps, sqrt_kappa, x, ip,
-                    iv, b0, v0, g, dt, out_x, out_xh, out_u, kp, dvp, n, k)
+                    iv, b0, v0, g, dt, out_x, out_xh, out_u, kp, dvp, x.shape[0],
+                    chan[0].shape[0])
 
 
 @kernel(inline=True)
