@@ -15,7 +15,11 @@ Jobs:
 * ``sensory``: the cycle with the sensory channel,
   ``ronsse2010.build(gravity="g7", sensory_delay="apparatus",
   sensory_noise={"position": 0.002, "velocity": 0.02})`` solved by ``lqg``;
-* ``simulate``: ``ocbounce.simulate`` of a short trial (hook: ``--jobs simulate``).
+* ``simulate``: ``ocbounce.simulate`` of a short trial (hook: ``--jobs simulate``);
+* ``floor``: the least a warm run of ``solve`` can cost with these dependencies: importing
+  numpy, SciPy's linalg, CasADi and click, then calling one trivial numba kernel loaded from
+  its cache (numba's import and the set-up of its compiler at the first cached load are most
+  of it). ``solve``'s warm run is printed against it.
 
 Run:  python benchmarks/bench_first_run.py [--jobs solve,sensory] [--json PATH]
 """
@@ -68,6 +72,19 @@ from formulations import ronsse2010
 tr = ocbounce.simulate(ronsse2010.build(gravity="g7"), impacts=20, seed=0)
 print(tr.status)
 """,
+    "floor": """
+import numpy as np, scipy.linalg, casadi, click
+from numba import njit
+
+@njit(cache=True)
+def total(a):
+    s = 0.0
+    for x in a:
+        s += x
+    return s
+
+print(total(np.ones(3)))
+""",
 }
 
 
@@ -75,10 +92,12 @@ def run_child(job: str, cache: str) -> dict:
     """One run of ``job`` in a fresh process with ``NUMBA_CACHE_DIR=cache``."""
     env = dict(os.environ, NUMBA_CACHE_DIR=cache, OCBOUNCE_QUIET_COMPILE="1",
                PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
-    code = _PRELUDE + JOBS[job] + _EPILOGUE
+    env.pop("PYTHONDONTWRITEBYTECODE", None)  # an installed package has its byte code
+    script = Path(cache) / f"job_{job}.py"  # a file: numba caches only kernels of files
+    script.write_text(_PRELUDE + JOBS[job] + _EPILOGUE)
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env,
+    proc = subprocess.run([sys.executable, str(script)], cwd=ROOT, env=env,
                           capture_output=True, text=True)
     wall = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -93,7 +112,7 @@ def run_child(job: str, cache: str) -> dict:
 
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--jobs", default="solve,sensory",
+    ap.add_argument("--jobs", default="solve,floor,sensory",
                     help="comma-separated: " + ", ".join(JOBS))
     ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     args = ap.parse_args(argv)
@@ -112,6 +131,12 @@ def main(argv: list[str] | None = None) -> dict:
         print("  compile breakdown (cold, seconds by kernel, inclusive):")
         for kern, sec in cold["breakdown"].items():
             print(f"    {sec:7.2f}  {kern}")
+    if "solve" in results and "floor" in results:
+        w, f = results["solve"]["warm"], results["floor"]["warm"]
+        print(f"warm solve against the floor: wall {w['wall_seconds']:.2f} / "
+              f"{f['wall_seconds']:.2f} s = {w['wall_seconds'] / f['wall_seconds']:.2f}x, "
+              f"cpu {w['cpu_seconds']:.2f} / {f['cpu_seconds']:.2f} s = "
+              f"{w['cpu_seconds'] / f['cpu_seconds']:.2f}x")
     if args.json is not None:
         args.json.write_text(json.dumps(results, indent=2))
     return results

@@ -369,6 +369,11 @@ def _steady(values: Mapping[str, float], default_drop: float, derived_ball: bool
         raise ProblemError("default_drop", default_drop, e.requirement, e.hint) from None
     if not derived_ball:
         return ss
+    if not values["target_apex"] > values["lowest_impact_height"]:
+        raise ProblemError("target_apex", values["target_apex"],
+                           f"must be above the lowest impact height (lowest_impact_height="
+                           f"{values['lowest_impact_height']:g} m)",
+                           "the ball is sent up from an impact above the ground")
     if ss["ball_position"] < values["lowest_impact_height"]:
         raise ProblemError("default_drop", default_drop,
                            f"puts the default ball state below the ground (b = target_apex - "
@@ -596,10 +601,14 @@ def _sensory_channel(delay: Any, noise: Any, plant: Plant) -> Any:
     try:
         return sensory_channel(delay, pos, vel, plant=plant)
     except ProblemError as e:  # named as build takes it (the channel's own fields otherwise)
-        name = {"delay": "sensory_delay", "noise_sd": "sensory_noise"}.get(e.parameter)
+        field, _, index = str(e.parameter).partition("[")
+        name = {"delay": "sensory_delay", "noise_sd": "sensory_noise"}.get(field)
         if name is None:
             raise
         value = delay if name == "sensory_delay" else noise
+        if name == "sensory_noise" and index.rstrip("]").isdigit():  # one output's SD
+            key = ("position", "velocity")[int(index.rstrip("]"))]
+            name, value = f"sensory_noise[{key!r}]", pos if key == "position" else vel
         raise ProblemError(name, value, e.requirement, e.hint) from None
 
 

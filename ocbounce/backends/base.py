@@ -215,7 +215,7 @@ def capability_table(names: Iterable[str] | None = None) -> str:
     rows = ["| backend | " + " | ".join(CAPABILITY_COLUMNS) + " |",
             "|---|" + "---|" * len(CAPABILITY_COLUMNS)]
     for n in (registered_backends() if names is None else names):
-        s = _REGISTRY[n].capabilities.summary()
+        s = _lookup(n).capabilities.summary()
         rows.append(f"| `{n}` | " + " | ".join(s[c] for c in CAPABILITY_COLUMNS) + " |")
     return "\n".join(rows)
 
@@ -464,7 +464,7 @@ class Backend(abc.ABC):
 def _alternatives(pred: Callable[[Capabilities], bool], exclude: str, what: str = "do") -> str:
     """``"; backends that {what}: a, b"`` for the registered backends (but ``exclude``) whose
     capabilities satisfy ``pred`` (empty when there are none)."""
-    names = [n for n, c in _REGISTRY.items() if n != exclude and pred(c.capabilities)]
+    names = [n for n in available_backends() if n != exclude and pred(_REGISTRY[n].capabilities)]
     return f"; backends that {what}: {', '.join(names)}" if names else ""
 
 
@@ -643,14 +643,19 @@ def register_backend(cls: type[Backend]) -> type[Backend]:
     return cls
 
 
+BUILTIN_BACKENDS = ("lqg", "collocation", "osqp", "cvxpy")
+"""The built-in backends in their order of preference (each an entry point of the package,
+imported when first used)."""
+
 RESERVED_OPTION_NAMES = frozenset({"problem", "backend", "warm_start", "options"})
 """Names a backend option may not take: they are the arguments of :func:`ocbounce.solve`."""
 
 
 def registered_backends() -> list[str]:
-    """Names of every registered backend, available or not, then those of the entry points of
-    the group ``ocbounce.backends`` not loaded yet."""
-    return [*_REGISTRY, *(n for n in registry.entry_points("backend") if n not in _REGISTRY)]
+    """Names of every backend, available or not, in the order of preference: the built-in ones
+    (the package's entry points, loaded or not), the registered ones, then the entry points of
+    other distributions in the group ``ocbounce.backends``."""
+    return list(dict.fromkeys([*BUILTIN_BACKENDS, *_REGISTRY, *registry.entry_points("backend")]))
 
 
 def _lookup(name: str) -> type[Backend]:

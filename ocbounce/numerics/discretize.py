@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import sys
 import threading
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
@@ -108,7 +109,7 @@ def augmented_layout(problem: CycleProblem) -> AugmentedLayout:
 _PHASES = ("impact", "free")
 
 _BLAS_LOCK = threading.RLock()
-_BLAS_CONTROLLER: list[Any] = []  # [threadpoolctl.ThreadpoolController or None], made once
+_BLAS_CONTROLLER: list[Any] = []  # [threadpoolctl.ThreadpoolController or None, scipy seen]
 
 
 @contextlib.contextmanager
@@ -121,13 +122,13 @@ def one_blas_thread() -> Iterator[None]:
     thread-safe (one limit at a time); a no-op without ``threadpoolctl``.
     """
     with _BLAS_LOCK:
-        if not _BLAS_CONTROLLER:
+        scipy_seen = "scipy.linalg" in sys.modules  # its own BLAS, seen once it is loaded
+        if not _BLAS_CONTROLLER or _BLAS_CONTROLLER[1] != scipy_seen:
             try:
-                import scipy.linalg  # noqa: F401 - its BLAS must be loaded to be seen
                 from threadpoolctl import ThreadpoolController
-                _BLAS_CONTROLLER.append(ThreadpoolController())
+                _BLAS_CONTROLLER[:] = [ThreadpoolController(), scipy_seen]
             except Exception:  # pragma: no cover - threadpoolctl missing or unusable
-                _BLAS_CONTROLLER.append(None)
+                _BLAS_CONTROLLER[:] = [None, scipy_seen]
         ctl = _BLAS_CONTROLLER[0]
         depth = getattr(_BLAS_STATE, "depth", 0)
         if ctl is None or depth:

@@ -447,6 +447,27 @@ def _k_forward(A: NDArray, B: NDArray, C: NDArray, Pc: NDArray, H: NDArray, D: N
     cost_out[N] = _k_terminal_moments(Ffx, mu, S11, S12, S22)
 
 
+@kernel(inline=True)
+def _k_filter_noise(K: NDArray, D: NDArray, R: NDArray, E: NDArray, Pd: NDArray,
+                    X1: NDArray, X2: NDArray, X3: NDArray, s: float) -> float:
+    """What the filter's noise adds to a cost-to-go through the error block ``Pd``: returns
+    ``s`` plus the constant :math:`\\mathrm{tr}(P_d (K R K^T + E))` of the additive noise
+    (summed onto ``s`` term by term), and adds
+    :math:`(K D_j)^T P_d (K D_j)` of each signal-dependent sensory noise to ``X1, X2, X3``."""
+    n = Pd.shape[0]
+    V0 = K @ R @ K.T + E
+    for i in range(n):
+        for j in range(n):
+            s += Pd[i, j] * V0[i, j]
+    for j in range(D.shape[0]):
+        KD = K @ np.ascontiguousarray(D[j])
+        X = KD.T @ Pd @ KD
+        X1 += X
+        X2 += X
+        X3 += X
+    return s
+
+
 @kernel
 def _k_update_adjoint(K: NDArray, H: NDArray, D: NDArray, R: NDArray, E: NDArray,
                       P11: NDArray, P12: NDArray, P22: NDArray) -> float:
@@ -457,20 +478,10 @@ def _k_update_adjoint(K: NDArray, H: NDArray, D: NDArray, R: NDArray, E: NDArray
     IG = np.eye(n) - G
     Pd = P11 - P12 - P12.T + P22
     _k_sym(Pd)
-    V0 = K @ R @ K.T + E
-    ds = 0.0
-    for i in range(n):
-        for j in range(n):
-            ds += Pd[i, j] * V0[i, j]
     P11G = P11 @ G
     P12n = P11G + P12 @ IG
     P22n = G.T @ P11G + G.T @ P12 @ IG + IG.T @ P12.T @ G + IG.T @ P22 @ IG
-    for j in range(D.shape[0]):
-        KD = K @ np.ascontiguousarray(D[j])
-        X = KD.T @ Pd @ KD
-        P11 += X
-        P12n += X
-        P22n += X
+    ds = _k_filter_noise(K, D, R, E, Pd, P11, P12n, P22n, 0.0)
     _k_copy2(P12n, P12)
     _k_copy2(P22n, P22)
     _k_sym(P11)
@@ -514,16 +525,7 @@ def _k_backward(A: NDArray, B: NDArray, C: NDArray, Pc: NDArray, H: NDArray, D: 
             Zhu = P11A.T @ Bt
             Zeu = G.T @ P11 @ Bt + AG.T @ P12.T @ Bt
             Pd = P11 - P12 - P12.T + P22
-            V0 = Kt @ R @ Kt.T + E
-            for i in range(n):
-                for j in range(n):
-                    s += Pd[i, j] * V0[i, j]
-            for j in range(D.shape[0]):
-                KD = Kt @ np.ascontiguousarray(D[j])
-                X = KD.T @ Pd @ KD
-                Zhh += X
-                Zhe += X
-                Zee += X
+            s = _k_filter_noise(Kt, D, R, E, Pd, Zhh, Zhe, Zee, s)
         Pct = np.ascontiguousarray(Pc[t])
         for i in range(n):
             for j in range(n):

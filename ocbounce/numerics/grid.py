@@ -59,9 +59,10 @@ def check_impact_time(problem: Any, value: Any, name: str = "impact_time") -> fl
     T = option_float(name, value, positive=True)
     plo, phi = physical_impact_times(problem)
     p = problem.parameters
-    b, _ = ballmod.flight(T, p["ball_position"], p["ball_velocity"], p["gravity"])
     slack = 1e-9 * max(1.0, phi)
-    if not (plo < T <= phi + slack) or b > p["target_apex"] + 1e-9:
+    inside = plo < T <= phi + slack  # first: the flight of a time far outside may overflow
+    if not inside or ballmod.flight(T, p["ball_position"], p["ball_velocity"],
+                                    p["gravity"])[0] > p["target_apex"] + 1e-9:
         lo, hi = problem.admissible_impact_times()
         raise ProblemError(name, value, f"is not an impact time this flight allows: it must lie "
                            f"in ({plo:.6g}, {phi:.6g}] s (after the impact phase, before the "

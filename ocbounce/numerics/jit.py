@@ -32,6 +32,7 @@ F = TypeVar("F", bound=Callable[..., Any])
 
 _OPTIONS = dict(cache=True, nogil=True, error_model="numpy")
 log = logging.getLogger("ocbounce")
+_INLINE = os.environ.get("OCBOUNCE_EXPERIMENT_INLINE", "1") == "1"
 
 
 def kernel(fn: F | None = None, *, inline: bool = False) -> Any:
@@ -45,7 +46,7 @@ def kernel(fn: F | None = None, *, inline: bool = False) -> Any:
         Inline it into the compiled kernels that call it (``inline="always"``): for the small
         steps of a loop, where a call would cost more than its body.
     """
-    opts = dict(_OPTIONS, **({"inline": "always"} if inline else {}))
+    opts = dict(_OPTIONS, **({"inline": "always"} if inline and _INLINE else {}))
 
     def wrap(f: F) -> Any:
         return numba.njit(**opts)(f)

@@ -597,6 +597,23 @@ def _k_vec_nonzeros(b: NDArray) -> tuple[NDArray, int]:
     return idx, c
 
 
+@kernel(inline=True)
+def _k_lanes_times(row: NDArray, a: NDArray, nz: NDArray, cnt: int, M: NDArray, fixed: int,
+                   left: bool) -> None:
+    """``row = sum_k a[k] M[fixed, k]`` (``left``) or ``sum_k a[k] M[k, fixed]``, lane by lane,
+    over the nonzero entries ``k = nz[:cnt]`` of the vector ``a``: one entry of ``S A``,
+    ``A^T (S A)``, ``S b`` or ``b^T (S A)`` for every candidate at once."""
+    C = row.shape[0]
+    for c in range(C):
+        row[c] = 0.0
+    for q in range(cnt):
+        k = nz[q]
+        w = a[k]
+        src = M[fixed, k] if left else M[k, fixed]
+        for c in range(C):
+            row[c] += src[c] * w
+
+
 @kernel
 def _k_impact_batch(A: NDArray, B: NDArray, W: NDArray, kappa: float, S: NDArray, n_imp: int,
                     L_out: NDArray) -> int:
@@ -621,27 +638,12 @@ def _k_impact_batch(A: NDArray, B: NDArray, W: NDArray, kappa: float, S: NDArray
     for step in range(n_imp - 1, -1, -1):
         for i in range(n):
             for j in range(n):
-                row = SA[i, j]
-                for c in range(C):
-                    row[c] = 0.0
-                for q in range(cA[j]):
-                    k = nzA[j, q]
-                    a = A[k, j]
-                    src = S[i, k]
-                    for c in range(C):
-                        row[c] += src[c] * a
+                _k_lanes_times(SA[i, j], A[:, j], nzA[j], cA[j], S, i, True)
         for c in range(C):
             H[c] = 0.0
         for q in range(cB):
             k = nzB[q]
-            for c in range(C):
-                sb[c] = 0.0
-            for p in range(cB):
-                kp = nzB[p]
-                bp = B[kp]
-                src = S[k, kp]
-                for c in range(C):
-                    sb[c] += src[c] * bp
+            _k_lanes_times(sb, B, nzB, cB, S, k, True)
             bk = B[k]
             for c in range(C):
                 H[c] += bk * sb[c]
@@ -655,14 +657,7 @@ def _k_impact_batch(A: NDArray, B: NDArray, W: NDArray, kappa: float, S: NDArray
             return step
         for j in range(n):
             g = G[j]
-            for c in range(C):
-                g[c] = 0.0
-            for q in range(cB):
-                k = nzB[q]
-                bk = B[k]
-                src = SA[k, j]
-                for c in range(C):
-                    g[c] += bk * src[c]
+            _k_lanes_times(g, B, nzB, cB, SA, j, False)
             wj = W[j, n]
             lo = L_out[step, j]
             for c in range(C):
@@ -671,14 +666,7 @@ def _k_impact_batch(A: NDArray, B: NDArray, W: NDArray, kappa: float, S: NDArray
         for i in range(n):
             for j in range(n):
                 row = X[i, j]
-                for c in range(C):
-                    row[c] = 0.0
-                for q in range(cA[i]):
-                    k = nzA[i, q]
-                    a = A[k, i]
-                    src = SA[k, j]
-                    for c in range(C):
-                        row[c] += a * src[c]
+                _k_lanes_times(row, A[:, i], nzA[i], cA[i], SA, j, False)
                 wij = W[i, j]
                 gi = G[i]
                 lj = L_out[step, j]

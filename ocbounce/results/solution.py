@@ -17,7 +17,6 @@ from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import expm
 
 from ocbounce.numerics.discretize import one_blas_thread
 from ocbounce.numerics.nlp import sample_collocation, sample_collocation_inputs
@@ -146,6 +145,8 @@ class ZOHInterpolant:
         M[:, :n_z, :n_z] = self.A
         M[:, :n_z, n_z:] = self.B
         Mk = M[keys[0].astype(int)]
+        from scipy.linalg import expm  # on first use: scipy.linalg costs ~0.2 s at start-up
+
         with one_blas_thread():  # small matrices: BLAS threads only wait (see there)
             E = expm(Mk * (keys[1] * q)[:, None, None])  # (n_keys, n_z + n_u, n_z + n_u)
         w = np.concatenate([X[:, k[idx]], np.repeat(self.constant[:, None], idx.size, 1),

@@ -285,13 +285,20 @@ def _k_update(rng, m, P, xh, WA, Wc, Weta, iw, H, sd, sdep, esd, Phi, flags, y, 
 
 
 @kernel(inline=True)
-def _k_time_update(m, P, AB, ph, c, gv, tn, AP, n):  # pragma: no cover - compiled
-    """``m <- A m + c``, ``P <- A P A' + g g'`` (``A = AB[ph]``, its first ``n`` columns)."""
+def _k_affine(out, AB, ph, c, x, n):  # pragma: no cover - compiled
+    """``out <- A x + c`` (``A = AB[ph]``, its first ``n`` columns)."""
     for r in range(n):
         acc = c[r]
         for q in range(n):
-            acc += AB[ph, r, q] * m[q]
-        tn[r] = acc
+            acc += AB[ph, r, q] * x[q]
+        out[r] = acc
+
+
+@kernel(inline=True)
+def _k_time_update(m, P, AB, ph, c, gv, tn, AP, n):  # pragma: no cover - compiled
+    """``m <- A m + c``, ``P <- A P A' + g g'`` (``A = AB[ph]``, its first ``n`` columns)."""
+    _k_affine(tn, AB, ph, c, m, n)
+    for r in range(n):
         for q in range(n):
             a = 0.0
             for p in range(n):
@@ -312,25 +319,7 @@ def _k_time_update(m, P, AB, ph, c, gv, tn, AP, n):  # pragma: no cover - compil
 def _k_time_update_slot(m, P, WA, Wc, Wg, Weta, esd, h, tn, AP, n):  # pragma: no cover
     """:func:`_k_time_update` with the step of the window's slot ``h`` (and the variance of
     the internal estimation noise its affine term carries, if any)."""
-    for r in range(n):
-        acc = Wc[h, r]
-        for q in range(n):
-            acc += WA[h, r, q] * m[q]
-        tn[r] = acc
-        for q in range(n):
-            a = 0.0
-            for p in range(n):
-                a += WA[h, r, p] * P[p, q]
-            AP[r, q] = a
-    for r in range(n):
-        m[r] = tn[r]
-    for r in range(n):
-        for q in range(r, n):
-            a = Wg[h, r] * Wg[h, q]
-            for p in range(n):
-                a += AP[r, p] * WA[h, q, p]
-            P[r, q] = a
-            P[q, r] = a
+    _k_time_update(m, P, WA, h, Wc[h], Wg[h], tn, AP, n)
     if Weta[h]:
         for r in range(n):
             P[r, r] += esd[r] * esd[r]
@@ -362,11 +351,7 @@ def _k_push(m, P, xh, WA, Wc, Wg, Wfree, Weta, esd, iw, Xr, tn, AP, AB, ph, c, g
         if not free:
             iw[1] += 1
         iw[0] = (h + 1) % d
-        for r in range(n):
-            acc = c[r]
-            for q in range(n):
-                acc += AB[ph, r, q] * xh[q]
-            tn[r] = acc
+        _k_affine(tn, AB, ph, c, xh, n)
         for r in range(n):
             xh[r] = tn[r]
         hr = iw[2]

@@ -145,6 +145,9 @@ def bound(sym: Symbols, variable: str, lower: float = -math.inf, upper: float = 
     upper = V.real("upper", upper, allow_inf=True)
     if not lower <= upper:
         raise ProblemError("lower", lower, f"must not exceed upper={upper!r}")
+    if lower == -math.inf and upper == math.inf:
+        raise ProblemError("lower", lower, "and upper=inf constrain nothing",
+                           "give a finite lower or upper bound, or leave the bound out")
     if lower == math.inf or upper == -math.inf:
         raise ProblemError("lower" if lower == math.inf else "upper",
                            lower if lower == math.inf else upper, "leaves no admissible value")

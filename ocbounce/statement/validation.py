@@ -17,6 +17,10 @@ from ocbounce.errors import ProblemError
 __all__ = ["check_values", "check_terms", "check_constraints", "check_free_symbols",
            "check_scale"]
 
+MAX_MAGNITUDE = 1e100
+"""The largest magnitude of a parameter: products of three of them stay finite in double
+precision (largest 1.8e308)."""
+
 _POSITIVE = ("gravity",)
 _NONNEGATIVE = ("impact_duration", "signal_noise", "n_pos", "n_vel")
 
@@ -26,6 +30,7 @@ def check_scale(problem: Any) -> None:
     so large or small that the ball flight overflows are named here, not in a backend."""
     lo, hi = problem.admissible_impact_times()  # raises if empty
     p = problem.parameters
+    _check_windows(problem, hi)
     names = ("gravity", "ball_position", "ball_velocity", "target_apex", "restitution")
     if not problem.target_is_eq6:
         try:
@@ -45,9 +50,33 @@ def check_scale(problem: Any) -> None:
     V.finite_result(target, {k: p[k] for k in names})
 
 
+def _check_windows(problem: Any, hi: float) -> None:
+    """Each constraint constrains something: a finite bound, and a path constraint's window
+    ``[start, T - end]`` not empty at the latest admissible impact time ``hi``."""
+    for c in problem.constraints:
+        if c.lower == -math.inf and c.upper == math.inf:
+            raise ProblemError(f"constraint {c.name!r} bounds", (c.lower, c.upper),
+                               "constrain nothing (both infinite)",
+                               "give a finite lower or upper bound, or leave it out")
+        if c.kind != "path":
+            continue
+        start = problem.impact_duration if c.start == "impact_phase" else float(c.start)
+        if not start < hi - c.end:
+            raise ProblemError(f"constraint {c.name!r} end", c.end,
+                               f"leaves no time for it to hold: from {start:.6g} s to T - "
+                               f"{c.end:g} s is empty for every admissible impact time "
+                               f"(T <= {hi:.6g} s)", "use a smaller end (or start)")
+
+
 def check_values(problem: Any) -> None:
     """The parameters' values: ranges, and the racket, ball and target apex in order."""
     p = problem.parameters
+    for k, v in p.items():
+        if isinstance(v, float) and abs(v) > MAX_MAGNITUDE:
+            raise ProblemError(k, v, f"is too large in magnitude (above {MAX_MAGNITUDE:.0e})",
+                               "use values of physical size (SI units): the squares and "
+                               "products of a few parameters must stay finite in double "
+                               "precision")
     V.gravity(p["gravity"])
     V.restitution(p["restitution"])
     for k in (*_POSITIVE, *problem.plant.positive):

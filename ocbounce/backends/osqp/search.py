@@ -260,7 +260,8 @@ class FreeTimeSearch:
             msg += (f"; T* global over the {len(Ns)} grid horizons"
                     + (" (every other horizon's lower bound is higher)"
                        if search.kind == "bound" else ""))
-        elif len(Ns) > 1:
+        elif len(Ns) > 1:  # an uncertified T* is not the optimum (cvxpy's rule too)
+            status = Status.INACCURATE if status is Status.OPTIMAL else status
             msg += "; T* not certified global" + (
                 f" ({search.why_not})" if search.why_not else " (coarse-to-fine search)")
         return status, msg
