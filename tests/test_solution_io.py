@@ -7,7 +7,7 @@ import pytest
 
 import ocbounce
 from formulations import ronsse2010 as R
-from ocbounce.errors import OutputError, ProblemError
+from ocbounce.errors import OutputError
 from ocbounce.results.solution import CycleSolution
 
 
@@ -49,7 +49,7 @@ def test_save_and_load_round_trip_every_field(solutions, backend, tmp_path):
 def test_load_refuses_other_files_and_save_a_missing_folder(tmp_path, solutions):
     bad = tmp_path / "x.npz"
     np.savez(bad, a=np.zeros(3))
-    with pytest.raises(ProblemError, match="not a saved CycleSolution"):
+    with pytest.raises(OutputError, match="not a saved CycleSolution"):
         CycleSolution.load(bad)
     with pytest.raises(OutputError, match="does not exist"):
         solutions["lqg"].save(tmp_path / "nope" / "sol.npz")
@@ -83,12 +83,15 @@ def test_a_file_written_before_the_signal_names_loads_with_the_racket_names(solu
     with np.load(path) as z:
         payload = {k: z[k] for k in z.files}
     meta = json.loads(bytes(payload["meta"]).decode())
-    for f in ("state_names", "input_names", "signal_units"):
+    for f in ("state_names", "input_names", "signal_units", "sha256"):
         del meta[f]
+    del payload["meta_sha256"]  # nor the content hashes
     payload["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
     old = tmp_path / "old.npz"
     np.savez(old, **payload)
-    back = CycleSolution.load(old)
+    with pytest.raises(OutputError, match="no content hashes.*verify=False"):
+        CycleSolution.load(old)  # a file of an older version: its content is not proven
+    back = CycleSolution.load(old, verify=False)
     assert back.state_names == ("r", "r_dot", "f") and back.input_names == ("u",)
     assert dict(back.signal_units) == {"r": "m", "r_dot": "m/s", "f": "N", "u": "N"}
     assert dict(back.signal_units) == s.problem.signal_units

@@ -19,6 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import expm
 
+from ocbounce.errors import OutputError
 from ocbounce.numerics.discretize import one_blas_thread
 from ocbounce.numerics.nlp import sample_collocation, sample_collocation_inputs
 from ocbounce.results import control_interop, solution_io
@@ -433,16 +434,31 @@ class CycleSolution:
         return solution_io.save_solution(sol, path)
 
     @classmethod
-    def load(cls, path: Any) -> CycleSolution:
+    def load(cls, path: Any, *, verify: bool = True) -> CycleSolution:
         """A solution saved by :meth:`save` (equal to it field by field, without the
-        problem)."""
-        kw = solution_io.load_solution_fields(path)
+        problem).
+
+        Parameters
+        ----------
+        path
+            The ``.npz`` file.
+        verify
+            Check the SHA-256 the file records of its metadata and of every array (a file
+            written before they were recorded needs ``verify=False``). Shapes, dtypes, types
+            and the status are checked either way.
+
+        Raises
+        ------
+        OutputError
+            The file is not a saved solution, is damaged or changed since it was written, or
+            holds fields a solution cannot have (the message names the file and the array or
+            field, and how to bypass the hash check).
+        """
+        kw = solution_io.load_solution_fields(path, verify=verify)
         extras = dict(kw.get("extras") or {})
         saved = extras.pop(_SAVED_INTERPOLANT, None)
         if saved is not None:
-            saved = dict(saved)
-            kw.update(extras=extras,
-                      interpolant=interpolant_from_data(saved.pop("kind"), saved))
+            kw.update(extras=extras, interpolant=_saved_interpolant(saved, kw, path))
         return cls(**kw)
 
     def to_time_response(self) -> Any:
@@ -475,7 +491,30 @@ def _squeeze(U: Any) -> NDArray:
 
 
 
-def load_solution(path: Any) -> CycleSolution:
+def _saved_interpolant(saved: Any, kw: Mapping[str, Any], path: Any) -> Interpolant:
+    """The interpolant a file carries, its arrays checked against the trajectory's shapes."""
+    try:
+        data = dict(saved)
+        kind = data.pop("kind")
+        if not all(isinstance(v, np.ndarray) and v.dtype.kind in "iuf" for v in data.values()):
+            raise ValueError("its data must be real arrays")
+        fn = interpolant_from_data(kind, data)
+        if isinstance(fn, ZOHInterpolant):
+            n_x, n_steps = kw["states"].shape[0], kw["inputs"].shape[1]
+            n_p, n_z = fn.A.shape[0], fn.A.shape[1]
+            if fn.A.shape != (n_p, n_z, n_z) or fn.B.shape[:2] != (n_p, n_z) or \
+                    fn.B.shape[2] != kw["inputs"].shape[0] or fn.phase.shape != (n_steps,) or \
+                    fn.constant.shape != (n_z - n_x,) or fn.phase.dtype.kind not in "iu" or \
+                    (n_steps and not 0 <= fn.phase.min() <= fn.phase.max() < n_p):
+                raise ValueError("its arrays do not match the trajectory's shapes")
+    except (ValueError, TypeError, KeyError, IndexError, AttributeError) as e:
+        raise OutputError(f"{path} does not hold a valid solution: its interpolant cannot be "
+                          f"rebuilt ({e}); the file is damaged or was not written by "
+                          "CycleSolution.save") from None
+    return fn
+
+
+def load_solution(path: Any, *, verify: bool = True) -> CycleSolution:
     """A solution saved by :meth:`CycleSolution.save` (:meth:`CycleSolution.load`)."""
-    return CycleSolution.load(path)
+    return CycleSolution.load(path, verify=verify)
 

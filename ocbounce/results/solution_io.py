@@ -19,6 +19,7 @@ temporary name and moved into place when complete.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 from collections.abc import Mapping
@@ -27,9 +28,11 @@ from typing import Any
 
 import numpy as np
 
-from ocbounce.errors import OutputError, ProblemError
+from ocbounce.errors import OutputError
 from ocbounce.outputs import atomic_path, write_figure
-from ocbounce.results.status import CheckTolerances, SolutionCheck, Status
+from ocbounce.results.integrity import BYPASS, READ_ERRORS, array_sha256, read_json, read_npz
+from ocbounce.results.saved_fields import check_fields
+from ocbounce.results.status import CheckTolerances, SolutionCheck
 
 __all__ = ["save_solution", "load_solution_fields", "solution_to_xarray", "plot_solution",
            "trajectory_table", "FORMAT_VERSION"]
@@ -45,6 +48,8 @@ _SCALAR_FIELDS = ("backend", "message", "impact_time", "cost", "setup_time", "so
                   "problem_name", "dt", "grid_only", "refined", "grid_impact_time", "on_bound",
                   "iterations")
 _SIGNAL_FIELDS = ("state_names", "input_names", "signal_units")  # absent from older files
+_META_HASH = "meta_sha256"
+_WHAT = "saved CycleSolution"
 
 
 def _encode(value: Any, arrays: dict[str, np.ndarray], key: str) -> Any:
@@ -72,7 +77,7 @@ def _encode(value: Any, arrays: dict[str, np.ndarray], key: str) -> Any:
 def _decode(value: Any, arrays: Mapping[str, np.ndarray]) -> Any:
     if isinstance(value, dict):
         if "__array__" in value:
-            return np.asarray(arrays[value["__array__"]])
+            return arrays[value["__array__"]]
         if "__float__" in value:
             return float(value["__float__"])
         if "__map__" in value:
@@ -89,6 +94,10 @@ def _decode(value: Any, arrays: Mapping[str, np.ndarray]) -> Any:
 
 def save_solution(sol: CycleSolution, path: str | os.PathLike) -> Path:
     """Save ``sol`` to ``path`` (``.npz`` is appended if missing); returns the path.
+
+    The file proves its content: the metadata records the SHA-256 of every array
+    (:func:`~ocbounce.results.integrity.array_sha256`) and the entry ``meta_sha256`` that of
+    the metadata itself, checked by :func:`load_solution_fields`.
 
     Raises
     ------
@@ -117,8 +126,11 @@ def save_solution(sol: CycleSolution, path: str | os.PathLike) -> Path:
         **{k: _encode(v, arrays, f"residuals.{k}") for k, v in
            dataclasses.asdict(sol.residuals).items() if k != "tolerances"},
         "tolerances": dataclasses.asdict(sol.residuals.tolerances)}
+    meta["sha256"] = {k: array_sha256(v) for k, v in arrays.items()}
+    text = json.dumps(meta).encode()
     payload = {f"a/{k}": v for k, v in arrays.items()}
-    payload["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+    payload["meta"] = np.frombuffer(text, dtype=np.uint8)
+    payload[_META_HASH] = np.frombuffer(hashlib.sha256(text).hexdigest().encode(), np.uint8)
     try:
         with atomic_path(p) as tmp, open(tmp, "wb") as fh:
             np.savez(fh, **payload)
@@ -127,30 +139,84 @@ def save_solution(sol: CycleSolution, path: str | os.PathLike) -> Path:
     return p
 
 
-def load_solution_fields(path: str | os.PathLike) -> dict[str, Any]:
+def load_solution_fields(path: str | os.PathLike, *, verify: bool = True) -> dict[str, Any]:
     """The fields of a solution saved by :func:`save_solution`, by name (the keyword arguments
     of :class:`~ocbounce.results.solution.CycleSolution`).
 
+    Parameters
+    ----------
+    path
+        The ``.npz`` file.
+    verify
+        Check the SHA-256 of the metadata and of every array against those the file records
+        (a file written before they were recorded needs ``verify=False``). The fields are
+        checked either way (:func:`check_fields`).
+
     Raises
     ------
-    ProblemError
-        If the file is not a saved solution (or of a newer format).
+    OutputError
+        If the file is not a saved solution (or of a newer format), is damaged or changed
+        since it was written, or holds fields a solution cannot have; the message names the
+        file and the array or field.
     """
     p = Path(path)
-    try:
-        with np.load(p, allow_pickle=False) as z:
-            meta = json.loads(bytes(z["meta"]).decode())
-            arrays = {k[2:]: z[k] for k in z.files if k.startswith("a/")}
-    except (OSError, KeyError, ValueError) as e:
-        raise ProblemError("path", str(p), f"is not a saved CycleSolution ({e})") from None
+    entries = read_npz(p, _WHAT)
+    raw = entries.get("meta")
+    if raw is None or raw.dtype != np.uint8 or raw.ndim != 1:
+        raise OutputError(f"{p} is not a {_WHAT} (no metadata entry)")
+    meta = read_json(raw.tobytes(), f"{p} (metadata)")
+    if not isinstance(meta, dict):
+        raise OutputError(f"{p} is not a {_WHAT} (its metadata is not a JSON object)")
     if meta.get("format") != FORMAT_VERSION:
-        raise ProblemError("path", str(p), f"has format {meta.get('format')!r}; this version "
-                           f"reads format {FORMAT_VERSION}")
+        raise OutputError(f"{p} has format {meta.get('format')!r}; this version reads format "
+                          f"{FORMAT_VERSION}")
+    arrays = {k[2:]: v for k, v in entries.items() if k.startswith("a/")}
+    if verify:
+        _verify(p, entries, raw, meta, arrays)
+    try:
+        kw = _fields(meta, arrays)
+    except OutputError:
+        raise
+    except READ_ERRORS as e:
+        raise OutputError(f"{p} is not a {_WHAT}: its metadata cannot be decoded "
+                          f"({type(e).__name__}: {str(e)[:120]})") from None
+    check_fields(kw, p)
+    return kw
+
+
+def _verify(p: Path, entries: Mapping[str, np.ndarray], raw: np.ndarray,
+            meta: Mapping[str, Any], arrays: Mapping[str, np.ndarray]) -> None:
+    """Refuse a file whose metadata or arrays do not match the SHA-256 it records."""
+    stored = entries.get(_META_HASH)
+    hashes = meta.get("sha256")
+    if stored is None or not isinstance(hashes, dict):
+        raise OutputError(f"{p} records no content hashes (written by an older version of "
+                          f"ocbounce, or not by ocbounce): its content cannot be verified; "
+                          f"{BYPASS}")
+    if stored.tobytes() != hashlib.sha256(raw.tobytes()).hexdigest().encode():
+        raise OutputError(f"{p}: its metadata changed since it was written (SHA-256 "
+                          f"mismatch); {BYPASS}")
+    extra = sorted(set(entries) - {"meta", _META_HASH} - {f"a/{k}" for k in arrays})
+    unlisted = sorted(set(arrays) - set(hashes)) + extra
+    if unlisted:
+        raise OutputError(f"{p}: array {unlisted[0]!r} is not listed among the file's hashes "
+                          f"(added after it was written); {BYPASS}")
+    for key, digest in hashes.items():
+        if key not in arrays:
+            raise OutputError(f"{p}: array {key!r} is missing (removed after the file was "
+                              f"written); {BYPASS}")
+        if array_sha256(arrays[key]) != digest:
+            raise OutputError(f"{p}: array {key!r} changed since it was written (SHA-256 "
+                              f"mismatch); {BYPASS}")
+
+
+def _fields(meta: Mapping[str, Any], arrays: Mapping[str, np.ndarray]) -> dict[str, Any]:
+    """The solution's fields decoded from the metadata (raises on a damaged document)."""
     kw: dict[str, Any] = {f: _decode(meta[f], arrays) for f in _SCALAR_FIELDS}
     kw.update({f: _decode(meta[f], arrays) for f in _SIGNAL_FIELDS if f in meta})
     for f in _ARRAY_FIELDS:
         kw[f] = None if meta[f] is None else _decode(meta[f], arrays)
-    kw["status"] = Status[meta["status"]]
+    kw["status"] = meta["status"]
     kw["cost_terms"] = _decode(meta["cost_terms"], arrays)
     land = meta["landscape"]
     kw["landscape"] = None if land is None else tuple(_decode(land, arrays))
