@@ -379,12 +379,20 @@ def read_manifest(folder: str | Path) -> dict[str, Any] | None:
     p = Path(folder) / MANIFEST
     try:
         doc = json.loads(p.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):  # RecursionError: JSON nested too deeply
         return None
     if not (isinstance(doc, dict) and doc.get("format") == MANIFEST_FORMAT
-            and isinstance(doc.get("files"), dict)):
+            and isinstance(doc.get("files"), dict)
+            and all(isinstance(r, dict) and _safe_name(n) for n, r in doc["files"].items())):
         return None
     return doc
+
+
+def _safe_name(name: str) -> bool:
+    """A relative POSIX path inside the folder (no ``..``, not absolute)."""
+    parts = name.split("/")
+    return bool(name) and not name.startswith("/") and "\\" not in name and \
+        all(q not in ("", ".", "..") for q in parts)
 
 
 def verify_manifest(folder: str | Path, *, complete: bool = True) -> list[str]:
@@ -400,7 +408,9 @@ def verify_manifest(folder: str | Path, *, complete: bool = True) -> list[str]:
     problems = []
     for name, rec in doc["files"].items():
         p = d / name
-        if not p.is_file():
+        if p.is_symlink():
+            problems.append(f"{name} is a symbolic link, not the file that was written")
+        elif not p.is_file():
             problems.append(f"{name} is missing")
         elif p.stat().st_size != rec.get("bytes") or _sha256(p) != rec.get("sha256"):
             problems.append(f"{name} changed since it was written (size or SHA-256)")

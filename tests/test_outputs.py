@@ -267,15 +267,17 @@ def test_trial_save_and_load_through_the_manifest(tmp_path):
     with pytest.raises(OutputError, match="another trial run"):
         simulate(gravity="g7", impacts=10, seed=3).save(d)
     (d / "impacts.csv").write_text((d / "impacts.csv").read_text().replace("1", "2"))
-    with pytest.raises(ProblemError, match="impacts.csv changed since it was written"):
+    with pytest.raises(OutputError, match="impacts.csv changed since it was written"):
         Trial.load(d)
     legacy = tmp_path / "legacy"  # an old folder holding two tables: which one is ambiguous
     legacy.mkdir()
     for n in ("impacts.csv", "trial.json", "series.npz"):
         (legacy / n).write_bytes((d / n).read_bytes())
     (legacy / "impacts.parquet").write_bytes(b"old")
-    with pytest.raises(ProblemError, match="mixes two runs"):
+    with pytest.raises(OutputError, match="manifest.json is missing.*verify=False"):
         Trial.load(legacy)
+    with pytest.raises(OutputError, match="mixes two runs"):
+        Trial.load(legacy, verify=False)
 
 
 def _reproduce(out, **kw):

@@ -12,8 +12,9 @@ from typing import Any, Literal
 import numpy as np
 import pandas as pd
 
-from ocbounce.errors import ProblemError
+from ocbounce.errors import OutputError, ProblemError
 from ocbounce.outputs import (
+    MANIFEST,
     OutputFolder,
     Stage,
     atomic_path,
@@ -23,6 +24,7 @@ from ocbounce.outputs import (
     write_csv,
     write_text,
 )
+from ocbounce.results.integrity import BYPASS, READ_ERRORS, read_json, read_npz
 from ocbounce.results.metrics import summarize
 from ocbounce.results.trial_plot import plot_trial, trial_repr
 
@@ -137,40 +139,46 @@ class Trial:
         return meta
 
     @classmethod
-    def load(cls, directory: str | Path) -> Trial:
+    def load(cls, directory: str | Path, *, verify: bool = True) -> Trial:
         """Read a trial written by :meth:`save` (either table format).
 
-        The files are those its ``manifest.json`` lists, checked against their SHA-256; a
-        folder without a manifest (written by an older version) must hold one impact table.
+        Parameters
+        ----------
+        directory
+            The trial's folder.
+        verify
+            Check every file against the SHA-256 its ``manifest.json`` records; the manifest
+            must list ``trial.json``, ``series.npz`` and the impact table. A folder without a
+            readable manifest (written by an older version, or damaged) needs
+            ``verify=False``, and must then hold one impact table. The contents (types,
+            columns, series lengths) are checked either way.
 
         Raises
         ------
-        ProblemError
-            When a file is missing, changed since it was written, or the folder holds two
-            impact tables and no manifest says which is this trial's.
+        OutputError
+            When the manifest is missing or unreadable, a file is missing, changed since it
+            was written or damaged, or the folder holds two impact tables and no manifest
+            says which is this trial's (the message names the file, and how to bypass the
+            hash check).
         """
         d = Path(directory)
+        if not d.is_dir():
+            raise OutputError(f"{d} is not a folder: a trial is loaded from the folder "
+                              "Trial.save wrote")
         doc = read_manifest(d)
-        if doc is not None:
-            problems = verify_manifest(d, complete=False)
-            if problems:
-                raise ProblemError("directory", str(d), "does not hold the trial its "
-                                   f"manifest lists: {'; '.join(problems)}")
-            tables = [n for n in ("impacts.parquet", "impacts.csv") if n in doc["files"]]
+        if verify:
+            tables = _verified_files(d, doc)
+        elif doc is not None:
+            tables = [n for n in _TABLES if n in doc["files"]]
         else:
-            tables = [n for n in ("impacts.parquet", "impacts.csv") if (d / n).is_file()]
+            tables = [n for n in _TABLES if (d / n).is_file()]
         if len(tables) != 1 or not (d / "trial.json").is_file():
-            raise ProblemError("directory", str(d), "must hold trial.json, series.npz and one "
-                               f"impact table (found {tables or 'none'}): a folder written by "
-                               "Trial.save", "a folder holding two tables mixes two runs")
-        meta = json.loads((d / "trial.json").read_text())
-        if tables[0] == "impacts.parquet":
-            _need_parquet()
-            impacts = pd.read_parquet(d / "impacts.parquet")
-        else:
-            impacts = pd.read_csv(d / "impacts.csv")
-        with np.load(d / "series.npz") as z:
-            series = pd.DataFrame({k: z[k] for k in z.files})
+            raise OutputError(f"{d} must hold trial.json, series.npz and one impact table "
+                              f"(found {tables or 'none'}): a folder written by Trial.save; "
+                              "a folder holding two tables mixes two runs")
+        meta = _read_meta(d / "trial.json")
+        impacts = _read_table(d / tables[0])
+        series = pd.DataFrame(_read_series(d / "series.npz"))
         return cls(impacts=impacts, series=series, gravity=meta["gravity"], seed=meta["seed"],
                    options=meta["options"], parameters=meta["parameters"],
                    status=meta["status"], message=meta["message"], steps=meta["steps"],
@@ -265,6 +273,76 @@ def _attrs(name: str, signal_units: Mapping[str, str] | None = None) -> dict[str
 _PARQUET_NEED = ("pyarrow", "parquet tables", 'pip install pyarrow (or "ocbounce[parquet]"), '
                  'or use table="csv"')
 _OUTCOME = ("status", "message", "steps", "wall_time")  # results, not what produced them
+
+
+_TABLES = ("impacts.parquet", "impacts.csv")
+_META_TYPES: dict[str, tuple[type, ...]] = {
+    "gravity": (int, float), "status": (str,), "message": (str,), "steps": (int,),
+    "wall_time": (int, float), "options": (dict,), "parameters": (dict,)}
+
+
+def _verified_files(d: Path, doc: Mapping[str, Any] | None) -> list[str]:
+    """The impact tables the manifest lists, every listed file checked against its SHA-256."""
+    if doc is None:
+        raise OutputError(f"{d / MANIFEST} is missing or unreadable, so the trial's files "
+                          f"cannot be verified (a folder written by an older version, or "
+                          f"damaged); {BYPASS}")
+    problems = verify_manifest(d, complete=False)
+    unlisted = [n for n in ("trial.json", "series.npz") if n not in doc["files"]]
+    if not any(n in doc["files"] for n in _TABLES):
+        unlisted.append("an impact table")
+    problems += [f"{n} is not listed in {MANIFEST}" for n in unlisted]
+    if problems:
+        raise OutputError(f"{d} does not hold the trial its manifest lists: "
+                          f"{'; '.join(problems)}; {BYPASS}")
+    return [n for n in _TABLES if n in doc["files"]]
+
+
+def _damaged(p: Path, why: str) -> OutputError:
+    return OutputError(f"{p} is damaged or was not written by Trial.save: {why}")
+
+
+def _read_meta(p: Path) -> dict[str, Any]:
+    try:
+        raw = p.read_bytes()
+    except OSError as e:
+        raise OutputError(f"cannot read {p}: {e.strerror or e}") from None
+    meta = read_json(raw, str(p))
+    if not isinstance(meta, dict):
+        raise _damaged(p, "not a JSON object")
+    for key, types in _META_TYPES.items():
+        v = meta.get(key)
+        if not isinstance(v, types) or isinstance(v, bool):
+            raise _damaged(p, f"{key}={v!r} is not a {' or '.join(t.__name__ for t in types)}")
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+               for v in meta["parameters"].values()):
+        raise _damaged(p, "the parameters must be numbers")
+    units = meta.get("signal_units", {})
+    if not isinstance(units, dict) or not all(isinstance(v, str) for v in units.values()):
+        raise _damaged(p, f"signal_units={units!r} must map names to units")
+    return meta
+
+
+def _read_table(p: Path) -> pd.DataFrame:
+    if p.suffix == ".parquet":
+        _need_parquet()
+    try:
+        df = pd.read_parquet(p) if p.suffix == ".parquet" else pd.read_csv(p)
+    except READ_ERRORS as e:
+        raise _damaged(p, f"{type(e).__name__}: {str(e)[:120]}") from None
+    bad = [c for c in df.columns if df[c].dtype.kind not in "biuf"]
+    if bad or "impact" not in df.columns:
+        raise _damaged(p, f"column {(bad or ['impact'])[0]!r} is missing or not numeric")
+    return df
+
+
+def _read_series(p: Path) -> dict[str, np.ndarray]:
+    series = read_npz(p, "trial's series file")
+    lengths = {a.shape for a in series.values()}
+    if any(a.ndim != 1 or a.dtype.kind not in "biuf" for a in series.values()) or \
+            len(lengths) > 1:
+        raise _damaged(p, "its series must be 1-D numeric arrays of one length")
+    return series
 
 
 def _need_parquet() -> None:
