@@ -49,12 +49,19 @@ import json
 import math
 import os
 import platform
+import re
 import shutil
 import tempfile
+import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+try:
+    import fcntl
+except ImportError:  # pragma: no cover - Windows
+    fcntl = None  # type: ignore[assignment]
 
 from ocbounce._version import __version__
 from ocbounce.errors import OutputError, ProblemError
@@ -62,7 +69,8 @@ from ocbounce.errors import OutputError, ProblemError
 __all__ = ["MANIFEST", "OutputWarning", "OutputFolder", "Stage", "atomic_path", "write_text",
            "write_bytes", "write_json", "write_csv", "write_figure", "append_line",
            "check_writable", "make_folder", "require_module", "versions", "canonical",
-           "file_hashes", "write_manifest", "verify_manifest", "read_manifest", "open_store"]
+           "file_hashes", "write_manifest", "verify_manifest", "read_manifest", "open_store",
+           "remove_stale_partials"]
 
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "ocbounce-manifest/1"
@@ -76,6 +84,7 @@ class OutputWarning(UserWarning):
     rebuilt from its run files); the message says what was found and done."""
 
 _PARTIAL_MARK = ".partial-"
+_STALE_AFTER = 60.0  # s: a partial folder younger than this is never removed
 
 
 # --------------------------------------------------------------------------------------------
@@ -483,6 +492,68 @@ def _verdict(dest: Path, kind: str, spec: Mapping[str, Any], overwrite: bool) ->
     return "replace"
 
 
+def _lock(folder: Path) -> int | None:
+    """Hold an exclusive lock on ``folder`` (a run's partial folder) while it is written, so
+    that :func:`remove_stale_partials` tells a live run's folder from a killed one's (the
+    lock dies with the process). ``None`` where there are no advisory locks."""
+    if fcntl is None:  # pragma: no cover - Windows
+        return None
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:  # pragma: no cover - a filesystem without locks: nothing is removed
+        os.close(fd)
+        return None
+    return fd
+
+
+def _unlock(fd: int | None) -> None:
+    if fd is not None:
+        os.close(fd)
+
+
+def remove_stale_partials(parent: str | Path, name: str) -> list[Path]:
+    """Remove the partial folders (``.NAME.partial-XXXXXXXX``) that killed runs of the output
+    folder ``name`` left in ``parent``; returns those removed.
+
+    Only folders of exactly that naming are considered, and only those no live run holds
+    the lock of (:class:`OutputFolder` locks its partial folder while it writes it) and that
+    hold no manifest (a finished run that could not be moved into place is kept). Where the
+    platform has no advisory locks (Windows) nothing is removed.
+    """
+    if fcntl is None:  # pragma: no cover - Windows
+        return []
+    pattern = re.compile(rf"\.{re.escape(name)}{re.escape(_PARTIAL_MARK)}[A-Za-z0-9_]{{8}}")
+    removed = []
+    try:
+        entries = list(os.scandir(parent))
+    except OSError:
+        return []
+    for entry in entries:
+        if not pattern.fullmatch(entry.name) or not entry.is_dir(follow_symlinks=False) \
+                or os.path.lexists(os.path.join(entry.path, MANIFEST)):
+            continue
+        try:  # a folder just created is not yet locked: left to its run
+            if time.time() - entry.stat(follow_symlinks=False).st_mtime < _STALE_AFTER:
+                continue
+        except OSError:
+            continue
+        try:
+            fd = os.open(entry.path, os.O_RDONLY)
+        except OSError:
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            continue  # a run in progress
+        else:
+            shutil.rmtree(entry.path, ignore_errors=True)
+            removed.append(Path(entry.path))
+        finally:
+            os.close(fd)
+    return removed
+
+
 @dataclass(frozen=True)
 class Stage:
     """The hidden folder a run is written into before it is moved into place.
@@ -561,8 +632,10 @@ class OutputFolder:
         parent = self.path if self.verdict == "in_place" else self.path.parent
         try:
             parent.mkdir(parents=True, exist_ok=True)
+            remove_stale_partials(parent, self.path.name)
             tmp = Path(tempfile.mkdtemp(prefix=f".{self.path.name}{_PARTIAL_MARK}", dir=parent))
             os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes it private (0700)
+            lock = _lock(tmp)
         except OSError as e:
             raise _io_error("output folder", self.path, e) from None
         stage = Stage(path=tmp, final=self.path)
@@ -574,13 +647,18 @@ class OutputFolder:
                 _fsync_file(tmp / name)
         except OSError as e:
             shutil.rmtree(tmp, ignore_errors=True)
+            _unlock(lock)
             if isinstance(e, OutputError):
                 raise
             raise _io_error("output folder", self.path, e) from None
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
+            _unlock(lock)
             raise
-        self._commit(tmp)
+        try:
+            self._commit(tmp)
+        finally:
+            _unlock(lock)
 
     def _commit(self, tmp: Path) -> None:
         try:  # the destination may have changed while the run was in progress
@@ -628,6 +706,18 @@ def _is_temp(name: str) -> bool:
     return _TMP_MARK in name and name.startswith(".")
 
 
+def _symlinks(folder: Path) -> list[str]:
+    """The symbolic links under ``folder`` (not followed), as relative POSIX paths."""
+    if not folder.is_dir():
+        return []
+    out = []
+    for root, dirs, files in os.walk(folder, followlinks=False):
+        for n in (*dirs, *files):
+            if os.path.islink(os.path.join(root, n)):
+                out.append(Path(root, n).relative_to(folder).as_posix())
+    return sorted(out)
+
+
 def open_store(path: str | Path, kind: str, record: Mapping[str, Any], *,
                overwrite: bool = False, allowed: Callable[[str], bool] = lambda n: True,
                record_name: str = "spec.json") -> str:
@@ -671,12 +761,17 @@ def open_store(path: str | Path, kind: str, record: Mapping[str, Any], *,
         raise OutputError(f"output folder {dest} is a file, not a folder; choose another path")
     present = [n for n in _listing(dest) if not _is_temp(Path(n).name)] \
         if dest.is_dir() else []
+    links = _symlinks(dest)
+    present = sorted(set(present) | set(links))
     state = "new"
-    if present:
-        why = None
+    why = None
+    if links:  # every write goes through the folder: none may leave it
+        why = (f"holds symbolic links ({_some(links)}): a run stored there would be written "
+               "outside the folder")
+    elif present:
         try:
             old = json.loads((dest / record_name).read_text(encoding="utf-8"))
-        except (OSError, ValueError):
+        except (OSError, ValueError, RecursionError):
             old = None
         if not isinstance(old, dict) or old.get("format") != doc["format"]:
             why = (f"holds files that are not a {kind} store of this version "
@@ -692,13 +787,13 @@ def open_store(path: str | Path, kind: str, record: Mapping[str, Any], *,
                 why = f"holds files that are not this {kind}'s ({_some(foreign)})"
             else:
                 state = "resume"
-        if why is not None:
-            if not overwrite:
-                raise _refusal(dest, why)
-            if _protected(dest):
-                raise OutputError(f"refusing to replace {dest} (the current, home or root "
-                                  "directory, or a parent of the current one) even with "
-                                  "overwrite; choose a dedicated output folder")
+    if why is not None:
+        if not overwrite:
+            raise _refusal(dest, why)
+        if _protected(dest):
+            raise OutputError(f"refusing to replace {dest} (the current, home or root "
+                              "directory, or a parent of the current one) even with "
+                              "overwrite; choose a dedicated output folder")
     check_writable(dest)
     if state == "resume":
         for p in dest.rglob(f".*{_TMP_MARK}*"):  # leftovers of writes that were killed

@@ -20,8 +20,10 @@ The output folder is a store that is written run by run and resumed:
     One file per finished run, written atomically (a temporary file moved into place): the
     store itself. The run id hashes everything that determines the run: its parameters,
     gravity, replicate and seed spawn key, and the spec's impacts, drop_first, seed,
-    formulation, build options, feedback and the ocbounce version. A damaged file is
-    dropped (with a warning) and its run is recomputed.
+    formulation, build options, feedback and the ocbounce version. Each file records the
+    spec's hash and the SHA-256 of its row; a damaged file (unreadable, of another spec, or
+    whose row no longer matches its SHA-256) is dropped (with a warning) and its run is
+    recomputed, never carried. A symbolic link anywhere in the folder is refused.
 ``runs.csv``
     The same rows as one table, regenerated from ``runs/`` atomically when a sweep starts and
     ends, and appended to (one whole line per write) as runs finish. A damaged ``runs.csv``
@@ -93,6 +95,7 @@ from ocbounce.studies.sweep_store import (
     csv_line,
     load_store,
     read_runs,
+    row_sha256,
     runs_frame,
     strict_csv,
 )
@@ -176,7 +179,8 @@ def _failed(run: Mapping[str, Any], status: str, e: BaseException) -> dict[str, 
 
 def _store_row(store: Path, row: Mapping[str, Any], spec_hash: str) -> None:
     write_json(store / f"{row['run_id']}.json",
-                 {"format": RUN_FORMAT, "spec_hash": spec_hash, "row": dict(row)})
+               {"format": RUN_FORMAT, "spec_hash": spec_hash, "row": dict(row),
+                "sha256": row_sha256(row)})
 
 
 def _allowed(spec: SweepSpec) -> Callable[[str], bool]:

@@ -5,6 +5,7 @@ NaN measures."""
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import json
 import math
@@ -17,11 +18,13 @@ import numpy as np
 import pandas as pd
 
 from ocbounce.errors import OutputError
-from ocbounce.outputs import OutputWarning
+from ocbounce.outputs import OutputWarning, canonical
 
-__all__ = ["read_runs", "RUN_FORMAT", "load_store", "runs_frame", "csv_line", "strict_csv"]
+__all__ = ["read_runs", "RUN_FORMAT", "load_store", "row_sha256", "runs_frame",
+           "csv_line", "strict_csv"]
 
-RUN_FORMAT = "ocbounce-sweep-run/1"
+RUN_FORMAT = "ocbounce-sweep-run/2"
+"""Format of a run file (2: with the SHA-256 of its row; files of format 1 are redone)."""
 
 
 def _from_json(value: Any, column: str) -> Any:
@@ -30,29 +33,61 @@ def _from_json(value: Any, column: str) -> Any:
     return value
 
 
+def row_sha256(row: Mapping[str, Any]) -> str:
+    """SHA-256 of a run's row: its canonical JSON (sorted keys, NaN as null), recorded in
+    the run file beside the row and checked by :func:`load_store`."""
+    text = json.dumps(canonical(dict(row)), sort_keys=True, allow_nan=False)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def _run_problem(p: Path, spec_hash: str, columns: Sequence[str]) -> str | None:
+    """Why the run file ``p`` cannot be carried (``None``: it is this spec's, as written)."""
+    try:
+        doc = json.loads(p.read_text(encoding="utf-8"))
+    except RecursionError:
+        return "its JSON is nested too deeply"
+    except (OSError, ValueError) as e:
+        return f"it cannot be read ({type(e).__name__})"
+    if not isinstance(doc, dict) or doc.get("format") != RUN_FORMAT:
+        return "it is not a run file of this version"
+    row = doc.get("row")
+    if doc.get("spec_hash") != spec_hash:
+        return "it records another spec's hash"
+    if not isinstance(row, dict) or row.get("run_id") != p.stem or not set(columns) <= set(row) \
+            or not isinstance(row.get("status"), str):
+        return "its row is incomplete"
+    try:
+        same = row_sha256(row) == doc.get("sha256")
+    except (ValueError, TypeError, RecursionError):
+        same = False
+    if not same:
+        return "its row changed since it was written (SHA-256 mismatch)"
+    return None
+
+
 def load_store(store: Path, runs: Sequence[Mapping[str, Any]], spec_hash: str,
                 columns: Sequence[str]) -> tuple[dict[str, dict], list[str]]:
-    """The stored rows (``run_id -> row``) and the damaged files (dropped, to be redone)."""
+    """The stored rows (``run_id -> row``) and the damaged files (dropped, to be redone).
+
+    A run file is carried only when it is this spec's (its spec hash) and its row is the one
+    written (its SHA-256, :func:`row_sha256`); any other is damaged: dropped, and its run is
+    computed again. A file named after no run of the spec, or a symbolic link, is refused.
+    """
     ids = {r["run_id"] for r in runs}
     rows: dict[str, dict] = {}
     damaged: list[str] = []
     for p in sorted(store.glob("*.json")):
-        if p.stem not in ids:
-            raise OutputError(f"{p} is not a run of this sweep (its id is not one of the "
-                              "spec's runs); pass overwrite=True (--overwrite) to replace the "
-                              "folder whole, or choose another folder")
-        try:
-            doc = json.loads(p.read_text(encoding="utf-8"))
-            row = doc["row"]
-            ok = (doc.get("format") == RUN_FORMAT and doc.get("spec_hash") == spec_hash
-                  and row.get("run_id") == p.stem and set(columns) <= set(row)
-                  and isinstance(row.get("status"), str))
-        except (OSError, ValueError, KeyError, TypeError, AttributeError):
-            ok = False
-        if not ok:
-            damaged.append(p.name)
+        if p.is_symlink() or p.stem not in ids:
+            what = "a symbolic link" if p.is_symlink() else \
+                "not a run of this sweep (its id is not one of the spec's runs)"
+            raise OutputError(f"{p} is {what}; pass overwrite=True (--overwrite) to replace "
+                              "the folder whole, or choose another folder")
+        why = _run_problem(p, spec_hash, columns)
+        if why is not None:
+            damaged.append(f"{p.name}: {why}")
             p.unlink(missing_ok=True)
             continue
+        row = json.loads(p.read_text(encoding="utf-8"))["row"]
         rows[p.stem] = {c: _from_json(row[c], c) for c in columns}
     return rows, damaged
 
