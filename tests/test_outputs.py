@@ -342,6 +342,8 @@ def test_solve_trajectory_is_written_whole(tmp_path):
     t = tmp_path / "traj.csv"
     t.write_text("previous")
     r = CliRunner().invoke(main, ["solve", "-g", "g7", "--trajectory", str(t)])
+    assert r.exit_code != 0 and "--overwrite" in r.output and t.read_text() == "previous"
+    r = CliRunner().invoke(main, ["solve", "-g", "g7", "--trajectory", str(t), "--overwrite"])
     assert r.exit_code == 0, r.output
     assert t.read_text().startswith("time,r,r_dot,f,u")
     _no_leftovers(tmp_path)

@@ -141,12 +141,14 @@ def _solve_text(problem: Any, sol: Any, condition: str | None, compiled: float =
                    "setup_time and solve_time (s), and the units of each.")
 @click.option("--trajectory", type=click.Path(dir_okay=False, path_type=Path),
               help="Also write the optimal trajectory (time, the plant's states and inputs) to "
-                   "this CSV.")
+                   "this CSV (whole, and only when the solve succeeds; an existing file is "
+                   "refused unless --overwrite).")
+@click.option("--overwrite", is_flag=True, help="Replace an existing --trajectory file.")
 @_formulation_option()
 @_library_errors
 def solve_cmd(backend: str, gravity: str, deterministic: bool, params: tuple[str, ...],
               options: tuple[str, ...], as_json: bool, trajectory: Path | None,
-              formulation: str) -> None:
+              overwrite: bool, formulation: str) -> None:
     """Solve one cycle of the ball-bouncing problem and report T* and the cost.
 
     The cycle starts right after a steady-state impact of the paper's formulation
@@ -168,8 +170,11 @@ def solve_cmd(backend: str, gravity: str, deterministic: bool, params: tuple[str
                                       "must be 0 with --deterministic"))
         overrides["signal_noise"] = 0.0
     try:
-        if trajectory is not None:
-            api("check_writable")(trajectory.parent)  # before the solve
+        if trajectory is not None:  # before the solve
+            if (trajectory.exists() or trajectory.is_symlink()) and not overwrite:
+                raise OutputError(f"--trajectory {trajectory} exists; pass --overwrite to "
+                                  "replace it, or choose another file")
+            api("check_writable")(trajectory.parent)
         problem = api("get_formulation")(formulation).build(gravity=g, **overrides)
         log.info("solving %s with backend %s", problem.name, backend)
         compiled = compile_seconds()
@@ -177,10 +182,13 @@ def solve_cmd(backend: str, gravity: str, deterministic: bool, params: tuple[str
         compiled = compile_seconds() - compiled
         log.info("%s: %s in %.3f s (setup %.3f s)", backend, sol.status.name.lower(),
                  sol.solve_time, sol.setup_time)
-        if trajectory is not None:
+        if trajectory is not None and sol.success:
             api("write_csv")(api("make_folder")(trajectory.parent) / trajectory.name,
                              sol.to_dataframe())
             log.info("wrote %s", trajectory)
+        elif trajectory is not None:
+            click.echo(f"no trajectory written to {trajectory}: the solve ended "
+                       f"{sol.status.name.lower()}", err=True)
     except (*_INPUT_ERRORS, OutputError) as e:
         raise _error(_noise_hint(e)) from e
     condition = _condition_name(g, formulation)
