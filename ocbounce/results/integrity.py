@@ -28,7 +28,7 @@ __all__ = ["array_sha256", "read_npz", "read_json", "READ_ERRORS", "BYPASS"]
 
 READ_ERRORS = (OSError, EOFError, ValueError, KeyError, TypeError, IndexError,
                AttributeError, zipfile.BadZipFile, zlib.error, struct.error,
-               NotImplementedError, RecursionError, OverflowError, MemoryError,
+               NotImplementedError, RuntimeError, OverflowError, MemoryError,
                UnicodeDecodeError)
 """What reading or decoding a damaged file can raise (turned into ``OutputError``)."""
 
@@ -102,7 +102,8 @@ def read_npz(path: str | os.PathLike, what: str) -> dict[str, np.ndarray]:
             return out
     except OutputError:
         raise
-    except READ_ERRORS as e:
+    except Exception as e:  # noqa: BLE001 - whatever the parsers raise on a damaged file
+        # (zipfile, zlib, numpy's header parser: SyntaxError, tokenize.TokenError, ...)
         raise OutputError(f"{p} is not a readable {what} (damaged, truncated or another kind "
                           f"of file: {type(e).__name__}: {_short(e)})") from None
 
