@@ -13,7 +13,9 @@ Folders
     into a hidden sibling folder (``.NAME.partial-XXXX``) and moves it into place when every
     file is written, together with its ``manifest.json``. A folder therefore never mixes two
     runs: it is the previous run's, whole, until the new one replaces it, whole. A run that
-    is killed leaves at most the hidden partial sibling, which can be deleted.
+    is killed leaves at most the hidden partial sibling; the run holds a lock on it while it
+    writes, and the next run of the same folder removes the partials no live run holds
+    (:func:`remove_stale_partials`).
 Manifest
     ``manifest.json`` records the kind of run, its spec (the command's arguments), the seed,
     the versions of Python, ocbounce and its key dependencies, and every file with its size
@@ -36,7 +38,8 @@ Before the work
     destination as it was.
 
 Sweeps (:mod:`ocbounce.studies.sweep`) resume in place, so they use :func:`open_store` (the same
-guard, for a folder that is written run by run) and the atomic file helpers.
+guard, for a folder that is written run by run, which also refuses a folder holding a symbolic
+link: a resumed run would write through it) and the atomic file helpers.
 """
 
 from __future__ import annotations

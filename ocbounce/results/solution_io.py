@@ -14,6 +14,12 @@ its own key, and the rest of the metadata as one JSON document, so a loaded solu
 saved one field by field (the problem statement itself is not saved: CasADi expressions do not
 serialize; :meth:`CycleSolution.check` then needs it passed in). The file is written to a
 temporary name and moved into place when complete.
+
+The file proves its content: the metadata records the SHA-256 of every array and the entry
+``meta_sha256`` that of the metadata. :func:`load_solution_fields` reads the archive without
+unpickling (:func:`~ocbounce.results.integrity.read_npz`), checks the hashes (``verify``) and
+the fields (:func:`~ocbounce.results.saved_fields.check_fields`), and raises
+:class:`~ocbounce.errors.OutputError` for anything else.
 """
 
 from __future__ import annotations
