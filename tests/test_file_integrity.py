@@ -4,7 +4,6 @@ never a raw numpy, zip, JSON or KeyError exception, never a silently different l
 
 from __future__ import annotations
 
-import fcntl
 import hashlib
 import io
 import json
@@ -501,6 +500,7 @@ def _partial(parent, name, suffix, age=3600.0):
 
 
 def test_stale_partials_of_killed_runs_are_removed_on_the_next_run(tmp_path):
+    fcntl = pytest.importorskip("fcntl")  # advisory locks: POSIX
     stale = _partial(tmp_path, "D", "abc_1234")
     young = _partial(tmp_path, "D", "young123", age=0.0)  # a run just starting
     other = _partial(tmp_path, "E", "abc_1234")  # another output's
@@ -523,6 +523,7 @@ def test_stale_partials_of_killed_runs_are_removed_on_the_next_run(tmp_path):
 
 
 def test_a_killed_run_leaves_a_partial_that_the_next_run_removes(tmp_path):
+    pytest.importorskip("fcntl")  # Windows keeps the partials (no advisory locks)
     import subprocess
     import sys
 
@@ -632,3 +633,33 @@ def test_fuzz_damaged_members_with_valid_crcs(solutions, tmp_path):
     unverified = _fuzz(path, sol, _damage_members(rng), False, rng)  # no raw exception
     print("members damaged, verify=False:", unverified)
     assert sum(unverified.values()) == FUZZ_CASES
+
+
+def _trial_same(back: Trial, tr: Trial) -> bool:
+    return back.impacts.equals(tr.impacts) and back.series.equals(tr.series) and (
+        back.gravity, back.seed, back.status, back.message, back.steps, back.options,
+        dict(back.parameters)) == (tr.gravity, tr.seed, tr.status, tr.message, tr.steps,
+                                   tr.options, dict(tr.parameters))
+
+
+def test_fuzz_random_damage_to_a_trial_folder(trial, tmp_path):
+    d = trial.save(tmp_path / "t")
+    names = ["impacts.csv", "series.npz", "trial.json", "manifest.json"]
+    good = {n: (d / n).read_bytes() for n in names}
+    rng = np.random.default_rng(1993)
+    counts = {v: {"refused": 0, "identical": 0, "loaded_different": 0} for v in (True, False)}
+    for i in range(2 * FUZZ_CASES):
+        verify = i % 2 == 0
+        name = names[int(rng.integers(len(names)))]
+        (d / name).write_bytes(_damage(good[name], rng))
+        try:
+            back = Trial.load(d, verify=verify)
+        except OutputError:
+            counts[verify]["refused"] += 1
+        else:
+            same = _trial_same(back, trial)
+            counts[verify]["identical" if same else "loaded_different"] += 1
+        (d / name).write_bytes(good[name])
+    print("trial folder, verified:", counts[True], "verify=False:", counts[False])
+    assert counts[True]["loaded_different"] == 0  # the manifest proves every file
+    assert sum(counts[False].values()) == FUZZ_CASES  # never a raw exception
