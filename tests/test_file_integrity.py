@@ -451,9 +451,28 @@ def test_a_run_file_of_the_old_format_is_redone(tmp_path, stand_in):
     del doc["sha256"]
     p.write_text(json.dumps(doc))
     again = stand_in()
-    with pytest.warns(O.OutputWarning, match="not a run file of this version"):
+    with pytest.warns(O.OutputWarning, match="format 1.*manifest does not prove"):
         _sweep(tmp_path)
     assert again.calls == [victim]
+
+
+def test_a_finished_store_of_format_1_is_carried_through_its_manifest(tmp_path, stand_in):
+    import warnings
+
+    stand_in()
+    first = _sweep(tmp_path)
+    for p in (tmp_path / "runs").glob("*.json"):  # the files as format 1 wrote them
+        doc = json.loads(p.read_text())
+        doc["format"] = "ocbounce-sweep-run/1"
+        del doc["sha256"]
+        O.write_json(p, doc)
+    m = json.loads((tmp_path / "manifest.json").read_text())
+    O.write_manifest(tmp_path, m["kind"], m["spec"], seed=m["seed"])
+    again = stand_in()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        df = _sweep(tmp_path)
+    assert again.calls == [] and df.equals(first)
 
 
 def test_a_symlinked_store_folder_is_refused(tmp_path, stand_in):

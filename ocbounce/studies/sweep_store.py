@@ -18,13 +18,15 @@ import numpy as np
 import pandas as pd
 
 from ocbounce.errors import OutputError
-from ocbounce.outputs import OutputWarning, canonical
+from ocbounce.outputs import OutputWarning, canonical, file_hashes, read_manifest
 
 __all__ = ["read_runs", "RUN_FORMAT", "load_store", "row_sha256", "runs_frame",
            "csv_line", "strict_csv"]
 
 RUN_FORMAT = "ocbounce-sweep-run/2"
-"""Format of a run file (2: with the SHA-256 of its row; files of format 1 are redone)."""
+"""Format of a run file (2: with the SHA-256 of its row; a file of format 1 is carried only
+when the store's manifest proves it, else redone)."""
+_RUN_FORMAT_1 = "ocbounce-sweep-run/1"
 
 
 def _from_json(value: Any, column: str) -> Any:
@@ -40,14 +42,25 @@ def row_sha256(row: Mapping[str, Any]) -> str:
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
-def _run_problem(p: Path, spec_hash: str, columns: Sequence[str]) -> str | None:
-    """Why the run file ``p`` cannot be carried (``None``: it is this spec's, as written)."""
+def _run_problem(p: Path, spec_hash: str, columns: Sequence[str],
+                 listed: Mapping[str, Any]) -> str | None:
+    """Why the run file ``p`` cannot be carried (``None``: it is this spec's, as written).
+
+    A file of format 1 (without the row's SHA-256) is carried when the store's manifest
+    lists it with the file's SHA-256 (a store finished before the rows were hashed)."""
     try:
         doc = json.loads(p.read_text(encoding="utf-8"))
     except RecursionError:
         return "its JSON is nested too deeply"
     except (OSError, ValueError) as e:
         return f"it cannot be read ({type(e).__name__})"
+    if isinstance(doc, dict) and doc.get("format") == _RUN_FORMAT_1:
+        rec = listed.get(f"{p.parent.name}/{p.name}")
+        if not isinstance(rec, dict) or file_hashes(p.parent, [p.name])[p.name] != {
+                "sha256": rec.get("sha256"), "bytes": rec.get("bytes")}:
+            return ("it is a run file of format 1 (no SHA-256 of its row) that the store's "
+                    "manifest does not prove")
+        doc = {**doc, "format": RUN_FORMAT, "sha256": _row_hash_or_none(doc.get("row"))}
     if not isinstance(doc, dict) or doc.get("format") != RUN_FORMAT:
         return "it is not a run file of this version"
     row = doc.get("row")
@@ -65,24 +78,33 @@ def _run_problem(p: Path, spec_hash: str, columns: Sequence[str]) -> str | None:
     return None
 
 
+def _row_hash_or_none(row: Any) -> str | None:
+    try:
+        return row_sha256(row) if isinstance(row, dict) else None
+    except (ValueError, TypeError, RecursionError):
+        return None
+
+
 def load_store(store: Path, runs: Sequence[Mapping[str, Any]], spec_hash: str,
                 columns: Sequence[str]) -> tuple[dict[str, dict], list[str]]:
     """The stored rows (``run_id -> row``) and the damaged files (dropped, to be redone).
 
     A run file is carried only when it is this spec's (its spec hash) and its row is the one
-    written (its SHA-256, :func:`row_sha256`); any other is damaged: dropped, and its run is
-    computed again. A file named after no run of the spec, or a symbolic link, is refused.
+    written (its SHA-256, :func:`row_sha256`; for a file of format 1, the file's SHA-256 in
+    the store's manifest); any other is damaged: dropped, and its run is computed again. A
+    file named after no run of the spec, or a symbolic link, is refused.
     """
     ids = {r["run_id"] for r in runs}
     rows: dict[str, dict] = {}
     damaged: list[str] = []
+    listed = (read_manifest(store.parent) or {}).get("files", {})
     for p in sorted(store.glob("*.json")):
         if p.is_symlink() or p.stem not in ids:
             what = "a symbolic link" if p.is_symlink() else \
                 "not a run of this sweep (its id is not one of the spec's runs)"
             raise OutputError(f"{p} is {what}; pass overwrite=True (--overwrite) to replace "
                               "the folder whole, or choose another folder")
-        why = _run_problem(p, spec_hash, columns)
+        why = _run_problem(p, spec_hash, columns, listed)
         if why is not None:
             damaged.append(f"{p.name}: {why}")
             p.unlink(missing_ok=True)
