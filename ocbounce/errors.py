@@ -74,7 +74,9 @@ class SolverFailed(OcbounceError, RuntimeError):
 
 class OutputError(OcbounceError, OSError):
     """An output folder or file cannot be written safely (it holds another run's files, is
-    not writable, or an optional writer dependency is missing); the message says what to do."""
+    not writable, or an optional writer dependency is missing), or a saved file cannot be
+    loaded as it was written (damaged, changed since, or not proven by its hashes); the
+    message says what to do."""
 
 
 class UnknownOption(OcbounceError, TypeError):

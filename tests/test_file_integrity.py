@@ -682,3 +682,15 @@ def test_fuzz_random_damage_to_a_trial_folder(trial, tmp_path):
     print("trial folder, verified:", counts[True], "verify=False:", counts[False])
     assert counts[True]["loaded_different"] == 0  # the manifest proves every file
     assert sum(counts[False].values()) == FUZZ_CASES  # never a raw exception
+
+
+def test_a_header_that_lies_about_its_size_is_refused_before_reading(solutions, tmp_path):
+    path = _saved(solutions["ronsse2010"], tmp_path)
+    good = _members(path)
+    for shape in ((10**12,), (2**62, 4), (-1,)):
+        buf = io.BytesIO()
+        np.lib.format.write_array_header_1_0(buf, {"descr": "<f8", "fortran_order": False,
+                                                   "shape": shape})
+        _rezip(path, {**good, "a/time.npy": buf.getvalue() + b"\0" * 64})
+        with pytest.raises(OutputError, match="not a readable saved CycleSolution"):
+            CycleSolution.load(path, verify=False)

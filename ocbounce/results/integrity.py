@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import struct
 import zipfile
@@ -60,7 +61,7 @@ def _read_member(zf: zipfile.ZipFile, info: zipfile.ZipInfo, path: Path) -> np.n
             raise OutputError(f"{path}: array {info.filename[:-4]!r} has dtype {dtype} (object "
                               "or structured arrays are never loaded: they would need "
                               "unpickling); the file was not written by ocbounce")
-        count = int(np.prod(shape, dtype=np.int64)) if shape else 1
+        count = math.prod(int(n) for n in shape)  # Python ints: no overflow
         if count < 0 or count * dtype.itemsize > info.file_size:
             raise ValueError(f"header declares {shape} of {dtype}, more than the member holds")
         data = fh.read(count * dtype.itemsize)
