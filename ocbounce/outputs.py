@@ -13,7 +13,9 @@ Folders
     into a hidden sibling folder (``.NAME.partial-XXXX``) and moves it into place when every
     file is written, together with its ``manifest.json``. A folder therefore never mixes two
     runs: it is the previous run's, whole, until the new one replaces it, whole. A run that
-    is killed leaves at most the hidden partial sibling, which can be deleted.
+    is killed leaves at most the hidden partial sibling; the run holds a lock on it while it
+    writes, and the next run of the same folder removes the partials no live run holds
+    (:func:`remove_stale_partials`).
 Manifest
     ``manifest.json`` records the kind of run, its spec (the command's arguments), the seed,
     the versions of Python, ocbounce and its key dependencies, and every file with its size
@@ -36,7 +38,8 @@ Before the work
     destination as it was.
 
 Sweeps (:mod:`ocbounce.studies.sweep`) resume in place, so they use :func:`open_store` (the same
-guard, for a folder that is written run by run) and the atomic file helpers.
+guard, for a folder that is written run by run, which also refuses a folder holding a symbolic
+link: a resumed run would write through it) and the atomic file helpers.
 """
 
 from __future__ import annotations
@@ -49,12 +52,19 @@ import json
 import math
 import os
 import platform
+import re
 import shutil
 import tempfile
+import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+try:
+    import fcntl
+except ImportError:  # pragma: no cover - Windows
+    fcntl = None  # type: ignore[assignment]
 
 from ocbounce._version import __version__
 from ocbounce.errors import OutputError, ProblemError
@@ -62,7 +72,8 @@ from ocbounce.errors import OutputError, ProblemError
 __all__ = ["MANIFEST", "OutputWarning", "OutputFolder", "Stage", "atomic_path", "write_text",
            "write_bytes", "write_json", "write_csv", "write_figure", "append_line",
            "check_writable", "make_folder", "require_module", "versions", "canonical",
-           "file_hashes", "write_manifest", "verify_manifest", "read_manifest", "open_store"]
+           "file_hashes", "write_manifest", "verify_manifest", "read_manifest", "open_store",
+           "remove_stale_partials"]
 
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "ocbounce-manifest/1"
@@ -76,6 +87,7 @@ class OutputWarning(UserWarning):
     rebuilt from its run files); the message says what was found and done."""
 
 _PARTIAL_MARK = ".partial-"
+_STALE_AFTER = 60.0  # s: a partial folder younger than this is never removed
 
 
 # --------------------------------------------------------------------------------------------
@@ -379,12 +391,20 @@ def read_manifest(folder: str | Path) -> dict[str, Any] | None:
     p = Path(folder) / MANIFEST
     try:
         doc = json.loads(p.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):  # RecursionError: JSON nested too deeply
         return None
     if not (isinstance(doc, dict) and doc.get("format") == MANIFEST_FORMAT
-            and isinstance(doc.get("files"), dict)):
+            and isinstance(doc.get("files"), dict)
+            and all(isinstance(r, dict) and _safe_name(n) for n, r in doc["files"].items())):
         return None
     return doc
+
+
+def _safe_name(name: str) -> bool:
+    """A relative POSIX path inside the folder (no ``..``, not absolute)."""
+    parts = name.split("/")
+    return bool(name) and not name.startswith("/") and "\\" not in name and \
+        all(q not in ("", ".", "..") for q in parts)
 
 
 def verify_manifest(folder: str | Path, *, complete: bool = True) -> list[str]:
@@ -400,7 +420,9 @@ def verify_manifest(folder: str | Path, *, complete: bool = True) -> list[str]:
     problems = []
     for name, rec in doc["files"].items():
         p = d / name
-        if not p.is_file():
+        if p.is_symlink():
+            problems.append(f"{name} is a symbolic link, not the file that was written")
+        elif not p.is_file():
             problems.append(f"{name} is missing")
         elif p.stat().st_size != rec.get("bytes") or _sha256(p) != rec.get("sha256"):
             problems.append(f"{name} changed since it was written (size or SHA-256)")
@@ -471,6 +493,68 @@ def _verdict(dest: Path, kind: str, spec: Mapping[str, Any], overwrite: bool) ->
     if not overwrite:
         raise _refusal(dest, why)
     return "replace"
+
+
+def _lock(folder: Path) -> int | None:
+    """Hold an exclusive lock on ``folder`` (a run's partial folder) while it is written, so
+    that :func:`remove_stale_partials` tells a live run's folder from a killed one's (the
+    lock dies with the process). ``None`` where there are no advisory locks."""
+    if fcntl is None:  # pragma: no cover - Windows
+        return None
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:  # pragma: no cover - a filesystem without locks: nothing is removed
+        os.close(fd)
+        return None
+    return fd
+
+
+def _unlock(fd: int | None) -> None:
+    if fd is not None:
+        os.close(fd)
+
+
+def remove_stale_partials(parent: str | Path, name: str) -> list[Path]:
+    """Remove the partial folders (``.NAME.partial-XXXXXXXX``) that killed runs of the output
+    folder ``name`` left in ``parent``; returns those removed.
+
+    Only folders of exactly that naming are considered, and only those no live run holds
+    the lock of (:class:`OutputFolder` locks its partial folder while it writes it) and that
+    hold no manifest (a finished run that could not be moved into place is kept). Where the
+    platform has no advisory locks (Windows) nothing is removed.
+    """
+    if fcntl is None:  # pragma: no cover - Windows
+        return []
+    pattern = re.compile(rf"\.{re.escape(name)}{re.escape(_PARTIAL_MARK)}[A-Za-z0-9_]{{8}}")
+    removed = []
+    try:
+        entries = list(os.scandir(parent))
+    except OSError:
+        return []
+    for entry in entries:
+        if not pattern.fullmatch(entry.name) or not entry.is_dir(follow_symlinks=False) \
+                or os.path.lexists(os.path.join(entry.path, MANIFEST)):
+            continue
+        try:  # a folder just created is not yet locked: left to its run
+            if time.time() - entry.stat(follow_symlinks=False).st_mtime < _STALE_AFTER:
+                continue
+        except OSError:
+            continue
+        try:
+            fd = os.open(entry.path, os.O_RDONLY)
+        except OSError:
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            continue  # a run in progress
+        else:
+            shutil.rmtree(entry.path, ignore_errors=True)
+            removed.append(Path(entry.path))
+        finally:
+            os.close(fd)
+    return removed
 
 
 @dataclass(frozen=True)
@@ -551,8 +635,10 @@ class OutputFolder:
         parent = self.path if self.verdict == "in_place" else self.path.parent
         try:
             parent.mkdir(parents=True, exist_ok=True)
+            remove_stale_partials(parent, self.path.name)
             tmp = Path(tempfile.mkdtemp(prefix=f".{self.path.name}{_PARTIAL_MARK}", dir=parent))
             os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes it private (0700)
+            lock = _lock(tmp)
         except OSError as e:
             raise _io_error("output folder", self.path, e) from None
         stage = Stage(path=tmp, final=self.path)
@@ -564,13 +650,18 @@ class OutputFolder:
                 _fsync_file(tmp / name)
         except OSError as e:
             shutil.rmtree(tmp, ignore_errors=True)
+            _unlock(lock)
             if isinstance(e, OutputError):
                 raise
             raise _io_error("output folder", self.path, e) from None
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
+            _unlock(lock)
             raise
-        self._commit(tmp)
+        try:
+            self._commit(tmp)
+        finally:
+            _unlock(lock)
 
     def _commit(self, tmp: Path) -> None:
         try:  # the destination may have changed while the run was in progress
@@ -618,6 +709,18 @@ def _is_temp(name: str) -> bool:
     return _TMP_MARK in name and name.startswith(".")
 
 
+def _symlinks(folder: Path) -> list[str]:
+    """The symbolic links under ``folder`` (not followed), as relative POSIX paths."""
+    if not folder.is_dir():
+        return []
+    out = []
+    for root, dirs, files in os.walk(folder, followlinks=False):
+        for n in (*dirs, *files):
+            if os.path.islink(os.path.join(root, n)):
+                out.append(Path(root, n).relative_to(folder).as_posix())
+    return sorted(out)
+
+
 def open_store(path: str | Path, kind: str, record: Mapping[str, Any], *,
                overwrite: bool = False, allowed: Callable[[str], bool] = lambda n: True,
                record_name: str = "spec.json") -> str:
@@ -661,12 +764,17 @@ def open_store(path: str | Path, kind: str, record: Mapping[str, Any], *,
         raise OutputError(f"output folder {dest} is a file, not a folder; choose another path")
     present = [n for n in _listing(dest) if not _is_temp(Path(n).name)] \
         if dest.is_dir() else []
+    links = _symlinks(dest)
+    present = sorted(set(present) | set(links))
     state = "new"
-    if present:
-        why = None
+    why = None
+    if links:  # every write goes through the folder: none may leave it
+        why = (f"holds symbolic links ({_some(links)}): a run stored there would be written "
+               "outside the folder")
+    elif present:
         try:
             old = json.loads((dest / record_name).read_text(encoding="utf-8"))
-        except (OSError, ValueError):
+        except (OSError, ValueError, RecursionError):
             old = None
         if not isinstance(old, dict) or old.get("format") != doc["format"]:
             why = (f"holds files that are not a {kind} store of this version "
@@ -682,13 +790,13 @@ def open_store(path: str | Path, kind: str, record: Mapping[str, Any], *,
                 why = f"holds files that are not this {kind}'s ({_some(foreign)})"
             else:
                 state = "resume"
-        if why is not None:
-            if not overwrite:
-                raise _refusal(dest, why)
-            if _protected(dest):
-                raise OutputError(f"refusing to replace {dest} (the current, home or root "
-                                  "directory, or a parent of the current one) even with "
-                                  "overwrite; choose a dedicated output folder")
+    if why is not None:
+        if not overwrite:
+            raise _refusal(dest, why)
+        if _protected(dest):
+            raise OutputError(f"refusing to replace {dest} (the current, home or root "
+                              "directory, or a parent of the current one) even with "
+                              "overwrite; choose a dedicated output folder")
     check_writable(dest)
     if state == "resume":
         for p in dest.rglob(f".*{_TMP_MARK}*"):  # leftovers of writes that were killed
