@@ -235,8 +235,11 @@ def test_a_wrong_answer_fails_its_own_check(g4, kw, what):
 def test_a_failure_is_never_agreement(g4):
     comp = compare(g4, ["lqg", "osqp", Failing()])
     assert comp.pairs.ok.all() and len(comp.pairs) == 1  # lqg and osqp agree ...
-    assert comp.verdict == "disagree"  # ... but failing ran and did not succeed
-    assert "failing failed where lqg and osqp succeeded: max_iter" in comp.reason
+    assert comp.verdict == "inconclusive"  # ... but failing ran, failed, and was not compared
+    assert not comp.ok
+    assert comp.reason.startswith("lqg and osqp succeeded and the pair agrees, but failing "
+                                  "failed and could not be compared")
+    assert "failing failed: max_iter" in comp.reason
     comp = compare(g4, ["lqg", Failing()])
     assert comp.verdict == "inconclusive"
     assert comp.reason == "only lqg succeeded, nothing to compare it with; failing failed: " \

@@ -176,6 +176,12 @@ def _key_values(pairs: tuple[str, ...], what: str) -> dict[str, Any]:
         key = k.strip().replace("-", "_")
         if not key:
             raise click.BadParameter(f"expected NAME=VALUE, got {item!r}", param_hint=what)
+        ctx = click.get_current_context(silent=True)
+        own = {p.name: p for p in (ctx.command.params if ctx is not None else ())}
+        if key in own and own[key].opts:  # a name with an option of its own
+            flag = max(own[key].opts, key=len)
+            raise click.BadParameter(f"{key} has its own option: use {flag} {v.strip()} "
+                                     f"instead of {what} {item}", param_hint=what)
         out[key] = _parse_value(v.strip())
     return out
 

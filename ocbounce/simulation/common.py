@@ -118,6 +118,11 @@ def _perturbation_steps(perturbations: Mapping[Any, Any], impacts: int
     on = np.zeros(impacts, dtype=bool)
     dv = np.zeros(impacts)
     for k, step in perturbations.items():
+        if not (_is_real(k) and math.isfinite(k) and float(k).is_integer()
+                and 0 <= k < impacts):
+            raise ProblemError("perturbations", {k: step},
+                               f"keys must be impact indices 0 ... {impacts - 1} of the trial "
+                               f"(impacts={impacts})")
         if not (_is_real(step) and math.isfinite(step)):
             raise ProblemError(f"perturbations[{k!r}]", step,
                                "must be a finite velocity step (m/s)")
@@ -226,13 +231,29 @@ def _series_capacity(problem: CycleProblem, impacts: int, dt: float) -> int:
         hi = 512 * dt
     return int(1.2 * impacts * math.ceil(hi / dt)) + 4096
 
+def hook_result(on_impact: Callable[[int, float, float], Any], idx: int, b: float, v: float
+                ) -> tuple[float, float]:
+    """``on_impact(idx, b, v)`` checked: two finite numbers, the ball's height (m) and its
+    velocity after the impact (m/s)."""
+    out = on_impact(idx, b, v)
+    try:
+        b_new, v_new = out
+        ok = _is_real(b_new) and _is_real(v_new) and math.isfinite(b_new) \
+            and math.isfinite(v_new)
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise ProblemError("on_impact", out, f"must return (b, v), two finite numbers (m, m/s); "
+                           f"it returned {out!r} at impact {idx}")
+    return float(b_new), float(v_new)
+
+
 def _apply_hook(on_impact: Callable[[int, float, float], tuple[float, float]], idx: int,
                 rows: NDArray, fs: NDArray, g: float, apex: float, ip: int) -> None:
     """``on_impact`` on the impact just recorded: its row and the loop's ball state
     (``fs = [t, b, v, last_impact, x...]``, ``ip`` the racket position in ``x``)."""
     row = rows[idx]
-    b_imp, v_after = on_impact(idx, float(row[3]), float(row[5]))
-    b_imp, v_after = float(b_imp), float(v_after)
+    b_imp, v_after = hook_result(on_impact, idx, float(row[3]), float(row[5]))
     ap = ballmod.apex(b_imp, v_after, g) if v_after > 0 else b_imp
     a = len(_BEFORE_STATE_COLUMNS) + fs.size - 4  # the apex's column
     row[3], row[5], row[a + 3], row[a + 4] = b_imp, v_after, ap, ap - apex

@@ -46,6 +46,15 @@ class SimulationOptions:
                 and self.replan_window > 0):
             raise ProblemError("replan_window", self.replan_window,
                                "must be a positive time (s) or None")
+        if self.open_loop_target is not None:
+            t = self.open_loop_target
+            if not (isinstance(t, (tuple, list, np.ndarray)) and len(t) == 2
+                    and all(_is_real(x) and math.isfinite(x) for x in t)):
+                raise ProblemError("open_loop_target", t,
+                                   "must be (position, velocity), two finite numbers (m, m/s)")
+            if self.feedback != "open_loop":
+                raise ProblemError("open_loop_target", t, "is used only with "
+                                   "feedback='open_loop' (the full feedback plans each target)")
         if not isinstance(self.record_series, (bool, np.bool_)):
             raise ProblemError("record_series", self.record_series, "must be True or False")
         if not (_is_int(self.max_replans) and self.max_replans >= 0):

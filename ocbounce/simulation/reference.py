@@ -232,8 +232,7 @@ def _impact(st: _State, plan: Plan, plant: _Plant, buf: _Buffers, k: int, s: flo
     if kicks[0][idx]:
         v_after += kicks[1][idx]
     if on_impact is not None:
-        b_imp, v_after = on_impact(idx, b_imp, v_after)
-        b_imp, v_after = float(b_imp), float(v_after)
+        b_imp, v_after = common.hook_result(on_impact, idx, b_imp, v_after)
     ap = ballmod.apex(b_imp, v_after, g) if v_after > 0 else b_imp
     row = (idx, t_imp, t_imp - st.last_impact, b_imp, v_before, v_after, *x_imp,
            st.t_now + plan.impact_time, plan.target[0], plan.target[1], ap, ap - apex,

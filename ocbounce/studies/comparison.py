@@ -7,9 +7,10 @@ pair of successful backends against tolerances that reflect each discretization.
 
 * ``"agree"``: at least two distinct backends succeeded, every pair of them agrees, and no
   backend that ran failed;
-* ``"disagree"``: a pair disagrees, or a backend that ran did not succeed where others did;
+* ``"disagree"``: a pair of successful backends disagrees;
 * ``"inconclusive"``: fewer than two distinct backends succeeded (none or one requested, or
-  all but one refused or failed), so nothing was compared.
+  all but one refused or failed), so nothing was compared; or every pair agrees but a backend
+  that ran failed (it was not compared).
 
 :attr:`Comparison.reason` says why, in words. The tolerances
 (:func:`~ocbounce.studies.tolerances.default_tolerance`) are derived from each backend's
@@ -101,7 +102,7 @@ class Verdict(str, enum.Enum):
     AGREE = "agree"
     """At least two distinct backends succeeded and every pair agrees; none failed."""
     DISAGREE = "disagree"
-    """A pair disagrees, or a backend that ran did not succeed where others did."""
+    """A pair of successful backends disagrees."""
     INCONCLUSIVE = "inconclusive"
     """Fewer than two distinct backends succeeded: nothing was compared."""
 
@@ -151,13 +152,14 @@ class Comparison:
     @property
     def verdict(self) -> Verdict:
         """:attr:`Verdict.AGREE` only when two or more distinct backends succeeded, every pair
-        agrees and no backend that ran failed; :attr:`Verdict.INCONCLUSIVE` when fewer than
-        two succeeded; else :attr:`Verdict.DISAGREE`."""
+        agrees and no backend that ran failed; :attr:`Verdict.DISAGREE` when a pair disagrees;
+        else :attr:`Verdict.INCONCLUSIVE` (fewer than two succeeded, or one that ran failed:
+        it was not compared)."""
         if len(self.succeeded) < 2:
             return Verdict.INCONCLUSIVE
-        if self.failures or len(self.pairs) == 0 or not bool(self.pairs["ok"].all()):
+        if len(self.pairs) == 0 or not bool(self.pairs["ok"].all()):
             return Verdict.DISAGREE
-        return Verdict.AGREE
+        return Verdict.INCONCLUSIVE if self.failures else Verdict.AGREE
 
     @property
     def ok(self) -> bool:
@@ -171,6 +173,12 @@ class Comparison:
         notes = [f"{k} refused: {v}" for k, v in self.refusals.items()]
         notes += [f"{k} failed: {v}" for k, v in self.failures.items()]
         v = self.verdict
+        if v is Verdict.INCONCLUSIVE and len(ok) >= 2:
+            n = len(self.pairs)
+            agree = "the pair agrees" if n == 1 else f"all {n} pairs agree"
+            head = (f"{_names(ok)} succeeded and {agree}, but {_names(list(self.failures))} "
+                    "failed and could not be compared")
+            return "; ".join([head, *notes])
         if v is Verdict.INCONCLUSIVE:
             head = ("no backend was run" if not (ok or notes) else
                     "no backend succeeded" if not ok else

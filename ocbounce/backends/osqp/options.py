@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -99,6 +101,7 @@ class OSQPOptions:
         for k, v in self.settings.items():
             if isinstance(v, str) and k not in ("linsys_solver", "device"):
                 raise ProblemError(f"settings[{k!r}]", v, "must be a number or a flag")
+            _check_with_osqp(k, v)
 
 
 OSQP_SETTINGS = frozenset({
@@ -108,3 +111,38 @@ OSQP_SETTINGS = frozenset({
     "linsys_solver", "polish_refine_iter", "rho", "scaled_termination", "scaling", "sigma",
     "warm_starting", "eps_abs", "eps_rel", "max_iter", "polishing", "time_limit", "verbose"})
 """The OSQP 1.x settings ``settings`` may name."""
+
+
+def _check_with_osqp(name: str, value: Any) -> None:
+    """OSQP's own validation of one setting, on a one-variable QP: a value it refuses is a
+    :class:`ProblemError` naming ``settings[name]`` with OSQP's reason (which it prints)."""
+    try:
+        import numpy as np
+        import osqp
+        import scipy.sparse as sp
+    except ImportError:  # pragma: no cover - the backend is unavailable and says so
+        return
+    one = sp.csc_matrix(np.ones((1, 1)))
+    with tempfile.TemporaryFile(mode="w+") as sink:
+        saved = [os.dup(1), os.dup(2)]
+        try:
+            os.dup2(sink.fileno(), 1)
+            os.dup2(sink.fileno(), 2)
+            osqp.OSQP().setup(one, np.zeros(1), one, -np.ones(1), np.ones(1), verbose=False,
+                              **{name: value})
+            refused = None
+        except Exception as e:  # OSQPException, ValueError, TypeError of a bad value
+            refused = e
+        finally:
+            os.dup2(saved[0], 1)
+            os.dup2(saved[1], 2)
+            for fd in saved:
+                os.close(fd)
+        if refused is None:
+            return
+        sink.seek(0)
+        said = [ln.split(":", 1)[-1].strip() for ln in sink.read().splitlines()
+                if "validate_settings" in ln]
+    first = str(refused).strip().splitlines()[0] if str(refused).strip() else ""
+    reason = said[0] if said else f"is refused by OSQP ({type(refused).__name__}: {first})"
+    raise ProblemError(f"settings[{name!r}]", value, reason)
