@@ -18,24 +18,54 @@ from ocbounce.statement.problem import STATE_NAMES, STATE_UNITS
 __all__ = ["Status", "SolutionCheck", "CheckTolerances", "signal_names", "json_number"]
 
 
-class Status(enum.Enum):
-    """Outcome of a solve, in one vocabulary for every backend; values are the messages."""
+class Status(str, enum.Enum):
+    """Outcome of a solve, in one vocabulary for every backend.
 
-    OPTIMAL = "solved to the requested tolerance"
-    INACCURATE = "solved, but not to the requested tolerance"
-    INFEASIBLE = "no trajectory satisfies the constraints"
-    MAX_ITER = "iteration limit reached; raise max_iter or improve the initial guess"
-    TIME_LIMIT = "wall-time limit reached; raise max_time or simplify the problem"
-    LOCAL_OPTIMUM = ("a local optimum: a better impact time was found (see message), so this "
-                     "answer is not the global one")
-    CHECK_FAILED = ("the solver reported success but the solution fails its own check "
-                    "(see message)")
-    FAILED = "the solver failed; see message"
+    A ``str`` enum: each value is the lowercase name that the JSON, the CSV tables and the
+    command line print (``Status.OPTIMAL == "optimal"``), so a status compares equal to its
+    printed word as well as to its member; :attr:`description` says what it means.
+    """
+
+    OPTIMAL = "optimal"
+    INACCURATE = "inaccurate"
+    INFEASIBLE = "infeasible"
+    MAX_ITER = "max_iter"
+    TIME_LIMIT = "time_limit"
+    LOCAL_OPTIMUM = "local_optimum"
+    CHECK_FAILED = "check_failed"
+    FAILED = "failed"
+
+    def __str__(self) -> str:
+        return self.value
+
+    def __format__(self, spec: str) -> str:
+        return format(self.value, spec)
+
+    @property
+    def description(self) -> str:
+        """What the status means, in one phrase (the start of a solution's message)."""
+        return _DESCRIPTIONS[self]
 
     @property
     def success(self) -> bool:
         """True for a usable answer (``OPTIMAL`` or ``INACCURATE``)."""
         return self in (Status.OPTIMAL, Status.INACCURATE)
+
+
+_DESCRIPTIONS: Mapping[Status, str] = {
+    Status.OPTIMAL: "solved to the requested tolerance",
+    Status.INACCURATE: "solved, but not to the requested tolerance",
+    Status.INFEASIBLE: "no trajectory satisfies the constraints",
+    Status.MAX_ITER: ("iteration limit reached; the message names the backend's option that "
+                      "raises it"),
+    Status.TIME_LIMIT: ("wall-time limit reached; the message names the backend's option that "
+                        "raises it"),
+    Status.LOCAL_OPTIMUM: ("a local optimum: a better impact time was found (see message), "
+                           "so this answer is not the global one"),
+    Status.CHECK_FAILED: ("the solver reported success but the solution fails its own check "
+                          "(see message)"),
+    Status.FAILED: "the solver failed; see message",
+}
 
 
 @dataclass(frozen=True)

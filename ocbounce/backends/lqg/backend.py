@@ -194,8 +194,8 @@ class LQGBackend(Backend):
     def _estimator_message(o: LQGOptions, status: Status, iterations: int, converged: bool,
                            n_horizons: int, n_solved: int, fixed: bool) -> str:
         """The message of a solve with a sensory channel."""
-        msg = (f"{status.value}; estimator {o.estimator!r}, {iterations} iterations of the "
-               f"law and the filter at T*")
+        msg = (f"{status.description}; estimator {o.estimator!r}, {iterations} iterations of "
+               f"the law and the filter at T*")
         if not converged:
             msg += (f"; the iteration did not reach estimation_tol={o.estimation_tol:g} within "
                     f"estimation_max_iter={o.estimation_max_iter} at some horizon")
@@ -372,7 +372,7 @@ class LQGBackend(Backend):
         cost = ev.expected_cost
         ok = np.isfinite(cost) and np.all(np.isfinite(ev.mean))
         status = Status.OPTIMAL if ok else Status.FAILED
-        msg = status.value
+        msg = status.description
         if on_bound:
             msg += on_bound_note(lo, hi)
         order = [t.name for t in problem.cost_terms]
