@@ -407,7 +407,7 @@ def _in_thousandths(values: str, sd: bool) -> Callable[[TrialData], float]:
 
     def metric(d: TrialData) -> float:
         x = getattr(d, values)
-        return 1e3 * (x.std(ddof=1) if sd else x.mean())
+        return float(1e3 * (x.std(ddof=1) if sd else x.mean()))
 
     return metric
 
@@ -461,14 +461,28 @@ def _ap(d: TrialData) -> float:
 def summarize(trial: Any, drop_first: int = 6) -> dict[str, float]:
     """The registered measures of a simulated :class:`~ocbounce.results.trial.Trial`.
 
-    The first ``drop_first`` impacts are discarded (the paper drops 6 of 846). Returns
-    ``n_impacts``, every registered metric (by default the columns of ``summary.csv``:
-    ``mean_he_mm, sd_he_mm, mean_period_ms, sd_period_ms, vhe_gain, vhe_gain_eq13, ac1,
-    ra_cm, ap_pct``; see :func:`register_metric`) and ``mean_impact_height``.
+    The first ``drop_first`` impacts are discarded (the paper drops 6 of 846). Returns plain
+    Python numbers: ``n_impacts`` (an ``int``), every registered metric as a ``float`` (by
+    default the columns of ``summary.csv``: ``mean_he_mm, sd_he_mm, mean_period_ms,
+    sd_period_ms, vhe_gain, vhe_gain_eq13, ac1, ra_cm, ap_pct``; see :func:`register_metric`)
+    and ``mean_impact_height`` (a ``float``, m).
     """
     d = TrialData.of(trial, drop_first)
-    out: dict[str, float] = {"n_impacts": len(d.impacts)}
+    out: dict[str, float] = {"n_impacts": int(len(d.impacts))}
     for name, m in registered_metrics().items():
-        out[name] = m.function(d)
-    out["mean_impact_height"] = d.mean_impact_height
+        out[name] = _plain_float(name, m.function(d))
+    out["mean_impact_height"] = float(d.mean_impact_height)
     return out
+
+
+def _plain_float(name: str, value: Any) -> float:
+    """A metric's value as a Python ``float`` (a NumPy scalar or 0-d array becomes one; the
+    value is unchanged); anything that is not one real number is refused by the metric's
+    name."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.number,
+                                                                     np.ndarray)):
+        raise ProblemError(f"metric {name!r}", value, "must return one real number (a float)")
+    a = np.asarray(value)
+    if a.shape != () or not np.isrealobj(a):
+        raise ProblemError(f"metric {name!r}", value, "must return one real number (a float)")
+    return float(a)
