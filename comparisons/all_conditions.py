@@ -21,7 +21,7 @@ def study(out: Path, conditions=None) -> tuple[pd.DataFrame, pd.DataFrame]:
     rows, pairs = [], []
     for cond in conditions or R.GRAVITY_CONDITIONS:
         comp = compare(R.build(cond))
-        for _, r in comp.table().iterrows():
+        for _, r in comp.table.iterrows():
             rows.append({"condition": cond, **r.to_dict()})
         for _, r in comp.pairs.iterrows():
             pairs.append({"condition": cond, **r.to_dict()})

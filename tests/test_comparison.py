@@ -325,8 +325,8 @@ def test_the_figure_keeps_every_curve_visible_and_has_units(g4_comparison, tmp_p
     styles = {(ln.get_linestyle(), ln.get_marker()) for ln in ax[0].get_lines()}
     assert len(styles) == len(g4_comparison.succeeded)
     assert (tmp_path / "f.png").stat().st_size > 0
-    cols = g4_comparison.table().columns
-    assert "cost (dimensionless)" in cols and "impact_time_s" in cols
+    cols = g4_comparison.table.columns
+    assert "cost" in cols and "impact_time_s" in cols
 
 
 @pytest.mark.slow

@@ -153,11 +153,11 @@ def test_docs_page_code_runs(tmp_path, monkeypatch):
 def test_any_problem_name_makes_a_system(problem, dt):
     # python-control refuses a '.' in a system name (it reserves it for subsystems' signals)
     for phase in ("free", "impact"):
-        sys = as_statespace(problem, phase, dt)
+        sys = as_statespace(problem, phase, dt=dt)
         assert "." not in sys.name
         assert sys.name == (f"{problem.name} {phase}".replace(".", "_") or "plant")
         assert sys.state_labels == ["r", "r_dot", "f"]
         # the name does not change the system: the same matrices as under a plain name
-        plain = as_statespace(problem.replace(name="plain"), phase, dt)
+        plain = as_statespace(problem.replace(name="plain"), phase, dt=dt)
         np.testing.assert_array_equal(sys.A, plain.A)
         np.testing.assert_array_equal(sys.B, plain.B)

@@ -76,7 +76,7 @@ def test_it_has_the_names_of_the_paper_formulation():
 
 def test_the_free_phase_is_a_double_integrator(point_mass):
     m = point_mass["mass"]
-    sys = as_statespace(point_mass, "free", DT)
+    sys = as_statespace(point_mass, "free", dt=DT)
     np.testing.assert_allclose(sys.A, [[1.0, DT], [0.0, 1.0]], rtol=1e-14, atol=1e-17)
     np.testing.assert_allclose(sys.B[:, 0], [DT ** 2 / (2 * m), DT / m], rtol=1e-12)
     ct = as_statespace(point_mass, "free")
@@ -90,7 +90,7 @@ def test_the_impact_phase_is_a_damped_mass(point_mass):
     m, c = point_mass["mass"], point_mass["contact_damping"]
     k, h = c / m, DT
     e = math.exp(-k * h)
-    sys = as_statespace(point_mass, "impact", DT)
+    sys = as_statespace(point_mass, "impact", dt=DT)
     np.testing.assert_allclose(sys.A, [[1.0, (1 - e) / k], [0.0, e]], rtol=1e-12)
     np.testing.assert_allclose(sys.B[:, 0], [(h - (1 - e) / k) / c, (1 - e) / c], rtol=1e-10)
 
@@ -194,7 +194,7 @@ def test_save_and_load_keep_the_names_and_units(solutions, muscle, tmp_path):
 def test_python_control_has_the_statements_names(solutions, muscle):
     for p, sol in _cases(solutions, muscle):
         for phase in ("free", "impact"):
-            sys = as_statespace(p, phase, DT)
+            sys = as_statespace(p, phase, dt=DT)
             assert sys.state_labels == list(p.symbols.state_names)
             assert sys.input_labels == list(p.symbols.input_names)
             assert sys.nstates == p.n_x

@@ -156,7 +156,7 @@ def _print_comparisons(results: list, out: Path | None) -> None:
                    if comp.ok or len(comp.pairs) else
                    f"{cname} (g = {g:g} m/s^2): {comp.verdict}: {comp.reason}")
         if len(comp.solutions):
-            click.echo(comp.table()[["backend", "status", "impact_time_s", "solve_s"]]
+            click.echo(comp.table[["backend", "status", "impact_time_s", "solve_s"]]
                        .to_string(index=False))
         if len(comp.pairs):
             click.echo(comp.pairs[["pair", "dT_s", "dcost_rel", "ok", "failed"]]

@@ -52,12 +52,21 @@ def system_name(text: str) -> str:
     return str(text).replace(".", "_") or "plant"
 
 
+def _check_phase(phase: Any) -> None:
+    """Refuse a ``phase`` that is not ``"free"`` or ``"impact"``; a number (a grid step given
+    where the phase belongs) is named as such."""
+    if isinstance(phase, (int, float, np.number)) and not isinstance(phase, (bool, np.bool_)):
+        raise ProblemError("phase", phase, "must be 'free' or 'impact', not a number",
+                           f"a grid step is passed by name: dt={phase!r}")
+    if not isinstance(phase, str) or phase not in _PHASES:
+        raise ProblemError("phase", phase, "must be 'free' or 'impact'")
+
+
 def _plant(problem: CycleProblem, phase: str) -> tuple[NDArray, NDArray]:
     """The continuous ``(A, B)`` of the physical state in ``phase`` (no affine part)."""
     if not isinstance(problem, CycleProblem):
         raise ProblemError("problem", problem, "must be a CycleProblem")
-    if not isinstance(phase, str) or phase not in _PHASES:
-        raise ProblemError("phase", phase, "must be 'free' or 'impact'")
+    _check_phase(phase)
     model = linear_quadratic(problem)
     n_x = problem.symbols.x.numel()
     Az, Bz = model.A[phase], model.B[phase]
@@ -69,7 +78,7 @@ def _plant(problem: CycleProblem, phase: str) -> tuple[NDArray, NDArray]:
     return Az[:n_x, :n_x].copy(), Bz[:n_x].copy()
 
 
-def as_statespace(problem: CycleProblem, phase: Literal["free", "impact"] = "free",
+def as_statespace(problem: CycleProblem, phase: Literal["free", "impact"] = "free", *,
                   dt: float | None = None) -> Any:
     """The racket plant of one phase as a ``control.StateSpace``.
 
@@ -81,9 +90,9 @@ def as_statespace(problem: CycleProblem, phase: Literal["free", "impact"] = "fre
         ``"free"`` (flight) or ``"impact"`` (ball and racket in contact: the damping times
         ``impact_damping_factor``).
     dt
-        None: the continuous-time system. A grid step (s): its zero-order-hold discretization,
-        the matrices :func:`ocbounce.numerics.discretize.zoh` gives the grid backends
-        (``expm`` of the augmented matrix), with ``sys.dt == dt``.
+        Keyword-only. None: the continuous-time system. A grid step (s): its zero-order-hold
+        discretization, the matrices :func:`ocbounce.numerics.discretize.zoh` gives the grid
+        backends (``expm`` of the augmented matrix), with ``sys.dt == dt``.
 
     Returns
     -------
@@ -95,7 +104,8 @@ def as_statespace(problem: CycleProblem, phase: Literal["free", "impact"] = "fre
     Raises
     ------
     ProblemError
-        For a ``phase`` or ``dt`` that is not valid.
+        For a ``phase`` or ``dt`` that is not valid (a number given as the phase, e.g.
+        ``as_statespace(problem, 0.002)``, is refused by name: the step is ``dt=0.002``).
     UnsupportedProblem
         If the plant is not linear (the message says why) or has a constant term.
     """
@@ -114,7 +124,8 @@ def as_statespace(problem: CycleProblem, phase: Literal["free", "impact"] = "fre
     return control.ss(Ad, Bd, C, D, h, **kw)
 
 
-def stage_weights(problem: CycleProblem, dt: float, phase: Literal["free", "impact"] = "free",
+def stage_weights(problem: CycleProblem, dt: float, *,
+                  phase: Literal["free", "impact"] = "free",
                   cost: Literal["per_step", "exact"] = "per_step"
                   ) -> tuple[NDArray, NDArray, NDArray]:
     r"""The quadratic part of one grid step's running cost on ``(x, u)``, as ``control.dlqr``
@@ -122,16 +133,19 @@ def stage_weights(problem: CycleProblem, dt: float, phase: Literal["free", "impa
 
     These are the blocks of the grid's stage weight :math:`W` on ``[x; u]`` (the target and
     the constant 1 of the augmented state dropped: they do not change the gain on ``x``), so
-    the stationary gain of ``control.dlqr(as_statespace(problem, phase, dt), Q, R, N)`` is the
-    limit of the lqg backend's Riccati recursion (Eq 11) far from the impact.
+    the stationary gain of ``control.dlqr(as_statespace(problem, phase, dt=dt), Q, R, N)`` is
+    the limit of the lqg backend's Riccati recursion (Eq 11) far from the impact. ``phase``
+    and ``cost`` are keyword-only (the grid step ``dt`` is the one positional number).
 
     Returns
     -------
     (Q, R, N)
         ``(n_x, n_x)``, ``(n_u, n_u)`` and ``(n_x, n_u)``.
     """
-    if not isinstance(phase, str) or phase not in _PHASES:
-        raise ProblemError("phase", phase, "must be 'free' or 'impact'")
+    if isinstance(dt, str):
+        raise ProblemError("dt", dt, "must be a grid step (s), not a name",
+                           f"a phase is passed by name: phase={dt!r}")
+    _check_phase(phase)
     grid = cycle_grid(problem, dt, cost=cost, include_noise=False)
     st = grid.free if phase == "free" else grid.impact
     n_x = problem.symbols.x.numel()

@@ -60,7 +60,9 @@ import html
 import itertools
 import json
 import math
+import re
 import textwrap
+import warnings
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -122,8 +124,9 @@ class Comparison:
     refusals
         ``backend -> reason`` for backends that are unavailable or refuse the problem.
     pairs
-        One row per pair of successful backends: ``dT_s`` (s), ``dcost_rel``, the deviations
-        ``d{r,r_dot,f,u}_rel`` relative to their peaks, the horizon they were compared at,
+        A DataFrame, one row per pair of successful backends: ``pair``, ``dT_s`` (s),
+        ``dcost_rel``, the deviations ``d{r,r_dot,f,u}_rel`` relative to their peaks, the
+        horizon they were compared at (``compared_at``),
         ``cost_check`` (``"equal"`` or ``"bounds"``) and ``cost_gap_rel`` (the quantity held
         to the cost tolerance), ``same_horizon_rel`` for two grid backends, and ``ok``,
         ``failed`` (the checks that failed) and ``tolerance``.
@@ -188,19 +191,25 @@ class Comparison:
         head = f"{_names(ok)} succeeded and {agree}"
         return "; ".join([head, *notes])
 
+    @property
     def table(self) -> pd.DataFrame:
-        """Per backend: status, discretization, T* (s), cost and cost by term (Eq 7,
-        dimensionless), setup and solve times (s)."""
+        """Per backend, one row each, snake_case columns: ``backend``, ``status`` (the
+        :class:`~ocbounce.results.status.Status` word), ``discretization``, ``dt_s`` (s),
+        ``impact_time_s`` (s), ``cost`` and ``cost_<term>`` for each term (Eq 7,
+        dimensionless), ``setup_s`` and ``solve_s`` (s).
+
+        A property, like :attr:`pairs`; ``comparison.table()`` (the former method) still
+        returns the same frame, with a ``DeprecationWarning``."""
         rows = []
         for name, s in self.solutions.items():
             d = discretization(s)
-            row = {"backend": name, "status": s.status.name.lower(),
+            row = {"backend": name, "status": s.status.value,
                    "discretization": d.kind(), "dt_s": d.dt if d.dt is not None else np.nan,
-                   "impact_time_s": s.impact_time, "cost (dimensionless)": s.cost,
+                   "impact_time_s": s.impact_time, "cost": s.cost,
                    "setup_s": s.setup_time, "solve_s": s.solve_time}
-            row.update({f"cost[{k}] (dimensionless)": v for k, v in s.cost_terms.items()})
+            row.update({_term_column(k): v for k, v in s.cost_terms.items()})
             rows.append(row)
-        return pd.DataFrame(rows)
+        return _CallableFrame(rows)
 
     def to_dict(self) -> dict[str, Any]:
         """The verdict, its reason, the agreement table and the per-backend results,
@@ -219,7 +228,7 @@ class Comparison:
                 "pairs": [{k: clean(v) for k, v in r.items()}
                           for r in self.pairs.to_dict(orient="records")],
                 "backends": [{k: clean(v) for k, v in r.items()}
-                             for r in self.table().to_dict(orient="records")],
+                             for r in self.table.to_dict(orient="records")],
                 "refusals": dict(self.refusals), "failures": dict(self.failures)}
 
     def to_markdown(self, figure: str | None = None) -> str:
@@ -240,7 +249,7 @@ class Comparison:
                       f"Figure: [{figure}]({figure}): {_FIGURE_CAPTION}", ""]
         lines += [f"Units: {_UNITS_NOTE}", ""]
         if len(self.solutions):
-            lines += ["## Results by backend", "", markdown_table(self.table()), ""]
+            lines += ["## Results by backend", "", markdown_table(self.table), ""]
         if len(self.pairs):
             lines += ["## Agreement by pair", "", markdown_table(self.pairs), ""]
         if self.refusals:
@@ -263,7 +272,7 @@ class Comparison:
                          f": {html.escape(_FIGURE_CAPTION)}</figcaption></figure>")
         parts.append(f"<p>Units: {html.escape(_UNITS_NOTE)}</p>")
         if len(self.solutions):
-            parts += ["<h2>Results by backend</h2>", self.table().to_html(index=False)]
+            parts += ["<h2>Results by backend</h2>", self.table.to_html(index=False)]
         if len(self.pairs):
             parts += ["<h2>Agreement by pair</h2>", self.pairs.to_html(index=False)]
         if self.refusals:
@@ -385,6 +394,26 @@ _FIGURE_CAPTION = ("r (m), r_dot (m/s), f (N) and u (N) against the time since t
 _UNITS_NOTE = ("times in seconds (columns ending in _s), costs of Eq 7 dimensionless (the "
                "weights carry the inverse units of their terms), r in m, r_dot in m/s, f and "
                "u in N; columns ending in _rel are relative.")
+
+
+def _term_column(term: str) -> str:
+    """The :attr:`Comparison.table` column of a cost term: ``cost_<term>``, snake_case."""
+    return "cost_" + re.sub(r"\W+", "_", str(term)).strip("_").lower()
+
+
+class _CallableFrame(pd.DataFrame):
+    """A DataFrame that can also be called, returning itself: :attr:`Comparison.table` was
+    once a method, so ``comparison.table()`` keeps working (with a ``DeprecationWarning``).
+    Frames derived from it are plain DataFrames."""
+
+    @property
+    def _constructor(self) -> type[pd.DataFrame]:
+        return pd.DataFrame
+
+    def __call__(self) -> pd.DataFrame:
+        warnings.warn("Comparison.table is a property (like Comparison.pairs): write "
+                      "comparison.table, without the call", DeprecationWarning, stacklevel=2)
+        return self
 
 
 def _names(names: list[str]) -> str:
