@@ -293,9 +293,12 @@ def option_interval(name: str, value: Any, *, allow_none: bool = True
 
 
 def option_mapping(name: str, value: Any, *, known: Collection[str] | None = None,
-                   forbidden: Collection[str] = ()) -> dict[str, Any]:
+                   forbidden: Collection[str] | Mapping[str, str | None] = ()
+                   ) -> dict[str, Any]:
     """A mapping of further solver settings with string keys, each known (when ``known`` is
-    given) and none of ``forbidden`` (settings the backend owns)."""
+    given) and none of ``forbidden`` (settings the backend owns). ``forbidden`` may map each
+    setting to the backend option that sets it (``None``: the backend fixes it), so that the
+    refusal names options that exist."""
     if not isinstance(value, Mapping):
         raise ProblemError(name, value, "must be a mapping of setting names to values")
     out = dict(value)
@@ -308,10 +311,18 @@ def option_mapping(name: str, value: Any, *, known: Collection[str] | None = Non
             raise ProblemError(name, unknown, "are not known settings",
                                f"known: {', '.join(sorted(known))}")
     owned = sorted(k for k in out if k in forbidden)
-    if owned:
+    if not owned:
+        return out
+    if not isinstance(forbidden, Mapping):
         raise ProblemError(name, owned, "are set through the backend's own options",
                            f"use the options {', '.join(owned)} instead")
-    return out
+    options = sorted({forbidden[k] for k in owned if forbidden[k] is not None})
+    fixed = [k for k in owned if forbidden[k] is None]
+    hint = "; ".join(([f"use the option{'s' if len(options) > 1 else ''} "
+                       f"{', '.join(options)} instead"] if options else [])
+                     + ([f"{', '.join(fixed)} {'is' if len(fixed) == 1 else 'are'} fixed by "
+                         "the backend"] if fixed else []))
+    raise ProblemError(name, owned, "are set by the backend", hint)
 
 
 # --------------------------------------------------------------------------------------------

@@ -127,7 +127,8 @@ class CollocationOptions:
         option_choice("global_search", self.global_search, ("auto", "scan", "coarse", "none"))
         option_int("coarse_points", self.coarse_points, minimum=2, maximum=200)
         opts = option_mapping("ipopt_options", self.ipopt_options,
-                              forbidden=("tol", "max_iter", "max_wall_time"))
+                              forbidden={"tol": "tol", "max_iter": "max_iter",
+                                         "max_wall_time": "max_time"})
         object.__setattr__(self, "ipopt_options", opts)
         if opts:
             _check_ipopt_options(opts)

@@ -135,13 +135,18 @@ class CvxpyOptions:
             raise ProblemError("extra_constraints", self.extra_constraints,
                                "must be a callable f(x, u, info) -> list of cvxpy "
                                "constraints, or None")
-        owned = ("solver", "warm_start", "verbose", "eps_abs", "eps_rel", "tol_gap_abs",
-                 "tol_gap_rel", "tol_feas", "max_iter", "max_iters", "polish", "polishing")
         object.__setattr__(self, "solver_options", option_mapping(
-            "solver_options", self.solver_options, forbidden=owned))
+            "solver_options", self.solver_options, forbidden=_OWNED_SETTINGS))
         option_bool("ignore_noise", self.ignore_noise)
         option_float("max_time", self.max_time, positive=True)
 
+
+_OWNED_SETTINGS: Mapping[str, str | None] = {
+    "solver": "solver", "eps_abs": "eps", "eps_rel": "eps", "tol_gap_abs": "eps",
+    "tol_gap_rel": "eps", "tol_feas": "eps", "max_iter": "max_iter", "max_iters": "max_iter",
+    "warm_start": None, "verbose": None, "polish": None, "polishing": None}
+"""The settings of ``cvxpy.Problem.solve`` the backend sets, each to the option that sets it
+(``None``: fixed by the backend); refused in ``solver_options``."""
 
 _STATUS = {
     "optimal": Status.OPTIMAL,

@@ -36,9 +36,12 @@ class LQGOptions:
         observations up to now; tends to the fully observed law as the observation noise
         vanishes) or ``"predictor"`` (Todorov 2005's one-step predictor: the input uses the
         observations up to the previous step). See :mod:`ocbounce.numerics.estimation`.
-    estimation_tol, estimation_max_iter
-        Convergence of the iteration of the control law and the filter (relative change of
-        the expected cost) and its iteration cap, per horizon.
+    estimation_tol
+        Convergence tolerance of the iteration of the control law and the filter, per
+        horizon: the relative change of the expected cost between two iterations.
+    estimation_max_iter
+        Iteration cap of the iteration of the control law and the filter, per horizon (an
+        iteration that reaches it unconverged makes the solve ``MAX_ITER``).
     estimation_search
         ``"bound"`` (default): branch and bound over the grid horizons with the fully observed
         optimum as lower bound (the same T* as solving every horizon); ``"scan"``: solve every

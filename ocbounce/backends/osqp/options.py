@@ -30,10 +30,15 @@ class OSQPOptions:
         QPs, not certified); ``"exhaustive"``: every horizon.
     stride
         Smallest coarse stride (grid steps).
-    eps_abs, eps_rel, max_iter, polishing
-        OSQP settings (see the module docstring for why these defaults). ``eps_abs`` and
-        ``eps_rel`` are also Clarabel's absolute and relative gap tolerances (``eps_abs`` its
-        feasibility tolerance); Clarabel's iteration limit is ``min(max_iter, 500)``.
+    eps_abs
+        OSQP's absolute tolerance, also Clarabel's absolute gap and feasibility tolerances
+        (see the module docstring for why these defaults).
+    eps_rel
+        OSQP's relative tolerance, also Clarabel's relative gap tolerance.
+    max_iter
+        OSQP's iteration limit; Clarabel's is ``min(max_iter, 500)``.
+    polishing
+        OSQP's solution polishing (off by default: see the module docstring).
     qp_solver
         ``"auto"`` (default): Clarabel (interior point) for a QP with inequality rows, OSQP
         (ADMM, see the module docstring for its starts) for one without, and Clarabel for
@@ -93,7 +98,8 @@ class OSQPOptions:
         option_bool("ignore_noise", self.ignore_noise)
         option_int("mpc_resolve_every", self.mpc_resolve_every, minimum=1)
         option_float("max_time", self.max_time, positive=True)
-        owned = ("eps_abs", "eps_rel", "max_iter", "polishing", "time_limit", "verbose")
+        owned = {"eps_abs": "eps_abs", "eps_rel": "eps_rel", "max_iter": "max_iter",
+                 "polishing": "polishing", "time_limit": "max_time", "verbose": None}
         object.__setattr__(self, "settings", option_mapping(
             "settings", self.settings, known=OSQP_SETTINGS, forbidden=owned))
         for k, v in self.settings.items():
