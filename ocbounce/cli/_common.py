@@ -11,11 +11,13 @@ from __future__ import annotations
 import functools
 import importlib
 import logging
+import sys
 from collections.abc import Callable
 from typing import Any
 
 import click
 
+from ocbounce import registry
 from ocbounce.errors import (
     BackendNotFound,
     BackendUnavailable,
@@ -31,6 +33,7 @@ API: dict[str, str] = {
     "get_backend": "ocbounce.backends", "registered_backends": "ocbounce.backends",
     "option_table": "ocbounce.backends.base", "solve": "ocbounce.backends",
     "get_formulation": "ocbounce.statement.formulation",
+    "available_formulations": "ocbounce.statement.formulation",
     "select_conditions": "ocbounce.statement.formulation",
     "OutputFolder": "ocbounce.outputs", "OutputWarning": "ocbounce.outputs",
     "check_writable": "ocbounce.outputs", "make_folder": "ocbounce.outputs",
@@ -185,6 +188,80 @@ _OVERWRITE = click.option(
     help="Replace an existing --out folder whole, even if it holds another run's files.")
 
 
+_REGISTRIES: dict[str, tuple[str, str, str]] = {
+    "backend": ("registered_backends", "get_backend", "ocbounce.backends"),
+    "formulation": ("available_formulations", "get_formulation",
+                    "ocbounce.statement.formulation"),
+}
+"""Per registry kind: the :data:`API` names that list it and look a name up, and the module
+that holds it."""
+
+
+class RegistryChoice(click.Choice):
+    """A ``click.Choice`` among the names of a registry (``"backend"`` or ``"formulation"``),
+    case-insensitive, read when used, so that plug-ins appear.
+
+    The help lists the names the entry points declare (the built-ins and installed plug-ins:
+    reading them imports no solver) and those registered in this process; a value is matched
+    against the full registry, and a name that is not in it gets the library's own refusal
+    (:class:`~ocbounce.errors.BackendNotFound`, :class:`~ocbounce.errors.ProblemError`: the
+    known names and the closest one) and the exit code of an input error.
+
+    Parameters
+    ----------
+    kind
+        The registry.
+    separator
+        With ``","``: a comma-separated list of names, each checked (returned joined by
+        ``","``, each in its registered spelling).
+    """
+
+    def __init__(self, kind: str, separator: str | None = None) -> None:
+        if kind not in _REGISTRIES:
+            raise ValueError(f"no registry {kind!r}; known: {', '.join(_REGISTRIES)}")
+        self.kind, self.separator = kind, separator
+        super().__init__((), case_sensitive=False)
+
+    @property  # type: ignore[override]
+    def choices(self) -> tuple[str, ...]:
+        """The names known without importing the solvers (see the class docstring)."""
+        names = dict.fromkeys(registry.entry_points(self.kind))
+        listing, _, module = _REGISTRIES[self.kind]
+        if module in sys.modules:  # loaded already: its registrations are cheap
+            names.update(dict.fromkeys(api(listing)()))
+        return tuple(names)
+
+    @choices.setter
+    def choices(self, value: Any) -> None:  # click.Choice.__init__ sets it; it is computed
+        pass
+
+    def get_metavar(self, param: click.Parameter, ctx: click.Context) -> str | None:
+        if self.separator is None:
+            return super().get_metavar(param, ctx)
+        return f"[{'|'.join(self.choices)}][{self.separator}...]"
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None
+                ) -> Any:
+        if not isinstance(value, str):
+            return value
+        if self.separator is None:
+            return self._one(value)
+        names = [self._one(v.strip()) for v in value.split(self.separator) if v.strip()]
+        return self.separator.join(names)
+
+    def _one(self, value: str) -> str:
+        listing, lookup, _ = _REGISTRIES[self.kind]
+        known = [*dict.fromkeys([*registry.entry_points(self.kind), *api(listing)()])]
+        for name in known:  # the registered spelling of a name given in any case
+            if name.casefold() == value.strip().casefold():
+                return name
+        try:
+            found = api(lookup)(value.strip())
+        except (ProblemError, BackendNotFound, BackendUnavailable) as e:
+            raise _error(e) from e
+        return str(found.name)
+
+
 def _formulation_name(ctx: click.Context, param: click.Parameter, value: str | None
                       ) -> str | None:
     """``--formulation``: a known formulation (an unknown name is refused with the closest
@@ -200,17 +277,54 @@ def _formulation_name(ctx: click.Context, param: click.Parameter, value: str | N
 def _formulation_option(default: str | None = "ronsse2010") -> Callable[..., Any]:
     return click.option(
         "--formulation", "-F", default=default, show_default=default is not None,
-        callback=_formulation_name, metavar="NAME",
+        type=RegistryChoice("formulation"), callback=_formulation_name,
         help="Formulation (a module of the formulations package)"
              + ("" if default else "; default: the config's") + ".")
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+_QUIET_HELP = "Print errors only: no progress bars, no warnings."
+_VERBOSE_HELP = "Log what is being done (-v: steps and timings, -vv: debug)."
+
+
+def _set_verbosity(ctx: click.Context, quiet: bool, verbose: int) -> None:
+    """Add ``--quiet``/``--verbose`` given at one level (before or after the subcommand) to
+    those of the other, and set the level of the ``ocbounce`` logger."""
+    obj = ctx.find_root().ensure_object(dict)
+    obj["quiet"] = bool(obj.get("quiet")) or bool(quiet)
+    obj["verbose"] = int(obj.get("verbose", 0)) + int(verbose)
+    if obj["quiet"] and obj["verbose"]:
+        raise click.UsageError("--quiet and --verbose exclude each other", ctx=ctx)
+    obj["verbosity"] = -1 if obj["quiet"] else obj["verbose"]
+    _configure_logging(obj["verbosity"])
+
+
+def _verbosity_option(ctx: click.Context, param: click.Parameter, value: Any) -> None:
+    """The callback of a subcommand's ``-q``/``-v`` (given after the subcommand's name)."""
+    if value:
+        _set_verbosity(ctx, param.name == "quiet" and bool(value),
+                       int(value) if param.name == "verbose" else 0)
+
+
+class _Group(click.Group):
+    """The command group: every subcommand also takes ``-q/--quiet`` and ``-v/--verbose``,
+    so that they work after the subcommand's name as before it."""
+
+    def add_command(self, cmd: click.Command, name: str | None = None) -> None:
+        have = {o for p in cmd.params for o in (*getattr(p, "opts", ()),
+                                                *getattr(p, "secondary_opts", ()))}
+        if not have & {"--quiet", "-q"}:
+            cmd.params.append(click.Option(["--quiet", "-q"], is_flag=True, expose_value=False,
+                                           callback=_verbosity_option, help=_QUIET_HELP))
+        if not have & {"--verbose", "-v"}:
+            cmd.params.append(click.Option(["--verbose", "-v"], count=True, expose_value=False,
+                                           callback=_verbosity_option, help=_VERBOSE_HELP))
+        super().add_command(cmd, name)
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="ocbounce")
-@click.option("--quiet", "-q", is_flag=True,
-              help="Print errors only: no progress bars, no warnings.")
-@click.option("--verbose", "-v", count=True,
-              help="Log what is being done (-v: steps and timings, -vv: debug).")
+@click.option("--quiet", "-q", is_flag=True, help=_QUIET_HELP)
+@click.option("--verbose", "-v", count=True, help=_VERBOSE_HELP)
 @click.pass_context
 def main(ctx: click.Context, quiet: bool, verbose: int) -> None:
     """Optimal control of the ball-bouncing task (Ronsse, Wei & Sternad 2010).
@@ -223,13 +337,11 @@ def main(ctx: click.Context, quiet: bool, verbose: int) -> None:
     Reproduce the paper:    ocbounce reproduce --out results/
     List the backends:      ocbounce backends
     Each command has --help. Messages go through the standard logging module (logger
-    "ocbounce") to stderr: --quiet shows errors only, -v and -vv more.
+    "ocbounce") to stderr: --quiet shows errors only, -v and -vv more (before or after the
+    command's name).
     """
-    if quiet and verbose:
-        raise click.UsageError("--quiet and --verbose exclude each other")
-    verbosity = -1 if quiet else verbose
-    ctx.ensure_object(dict)["verbosity"] = verbosity
-    _configure_logging(verbosity)
+    ctx.ensure_object(dict).update(quiet=False, verbose=0)
+    _set_verbosity(ctx, quiet, verbose)
 
 
 def _noise_text(msg: str) -> str:

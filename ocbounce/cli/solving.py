@@ -16,6 +16,7 @@ from ocbounce.cli._common import (
     OcbounceError,
     OutputError,
     ProblemError,
+    RegistryChoice,
     _condition_name,
     _error,
     _formulation_option,
@@ -125,8 +126,8 @@ def _solve_text(problem: Any, sol: Any, condition: str | None, compiled: float =
 
 
 @main.command("solve")
-@click.option("--backend", "-b", default=None, metavar="NAME",
-              help="Solver backend (see `ocbounce backends`; default: the first, "
+@click.option("--backend", "-b", default=None, type=RegistryChoice("backend"),
+              help="Solver backend, any case (see `ocbounce backends`; default: the first, "
                    "ocbounce.backends.base.DEFAULT_BACKEND).")
 @click.option("--gravity", "-g", default="9.81", show_default=True,
               help="Gravity in m/s^2, or a condition name g1..g7 (Table 1).")
@@ -198,7 +199,7 @@ def solve_cmd(backend: str, gravity: str, deterministic: bool, params: tuple[str
 @click.option("--impacts", "-n", default=846, show_default=True, type=int,
               help="Number of impacts to simulate.")
 @click.option("--seed", default=0, show_default=True, type=int, help="Random seed.")
-@click.option("--controller", default=None, metavar="NAME",
+@click.option("--controller", default=None, type=RegistryChoice("backend"),
               help="Backend whose closed-loop controller plans the cycles (one that declares "
                    "a controller: see `ocbounce backends`; default: "
                    "ocbounce.backends.base.DEFAULT_BACKEND).")

@@ -21,6 +21,7 @@ from ocbounce.cli._common import (
     OcbounceError,
     OutputError,
     ProblemError,
+    RegistryChoice,
     _error,
     _formulation_option,
     _gravity,
@@ -54,8 +55,8 @@ def compare_json(cname: str, gravity: float, deterministic: bool, comp: Any) -> 
 @main.command("compare")
 @click.option("--gravity", "-g", default="9.81", show_default=True,
               help="all, or comma-separated conditions/values (g1..g7 or m/s^2).")
-@click.option("--backends", "-b", default=None,
-              help="Comma-separated backends (default: every registered one).")
+@click.option("--backends", "-b", default=None, type=RegistryChoice("backend", ","),
+              help="Comma-separated backends, any case (default: every registered one).")
 @click.option("--deterministic/--with-noise", default=True, show_default=True,
               help="Compare the deterministic cycle (signal_noise = 0, which every backend "
                    "solves), or the cycle with the signal-dependent noise (only lqg solves "
