@@ -52,7 +52,14 @@ class Trial:
         each state at the step starts (``r_hat``, ``r_dot_hat``, ``f_hat``: the state the
         step's command acts on).
     gravity, seed, options, parameters
-        What produced it.
+        What produced it (``seed`` as given: ``None`` when none was).
+    entropy
+        The entropy of the root ``numpy.random.SeedSequence`` of the trial's draws: the seed
+        itself for a whole-number seed, that of a ``SeedSequence`` seed (whose spawn key is in
+        ``seed``), the entropy drawn from the operating system when no seed was given
+        (``None`` for a ``Generator`` given as the seed, or a trial saved before it was
+        recorded). ``simulate(..., seed=trial.entropy)`` replays a trial
+        simulated without a seed bit for bit.
     status, message
         ``"completed"``, ``"ball_lost"`` (no impact could be planned for the ball) or
         ``"solver_failed"`` (the planner's solver broke down or refused), and why.
@@ -76,6 +83,7 @@ class Trial:
     steps: int = 0
     wall_time: float = 0.0
     signal_units: Mapping[str, str] = field(default_factory=dict)
+    entropy: int | None = None
 
     @property
     def steps_per_second(self) -> float:
@@ -128,7 +136,8 @@ class Trial:
         write_text(d / "trial.json", json.dumps(self._meta(), indent=2))
 
     def _meta(self) -> dict[str, Any]:
-        meta = dict(gravity=self.gravity, seed=_jsonable(self.seed), status=self.status,
+        meta = dict(gravity=self.gravity, seed=_jsonable(self.seed), entropy=self.entropy,
+                    status=self.status,
                     message=self.message, steps=self.steps, wall_time=self.wall_time,
                     options=_jsonable(dict(self.options)),
                     parameters=dict(self.parameters))
@@ -174,7 +183,8 @@ class Trial:
         return cls(impacts=impacts, series=series, gravity=meta["gravity"], seed=meta["seed"],
                    options=meta["options"], parameters=meta["parameters"],
                    status=meta["status"], message=meta["message"], steps=meta["steps"],
-                   wall_time=meta["wall_time"], signal_units=meta.get("signal_units", {}))
+                   wall_time=meta["wall_time"], signal_units=meta.get("signal_units", {}),
+                   entropy=meta.get("entropy"))
 
     def to_xarray(self):
         """The trial as an :class:`xarray.Dataset`.
@@ -198,6 +208,7 @@ class Trial:
                     data[c] = ("time", self.series[c].to_numpy(), _attrs(f"series_{c}", units))
         meta = self._meta()
         attrs = {"gravity": self.gravity, "seed": json.dumps(meta["seed"]),
+                 "entropy": json.dumps(meta["entropy"]),
                  "status": self.status, "message": self.message, "steps": self.steps,
                  "options": json.dumps(meta["options"]),
                  **{f"param_{k}": float(v) for k, v in self.parameters.items()}}

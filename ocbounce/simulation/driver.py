@@ -70,7 +70,7 @@ from ocbounce.simulation.common import (
     offers_compiled_plans,
 )
 from ocbounce.simulation.loop import run_compiled as _run_compiled
-from ocbounce.simulation.options import SimulationOptions
+from ocbounce.simulation.options import SimulationOptions, check_seed
 from ocbounce.simulation.reference import run_python as _run_python
 from ocbounce.statement import ball as ballmod
 from ocbounce.statement.formulation import trial_problem
@@ -145,7 +145,13 @@ def simulate(
     impacts
         Number of impacts to simulate (the paper: 846, of which the first 6 are discarded).
     seed
-        Seed, ``SeedSequence`` or ``Generator``: the same seed gives the same trial.
+        A whole number ``>= 0``, a ``numpy.random.SeedSequence`` or a
+        ``numpy.random.Generator``: the same seed gives the same trial. ``None`` (default):
+        a fresh ``SeedSequence`` drawn from the operating system's entropy, recorded as
+        :attr:`Trial.entropy`; ``simulate(..., seed=trial.entropy)`` replays the trial bit
+        for bit (as does ``seed=trial.seed`` for a whole-number seed). A bool, a float, a
+        string or a negative number is refused (:class:`~ocbounce.errors.ProblemError`
+        naming ``seed``).
     controller
         Backend whose controller plans the cycles: any backend whose capabilities declare a
         controller (``ocbounce backends`` lists them); default ``DEFAULT_BACKEND`` (compiled
@@ -206,12 +212,22 @@ def simulate(
     return _run_trial(problem, opts, seed, racket_pushes or {}, push_delay, on_impact, progress)
 
 
-def _generator(seed: Any) -> np.random.Generator:
-    try:
-        return seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-    except (TypeError, ValueError):
-        raise ProblemError("seed", seed, "must be None, a non-negative int, a "
-                           "numpy.random.SeedSequence or a numpy.random.Generator") from None
+def _generator(seed: Any) -> tuple[np.random.Generator, int | None]:
+    """The trial's random generator and the entropy of its root seed sequence (``None`` for
+    a Generator given as the seed: its state is not a seed).
+
+    Without a seed, a fresh :class:`numpy.random.SeedSequence` is drawn from the operating
+    system's entropy; ``np.random.default_rng(entropy)`` is then the very same generator, so
+    ``simulate(..., seed=trial.entropy)`` replays the trial bit for bit.
+    """
+    seed = check_seed(seed)
+    if isinstance(seed, np.random.Generator):
+        return seed, None
+    if seed is None:
+        seed = np.random.SeedSequence()
+    if isinstance(seed, np.random.SeedSequence):
+        return np.random.default_rng(seed), int(seed.entropy)
+    return np.random.default_rng(seed), seed
 
 
 def _run_trial(problem: CycleProblem, opts: SimulationOptions, seed: Any,
@@ -221,7 +237,7 @@ def _run_trial(problem: CycleProblem, opts: SimulationOptions, seed: Any,
     """The trial of :func:`simulate` once its arguments are checked: the controller, the
     plant, the estimator, and the compiled loop or (a controller without compiled plans, or
     the Python estimated loop) the reference loop."""
-    rng = _generator(seed)
+    rng, entropy = _generator(seed)
     p = problem.parameters
     if not opts.drop_height > p["rest_position"]:
         raise ProblemError("drop_height", opts.drop_height,
@@ -247,7 +263,7 @@ def _run_trial(problem: CycleProblem, opts: SimulationOptions, seed: Any,
                               bar, estimator, pushes=pushes)
     finally:
         bar.close()
-    return _trial(run, problem, opts, plant, pushes, seed, estimator is not None,
+    return _trial(run, problem, opts, plant, pushes, (seed, entropy), estimator is not None,
                   _time.perf_counter() - t_wall)
 
 
@@ -308,8 +324,11 @@ def _fixed_target(problem: CycleProblem, opts: SimulationOptions, c_opts: dict[s
 
 
 def _trial(run: _Run, problem: CycleProblem, opts: SimulationOptions, plant: _Plant,
-           pushes: _Pushes, seed: Any, estimate: bool, wall: float) -> Trial:
-    """The :class:`Trial` of a loop's run."""
+           pushes: _Pushes, seeds: tuple[Any, int | None], estimate: bool, wall: float
+           ) -> Trial:
+    """The :class:`Trial` of a loop's run (``seeds``: the seed given and the entropy of the
+    root seed sequence)."""
+    seed, entropy = seeds
     impacts_df = pd.DataFrame(run.rows, columns=_impact_columns(problem, estimate))
     impacts_df["impact"] = impacts_df["impact"].astype(np.int64)
     impacts_df["replans"] = impacts_df["replans"].astype(np.int64)
@@ -321,7 +340,7 @@ def _trial(run: _Run, problem: CycleProblem, opts: SimulationOptions, plant: _Pl
                 f"step {pushes.step} (push_delay={pushes.delay:g} s)")
         message = f"{message}; {note}" if message else note
     return Trial(impacts=impacts_df, series=series, gravity=problem.parameters["gravity"],
-                 seed=_seed_repr(seed), signal_units=dict(problem.signal_units),
+                 seed=_seed_repr(seed), entropy=entropy, signal_units=dict(problem.signal_units),
                  options={**{k: getattr(opts, k) for k in (
                      "impacts", "controller", "feedback", "replan", "replan_window",
                      "drop_height")},

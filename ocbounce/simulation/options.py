@@ -13,7 +13,7 @@ from ocbounce._validate import _is_real
 from ocbounce.backends.base import DEFAULT_BACKEND
 from ocbounce.errors import ProblemError
 
-__all__ = ["SimulationOptions"]
+__all__ = ["SimulationOptions", "Seed", "check_seed"]
 
 
 @dataclass(frozen=True)
@@ -50,6 +50,32 @@ class SimulationOptions:
             raise ProblemError("record_series", self.record_series, "must be True or False")
         if not (_is_int(self.max_replans) and self.max_replans >= 0):
             raise ProblemError("max_replans", self.max_replans, "must be a whole number >= 0")
+
+
+Seed = int | np.random.SeedSequence | np.random.Generator | None
+"""What :func:`simulate` takes as ``seed``."""
+
+
+def check_seed(seed: Any) -> Seed:
+    """``seed`` if it is a seed of :func:`simulate`: ``None``, a whole number ``>= 0`` (a
+    Python or NumPy integer, returned as an ``int``), a :class:`numpy.random.SeedSequence` or
+    a :class:`numpy.random.Generator`.
+
+    Raises
+    ------
+    ProblemError
+        Naming ``seed`` for anything else: a bool (``True`` is not a seed), a float, a string,
+        a negative number, a sequence.
+    """
+    if seed is None or isinstance(seed, (np.random.SeedSequence, np.random.Generator)):
+        return seed
+    if _is_int(seed) and seed >= 0:
+        return int(seed)
+    what = ("a bool is not a seed" if isinstance(seed, (bool, np.bool_)) else
+            "a negative number is not a seed" if _is_int(seed) else
+            f"a {type(seed).__name__} is not a seed")
+    raise ProblemError("seed", seed, "must be None, a whole number >= 0, a "
+                       "numpy.random.SeedSequence or a numpy.random.Generator", what)
 
 
 # --------------------------------------------------------------------------------------------
