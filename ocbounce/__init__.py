@@ -34,7 +34,13 @@ if TYPE_CHECKING:  # pragma: no cover
     from ocbounce.results.trial import Trial
     from ocbounce.simulation.driver import simulate
     from ocbounce.statement import ball
-    from ocbounce.statement.problem import Constraint, CostTerm, CycleProblem, NoiseReadings
+    from ocbounce.statement.problem import (
+        Constraint,
+        CostTerm,
+        CycleProblem,
+        NoiseReadings,
+        Plant,
+    )
     from ocbounce.studies.comparison import compare
 
 
@@ -62,7 +68,10 @@ _LAZY: dict[str, tuple[str, str | None]] = {
 
 
 def __getattr__(name: str) -> Any:
-    """Import a public name on first use and keep it in the module namespace."""
+    """Import a public name on first use and keep it in the module namespace.
+
+    The value is the object itself (no wrapper), so ``help()`` and ``inspect.signature`` show
+    its real signature and docstring."""
     try:
         module, attr = _LAZY[name]
     except KeyError:
