@@ -245,11 +245,14 @@ class RegistryChoice(click.Choice):
         if not isinstance(value, str):
             return value
         if self.separator is None:
-            return self._one(value)
-        names = [self._one(v.strip()) for v in value.split(self.separator) if v.strip()]
+            return self._one(value, param)
+        names = [self._one(v.strip(), param) for v in value.split(self.separator) if v.strip()]
+        if not names:
+            raise CommandError(f"invalid {param.name if param else self.kind}={value!r}: names "
+                               f"no {self.kind}", ExitCode.INVALID_INPUT)
         return self.separator.join(names)
 
-    def _one(self, value: str) -> str:
+    def _one(self, value: str, param: click.Parameter | None) -> str:
         listing, lookup, _ = _REGISTRIES[self.kind]
         known = [*dict.fromkeys([*registry.entry_points(self.kind), *api(listing)()])]
         for name in known:  # the registered spelling of a name given in any case
@@ -258,7 +261,11 @@ class RegistryChoice(click.Choice):
         try:
             found = api(lookup)(value.strip())
         except (ProblemError, BackendNotFound, BackendUnavailable) as e:
-            raise _error(e) from e
+            err = _error(e)
+            name = param.name if param is not None else None
+            if name and name not in err.message:  # the refusal names the option it came by
+                err.message = f"invalid {name}={value!r}: {err.message}"
+            raise err from e
         return str(found.name)
 
 
