@@ -28,7 +28,7 @@ from ocbounce.backends.collocation.options import CollocationOptions
 from ocbounce.backends.cvxpy_qp.options import _OWNED_SETTINGS, CvxpyOptions
 from ocbounce.backends.lqg import LQGBackend
 from ocbounce.backends.osqp.options import OSQPOptions
-from ocbounce.cli import main, solve_json
+from ocbounce.cli import is_quiet, main, solve_json
 from ocbounce.errors import ProblemError
 from ocbounce.exitcodes import ExitCode
 from ocbounce.outputs import read_manifest
@@ -236,6 +236,11 @@ def test_choices_are_case_insensitive_and_an_unknown_name_lists_the_known_ones()
     assert all(n in r.output for n in registered_backends())
     r = CliRunner().invoke(main, ["compare", "-b", "lqg,nope"])
     assert r.exit_code == ExitCode.INVALID_INPUT and "'nope'" in r.output
+    r = CliRunner().invoke(main, ["compare", "-b", ","])
+    assert r.exit_code == ExitCode.INVALID_INPUT and "names no backend" in r.output
+    r = CliRunner().invoke(main, ["simulate", "--controller", "nope", "-n", "3"])
+    assert r.exit_code == ExitCode.INVALID_INPUT
+    assert "invalid controller='nope'" in r.output and "lqg" in r.output
 
 
 @pytest.mark.parametrize("name", sorted(main.commands))
@@ -257,6 +262,18 @@ def test_verbosity_after_the_subcommand_sets_the_level():
     assert r.exit_code == 0 and log.level == logging.ERROR
     r = CliRunner().invoke(main, ["solve", "-b", "lqg", "-g", "g7", "-v"])
     assert r.exit_code == 0 and "INFO: solving ronsse2010 g7 with backend lqg" in r.output
+    seen = []
+
+    @main.command("_probe_quiet")
+    def _probe() -> None:
+        seen.append(is_quiet())
+
+    try:
+        assert CliRunner().invoke(main, ["_probe_quiet", "-q"]).exit_code == 0
+        assert CliRunner().invoke(main, ["_probe_quiet"]).exit_code == 0
+    finally:
+        main.commands.pop("_probe_quiet")
+    assert seen == [True, False]
     for args in (["-q", "backends", "-v"], ["backends", "-v", "-q"]):
         r = CliRunner().invoke(main, args)
         assert r.exit_code == ExitCode.USAGE and "exclude each other" in r.output
