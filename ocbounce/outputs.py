@@ -49,6 +49,7 @@ import datetime as _dt
 import hashlib
 import importlib.util
 import json
+import logging
 import math
 import os
 import platform
@@ -74,6 +75,8 @@ __all__ = ["MANIFEST", "OutputWarning", "OutputFolder", "Stage", "atomic_path", 
            "check_writable", "make_folder", "require_module", "versions", "canonical",
            "file_hashes", "write_manifest", "verify_manifest", "read_manifest", "open_store",
            "remove_stale_partials"]
+
+log = logging.getLogger(__name__)
 
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "ocbounce-manifest/1"
@@ -685,6 +688,7 @@ class OutputFolder:
         _fsync_dir(self.path.parent)
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
+        log.info("wrote %s", self.path)
 
     def _move_into(self, tmp: Path) -> None:
         """Move the files into the (empty) destination one by one, the manifest last: a
@@ -698,6 +702,7 @@ class OutputFolder:
             raise OutputError(f"cannot move the finished run into {self.path}: "
                               f"{e.strerror or e}; what is left is in {tmp}") from None
         _fsync_dir(self.path)
+        log.info("wrote %s", self.path)
 
 
 # --------------------------------------------------------------------------------------------

@@ -236,7 +236,7 @@ def test_the_text_output_says_what_each_number_is():
 def test_verbose_logs_to_stderr_and_quiet_silences():
     res = CliRunner().invoke(main, ["-v", "solve", "--json"])
     assert res.exit_code == 0, res.output
-    assert "INFO: solving ronsse2010 g7 with backend lqg" in res.stderr
+    assert "INFO: solving ronsse2010 g7 with lqg" in res.stderr
     json.loads(res.stdout)  # the log stays off stdout
     res = CliRunner().invoke(main, ["-q", "solve"])
     assert res.exit_code == 0 and res.stderr == "", res.stderr

@@ -261,7 +261,7 @@ def test_verbosity_after_the_subcommand_sets_the_level():
     r = CliRunner().invoke(main, ["backends", "-q"])
     assert r.exit_code == 0 and log.level == logging.ERROR
     r = CliRunner().invoke(main, ["solve", "-b", "lqg", "-g", "g7", "-v"])
-    assert r.exit_code == 0 and "INFO: solving ronsse2010 g7 with backend lqg" in r.output
+    assert r.exit_code == 0 and "INFO: solving ronsse2010 g7 with lqg" in r.output
     seen = []
 
     @main.command("_probe_quiet")

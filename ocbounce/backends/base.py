@@ -10,8 +10,8 @@ first the generic refusals derived from the capabilities, then the backend's own
 
 ``compare``, ``simulate``, the CLI and the documentation tables read the capabilities; none of
 them names a backend. Adding a backend is one module that subclasses :class:`Backend` and is
-registered with :func:`register_backend` (and imported by ``ocbounce/backends/__init__.py`` to
-be built in).
+registered with :func:`register_backend` (and, to be built in, declared as an entry point of
+the package and named in :data:`BUILTIN_BACKENDS`).
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import abc
 import dataclasses
 import enum
 import importlib.util
+import logging
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
@@ -39,6 +40,8 @@ from ocbounce.errors import (
 from ocbounce.numerics.discretize import linear_quadratic
 from ocbounce.results.solution import INTERPOLANTS, CheckTolerances, CycleSolution, Status
 from ocbounce.statement.problem import CycleProblem
+
+log = logging.getLogger(__name__)
 
 __all__ = [
     "Backend",
@@ -382,8 +385,13 @@ class Backend(abc.ABC):
         if warm_start is not None and not isinstance(warm_start, CycleSolution):
             raise ProblemError("warm_start", type(warm_start).__name__,
                                "must be a CycleSolution or None")
-        sol = self._solve(problem, opts, warm_start)
-        return self.certify(problem, sol, opts)
+        log.info("solving %s with %s", problem.name, self.name)
+        log.debug("%s options: %s", self.name, opts)
+        sol = self.certify(problem, self._solve(problem, opts, warm_start), opts)
+        log.info("%s: %s, T* = %.6g s, cost %.6g (setup %.1f ms, solve %.1f ms)", self.name,
+                 sol.status.name, sol.impact_time, sol.cost, 1e3 * sol.setup_time,
+                 1e3 * sol.solve_time)
+        return sol
 
     def failure(self, problem: CycleProblem, status: Status, message: str,
                 setup_time: float = 0.0, solve_time: float = 0.0,

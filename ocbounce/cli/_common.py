@@ -74,11 +74,16 @@ _LEVELS = {-1: logging.ERROR, 0: logging.WARNING, 1: logging.INFO, 2: logging.DE
 
 
 class _ClickHandler(logging.Handler):
-    """Log records as one line each on the standard error of the running command."""
+    """Log records as one line each on the standard error of the running command (above
+    the progress bars, through ``tqdm.write``, while a bar may be shown)."""
 
     def emit(self, record: logging.LogRecord) -> None:
         try:
-            click.echo(self.format(record), err=True)
+            bars = sys.modules.get("tqdm")
+            if bars is not None:
+                bars.tqdm.write(self.format(record), file=sys.stderr)
+            else:
+                click.echo(self.format(record), err=True)
         except Exception:  # pragma: no cover - logging must never break a command
             self.handleError(record)
 

@@ -177,12 +177,9 @@ def solve_cmd(backend: str, gravity: str, deterministic: bool, params: tuple[str
                                   "replace it, or choose another file")
             api("check_writable")(trajectory.parent)
         problem = api("get_formulation")(formulation).build(gravity=g, **overrides)
-        log.info("solving %s with backend %s", problem.name, backend)
-        compiled = compile_seconds()
+        compiled = compile_seconds()  # the library logs the solve (start, status, timing)
         sol = api("solve")(problem, backend, **_key_values(options, "--option"))
         compiled = compile_seconds() - compiled
-        log.info("%s: %s in %.3f s (setup %.3f s)", backend, sol.status.name.lower(),
-                 sol.solve_time, sol.setup_time)
         if trajectory is not None and sol.success:
             api("write_csv")(api("make_folder")(trajectory.parent) / trajectory.name,
                              sol.to_dataframe())

@@ -45,6 +45,7 @@ impact) and :mod:`~ocbounce.simulation.sensory_loop` (the estimator's kernels) <
 
 from __future__ import annotations
 
+import logging
 import math
 import time as _time
 from collections.abc import Callable, Mapping
@@ -77,6 +78,8 @@ from ocbounce.statement.formulation import trial_problem
 from ocbounce.statement.problem import CycleProblem
 
 __all__ = ["Trial", "simulate", "SimulationOptions", "steady_impact_target", "one_blas_thread"]
+
+log = logging.getLogger(__name__)
 
 
 def steady_impact_target(problem: CycleProblem, controller: str = DEFAULT_BACKEND,
@@ -251,6 +254,10 @@ def _run_trial(problem: CycleProblem, opts: SimulationOptions, seed: Any,
     bar = progress_bar(opts.impacts, show, f"g={p['gravity']:g}", "impact", leave=False)
     t_wall = _time.perf_counter()
     estimator = _estimator(problem, plant, ctrl, rng)
+    log.info("simulating %d impacts of %s with %s (feedback %s%s; seed %s)", opts.impacts,
+             problem.name, opts.controller, opts.feedback,
+             ", sensory channel" if estimator is not None else "",
+             seed if seed is not None else f"drawn, entropy {entropy}")
     try:
         if offers_compiled_plans(ctrl) and (estimator is None
                                             or _ESTIMATED_LOOP == "compiled"):
@@ -263,8 +270,11 @@ def _run_trial(problem: CycleProblem, opts: SimulationOptions, seed: Any,
                               bar, estimator, pushes=pushes)
     finally:
         bar.close()
-    return _trial(run, problem, opts, plant, pushes, (seed, entropy), estimator is not None,
-                  _time.perf_counter() - t_wall)
+    trial = _trial(run, problem, opts, plant, pushes, (seed, entropy), estimator is not None,
+                   _time.perf_counter() - t_wall)
+    log.info("trial %s: %d impacts in %.2f s", trial.status, len(trial.impacts),
+             _time.perf_counter() - t_wall)
+    return trial
 
 
 def _check_arguments(perturbations: Any, racket_pushes: Any, controller_options: Any,

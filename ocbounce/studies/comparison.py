@@ -60,6 +60,7 @@ import enum
 import html
 import itertools
 import json
+import logging
 import math
 import re
 import textwrap
@@ -93,6 +94,8 @@ from ocbounce.studies.tolerances import (
 )
 
 NDArray = np.ndarray
+
+log = logging.getLogger(__name__)
 
 __all__ = ["Verdict", "Tolerance", "Discretization", "CostClaims", "Comparison", "compare",
            "default_tolerance", "discretization", "cost_claims", "SOLVER_PRECISION"]
@@ -716,15 +719,20 @@ def compare(problem: CycleProblem, backends: Iterable[str | Backend] | None = No
     _check_tolerance(tolerance, names)
     opts = _options(options, insts)
     prob = problem.with_parameters(signal_noise=0.0) if deterministic else problem
+    log.info("comparing %s on %s", ", ".join(names), prob.name)
     runs, refusals = _runs(insts, prob, opts)
+    for name, why in refusals.items():
+        log.info("%s refuses %s: %s", name, prob.name, why)
     sols, failures = _solve_all(runs, prob)
     rows = []
     ok_names = [n for n in sols if sols[n].success]
     for a, b in itertools.combinations(ok_names, 2):
         tol = _pair_tolerance(tolerance, a, sols[a], b, sols[b], runs)
         rows.append(_pair(prob, a, sols[a], b, sols[b], tol, runs))
-    return Comparison(problem=prob, solutions=sols, refusals=refusals,
+    comp = Comparison(problem=prob, solutions=sols, refusals=refusals,
                       pairs=pd.DataFrame(rows), failures=failures)
+    log.info("compare verdict: %s (%s)", comp.verdict.value, comp.reason)
+    return comp
 
 
 def write_report(comp: Comparison, out: Any, stem: str = "report", *,
@@ -753,6 +761,7 @@ def write_report(comp: Comparison, out: Any, stem: str = "report", *,
             write_report(comp, stage, stem)
         return [Path(out) / f"{stem}.{ext}" for ext in ("md", "html", "json", "png")]
     d = out.path
+    log.info("writing the comparison report %s.{md,html,json,png}", stem)
     write_text(d / f"{stem}.md", comp.to_markdown(figure=f"{stem}.png"))
     write_text(d / f"{stem}.html", comp.to_html(figure=f"{stem}.png"))
     write_text(d / f"{stem}.json", json.dumps(comp.to_dict(), indent=2))

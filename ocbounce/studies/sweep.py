@@ -52,6 +52,7 @@ is refused before the first run, naming it (:mod:`ocbounce.registry`).
 
 from __future__ import annotations
 
+import logging
 import os
 import re
 import time as _time
@@ -102,6 +103,8 @@ from ocbounce.studies.sweep_store import (
 
 __all__ = ["SweepSpec", "load_spec", "check_spec", "runs_of", "sweep", "read_runs",
            "to_xarray", "fit_noise", "FitResult", "discrepancy", "RETRIED", "MAX_COUNT"]
+
+log = logging.getLogger(__name__)
 
 
 def __getattr__(name: str) -> Any:
@@ -284,6 +287,8 @@ def _sweep(spec: SweepSpec, runs: list[dict[str, Any]], outdir: Path, record: di
                  "drop_first": spec.drop_first, "feedback": spec.feedback, "seed": spec.seed,
                  "build_options": dict(spec.build_options), "controller": spec.controller,
                  "plugins": list(spec.plugins), "metrics": metric_names()}
+    log.info("sweep into %s: %d runs, %d to run (%d stored)", outdir, len(runs), len(todo),
+             len(runs) - len(todo))
     bar = _progress.bar(len(runs), _progress.wanted(progress), "sweep", "run",
                         initial=len(runs) - len(todo))
     try:
@@ -294,6 +299,8 @@ def _sweep(spec: SweepSpec, runs: list[dict[str, Any]], outdir: Path, record: di
                 raise OutputError(f"{e}; the {len(rows)} runs stored so far are kept: rerun "
                                   "the sweep to resume") from None
             rows[row["run_id"]] = row
+            log.info("run %s: %s (%.2f s)", row["run_id"], row["status"],
+                     float(row.get("wall_time", float("nan"))))
             append_line(path, csv_line(row, columns))
             bar.update(1)
     finally:
@@ -304,6 +311,7 @@ def _sweep(spec: SweepSpec, runs: list[dict[str, Any]], outdir: Path, record: di
     if report and len(df):
         _report(spec, df, outdir, len(runs))
     write_manifest(outdir, "sweep", record, seed=spec.seed)
+    log.info("sweep done: %d runs in %s", len(df), outdir)
     return df
 
 

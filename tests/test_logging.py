@@ -1,0 +1,54 @@
+"""The library logs its steps on the ``ocbounce`` loggers (``logging.getLogger("ocbounce")``):
+a user who sets INFO sees a line per step of each main job, the CLI's ``-v`` shows them."""
+
+from __future__ import annotations
+
+import logging
+
+import pytest
+
+import ocbounce
+from formulations import ronsse2010
+
+
+@pytest.fixture
+def info(caplog):
+    caplog.set_level(logging.INFO, logger="ocbounce")
+    return caplog
+
+
+def _lines(caplog) -> list[str]:
+    return [r.getMessage() for r in caplog.records if r.name.startswith("ocbounce")]
+
+
+def test_solve_logs_its_start_and_its_outcome(info):
+    p = ronsse2010.build(gravity="g7")
+    sol = ocbounce.solve(p, "lqg")
+    lines = _lines(info)
+    assert "solving ronsse2010 g7 with lqg" in lines
+    assert any(ln.startswith("lqg: OPTIMAL, T* = ") and f"{sol.impact_time:.6g}" in ln
+               for ln in lines)
+
+
+def test_compare_logs_each_backend_and_its_verdict(info):
+    comp = ocbounce.compare(ronsse2010.build(gravity="g7"), ["lqg", "osqp"])
+    lines = _lines(info)
+    assert "comparing lqg, osqp on ronsse2010 g7" in lines
+    assert sum(ln.startswith(("solving ronsse2010 g7 with lqg",
+                              "solving ronsse2010 g7 with osqp")) for ln in lines) >= 2
+    assert any(ln.startswith(f"compare verdict: {comp.verdict.value}") for ln in lines)
+
+
+def test_simulate_logs_the_trial_and_its_seed(info):
+    tr = ocbounce.simulate(ronsse2010.build(gravity="g7"), impacts=5)
+    lines = _lines(info)
+    start = [ln for ln in lines if ln.startswith("simulating 5 impacts of ronsse2010 g7")]
+    assert len(start) == 1 and f"entropy {tr.entropy}" in start[0]  # how to replay it
+    assert any(ln.startswith(f"trial {tr.status}: 5 impacts in ") for ln in lines)
+
+
+def test_nothing_is_printed_without_a_handler(capsys):
+    # a library: records go to the loggers, never to the terminal unless configured
+    ocbounce.solve(ronsse2010.build(gravity="g7"), "lqg")
+    out = capsys.readouterr()
+    assert "solving" not in out.out and "solving" not in out.err
