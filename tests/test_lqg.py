@@ -368,7 +368,8 @@ def test_no_nan_or_inf_leaks_from_a_valid_problem(g, b, v, c, rv):
         assert "admissible" in str(e)
         return
     lo, hi = p.admissible_impact_times()
-    n_lo = max(int(np.ceil(lo / 0.002 - 1e-9)), 15)  # 15 steps: the 30-ms impact phase
+    # the grid rule: at least one step longer than the 30-ms (15-step) impact phase
+    n_lo = max(int(np.ceil(lo / 0.002 - 1e-9)), 16)
     n_hi = int(np.floor(hi / 0.002 + 1e-9))
     if n_hi < n_lo:  # no grid horizon in the admissible range: a clear error, never a number
         with pytest.raises(ProblemError, match="no grid horizon"):
