@@ -1,8 +1,9 @@
 """Progress bars of the long runs (simulation, reproduction, sweeps), in one place.
 
-A bar is shown when asked (``show=True``), or by default when standard error is a terminal
-(:func:`stderr_is_tty`); otherwise a :class:`NoBar` that does nothing stands in, so the callers
-never test for it. The bars are tqdm's (imported only when one is shown).
+A bar is shown when asked (``show=True``), or by default when standard error is a terminal or
+the code runs in a Jupyter notebook (:func:`stderr_is_tty`); otherwise a :class:`NoBar` that
+does nothing stands in, so the callers never test for it. The bars are tqdm's (imported only
+when one is shown).
 """
 
 from __future__ import annotations
@@ -14,7 +15,8 @@ import numpy as np
 
 from ocbounce.errors import ProblemError
 
-__all__ = ["Bar", "NoBar", "stderr_is_tty", "should_show", "wanted", "progress_bar", "bar"]
+__all__ = ["Bar", "NoBar", "stderr_is_tty", "in_notebook", "should_show", "wanted",
+           "progress_bar", "bar"]
 
 
 class Bar(Protocol):
@@ -40,8 +42,15 @@ class NoBar:
 
 
 def stderr_is_tty() -> bool:
-    """True when standard error is a terminal (where a progress bar is wanted by default)."""
-    return bool(getattr(sys.stderr, "isatty", lambda: False)())
+    """True when standard error is a terminal or a Jupyter notebook is running the code
+    (where a progress bar is wanted by default: ``tqdm.auto`` draws it as a widget there)."""
+    return bool(getattr(sys.stderr, "isatty", lambda: False)()) or in_notebook()
+
+
+def in_notebook() -> bool:
+    """True inside a Jupyter kernel (IPython's ZMQ shell), not in a terminal IPython."""
+    shell = getattr(sys.modules.get("IPython"), "get_ipython", lambda: None)()
+    return type(shell).__name__ == "ZMQInteractiveShell"
 
 
 def should_show(progress: bool | None, long_enough: bool = True) -> bool:
