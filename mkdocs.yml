@@ -21,6 +21,8 @@ nav:
   - API reference: api.md
 # Formulas: pymdownx.arithmatex marks them, MathJax (shipped in docs/javascripts/mathjax/,
 # no network needed to build or to read the site) typesets them.
+extra_css:
+  - stylesheets/tables.css
 extra_javascript:
   - javascripts/mathjax-config.js
   - javascripts/mathjax/tex-svg-full.js
@@ -43,6 +45,7 @@ markdown_extensions:
       check_paths: true
 hooks:
   - docs/_ext/mathjax_bundle.py
+  - docs/_ext/notebook_page.py
 plugins:
   - search
   - mkdocstrings:
