@@ -24,6 +24,7 @@ from ocbounce.numerics.nlp import sample_collocation, sample_collocation_inputs
 from ocbounce.results import control_interop, solution_io
 from ocbounce.results.check import check_solution
 from ocbounce.results.solution_io import trajectory_table
+from ocbounce.results.solution_plot import plot_solution
 from ocbounce.results.status import (
     CheckTolerances,
     SolutionCheck,
@@ -455,11 +456,14 @@ class CycleSolution:
         (every state and input under the statement's name)."""
         return solution_io.solution_to_xarray(self)
 
-    def plot(self, path: Any = None):
+    def plot(self, path: Any = None, *, fig: Any = None, axes: Any = None,
+             landscape: bool = True):
         """Every state and input over the cycle (``r, r_dot, f, u`` for the racket) and the
-        Q(T) landscape, units on every axis; returns the matplotlib figure, saved when
-        ``path`` is given."""
-        return solution_io.plot_solution(self, path)
+        Q(T) landscape, in a grid three panels wide, units on every axis; draws into ``axes``
+        (one per signal, then the landscape) or lays out in ``fig`` when given, saves to
+        ``path`` when given, and returns the figure (see
+        :func:`ocbounce.results.solution_plot.plot_solution`)."""
+        return plot_solution(self, path, fig=fig, axes=axes, landscape=landscape)
 
     def __repr__(self) -> str:
         grid = f", dt={self.dt:g} s" if self.dt is not None else ""

@@ -1,4 +1,4 @@
-"""Saving, loading, xarray conversion and plots of a solution
+"""Saving, loading and xarray conversion of a solution
 (:class:`~ocbounce.results.solution.CycleSolution`).
 
 The functions read a solution by its attributes only (this module sits below
@@ -28,10 +28,10 @@ from typing import Any
 import numpy as np
 
 from ocbounce.errors import OutputError, ProblemError
-from ocbounce.outputs import atomic_path, write_figure
+from ocbounce.outputs import atomic_path
 from ocbounce.results.status import CheckTolerances, SolutionCheck, Status
 
-__all__ = ["save_solution", "load_solution_fields", "solution_to_xarray", "plot_solution",
+__all__ = ["save_solution", "load_solution_fields", "solution_to_xarray",
            "trajectory_table", "FORMAT_VERSION"]
 
 CycleSolution = Any
@@ -241,71 +241,3 @@ def solution_to_xarray(sol: CycleSolution):
     if sol.dt is not None:
         attrs["dt_s"] = float(sol.dt)
     return xr.Dataset(data, coords=coords, attrs=attrs)
-
-
-def _label(name: str, unit: str) -> str:
-    return f"{_LONG_NAMES.get(name, name)} ({unit or '1'})"
-
-
-def _target_states(sol: CycleSolution) -> tuple[str, str]:
-    """The states the impact target ``[r_des, r_dot_des]`` is for: the plant's position and
-    velocity (``r``, ``r_dot`` when the statement is not at hand)."""
-    plant = getattr(sol.problem, "plant", None)
-    return (plant.position, plant.velocity) if plant is not None else ("r", "r_dot")
-
-
-def _plot_trajectory(sol: CycleSolution, axes: Any) -> None:
-    t = np.linspace(0.0, float(sol.impact_time), 600)
-    X, U = sol.sample(t)
-    U = np.atleast_2d(U)
-    units = trajectory_units(sol)
-    xlabel = "time since the last impact (s)"
-    for i, n in enumerate(sol.state_names):
-        axes[i].plot(t, X[i])
-        axes[i].set(xlabel=xlabel, ylabel=_label(n, units[n]))
-    n_x = len(sol.state_names)
-    for j, n in enumerate(sol.input_names):
-        axes[n_x + j].plot(t, U[j])
-        axes[n_x + j].set(xlabel=xlabel, ylabel=_label(n, units[n]))
-    if sol.target is not None:
-        for name, value in zip(_target_states(sol), np.asarray(sol.target, float)[:2],
-                               strict=False):
-            if name in sol.state_names:
-                axes[sol.state_names.index(name)].axhline(float(value), ls=":", color="0.4",
-                                                          lw=1)
-
-
-def plot_solution(sol: CycleSolution, path: str | os.PathLike | None = None):
-    """Every state and input over the cycle (one panel each, under the statement's names and
-    units), and the Q(T) landscape with T* marked. Returns the matplotlib figure (saved when
-    ``path`` is given)."""
-    import matplotlib
-
-    if path is not None:
-        matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    n = len(sol.state_names) + len(sol.input_names)
-    fig, axes = plt.subplots(1, n + (sol.landscape is not None), figsize=(3 * n + 3, 3.2),
-                             squeeze=False)
-    axes = axes[0]
-    if sol.time.size < 2:
-        fig.suptitle(f"{sol.backend}: {sol.status.name.lower()} (no trajectory)")
-    else:
-        _plot_trajectory(sol, axes)
-    if sol.landscape is not None:
-        Ts, Q = (np.asarray(a, float) for a in sol.landscape)
-        ax = axes[n]
-        ax.plot(Ts, Q, ".-" if Ts.size < 40 else "-")
-        if np.isfinite(sol.impact_time):
-            ax.axvline(float(sol.impact_time), color="C3", lw=1, label="T*")
-            ax.legend(fontsize=7)
-        ax.set(xlabel="impact time T (s)", ylabel="cost Q(T) (dimensionless)",
-               yscale="log" if np.all(Q[np.isfinite(Q)] > 0) else "linear")
-    fig.suptitle(f"{sol.problem_name or 'cycle'}: {sol.backend}, {sol.status.name.lower()}, "
-                 f"T* = {sol.impact_time * 1e3:.1f} ms")
-    fig.tight_layout()
-    if path is not None:
-        write_figure(path, fig, dpi=150)
-        plt.close(fig)
-    return fig
