@@ -204,7 +204,9 @@ class Trial:
         return xr.Dataset(data, coords=coords, attrs=attrs)
 
     def plot(self, **kwargs: Any) -> Any:
-        """A matplotlib figure of the trial (see :func:`ocbounce.results.trial_plot.plot_trial`)."""
+        """A matplotlib figure of the trial: the last cycles of a long trial by default
+        (``window=``), into a given ``fig=`` or ``axes=`` (three), saved to ``path=``; returns
+        the figure (see :func:`ocbounce.results.trial_plot.plot_trial`)."""
         return plot_trial(self, **kwargs)
 
     def __repr__(self) -> str:

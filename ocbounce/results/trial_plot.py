@@ -18,6 +18,7 @@ from ocbounce._validate import option_int
 from ocbounce.errors import ProblemError
 from ocbounce.outputs import atomic_path
 from ocbounce.results.metrics import periods
+from ocbounce.results.plot_layout import panel_axes
 
 if TYPE_CHECKING:  # pragma: no cover
     from matplotlib.figure import Figure
@@ -57,7 +58,8 @@ def _time_range(trial: Trial, time_range: Sequence[float] | None) -> tuple[float
 
 
 def plot_trial(trial: Trial, *, time_range: Sequence[float] | None = None,
-               drop_first: int = 6, path: str | Path | None = None) -> Figure:
+               window: int | str | None = "auto", drop_first: int = 6,
+               path: str | Path | None = None, fig: Any = None, axes: Any = None) -> Figure:
     """A figure of one simulated trial, every axis with its unit.
 
     Three panels over a common time axis (s):
@@ -73,12 +75,21 @@ def plot_trial(trial: Trial, *, time_range: Sequence[float] | None = None,
     trial
         The trial, from :func:`ocbounce.simulate`.
     time_range
-        ``(start, end)`` in seconds: draw only this part of the trial (default: all of it).
-        A trial of hundreds of impacts is easier to read a few cycles at a time.
+        ``(start, end)`` in seconds: draw only this part of the trial (overrides ``window``).
+    window
+        The cycles drawn when no ``time_range`` is given: ``"auto"`` (default) draws the
+        whole trial up to :data:`AUTO_WINDOW_MAX` impacts and the last
+        :data:`AUTO_WINDOW` cycles of a longer one (a trial of hundreds of impacts drawn
+        whole is a solid band); an integer ``N`` the last ``N`` cycles; ``None`` or
+        ``"all"`` the whole trial.
     drop_first
         Impacts drawn hollow in the HE panel (default 6, as :meth:`Trial.metrics`).
     path
         Also save the figure there (any format matplotlib writes, by the suffix).
+    fig
+        A matplotlib Figure or SubFigure to lay the three panels out in.
+    axes
+        Three matplotlib Axes to draw the panels into (excludes ``fig``).
 
     Returns
     -------
@@ -90,39 +101,72 @@ def plot_trial(trial: Trial, *, time_range: Sequence[float] | None = None,
     Raises
     ------
     ProblemError
-        For a ``time_range`` that is not two finite numbers in increasing order, or a
-        ``drop_first`` that is not a non-negative integer.
+        For a ``time_range`` that is not two finite numbers in increasing order, a
+        ``window`` that is not ``"auto"``, ``"all"``, ``None`` or a positive integer, a
+        ``drop_first`` that is not a non-negative integer, or ``axes`` that are not three
+        Axes.
     """
-    from matplotlib.figure import Figure
-
     drop_first = option_int("drop_first", drop_first, minimum=0)
-    lo, hi = _time_range(trial, time_range)
-    fig = Figure(figsize=(11, 7.5), layout="constrained")
-    ax_h, ax_v, ax_he = fig.subplots(3, 1, sharex=True)
+    if time_range is not None:
+        lo, hi = _time_range(trial, time_range)
+        shown = ""
+    else:
+        lo, hi, shown = _window(trial, window)
+    root, (ax_h, ax_v, ax_he), new = panel_axes(3, fig=fig, axes=axes, max_cols=1,
+                                                panel_size=(11, 2.3), sharex=True)
     _plot_series(trial, ax_h, ax_v, lo, hi)
     _plot_impacts(trial, ax_h, ax_v, lo, hi)
     _plot_height_errors(trial, ax_he, lo, hi, drop_first)
-    _label_axes((ax_h, ax_v, ax_he), lo, hi)
+    _label_axes((ax_h, ax_v, ax_he), lo, hi, shared=new or fig is not None)
     g = float(trial.gravity)
-    fig.suptitle(f"simulated trial: g = {g:g} m/s^2, {len(trial.impacts)} impacts, seed "
-                 f"{trial.seed}, {trial.status}")
+    if new or fig is not None:
+        (fig if fig is not None else root).suptitle(
+            f"simulated trial: g = {g:g} m/s^2, {len(trial.impacts)} impacts{shown}, seed "
+            f"{trial.seed}, {trial.status}")
     if path is not None:
         target = Path(path)
         with atomic_path(target) as tmp:
-            fig.savefig(tmp, dpi=120, format=target.suffix.lstrip(".") or "png")
-    return fig
+            root.savefig(tmp, dpi=120, format=target.suffix.lstrip(".") or "png")
+    return root
 
 
-def _label_axes(axes: tuple[Any, Any, Any], lo: float, hi: float) -> None:
-    """Units on every axis, the time under the lowest panel, the legends beside them."""
+AUTO_WINDOW = 10
+"""Cycles drawn by :func:`plot_trial` (``window="auto"``) of a trial longer than
+:data:`AUTO_WINDOW_MAX` impacts: the last ones, where the cycle has settled."""
+
+AUTO_WINDOW_MAX = 20
+"""Impacts up to which ``window="auto"`` draws the whole trial."""
+
+
+def _window(trial: Trial, window: int | str | None) -> tuple[float, float, str]:
+    """The time range of the last ``N`` cycles (``window``), and how the title says it."""
+    lo, hi = _time_range(trial, None)
+    n_imp = len(trial.impacts)
+    if isinstance(window, str) and window not in ("all", "auto"):
+        raise ProblemError("window", window, 'must be "auto", "all", None or a positive '
+                           "integer (cycles)")
+    if window is None or isinstance(window, str):
+        n = AUTO_WINDOW if window == "auto" and n_imp > AUTO_WINDOW_MAX else None
+    else:
+        n = option_int("window", window, minimum=1)
+    if n is None or n >= n_imp or "time" not in trial.impacts:
+        return lo, hi, ""
+    ti = np.asarray(trial.impacts["time"], dtype=float)
+    return float(ti[n_imp - n - 1]), hi, f" (the last {n} cycles drawn)"
+
+
+def _label_axes(axes: tuple[Any, Any, Any], lo: float, hi: float, shared: bool) -> None:
+    """Units on every axis, the time under the lowest panel (of a shared axis), the legends
+    beside them."""
     for ax, key in zip(axes, ("height", "velocity", "he"), strict=True):
         ax.set_ylabel(LABELS[key])
         ax.set_xlabel(LABELS["time"])  # shown under the lowest panel only (shared axis)
-        ax.xaxis.label.set_visible(ax is axes[-1])
+        ax.xaxis.label.set_visible(ax is axes[-1] or not shared)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     if hi > lo:
-        axes[-1].set_xlim(lo, hi)
+        for ax in axes:
+            ax.set_xlim(lo, hi)
 
 
 def _plot_series(trial: Trial, ax_h: Any, ax_v: Any, lo: float, hi: float) -> None:
