@@ -319,8 +319,10 @@ def test_the_figure_keeps_every_curve_visible_and_has_units(g4_comparison, tmp_p
     assert {t.get_text() for t in ax[5].get_yticklabels()} == set(
         g4_comparison.solutions["lqg"].cost_terms)
     q = {ln.get_label(): ln for ln in ax[4].get_lines()}
-    # osqp as markers only, lqg as a line: the lqg curve cannot hide under osqp's
-    assert q["Q(T), osqp"].get_linestyle() == "None" and q["Q(T), osqp"].get_marker() == "o"
+    # lqg's scan as a line; osqp's branch and bound evaluated one horizon: no one-point
+    # "curve" (an empty legend entry), its T* marker shows it
+    assert "Q(T), osqp" not in q and len(g4_comparison.solutions["osqp"].landscape[0]) == 1
+    assert any(k.startswith("osqp: T* = ") for k in q)
     assert q["Q(T), lqg"].get_linestyle() == "-" and q["Q(T), lqg"].get_marker() == "None"
     styles = {(ln.get_linestyle(), ln.get_marker()) for ln in ax[0].get_lines()}
     assert len(styles) == len(g4_comparison.succeeded)

@@ -60,7 +60,6 @@ import html
 import itertools
 import json
 import math
-import textwrap
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -75,10 +74,10 @@ from ocbounce.backends.base import Backend, make_options
 from ocbounce.errors import OcbounceError, ProblemError
 from ocbounce.outputs import OutputFolder, Stage, atomic_path, write_text
 from ocbounce.results.solution import CycleSolution
-from ocbounce.statement.problem import STATE_NAMES, CycleProblem
+from ocbounce.statement.problem import CycleProblem
+from ocbounce.studies.comparison_plot import plot_comparison
 from ocbounce.studies.tolerances import (
     SOLVER_PRECISION,
-    STATE_UNITS,
     CostClaims,
     Discretization,
     Tolerance,
@@ -277,111 +276,29 @@ class Comparison:
         return ("<!doctype html><html><head><meta charset='utf-8'><title>ocbounce comparison"
                 "</title></head><body>" + "".join(parts) + "</body></html>\n")
 
-    def plot(self, path: str | Path | None = None):
-        """Overlaid r (m), r_dot (m/s), f (N), u (N), the Q(T) landscape with each backend's
-        T*, and the cost by term of Eq 7 (dimensionless).
+    def plot(self, path: str | Path | None = None, *, fig: Any = None, axes: Any = None,
+             reference: str | None = None):
+        """Every state and input overlaid (r (m), r_dot (m/s), f (N), u (N) for the racket),
+        the Q(T) landscape with each backend's T* (markers of their own, offset upwards), the
+        cost by term of Eq 7 (dimensionless), and the differences against ``reference``
+        (default: the first backend that succeeded): the trajectories over time, and T*, the
+        cost and each term, on log scales.
 
         Grid-only backends are drawn as markers at their grid points (their curves would
         hide under an identical line otherwise), the others as lines of distinct styles.
-        Returns the matplotlib figure, not registered with pyplot (it neither changes the
-        session's backend nor stays open in a script; in Jupyter, with ``%matplotlib inline``,
-        a figure that is the value of a cell is shown); saves it when ``path`` is given.
+        Draws into ``axes`` or lays out in ``fig`` when given; returns the matplotlib figure
+        (made here: not registered with pyplot, so it neither changes the session's backend
+        nor stays open in a script; in Jupyter, with ``%matplotlib inline``, a figure that is
+        the value of a cell is shown); saves it when ``path`` is given. See
+        :func:`ocbounce.studies.comparison_plot.plot_comparison`.
         """
-        from matplotlib.figure import Figure
-
-        nx = self.problem.n_x
-        cols = max(3, math.ceil((nx + 3) / 2))
-        fig = Figure(figsize=(13 * cols / 3, 7))
-        axes = fig.subplots(2, cols)
-        ax = axes.ravel()
-        ok = [(n, s) for n, s in self.solutions.items() if s.success]
-        styles = _styles([(n, discretization(s)) for n, s in ok])
-        for n, s in ok:
-            st = styles[n]
-            if st["grid_only"]:
-                t = np.asarray(s.time, dtype=float)
-                X, U = np.asarray(s.states), np.asarray(s.inputs)[0]
-                kw = dict(st["kw"], markevery=max(1, t.size // 30))
-                tu = t[:-1]
-            else:
-                t = np.linspace(0.0, s.impact_time, 800)
-                X, U = s.sample(t)
-                kw, tu = st["kw"], t
-            for i in range(X.shape[0]):
-                ax[i].plot(t, X[i], label=n, **kw)
-            ax[X.shape[0]].plot(tu, U, label=n, **kw)
-        units = dict(zip(STATE_NAMES, STATE_UNITS, strict=True))
-        labels = [f"{n} ({units[n]})" if n in units else n
-                  for n in self.problem.symbols.state_names]
-        labels.append("u, neural command of Eq 9 (N)")
-        for i, lab in enumerate(labels):
-            ax[i].set(xlabel="time since impact (s)", ylabel=lab)
-        if ok:
-            ax[0].legend(fontsize=8)
-        self._plot_landscape(ax[nx + 1], ok, styles)
-        self._plot_terms(ax[nx + 2], ok, styles)
-        for extra in ax[nx + 3:]:
-            extra.set_visible(False)
-        fig.suptitle(f"{self.problem.name}: verdict {self.verdict.value}")
-        fig.text(0.01, 0.005, textwrap.fill(self.reason, 180), fontsize=7, va="bottom")
-        fig.tight_layout(rect=(0, 0.04, 1, 0.97))
-        if path is not None:
-            fig.savefig(path, dpi=130)
-        return fig
-
-    @staticmethod
-    def _plot_landscape(ax, ok, styles) -> None:
-        drawn = False
-        for n, s in ok:
-            land = discretization(s).landscape
-            raw = getattr(s, "landscape", None)
-            if land is None and raw is not None:  # the few horizons a search evaluated
-                Ts, Q = (np.asarray(v, dtype=float).ravel() for v in raw)
-                keep = np.isfinite(Ts) & np.isfinite(Q) if Ts.size == Q.size else None
-                land = (Ts[keep], Q[keep]) if keep is not None and keep.any() else None
-            if land is None:
-                continue
-            st = styles[n]
-            kw = dict(st["kw"], markevery=1) if st["grid_only"] else st["kw"]
-            ax.plot(land[0], land[1], label=f"Q(T), {n}", **kw)
-            drawn = True
-        stars = itertools.cycle([("*", 12), ("X", 9), ("P", 9), ("d", 8)])
-        for n, s in ok:
-            color = styles[n]["kw"]["color"]
-            ax.axvline(s.impact_time, color=color, lw=1,
-                       ls=":" if styles[n]["grid_only"] else "--", label="_nolegend_")
-            m, size = next(stars)  # T* of each backend visible where the lines coincide
-            ax.plot([s.impact_time], [s.cost], ls="none", marker=m, ms=size, mfc="none",
-                    mec=color, mew=1.3, label=f"{n}: T* = {s.impact_time:.4f} s")
-        if drawn:
-            ax.set_yscale("log")
-        ax.set(xlabel="impact time T (s)", ylabel="Q(T), cost of Eq 7 (dimensionless)",
-               title="Q(T) landscape")
-        if ok:
-            ax.legend(fontsize=7)
-
-    @staticmethod
-    def _plot_terms(ax, ok, styles) -> None:
-        if not ok:
-            ax.axis("off")
-            ax.text(0, 1, "no backend succeeded", va="top", fontsize=9)
-            return
-        terms = list(ok[0][1].cost_terms)
-        y = np.arange(len(terms))
-        h = 0.8 / len(ok)
-        for i, (n, s) in enumerate(ok):
-            v = np.array([s.cost_terms.get(k, np.nan) for k in terms], dtype=float)
-            ax.barh(y + i * h, np.where(v > 0, v, np.nan), height=h,
-                    color=styles[n]["kw"]["color"], label=n)
-        ax.set_yticks(y + 0.4 - h / 2, terms, fontsize=8)
-        ax.set_xscale("log")
-        ax.set(xlabel="cost term of Eq 7 (dimensionless)", title="cost by term")
-        ax.legend(fontsize=7)
+        return plot_comparison(self, path, fig=fig, axes=axes, reference=reference)
 
 
 _FIGURE_CAPTION = ("r (m), r_dot (m/s), f (N) and u (N) against the time since the last "
                    "impact (s); Q(T), the cost of Eq 7 (dimensionless), against the impact "
-                   "time T (s), with each backend's T*; the cost by term (dimensionless).")
+                   "time T (s), with each backend's T*; the cost by term (dimensionless); "
+                   "the differences from the first backend (relative, log scale).")
 _UNITS_NOTE = ("times in seconds (columns ending in _s), costs of Eq 7 dimensionless (the "
                "weights carry the inverse units of their terms), r in m, r_dot in m/s, f and "
                "u in N; columns ending in _rel are relative.")
@@ -389,23 +306,6 @@ _UNITS_NOTE = ("times in seconds (columns ending in _s), costs of Eq 7 dimension
 
 def _names(names: list[str]) -> str:
     return names[0] if len(names) == 1 else ", ".join(names[:-1]) + " and " + names[-1]
-
-
-def _styles(items: list[tuple[str, Discretization]]) -> dict[str, dict[str, Any]]:
-    """Plot styles per backend: lines of distinct styles and widths for the others, open
-    markers without a line for grid-only backends."""
-    lines = itertools.cycle([("-", 2.4), ("--", 1.6), ("-.", 1.3), (":", 1.2)])
-    markers = itertools.cycle(["o", "s", "^", "D"])
-    out = {}
-    for i, (n, d) in enumerate(items):
-        color = f"C{i % 10}"
-        if d.grid_only:
-            kw = dict(color=color, ls="none", marker=next(markers), mfc="none", ms=4)
-        else:
-            ls, lw = next(lines)
-            kw = dict(color=color, ls=ls, lw=lw)
-        out[n] = {"grid_only": d.grid_only, "kw": kw}
-    return out
 
 
 def _fixed_horizon(be: Backend, problem: CycleProblem, T: float,
