@@ -177,7 +177,7 @@ FIDELITY_TARGETS: Mapping[str, Mapping[str, Any]] = {
                conditions=("g7", "g1"), range=(1.5, 2.5), label="RA"),
     "ablation_sd": dict(text="ablation: SD HE 15-45 % above the full model", kind="ablation",
                         measure="sd_he_increase_pct", range=(15.0, 45.0),
-                        format="SD HE +{min:.0f} % to +{max:.0f} %"),
+                        format="SD HE {min:+.0f} % to {max:+.0f} %"),
     "ablation_ac1": dict(text="ablation: AC-1 in [0.5, 0.75]", kind="ablation", measure="ac1",
                          range=(0.5, 0.75), format="AC-1 {min:.2f} to {max:.2f}"),
 }
@@ -188,7 +188,7 @@ FIGURE_ANNOTATIONS: Mapping[str, Any] = {
     "vhe_gain": [dict(condition="g7", value=QUALITATIVE_RESULTS["vhe_gain_g7"], marker="ko",
                       label="human (g7)")],
     "ap_pct": [dict(condition="g7", value=QUALITATIVE_RESULTS["ap_pct_g7_min"], marker="k^",
-                    label="human: > 90 % at g7"),
+                    label="human: > 90 % at g7", bound="lower"),
                dict(condition="g1", value=QUALITATIVE_RESULTS["ap_pct_g1_approx"], marker="ko",
                     label="human: ~50 % at g1")],
     "ra_cm": "human: RA(g7) ~ 2 x RA(g1)",

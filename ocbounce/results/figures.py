@@ -5,8 +5,11 @@ manuscript) and return the paths of the first format; they use matplotlib's Agg 
 is drawn beside the model comes from the formulation
 (:class:`ocbounce.statement.formulation.Formulation`):
 its reference data per condition (``reference``) and its annotations per measure
-(``figure_annotations``: reference points ``{"condition", "value", "marker", "label"}`` or a
-note), drawn only for the conditions that were run.
+(``figure_annotations``: reference points ``{"condition", "value", "marker", "label"}``, with
+``"bound": "lower"`` or ``"upper"`` for a bound such as "> 90 %", drawn as a bar and an arrow
+from the value, or a note), drawn only for the conditions that were run. The gravity axis is
+logarithmic (Table 1's conditions span 16x), ticked at the conditions; the model's SD of HE
+carries its 95 % bootstrap interval when the runs have one (``run["ci"]``).
 """
 
 from __future__ import annotations
@@ -27,6 +30,38 @@ GAIN_LABELS = ["$L_1$ (r)", r"$L_2$ ($\dot r$)", "$L_3$ (f)", r"$L_4$ ($r_{des}$
                r"$L_5$ ($\dot r_{des}$)", "offset (1)"]
 """Labels of the six gains of the 3-state racket's augmented state; a formulation may give its
 own as ``figure_annotations["gains"]`` (a list of labels)."""
+
+GAIN_UNITS = ["N/m", "N s/m", "N/N", "N/m", "N s/m", "N"]
+"""Units of the six gains of :data:`GAIN_LABELS` (``u = -L z``, u in N: per m of position, per
+m/s of velocity, per N of force, N for the constant entry); a formulation may give its own as
+``figure_annotations["gain_units"]``."""
+
+GRAVITY_LABEL = "gravity g (m/s$^2$, log scale)"
+NORMALIZED_TIME = "normalized time, impact to impact (1)"
+
+
+def _gravity_axis(ax: Any, f: _Figures) -> None:
+    """The gravity axis on a log scale (Table 1's conditions span 16x), ticks at the
+    conditions run, named."""
+    ax.set_xscale("log")
+    ax.set_xticks(list(f.g), [f"{c}\n{g:g}" for c, g in zip(f.names, f.g, strict=True)],
+                  fontsize=7)
+    ax.minorticks_off()
+    ax.set_xlabel(GRAVITY_LABEL)
+
+
+def _legend(ax: Any, **kw: Any) -> None:
+    """A legend of the labelled artists, none when there is none."""
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(**kw)
+
+
+def _finite_plot(ax: Any, x: Any, y: Any, *args: Any, **kw: Any) -> None:
+    """``ax.plot`` of the finite points only; nothing (no legend entry) when there is none."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    keep = np.isfinite(x) & np.isfinite(y)
+    if keep.any():
+        ax.plot(x[keep], y[keep], *args, **kw)
 
 
 def _plt():
@@ -64,6 +99,14 @@ class _Figures:
     form: Any
     outdir: Path
     formats: tuple[str, ...]
+
+    def ci(self, metric: str) -> NDArray | None:
+        """``(n_conditions, 2)``: the 95 % bootstrap interval of ``metric`` per condition
+        (``run["ci"]``), or ``None`` when the runs have none."""
+        rows = [r.get("ci", {}).get(metric) for _, _, r in self.ok]
+        if any(v is None for v in rows):
+            return None
+        return np.asarray(rows, dtype=float)
 
     def save(self, fig: Any, name: str) -> Path:
         """Lay out, write in every format, close; the path in the first format."""
@@ -162,7 +205,19 @@ def _annotate(ax: Any, f: _Figures, metric: str) -> None:
     for pt in points:
         if pt["condition"] in f.names:
             gv = dict((c, g) for c, g, _ in f.ok)[pt["condition"]]
-            ax.plot([gv], [pt["value"]], pt.get("marker", "ko"), label=pt.get("label"))
+            bound = pt.get("bound")
+            if bound in ("lower", "upper"):  # "> value": a bar from the bound, an arrow
+                lo, hi = ax.get_ylim()
+                end = hi if bound == "lower" else lo
+                fmt = pt.get("marker", "k^")
+                gv *= 1.04  # beside the model's point at that condition (log axis)
+                ax.plot([gv, gv], [pt["value"], end], "-", color=fmt[0], lw=2.5, alpha=0.6,
+                        marker="_", ms=12, markevery=[0], label=pt.get("label"))
+                ax.annotate("", xy=(gv, end), xytext=(gv, pt["value"]),
+                            arrowprops=dict(arrowstyle="-|>", color=fmt[0], lw=1.2))
+                ax.set_ylim(lo, hi)
+            else:
+                ax.plot([gv], [pt["value"]], pt.get("marker", "ko"), label=pt.get("label"))
 
 
 def _reference_label(f: _Figures) -> str:
@@ -184,9 +239,10 @@ def _table3_periods(f: _Figures) -> Path:
                     yerr=[human[n]["sd_period_ms"] for n in names if n in human], fmt="k-o",
                     capsize=3, label=_reference_label(f))
     ax.errorbar(f.g, m["mean_period_ms"], yerr=m["sd_period_ms"], fmt="--s", color="0.5",
-                capsize=3, label="model")
-    ax.set(xlabel="gravity (m/s$^2$)", ylabel="period T (ms)", title="Cycle period")
-    ax.legend()
+                capsize=3, label="model (mean, bars: SD)")
+    _gravity_axis(ax, f)
+    ax.set(ylabel="period T (ms)", title="Cycle period")
+    _legend(ax)
     return f.save(fig, "table3_periods.png")
 
 
@@ -197,9 +253,16 @@ def _fig5(f: _Figures) -> Path:
     if len(f.hg):
         ax.plot(f.hg, [human[n]["sd_he_mm"] for n in names if n in human], "k-o",
                 label=_reference_label(f))
-    ax.plot(f.g, m["sd_he_mm"], "--s", color="0.5", label="model")
-    ax.set(xlabel="gravity (m/s$^2$)", ylabel="SD of HE (mm)", title="Fig 5")
-    ax.legend()
+    ci = f.ci("sd_he_mm")
+    if ci is not None:
+        err = np.abs(np.vstack([ci[:, 0], ci[:, 1]]) - m["sd_he_mm"])
+        ax.errorbar(f.g, m["sd_he_mm"], yerr=err, fmt="--s", color="0.5", capsize=3,
+                    label="model (bars: 95 % bootstrap CI)")
+    else:
+        ax.plot(f.g, m["sd_he_mm"], "--s", color="0.5", label="model")
+    _gravity_axis(ax, f)
+    ax.set(ylabel="SD of HE (mm)", title="Fig 5")
+    _legend(ax)
     return f.save(fig, "fig5_sd_he.png")
 
 
@@ -207,17 +270,19 @@ def _fig6(f: _Figures) -> Path:
     """Fig 6: V/HE and AC-1."""
     plt, m, g = _plt(), f.m, f.g
     fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.5))
-    a.plot(g, m["vhe_gain_eq13"], "-", color="0.75", lw=3, label="Eq 13")
-    a.plot(g, m["vhe_gain"], "--s", color="0.4", label="model")
+    _finite_plot(a, g, m["vhe_gain_eq13"], "-", color="0.75", lw=3, label="Eq 13")
+    _finite_plot(a, g, m["vhe_gain"], "--s", color="0.4", label="model")
     _annotate(a, f, "vhe_gain")
-    a.set(xlabel="gravity (m/s$^2$)", ylabel="V/HE (1/s)", title="Fig 6A")
-    a.legend()
+    a.set(ylabel="V/HE (1/s)", title="Fig 6A")
+    _legend(a)
     note = _note(f, "ac1")
     if note:
         b.axhline(0, color="k", lw=1, label=note)
-    b.plot(g, m["ac1"], "--s", color="0.4", label="model")
-    b.set(xlabel="gravity (m/s$^2$)", ylabel="AC-1 of HE", title="Fig 6B", ylim=(-0.5, 0.8))
-    b.legend()
+    _finite_plot(b, g, m["ac1"], "--s", color="0.4", label="model")
+    b.set(ylabel="AC-1 of HE (1)", title="Fig 6B", ylim=(-0.5, 0.8))
+    _legend(b)
+    for ax in (a, b):
+        _gravity_axis(ax, f)
     return f.save(fig, "fig6_regression.png")
 
 
@@ -230,9 +295,11 @@ def _fig7(f: _Figures) -> Path:
         a.plot(x, 100 * r["profiles"]["position_mean"], color=col, label=f"{c} ({gv:g})")
         b.plot(x, r["profiles"]["velocity_mean"], color=col)
     a.set(ylabel="racket position (cm)", title="Fig 7B/D (model)")
-    b.set(xlabel="normalized time (impact to impact)",
-          ylabel=r"rescaled velocity $\dot r\,\sqrt{g_7/g_i}$ (m/s)")
-    a.legend(fontsize=7, ncol=2)
+    b.set(ylabel=r"rescaled velocity $\dot r\,\sqrt{g_7/g_i}$ (m/s)")
+    for ax in (a, b):
+        ax.set_xlabel(NORMALIZED_TIME)
+    a.xaxis.label.set_visible(False)  # the shared axis named under the lower panel
+    _legend(a, fontsize=7, ncol=2)
     return f.save(fig, "fig7_profiles.png")
 
 
@@ -240,14 +307,15 @@ def _fig8(f: _Figures) -> Path:
     """Fig 8: RA and AP."""
     plt, m, g = _plt(), f.m, f.g
     fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.5))
-    a.plot(g, m["ra_cm"], "--s", color="0.4", label="model")
+    _finite_plot(a, g, m["ra_cm"], "--s", color="0.4", label="model")
     note = _note(f, "ra_cm")
-    a.set(xlabel="gravity (m/s$^2$)", ylabel="RA (cm)",
-          title=f"Fig 8A ({note})" if note else "Fig 8A")
-    b.plot(g, m["ap_pct"], "--s", color="0.4", label="model")
+    a.set(ylabel="RA (cm)", title=f"Fig 8A ({note})" if note else "Fig 8A")
+    _finite_plot(b, g, m["ap_pct"], "--s", color="0.4", label="model")
+    b.set(ylabel="AP (%)", title="Fig 8B", ylim=(0, 105))
     _annotate(b, f, "ap_pct")
-    b.set(xlabel="gravity (m/s$^2$)", ylabel="AP (%)", title="Fig 8B")
-    b.legend(fontsize=8)
+    _legend(b, fontsize=8, loc="lower right")
+    for ax in (a, b):
+        _gravity_axis(ax, f)
     return f.save(fig, "fig8_kinematics.png")
 
 
@@ -260,6 +328,8 @@ def _fig9(f: _Figures) -> Path:
     rows = -(-n // 3)
     labels = list(f.form.figure_annotations.get("gains", GAIN_LABELS if n == 6 else []))
     labels += [f"$L_{{{i + 1}}}$" for i in range(len(labels), n)]
+    units = list(f.form.figure_annotations.get("gain_units", GAIN_UNITS if n == 6 else []))
+    units += ["u per unit of z"] * (n - len(units))
     fig, axes = plt.subplots(rows, 3, figsize=(11, 2.75 * rows), sharex=True, squeeze=False)
     for (c, _gv, r, col) in with_gains:
         L = r["gains"]
@@ -267,9 +337,12 @@ def _fig9(f: _Figures) -> Path:
         for i, ax in enumerate(axes.ravel()[: L.shape[0]]):
             ax.plot(x, L[i], color=col, label=f"{c}")
     for i, ax in enumerate(axes.ravel()):
-        ax.set_title(labels[i] if i < n else "")
-        ax.set_xlabel("normalized time")
-    axes[0, 0].legend(fontsize=7)
+        if i >= n:
+            ax.remove()
+            continue
+        ax.set_title(labels[i])
+        ax.set(xlabel=NORMALIZED_TIME, ylabel=f"gain ({units[i]})")
+    _legend(axes[0, 0], fontsize=7)
     fig.suptitle("Fig 9: gains $L_t$ of the steady cycle (u = -L z)")
     return f.save(fig, "fig9_gains.png")
 
@@ -281,7 +354,7 @@ def _fig10(f: _Figures) -> Path:
     for (c, _gv, r), col in zip(f.ok, f.colors, strict=True):
         sd = r["profiles"]["velocity_sd"]
         ax.plot(np.linspace(0, 1, sd.size), sd, color=col, label=c)
-    ax.set(xlabel="normalized time", ylabel="SD of rescaled velocity (m/s)",
+    ax.set(xlabel=NORMALIZED_TIME, ylabel="SD of rescaled velocity (m/s)",
            title="Fig 10B (model)")
-    ax.legend(fontsize=7, ncol=2)
+    _legend(ax, fontsize=7, ncol=2)
     return f.save(fig, "fig10_sd_velocity.png")

@@ -64,6 +64,7 @@ from ocbounce.statement.formulation import (
     trial_problem,
 )
 from ocbounce.studies.engines import check_reach, prepare
+from ocbounce.studies.uncertainty import bootstrap_intervals, sampling_warnings
 
 __all__ = ["reproduce", "Reproduction", "run_condition", "summary_columns",
            "evaluate_targets", "SUMMARY_COLUMNS"]
@@ -116,6 +117,9 @@ def _run_condition(formulation: str, gravity: float, impacts: int, seed_entropy:
             out["ablation_target"] = None
         return out
     out["metrics"] = tr.metrics(drop_first=drop_first)
+    td = M.TrialData.of(tr, drop_first)
+    out["ci"] = bootstrap_intervals(td.height_errors, td.periods, np.random.SeedSequence(
+        seed_entropy, spawn_key=(*tuple(spawn_key), BOOTSTRAP_KEY)))
     d = tr.impacts.iloc[drop_first:]
     ti = d["time"].to_numpy()
     s = tr.series
@@ -156,6 +160,9 @@ class Reproduction:
     wall_time: float = 0.0
     skipped: dict[str, str] = field(default_factory=dict)
     """Fidelity targets not checked, and why (e.g. no reference data)."""
+    warnings: dict[str, str] = field(default_factory=dict)
+    """Fidelity targets whose verdict needs more impacts than were run (see
+    :func:`ocbounce.studies.uncertainty.sampling_warnings`)."""
 
     @property
     def ok(self) -> bool:
@@ -449,6 +456,11 @@ def _can_fork() -> bool:
 
 
 
+BOOTSTRAP_KEY = 0x5EEDB007
+"""The last entry of the spawn key of a condition's bootstrap seed (the condition's own key
+before it): the intervals are seeded by the root seed, apart from the trial's streams."""
+
+
 def _comparison_row(name: str, g: float, m: Mapping[str, float], form: Formulation
                     ) -> dict[str, Any]:
     """The model's measures of one condition beside the formulation's reference data."""
@@ -684,6 +696,8 @@ def _report(rep: Reproduction, conds, form: Formulation, build_options, impacts,
                   "steady-state velocity of Eq 6), V/HE forced to zero. "
                   + text.get("ablation", ""), "", markdown_table(rep.ablation), ""]
     targets = form.fidelity_targets
+    rep.warnings = sampling_warnings(targets, rep.summary, impacts - drop_first)
+    lines += _interval_lines(rep, conds)
     lines += _check_lines(rep, targets)
     lines += ["", "## Timings", "",
               f"{steps:,} simulated 2-ms steps, {n_imp:,} impacts; wall time {rep.wall_time:.1f}"
@@ -705,13 +719,38 @@ def _check_lines(rep: Reproduction, targets: Mapping[str, Mapping[str, Any]]) ->
     lines = ["## Fidelity checks", "", "| target | met | measured |", "|---|---|---|"]
     for k, (ok, msg) in rep.checks.items():
         target = targets.get(k, {}).get("text", k).replace("|", "\\|")
-        lines.append(f"| {target} | {'yes' if ok else 'NO'} | {msg.replace('|', chr(92) + '|')} |")
+        met = ("yes" if ok else "NO") + (" (too few impacts)" if k in rep.warnings else "")
+        lines.append(f"| {target} | {met} | {msg.replace('|', chr(92) + '|')} |")
     if not targets:
         lines.append("| (the formulation declares no fidelity targets) | | |")
     for k, why in rep.skipped.items():
         lines.append(f"| {targets[k].get('text', k).replace('|', chr(92) + '|')} | skipped | "
                      f"{why} |")
+    if rep.warnings:
+        lines += ["", "**Warning: too few impacts for some verdicts.** Rule: a verdict within "
+                  "a relative tolerance needs the 95 % sampling half-width of the measure at "
+                  "most half the tolerance (an SD of n impacts: 1.96/sqrt(2(n-1)); a mean: "
+                  "1.96 CV/sqrt(n); see `ocbounce.studies.uncertainty`).", ""]
+        lines += [f"- {targets[k].get('text', k)}: {w}" for k, w in rep.warnings.items()]
     return lines
+
+
+def _interval_lines(rep: Reproduction, conds: Sequence[tuple[str, float]]) -> list[str]:
+    """The report's table of the model's measures with their 95 % bootstrap intervals."""
+    rows = [(c, r) for (c, _), r in zip(conds, rep.runs, strict=False) if "ci" in r]
+    if not rows:
+        return []
+    measures = list(rows[0][1]["ci"])
+    lines = ["## Uncertainty of the model's measures", "",
+             "95 % percentile-bootstrap intervals over the impacts of each trial (2000 "
+             "resamples, seeded by the root seed): the measure [low, high].", "",
+             "| condition | " + " | ".join(measures) + " |",
+             "|---|" + "---|" * len(measures)]
+    for c, r in rows:
+        cells = [f"{r['metrics'][m]:.4g} [{lo:.4g}, {hi:.4g}]" for m, (lo, hi) in
+                 r["ci"].items()]
+        lines.append(f"| {c} | " + " | ".join(cells) + " |")
+    return lines + [""]
 
 
 def _write_checks(rep: Reproduction, targets: Mapping[str, Mapping[str, Any]],
@@ -721,4 +760,7 @@ def _write_checks(rep: Reproduction, targets: Mapping[str, Mapping[str, Any]],
               for k, (ok, msg) in rep.checks.items()}
     checks.update({k: {"met": None, "skipped": why, "target": targets[k].get("text", k)}
                    for k, why in rep.skipped.items()})
+    for k, w in rep.warnings.items():
+        if k in checks:
+            checks[k]["warning"] = w
     write_text(outdir / "checks.json", json.dumps(checks, indent=2))

@@ -62,7 +62,7 @@ import numpy as np
 import pandas as pd
 
 from ocbounce import progress as _progress
-from ocbounce.errors import OutputError, ProblemError
+from ocbounce.errors import OcbounceError, OutputError, ProblemError
 from ocbounce.outputs import (
     MANIFEST,
     OutputWarning,
@@ -75,6 +75,8 @@ from ocbounce.outputs import (
     write_text,
 )
 from ocbounce.results.metrics import metric_names, registered_metrics
+from ocbounce.results.plot_layout import panel_axes, unit_label
+from ocbounce.statement.formulation import get_formulation
 from ocbounce.studies import engines
 from ocbounce.studies.engines import check_jobs, check_reach
 from ocbounce.studies.noise_fit import FitResult, discrepancy, fit_noise
@@ -359,12 +361,68 @@ def to_xarray(runs: pd.DataFrame | str | Path):
     return ds
 
 
+SWEEP_MEASURES = ("sd_he_mm", "mean_period_ms", "vhe_gain")
+"""The measures a sweep's figure draws against each parameter."""
+
+
+def _measure_label(metric: str) -> str:
+    """``meaning (unit)`` of a registered metric (its description up to the first
+    parenthesis)."""
+    m = registered_metrics().get(metric)
+    if m is None:
+        return metric
+    return f"{m.description.split(' (')[0]} ({m.unit or '1'})"
+
+
+def _parameter_label(formulation: str, name: str) -> str:
+    """``name (unit)`` of a formulation parameter (``(1)`` when its table gives none)."""
+    try:
+        unit = get_formulation(formulation).parameter(name)[1]
+    except OcbounceError:
+        unit = ""
+    return unit_label(name, unit)
+
+
+def plot_sweep(df: pd.DataFrame, parameter: str, *, formulation: str = "ronsse2010",
+               fig: Any = None, axes: Any = None) -> Any:
+    """The measures of :data:`SWEEP_MEASURES` against one swept ``parameter`` (mean and SD
+    over the replicates, one line per gravity), names and units on every axis.
+
+    Parameters
+    ----------
+    df
+        The sweep's runs (``runs.csv``: ``param_<name>`` columns, ``gravity``, the measures);
+        only completed runs are drawn.
+    parameter
+        The swept parameter, with or without its ``param_`` prefix.
+    formulation
+        Whose ``PARAMETERS`` table gives the parameter's unit.
+    fig, axes
+        A Figure or SubFigure to lay the three panels out in, or three Axes to draw into.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    pc = parameter if parameter.startswith("param_") else f"param_{parameter}"
+    if pc not in df.columns:
+        raise ProblemError("parameter", parameter, "must be a swept parameter: " + ", ".join(
+            c.removeprefix("param_") for c in df.columns if c.startswith("param_")))
+    ok = df[df.status == "completed"] if "status" in df.columns else df
+    root, axs, _ = panel_axes(len(SWEEP_MEASURES), fig=fig, axes=axes, panel_size=(4.2, 3.3))
+    for ax, metric in zip(axs, SWEEP_MEASURES, strict=True):
+        for g, sub in ok.groupby("gravity"):
+            st = sub.groupby(pc)[metric].agg(["mean", "std"]).reset_index()
+            ax.errorbar(st[pc], st["mean"], yerr=st["std"].fillna(0), fmt="o-",
+                        label=f"g = {g:g} m/s$^2$", capsize=2)
+        ax.set(xlabel=_parameter_label(formulation, pc.removeprefix("param_")),
+               ylabel=_measure_label(metric))
+    if len(ok):
+        axs[0].legend(fontsize=7)
+    return root
+
+
 def _report(spec: SweepSpec, df: pd.DataFrame, outdir: Path, n_runs: int) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     pcols = [c for c in df.columns if c.startswith("param_")]
     ok = df[df.status == "completed"]
     agg = ok.groupby(pcols + ["gravity"])[metric_names()].agg(["mean", "std"]).reset_index()
@@ -372,19 +430,9 @@ def _report(spec: SweepSpec, df: pd.DataFrame, outdir: Path, n_runs: int) -> Non
     write_csv(outdir / "summary.csv", agg)
     figs = []
     for pc in pcols:
-        fig, axes = plt.subplots(1, 3, figsize=(12, 3.5))
-        for ax, metric in zip(axes, ["sd_he_mm", "mean_period_ms", "vhe_gain"], strict=True):
-            for g, sub in ok.groupby("gravity"):
-                s = sub.groupby(pc)[metric].agg(["mean", "std"]).reset_index()
-                ax.errorbar(s[pc], s["mean"], yerr=s["std"].fillna(0), fmt="o-",
-                            label=f"g={g:g}", capsize=2)
-            ax.set(xlabel=pc.removeprefix("param_"), ylabel=metric)
-        if len(ok):
-            axes[0].legend(fontsize=7)
-        fig.tight_layout()
+        fig = plot_sweep(df, pc, formulation=spec.formulation)
         name = f"{pc.removeprefix('param_')}.png"
         write_figure(outdir / name, fig, dpi=120)
-        plt.close(fig)
         figs.append(name)
     lines = ["# Sweep", "", f"{len(df)} runs ({len(ok)} completed) of "
              f"{n_runs}; design {spec.design}, {spec.replicates} replicate(s), "
