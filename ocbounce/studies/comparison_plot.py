@@ -209,21 +209,29 @@ def _plot_terms(ax: Any, ok: list[tuple[str, Any]], styles: dict) -> None:
         ax.legend(fontsize=7)
 
 
+def _others(ax: Any, ok: list[tuple[str, Any]], ref: str | None) -> list[tuple[str, Any]]:
+    """The backends compared with ``ref``; none (and the panel says why) without two."""
+    others = [(n, s) for n, s in ok if n != ref] if ref is not None else []
+    if not others:
+        ax.text(0.02, 0.95, "needs two backends that succeeded", va="top", fontsize=9,
+                transform=ax.transAxes)
+    return others
+
+
 def _plot_trajectory_differences(ax: Any, ok: list[tuple[str, Any]], styles: dict,
                                  ref: str | None) -> None:
     """Largest relative difference over the states against ``ref``, over time (both
-    trajectories sampled on one time grid up to the earlier T*)."""
+    trajectories sampled on one time grid after the impact, whose state both are given, up to
+    the earlier T*)."""
     ax.set(xlabel=TIME_LABEL, ylabel="max over states |x - x_ref| / max |x_ref| (1)",
            title=f"state difference from {ref}" if ref else "state difference")
-    others = [(n, s) for n, s in ok if n != ref]
-    if ref is None or not others:
-        ax.text(0.02, 0.95, "needs two backends that succeeded", va="top", fontsize=9,
-                transform=ax.transAxes)
+    others = _others(ax, ok, ref)
+    if not others:
         return
     r = dict(ok)[ref]
     zeros = False
     for k, (n, s) in enumerate(others):
-        t = np.linspace(0.0, min(r.impact_time, s.impact_time), 400)
+        t = np.linspace(0.0, min(r.impact_time, s.impact_time), 401)[1:]  # x(0) is given
         Xr, Xs = np.atleast_2d(r.sample(t)[0]), np.atleast_2d(s.sample(t)[0])
         scale = np.max(np.abs(Xr), axis=1)
         d = np.max(np.abs(Xs - Xr) / np.where(scale > 0, scale, 1.0)[:, None], axis=0)
@@ -249,10 +257,8 @@ def _plot_cost_differences(ax: Any, ok: list[tuple[str, Any]], styles: dict,
     """|v - v_ref| / |v_ref| of T*, the cost and each term, one bar per other backend."""
     ax.set(xlabel="|v - v_ref| / |v_ref| (dimensionless)", ylabel="quantity (name)",
            title=f"T* and cost difference from {ref}" if ref else "cost difference")
-    others = [(n, s) for n, s in ok if n != ref]
-    if ref is None or not others:
-        ax.text(0.02, 0.95, "needs two backends that succeeded", va="top", fontsize=9,
-                transform=ax.transAxes)
+    others = _others(ax, ok, ref)
+    if not others:
         return
     base = _cost_rows(dict(ok)[ref])
     rows = list(base)

@@ -367,11 +367,11 @@ SWEEP_MEASURES = ("sd_he_mm", "mean_period_ms", "vhe_gain")
 
 def _measure_label(metric: str) -> str:
     """``meaning (unit)`` of a registered metric (its description up to the first
-    parenthesis)."""
+    parenthesis or colon)."""
     m = registered_metrics().get(metric)
     if m is None:
         return metric
-    return f"{m.description.split(' (')[0]} ({m.unit or '1'})"
+    return f"{m.description.split(' (')[0].split(':')[0]} ({m.unit or '1'})"
 
 
 def _parameter_label(formulation: str, name: str) -> str:
