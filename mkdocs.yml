@@ -17,6 +17,7 @@ nav:
   - Sensory noise and delay: estimation.md
   - Perturbations and sensory delay (studies): studies.md
   - Tutorial: tutorial.md
+  - Gallery (every figure): gallery.md
   - Architecture: architecture.md
   - API reference: api.md
 # Formulas: pymdownx.arithmatex marks them, MathJax (shipped in docs/javascripts/mathjax/,
