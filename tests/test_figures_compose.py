@@ -273,3 +273,21 @@ def test_the_impacts_a_verdict_needs():
     w = sampling_warnings(R.FIDELITY_TARGETS, s, 94)
     assert set(w) == {"sd_he", "mean_period"} and "needs >= 124" in w["sd_he"]
     assert sampling_warnings(R.FIDELITY_TARGETS, s, 840) == {}
+
+
+def test_a_reproduction_figure_draws_into_the_figure_given():
+    conds, runs = _runs()
+    form = get_formulation("ronsse2010")
+    big = Figure(figsize=(12, 8))
+    left, right = big.subfigures(1, 2)
+    assert F.reproduction_figure("fig5_sd_he", conds, runs, form, fig=left) is big
+    assert F.reproduction_figure("fig8_kinematics", conds, runs, form, fig=right) is big
+    assert len(left.axes) == 1 and len(right.axes) == 2
+    assert left.axes[0].get_xscale() == "log" and "SD of HE (mm)" == left.axes[0].get_ylabel()
+    with pytest.raises(ProblemError) as e:
+        F.reproduction_figure("fig11", conds, runs, form)
+    assert e.value.parameter == "name"
+    without = [{k: v for k, v in r.items() if k != "gains"} for r in runs]
+    with pytest.raises(ProblemError) as e:
+        F.reproduction_figure("fig9_gains", conds, without, form)
+    assert e.value.parameter == "runs"

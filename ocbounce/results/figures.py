@@ -23,8 +23,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ocbounce.errors import ProblemError
+from ocbounce.results.plot_layout import root_figure
 
-__all__ = ["reproduction_figures"]
+__all__ = ["reproduction_figures", "reproduction_figure", "FIGURES"]
 
 GAIN_LABELS = ["$L_1$ (r)", r"$L_2$ ($\dot r$)", "$L_3$ (f)", r"$L_4$ ($r_{des}$)",
                r"$L_5$ ($\dot r_{des}$)", "offset (1)"]
@@ -97,8 +98,17 @@ class _Figures:
     hg: NDArray
     colors: list[Any]
     form: Any
-    outdir: Path
+    outdir: Path | None
+    """Where :meth:`save` writes; ``None``: it writes nothing and returns the figure."""
     formats: tuple[str, ...]
+    into: Any = None
+    """A Figure or SubFigure to draw into (else a new pyplot figure)."""
+
+    def subplots(self, *args: Any, figsize: tuple[float, float], **kw: Any) -> tuple[Any, Any]:
+        """``(figure, axes)`` of a figure's panels: in :attr:`into`, or a new figure."""
+        if self.into is not None:
+            return self.into, self.into.subplots(*args, **kw)
+        return _plt().subplots(*args, figsize=figsize, **kw)
 
     def ci(self, metric: str) -> NDArray | None:
         """``(n_conditions, 2)``: the 95 % bootstrap interval of ``metric`` per condition
@@ -108,11 +118,16 @@ class _Figures:
             return None
         return np.asarray(rows, dtype=float)
 
-    def save(self, fig: Any, name: str) -> Path:
-        """Lay out, write in every format, close; the path in the first format."""
+    def save(self, fig: Any, name: str) -> Any:
+        """Lay out, write in every format, close; the path in the first format (without an
+        :attr:`outdir`: the figure, laid out when made here)."""
+        if self.into is not None:
+            return root_figure(fig)
+        fig.tight_layout()
+        if self.outdir is None:
+            return fig
         plt = _plt()
         stem = Path(name).stem
-        fig.tight_layout()
         paths = []
         for fmt in self.formats:
             p = self.outdir / f"{stem}.{fmt}"
@@ -133,23 +148,11 @@ def reproduction_figures(conds: Sequence[tuple[str, float]], runs: Sequence[dict
     Returns the paths in the first of ``formats``; every figure is also written in the others.
     """
     formats = check_formats(formats)
-    plt = _plt()
-    ok = [(c, g, r) for (c, g), r in zip(conds, runs, strict=True) if "metrics" in r]
-    if not ok:
+    ctx = _context(conds, runs, form, Path(outdir), formats)
+    if ctx is None:
         return []
-    names = [c for c, _, _ in ok]
-    human = form.reference or {}
-    cmap = plt.get_cmap("viridis")
-    ctx = _Figures(
-        ok=ok, names=names, g=np.array([x for _, x, _ in ok]),
-        m={k: np.array([r["metrics"][k] for _, _, r in ok]) for k in ok[0][2]["metrics"]},
-        human=human, hg=np.array([g for c, g, _ in ok if c in human]),
-        colors=[cmap(i / max(1, len(ok) - 1)) for i in range(len(ok))], form=form,
-        outdir=Path(outdir), formats=formats)
-    drawers = [_table3_periods, _fig5, _fig6, _fig7, _fig8]
-    if any("gains" in r for _, _, r in ok):
-        drawers.append(_fig9)
-    drawers.append(_fig10)
+    drawers = [d for name, d in FIGURES.items() if name != "fig9_gains" or any(
+        "gains" in r for _, _, r in ctx.ok)]
     import multiprocessing
     import sys
 
@@ -157,6 +160,51 @@ def reproduction_figures(conds: Sequence[tuple[str, float]], runs: Sequence[dict
             and not multiprocessing.current_process().daemon):  # a daemon may have no children
         return _draw_in_processes(ctx, drawers, n_jobs)
     return [draw(ctx) for draw in drawers]
+
+
+def _context(conds: Sequence[tuple[str, float]], runs: Sequence[dict[str, Any]], form: Any,
+             outdir: Path | None, formats: tuple[str, ...], into: Any = None
+             ) -> _Figures | None:
+    """What the figures draw from: the runs that have measures (``None`` when none has)."""
+    ok = [(c, g, r) for (c, g), r in zip(conds, runs, strict=True) if "metrics" in r]
+    if not ok:
+        return None
+    human = form.reference or {}
+    cmap = _plt().get_cmap("viridis")
+    return _Figures(
+        ok=ok, names=[c for c, _, _ in ok], g=np.array([x for _, x, _ in ok]),
+        m={k: np.array([r["metrics"][k] for _, _, r in ok]) for k in ok[0][2]["metrics"]},
+        human=human, hg=np.array([g for c, g, _ in ok if c in human]),
+        colors=[cmap(i / max(1, len(ok) - 1)) for i in range(len(ok))], form=form,
+        outdir=outdir, formats=formats, into=into)
+
+
+def reproduction_figure(name: str, conds: Sequence[tuple[str, float]],
+                        runs: Sequence[dict[str, Any]], form: Any, *, fig: Any = None) -> Any:
+    """One figure of a reproduction, drawn into ``fig`` (a Figure or SubFigure) or a new
+    pyplot figure, and returned (nothing is written).
+
+    Parameters
+    ----------
+    name
+        One of :data:`FIGURES` (``"fig5_sd_he"``, ``"fig6_regression"``, ...).
+    conds, runs, form
+        As :func:`reproduction_figures` (``Reproduction.runs``: the full model's runs first).
+    fig
+        Where to draw the figure's panels.
+
+    Raises
+    ------
+    ProblemError
+        For an unknown ``name``, or runs of which none has measures.
+    """
+    if name not in FIGURES:
+        raise ProblemError("name", name, f"must be one of {', '.join(FIGURES)}")
+    ctx = _context(conds, list(runs)[:len(conds)], form, None, ("png",), into=fig)
+    if ctx is None or (name == "fig9_gains" and not any("gains" in r for _, _, r in ctx.ok)):
+        raise ProblemError("runs", "no measures" if ctx is None else "no gains",
+                           f"need a run with what {name} draws")
+    return FIGURES[name](ctx)
 
 
 _JOB: tuple[_Figures, list[Callable[[_Figures], Path]]] | None = None
@@ -232,8 +280,8 @@ def _note(f: _Figures, metric: str) -> str:
 
 
 def _table3_periods(f: _Figures) -> Path:
-    plt, human, names, m = _plt(), f.human, f.names, f.m
-    fig, ax = plt.subplots(figsize=(5, 3.5))
+    human, names, m = f.human, f.names, f.m
+    fig, ax = f.subplots(figsize=(5, 3.5))
     if len(f.hg):
         ax.errorbar(f.hg, [human[n]["mean_period_ms"] for n in names if n in human],
                     yerr=[human[n]["sd_period_ms"] for n in names if n in human], fmt="k-o",
@@ -248,8 +296,8 @@ def _table3_periods(f: _Figures) -> Path:
 
 def _fig5(f: _Figures) -> Path:
     """Fig 5: SD of HE."""
-    plt, human, names, m = _plt(), f.human, f.names, f.m
-    fig, ax = plt.subplots(figsize=(5, 3.5))
+    human, names, m = f.human, f.names, f.m
+    fig, ax = f.subplots(figsize=(5, 3.5))
     if len(f.hg):
         ax.plot(f.hg, [human[n]["sd_he_mm"] for n in names if n in human], "k-o",
                 label=_reference_label(f))
@@ -268,8 +316,8 @@ def _fig5(f: _Figures) -> Path:
 
 def _fig6(f: _Figures) -> Path:
     """Fig 6: V/HE and AC-1."""
-    plt, m, g = _plt(), f.m, f.g
-    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.5))
+    m, g = f.m, f.g
+    fig, (a, b) = f.subplots(1, 2, figsize=(9, 3.5))
     _finite_plot(a, g, m["vhe_gain_eq13"], "-", color="0.75", lw=3, label="Eq 13")
     _finite_plot(a, g, m["vhe_gain"], "--s", color="0.4", label="model")
     _annotate(a, f, "vhe_gain")
@@ -288,8 +336,7 @@ def _fig6(f: _Figures) -> Path:
 
 def _fig7(f: _Figures) -> Path:
     """Fig 7: time-normalized profiles."""
-    plt = _plt()
-    fig, (a, b) = plt.subplots(2, 1, figsize=(6, 6), sharex=True)
+    fig, (a, b) = f.subplots(2, 1, figsize=(6, 6), sharex=True)
     for (c, gv, r), col in zip(f.ok, f.colors, strict=True):
         x = np.linspace(0, 1, r["profiles"]["position_mean"].size)
         a.plot(x, 100 * r["profiles"]["position_mean"], color=col, label=f"{c} ({gv:g})")
@@ -305,8 +352,8 @@ def _fig7(f: _Figures) -> Path:
 
 def _fig8(f: _Figures) -> Path:
     """Fig 8: RA and AP."""
-    plt, m, g = _plt(), f.m, f.g
-    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.5))
+    m, g = f.m, f.g
+    fig, (a, b) = f.subplots(1, 2, figsize=(9, 3.5))
     _finite_plot(a, g, m["ra_cm"], "--s", color="0.4", label="model")
     note = _note(f, "ra_cm")
     a.set(ylabel="RA (cm)", title=f"Fig 8A ({note})" if note else "Fig 8A")
@@ -321,7 +368,6 @@ def _fig8(f: _Figures) -> Path:
 
 def _fig9(f: _Figures) -> Path:
     """Fig 9: the gains of the steady cycle."""
-    plt = _plt()
     with_gains = [(c, gv, r, col) for (c, gv, r), col in zip(f.ok, f.colors, strict=True)
                   if "gains" in r]
     n = max(r["gains"].shape[0] for _, _, r, _ in with_gains)
@@ -330,7 +376,7 @@ def _fig9(f: _Figures) -> Path:
     labels += [f"$L_{{{i + 1}}}$" for i in range(len(labels), n)]
     units = list(f.form.figure_annotations.get("gain_units", GAIN_UNITS if n == 6 else []))
     units += ["u per unit of z"] * (n - len(units))
-    fig, axes = plt.subplots(rows, 3, figsize=(11, 2.75 * rows), sharex=True, squeeze=False)
+    fig, axes = f.subplots(rows, 3, figsize=(11, 2.75 * rows), sharex=True, squeeze=False)
     for (c, _gv, r, col) in with_gains:
         L = r["gains"]
         x = np.linspace(0, 1, L.shape[1])
@@ -349,8 +395,7 @@ def _fig9(f: _Figures) -> Path:
 
 def _fig10(f: _Figures) -> Path:
     """Fig 10: SD profiles."""
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+    fig, ax = f.subplots(figsize=(6, 3.5))
     for (c, _gv, r), col in zip(f.ok, f.colors, strict=True):
         sd = r["profiles"]["velocity_sd"]
         ax.plot(np.linspace(0, 1, sd.size), sd, color=col, label=c)
@@ -358,3 +403,11 @@ def _fig10(f: _Figures) -> Path:
            title="Fig 10B (model)")
     _legend(ax, fontsize=7, ncol=2)
     return f.save(fig, "fig10_sd_velocity.png")
+
+
+FIGURES: dict[str, Callable[[_Figures], Any]] = {
+    "table3_periods": _table3_periods, "fig5_sd_he": _fig5, "fig6_regression": _fig6,
+    "fig7_profiles": _fig7, "fig8_kinematics": _fig8, "fig9_gains": _fig9,
+    "fig10_sd_velocity": _fig10,
+}
+"""The reproduction's figures by name (the stem of each file), in the report's order."""
