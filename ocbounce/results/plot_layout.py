@@ -24,8 +24,9 @@ __all__ = ["grid_shape", "panel_axes", "save_figure", "root_figure", "unit_label
 
 
 def grid_shape(n: int, max_cols: int = 3) -> tuple[int, int]:
-    """``(rows, cols)`` of a readable grid of ``n`` panels, at most ``max_cols`` wide."""
-    cols = max(1, min(max_cols, n))
+    """``(rows, cols)`` of a readable grid of ``n`` panels, at most ``max_cols`` wide (four
+    panels as two by two)."""
+    cols = 2 if n == 4 and max_cols >= 2 else max(1, min(max_cols, n))
     return max(1, math.ceil(n / cols)), cols
 
 
