@@ -1,4 +1,4 @@
-"""Saving, loading and xarray conversion of a solution
+"""Saving, loading, xarray conversion and plots of a solution
 (:class:`~ocbounce.results.solution.CycleSolution`).
 
 The functions read a solution by its attributes only (this module sits below
@@ -28,10 +28,10 @@ from typing import Any
 import numpy as np
 
 from ocbounce.errors import OutputError, ProblemError
-from ocbounce.outputs import atomic_path
+from ocbounce.outputs import atomic_path, write_figure
 from ocbounce.results.status import CheckTolerances, SolutionCheck, Status
 
-__all__ = ["save_solution", "load_solution_fields", "solution_to_xarray",
+__all__ = ["save_solution", "load_solution_fields", "solution_to_xarray", "plot_solution",
            "trajectory_table", "FORMAT_VERSION"]
 
 CycleSolution = Any
@@ -241,3 +241,17 @@ def solution_to_xarray(sol: CycleSolution):
     if sol.dt is not None:
         attrs["dt_s"] = float(sol.dt)
     return xr.Dataset(data, coords=coords, attrs=attrs)
+
+
+def plot_solution(sol: CycleSolution, path: str | os.PathLike | None = None, **kw: Any):
+    """The figure of :meth:`CycleSolution.plot` (drawn by
+    :func:`ocbounce.results.solution_plot.plot_solution`; ``fig=``, ``axes=``, ``landscape=``
+    passed on), saved to ``path`` when given. Returns the figure."""
+    fig = sol.plot(**kw)
+    if path is not None:
+        write_figure(path, fig, dpi=150)
+        if not kw.get("fig") and kw.get("axes") is None:  # made here: not left open
+            import matplotlib.pyplot as plt
+
+            plt.close(fig)
+    return fig
