@@ -48,9 +48,10 @@ def trial():
     return ocbounce.simulate(gravity="g7", impacts=30, seed=0)
 
 
-def _runs(n_bins=50, eq13_nan=False):
-    """Runs of two conditions as `reproduce` hands them to the figures (made up numbers)."""
-    conds = [("g1", 0.61), ("g7", 9.81)]
+def _runs(n_bins=50, eq13_nan=False, one=False):
+    """Runs of two conditions (or ``one``) as `reproduce` hands them to the figures (made up
+    numbers)."""
+    conds = [("g1", 0.61), ("g7", 9.81)][:1 if one else 2]
     x = np.linspace(0, 1, n_bins)
     runs = []
     for i in range(len(conds)):
@@ -91,6 +92,11 @@ def reproduction_without_eq13(tmp_path_factory):
     return _reproduction_figures(tmp_path_factory.mktemp("figures"), eq13_nan=True)
 
 
+@pytest.fixture(scope="module")
+def reproduction_of_one(tmp_path_factory):
+    return _reproduction_figures(tmp_path_factory.mktemp("figures"), one=True)
+
+
 def _sweep_df():
     rows = [dict(run_id=f"r{i}{j}{k}", param_w_energy=w, gravity=g, replicate=k,
                  status="completed", sd_he_mm=50 + w * 1e4, mean_period_ms=700 + j,
@@ -128,9 +134,10 @@ def test_every_axis_of_every_figure_has_names_and_units(every_figure, reproducti
 def _has_visible_data(artist):
     if isinstance(artist, Line2D):
         x, y = (np.asarray(v, dtype=float) for v in artist.get_data())
-        drawn = artist.get_linestyle() not in ("None", "", " ") or artist.get_marker() not in (
-            "None", "", " ", None)
-        return drawn and artist.get_visible() and bool((np.isfinite(x) & np.isfinite(y)).any())
+        points = int((np.isfinite(x) & np.isfinite(y)).sum())
+        line = artist.get_linestyle() not in ("None", "", " ") and points >= 2
+        marker = artist.get_marker() not in ("None", "", " ", None) and points >= 1
+        return artist.get_visible() and (line or marker)  # a line of one point draws nothing
     if isinstance(artist, BarContainer):
         return any(np.isfinite(p.get_width()) and np.isfinite(p.get_height()) and
                    p.get_width() * p.get_height() != 0 for p in artist.patches)
@@ -142,9 +149,11 @@ def _has_visible_data(artist):
 
 
 def test_no_legend_entry_without_visible_data(every_figure, reproduction,
-                                              reproduction_without_eq13):
+                                              reproduction_without_eq13, reproduction_of_one):
     figs = dict(every_figure)
     figs.update({f"reproduction {i}": f for i, f in enumerate(reproduction)})
+    figs.update({f"reproduction {i} (one condition)": f for i, f in enumerate(
+        reproduction_of_one)})  # Eq 13 as one point: a line of one point draws nothing
     figs.update({f"reproduction {i} (no Eq 13)": f for i, f in enumerate(
         reproduction_without_eq13)})
     for name, fig in figs.items():

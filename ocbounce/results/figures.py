@@ -58,9 +58,13 @@ def _legend(ax: Any, **kw: Any) -> None:
 
 
 def _finite_plot(ax: Any, x: Any, y: Any, *args: Any, **kw: Any) -> None:
-    """``ax.plot`` of the finite points only; nothing (no legend entry) when there is none."""
+    """``ax.plot`` of the finite points only; nothing (no legend entry) when there is none,
+    and a marker on a lone point of a line without one (a line of one point draws nothing)."""
     x, y = np.asarray(x, float), np.asarray(y, float)
     keep = np.isfinite(x) & np.isfinite(y)
+    fmt = str(args[0]) if args else ""
+    if keep.sum() == 1 and "marker" not in kw and not set(fmt) & set("os^vD*xX+.dph<>"):
+        kw["marker"] = "o"
     if keep.any():
         ax.plot(x[keep], y[keep], *args, **kw)
 
