@@ -9,6 +9,7 @@ import pytest
 
 import ocbounce
 from formulations import ronsse2010
+from ocbounce.studies.reproduce import reproduce
 
 
 @pytest.fixture
@@ -52,3 +53,16 @@ def test_nothing_is_printed_without_a_handler(capsys):
     ocbounce.solve(ronsse2010.build(gravity="g7"), "lqg")
     out = capsys.readouterr()
     assert "solving" not in out.out and "solving" not in out.err
+
+
+def test_reproduce_logs_each_condition(info, tmp_path):
+    reproduce(tmp_path / "rep", gravity="g7", impacts=20, drop_first=2, seed=1,
+                       figures=False, progress=False, n_jobs=1)
+    lines = _lines(info)
+    assert any(ln.startswith("reproducing ronsse2010 at g7: 20 impacts per condition, seed 1")
+               for ln in lines)
+    assert any(ln.startswith("condition g = 9.81 m/s^2 (full feedback): completed")
+               for ln in lines)
+    assert any(ln.startswith("condition g = 9.81 m/s^2 (open-loop feedback): ")
+               for ln in lines)
+    assert any(ln.startswith("wrote ") and ln.endswith("rep") for ln in lines)

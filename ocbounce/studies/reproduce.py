@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import heapq
 import json
+import logging
 import multiprocessing
 import queue
 import time as _time
@@ -68,6 +69,8 @@ from ocbounce.studies.uncertainty import bootstrap_intervals, sampling_warnings
 
 __all__ = ["reproduce", "Reproduction", "run_condition", "summary_columns",
            "evaluate_targets", "SUMMARY_COLUMNS"]
+
+log = logging.getLogger(__name__)
 
 
 def summary_columns() -> list[str]:
@@ -249,9 +252,13 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
             **({"plugins": list(plugins)} if plugins else {})}
     folder = OutputFolder(outdir, "reproduce", spec, seed=seed, overwrite=overwrite)
     t0 = _time.perf_counter()
+    log.info("reproducing %s at %s: %d impacts per condition, seed %s, %d job(s)%s", form.name,
+             ", ".join(c for c, _ in conds), impacts, seed, n_jobs,
+             ", with the open-loop ablation" if ablation else "")
     args = _run_args(form, conds, impacts, seed, build_options, drop_first)
     runs, abl_runs = _run(args, ablation, n_jobs, _progress.wanted(progress), plugins)
     wall = _time.perf_counter() - t0
+    log.info("%d trials in %.1f s", len(runs) + len(abl_runs), wall)
     with folder.write() as stage:
         rep = _tables(conds, runs, abl_runs, form, stage.path)
         rep.wall_time = wall
@@ -350,6 +357,8 @@ def _run(args: Sequence[tuple], ablation: bool, n_jobs: int, show: bool,
 def _record(i: int, feedback: str, result: dict[str, Any], full: list, abl: list, ready: list,
             args: Sequence[tuple], ablation: bool) -> None:
     """Keep a finished run; a full run makes its ablation ready (with the target it gave)."""
+    log.info("condition g = %g m/s^2 (%s feedback): %s", args[i][1],
+             feedback.replace("_", "-"), result.get("status", "done"))
     if feedback == "full":
         full[i] = result
         if ablation:
