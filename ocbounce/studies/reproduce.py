@@ -115,7 +115,7 @@ def _run_condition(formulation: str, gravity: float, impacts: int, seed_entropy:
     out: dict[str, Any] = {"gravity": gravity, "feedback": feedback, "status": tr.status,
                            "message": tr.message, "steps": tr.steps, "wall_time": tr.wall_time,
                            "impacts": len(tr.impacts)}
-    if len(tr.impacts) <= drop_first + 3:
+    if len(tr.impacts) < drop_first + MIN_KEPT:  # a trial cut short: no measures
         if feedback == "full":
             out["ablation_target"] = None
         return out
@@ -236,6 +236,7 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
         human columns and the targets that need them are skipped with a note.
     """
     plugins = registry.check_plugins(plugins)
+    _check_counts(impacts, drop_first)
     registry.import_plugins(plugins)
     form = get_formulation(formulation)
     conds = select_conditions(form, gravity)
@@ -269,6 +270,23 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
         _report(rep, conds, form, build_options, impacts, drop_first, seed, stage.path)
     rep.out = outdir
     return rep
+
+
+def _check_counts(impacts: Any, drop_first: Any) -> None:
+    """``drop_first`` a whole number >= 0, and ``impacts`` enough to leave the measures the
+    four impacts they need after it (a period and an autocorrelation of the height error)."""
+    whole = (int, np.integer)
+    if not isinstance(drop_first, whole) or isinstance(drop_first, bool) or drop_first < 0:
+        raise ProblemError("drop_first", drop_first, "must be a whole number >= 0")
+    if not isinstance(impacts, whole) or isinstance(impacts, bool) or \
+            impacts < drop_first + MIN_KEPT:
+        raise ProblemError("impacts", impacts, f"must be a whole number of at least "
+                           f"drop_first + {MIN_KEPT} = {drop_first + MIN_KEPT} (the measures "
+                           f"need {MIN_KEPT} impacts after the first {drop_first} are dropped)")
+
+
+MIN_KEPT = 4
+"""Impacts the measures need after ``drop_first`` (a trial with fewer has none)."""
 
 
 def _run_args(form: Formulation, conds: Sequence[tuple[str, float]], impacts: int, seed: int,
