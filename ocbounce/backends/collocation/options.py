@@ -166,6 +166,11 @@ def _impact_intervals(problem: CycleProblem, o: CollocationOptions) -> int:
         return o.impact_intervals
     D = problem.impact_duration
     n = max(1, int(math.ceil(D / o.step - 1e-9)))
+    if n > MAX_STIFF_INTERVALS:  # the step asked for, not the plant
+        raise ProblemError("step", o.step, f"would need {n} intervals for the {D:g}-s impact "
+                           f"phase (at most {MAX_STIFF_INTERVALS} are chosen from step)",
+                           f"use a step of at least {D / MAX_STIFF_INTERVALS:.3g} s, or set "
+                           f"impact_intervals explicitly (at most {MAX_INTERVALS})")
     rho = _spectral_radius(problem, "impact")
     if math.isfinite(rho) and rho > 0:
         n = max(n, int(math.ceil(D * rho / STIFFNESS_STEP - 1e-9)))
