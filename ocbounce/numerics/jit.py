@@ -32,7 +32,6 @@ F = TypeVar("F", bound=Callable[..., Any])
 
 _OPTIONS = dict(cache=True, nogil=True, error_model="numpy")
 log = logging.getLogger("ocbounce")
-_INLINE = os.environ.get("OCBOUNCE_EXPERIMENT_INLINE", "1")
 
 
 def kernel(fn: F | None = None, *, inline: bool = False) -> Any:
@@ -46,9 +45,9 @@ def kernel(fn: F | None = None, *, inline: bool = False) -> Any:
         Inline it into the compiled kernels that call it (``inline="always"``): for the small
         steps of a loop, where a call would cost more than its body.
     """
+    opts = dict(_OPTIONS, **({"inline": "always"} if inline else {}))
+
     def wrap(f: F) -> Any:
-        on = inline and (_INLINE == "1" or f.__module__ in _INLINE.split(","))
-        opts = dict(_OPTIONS, **({"inline": "always"} if on else {}))
         return numba.njit(**opts)(f)
 
     return wrap if fn is None else wrap(fn)
