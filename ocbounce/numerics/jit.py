@@ -43,7 +43,11 @@ def kernel(fn: F | None = None, *, inline: bool = False) -> Any:
         The kernel, a function of numbers and arrays.
     inline
         Inline it into the compiled kernels that call it (``inline="always"``): for the small
-        steps of a loop, where a call would cost more than its body.
+        steps of a loop, where a call would cost more than its body. It is a trade, measured:
+        inlining the steps of the simulation's cycle doubles the compilation of a first fully
+        observed trial (15 -> 30 CPU seconds) and runs the trial with a sensory channel 1.6x
+        faster (its compiled cycle calls them at every step); the lq kernels' inlining costs
+        no measurable compilation.
     """
     opts = dict(_OPTIONS, **({"inline": "always"} if inline else {}))
 
