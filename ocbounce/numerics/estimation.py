@@ -17,7 +17,8 @@ notation, labelled (T1)-(T8) there, with the function that implements it.
 
 **Information pattern** (``pattern``):
 
-* ``"current"`` — an estimator of the current state, :math:`\hat x_t = E[x_t | y_0..y_t]`:
+* ``"current"`` — a linear estimator of the current state from ``y_0..y_t``, its gains fixed
+  in advance (non-adaptive; not the conditional mean with control-dependent noise):
   prior :math:`\bar x_{t} = A\hat x_{t-1} + B u_{t-1}`, update
   :math:`\hat x_t = \bar x_t + K_t (y_t - H\bar x_t) + \eta_t`. As the observation noise goes
   to zero with every plant state observed it tends to the fully observed law of the ``lqg``
@@ -63,14 +64,17 @@ the certainty-equivalent LQR (separation): one iteration is then exact.
 **Free time** (:func:`scan_horizons`): the filter pass depends on the horizon (its moments
 start at the cycle start) and the law on the steps remaining, so no single sweep serves every
 horizon; each horizon is solved to the tolerance, warm-started from the neighbouring
-horizon's gains (laws by steps remaining, filters by time). The warm start changes the
-iterate, not the fixed point: ``benchmarks/bench_estimation.py`` prints the difference against
-cold re-solves.
+horizon's gains (laws by steps remaining, filters by time). The warm start changes the path
+and can change the fixed point reached (the iteration can have several; ``starts`` of
+:func:`solve_estimation` tries several initial laws and reports when they disagree);
+``benchmarks/bench_estimation.py`` prints the difference against cold re-solves.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -81,6 +85,14 @@ from numpy.typing import NDArray
 from ocbounce.errors import ProblemError, SolverFailed
 from ocbounce.numerics import estimation_kernels as ek
 from ocbounce.numerics.discretize import CycleGrid, augmented_initial_state, psd_factor
+from ocbounce.numerics.estimation_budget import (
+    MEMORY_FRACTION,
+    MOMENT_ARRAYS,
+    SYSTEM_ARRAYS,
+    check_memory,
+    estimation_memory,
+    physical_memory,
+)
 from ocbounce.numerics.grid import grid_horizons
 from ocbounce.numerics.riccati import backward_sweep, evaluate_policy, head_recursion, horizon_costs
 from ocbounce.statement.sensing import AugmentedSystem, ObservationModel, delay_augmented_system
@@ -103,6 +115,13 @@ __all__ = [
     "solve_cycle",
     "expected_cost_terms",
     "EstimationBreakdown",
+    "EstimationTimeLimit",
+    "estimation_memory",
+    "physical_memory",
+    "check_memory",
+    "MEMORY_FRACTION",
+    "MOMENT_ARRAYS",
+    "SYSTEM_ARRAYS",
 ]
 
 PATTERNS = ("current", "predictor")
@@ -112,6 +131,17 @@ Pattern = Literal["current", "predictor"]
 class EstimationBreakdown(SolverFailed, ArithmeticError):
     """The control-law recursion broke down (its curvature is not positive definite)."""
 
+
+class EstimationTimeLimit(SolverFailed):
+    """The iteration stopped at its wall-time deadline (``deadline`` of
+    :func:`solve_estimation`)."""
+
+
+EPS = float(np.finfo(float).eps)
+
+START_AGREEMENT = 1e-6
+"""Relative difference of the costs of several starts (``starts`` of :func:`solve_estimation`)
+above which they are reported as different fixed points."""
 
 # --------------------------------------------------------------------------------------------
 # Small pieces
@@ -215,7 +245,8 @@ def _pass_data(sys: AugmentedSystem) -> dict[str, Any]:
 
 def forward_pass(sys: AugmentedSystem, L: NDArray, X0: NDArray, pattern: Pattern = "current",
                  initial_error_cov: NDArray | None = None,
-                 data: dict[str, Any] | None = None) -> ForwardPass:
+                 data: dict[str, Any] | None = None,
+                 out: ForwardPass | None = None) -> ForwardPass:
     r"""The minimum error-variance filter of each step given the law ``L`` ``(N, m, n)``, the
     exact moments of ``w = [x_hat; e]`` and the expected cost (compiled).
 
@@ -227,16 +258,20 @@ def forward_pass(sys: AugmentedSystem, L: NDArray, X0: NDArray, pattern: Pattern
 
     ``initial_error_cov`` (``(n, n)``, default 0) is the covariance of the error of the
     estimate ``X0`` of the initial state (before any observation); ``data`` is
-    ``_pass_data(sys)`` when the caller reuses it.
+    ``_pass_data(sys)`` when the caller reuses it; ``out``, a pass of the same system whose
+    arrays are overwritten (every entry is written), saves allocating the moments again.
     """
     n, N = sys.n, sys.N
     k = sys.H.shape[0]
     d = data if data is not None else _pass_data(sys)
     S0 = np.zeros((n, n)) if initial_error_cov is None else np.array(initial_error_cov, float)
-    Ks = np.zeros((N, n, k))
-    means = np.empty((N + 1, 2 * n))
-    covs = np.empty((N + 1, 2 * n, 2 * n))
-    costs = np.empty(N + 1)
+    if out is not None and out.cov.shape == (N + 1, 2 * n, 2 * n) and out.K.shape == (N, n, k):
+        Ks, means, covs, costs = out.K, out.mean, out.cov, out.stage_costs
+    else:
+        Ks = np.zeros((N, n, k))
+        means = np.empty((N + 1, 2 * n))
+        covs = np.empty((N + 1, 2 * n, 2 * n))
+        costs = np.empty(N + 1)
     ek._k_forward(d["A"], d["B"], d["C"], d["Pc"], d["H"], d["D"], d["R"], d["E"],
                   np.ascontiguousarray(L, dtype=float), d["Fx"], d["Fu"], d["Ffx"],
                   np.ascontiguousarray(X0, dtype=float), S0, pattern == "current", Ks, means,
@@ -342,13 +377,35 @@ class EstimationResult:
     cost_history: tuple[float, ...]
     forward: ForwardPass = field(repr=False)
     pattern: str = "current"
+    stalled: bool = False
+    rounding_floor: float = 0.0
+    start_costs: tuple[float, ...] = ()
+
+    @property
+    def fixed_points_agree(self) -> bool:
+        """Every start (``starts`` of :func:`solve_estimation`) reached the same cost within
+        :data:`START_AGREEMENT` (relative); True with one start."""
+        c = np.asarray(self.start_costs, float)
+        if c.size < 2:
+            return True
+        return bool(np.all(np.isfinite(c))
+                    and c.max() - c.min() <= START_AGREEMENT * abs(c.min()))
 
     @property
     def message(self) -> str:
         if self.converged:
-            return f"converged in {self.iterations} iterations"
-        return (f"not converged after {self.iterations} iterations (last relative change "
-                f"{self.last_change:.3g})")
+            msg = f"converged in {self.iterations} iterations"
+        elif self.stalled:
+            msg = (f"stopped after {self.iterations} iterations at the rounding floor of the "
+                   f"passes (the cost rose by {self.last_change:.3g} relative, within "
+                   f"{self.rounding_floor:.3g} = n eps (1 + max|K H|)^2)")
+        else:
+            msg = (f"not converged after {self.iterations} iterations (last relative change "
+                   f"{self.last_change:.3g})")
+        if not self.fixed_points_agree:
+            costs = ", ".join(f"{c:.10g}" for c in self.start_costs)
+            msg += f"; the starts reached different fixed points (costs {costs})"
+        return msg
 
     @property
     def last_change(self) -> float:
@@ -361,12 +418,16 @@ class EstimationResult:
 def solve_estimation(sys: AugmentedSystem, X0: NDArray, *, pattern: Pattern = "current",
                      tol: float = 1e-12, max_iter: int = 100,
                      initial_error_cov: NDArray | None = None,
-                     L_init: NDArray | None = None) -> EstimationResult:
+                     L_init: NDArray | None = None, starts: int = 1,
+                     deadline: float | None = None) -> EstimationResult:
     """Alternate the filter given the law and the law given the filter (Todorov 2005).
 
     Todorov's coordinate descent: :func:`forward_pass` (his filter given the controller) and
     :func:`backward_pass` (his controller given the filter) in turn, from the fully observed
-    law, until the relative change of the exact expected cost is at most ``tol``.
+    law, until the relative change of the exact expected cost is at most ``tol``. The
+    iteration also stops (``stalled``) when the cost rises by less than the rounding floor of
+    the passes, ``n eps (1 + max|K H|)^2`` relative: each pass minimizes exactly, so a rise is
+    rounding (it happens with outputs observed without noise, whose gains are large).
 
     Parameters
     ----------
@@ -384,40 +445,106 @@ def solve_estimation(sys: AugmentedSystem, X0: NDArray, *, pattern: Pattern = "c
         ``(n, n)`` covariance of the initial estimate's error.
     L_init
         Initial law (default: the fully observed law, :func:`fully_observed_gains`).
+    starts
+        Number of initial laws: ``L_init`` (or the fully observed law) then ``a L_fo`` for
+        ``a`` in ``linspace(1, 0, starts)[1:]`` (``starts=2``: the zero law). The iteration can
+        have several fixed points; the lowest cost is returned, every start's cost in
+        ``start_costs`` (NaN for a start that broke down) and ``fixed_points_agree`` says
+        whether they agree within :data:`START_AGREEMENT`.
+    deadline
+        A :func:`time.perf_counter` value: the iteration stops before a pass that would end
+        after it (judged by the previous pass's duration).
 
     Raises
     ------
     ProblemError
-        For a bad ``pattern``, ``tol`` or ``max_iter``.
+        For a bad ``pattern``, ``tol``, ``max_iter`` or ``starts``.
     EstimationBreakdown
-        If the law's curvature is not positive definite.
+        If the law's curvature is not positive definite (from every start).
+    EstimationTimeLimit
+        At the ``deadline``.
     """
     pattern, X0, L = _check_estimation_args(sys, X0, pattern, tol, max_iter, L_init)
+    if isinstance(starts, bool) or not isinstance(starts, (int, np.integer)) \
+            or not 1 <= starts <= 16:
+        raise ProblemError("starts", starts, "must be an integer in [1, 16]")
+    if starts == 1:
+        return _iterate(sys, X0, L, pattern, tol, max_iter, initial_error_cov, deadline)
+    L_fo = fully_observed_gains(sys)[0]
+    laws = [L] + [a * L_fo for a in np.linspace(1.0, 0.0, int(starts))[1:].tolist()]
+    best: EstimationResult | None = None
+    costs: list[float] = []
+    failure: EstimationBreakdown | None = None
+    for L0 in laws:
+        try:
+            res = _iterate(sys, X0, L0, pattern, tol, max_iter, initial_error_cov, deadline)
+        except EstimationBreakdown as e:
+            failure = failure or e
+            costs.append(math.nan)
+            continue
+        costs.append(res.cost)
+        if best is None or res.cost < best.cost:
+            best = res
+        del res
+    if best is None:
+        assert failure is not None
+        raise failure
+    return dataclasses.replace(best, start_costs=tuple(costs))
+
+
+def _rounding_floor(sys: AugmentedSystem, K: NDArray) -> float:
+    """``n eps (1 + max|K H|)^2``: the relative rounding of the passes' products with the
+    gain matrix ``G = K H`` (a bound: ``max|K| k max|H|`` for ``max|K H|``)."""
+    k = sys.H.shape[0]
+    g = float(np.max(np.abs(K))) * k * float(np.max(np.abs(sys.H))) if K.size else 0.0
+    return sys.n * EPS * (1.0 + g) ** 2
+
+
+def _iterate(sys: AugmentedSystem, X0: NDArray, L: NDArray, pattern: Pattern, tol: float,
+             max_iter: int, initial_error_cov: NDArray | None,
+             deadline: float | None) -> EstimationResult:
+    """The coordinate descent of :func:`solve_estimation` from the law ``L``."""
     history: list[float] = []
-    converged = False
+    converged = stalled = False
     data = _pass_data(sys)
+    t0 = time.perf_counter()
     fw = forward_pass(sys, L, X0, pattern, initial_error_cov, data)
+    step = 2.0 * (time.perf_counter() - t0)  # a backward and a forward pass
     history.append(fw.cost)
     bw = None
     it = 0
+    floor = 0.0
     while it < max_iter:
+        if deadline is not None and time.perf_counter() + step > deadline:
+            raise EstimationTimeLimit(
+                f"the iteration of the law and the filter stopped at the time limit after "
+                f"{it} iterations (one takes {step:.3g} s on an augmented state of {sys.n} over "
+                f"{sys.N} steps)")
+        t0 = time.perf_counter()
         it += 1
         bw = backward_pass(sys, fw.K, pattern, data)
-        fw_new = forward_pass(sys, bw.L, X0, pattern, initial_error_cov, data)
+        fw_new = forward_pass(sys, bw.L, X0, pattern, initial_error_cov, data, out=fw)
+        step = time.perf_counter() - t0
         history.append(fw_new.cost)
         L, fw = bw.L, fw_new
         if not math.isfinite(fw.cost):
             break
-        if abs(history[-1] - history[-2]) <= tol * abs(history[-1]):
+        change = history[-1] - history[-2]
+        if abs(change) <= tol * abs(history[-1]):
             converged = True
             break
+        if change > 0:
+            floor = _rounding_floor(sys, fw.K)
+            if change <= floor * abs(history[-1]):
+                stalled = True
+                break
     assert bw is not None
     # the cost-to-go of the last law with the filter it was computed for (one pass earlier)
     return EstimationResult(L=L, K=fw.K, cost=fw.cost,
                             quadratic_form_cost=_form(bw, X0, sys.n, pattern, sys,
                                                       initial_error_cov),
                             iterations=it, converged=converged, cost_history=tuple(history),
-                            forward=fw, pattern=pattern)
+                            forward=fw, pattern=pattern, stalled=stalled, rounding_floor=floor)
 
 
 def _check_estimation_args(sys: AugmentedSystem, X0: NDArray, pattern: Any, tol: Any,
@@ -467,13 +594,15 @@ def solve_horizon(problem: Any, grid: CycleGrid, n_steps: int,
                   tol: float = 1e-12, max_iter: int = 100,
                   process_cov: NDArray | None = None,
                   L_init: NDArray | None = None,
-                  initial_error_cov: NDArray | None = None) -> EstimationResult:
+                  initial_error_cov: NDArray | None = None, starts: int = 1,
+                  deadline: float | None = None) -> EstimationResult:
     """:func:`solve_estimation` on the cycle horizon ``T = n_steps * dt`` of ``problem``."""
     sys = cycle_system(grid, n_steps, observation, process_cov=process_cov)
     z0 = augmented_initial_state(problem, n_steps * grid.dt)[0]
     return solve_estimation(sys, sys.initial_state(z0), pattern=pattern, tol=tol,
                             max_iter=max_iter, L_init=L_init,
-                            initial_error_cov=initial_error_cov)
+                            initial_error_cov=initial_error_cov, starts=starts,
+                            deadline=deadline)
 
 
 def _shift_law(L: NDArray, N_new: int) -> NDArray:
@@ -501,6 +630,8 @@ class HorizonScan:
         ``(C,)`` iterations each horizon took.
     converged
         ``(C,)`` convergence of each horizon.
+    stalled
+        ``(C,)`` the horizons whose iteration stopped at its rounding floor.
     best
         Index of the minimum.
     results
@@ -514,6 +645,13 @@ class HorizonScan:
     converged: NDArray
     best: int
     results: dict[int, EstimationResult]
+    stalled: NDArray | None = None
+
+    @property
+    def settled(self) -> bool:
+        """Every horizon solved converged or stopped at its rounding floor (``stalled``)."""
+        st = np.zeros_like(self.converged) if self.stalled is None else self.stalled
+        return bool(np.all(self.converged | st))
 
     @property
     def best_horizon(self) -> int:
@@ -525,11 +663,13 @@ def scan_horizons(problem: Any, grid: CycleGrid, observation: ObservationModel,
                   tol: float = 1e-12, max_iter: int = 100, warm_start: bool = True,
                   process_cov: NDArray | None = None,
                   keep_all: bool = False,
-                  initial_error_cov: NDArray | None = None) -> HorizonScan:
+                  initial_error_cov: NDArray | None = None, starts: int = 1,
+                  deadline: float | None = None) -> HorizonScan:
     """The free impact time: the converged expected cost of every horizon of ``horizons``.
 
     Each horizon is solved to ``tol``; with ``warm_start`` the iteration starts from the law of
     the previous horizon (matched by steps remaining) instead of the fully observed law.
+    ``starts`` and ``deadline`` are those of :func:`solve_estimation`.
     """
     if not isinstance(warm_start, (bool, np.bool_)):
         raise ProblemError("warm_start", warm_start, "must be True or False")
@@ -539,24 +679,30 @@ def scan_horizons(problem: Any, grid: CycleGrid, observation: ObservationModel,
     cost = np.empty(Ns.size)
     iters = np.empty(Ns.size, dtype=int)
     conv = np.empty(Ns.size, dtype=bool)
+    stalled = np.zeros(Ns.size, dtype=bool)
     results: dict[int, EstimationResult] = {}
     prev: EstimationResult | None = None
     for i, N in enumerate(Ns.tolist()):
         init = _shift_law(prev.L, N) if (warm_start and prev is not None) else None
         res = solve_horizon(problem, grid, N, observation, pattern=pattern, tol=tol,
                             max_iter=max_iter, process_cov=process_cov, L_init=init,
-                            initial_error_cov=initial_error_cov)
+                            initial_error_cov=initial_error_cov, starts=starts,
+                            deadline=deadline)
         cost[i], iters[i], conv[i] = res.cost, res.iterations, res.converged
+        stalled[i] = res.stalled
         if keep_all:
             results[N] = res
         prev = res
+        del res
     best = int(np.argmin(cost))
     if not keep_all:
+        prev = None
         results[int(Ns[best])] = solve_horizon(
             problem, grid, int(Ns[best]), observation, pattern=pattern, tol=tol,
-            max_iter=max_iter, process_cov=process_cov, initial_error_cov=initial_error_cov)
+            max_iter=max_iter, process_cov=process_cov, initial_error_cov=initial_error_cov,
+            starts=starts, deadline=deadline)
     return HorizonScan(horizons=Ns, cost=cost, iterations=iters, converged=conv, best=best,
-                       results=results)
+                       results=results, stalled=stalled)
 
 
 # --------------------------------------------------------------------------------------------
@@ -588,10 +734,14 @@ def bound_horizons(problem: Any, grid: CycleGrid, observation: ObservationModel,
                    horizons: Sequence[int] | NDArray, *, pattern: Pattern = "current",
                    tol: float = 1e-12, max_iter: int = 100,
                    process_cov: NDArray | None = None,
-                   initial_error_cov: NDArray | None = None) -> HorizonScan:
+                   initial_error_cov: NDArray | None = None, starts: int = 1,
+                   deadline: float | None = None) -> HorizonScan:
     """The free impact time by branch and bound over the grid horizons: the same minimum as
     :func:`scan_horizons`, solving only the horizons whose lower bound
-    (:func:`fully_observed_lower_bounds`) is below the best cost found.
+    (:func:`fully_observed_lower_bounds`) is below the best cost found. The search is exact
+    given the per-horizon costs (the fixed points the iteration reaches): a horizon left out
+    cannot beat them; it does not make those costs global optima (see ``starts`` of
+    :func:`solve_estimation`, with ``deadline``).
 
     Horizons are solved in increasing order of their bound, each warm-started from the law of
     the nearest horizon solved so far (matched by steps remaining); the search stops when the
@@ -605,26 +755,31 @@ def bound_horizons(problem: Any, grid: CycleGrid, observation: ObservationModel,
     cost = np.full(Ns.size, np.nan)
     iters = np.zeros(Ns.size, dtype=int)
     conv = np.ones(Ns.size, dtype=bool)
-    results: dict[int, EstimationResult] = {}
+    stalled = np.zeros(Ns.size, dtype=bool)
+    laws: dict[int, NDArray] = {}  # the law of every horizon solved (for the warm starts)
+    kept: EstimationResult | None = None  # the best so far (its moments are large)
     best_cost, best = math.inf, -1
     for i in np.argsort(lb, kind="stable").tolist():
         if not lb[i] < best_cost:
             break
         N = int(Ns[i])
         init = None
-        if results:
-            near = min(results, key=lambda M: abs(M - N))
-            init = _shift_law(results[near].L, N)
+        if laws:
+            near = min(laws, key=lambda M: abs(M - N))
+            init = _shift_law(laws[near], N)
         res = solve_horizon(problem, grid, N, observation, pattern=pattern, tol=tol,
                             max_iter=max_iter, process_cov=process_cov, L_init=init,
-                            initial_error_cov=initial_error_cov)
-        results[N] = res
+                            initial_error_cov=initial_error_cov, starts=starts,
+                            deadline=deadline)
+        laws[N] = res.L
         cost[i], iters[i], conv[i] = res.cost, res.iterations, res.converged
+        stalled[i] = res.stalled
         if res.cost < best_cost:
-            best_cost, best = res.cost, i
-    N_best = int(Ns[best])
+            best_cost, best, kept = res.cost, i, res
+        del res
+    assert kept is not None
     return HorizonScan(horizons=Ns, cost=cost, iterations=iters, converged=conv, best=best,
-                       results={N_best: results[N_best]})
+                       results={int(Ns[best]): kept}, stalled=stalled)
 
 
 @dataclass(frozen=True)
@@ -678,6 +833,11 @@ class CycleEstimate:
     def converged(self) -> bool:
         return True if self.scan is None else bool(np.all(self.scan.converged))
 
+    @property
+    def settled(self) -> bool:
+        """Every horizon converged or stopped at its rounding floor."""
+        return True if self.scan is None else self.scan.settled
+
 
 def _fully_observed_cycle(problem: Any, grid: CycleGrid, Ns: NDArray) -> CycleEstimate:
     """The ``lqg`` backend's grid scan and policy evaluation (refine off), by the same calls of
@@ -707,7 +867,9 @@ def solve_cycle(problem: Any, grid: CycleGrid, observation: ObservationModel | N
                 tol: float = 1e-12, max_iter: int = 100, warm_start: bool = True,
                 process_cov: NDArray | None = None,
                 initial_error_cov: NDArray | None = None,
-                search: Literal["bound", "scan"] = "bound") -> CycleEstimate:
+                search: Literal["bound", "scan"] = "bound", starts: int = 1,
+                max_time: float | None = None,
+                memory_limit: float | None = None) -> CycleEstimate:
     """The free-time cycle with the sensory channel ``observation`` (``None``: fully observed).
 
     Parameters
@@ -731,7 +893,22 @@ def solve_cycle(problem: Any, grid: CycleGrid, observation: ObservationModel | N
         ``"bound"`` (default): :func:`bound_horizons`, the same minimum solving only the
         horizons whose fully observed lower bound is below the best cost found (the others'
         ``costs`` are NaN); ``"scan"``: solve every horizon (:func:`scan_horizons`).
+    starts
+        Initial laws of each horizon's iteration (:func:`solve_estimation`).
+    max_time
+        Wall-time limit (s) of the search (:class:`EstimationTimeLimit` past it).
+    memory_limit
+        Budget (bytes) of :func:`check_memory`, checked before anything is allocated
+        (default: :data:`MEMORY_FRACTION` of the physical memory).
+
+    Raises
+    ------
+    ProblemError
+        Bad arguments, or an estimation needing more memory than ``memory_limit``.
+    EstimationBreakdown, EstimationTimeLimit
+        From :func:`solve_estimation`.
     """
+    t_start = time.perf_counter()
     if horizons is None:
         lo, hi = problem.admissible_impact_times()
         Ns = grid_horizons(problem, grid.dt, grid.n_impact, lo, hi)
@@ -744,14 +921,18 @@ def solve_cycle(problem: Any, grid: CycleGrid, observation: ObservationModel | N
         return _fully_observed_cycle(problem, grid, Ns)
     if not isinstance(observation, ObservationModel):
         raise ProblemError("observation", observation, "must be an ObservationModel or None")
+    check_memory(observation, grid, Ns, limit=memory_limit, starts=starts)
+    deadline = None if max_time is None else t_start + float(max_time)
     if search == "bound":
         scan = bound_horizons(problem, grid, observation, Ns, pattern=pattern, tol=tol,
                               max_iter=max_iter, process_cov=process_cov,
-                              initial_error_cov=initial_error_cov)
+                              initial_error_cov=initial_error_cov, starts=starts,
+                              deadline=deadline)
     elif search == "scan":
         scan = scan_horizons(problem, grid, observation, Ns, pattern=pattern, tol=tol,
                              max_iter=max_iter, warm_start=warm_start, process_cov=process_cov,
-                             initial_error_cov=initial_error_cov)
+                             initial_error_cov=initial_error_cov, starts=starts,
+                             deadline=deadline)
     else:
         raise ProblemError("search", search, "must be 'bound' or 'scan'")
     N = scan.best_horizon

@@ -37,6 +37,9 @@ from ocbounce.errors import ProblemError
 from ocbounce.numerics.jit import kernel
 from ocbounce.statement.sensing import AugmentedSystem
 
+EPS = 2.220446049250313e-16
+"""Machine precision of float64 (``numpy.finfo(float).eps``)."""
+
 __all__ = ["CycleNoise", "cycle_noise", "closed_loop_cycle", "closed_loop_batch"]
 
 
@@ -246,16 +249,24 @@ def _k_one(rng: Any, As: Any, Bt: NDArray, Cs: NDArray, Ps: Any, has_proc: bool,
 
 
 @kernel
-def _k_psd_solve(S: NDArray, R: NDArray) -> NDArray:
+def _k_psd_solve(S: NDArray, R: NDArray, floor: float) -> NDArray:
     """``X`` with ``X S = R`` for a symmetric positive semidefinite ``S`` (its pseudo-inverse
-    on the null space, where the gain does not matter)."""
+    on the null space, where the gain does not matter).
+
+    Eigenvalues at most ``max(k eps lambda_max, floor)`` (``k`` the size of ``S``, ``eps`` the
+    machine precision) count as zero: ``S`` is computed with a rounding error of that order
+    (``floor`` the caller's bound of the rounding of the terms it summed), so a smaller
+    eigenvalue is indistinguishable from zero and its inverse would divide rounding errors
+    into the gain.
+    """
     lam, V = np.linalg.eigh(S)
     top = 0.0
     for i in range(lam.shape[0]):
         top = max(top, lam[i])
+    cut = max(lam.shape[0] * EPS * top, floor, 1e-300)
     RV = R @ V
     for j in range(lam.shape[0]):
-        f = 1.0 / lam[j] if lam[j] > 1e-300 and lam[j] > 1e-30 * top else 0.0
+        f = 1.0 / lam[j] if lam[j] > cut else 0.0
         for i in range(RV.shape[0]):
             RV[i, j] *= f
     return RV @ V.T
@@ -282,7 +293,13 @@ def _k_gain(H: NDArray, D: NDArray, R: NDArray, S22: NDArray, Exx: NDArray) -> N
         Dj = np.ascontiguousarray(D[j])
         Sn += Dj @ Exx @ Dj.T
     _k_sym(Sn)
-    return _k_psd_solve(Sn, SH)
+    # the rounding of H S22 H': n eps max_j (|H| |S22| |H|')_jj (eigenvalues below it are zero)
+    Ha = np.abs(H)
+    C = Ha @ np.abs(S22) @ Ha.T
+    sc = 0.0
+    for j in range(C.shape[0]):
+        sc = max(sc, C[j, j])
+    return _k_psd_solve(Sn, SH, S22.shape[0] * EPS * sc)
 
 
 @kernel
@@ -307,6 +324,54 @@ def _k_exx(mu1: NDArray, S11: NDArray, S12: NDArray, S22: NDArray) -> NDArray:
 
 
 @kernel
+def _k_noise_free(H: NDArray, D: NDArray, R: NDArray, S22: NDArray, Exx: NDArray) -> bool:
+    """An output whose noise variance is below the rounding of its predicted variance."""
+    SH = S22 @ H.T
+    for j in range(H.shape[0]):
+        r = R[j, j]
+        for q in range(D.shape[0]):
+            Dx = np.ascontiguousarray(D[q, j]) @ Exx
+            for i in range(Dx.shape[0]):
+                r += Dx[i] * D[q, j, i]
+        v = 0.0
+        for i in range(H.shape[1]):
+            v += H[j, i] * SH[i, j]
+        if not r > H.shape[1] * EPS * abs(v):
+            return True
+    return False
+
+
+@kernel
+def _k_indefinite(S11: NDArray, S22: NDArray) -> bool:
+    """A negative variance on the diagonal of ``S11`` or ``S22`` (surely not semidefinite)."""
+    for i in range(S11.shape[0]):
+        if S11[i, i] < 0.0 or S22[i, i] < 0.0:
+            return True
+    return False
+
+
+@kernel
+def _k_psd_project(S11: NDArray, S12: NDArray, S22: NDArray) -> None:
+    """The joint covariance ``[[S11, S12], [S12', S22]]`` with its negative eigenvalues set to
+    zero, in place."""
+    n = S11.shape[0]
+    S = np.empty((2 * n, 2 * n))
+    _k_blocks(S11, S12, S22, S)
+    _k_sym(S)
+    lam, V = np.linalg.eigh(S)
+    for j in range(2 * n):
+        f = lam[j] if lam[j] > 0.0 else 0.0
+        for i in range(2 * n):
+            V[i, j] *= np.sqrt(f)
+    P = V @ V.T
+    for i in range(n):
+        for j in range(n):
+            S11[i, j] = P[i, j]
+            S12[i, j] = P[i, n + j]
+            S22[i, j] = P[n + i, n + j]
+
+
+@kernel
 def _k_correct_moments(H: NDArray, D: NDArray, R: NDArray, E: NDArray, mu: NDArray,
                        S11: NDArray, S12: NDArray, S22: NDArray
                        ) -> tuple[NDArray, NDArray, NDArray, NDArray]:
@@ -321,6 +386,8 @@ def _k_correct_moments(H: NDArray, D: NDArray, R: NDArray, E: NDArray, mu: NDArr
     S11n = S11 + G @ S12.T + S12 @ G.T + G @ S22 @ G.T + V
     S12n = (S12 + G @ S22) @ IG.T - V
     S22n = IG @ S22 @ IG.T + V
+    if _k_indefinite(S11n, S22n) and _k_noise_free(H, D, R, S22, Exx):
+        _k_psd_project(S11n, S12n, S22n)
     return K, S11n, S12n, S22n
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time as _time
+import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -38,7 +39,12 @@ from ocbounce.numerics.discretize import (
     linear_quadratic,
     split_horizon,
 )
-from ocbounce.numerics.estimation import expected_cost_terms, solve_cycle
+from ocbounce.numerics.estimation import (
+    EstimationBreakdown,
+    EstimationTimeLimit,
+    expected_cost_terms,
+    solve_cycle,
+)
 from ocbounce.numerics.grid import (
     check_horizon,
     check_impact_time,
@@ -134,6 +140,13 @@ class LQGBackend(Backend):
         except RiccatiBreakdown as e:
             return self._failed(problem, f"{e}; {_input_weights(problem)}", setup,
                                 _time.perf_counter() - t1)
+        except EstimationBreakdown as e:
+            return self._failed(problem, f"{e}; {_input_weights(problem)}", setup,
+                                _time.perf_counter() - t1)
+        except EstimationTimeLimit as e:
+            return self.failure(problem, Status.TIME_LIMIT,
+                                f"{Status.TIME_LIMIT.value}: {e} (max_time={o.max_time:g} s)",
+                                setup, _time.perf_counter() - t1)
         solve = _time.perf_counter() - t1
         return _replace_times(sol, setup, solve)
 
@@ -150,7 +163,9 @@ class LQGBackend(Backend):
             Ns = np.array([fixed_grid_horizon(problem, o.impact_time, grid.dt, grid.n_impact)])
         res = solve_cycle(problem, grid, problem.observation, pattern=o.estimator,
                           horizons=Ns, tol=o.estimation_tol, max_iter=o.estimation_max_iter,
-                          search=o.estimation_search)
+                          search=o.estimation_search, starts=o.estimation_starts,
+                          max_time=o.max_time, memory_limit=None if o.memory_limit is None
+                          else o.memory_limit * 2.0 ** 30)
         est = res.estimate
         assert est is not None and res.system is not None
         lay = augmented_layout(problem)
@@ -164,9 +179,15 @@ class LQGBackend(Backend):
         k = int(np.flatnonzero(res.horizons == N)[0])
         on_bound = not fixed and k in (0, len(res.horizons) - 1)
         solved = np.isfinite(res.costs)
-        status = Status.OPTIMAL if res.converged else Status.MAX_ITER
+        status = _estimator_status(res.converged, res.settled, est.fixed_points_agree)
         msg = self._estimator_message(o, status, est.iterations, res.converged, len(Ns),
                                       int(solved.sum()), fixed)
+        if status is Status.INACCURATE:
+            msg += ("; the iteration stopped at the rounding floor of its passes at some "
+                    "horizon" if res.settled and not res.converged else "")
+            msg += f"; at T*: {est.message}"
+            if not est.fixed_points_agree:
+                warnings.warn(f"lqg: {est.message}", RuntimeWarning, stacklevel=4)
         if on_bound:
             msg += on_bound_note(lo, hi)
         terms = expected_cost_terms(grid, res)
@@ -177,6 +198,8 @@ class LQGBackend(Backend):
             "augmented_state_size": n, "delay_steps": res.system.d,
             "cost_history": np.asarray(est.cost_history),
             "cost_discretization": o.cost_discretization,
+            "estimation_start_costs": est.start_costs or (est.cost,),
+            "estimation_fixed_points_agree": est.fixed_points_agree,
         }
         return CycleSolution(
             backend=self.name, status=status, message=msg, impact_time=T, cost=float(res.cost),
@@ -196,7 +219,7 @@ class LQGBackend(Backend):
         """The message of a solve with a sensory channel."""
         msg = (f"{status.value}; estimator {o.estimator!r}, {iterations} iterations of the "
                f"law and the filter at T*")
-        if not converged:
+        if not converged and status is Status.MAX_ITER:
             msg += (f"; the iteration did not reach estimation_tol={o.estimation_tol:g} within "
                     f"estimation_max_iter={o.estimation_max_iter} at some horizon")
         if not fixed:
@@ -408,6 +431,17 @@ class LQGBackend(Backend):
             impact_time_range=(lo, hi) if not fixed else (T_star, T_star),
             interpolant=ZOHInterpolant.on_grid(grid.model.A, grid.model.B, n_imp, len(steps),
                                                z0[lay.n_x:]), problem=problem)
+
+
+def _estimator_status(converged: bool, settled: bool, agree: bool) -> Status:
+    """``OPTIMAL`` for every horizon's iteration converged to its tolerance and the starts of
+    T* agreeing; ``INACCURATE`` when some stopped at their rounding floor instead
+    (``settled``) or the starts disagree; else ``MAX_ITER``."""
+    if converged and agree:
+        return Status.OPTIMAL
+    if settled or not agree:
+        return Status.INACCURATE
+    return Status.MAX_ITER
 
 
 def _input_weights(problem: CycleProblem) -> str:

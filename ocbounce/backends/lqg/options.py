@@ -42,7 +42,21 @@ class LQGOptions:
     estimation_search
         ``"bound"`` (default): branch and bound over the grid horizons with the fully observed
         optimum as lower bound (the same T* as solving every horizon); ``"scan"``: solve every
-        horizon.
+        horizon. The search is exact over the grid horizons given the per-horizon costs.
+    estimation_starts
+        Initial laws of each horizon's iteration (default 1, the fully observed law; 2 adds
+        the zero law, more add the fully observed law scaled between 1 and 0). The iteration
+        can have several fixed points: when the starts reach costs more than 1e-6 apart
+        (relative) the status is ``INACCURATE``, with a warning, the lowest cost is kept and
+        ``extras["estimation_start_costs"]`` holds the starts' costs.
+    max_time
+        Wall-time limit (s) of the solve with a sensory channel (default ``None``: none); the
+        iteration stops before a pass that would end past it (judged by the previous pass),
+        with status ``TIME_LIMIT``.
+    memory_limit
+        Memory budget (GiB) of the estimator's arrays, checked before they are allocated
+        (default ``None``: a quarter of the machine's physical memory); a sensory delay whose
+        estimator needs more is refused with a ``ProblemError`` naming ``sensory_delay``.
     """
 
     dt: float = 0.002
@@ -55,6 +69,9 @@ class LQGOptions:
     estimation_tol: float = 1e-12
     estimation_max_iter: int = 100
     estimation_search: Literal["bound", "scan"] = "bound"
+    estimation_starts: int = 1
+    max_time: float | None = None
+    memory_limit: float | None = None
 
     def __post_init__(self) -> None:
         option_float("dt", self.dt, positive=True)
@@ -62,6 +79,9 @@ class LQGOptions:
         option_float("estimation_tol", self.estimation_tol, positive=True, maximum=1.0)
         option_int("estimation_max_iter", self.estimation_max_iter, minimum=1, maximum=10_000)
         option_choice("estimation_search", self.estimation_search, ("bound", "scan"))
+        option_int("estimation_starts", self.estimation_starts, minimum=1, maximum=16)
+        option_float("max_time", self.max_time, positive=True, allow_none=True)
+        option_float("memory_limit", self.memory_limit, positive=True, allow_none=True)
         option_choice("cost_discretization", self.cost_discretization, ("per_step", "exact"))
         option_bool("signal_noise", self.signal_noise)
         option_bool("refine", self.refine)
