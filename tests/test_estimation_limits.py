@@ -16,7 +16,7 @@ from ocbounce.errors import ProblemError
 from ocbounce.numerics import estimation as E
 from ocbounce.numerics.discretize import augmented_initial_state
 from ocbounce.results.status import Status
-from ocbounce.statement.sensing import ObservationModel
+from ocbounce.statement.sensing import ObservationModel, delay_augmented_system
 
 N = 352  # the grid horizon of T* = 0.704 s at g7 (fully observed and position-only)
 
@@ -155,3 +155,26 @@ def test_forward_pass_reuses_its_buffers(g7):
     for a, b in ((fresh.K, again.K), (fresh.mean, again.mean), (fresh.cov, again.cov),
                  (fresh.stage_costs, again.stage_costs)):
         assert np.array_equal(a, b)
+
+
+def test_starts_find_different_fixed_points():
+    """An unstable random 4-state plant with control- and state-dependent noise: the iteration
+    from the fully observed law and from the zero law converge to fixed points 1.7 % apart;
+    two starts keep the lower one and say that they disagree."""
+    rng = np.random.default_rng(7)
+    n, steps = 4, 60
+    A = np.eye(n) + 0.1 * rng.standard_normal((n, n)) + 0.05 * np.eye(n)
+    B = 0.1 * rng.standard_normal((n, 1))
+    W = np.zeros((n + 1, n + 1))
+    W[:n, :n] = 0.01 * np.eye(n)
+    W[n, n] = 0.01
+    obs = ObservationModel(H=rng.standard_normal((2, n)), noise_sd=0.3, state_noise=0.3)
+    sys = delay_augmented_system([A] * steps, [B] * steps, [W] * steps, np.eye(n), obs, 0.01,
+                                 kappa=1.0, process_cov=0.01 * np.eye(n))
+    X0 = rng.standard_normal(n)
+    assert np.abs(np.linalg.eigvals(A)).max() > 1.0
+    r = E.solve_estimation(sys, X0, starts=2, max_iter=500)
+    c = r.start_costs
+    assert len(c) == 2 and c[1] / c[0] - 1 > 0.01
+    assert r.cost == min(c) and r.converged
+    assert not r.fixed_points_agree
