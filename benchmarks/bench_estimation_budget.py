@@ -55,7 +55,7 @@ out["traced_peak_gib"] = tracemalloc.get_traced_memory()[1] / 2**30
 out["max_rss_gib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 out["status"] = sol.status.name
 out["cost"] = sol.cost
-out["n"] = sol.extras.get("augmented_state_size", 6)
+out["n"] = 6 if p.observation is None else 6 + 3 * round(delay / grid.dt)
 print(json.dumps(out))
 """
 

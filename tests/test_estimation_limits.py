@@ -178,3 +178,12 @@ def test_starts_find_different_fixed_points():
     assert len(c) == 2 and c[1] / c[0] - 1 > 0.01
     assert r.cost == min(c) and r.converged
     assert not r.fixed_points_agree
+
+
+@pytest.mark.parametrize("sd", [0.0, 1e-300])
+def test_position_alone_without_noise_is_one_rule(sd):
+    """SD 0 and an SD whose variance underflows to 0 are the same model: both refused by the
+    formulation, naming sensory_noise."""
+    with pytest.raises(ProblemError) as e:
+        ronsse2010.build(gravity="g7", sensory_delay=0.022, sensory_noise={"position": sd})
+    assert e.value.parameter == "sensory_noise"

@@ -508,6 +508,9 @@ def _iterate(sys: AugmentedSystem, X0: NDArray, L: NDArray, pattern: Pattern, to
     converged = stalled = False
     data = _pass_data(sys)
     t0 = time.perf_counter()
+    if deadline is not None and t0 > deadline:
+        raise EstimationTimeLimit(
+            f"the search stopped at the time limit before the horizon of {sys.N} steps")
     fw = forward_pass(sys, L, X0, pattern, initial_error_cov, data)
     step = 2.0 * (time.perf_counter() - t0)  # a backward and a forward pass
     history.append(fw.cost)

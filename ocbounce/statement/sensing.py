@@ -274,8 +274,8 @@ def sensory_channel(delay: float | str = 0.0, position_sd: float | None = None,
     Raises
     ------
     ProblemError
-        ``sensory_noise``: the position alone without any noise (SD 0, no state-dependent
-        noise). Its innovation variance vanishes after every update, so the filter's gain
+        ``sensory_noise``: the position alone without any noise (SD 0, or an SD whose variance
+        underflows to 0 such as 1e-300; no state-dependent noise). Its innovation variance vanishes after every update, so the filter's gain
         divides rounding errors (the closed loop diverges); give the position an SD > 0 (e.g.
         1e-6 m) or observe the velocity too.
     """
@@ -290,7 +290,7 @@ def sensory_channel(delay: float | str = 0.0, position_sd: float | None = None,
         position_sd = velocity_sd = 0.0  # the delay alone: the state seen late, exactly
     if velocity_sd is None and position_sd is not None and state_noise == 0:
         sd = _float("sensory_noise", position_sd)
-        if sd == 0:
+        if sd * sd == 0:  # SD 0 or a variance that underflows (1e-300): the same model
             raise ProblemError(
                 "sensory_noise", {"position": position_sd},
                 "observes the position alone without noise, which the estimator cannot "
