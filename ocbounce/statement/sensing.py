@@ -275,9 +275,9 @@ def sensory_channel(delay: float | str = 0.0, position_sd: float | None = None,
     ------
     ProblemError
         ``sensory_noise``: the position alone without any noise (SD 0, or an SD whose variance
-        underflows to 0 such as 1e-300; no state-dependent noise). Its innovation variance vanishes after every update, so the filter's gain
-        divides rounding errors (the closed loop diverges); give the position an SD > 0 (e.g.
-        1e-6 m) or observe the velocity too.
+        underflows to 0 such as 1e-300; no state-dependent noise). The simulation's filter
+        would divide rounding errors there (the estimation layer takes the noise-free limit);
+        give the position an SD > 0 (e.g. 1e-6 m) or observe the velocity too.
     """
     if isinstance(delay, str):
         if delay != "apparatus":
