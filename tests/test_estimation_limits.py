@@ -57,17 +57,28 @@ def test_noise_free_position_is_the_limit(g7):
     assert res[0.0].converged or res[0.0].stalled
 
 
-def test_cutoff_delayed_noise_free_channel(g7):
-    """The formulation's default delayed channel (position and velocity seen 22 ms late without
-    noise) at estimation_tol=1e-14: no breakdown, bounded gains (the pseudo-inverse cutoff at
-    the rounding level of the innovation covariance)."""
-    problem = ronsse2010.build(gravity="g7", sensory_delay=0.022)
+def _cutoff_check(g7, delay: float) -> None:
+    problem = ronsse2010.build(gravity="g7", sensory_delay=delay)
     _, grid = g7
     res = E.solve_horizon(problem, grid, N, problem.observation, tol=1e-14)
     assert np.isfinite(res.cost)
     assert np.abs(res.K).max() < 1e3
     assert res.converged or res.stalled
     assert res.cost == pytest.approx(res.quadratic_form_cost, rel=1e-6)
+
+
+@pytest.mark.slow
+def test_cutoff_delayed_noise_free_channel(g7):
+    """The formulation's default delayed channel (position and velocity seen 22 ms late without
+    noise) at estimation_tol=1e-14: no breakdown (it raised EstimationBreakdown with the cutoff
+    at 1e-30 of the largest eigenvalue), bounded gains (the pseudo-inverse cutoff at the
+    rounding level of the innovation covariance)."""
+    _cutoff_check(g7, 0.022)
+
+
+def test_cutoff_short_delay(g7):
+    """The same at a 10-ms delay (the fast version)."""
+    _cutoff_check(g7, 0.010)
 
 
 def test_memory_refusal_names_sensory_delay():
@@ -187,3 +198,19 @@ def test_position_alone_without_noise_is_one_rule(sd):
     with pytest.raises(ProblemError) as e:
         ronsse2010.build(gravity="g7", sensory_delay=0.022, sensory_noise={"position": sd})
     assert e.value.parameter == "sensory_noise"
+
+
+def test_nearly_collinear_noise_free_outputs(g7):
+    """Two noise-free outputs, the position and the position plus e times the velocity: e = 0
+    and e = 1e-14 (below the rounding of the innovation covariance) are the position alone;
+    e = 1e-3 shows the velocity too (about the fully observed cost, 8.2028e-4). No breakdown at
+    any e."""
+    problem, grid = g7
+    cost = {}
+    for e in (1e-3, 1e-14, 0.0):
+        obs = ObservationModel(H=[[1.0, 0.0, 0.0], [1.0, e, 0.0]], noise_sd=0.0)
+        cost[e] = E.solve_horizon(problem, grid, N, obs).cost
+    position_only = _position_only(problem, grid, 0.0).cost
+    assert cost[0.0] == pytest.approx(position_only, rel=1e-6)
+    assert cost[1e-14] == pytest.approx(position_only, rel=1e-6)
+    assert cost[1e-3] == pytest.approx(8.2028e-4, rel=1e-4)
