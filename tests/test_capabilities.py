@@ -226,9 +226,9 @@ TABLE_DOCS = ("README.md", "docs/backends.md")
 
 
 def builtin_table() -> str:
-    """The capability table of the built-in backends (those defined in ocbounce.backends)."""
-    return capability_table([n for n, c in base._REGISTRY.items()
-                             if c.__module__.startswith("ocbounce.backends.")])
+    """The capability table of the built-in backends, in their order of preference (each
+    loaded on first use)."""
+    return capability_table(list(base.BUILTIN_BACKENDS))
 
 
 def write_tables() -> None:
