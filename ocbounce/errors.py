@@ -11,6 +11,7 @@ from typing import Any
 __all__ = [
     "OcbounceError",
     "ProblemError",
+    "DataError",
     "BackendNotFound",
     "BackendUnavailable",
     "UnsupportedProblem",
@@ -51,6 +52,12 @@ class ProblemError(OcbounceError, ValueError):
 
     def __reduce__(self):  # picklable across worker processes
         return (type(self), (self.parameter, self.value, self.requirement, self.hint))
+
+
+class DataError(ProblemError):
+    """A data table holds values the model cannot have produced (a wrong unit, swapped
+    columns, a duplicated header): ``parameter`` names the column, the message says what was
+    seen and what was expected, the hint what would fit (e.g. ``"looks like ms"``)."""
 
 
 class BackendNotFound(OcbounceError, KeyError):

@@ -26,3 +26,6 @@ class ExitCode(enum.IntEnum):
     OUTPUT = 6
     """An output folder cannot be written safely (another run's files, not writable, a
     missing optional writer); nothing was written."""
+    POOR_FIT = 7
+    """``fit --data``: the model was fitted, but the data lie outside what it produces at the
+    estimate (goodness-of-fit p-value below ``--alpha``)."""

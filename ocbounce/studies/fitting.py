@@ -63,37 +63,14 @@ from ocbounce.errors import ProblemError
 from ocbounce.numerics.discretize import one_blas_thread
 from ocbounce.simulation.driver import simulate
 from ocbounce.statement.formulation import Formulation, get_formulation, trial_problem
+from ocbounce.studies.impact_data import COLUMN_NAMES, UNITS, Cycles, cycles_of, read_impacts
 from ocbounce.studies.reproduce import pin_blas
 
 __all__ = ["MEASURES", "Cycles", "read_impacts", "cycles_of", "fit_data", "DataFit",
-           "FITTABLE_ALIASES"]
-
-COLUMN_NAMES = ("time", "impact_time", "height_error", "apex", "period", "racket_velocity",
-                "condition", "gravity")
-"""The names a data column can be mapped onto (``impact_time`` is ``time``)."""
+           "FITTABLE_ALIASES", "COLUMN_NAMES", "UNITS"]
 
 FITTABLE_ALIASES = {"c": "signal_noise"}
 """Short names of fittable parameters."""
-
-
-@dataclass(frozen=True)
-class Cycles:
-    """The cycle rows of one condition: ``he`` (m), ``period`` (s), ``he_next`` (m) and
-    ``v_next`` (m/s, the racket velocity at the impact that ends the cycle; None without
-    it)."""
-
-    he: NDArray
-    period: NDArray
-    he_next: NDArray
-    v_next: NDArray | None
-
-    def __len__(self) -> int:
-        return int(self.he.size)
-
-    def take(self, rows: NDArray) -> Cycles:
-        """The cycles ``rows`` (a resample)."""
-        return Cycles(self.he[rows], self.period[rows], self.he_next[rows],
-                      None if self.v_next is None else self.v_next[rows])
 
 
 def _sd(x: NDArray) -> float:
@@ -126,143 +103,6 @@ MEASURES: Mapping[str, tuple[str, Callable[[Cycles], float]]] = {
 
 def _measure(cycles: Cycles, names: Sequence[str]) -> NDArray:
     return np.array([MEASURES[n][1](cycles) for n in names])
-
-
-def cycles_of(impacts: pd.DataFrame, target_apex: float | None = None) -> Cycles:
-    """The cycle rows of a per-impact table (columns ``time`` or ``period``, ``height_error``
-    or ``apex``; optional ``racket_velocity``).
-
-    Raises
-    ------
-    ProblemError
-        A missing column, non-finite values, impact times that do not increase, fewer than 5
-        impacts.
-    """
-    if "time" in impacts:
-        t = _floats(impacts, "time")
-    elif "period" in impacts:
-        p = _floats(impacts, "period", allow_first_nan=True)
-        t = np.concatenate([[0.0], np.cumsum(p[1:])])
-    else:
-        raise ProblemError("data", list(impacts.columns), "have neither an impact time nor a "
-                           "period column", "map one with columns={'impact_time': NAME}")
-    if "height_error" in impacts:
-        he = _floats(impacts, "height_error")
-    elif "apex" in impacts:
-        if target_apex is None:
-            raise ProblemError("target_apex", None, "is needed to turn apex into height error")
-        he = _floats(impacts, "apex") - float(target_apex)
-    else:
-        raise ProblemError("data", list(impacts.columns), "have neither a height error nor an "
-                           "apex column", "map one with columns={'apex': NAME}")
-    if t.size < 5:
-        raise ProblemError("data", t.size, "must have at least 5 impacts per condition")
-    if np.any(np.diff(t) <= 0):
-        k = int(np.flatnonzero(np.diff(t) <= 0)[0]) + 1
-        raise ProblemError("data.time", float(t[k]), f"must increase (row {k} is not after "
-                           "the one before it)")
-    v = _floats(impacts, "racket_velocity") if "racket_velocity" in impacts else None
-    return Cycles(he=he[:-1], period=np.diff(t), he_next=he[1:],
-                  v_next=None if v is None else v[1:])
-
-
-def _floats(df: pd.DataFrame, name: str, allow_first_nan: bool = False) -> NDArray:
-    x = pd.to_numeric(df[name], errors="coerce").to_numpy(dtype=float)
-    check = x[1:] if allow_first_nan else x
-    bad = ~np.isfinite(check)
-    if bad.any():
-        k = int(np.flatnonzero(bad)[0]) + (1 if allow_first_nan else 0)
-        raise ProblemError(f"data.{name}", df[name].iloc[k], f"must be a finite number (row {k})")
-    return x
-
-
-def read_impacts(data: pd.DataFrame | str | Path, columns: Mapping[str, str] | None = None,
-                 *, formulation: str | Formulation = "ronsse2010", gravity: Any = None,
-                 target_apex: float | None = None) -> dict[str, tuple[float, Cycles]]:
-    """The cycles of a per-impact table, per condition: ``{name: (gravity, Cycles)}``.
-
-    Parameters
-    ----------
-    data
-        A DataFrame or a CSV file (or a Parquet file, ``.parquet``).
-    columns
-        ``{package name: data column}``, e.g. ``{"impact_time": "t_imp"}`` (names:
-        :data:`COLUMN_NAMES`).
-    formulation
-        Gives the condition names and the target apex.
-    gravity
-        The condition of the whole table (a name or m/s^2) when it has no ``condition`` or
-        ``gravity`` column.
-    target_apex
-        For an ``apex`` column (default: the formulation's).
-    """
-    form = get_formulation(formulation)
-    df = _read_table(data)
-    df = _mapped(df, columns or {})
-    if target_apex is None and "height_error" not in df:
-        target_apex = form.parameter("target_apex")[0]
-    groups = _conditions(df, form, gravity)
-    return {name: (g, cycles_of(sub.reset_index(drop=True), target_apex))
-            for name, (g, sub) in groups.items()}
-
-
-def _read_table(data: pd.DataFrame | str | Path) -> pd.DataFrame:
-    if isinstance(data, pd.DataFrame):
-        return data
-    if not isinstance(data, (str, Path)):
-        raise ProblemError("data", type(data).__name__, "must be a DataFrame or a file path")
-    p = Path(data)
-    if not p.is_file():
-        raise ProblemError("data", str(p), "is not a file")
-    try:
-        return pd.read_parquet(p) if p.suffix == ".parquet" else pd.read_csv(p)
-    except (OSError, ValueError, ImportError) as e:
-        raise ProblemError("data", str(p), f"cannot be read as a table: {e}") from None
-
-
-def _mapped(df: pd.DataFrame, columns: Mapping[str, str]) -> pd.DataFrame:
-    if not isinstance(columns, Mapping):
-        raise ProblemError("columns", columns, "must map package names to data columns")
-    rename = {}
-    for ours, theirs in columns.items():
-        if ours not in COLUMN_NAMES:
-            raise ProblemError("columns", ours, f"is not a column name of the package: "
-                               f"{', '.join(COLUMN_NAMES)}")
-        if theirs not in df.columns:
-            raise ProblemError(f"columns.{ours}", theirs, "is not a column of the data",
-                               f"columns: {', '.join(map(str, df.columns))}")
-        rename[theirs] = "time" if ours == "impact_time" else ours
-    out = df.rename(columns=rename)
-    if "impact_time" in out and "time" not in out:
-        out = out.rename(columns={"impact_time": "time"})
-    return out
-
-
-def _conditions(df: pd.DataFrame, form: Formulation, gravity: Any
-                ) -> dict[str, tuple[float, pd.DataFrame]]:
-    key = "condition" if "condition" in df else "gravity" if "gravity" in df else None
-    if key is None:
-        if gravity is None:
-            raise ProblemError("gravity", None, "is needed: the data have no condition or "
-                               "gravity column", "pass the gravity of the recording")
-        g = form.gravity_value(gravity)
-        name = gravity if isinstance(gravity, str) else _name(form, g)
-        return {name: (g, df)}
-    if gravity is not None:
-        raise ProblemError("gravity", gravity, f"is also given by the data's {key!r} column")
-    out = {}
-    for value, sub in df.groupby(key, sort=False):
-        try:
-            g = form.gravity_value(value.item() if isinstance(value, np.generic) else value)
-        except ProblemError as e:
-            raise ProblemError(f"data.{key}", value, e.requirement, e.hint) from None
-        out[str(value) if key == "condition" else _name(form, g)] = (g, sub)
-    return out
-
-
-def _name(form: Formulation, g: float) -> str:
-    return next((c for c, v in form.conditions.items() if math.isclose(v, g, rel_tol=1e-9)),
-                f"g={g:g}")
 
 
 # --------------------------------------------------------------------------------------------
