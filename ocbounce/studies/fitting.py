@@ -49,6 +49,7 @@ of the replicates' estimates.
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -63,6 +64,7 @@ from ocbounce.errors import ProblemError
 from ocbounce.numerics.discretize import one_blas_thread
 from ocbounce.simulation.driver import simulate
 from ocbounce.statement.formulation import Formulation, get_formulation, trial_problem
+from ocbounce.studies.fit_gof import GoodnessOfFit, check_gof_options, goodness_of_fit
 from ocbounce.studies.impact_data import COLUMN_NAMES, UNITS, Cycles, cycles_of, read_impacts
 from ocbounce.studies.reproduce import pin_blas
 
@@ -71,6 +73,14 @@ __all__ = ["MEASURES", "Cycles", "read_impacts", "cycles_of", "fit_data", "DataF
 
 FITTABLE_ALIASES = {"c": "signal_noise"}
 """Short names of fittable parameters."""
+
+IMPACTS_CAP = 20_000
+"""The largest default of ``impacts``, and the largest goodness-of-fit replicate (a larger
+data set's replicates are scaled, see :mod:`ocbounce.studies.fit_gof`)."""
+
+GOF_STREAM = 1 << 20
+"""Goodness-of-fit replicate ``r`` simulates with stream ``GOF_STREAM + r`` (the fit: stream
+0, bootstrap replicate ``b``: ``b + 1``)."""
 
 
 def _sd(x: NDArray) -> float:
@@ -124,9 +134,11 @@ class _Model:
     seed: int
 
 
-def _simulate(model: _Model, log_theta: NDArray, stream: int) -> NDArray:
+def _simulate(model: _Model, log_theta: NDArray, stream: int,
+              impacts: Sequence[int] | None = None) -> NDArray:
     """The measures (conditions x measures) at ``exp(log_theta)``, seeds of stream ``stream``
-    (the same stream: common random numbers); NaN for a run that did not complete."""
+    (the same stream: common random numbers), ``impacts`` per condition (default
+    ``model.impacts``); NaN for a run that did not complete."""
     values = dict(zip(model.parameters, np.exp(log_theta).tolist(), strict=True))
     out = np.full((len(model.gravities), len(model.measures)), np.nan)
     with one_blas_thread():
@@ -134,8 +146,8 @@ def _simulate(model: _Model, log_theta: NDArray, stream: int) -> NDArray:
             seed = np.random.SeedSequence(model.seed, spawn_key=(stream, i))
             problem = trial_problem(model.formulation, {**dict(model.build), **values,
                                                         "gravity": g})
-            tr = simulate(problem, impacts=model.impacts, seed=seed, record_series=False,
-                          progress=False)
+            tr = simulate(problem, impacts=model.impacts if impacts is None else impacts[i],
+                          seed=seed, record_series=False, progress=False)
             if tr.status != "completed" or len(tr.impacts) < model.drop_first + 5:
                 continue
             cyc = cycles_of(tr.impacts.iloc[model.drop_first:].reset_index(drop=True))
@@ -143,8 +155,25 @@ def _simulate(model: _Model, log_theta: NDArray, stream: int) -> NDArray:
     return out
 
 
-def _task(args: tuple[_Model, NDArray, int]) -> NDArray:
+def _task(args: tuple) -> NDArray:
     return _simulate(*args)
+
+
+class _OutOfTime(Exception):
+    """The fit's wall-time limit passed; the argument names the stage."""
+
+
+@dataclass(frozen=True)
+class _Deadline:
+    """``max_time`` seconds from ``start`` (``time.monotonic``, one clock for the forked
+    workers too)."""
+
+    max_time: float | None
+    start: float = field(default_factory=time.monotonic)
+
+    def check(self, stage: str) -> None:
+        if self.max_time is not None and time.monotonic() - self.start > self.max_time:
+            raise _OutOfTime(stage)
 
 
 def _refit_task(args: tuple[_Fitter, NDArray, NDArray, int]) -> NDArray:
@@ -166,11 +195,14 @@ class _Pool:
         if n_jobs > 1 and sys.platform.startswith("linux") and not mp.current_process().daemon:
             self.pool = mp.get_context("fork").Pool(n_jobs, initializer=pin_blas)
 
-    def map(self, fn: Callable[[Any], NDArray], tasks: Sequence[Any], bar: Any
-            ) -> list[NDArray]:
+    def map(self, fn: Callable[[Any], NDArray], tasks: Sequence[Any], bar: Any,
+            deadline: _Deadline | None = None, stage: str = "") -> list[NDArray]:
+        """``[fn(t) for t in tasks]``; :class:`_OutOfTime` once ``deadline`` has passed."""
+        check = deadline.check if deadline is not None else (lambda _: None)
         if self.pool is None:
             out = []
             for t in tasks:
+                check(stage)
                 out.append(fn(t))
                 bar.update(1)
             return out
@@ -178,6 +210,7 @@ class _Pool:
         for r in self.pool.imap(fn, tasks):
             results.append(r)
             bar.update(1)
+            check(stage)
         return results
 
     def close(self) -> None:
@@ -201,7 +234,9 @@ class DataFit:
         One row per parameter: ``parameter, estimate, ci_low, ci_high, start, unit``.
     measures
         One row per condition and measure: the data's value and bootstrap SD, the model's at
-        the estimate, the weight.
+        the estimate, the weight, and against the goodness-of-fit replicates: their mean
+        (``null_mean``) and SD (``null_sd``) of the measure and the data's standardized
+        residual ``z``.
     bootstrap
         One row per replicate: its estimates (NaN for a replicate whose refit failed).
     objective
@@ -209,10 +244,16 @@ class DataFit:
     evaluations
         Objective evaluations of the fit.
     status, message
-        ``"fitted"`` or ``"failed"`` (the model lost the ball at the estimate, the optimizer
-        did not converge, ...), and why.
+        ``"fitted"``; ``"misfit"`` (fitted, but the data lie outside the model's own data sets
+        at the estimate: goodness-of-fit p-value below ``alpha``); ``"time_limit"`` (the
+        wall-time limit ``max_time`` passed: the best estimate so far, intervals only if they
+        were complete); ``"failed"`` (the model lost the ball at the estimate, the optimizer
+        did not converge, ...); and why.
     settings
-        What produced it (seeds, impacts, refit, block length, confidence, ...).
+        What produced it (seeds, impacts, refit, block length, confidence, units, ...).
+    gof
+        The goodness of fit (:class:`~ocbounce.studies.fit_gof.GoodnessOfFit`; None when not
+        run: ``gof_replicates=0``, or the fit did not succeed).
     """
 
     table: pd.DataFrame
@@ -223,15 +264,18 @@ class DataFit:
     status: str = "fitted"
     message: str = ""
     settings: dict[str, Any] = field(default_factory=dict)
+    gof: GoodnessOfFit | None = None
 
     @property
     def success(self) -> bool:
+        """True for a fit that passed its goodness-of-fit check (status ``"fitted"``)."""
         return self.status == "fitted"
 
     def __repr__(self) -> str:
         rows = ", ".join(f"{r.parameter}={r.estimate:.4g} [{r.ci_low:.4g}, {r.ci_high:.4g}]"
                          for r in self.table.itertuples())
-        return f"<DataFit {self.status}: {rows}; J={self.objective:.3g}>"
+        p = f", p={self.gof.p_value:.3g}" if self.gof is not None else ""
+        return f"<DataFit {self.status}: {rows}; J={self.objective:.3g}{p}>"
 
 
 def _check_int(name: str, v: Any, lo: int) -> int:
@@ -293,8 +337,9 @@ def fit_data(data: pd.DataFrame | str | Path | Mapping[str, tuple[float, Cycles]
              drop_first: int = 6, bootstrap: int = 200, block: int | None = None,
              confidence: float = 0.95, refit: str = "linear", fd_step: float = 0.1,
              seed: int = 0, n_jobs: int | None = 1, progress: bool | None = None,
-             maxiter: int | None = None, build_options: Mapping[str, Any] | None = None
-             ) -> DataFit:
+             maxiter: int | None = None, build_options: Mapping[str, Any] | None = None,
+             units: Mapping[str, str] | None = None, gof_replicates: int = 199,
+             alpha: float = 0.01, max_time: float | None = None) -> DataFit:
     """Fit model parameters to a user's per-impact recordings (see the module docstring).
 
     Parameters
@@ -308,8 +353,9 @@ def fit_data(data: pd.DataFrame | str | Path | Mapping[str, tuple[float, Cycles]
         ``w_rest_coefficient``, ...).
     formulation
         The model (a name or a :class:`~ocbounce.statement.formulation.Formulation`).
-    columns, gravity
-        Column mapping and the recording's gravity (:func:`read_impacts`).
+    columns, units, gravity
+        Column mapping (a column may carry its unit, ``{"impact_time": "t[ms]"}``), units
+        (``{"apex": "cm"}``; default SI) and the recording's gravity (:func:`read_impacts`).
     measures
         Measures of the objective (:data:`MEASURES`; default all of them, ``vhe_gain`` only
         with a racket velocity column).
@@ -319,7 +365,7 @@ def fit_data(data: pd.DataFrame | str | Path | Mapping[str, tuple[float, Cycles]
         Start values (default: the formulation's).
     impacts
         Impacts per simulated condition (default: twice the data's cycles plus
-        ``drop_first``, at least 200).
+        ``drop_first``, at least 200, at most :data:`IMPACTS_CAP`).
     drop_first
         Simulated impacts discarded at the start (the paper: 6).
     bootstrap
@@ -343,6 +389,14 @@ def fit_data(data: pd.DataFrame | str | Path | Mapping[str, tuple[float, Cycles]
         Nelder-Mead iterations (default ``60 * len(parameters)``).
     build_options
         Further fixed options of the formulation's ``build``.
+    gof_replicates
+        Data sets simulated at the estimate for the goodness of fit (at least ``1 / alpha``;
+        0: no check; see :mod:`ocbounce.studies.fit_gof`).
+    alpha
+        Its level: a p-value below it makes the fit a ``"misfit"``.
+    max_time
+        Wall-time limit (s) of the whole fit, checked between simulations; past it the fit
+        ends with status ``"time_limit"`` (default: none).
 
     Returns
     -------
@@ -350,14 +404,18 @@ def fit_data(data: pd.DataFrame | str | Path | Mapping[str, tuple[float, Cycles]
 
     Raises
     ------
+    DataError
+        Data the model cannot have produced in their declared units (:func:`read_impacts`).
     ProblemError
         Bad data (named column and row), parameters, options.
     """
     form = get_formulation(formulation)
     build = dict(build_options or {})
+    deadline = _Deadline(_check_time(max_time))
     conds = data if isinstance(data, Mapping) else read_impacts(
-        data, columns, formulation=form, gravity=gravity, target_apex=build.get("target_apex"))
-    names, x0, units, starts = _parameters(form, parameters, start)
+        data, columns, units=units, formulation=form, gravity=gravity,
+        target_apex=build.get("target_apex"))
+    names, x0, punits, starts = _parameters(form, parameters, start)
     clash = sorted(set(names) & set(build))
     if clash:
         raise ProblemError("build_options", clash, "are also fitted parameters")
@@ -365,37 +423,109 @@ def fit_data(data: pd.DataFrame | str | Path | Mapping[str, tuple[float, Cycles]
     w = _weights(weights, measures)
     o = _FitSettings.checked(conds, len(names), drop_first=drop_first, bootstrap=bootstrap,
                              impacts=impacts, confidence=confidence, refit=refit,
-                             fd_step=fd_step, seed=seed, n_jobs=n_jobs, maxiter=maxiter)
+                             fd_step=fd_step, seed=seed, n_jobs=n_jobs, maxiter=maxiter,
+                             gof=(gof_replicates, alpha), max_time=deadline.max_time)
     show = _progress.wanted(progress)
-    d, d_boot, blocks = _resampled_measures(conds, measures, o.bootstrap, block, o.seed)
+    settings = {"formulation": form.name, "parameters": list(names), "measures": list(measures),
+                **o.record(None), "conditions": {k: len(c) for k, (_, c) in conds.items()},
+                "build_options": build, "columns": dict(columns or {}),
+                "units": dict(units or {})}
+    try:
+        d, d_boot, settings["block"] = _resampled_measures(conds, measures, o.bootstrap, block,
+                                                           o.seed, deadline)
+    except _OutOfTime as e:
+        nan = np.full((len(conds), len(measures)), np.nan)
+        est = _Estimate(None, float("nan"), None, "time_limit", _late(o, str(e)))
+        return _result(names, starts, punits, conds, measures, w, o, (nan, nan, est),
+                       np.full((o.bootstrap, len(names)), np.nan), None, 0, settings)
     sigma = _sigmas(d, d_boot, conds, measures)
     model = _Model(form.name, tuple(float(g) for g, _ in conds.values()), names, measures,
                    o.impacts, o.drop_first, build, o.seed)
-    fit = _Fitter(model, d, sigma, w, x0, o.maxiter, show)
+    fit = _Fitter(model, d, sigma, w, x0, o.maxiter, show, deadline)
     est = fit.run()
-    boot, message = _replicates(fit, est, d_boot, o, show)
-    settings = {"formulation": form.name, "parameters": list(names), "measures": list(measures),
-                **o.record(blocks), "conditions": {k: len(c) for k, (_, c) in conds.items()},
-                "build_options": build}
-    return DataFit(table=_parameter_table(names, est, boot, o.confidence, starts, units),
-                   measures=_measure_table(conds, measures, d, sigma, est, w),
+    gof, boot = _after_fit(fit, est, conds, d_boot, o, show)
+    return _result(names, starts, punits, conds, measures, w, o, (d, sigma, est), boot, gof,
+                   fit.evaluations, settings)
+
+
+def _result(names: Sequence[str], starts: Sequence[float], punits: Sequence[str],
+            conds: Mapping[str, tuple[float, Cycles]], measures: Sequence[str], w: NDArray,
+            o: _FitSettings, fitted: tuple[NDArray, NDArray, _Estimate], boot: NDArray,
+            gof: GoodnessOfFit | None, evaluations: int, settings: dict[str, Any]) -> DataFit:
+    """The :class:`DataFit` of the estimate ``fitted = (d, sigma, est)``."""
+    d, sigma, est = fitted
+    return DataFit(table=_parameter_table(names, est, boot, o.confidence, starts, punits),
+                   measures=_measure_table(conds, measures, d, sigma, est, w, gof),
                    bootstrap=pd.DataFrame(np.exp(boot), columns=list(names)),
-                   objective=est.fun, evaluations=fit.evaluations, status=est.status,
-                   message=message, settings=settings)
+                   objective=est.fun, evaluations=evaluations, status=est.status,
+                   message=est.message, settings=settings, gof=gof)
 
 
-def _replicates(fit: _Fitter, est: Any, d_boot: NDArray, o: _FitSettings, show: bool
-                ) -> tuple[NDArray, str]:
-    """The bootstrap estimates (log parameters; NaN rows for replicates not refitted) and
-    the fit's message (naming the replicates that could not be refitted)."""
+def _check_time(max_time: Any) -> float | None:
+    if max_time is None:
+        return None
+    if isinstance(max_time, bool) or not (isinstance(max_time, (int, float))
+                                          and 0 < max_time < math.inf):
+        raise ProblemError("max_time", max_time, "must be a number of seconds > 0 (or None)")
+    return float(max_time)
+
+
+def _late(o: _FitSettings, stage: str) -> str:
+    return (f"wall-time limit of {o.max_time:g} s reached during {stage}; raise max_time, or "
+            "lower impacts, bootstrap or gof_replicates")
+
+
+def _after_fit(fit: _Fitter, est: _Estimate, conds: Mapping[str, tuple[float, Cycles]],
+               d_boot: NDArray, o: _FitSettings, show: bool
+               ) -> tuple[GoodnessOfFit | None, NDArray]:
+    """The goodness of fit and the bootstrap estimates (log parameters; NaN rows for
+    replicates not refitted) of a fit; ``est``'s status and message updated (a misfit, the
+    time limit, replicates that could not be refitted)."""
     boot = np.full((o.bootstrap, len(fit.model.parameters)), np.nan)
-    if est.x is not None:
-        boot = _bootstrap(fit, est.x, d_boot, o.refit, o.fd_step, o.n_jobs, show)
-    message = est.message
+    gof = None
+    if est.status != "fitted":
+        return gof, boot
+    pool = _Pool(min(o.n_jobs, max(o.bootstrap, o.gof_replicates)))
+    try:
+        gof = _goodness(fit, est, conds, o, pool)
+        boot = _bootstrap(fit, est.x, d_boot, o.refit, o.fd_step, pool)
+    except _OutOfTime as e:
+        est.status, est.message = "time_limit", _late(o, str(e))
+        return gof, boot
+    finally:
+        pool.close()
+    notes = []
+    if gof is not None and not gof.passed:
+        est.status = "misfit"
+        notes.append("the data lie outside the model's own data sets at the estimate: "
+                     + gof.verdict(list(conds), fit.model.measures))
+    elif gof is not None and not gof.null.size:
+        notes.append("no goodness-of-fit replicate completed at the estimate")
     n_bad = int((~np.isfinite(boot).all(axis=1)).sum())
-    if n_bad and est.status == "fitted":
-        message = f"{n_bad} of {o.bootstrap} replicates could not be refitted"
-    return boot, message
+    if n_bad:
+        notes.append(f"{n_bad} of {o.bootstrap} replicates could not be refitted")
+    est.message = "; ".join(notes)
+    return gof, boot
+
+
+def _goodness(fit: _Fitter, est: _Estimate, conds: Mapping[str, tuple[float, Cycles]],
+              o: _FitSettings, pool: _Pool) -> GoodnessOfFit | None:
+    """The goodness of fit at the estimate (None for ``gof_replicates=0``): replicate ``r``
+    simulated with stream ``GOF_STREAM + r``, as many impacts per condition as the data
+    (at most :data:`IMPACTS_CAP`, then scaled)."""
+    if o.gof_replicates == 0:
+        return None
+    n = np.array([len(c) for _, c in conds.values()])
+    m = np.minimum(n, IMPACTS_CAP)
+    sizes = tuple(int(k) + 1 + o.drop_first for k in m)
+    tasks = [(fit.model, est.x, GOF_STREAM + r, sizes) for r in range(o.gof_replicates)]
+    bar = _progress.bar(len(tasks), fit.show, "goodness of fit", "simulation")
+    try:
+        sims = np.array(pool.map(_task, tasks, bar, fit.deadline, "the goodness of fit"))
+    finally:
+        bar.close()
+    scale = np.sqrt(m / n) if np.any(m < n) else None
+    return goodness_of_fit(fit.objective, est.s, fit.d, sims, o.alpha, scale)
 
 
 @dataclass(frozen=True)
@@ -411,41 +541,53 @@ class _FitSettings:
     seed: int
     n_jobs: int
     maxiter: int
+    gof_replicates: int
+    alpha: float
+    max_time: float | None
 
     @classmethod
     def checked(cls, conds: Mapping[str, tuple[float, Cycles]], n_parameters: int, *,
                 drop_first: Any, bootstrap: Any, impacts: Any, confidence: Any, refit: Any,
-                fd_step: Any, seed: Any, n_jobs: Any, maxiter: Any) -> _FitSettings:
+                fd_step: Any, seed: Any, n_jobs: Any, maxiter: Any, gof: tuple[Any, Any],
+                max_time: float | None) -> _FitSettings:
         """The settings, each checked (and the defaults of ``impacts``, ``n_jobs`` and
-        ``maxiter`` filled in)."""
+        ``maxiter`` filled in); ``gof = (gof_replicates, alpha)``."""
         drop_first = _check_int("drop_first", drop_first, 0)
         bootstrap = _check_int("bootstrap", bootstrap, 2)
         n_max = max(len(c) for _, c in conds.values())
         impacts = _check_int("impacts", impacts, drop_first + 5) if impacts is not None else max(
-            200, 2 * n_max + drop_first)
+            200, min(2 * n_max + drop_first, IMPACTS_CAP))
         _check_options(confidence, refit, fd_step)
+        gof_replicates, alpha = check_gof_options(*gof)
         return cls(drop_first=drop_first, bootstrap=bootstrap, impacts=impacts,
                    confidence=confidence, refit=refit, fd_step=fd_step,
                    seed=_check_int("seed", seed, 0),
                    n_jobs=_check_int("n_jobs", n_jobs, 1) if n_jobs is not None else 2,
                    maxiter=_check_int("maxiter", maxiter, 1) if maxiter is not None
-                   else 60 * n_parameters)
+                   else 60 * n_parameters, gof_replicates=gof_replicates, alpha=alpha,
+                   max_time=max_time)
 
     def record(self, block: Any) -> dict[str, Any]:
         """The settings as the fit's ``settings`` records them (with the ``block`` length)."""
         return {"impacts": self.impacts, "drop_first": self.drop_first,
                 "bootstrap": self.bootstrap, "block": block, "confidence": self.confidence,
-                "refit": self.refit, "fd_step": self.fd_step, "seed": self.seed}
+                "refit": self.refit, "fd_step": self.fd_step, "seed": self.seed,
+                "gof_replicates": self.gof_replicates, "alpha": self.alpha,
+                "max_time": self.max_time}
 
 
 def _measure_table(conds: Mapping[str, tuple[float, Cycles]], measures: Sequence[str],
-                   d: NDArray, sigma: NDArray, est: Any, w: NDArray) -> pd.DataFrame:
+                   d: NDArray, sigma: NDArray, est: Any, w: NDArray,
+                   gof: GoodnessOfFit | None) -> pd.DataFrame:
     """One row per condition and measure: the data, their bootstrap SD, the model at the
-    estimate and the weight."""
-    at_est = est.s if est.s is not None else np.full_like(d, np.nan)
+    estimate, the weight, the goodness-of-fit replicates' mean and SD and the data's z."""
+    nan = np.full_like(d, np.nan)
+    at_est = est.s if est.s is not None else nan
+    mu, sd, z = (gof.null_mean, gof.null_sd, gof.z) if gof is not None else (nan, nan, nan)
     return pd.DataFrame([
         {"condition": k, "gravity": g, "measure": m, "unit": MEASURES[m][0], "data": d[i, j],
-         "data_bootstrap_sd": sigma[i, j], "model": at_est[i, j], "weight": w[j]}
+         "data_bootstrap_sd": sigma[i, j], "model": at_est[i, j], "weight": w[j],
+         "null_mean": mu[i, j], "null_sd": sd[i, j], "z": z[i, j]}
         for i, (k, (g, _)) in enumerate(conds.items()) for j, m in enumerate(measures)])
 
 
@@ -477,7 +619,7 @@ def _check_options(confidence: Any, refit: Any, fd_step: Any) -> None:
 
 
 def _resampled_measures(conds: Mapping[str, tuple[float, Cycles]], measures: Sequence[str],
-                        bootstrap: int, block: int | None, seed: int
+                        bootstrap: int, block: int | None, seed: int, deadline: _Deadline
                         ) -> tuple[NDArray, NDArray, dict[str, int]]:
     """The data's measures (conditions x measures), those of ``bootstrap`` moving-block
     resamples (replicate ``b`` with the Generator of ``SeedSequence(seed).spawn(...)[b + 1]``)
@@ -485,8 +627,11 @@ def _resampled_measures(conds: Mapping[str, tuple[float, Cycles]], measures: Seq
     rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(bootstrap + 1)]
     d = np.array([_measure(c, measures) for _, c in conds.values()])
     blocks = {k: _block_len(block, len(c)) for k, (_, c) in conds.items()}
-    d_boot = np.array([[_measure(c.take(_block_rows(rngs[b + 1], len(c), blocks[k])), measures)
-                        for k, (_, c) in conds.items()] for b in range(bootstrap)])
+    d_boot = np.empty((bootstrap, *d.shape))
+    for b in range(bootstrap):
+        deadline.check("the data's bootstrap resamples")
+        d_boot[b] = [_measure(c.take(_block_rows(rngs[b + 1], len(c), blocks[k])), measures)
+                     for k, (_, c) in conds.items()]
     return d, d_boot, blocks
 
 
@@ -540,9 +685,10 @@ class _Fitter:
     PENALTY = 1e6
 
     def __init__(self, model: _Model, d: NDArray, sigma: NDArray, w: NDArray, x0: NDArray,
-                 maxiter: int, show: bool) -> None:
+                 maxiter: int, show: bool, deadline: _Deadline | None = None) -> None:
         self.model, self.d, self.sigma, self.w, self.x0 = model, d, sigma, w, x0
         self.maxiter, self.show = maxiter, show
+        self.deadline = deadline or _Deadline(None)
         self.evaluations = 0
 
     def objective(self, s: NDArray, d: NDArray) -> float:
@@ -559,20 +705,31 @@ class _Fitter:
         own = bar is None
         bar = _progress.bar(None, self.show, "fit", "evaluation") if own else bar
         cache: dict[bytes, NDArray] = {}
+        best: list[Any] = [math.inf, None]  # the lowest J so far and its x
 
         def J(x: NDArray) -> float:
+            self.deadline.check("the fit")
             s = _simulate(self.model, x, stream)
             cache[np.asarray(x).tobytes()] = s
             self.evaluations += 1
             if own:
                 bar.update(1)
-            return self.objective(s, d)
+            j = self.objective(s, d)
+            if j < best[0]:
+                best[:] = [j, np.array(x)]
+            return j
 
         simplex = x0 + np.vstack([np.zeros(x0.size), 0.3 * np.eye(x0.size)])
         try:
             res = minimize(J, x0, method="Nelder-Mead",
                            options={"initial_simplex": simplex, "xatol": 1e-3, "fatol": 1e-4,
                                     "maxiter": self.maxiter})
+        except _OutOfTime as e:
+            x = best[1] if best[0] < self.PENALTY else None
+            return _Estimate(x, float(best[0]) if x is not None else float("nan"),
+                             None if x is None else cache[x.tobytes()], "time_limit",
+                             f"the wall-time limit passed during {e} (best of "
+                             f"{self.evaluations} evaluations)")
         finally:
             if own:
                 bar.close()
@@ -588,23 +745,19 @@ class _Fitter:
 
 
 def _bootstrap(fit: _Fitter, x: NDArray, d_boot: NDArray, refit: str, fd_step: float,
-               n_jobs: int, show: bool) -> NDArray:
+               pool: _Pool) -> NDArray:
     """The replicates' estimates (replicates x parameters, in log parameter)."""
     B, k = len(d_boot), x.size
-    pool = _Pool(min(n_jobs, B))
+    if refit == "full":
+        return _full_refits(fit, x, d_boot, pool)
+    bar = _progress.bar(2 * k + B, fit.show, "bootstrap", "simulation")
     try:
-        if refit == "full":
-            return _full_refits(fit, x, d_boot, pool, show)
-        bar = _progress.bar(2 * k + B, show, "bootstrap", "simulation")
-        try:
-            steps = [x + fd_step * e for e in np.eye(k)] + [x - fd_step * e for e in np.eye(k)]
-            tasks = [(fit.model, xs, 0) for xs in steps] + [(fit.model, x, b + 1)
-                                                            for b in range(B)]
-            sims = pool.map(_task, tasks, bar)
-        finally:
-            bar.close()
+        steps = [x + fd_step * e for e in np.eye(k)] + [x - fd_step * e for e in np.eye(k)]
+        tasks = [(fit.model, xs, 0) for xs in steps] + [(fit.model, x, b + 1)
+                                                        for b in range(B)]
+        sims = pool.map(_task, tasks, bar, fit.deadline, "the bootstrap")
     finally:
-        pool.close()
+        bar.close()
     jac = np.stack([(sims[i] - sims[k + i]) / (2 * fd_step) for i in range(k)], axis=-1)
     out = np.full((B, k), np.nan)
     scale = np.sqrt(fit.w)[None, :] / fit.sigma  # conditions x measures
@@ -620,11 +773,10 @@ def _bootstrap(fit: _Fitter, x: NDArray, d_boot: NDArray, refit: str, fd_step: f
     return out
 
 
-def _full_refits(fit: _Fitter, x: NDArray, d_boot: NDArray, pool: _Pool, show: bool
-                 ) -> NDArray:
-    bar = _progress.bar(len(d_boot), show, "bootstrap", "refit")
+def _full_refits(fit: _Fitter, x: NDArray, d_boot: NDArray, pool: _Pool) -> NDArray:
+    bar = _progress.bar(len(d_boot), fit.show, "bootstrap", "refit")
     try:
         tasks = [(fit, d_boot[b], x, b + 1) for b in range(len(d_boot))]
-        return np.array(pool.map(_refit_task, tasks, bar))
+        return np.array(pool.map(_refit_task, tasks, bar, fit.deadline, "the bootstrap"))
     finally:
         bar.close()
