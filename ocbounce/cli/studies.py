@@ -287,16 +287,22 @@ def _sweep_failures(df: Any, n_ok: int) -> None:
 @click.option("--data", type=click.Path(exists=True, dir_okay=False, path_type=Path),
               default=None, help="Fit to this per-impact table (CSV or Parquet) instead of "
               "Table 3.")
-@click.option("--column", "columns", multiple=True, metavar="NAME=COLUMN",
-              help="Map a data column, e.g. --column impact_time=t_imp (names: impact_time, "
-                   "apex, height_error, period, racket_velocity, condition, gravity).")
+@click.option("--column", "columns", multiple=True, metavar="NAME=COLUMN[UNIT]",
+              help="Map a data column, with its unit, e.g. --column impact_time=t_imp[ms] "
+                   "(names: impact_time, apex, height_error, period, racket_velocity, "
+                   "condition, gravity; units: s, ms, m, cm, mm, m/s, cm/s, mm/s; default "
+                   "SI).")
+@click.option("--units", "units", multiple=True, metavar="NAME=UNIT",
+              help="--data fit: the unit of a column, e.g. --units apex=cm (as COLUMN[UNIT] "
+                   "of --column).")
 @click.option("--parameters", default="n_vel", show_default=True,
               help="Comma-separated parameters to fit: n_vel, n_pos, signal_noise (or c); "
                    "with --data also the cost weights (w_energy, w_rest_coefficient, ...).")
-@click.option("--seeds", default="0,1,2", show_default=True,
-              help="Table 3 fit: one fit per seed.")
-@click.option("--seed", default=0, show_default=True, type=int,
-              help="--data fit: root seed (simulations and bootstrap).")
+@click.option("--seed", "seed_text", default=None, metavar="SEED[,SEED...]",
+              help="Table 3 fit: one fit per seed (default 0,1,2); --data fit: the root seed "
+                   "(simulations, bootstrap, goodness of fit; default 0).")
+@click.option("--seeds", "old_seeds", default=None, hidden=True,
+              help="Deprecated spelling of --seed.")
 @click.option("--bootstrap", "-B", default=200, show_default=True, type=int,
               help="--data fit: bootstrap replicates for the confidence intervals.")
 @click.option("--refit", type=click.Choice(["linear", "full"]), default="linear",
@@ -317,23 +323,43 @@ def _sweep_failures(df: Any, n_ok: int) -> None:
               help="Fixed formulation parameter or option (repeatable).")
 @click.option("--jobs", "-j", default=None, type=int,
               help="Processes (default: Table 3 fit: up to 2 seeds at once; --data: 2).")
+@click.option("--gof-replicates", default=199, show_default=True, type=int,
+              help="--data fit: data sets simulated at the estimate for the goodness of fit "
+                   "(0: no check).")
+@click.option("--alpha", default=0.01, show_default=True, type=float,
+              help="--data fit: level of the goodness of fit; below it the fit is a misfit "
+                   "(exit status 7).")
+@click.option("--max-time", default=None, type=float,
+              help="--data fit: wall-time limit (s); past it the fit stops (status "
+                   "time_limit, exit status 1).")
 @_formulation_option()
 @_OVERWRITE
 @_library_errors
-def fit_cmd(out: Path, data: Path | None, columns: tuple[str, ...], parameters: str, seeds: str,
-            seed: int, bootstrap: int, refit: str, measures: str | None,
-            weights: tuple[str, ...], impacts: int | None, gravity: str | None,
-            params: tuple[str, ...], jobs: int | None, formulation: str,
+def fit_cmd(out: Path, data: Path | None, columns: tuple[str, ...], units: tuple[str, ...],
+            parameters: str, seed_text: str | None, old_seeds: str | None, bootstrap: int,
+            refit: str, measures: str | None, weights: tuple[str, ...], impacts: int | None,
+            gravity: str | None, params: tuple[str, ...], jobs: int | None,
+            gof_replicates: int, alpha: float, max_time: float | None, formulation: str,
             overwrite: bool) -> None:
     """Fit model parameters: to the human SDs of HE and T (Table 3), or with --data to a
-    per-impact recording (see docs/fitting.md), with bootstrap confidence intervals.
+    per-impact recording (see docs/fitting.md), with bootstrap confidence intervals and a
+    goodness-of-fit check.
 
     A progress bar shows on a terminal (stderr); elsewhere the command is quiet until the
-    result table.
+    result table. --data exits with status 7 when the model does not describe the data
+    (goodness-of-fit p-value below --alpha), 1 when the fit failed or ran out of --max-time.
     """
+    seeds = _fit_seeds(seed_text, old_seeds, "0" if data is not None else "0,1,2")
     if data is not None:
-        _fit_data_cmd(out, data, columns, parameters, seed, bootstrap, refit, measures,
-                      weights, impacts, gravity, params, jobs, formulation, overwrite)
+        if len(seeds) != 1:
+            raise _error(ProblemError("seed", ",".join(map(str, seeds)), "must be one seed "
+                                      "for a --data fit"))
+        _fit_data_cmd(out, data, _FitDataOptions(
+            columns=columns, units=units, parameters=parameters, seed=seeds[0],
+            bootstrap=bootstrap, refit=refit, measures=measures, weights=weights,
+            impacts=impacts, gravity=gravity, params=params, jobs=jobs,
+            gof_replicates=gof_replicates, alpha=alpha, max_time=max_time,
+            formulation=formulation), overwrite)
         return
     reference = api("get_formulation")(formulation).reference or {}
     if not reference:
@@ -344,18 +370,15 @@ def fit_cmd(out: Path, data: Path | None, columns: tuple[str, ...], parameters: 
         if g not in reference:
             raise _error(ProblemError("gravity", g, "must be a condition of the reference "
                                       f"data: {', '.join(reference)}"))
-    try:
-        seed_list = tuple(int(s) for s in seeds.split(","))
-    except ValueError:
-        raise _error(ProblemError("seeds", seeds, "must be comma-separated integers")) from None
     n = 846 if impacts is None else impacts
+    seed_key = ",".join(map(str, seeds))
     try:
-        folder = api("OutputFolder")(out, "fit", {"parameters": parameters, "seeds": seeds,
+        folder = api("OutputFolder")(out, "fit", {"parameters": parameters, "seeds": seed_key,
                                            "impacts": n, "gravity": ",".join(gravities),
                                            "formulation": formulation, "params": list(params)},
-                              seed=seeds, overwrite=overwrite)  # before the fits
+                              seed=seed_key, overwrite=overwrite)  # before the fits
         res = api("fit_noise")(tuple(p.strip() for p in parameters.split(",")),
-                        gravities=gravities, seeds=seed_list, impacts=n, n_jobs=jobs,
+                        gravities=gravities, seeds=seeds, impacts=n, n_jobs=jobs,
                         formulation=formulation,
                         build_options=_key_values(params, "--param"))
         write_csv = api("write_csv")
@@ -367,39 +390,98 @@ def fit_cmd(out: Path, data: Path | None, columns: tuple[str, ...], parameters: 
     click.echo(res.table.to_string(index=False))
 
 
-def _fit_data_cmd(out: Path, data: Path, columns: tuple[str, ...], parameters: str, seed: int,
-                  bootstrap: int, refit: str, measures: str | None, weights: tuple[str, ...],
-                  impacts: int | None, gravity: str | None, params: tuple[str, ...],
-                  jobs: int | None, formulation: str, overwrite: bool) -> None:
+def _fit_seeds(text: str | None, old: str | None, default: str) -> tuple[int, ...]:
+    """``--seed`` (one seed or several, comma-separated); ``--seeds``, its old spelling,
+    still read, with a note."""
+    if old is not None:
+        click.echo("note: --seeds is deprecated; use --seed (one seed or several, "
+                   "comma-separated)", err=True)
+        if text is not None:
+            raise _error(ProblemError("seeds", old, "is also given by --seed"))
+        text = old
+    text = default if text is None else text
+    try:
+        return tuple(int(s) for s in text.split(","))
+    except ValueError:
+        raise _error(ProblemError("seed", text, "must be an integer or comma-separated "
+                                  "integers")) from None
+
+
+@dataclasses.dataclass(frozen=True)
+class _FitDataOptions:
+    """The options of ``fit --data`` as the command line gives them."""
+
+    columns: tuple[str, ...]
+    units: tuple[str, ...]
+    parameters: str
+    seed: int
+    bootstrap: int
+    refit: str
+    measures: str | None
+    weights: tuple[str, ...]
+    impacts: int | None
+    gravity: str | None
+    params: tuple[str, ...]
+    jobs: int | None
+    gof_replicates: int
+    alpha: float
+    max_time: float | None
+    formulation: str
+
+
+def _text_pairs(items: tuple[str, ...], what: str) -> dict[str, str]:
+    """``NAME=TEXT`` pairs, the text as it is (a column name or a unit)."""
+    out = {}
+    for item in items:
+        k, sep, v = item.partition("=")
+        if not sep or not k.strip():
+            raise click.BadParameter(f"expected NAME=VALUE, got {item!r}", param_hint=what)
+        out[k.strip().replace("-", "_")] = v.strip()
+    return out
+
+
+def _fit_data_cmd(out: Path, data: Path, o: _FitDataOptions, overwrite: bool) -> None:
     """``fit --data``: :func:`ocbounce.studies.fitting.fit_data`, its tables written to ``out``."""
     write_csv, write_text = api("write_csv"), api("write_text")
-    names = [p.strip() for p in parameters.split(",") if p.strip()]
-    mapping = {k: str(v) for k, v in _key_values(columns, "--column").items()}
-    w = _key_values(weights, "--weight")
-    spec = {"data": str(data), "columns": mapping, "parameters": names, "seed": seed,
-            "bootstrap": bootstrap, "refit": refit, "measures": measures, "weights": w,
-            "impacts": impacts, "gravity": gravity, "params": list(params),
-            "formulation": formulation}
+    names = [p.strip() for p in o.parameters.split(",") if p.strip()]
+    mapping, units = _text_pairs(o.columns, "--column"), _text_pairs(o.units, "--units")
+    w = _key_values(o.weights, "--weight")
+    spec = {"data": str(data), "columns": mapping, "parameters": names, "seed": o.seed,
+            "bootstrap": o.bootstrap, "refit": o.refit, "measures": o.measures, "weights": w,
+            "impacts": o.impacts, "gravity": o.gravity, "params": list(o.params),
+            "formulation": o.formulation}
+    if units or o.gof_replicates != 199 or o.alpha != 0.01 or o.max_time is not None:
+        spec.update(units=units, gof_replicates=o.gof_replicates, alpha=o.alpha,
+                    max_time=o.max_time)  # (absent at their defaults: older folders match)
     try:
-        folder = api("OutputFolder")(out, "fit", spec, seed=seed, overwrite=overwrite)
-        res = api("fit_data")(data, names, formulation=formulation, columns=mapping,
-                       gravity=None if gravity is None else _gravity(gravity),
-                       measures=[m.strip() for m in measures.split(",")] if measures else None,
-                       weights=w, impacts=impacts, bootstrap=bootstrap, refit=refit,
-                       seed=seed, n_jobs=jobs, build_options=_key_values(params, "--param"))
+        folder = api("OutputFolder")(out, "fit", spec, seed=o.seed, overwrite=overwrite)
+        res = api("fit_data")(
+            data, names, formulation=o.formulation, columns=mapping, units=units,
+            gravity=None if o.gravity is None else _gravity(o.gravity),
+            measures=[m.strip() for m in o.measures.split(",")] if o.measures else None,
+            weights=w, impacts=o.impacts, bootstrap=o.bootstrap, refit=o.refit, seed=o.seed,
+            n_jobs=o.jobs, build_options=_key_values(o.params, "--param"),
+            gof_replicates=o.gof_replicates, alpha=o.alpha, max_time=o.max_time)
+        gof = (res.gof.summary(list(res.settings["conditions"]), res.settings["measures"])
+               if res.gof is not None else None)
         with folder.write() as stage:
             write_csv(stage / "fit.csv", res.table)
             write_csv(stage / "fit_measures.csv", res.measures)
             write_csv(stage / "fit_bootstrap.csv", res.bootstrap)
             write_text(stage / "fit.json", json.dumps(
                 {"status": res.status, "message": res.message, "objective": res.objective,
-                 "evaluations": res.evaluations, "settings": res.settings}, indent=2,
-                default=str))
+                 "evaluations": res.evaluations, "goodness_of_fit": gof,
+                 "settings": res.settings}, indent=2, default=str))
     except (*_INPUT_ERRORS, ValueError, OutputError) as e:
         raise _error(e) from e
     click.echo(res.table.to_string(index=False, float_format=lambda v: f"{v:.4g}"))
     click.echo(f"objective J = {res.objective:.4g} after {res.evaluations} evaluations; "
                f"status {res.status}{': ' + res.message if res.message else ''}")
+    if res.gof is not None and res.status == "fitted":
+        click.echo("goodness of fit: " + res.gof.verdict(list(res.settings["conditions"]),
+                                                         res.settings["measures"]))
+    if res.status == "misfit":
+        sys.exit(ExitCode.POOR_FIT)
     if not res.success:
         sys.exit(ExitCode.NOT_SUCCESSFUL)
 

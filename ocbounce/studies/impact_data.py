@@ -173,8 +173,9 @@ def read_impacts(data: pd.DataFrame | str | Path, columns: Mapping[str, str] | N
     """
     form = get_formulation(formulation)
     df = _read_table(data)
-    declared = _declared_units(columns or {}, units or {})
-    df, sources = _mapped(df, {k: _split_unit(v)[0] for k, v in (columns or {}).items()})
+    specs = {k: _split_unit(v, df.columns) for k, v in _mapping(columns).items()}
+    declared = _declared_units(specs, units or {})
+    df, sources = _mapped(df, {k: v[0] for k, v in specs.items()})
     df = _in_si(df, declared)
     apex = target_apex
     if apex is None:
@@ -233,25 +234,33 @@ def _read_csv(p: Path) -> pd.DataFrame:
     return pd.read_csv(p, sep=sep, decimal=decimal)
 
 
-def _split_unit(spec: Any) -> tuple[Any, str | None]:
-    """``"t[ms]" -> ("t", "ms")``; a name without brackets has no unit."""
+def _mapping(columns: Any) -> Mapping[str, Any]:
+    if columns is None:
+        return {}
+    if not isinstance(columns, Mapping):
+        raise ProblemError("columns", columns, "must map package names to data columns")
+    return columns
+
+
+def _split_unit(spec: Any, names: Any) -> tuple[Any, str | None]:
+    """``"t[ms]" -> ("t", "ms")``; a name without brackets, or a column of the data
+    (``names``) as it is, has no unit."""
+    if spec in names:
+        return spec, None
     m = re.fullmatch(r"\s*(.*?)\s*\[\s*([^\[\]]+?)\s*\]\s*", spec) if isinstance(spec, str) \
         else None
     return (m.group(1), m.group(2)) if m else (spec, None)
 
 
-def _declared_units(columns: Mapping[str, Any], units: Mapping[str, str]
+def _declared_units(specs: Mapping[str, tuple[Any, str | None]], units: Mapping[str, str]
                     ) -> dict[str, tuple[str, float]]:
     """``{package name (time for impact_time): (unit, factor to SI)}`` of the declared
-    units, checked."""
+    units (``specs``: ``{package name: (column, unit or None)}`` of the mapping), checked."""
     if not isinstance(units, Mapping):
         raise ProblemError("units", units, "must map package names to units, e.g. "
                            "{'impact_time': 'ms'}")
-    if not isinstance(columns, Mapping):
-        raise ProblemError("columns", columns, "must map package names to data columns")
     given: dict[str, tuple[str, str]] = {}
-    for ours, spec in columns.items():
-        unit = _split_unit(spec)[1]
+    for ours, (_, unit) in specs.items():
         if unit is not None:
             given[ours] = (unit, f"columns.{ours}")
     for ours, unit in units.items():
