@@ -152,7 +152,7 @@ def _readme_commands() -> list[str]:
 # options come first; click takes the last value given).
 _SMALL = {"simulate": ["--impacts", "20"], "reproduce": ["--impacts", "20", "--gravity", "g7",
                                                          "--jobs", "1"],
-          "fit": ["--impacts", "20", "--gravity", "g7", "--seeds", "0"]}
+          "fit": ["--impacts", "20", "--gravity", "g7", "--seed", "0"]}
 
 
 def _small_sweep(tmp_path):

@@ -284,13 +284,19 @@ def _check_int(name: str, v: Any, lo: int) -> int:
     return int(v)
 
 
-def _parameters(form: Formulation, parameters: Sequence[str], start: Mapping[str, float] | None
+def _parameters(form: Formulation, parameters: Sequence[str], start: Mapping[str, float] | None,
+                build: Mapping[str, Any]
                 ) -> tuple[tuple[str, ...], NDArray, list[str], list[float]]:
+    """The fitted parameters' names, log start values, units and start values, checked
+    (none of them also a fixed option in ``build``)."""
     if isinstance(parameters, str) or not len(parameters):
         raise ProblemError("parameters", parameters, "must be a non-empty list of names")
     names = tuple(FITTABLE_ALIASES.get(p, p) for p in parameters)
     if len(set(names)) != len(names):
         raise ProblemError("parameters", list(parameters), "name a parameter twice")
+    clash = sorted(set(names) & set(build))
+    if clash:
+        raise ProblemError("build_options", clash, "are also fitted parameters")
     start = {FITTABLE_ALIASES.get(k, k): v for k, v in (start or {}).items()}
     unknown = sorted(set(start) - set(names))
     if unknown:
@@ -356,47 +362,38 @@ def fit_data(data: pd.DataFrame | str | Path | Mapping[str, tuple[float, Cycles]
     columns, units, gravity
         Column mapping (a column may carry its unit, ``{"impact_time": "t[ms]"}``), units
         (``{"apex": "cm"}``; default SI) and the recording's gravity (:func:`read_impacts`).
-    measures
+    measures, weights
         Measures of the objective (:data:`MEASURES`; default all of them, ``vhe_gain`` only
-        with a racket velocity column).
-    weights
-        ``{measure: w_m}`` (default 1).
+        with a racket velocity column) and ``{measure: w_m}`` (default 1).
     start
         Start values (default: the formulation's).
     impacts
         Impacts per simulated condition (default: twice the data's cycles plus
         ``drop_first``, at least 200, at most :data:`IMPACTS_CAP`).
-    drop_first
-        Simulated impacts discarded at the start (the paper: 6).
-    bootstrap
-        Replicates for the intervals and the objective's scales (at least 2).
-    block
-        Block length of the moving-block resample (default ``ceil(n^(1/3))``).
-    confidence
-        Level of the percentile intervals.
-    refit
-        ``"linear"`` or ``"full"`` (see the module docstring).
-    fd_step
-        Step in log parameter of the Jacobian (``refit="linear"``).
+    drop_first, bootstrap
+        Simulated impacts discarded at the start (the paper: 6); replicates for the intervals
+        and the objective's scales (at least 2).
+    block, confidence
+        Block length of the moving-block resample (default ``ceil(n^(1/3))``), level of the
+        percentile intervals.
+    refit, fd_step
+        ``"linear"`` or ``"full"`` (see the module docstring); step in log parameter of the
+        Jacobian (``refit="linear"``).
     seed
         Root seed: the fit's simulations use its stream 0, replicate ``b`` its streams
         ``b + 1`` (model) and a Generator spawned from it (resampling).
-    n_jobs
-        Processes for the simulations of the Jacobian and the replicates.
-    progress
-        Progress bars (default: when stderr is a terminal).
-    maxiter
-        Nelder-Mead iterations (default ``60 * len(parameters)``).
+    n_jobs, progress, maxiter
+        Processes for the simulations of the Jacobian and the replicates; progress bars
+        (default: when stderr is a terminal); Nelder-Mead iterations (default ``60 *
+        len(parameters)``).
     build_options
         Further fixed options of the formulation's ``build``.
-    gof_replicates
+    gof_replicates, alpha
         Data sets simulated at the estimate for the goodness of fit (at least ``1 / alpha``;
-        0: no check; see :mod:`ocbounce.studies.fit_gof`).
-    alpha
-        Its level: a p-value below it makes the fit a ``"misfit"``.
+        0: no check; see :mod:`ocbounce.studies.fit_gof`) and its level: a p-value below it
+        makes the fit a ``"misfit"``.
     max_time
-        Wall-time limit (s) of the whole fit, checked between simulations; past it the fit
-        ends with status ``"time_limit"`` (default: none).
+        Wall-time limit (s), checked between simulations (past it: status ``"time_limit"``).
 
     Returns
     -------
@@ -415,50 +412,61 @@ def fit_data(data: pd.DataFrame | str | Path | Mapping[str, tuple[float, Cycles]
     conds = data if isinstance(data, Mapping) else read_impacts(
         data, columns, units=units, formulation=form, gravity=gravity,
         target_apex=build.get("target_apex"))
-    names, x0, punits, starts = _parameters(form, parameters, start)
-    clash = sorted(set(names) & set(build))
-    if clash:
-        raise ProblemError("build_options", clash, "are also fitted parameters")
+    names, x0, punits, starts = _parameters(form, parameters, start, build)
     measures = _measure_names(measures, conds)
-    w = _weights(weights, measures)
     o = _FitSettings.checked(conds, len(names), drop_first=drop_first, bootstrap=bootstrap,
                              impacts=impacts, confidence=confidence, refit=refit,
                              fd_step=fd_step, seed=seed, n_jobs=n_jobs, maxiter=maxiter,
                              gof=(gof_replicates, alpha), max_time=deadline.max_time)
-    show = _progress.wanted(progress)
-    settings = {"formulation": form.name, "parameters": list(names), "measures": list(measures),
-                **o.record(None), "conditions": {k: len(c) for k, (_, c) in conds.items()},
-                "build_options": build, "columns": dict(columns or {}),
-                "units": dict(units or {})}
+    f = _Frame(names, starts, punits, conds, measures, _weights(weights, measures), o, {
+        "formulation": form.name, "parameters": list(names), "measures": list(measures),
+        **o.record(None), "conditions": {k: len(c) for k, (_, c) in conds.items()},
+        "build_options": build, "columns": dict(columns or {}), "units": dict(units or {})})
     try:
-        d, d_boot, settings["block"] = _resampled_measures(conds, measures, o.bootstrap, block,
-                                                           o.seed, deadline)
+        d, d_boot, f.settings["block"] = _resampled_measures(conds, measures, o.bootstrap, block,
+                                                             o.seed, deadline)
     except _OutOfTime as e:
-        nan = np.full((len(conds), len(measures)), np.nan)
-        est = _Estimate(None, float("nan"), None, "time_limit", _late(o, str(e)))
-        return _result(names, starts, punits, conds, measures, w, o, (nan, nan, est),
-                       np.full((o.bootstrap, len(names)), np.nan), None, 0, settings)
+        return f.late(str(e))
     sigma = _sigmas(d, d_boot, conds, measures)
     model = _Model(form.name, tuple(float(g) for g, _ in conds.values()), names, measures,
                    o.impacts, o.drop_first, build, o.seed)
-    fit = _Fitter(model, d, sigma, w, x0, o.maxiter, show, deadline)
+    fit = _Fitter(model, d, sigma, f.w, x0, o.maxiter, _progress.wanted(progress), deadline)
     est = fit.run()
-    gof, boot = _after_fit(fit, est, conds, d_boot, o, show)
-    return _result(names, starts, punits, conds, measures, w, o, (d, sigma, est), boot, gof,
-                   fit.evaluations, settings)
+    gof, boot = _after_fit(fit, est, conds, d_boot, o)
+    return f.result(d, sigma, est, boot, gof, fit.evaluations)
 
 
-def _result(names: Sequence[str], starts: Sequence[float], punits: Sequence[str],
-            conds: Mapping[str, tuple[float, Cycles]], measures: Sequence[str], w: NDArray,
-            o: _FitSettings, fitted: tuple[NDArray, NDArray, _Estimate], boot: NDArray,
-            gof: GoodnessOfFit | None, evaluations: int, settings: dict[str, Any]) -> DataFit:
-    """The :class:`DataFit` of the estimate ``fitted = (d, sigma, est)``."""
-    d, sigma, est = fitted
-    return DataFit(table=_parameter_table(names, est, boot, o.confidence, starts, punits),
-                   measures=_measure_table(conds, measures, d, sigma, est, w, gof),
-                   bootstrap=pd.DataFrame(np.exp(boot), columns=list(names)),
-                   objective=est.fun, evaluations=evaluations, status=est.status,
-                   message=est.message, settings=settings, gof=gof)
+@dataclass(frozen=True)
+class _Frame:
+    """What every outcome of a fit reports beside its estimate."""
+
+    names: tuple[str, ...]
+    starts: Sequence[float]
+    punits: Sequence[str]
+    conds: Mapping[str, tuple[float, Cycles]]
+    measures: tuple[str, ...]
+    w: NDArray
+    o: _FitSettings
+    settings: dict[str, Any]
+
+    def late(self, stage: str) -> DataFit:
+        """The :class:`DataFit` of a fit that ran out of time before it began."""
+        nan = np.full((len(self.conds), len(self.measures)), np.nan)
+        return self.result(nan, nan, _Estimate(None, float("nan"), None, "time_limit",
+                                               _late(self.o, stage)), None, None, 0)
+
+    def result(self, d: NDArray, sigma: NDArray, est: _Estimate, boot: NDArray | None,
+               gof: GoodnessOfFit | None, evaluations: int) -> DataFit:
+        """The :class:`DataFit` of the estimate ``est`` (``boot=None``: no replicates)."""
+        if boot is None:
+            boot = np.full((self.o.bootstrap, len(self.names)), np.nan)
+        return DataFit(
+            table=_parameter_table(self.names, est, boot, self.o.confidence, self.starts,
+                                   self.punits),
+            measures=_measure_table(self.conds, self.measures, d, sigma, est, self.w, gof),
+            bootstrap=pd.DataFrame(np.exp(boot), columns=list(self.names)),
+            objective=est.fun, evaluations=evaluations, status=est.status,
+            message=est.message, settings=self.settings, gof=gof)
 
 
 def _check_time(max_time: Any) -> float | None:
@@ -476,8 +484,7 @@ def _late(o: _FitSettings, stage: str) -> str:
 
 
 def _after_fit(fit: _Fitter, est: _Estimate, conds: Mapping[str, tuple[float, Cycles]],
-               d_boot: NDArray, o: _FitSettings, show: bool
-               ) -> tuple[GoodnessOfFit | None, NDArray]:
+               d_boot: NDArray, o: _FitSettings) -> tuple[GoodnessOfFit | None, NDArray]:
     """The goodness of fit and the bootstrap estimates (log parameters; NaN rows for
     replicates not refitted) of a fit; ``est``'s status and message updated (a misfit, the
     time limit, replicates that could not be refitted)."""
