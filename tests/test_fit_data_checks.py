@@ -167,21 +167,25 @@ def test_the_package_columns_are_in_the_units_a_trial_declares():
 
 
 def test_goodness_of_fit_arithmetic():
-    # J of a replicate: the fit's objective of the model's measures against the replicate's
-    d, s = np.array([[1.0, 2.0]]), np.array([[0.0, 2.0]])
+    # the data and each replicate scored alike: the fit's objective against the mean of the
+    # other data sets (the replicate that lost the ball, NaN, left out)
+    d = np.array([[1.0, 2.0]])
     sims = np.array([[[0.5, 2.0]], [[2.0, 2.0]], [[np.nan, 2.0]], [[-1.5, 2.0]]])
 
     def J(a, b):
         return float(np.mean((a - b) ** 2))
 
-    g = goodness_of_fit(J, s, d, sims, alpha=0.1)
-    np.testing.assert_allclose(g.null, [0.125, 2.0, 1.125])
-    assert g.objective == 0.5 and g.replicates == 4
+    g = goodness_of_fit(J, d, sims, alpha=0.1)
+    # means of the others: data (0.5 + 2 - 1.5)/3 = 1/3; replicates 0.5, 0, 3.5/3
+    assert g.objective == pytest.approx((1 - 1 / 3) ** 2 / 2)
+    np.testing.assert_allclose(g.null, [0.0, 2.0, (1.5 + 3.5 / 3) ** 2 / 2])
+    assert g.replicates == 4 and len(g.null) == 3
     assert g.p_value == (1 + 2) / (1 + 3)  # two replicates as far as the data, or farther
+    assert g.passed
     mu, sd = np.mean([0.5, 2.0, -1.5]), np.std([0.5, 2.0, -1.5], ddof=1)
     assert g.z[0, 0] == pytest.approx((1.0 - mu) / sd)
     # a data set 4x the replicates: their deviations from their mean halved
-    h = goodness_of_fit(J, s, d, sims, alpha=0.1, scale=np.array([0.5]))
+    h = goodness_of_fit(J, d, sims, alpha=0.1, scale=np.array([0.5]))
     assert h.null_sd[0, 0] == pytest.approx(sd / 2)
     with pytest.raises(ProblemError, match="gof_replicates=99: must be >= 100"):
         check_gof_options(99, 0.01)
@@ -199,7 +203,6 @@ def test_a_fit_to_the_models_own_data_passes_its_check(recording):
     assert res.settings["gof_replicates"] == 39 and res.settings["alpha"] == 0.05
     m = res.measures
     assert {"null_mean", "null_sd", "z"} <= set(m.columns) and m.z.abs().max() < 3
-    assert g.objective == res.objective
 
 
 @pytest.mark.slow
@@ -237,7 +240,7 @@ def test_cli_fit_data_units_gof_and_exit_codes(tmp_path, recording):
                                   "height_error=he_mm", "--units", "height_error=mm",
                                   "--out", str(tmp_path / "b")])
     assert r.exit_code == 0, r.output
-    assert "goodness of fit: J = " in r.output and "status fitted" in r.output
+    assert "goodness of fit: Q = " in r.output and "status fitted" in r.output
     doc = json.loads((tmp_path / "b" / "fit.json").read_text())
     assert doc["goodness_of_fit"]["passed"] and doc["settings"]["units"] == {
         "height_error": "mm"}

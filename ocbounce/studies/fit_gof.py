@@ -2,22 +2,29 @@ r"""The goodness of fit of :func:`~ocbounce.studies.fitting.fit_data`: the fit's
 against its null distribution, from the model's own data sets at the estimate.
 
 At the estimate :math:`\hat\theta`, ``R`` data sets are simulated (each with its own seed, the
-same number of impacts per condition as the data, ``drop_first`` dropped), and each one's
-measures :math:`d^{(r)}` scored as the data were:
+same number of impacts per condition as the data, ``drop_first`` dropped). The data's
+measures :math:`d` and the replicates' :math:`d^{(1)}, \dots, d^{(R)}` are then scored alike,
+each by the objective of the fit against the mean of the *other* ``R`` data sets:
 
-.. math:: J^{(r)} = \frac{1}{n}\sum_{c}\sum_{m} w_m
-    \left(\frac{s_{cm}(\hat\theta) - d^{(r)}_{cm}}{\sigma_{cm}}\right)^2
+.. math:: Q^{(k)} = \frac{1}{n}\sum_{c}\sum_{m} w_m
+    \left(\frac{d^{(k)}_{cm} - \bar d^{(-k)}_{cm}}{\sigma_{cm}}\right)^2
 
-with the fit's own simulation :math:`s(\hat\theta)` and scales :math:`\sigma` (fixed weights,
-so the scales need not be exact for the test to hold its level). The p-value is
-:math:`(1 + \#\{J^{(r)} \ge J\}) / (R + 1)`; a fit with :math:`p < \alpha` is a misfit. The
-replicates are not refitted, so the test is conservative by the parameters the fit adjusts
-(the data's :math:`J` is a minimum over :math:`\theta`, the replicates' are not).
+(:math:`d^{(0)} = d`; the fit's weights and scales, fixed, so that they need not be exact
+for the test to hold its level). Were :math:`\hat\theta` not fitted to the data, the data
+and the replicates would be exchangeable, and :math:`p = (1 + \#\{Q^{(r)} \ge Q^{(0)}\}) /
+(R + 1)` exact; fitted, the test is conservative by the parameters adjusted. A fit with
+:math:`p < \alpha` is a misfit.
+
+The model's measures are the replicates' mean, not the fit's own simulation
+:math:`s(\hat\theta)`: with common random numbers the objective :math:`J(\theta)` is rough
+(a new :math:`\theta` re-times the cycles, so the same draws land elsewhere), and its minimum
+matches the data by chance as well as by :math:`\theta`; :math:`J` itself would stand far
+below its null and the test would lose its power.
 
 Per condition and measure, the data's standardized residual is
-:math:`z_{cm} = (d_{cm} - \bar d_{cm}) / SD(d_{cm})` over the replicates. Data sets of more than
-``cap`` impacts are represented by replicates of ``cap`` impacts, their deviations from the
-replicates' mean scaled by :math:`\sqrt{cap/n}` (each measure's sampling error falls as
+:math:`z_{cm} = (d_{cm} - \bar d_{cm}) / SD(d_{cm})` over the replicates. Data sets of more
+than ``cap`` impacts are represented by replicates of ``cap`` impacts, their deviations from
+the replicates' mean scaled by :math:`\sqrt{cap/n}` (each measure's sampling error falls as
 :math:`1/\sqrt{n}`).
 """
 
@@ -41,11 +48,11 @@ class GoodnessOfFit:
     Attributes
     ----------
     objective
-        The data's :math:`J` at the estimate.
+        The data's :math:`Q^{(0)}`: the fit's objective against the replicates' mean.
     null
-        :math:`J^{(r)}` of each replicate that completed (one per replicate).
+        :math:`Q^{(r)}` of each replicate that completed.
     p_value
-        :math:`(1 + \\#\\{J^{(r)} \\ge J\\}) / (R + 1)` over those replicates.
+        :math:`(1 + \\#\\{Q^{(r)} \\ge Q^{(0)}\\}) / (R + 1)` over those replicates.
     alpha
         The level: ``p_value < alpha`` is a misfit.
     replicates
@@ -87,7 +94,7 @@ class GoodnessOfFit:
         """One line: the objective against its null, and the worst measure."""
         s = self.summary(conditions, measures)
         worst = s["largest_z"]
-        return (f"J = {self.objective:.4g} against {s['completed']} of the model's own data sets "
+        return (f"Q = {self.objective:.4g} against {s['completed']} of the model's own data sets "
                 f"at the estimate (median {s['null_quantiles']['0.5']:.3g}, 99 % "
                 f"{s['null_quantiles']['0.99']:.3g}): p = {self.p_value:.3g} "
                 f"{'<' if not self.passed else '>='} alpha {self.alpha:g}; largest residual "
@@ -110,17 +117,16 @@ def check_gof_options(replicates: object, alpha: object) -> tuple[int, float]:
     return int(replicates), float(alpha)
 
 
-def goodness_of_fit(objective: Callable[[NDArray, NDArray], float], s: NDArray, d: NDArray,
-                    sims: NDArray, alpha: float, scale: NDArray | None = None
-                    ) -> GoodnessOfFit:
+def goodness_of_fit(objective: Callable[[NDArray, NDArray], float], d: NDArray,
+                    sims: NDArray, alpha: float, scale: NDArray | None = None) -> GoodnessOfFit:
     """The test of the module docstring.
 
     Parameters
     ----------
     objective
-        ``J(s, d)`` of the fit.
-    s, d
-        The fit's simulated measures at the estimate and the data's (conditions x measures).
+        ``J(s, d)`` of the fit (the model's measures ``s`` against data measures ``d``).
+    d
+        The data's measures (conditions x measures).
     sims
         The replicates' measures (replicates x conditions x measures; NaN rows for replicates
         that did not complete).
@@ -135,14 +141,18 @@ def goodness_of_fit(objective: Callable[[NDArray, NDArray], float], s: NDArray, 
     if scale is not None and reps.size:
         mean = reps.mean(axis=0)
         reps = mean + (reps - mean) * np.asarray(scale)[None, :, None]
-    J = float(objective(s, d))
-    null = np.array([objective(s, r) for r in reps])
-    p = float((1 + np.sum(null >= J)) / (1 + null.size)) if null.size else float("nan")
-    if reps.shape[0] >= 2:
-        mu, sd = reps.mean(axis=0), reps.std(axis=0, ddof=1)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            z = (d - mu) / sd
-    else:
-        mu = sd = z = np.full_like(d, np.nan)
-    return GoodnessOfFit(objective=J, null=null, p_value=p, alpha=alpha,
+    R = reps.shape[0]
+    if R < 2:
+        nan = np.full_like(d, np.nan)
+        return GoodnessOfFit(objective=float("nan"), null=np.empty(0), p_value=float("nan"),
+                             alpha=alpha, replicates=int(len(sims)), z=nan, null_mean=nan,
+                             null_sd=nan)
+    pooled = np.concatenate([d[None], reps])  # k = 0: the data
+    others = (pooled.sum(axis=0)[None] - pooled) / R  # the mean of the other R data sets
+    Q = np.array([objective(others[k], pooled[k]) for k in range(R + 1)])
+    mu, sd = reps.mean(axis=0), reps.std(axis=0, ddof=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = (d - mu) / sd
+    return GoodnessOfFit(objective=float(Q[0]), null=Q[1:],
+                         p_value=float((1 + np.sum(Q[1:] >= Q[0])) / (R + 1)), alpha=alpha,
                          replicates=int(len(sims)), z=z, null_mean=mu, null_sd=sd)

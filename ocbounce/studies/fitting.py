@@ -532,7 +532,7 @@ def _goodness(fit: _Fitter, est: _Estimate, conds: Mapping[str, tuple[float, Cyc
     finally:
         bar.close()
     scale = np.sqrt(m / n) if np.any(m < n) else None
-    return goodness_of_fit(fit.objective, est.s, fit.d, sims, o.alpha, scale)
+    return goodness_of_fit(fit.objective, fit.d, sims, o.alpha, scale)
 
 
 @dataclass(frozen=True)
