@@ -735,8 +735,9 @@ class _Fitter:
             x = best[1] if best[0] < self.PENALTY else None
             return _Estimate(x, float(best[0]) if x is not None else float("nan"),
                              None if x is None else cache[x.tobytes()], "time_limit",
-                             f"the wall-time limit passed during {e} (best of "
-                             f"{self.evaluations} evaluations)")
+                             f"wall-time limit reached during {e}: the best of "
+                             f"{self.evaluations} evaluations; raise max_time, or lower "
+                             "impacts")
         finally:
             if own:
                 bar.close()
