@@ -203,6 +203,10 @@ def test_a_fit_to_the_models_own_data_passes_its_check(recording):
     assert res.settings["gof_replicates"] == 39 and res.settings["alpha"] == 0.05
     m = res.measures
     assert {"null_mean", "null_sd", "z"} <= set(m.columns) and m.z.abs().max() < 3
+    # each replicate's seed is fixed by its stream: worker processes change no number
+    two = fit_data(recording, ["n_vel"], **{**FAST, "n_jobs": 2})
+    np.testing.assert_array_equal(two.gof.null, g.null)
+    assert two.gof.p_value == g.p_value
 
 
 @pytest.mark.slow
@@ -278,3 +282,8 @@ def test_cli_old_seeds_spelling_still_works(tmp_path, monkeypatch):
     assert seen["seeds"] == (4, 5) and "--seeds is deprecated" in r.output
     r = CliRunner().invoke(main, ["fit", "--seed", "7", "--out", str(tmp_path / "t")])
     assert r.exit_code == 0 and seen["seeds"] == (7,)
+    r = CliRunner().invoke(main, ["fit", "--seed", "7", "--seeds", "8", "--out",
+                                  str(tmp_path / "u")])
+    assert r.exit_code == ExitCode.INVALID_INPUT and "also given by --seed" in r.output
+    r = CliRunner().invoke(main, ["fit", "--seed", "x", "--out", str(tmp_path / "v")])
+    assert r.exit_code == ExitCode.INVALID_INPUT and "invalid seed='x'" in r.output
