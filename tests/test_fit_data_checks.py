@@ -287,3 +287,13 @@ def test_cli_old_seeds_spelling_still_works(tmp_path, monkeypatch):
     assert r.exit_code == ExitCode.INVALID_INPUT and "also given by --seed" in r.output
     r = CliRunner().invoke(main, ["fit", "--seed", "x", "--out", str(tmp_path / "v")])
     assert r.exit_code == ExitCode.INVALID_INPUT and "invalid seed='x'" in r.output
+
+
+def test_a_trial_and_its_folder_are_read_at_their_gravity(tmp_path):
+    tr = simulate("ronsse2010", gravity="g4", impacts=30, seed=3, record_series=False,
+                  progress=False)
+    tr.save(tmp_path / "trial")
+    for data in (tr, tmp_path / "trial", str(tmp_path / "trial")):
+        conds = read_impacts(data)
+        assert list(conds) == ["g4"] and conds["g4"][0] == 1.57
+        np.testing.assert_allclose(conds["g4"][1].he, tr.impacts.height_error[:-1], rtol=1e-15)

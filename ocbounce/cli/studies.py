@@ -284,9 +284,9 @@ def _sweep_failures(df: Any, n_ok: int) -> None:
 @main.command("fit")
 @click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="Folder for the fit's tables (fit.csv, ...).")
-@click.option("--data", type=click.Path(exists=True, dir_okay=False, path_type=Path),
-              default=None, help="Fit to this per-impact table (CSV or Parquet) instead of "
-              "Table 3.")
+@click.option("--data", type=click.Path(exists=True, path_type=Path),
+              default=None, help="Fit to this per-impact table (CSV or Parquet, or a trial "
+              "folder written by simulate --out) instead of Table 3.")
 @click.option("--column", "columns", multiple=True, metavar="NAME=COLUMN[UNIT]",
               help="Map a data column, with its unit, e.g. --column impact_time=t_imp[ms] "
                    "(names: impact_time, apex, height_error, period, racket_velocity, "

@@ -34,6 +34,7 @@ import pandas as pd
 from numpy.typing import NDArray
 
 from ocbounce.errors import DataError, ProblemError
+from ocbounce.results.trial import Trial
 from ocbounce.statement.formulation import Formulation, get_formulation
 
 __all__ = ["COLUMN_NAMES", "UNITS", "Cycles", "cycles_of", "read_impacts"]
@@ -136,7 +137,7 @@ def _floats(df: pd.DataFrame, name: str, allow_first_nan: bool = False) -> NDArr
     return x
 
 
-def read_impacts(data: pd.DataFrame | str | Path, columns: Mapping[str, str] | None = None,
+def read_impacts(data: pd.DataFrame | Trial | str | Path, columns: Mapping[str, str] | None = None,
                  *, units: Mapping[str, str] | None = None,
                  formulation: str | Formulation = "ronsse2010", gravity: Any = None,
                  target_apex: float | None = None) -> dict[str, tuple[float, Cycles]]:
@@ -147,7 +148,9 @@ def read_impacts(data: pd.DataFrame | str | Path, columns: Mapping[str, str] | N
     ----------
     data
         A DataFrame or a CSV file (comma, semicolon, tab or ``|`` separated, detected; with
-        ``;`` a decimal comma is read too) or a Parquet file (``.parquet``).
+        ``;`` a decimal comma is read too) or a Parquet file (``.parquet``); or a
+        :class:`~ocbounce.results.trial.Trial` or the folder its ``save`` wrote (its impact
+        table, at its gravity unless ``gravity`` is given).
     columns
         ``{package name: data column}``, e.g. ``{"impact_time": "t_imp"}`` (names:
         :data:`COLUMN_NAMES`); a column may carry its unit, ``{"impact_time": "t_imp[ms]"}``.
@@ -172,6 +175,11 @@ def read_impacts(data: pd.DataFrame | str | Path, columns: Mapping[str, str] | N
         A missing column, an unknown name or unit, non-finite values, too few impacts.
     """
     form = get_formulation(formulation)
+    if isinstance(data, (str, Path)) and Path(data).is_dir():
+        data = Trial.load(data)
+    if isinstance(data, Trial):
+        gravity = data.gravity if gravity is None else gravity
+        data = data.impacts
     df = _read_table(data)
     specs = {k: _split_unit(v, df.columns) for k, v in _mapping(columns).items()}
     declared = _declared_units(specs, units or {})
