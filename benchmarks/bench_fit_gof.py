@@ -9,6 +9,7 @@ then the pass rate on the model's own data (target >= 90 %) and the flag rate (s
 ``misfit``) on the other model's.
 
 Run:  python benchmarks/bench_fit_gof.py [--seeds 20] [--impacts 300] [--other open_loop]
+      [--other-only]
 """
 
 from __future__ import annotations
@@ -62,15 +63,19 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--other", default="open_loop",
                     help="open_loop, or NAME=VALUE of the full model (e.g. n_pos=0.1)")
+    ap.add_argument("--other-only", action="store_true",
+                    help="Fit the other model's data only (no pass rate).")
     args = ap.parse_args()
     print(f"{args.seeds} seeds, {args.impacts} impacts at g7, n_vel fitted; "
           f"{args.replicates} replicates, alpha {args.alpha}, bootstrap {args.bootstrap}")
-    own = _fits("model", args.seeds, args.impacts, None, args)
+    if not args.other_only:
+        own = _fits("model", args.seeds, args.impacts, None, args)
     other = _fits(args.other, args.seeds, args.impacts, args.other, args)
-    passed = np.mean([s == "fitted" for s in own])
+    if not args.other_only:
+        passed = np.mean([s == "fitted" for s in own])
+        print(f"pass rate on the model's own data: {100 * passed:.0f} % "
+              f"({sum(s == 'fitted' for s in own)}/{len(own)}; target >= 90 %)")
     flagged = np.mean([s == "misfit" for s in other])
-    print(f"pass rate on the model's own data: {100 * passed:.0f} % "
-          f"({sum(s == 'fitted' for s in own)}/{len(own)}; target >= 90 %)")
     print(f"flag rate on data of {args.other}: {100 * flagged:.0f} % "
           f"({sum(s == 'misfit' for s in other)}/{len(other)})")
 
