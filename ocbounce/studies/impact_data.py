@@ -224,7 +224,7 @@ def _read_table(data: pd.DataFrame | str | Path) -> pd.DataFrame:
 def _read_csv(p: Path) -> pd.DataFrame:
     """A CSV file, its separator detected on its first lines (``csv.Sniffer``), its header
     checked for duplicated names (which pandas would rename ``x.1``)."""
-    with p.open(newline="") as f:
+    with p.open(newline="", encoding="utf-8-sig") as f:
         sample = "".join(line for _, line in zip(range(50), f, strict=False))
     try:
         sep = csv.Sniffer().sniff(sample, delimiters=",;\t|").delimiter
