@@ -4,8 +4,8 @@ For each of ``--seeds`` seeds, a recording of ``--impacts`` impacts at g7 is sim
 model (n_vel = 0.05 m/s, the first 6 dropped) and from another model (default: the open-loop
 ablation, ``feedback="open_loop"``; ``--other n_pos=0.1`` for the full model with another
 n_pos), and ``n_vel`` is fitted to each with the default check (``gof_replicates=199``,
-``alpha=0.01``). Prints one line per fit (status, estimate, J, p-value, the largest |z|),
-then the pass rate on the model's own data (target >= 90 %) and the flag rate (status
+``alpha=0.01``). Prints one line per fit (status, estimate, the fit's J, the check's Q and
+p-value, the largest |z|), then the pass rate on the model's own data (target >= 90 %) and the flag rate (status
 ``misfit``) on the other model's.
 
 Run:  python benchmarks/bench_fit_gof.py [--seeds 20] [--impacts 300] [--other open_loop]
@@ -46,7 +46,8 @@ def _fits(label: str, seeds: int, impacts: int, other: str | None, args) -> list
         g = res.gof
         z = res.measures.set_index("measure").z.abs()
         print(f"{label:>10s} seed {s:2d}: {res.status:8s} n_vel {res.table.estimate[0]:.4f} "
-              f"J {res.objective:8.3g} p {g.p_value if g else float('nan'):.3f} "
+              f"J {res.objective:8.3g} Q {g.objective if g else float('nan'):8.3g} "
+              f"p {g.p_value if g else float('nan'):.3f} "
               f"max|z| {z.max():5.2f} ({z.idxmax()}) {time.perf_counter() - t0:5.1f} s",
               flush=True)
         statuses.append(res.status)
