@@ -5,8 +5,8 @@ model (n_vel = 0.05 m/s, the first 6 dropped) and from another model (default: t
 ablation, ``feedback="open_loop"``; ``--other n_pos=0.1`` for the full model with another
 n_pos), and ``n_vel`` is fitted to each with the default check (``gof_replicates=199``,
 ``alpha=0.01``). Prints one line per fit (status, estimate, the fit's J, the check's Q and
-p-value, the largest |z|), then the pass rate on the model's own data (target >= 90 %) and the flag rate (status
-``misfit``) on the other model's.
+p-value, the largest |z|), then the pass rate on the model's own data (target >= 90 %) and
+the flag rate (status ``misfit``) on the other model's.
 
 Run:  python benchmarks/bench_fit_gof.py [--seeds 20] [--impacts 300] [--other open_loop]
       [--other-only]
