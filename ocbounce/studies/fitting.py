@@ -1,5 +1,5 @@
 r"""Fitting the model to a user's own recordings: a per-impact table in, parameters with
-bootstrap confidence intervals out.
+bootstrap confidence intervals and a goodness of fit out.
 
 The data
 --------
@@ -9,7 +9,10 @@ file holds several conditions), or any other names mapped onto these with ``colu
 (``{"impact_time": "t_imp", "apex": "peak"}``; ``impact_time`` is an alias of ``time``). With
 only ``period`` (the interval since the previous impact), the impact times are its running
 sum. A recorded ``apex`` becomes ``height_error = apex - target_apex`` with the formulation's
-target apex (or ``target_apex=`` of the build options).
+target apex (or ``target_apex=`` of the build options). A mapped column declares its unit
+(``{"impact_time": "t_imp[ms]"}`` or ``units={"impact_time": "ms"}``; default SI), and every
+condition's values are checked against the ball's physics before the fit
+(:mod:`ocbounce.studies.impact_data`).
 
 The measures
 ------------
@@ -44,6 +47,12 @@ simulated measures linearized around the estimate (their Jacobian in :math:`\log
 central differences, step ``fd_step``, with the fit's seeds) — one simulation per replicate;
 ``refit="full"`` re-runs Nelder-Mead from the estimate. The interval is the percentile interval
 of the replicates' estimates.
+
+The goodness of fit
+-------------------
+``gof_replicates`` data sets of the data's size simulated at the estimate score the data
+against the model's own variability (:mod:`ocbounce.studies.fit_gof`); a p-value below
+``alpha`` makes the fit a ``"misfit"``. ``max_time`` bounds the wall time (``"time_limit"``).
 """
 
 from __future__ import annotations
