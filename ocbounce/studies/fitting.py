@@ -1,5 +1,5 @@
 r"""Fitting the model to a user's own recordings: a per-impact table in, parameters with
-bootstrap confidence intervals out.
+bootstrap confidence intervals and a goodness of fit out.
 
 The data
 --------
@@ -9,7 +9,10 @@ file holds several conditions), or any other names mapped onto these with ``colu
 (``{"impact_time": "t_imp", "apex": "peak"}``; ``impact_time`` is an alias of ``time``). With
 only ``period`` (the interval since the previous impact), the impact times are its running
 sum. A recorded ``apex`` becomes ``height_error = apex - target_apex`` with the formulation's
-target apex (or ``target_apex=`` of the build options).
+target apex (or ``target_apex=`` of the build options). A mapped column declares its unit
+(``{"impact_time": "t_imp[ms]"}`` or ``units={"impact_time": "ms"}``; default SI), and every
+condition's values are checked against the ball's physics before the fit
+(:mod:`ocbounce.studies.impact_data`).
 
 The measures
 ------------
@@ -44,11 +47,18 @@ simulated measures linearized around the estimate (their Jacobian in :math:`\log
 central differences, step ``fd_step``, with the fit's seeds) — one simulation per replicate;
 ``refit="full"`` re-runs Nelder-Mead from the estimate. The interval is the percentile interval
 of the replicates' estimates.
+
+The goodness of fit
+-------------------
+``gof_replicates`` data sets of the data's size simulated at the estimate score the data
+against the model's own variability (:mod:`ocbounce.studies.fit_gof`); a p-value below
+``alpha`` makes the fit a ``"misfit"``. ``max_time`` bounds the wall time (``"time_limit"``).
 """
 
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -63,37 +73,23 @@ from ocbounce.errors import ProblemError
 from ocbounce.numerics.discretize import one_blas_thread
 from ocbounce.simulation.driver import simulate
 from ocbounce.statement.formulation import Formulation, get_formulation, trial_problem
+from ocbounce.studies.fit_gof import GoodnessOfFit, check_gof_options, goodness_of_fit
+from ocbounce.studies.impact_data import COLUMN_NAMES, UNITS, Cycles, cycles_of, read_impacts
 from ocbounce.studies.reproduce import pin_blas
 
 __all__ = ["MEASURES", "Cycles", "read_impacts", "cycles_of", "fit_data", "DataFit",
-           "FITTABLE_ALIASES"]
-
-COLUMN_NAMES = ("time", "impact_time", "height_error", "apex", "period", "racket_velocity",
-                "condition", "gravity")
-"""The names a data column can be mapped onto (``impact_time`` is ``time``)."""
+           "FITTABLE_ALIASES", "COLUMN_NAMES", "UNITS"]
 
 FITTABLE_ALIASES = {"c": "signal_noise"}
 """Short names of fittable parameters."""
 
+IMPACTS_CAP = 20_000
+"""The largest default of ``impacts``, and the largest goodness-of-fit replicate (a larger
+data set's replicates are scaled, see :mod:`ocbounce.studies.fit_gof`)."""
 
-@dataclass(frozen=True)
-class Cycles:
-    """The cycle rows of one condition: ``he`` (m), ``period`` (s), ``he_next`` (m) and
-    ``v_next`` (m/s, the racket velocity at the impact that ends the cycle; None without
-    it)."""
-
-    he: NDArray
-    period: NDArray
-    he_next: NDArray
-    v_next: NDArray | None
-
-    def __len__(self) -> int:
-        return int(self.he.size)
-
-    def take(self, rows: NDArray) -> Cycles:
-        """The cycles ``rows`` (a resample)."""
-        return Cycles(self.he[rows], self.period[rows], self.he_next[rows],
-                      None if self.v_next is None else self.v_next[rows])
+GOF_STREAM = 1 << 20
+"""Goodness-of-fit replicate ``r`` simulates with stream ``GOF_STREAM + r`` (the fit: stream
+0, bootstrap replicate ``b``: ``b + 1``)."""
 
 
 def _sd(x: NDArray) -> float:
@@ -128,143 +124,6 @@ def _measure(cycles: Cycles, names: Sequence[str]) -> NDArray:
     return np.array([MEASURES[n][1](cycles) for n in names])
 
 
-def cycles_of(impacts: pd.DataFrame, target_apex: float | None = None) -> Cycles:
-    """The cycle rows of a per-impact table (columns ``time`` or ``period``, ``height_error``
-    or ``apex``; optional ``racket_velocity``).
-
-    Raises
-    ------
-    ProblemError
-        A missing column, non-finite values, impact times that do not increase, fewer than 5
-        impacts.
-    """
-    if "time" in impacts:
-        t = _floats(impacts, "time")
-    elif "period" in impacts:
-        p = _floats(impacts, "period", allow_first_nan=True)
-        t = np.concatenate([[0.0], np.cumsum(p[1:])])
-    else:
-        raise ProblemError("data", list(impacts.columns), "have neither an impact time nor a "
-                           "period column", "map one with columns={'impact_time': NAME}")
-    if "height_error" in impacts:
-        he = _floats(impacts, "height_error")
-    elif "apex" in impacts:
-        if target_apex is None:
-            raise ProblemError("target_apex", None, "is needed to turn apex into height error")
-        he = _floats(impacts, "apex") - float(target_apex)
-    else:
-        raise ProblemError("data", list(impacts.columns), "have neither a height error nor an "
-                           "apex column", "map one with columns={'apex': NAME}")
-    if t.size < 5:
-        raise ProblemError("data", t.size, "must have at least 5 impacts per condition")
-    if np.any(np.diff(t) <= 0):
-        k = int(np.flatnonzero(np.diff(t) <= 0)[0]) + 1
-        raise ProblemError("data.time", float(t[k]), f"must increase (row {k} is not after "
-                           "the one before it)")
-    v = _floats(impacts, "racket_velocity") if "racket_velocity" in impacts else None
-    return Cycles(he=he[:-1], period=np.diff(t), he_next=he[1:],
-                  v_next=None if v is None else v[1:])
-
-
-def _floats(df: pd.DataFrame, name: str, allow_first_nan: bool = False) -> NDArray:
-    x = pd.to_numeric(df[name], errors="coerce").to_numpy(dtype=float)
-    check = x[1:] if allow_first_nan else x
-    bad = ~np.isfinite(check)
-    if bad.any():
-        k = int(np.flatnonzero(bad)[0]) + (1 if allow_first_nan else 0)
-        raise ProblemError(f"data.{name}", df[name].iloc[k], f"must be a finite number (row {k})")
-    return x
-
-
-def read_impacts(data: pd.DataFrame | str | Path, columns: Mapping[str, str] | None = None,
-                 *, formulation: str | Formulation = "ronsse2010", gravity: Any = None,
-                 target_apex: float | None = None) -> dict[str, tuple[float, Cycles]]:
-    """The cycles of a per-impact table, per condition: ``{name: (gravity, Cycles)}``.
-
-    Parameters
-    ----------
-    data
-        A DataFrame or a CSV file (or a Parquet file, ``.parquet``).
-    columns
-        ``{package name: data column}``, e.g. ``{"impact_time": "t_imp"}`` (names:
-        :data:`COLUMN_NAMES`).
-    formulation
-        Gives the condition names and the target apex.
-    gravity
-        The condition of the whole table (a name or m/s^2) when it has no ``condition`` or
-        ``gravity`` column.
-    target_apex
-        For an ``apex`` column (default: the formulation's).
-    """
-    form = get_formulation(formulation)
-    df = _read_table(data)
-    df = _mapped(df, columns or {})
-    if target_apex is None and "height_error" not in df:
-        target_apex = form.parameter("target_apex")[0]
-    groups = _conditions(df, form, gravity)
-    return {name: (g, cycles_of(sub.reset_index(drop=True), target_apex))
-            for name, (g, sub) in groups.items()}
-
-
-def _read_table(data: pd.DataFrame | str | Path) -> pd.DataFrame:
-    if isinstance(data, pd.DataFrame):
-        return data
-    if not isinstance(data, (str, Path)):
-        raise ProblemError("data", type(data).__name__, "must be a DataFrame or a file path")
-    p = Path(data)
-    if not p.is_file():
-        raise ProblemError("data", str(p), "is not a file")
-    try:
-        return pd.read_parquet(p) if p.suffix == ".parquet" else pd.read_csv(p)
-    except (OSError, ValueError, ImportError) as e:
-        raise ProblemError("data", str(p), f"cannot be read as a table: {e}") from None
-
-
-def _mapped(df: pd.DataFrame, columns: Mapping[str, str]) -> pd.DataFrame:
-    if not isinstance(columns, Mapping):
-        raise ProblemError("columns", columns, "must map package names to data columns")
-    rename = {}
-    for ours, theirs in columns.items():
-        if ours not in COLUMN_NAMES:
-            raise ProblemError("columns", ours, f"is not a column name of the package: "
-                               f"{', '.join(COLUMN_NAMES)}")
-        if theirs not in df.columns:
-            raise ProblemError(f"columns.{ours}", theirs, "is not a column of the data",
-                               f"columns: {', '.join(map(str, df.columns))}")
-        rename[theirs] = "time" if ours == "impact_time" else ours
-    out = df.rename(columns=rename)
-    if "impact_time" in out and "time" not in out:
-        out = out.rename(columns={"impact_time": "time"})
-    return out
-
-
-def _conditions(df: pd.DataFrame, form: Formulation, gravity: Any
-                ) -> dict[str, tuple[float, pd.DataFrame]]:
-    key = "condition" if "condition" in df else "gravity" if "gravity" in df else None
-    if key is None:
-        if gravity is None:
-            raise ProblemError("gravity", None, "is needed: the data have no condition or "
-                               "gravity column", "pass the gravity of the recording")
-        g = form.gravity_value(gravity)
-        name = gravity if isinstance(gravity, str) else _name(form, g)
-        return {name: (g, df)}
-    if gravity is not None:
-        raise ProblemError("gravity", gravity, f"is also given by the data's {key!r} column")
-    out = {}
-    for value, sub in df.groupby(key, sort=False):
-        try:
-            g = form.gravity_value(value.item() if isinstance(value, np.generic) else value)
-        except ProblemError as e:
-            raise ProblemError(f"data.{key}", value, e.requirement, e.hint) from None
-        out[str(value) if key == "condition" else _name(form, g)] = (g, sub)
-    return out
-
-
-def _name(form: Formulation, g: float) -> str:
-    return next((c for c, v in form.conditions.items() if math.isclose(v, g, rel_tol=1e-9)),
-                f"g={g:g}")
-
-
 # --------------------------------------------------------------------------------------------
 # The model's measures
 # --------------------------------------------------------------------------------------------
@@ -284,9 +143,11 @@ class _Model:
     seed: int
 
 
-def _simulate(model: _Model, log_theta: NDArray, stream: int) -> NDArray:
+def _simulate(model: _Model, log_theta: NDArray, stream: int,
+              impacts: Sequence[int] | None = None) -> NDArray:
     """The measures (conditions x measures) at ``exp(log_theta)``, seeds of stream ``stream``
-    (the same stream: common random numbers); NaN for a run that did not complete."""
+    (the same stream: common random numbers), ``impacts`` per condition (default
+    ``model.impacts``); NaN for a run that did not complete."""
     values = dict(zip(model.parameters, np.exp(log_theta).tolist(), strict=True))
     out = np.full((len(model.gravities), len(model.measures)), np.nan)
     with one_blas_thread():
@@ -294,8 +155,8 @@ def _simulate(model: _Model, log_theta: NDArray, stream: int) -> NDArray:
             seed = np.random.SeedSequence(model.seed, spawn_key=(stream, i))
             problem = trial_problem(model.formulation, {**dict(model.build), **values,
                                                         "gravity": g})
-            tr = simulate(problem, impacts=model.impacts, seed=seed, record_series=False,
-                          progress=False)
+            tr = simulate(problem, impacts=model.impacts if impacts is None else impacts[i],
+                          seed=seed, record_series=False, progress=False)
             if tr.status != "completed" or len(tr.impacts) < model.drop_first + 5:
                 continue
             cyc = cycles_of(tr.impacts.iloc[model.drop_first:].reset_index(drop=True))
@@ -303,8 +164,25 @@ def _simulate(model: _Model, log_theta: NDArray, stream: int) -> NDArray:
     return out
 
 
-def _task(args: tuple[_Model, NDArray, int]) -> NDArray:
+def _task(args: tuple) -> NDArray:
     return _simulate(*args)
+
+
+class _OutOfTime(Exception):
+    """The fit's wall-time limit passed; the argument names the stage."""
+
+
+@dataclass(frozen=True)
+class _Deadline:
+    """``max_time`` seconds from ``start`` (``time.monotonic``, one clock for the forked
+    workers too)."""
+
+    max_time: float | None
+    start: float = field(default_factory=time.monotonic)
+
+    def check(self, stage: str) -> None:
+        if self.max_time is not None and time.monotonic() - self.start > self.max_time:
+            raise _OutOfTime(stage)
 
 
 def _refit_task(args: tuple[_Fitter, NDArray, NDArray, int]) -> NDArray:
@@ -326,11 +204,14 @@ class _Pool:
         if n_jobs > 1 and sys.platform.startswith("linux") and not mp.current_process().daemon:
             self.pool = mp.get_context("fork").Pool(n_jobs, initializer=pin_blas)
 
-    def map(self, fn: Callable[[Any], NDArray], tasks: Sequence[Any], bar: Any
-            ) -> list[NDArray]:
+    def map(self, fn: Callable[[Any], NDArray], tasks: Sequence[Any], bar: Any,
+            deadline: _Deadline | None = None, stage: str = "") -> list[NDArray]:
+        """``[fn(t) for t in tasks]``; :class:`_OutOfTime` once ``deadline`` has passed."""
+        check = deadline.check if deadline is not None else (lambda _: None)
         if self.pool is None:
             out = []
             for t in tasks:
+                check(stage)
                 out.append(fn(t))
                 bar.update(1)
             return out
@@ -338,6 +219,7 @@ class _Pool:
         for r in self.pool.imap(fn, tasks):
             results.append(r)
             bar.update(1)
+            check(stage)
         return results
 
     def close(self) -> None:
@@ -361,7 +243,9 @@ class DataFit:
         One row per parameter: ``parameter, estimate, ci_low, ci_high, start, unit``.
     measures
         One row per condition and measure: the data's value and bootstrap SD, the model's at
-        the estimate, the weight.
+        the estimate, the weight, and against the goodness-of-fit replicates: their mean
+        (``null_mean``) and SD (``null_sd``) of the measure and the data's standardized
+        residual ``z``.
     bootstrap
         One row per replicate: its estimates (NaN for a replicate whose refit failed).
     objective
@@ -369,10 +253,16 @@ class DataFit:
     evaluations
         Objective evaluations of the fit.
     status, message
-        ``"fitted"`` or ``"failed"`` (the model lost the ball at the estimate, the optimizer
-        did not converge, ...), and why.
+        ``"fitted"``; ``"misfit"`` (fitted, but the data lie outside the model's own data sets
+        at the estimate: goodness-of-fit p-value below ``alpha``); ``"time_limit"`` (the
+        wall-time limit ``max_time`` passed: the best estimate so far, intervals only if they
+        were complete); ``"failed"`` (the model lost the ball at the estimate, the optimizer
+        did not converge, ...); and why.
     settings
-        What produced it (seeds, impacts, refit, block length, confidence, ...).
+        What produced it (seeds, impacts, refit, block length, confidence, units, ...).
+    gof
+        The goodness of fit (:class:`~ocbounce.studies.fit_gof.GoodnessOfFit`; None when not
+        run: ``gof_replicates=0``, or the fit did not succeed).
     """
 
     table: pd.DataFrame
@@ -383,15 +273,18 @@ class DataFit:
     status: str = "fitted"
     message: str = ""
     settings: dict[str, Any] = field(default_factory=dict)
+    gof: GoodnessOfFit | None = None
 
     @property
     def success(self) -> bool:
+        """True for a fit that passed its goodness-of-fit check (status ``"fitted"``)."""
         return self.status == "fitted"
 
     def __repr__(self) -> str:
         rows = ", ".join(f"{r.parameter}={r.estimate:.4g} [{r.ci_low:.4g}, {r.ci_high:.4g}]"
                          for r in self.table.itertuples())
-        return f"<DataFit {self.status}: {rows}; J={self.objective:.3g}>"
+        p = f", p={self.gof.p_value:.3g}" if self.gof is not None else ""
+        return f"<DataFit {self.status}: {rows}; J={self.objective:.3g}{p}>"
 
 
 def _check_int(name: str, v: Any, lo: int) -> int:
@@ -400,13 +293,19 @@ def _check_int(name: str, v: Any, lo: int) -> int:
     return int(v)
 
 
-def _parameters(form: Formulation, parameters: Sequence[str], start: Mapping[str, float] | None
+def _parameters(form: Formulation, parameters: Sequence[str], start: Mapping[str, float] | None,
+                build: Mapping[str, Any]
                 ) -> tuple[tuple[str, ...], NDArray, list[str], list[float]]:
+    """The fitted parameters' names, log start values, units and start values, checked
+    (none of them also a fixed option in ``build``)."""
     if isinstance(parameters, str) or not len(parameters):
         raise ProblemError("parameters", parameters, "must be a non-empty list of names")
     names = tuple(FITTABLE_ALIASES.get(p, p) for p in parameters)
     if len(set(names)) != len(names):
         raise ProblemError("parameters", list(parameters), "name a parameter twice")
+    clash = sorted(set(names) & set(build))
+    if clash:
+        raise ProblemError("build_options", clash, "are also fitted parameters")
     start = {FITTABLE_ALIASES.get(k, k): v for k, v in (start or {}).items()}
     unknown = sorted(set(start) - set(names))
     if unknown:
@@ -453,8 +352,9 @@ def fit_data(data: pd.DataFrame | str | Path | Mapping[str, tuple[float, Cycles]
              drop_first: int = 6, bootstrap: int = 200, block: int | None = None,
              confidence: float = 0.95, refit: str = "linear", fd_step: float = 0.1,
              seed: int = 0, n_jobs: int | None = 1, progress: bool | None = None,
-             maxiter: int | None = None, build_options: Mapping[str, Any] | None = None
-             ) -> DataFit:
+             maxiter: int | None = None, build_options: Mapping[str, Any] | None = None,
+             units: Mapping[str, str] | None = None, gof_replicates: int = 199,
+             alpha: float = 0.01, max_time: float | None = None) -> DataFit:
     """Fit model parameters to a user's per-impact recordings (see the module docstring).
 
     Parameters
@@ -468,41 +368,41 @@ def fit_data(data: pd.DataFrame | str | Path | Mapping[str, tuple[float, Cycles]
         ``w_rest_coefficient``, ...).
     formulation
         The model (a name or a :class:`~ocbounce.statement.formulation.Formulation`).
-    columns, gravity
-        Column mapping and the recording's gravity (:func:`read_impacts`).
-    measures
+    columns, units, gravity
+        Column mapping (a column may carry its unit, ``{"impact_time": "t[ms]"}``), units
+        (``{"apex": "cm"}``; default SI) and the recording's gravity (:func:`read_impacts`).
+    measures, weights
         Measures of the objective (:data:`MEASURES`; default all of them, ``vhe_gain`` only
-        with a racket velocity column).
-    weights
-        ``{measure: w_m}`` (default 1).
+        with a racket velocity column) and ``{measure: w_m}`` (default 1).
     start
         Start values (default: the formulation's).
     impacts
         Impacts per simulated condition (default: twice the data's cycles plus
-        ``drop_first``, at least 200).
-    drop_first
-        Simulated impacts discarded at the start (the paper: 6).
-    bootstrap
-        Replicates for the intervals and the objective's scales (at least 2).
-    block
-        Block length of the moving-block resample (default ``ceil(n^(1/3))``).
-    confidence
-        Level of the percentile intervals.
-    refit
-        ``"linear"`` or ``"full"`` (see the module docstring).
-    fd_step
-        Step in log parameter of the Jacobian (``refit="linear"``).
+        ``drop_first``, at least 200, at most :data:`IMPACTS_CAP`).
+    drop_first, bootstrap
+        Simulated impacts discarded at the start (the paper: 6); replicates for the intervals
+        and the objective's scales (at least 2).
+    block, confidence
+        Block length of the moving-block resample (default ``ceil(n^(1/3))``), level of the
+        percentile intervals.
+    refit, fd_step
+        ``"linear"`` or ``"full"`` (see the module docstring); step in log parameter of the
+        Jacobian (``refit="linear"``).
     seed
         Root seed: the fit's simulations use its stream 0, replicate ``b`` its streams
         ``b + 1`` (model) and a Generator spawned from it (resampling).
-    n_jobs
-        Processes for the simulations of the Jacobian and the replicates.
-    progress
-        Progress bars (default: when stderr is a terminal).
-    maxiter
-        Nelder-Mead iterations (default ``60 * len(parameters)``).
+    n_jobs, progress, maxiter
+        Processes for the simulations of the Jacobian and the replicates; progress bars
+        (default: when stderr is a terminal); Nelder-Mead iterations (default ``60 *
+        len(parameters)``).
     build_options
         Further fixed options of the formulation's ``build``.
+    gof_replicates, alpha
+        Data sets simulated at the estimate for the goodness of fit (at least ``1 / alpha``;
+        0: no check; see :mod:`ocbounce.studies.fit_gof`) and its level: a p-value below it
+        makes the fit a ``"misfit"``.
+    max_time
+        Wall-time limit (s), checked between simulations (past it: status ``"time_limit"``).
 
     Returns
     -------
@@ -510,52 +410,138 @@ def fit_data(data: pd.DataFrame | str | Path | Mapping[str, tuple[float, Cycles]
 
     Raises
     ------
+    DataError
+        Data the model cannot have produced in their declared units (:func:`read_impacts`).
     ProblemError
         Bad data (named column and row), parameters, options.
     """
     form = get_formulation(formulation)
     build = dict(build_options or {})
+    deadline = _Deadline(_check_time(max_time))
     conds = data if isinstance(data, Mapping) else read_impacts(
-        data, columns, formulation=form, gravity=gravity, target_apex=build.get("target_apex"))
-    names, x0, units, starts = _parameters(form, parameters, start)
-    clash = sorted(set(names) & set(build))
-    if clash:
-        raise ProblemError("build_options", clash, "are also fitted parameters")
+        data, columns, units=units, formulation=form, gravity=gravity,
+        target_apex=build.get("target_apex"))
+    names, x0, punits, starts = _parameters(form, parameters, start, build)
     measures = _measure_names(measures, conds)
-    w = _weights(weights, measures)
     o = _FitSettings.checked(conds, len(names), drop_first=drop_first, bootstrap=bootstrap,
                              impacts=impacts, confidence=confidence, refit=refit,
-                             fd_step=fd_step, seed=seed, n_jobs=n_jobs, maxiter=maxiter)
-    show = _progress.wanted(progress)
-    d, d_boot, blocks = _resampled_measures(conds, measures, o.bootstrap, block, o.seed)
+                             fd_step=fd_step, seed=seed, n_jobs=n_jobs, maxiter=maxiter,
+                             gof=(gof_replicates, alpha), max_time=deadline.max_time)
+    f = _Frame(names, starts, punits, conds, measures, _weights(weights, measures), o, {
+        "formulation": form.name, "parameters": list(names), "measures": list(measures),
+        **o.record(None), "conditions": {k: len(c) for k, (_, c) in conds.items()},
+        "build_options": build, "columns": dict(columns or {}), "units": dict(units or {})})
+    try:
+        d, d_boot, f.settings["block"] = _resampled_measures(conds, measures, o.bootstrap, block,
+                                                             o.seed, deadline)
+    except _OutOfTime as e:
+        return f.late(str(e))
     sigma = _sigmas(d, d_boot, conds, measures)
     model = _Model(form.name, tuple(float(g) for g, _ in conds.values()), names, measures,
                    o.impacts, o.drop_first, build, o.seed)
-    fit = _Fitter(model, d, sigma, w, x0, o.maxiter, show)
+    fit = _Fitter(model, d, sigma, f.w, x0, o.maxiter, _progress.wanted(progress), deadline)
     est = fit.run()
-    boot, message = _replicates(fit, est, d_boot, o, show)
-    settings = {"formulation": form.name, "parameters": list(names), "measures": list(measures),
-                **o.record(blocks), "conditions": {k: len(c) for k, (_, c) in conds.items()},
-                "build_options": build}
-    return DataFit(table=_parameter_table(names, est, boot, o.confidence, starts, units),
-                   measures=_measure_table(conds, measures, d, sigma, est, w),
-                   bootstrap=pd.DataFrame(np.exp(boot), columns=list(names)),
-                   objective=est.fun, evaluations=fit.evaluations, status=est.status,
-                   message=message, settings=settings)
+    gof, boot = _after_fit(fit, est, conds, d_boot, o)
+    return f.result(d, sigma, est, boot, gof, fit.evaluations)
 
 
-def _replicates(fit: _Fitter, est: Any, d_boot: NDArray, o: _FitSettings, show: bool
-                ) -> tuple[NDArray, str]:
-    """The bootstrap estimates (log parameters; NaN rows for replicates not refitted) and
-    the fit's message (naming the replicates that could not be refitted)."""
+@dataclass(frozen=True)
+class _Frame:
+    """What every outcome of a fit reports beside its estimate."""
+
+    names: tuple[str, ...]
+    starts: Sequence[float]
+    punits: Sequence[str]
+    conds: Mapping[str, tuple[float, Cycles]]
+    measures: tuple[str, ...]
+    w: NDArray
+    o: _FitSettings
+    settings: dict[str, Any]
+
+    def late(self, stage: str) -> DataFit:
+        """The :class:`DataFit` of a fit that ran out of time before it began."""
+        nan = np.full((len(self.conds), len(self.measures)), np.nan)
+        return self.result(nan, nan, _Estimate(None, float("nan"), None, "time_limit",
+                                               _late(self.o, stage)), None, None, 0)
+
+    def result(self, d: NDArray, sigma: NDArray, est: _Estimate, boot: NDArray | None,
+               gof: GoodnessOfFit | None, evaluations: int) -> DataFit:
+        """The :class:`DataFit` of the estimate ``est`` (``boot=None``: no replicates)."""
+        if boot is None:
+            boot = np.full((self.o.bootstrap, len(self.names)), np.nan)
+        return DataFit(
+            table=_parameter_table(self.names, est, boot, self.o.confidence, self.starts,
+                                   self.punits),
+            measures=_measure_table(self.conds, self.measures, d, sigma, est, self.w, gof),
+            bootstrap=pd.DataFrame(np.exp(boot), columns=list(self.names)),
+            objective=est.fun, evaluations=evaluations, status=est.status,
+            message=est.message, settings=self.settings, gof=gof)
+
+
+def _check_time(max_time: Any) -> float | None:
+    if max_time is None:
+        return None
+    if isinstance(max_time, bool) or not (isinstance(max_time, (int, float))
+                                          and 0 < max_time < math.inf):
+        raise ProblemError("max_time", max_time, "must be a number of seconds > 0 (or None)")
+    return float(max_time)
+
+
+def _late(o: _FitSettings, stage: str) -> str:
+    return (f"wall-time limit of {o.max_time:g} s reached during {stage}; raise max_time, or "
+            "lower impacts, bootstrap or gof_replicates")
+
+
+def _after_fit(fit: _Fitter, est: _Estimate, conds: Mapping[str, tuple[float, Cycles]],
+               d_boot: NDArray, o: _FitSettings) -> tuple[GoodnessOfFit | None, NDArray]:
+    """The goodness of fit and the bootstrap estimates (log parameters; NaN rows for
+    replicates not refitted) of a fit; ``est``'s status and message updated (a misfit, the
+    time limit, replicates that could not be refitted)."""
     boot = np.full((o.bootstrap, len(fit.model.parameters)), np.nan)
-    if est.x is not None:
-        boot = _bootstrap(fit, est.x, d_boot, o.refit, o.fd_step, o.n_jobs, show)
-    message = est.message
+    gof = None
+    if est.status != "fitted":
+        return gof, boot
+    pool = _Pool(min(o.n_jobs, max(o.bootstrap, o.gof_replicates)))
+    try:
+        gof = _goodness(fit, est, conds, o, pool)
+        boot = _bootstrap(fit, est.x, d_boot, o.refit, o.fd_step, pool)
+    except _OutOfTime as e:
+        est.status, est.message = "time_limit", _late(o, str(e))
+        return gof, boot
+    finally:
+        pool.close()
+    notes = []
+    if gof is not None and not gof.passed:
+        est.status = "misfit"
+        notes.append("the data lie outside the model's own data sets at the estimate: "
+                     + gof.verdict(list(conds), fit.model.measures))
+    elif gof is not None and not gof.null.size:
+        notes.append("no goodness-of-fit replicate completed at the estimate")
     n_bad = int((~np.isfinite(boot).all(axis=1)).sum())
-    if n_bad and est.status == "fitted":
-        message = f"{n_bad} of {o.bootstrap} replicates could not be refitted"
-    return boot, message
+    if n_bad:
+        notes.append(f"{n_bad} of {o.bootstrap} replicates could not be refitted")
+    est.message = "; ".join(notes)
+    return gof, boot
+
+
+def _goodness(fit: _Fitter, est: _Estimate, conds: Mapping[str, tuple[float, Cycles]],
+              o: _FitSettings, pool: _Pool) -> GoodnessOfFit | None:
+    """The goodness of fit at the estimate (None for ``gof_replicates=0``): replicate ``r``
+    simulated with stream ``GOF_STREAM + r``, as many impacts per condition as the data
+    (at most :data:`IMPACTS_CAP`, then scaled)."""
+    if o.gof_replicates == 0:
+        return None
+    n = np.array([len(c) for _, c in conds.values()])
+    m = np.minimum(n, IMPACTS_CAP)
+    sizes = tuple(int(k) + 1 + o.drop_first for k in m)
+    tasks = [(fit.model, est.x, GOF_STREAM + r, sizes) for r in range(o.gof_replicates)]
+    bar = _progress.bar(len(tasks), fit.show, "goodness of fit", "simulation")
+    try:
+        sims = np.array(pool.map(_task, tasks, bar, fit.deadline, "the goodness of fit"))
+    finally:
+        bar.close()
+    scale = np.sqrt(m / n) if np.any(m < n) else None
+    return goodness_of_fit(fit.objective, fit.d, sims, o.alpha, scale)
 
 
 @dataclass(frozen=True)
@@ -571,41 +557,53 @@ class _FitSettings:
     seed: int
     n_jobs: int
     maxiter: int
+    gof_replicates: int
+    alpha: float
+    max_time: float | None
 
     @classmethod
     def checked(cls, conds: Mapping[str, tuple[float, Cycles]], n_parameters: int, *,
                 drop_first: Any, bootstrap: Any, impacts: Any, confidence: Any, refit: Any,
-                fd_step: Any, seed: Any, n_jobs: Any, maxiter: Any) -> _FitSettings:
+                fd_step: Any, seed: Any, n_jobs: Any, maxiter: Any, gof: tuple[Any, Any],
+                max_time: float | None) -> _FitSettings:
         """The settings, each checked (and the defaults of ``impacts``, ``n_jobs`` and
-        ``maxiter`` filled in)."""
+        ``maxiter`` filled in); ``gof = (gof_replicates, alpha)``."""
         drop_first = _check_int("drop_first", drop_first, 0)
         bootstrap = _check_int("bootstrap", bootstrap, 2)
         n_max = max(len(c) for _, c in conds.values())
         impacts = _check_int("impacts", impacts, drop_first + 5) if impacts is not None else max(
-            200, 2 * n_max + drop_first)
+            200, min(2 * n_max + drop_first, IMPACTS_CAP))
         _check_options(confidence, refit, fd_step)
+        gof_replicates, alpha = check_gof_options(*gof)
         return cls(drop_first=drop_first, bootstrap=bootstrap, impacts=impacts,
                    confidence=confidence, refit=refit, fd_step=fd_step,
                    seed=_check_int("seed", seed, 0),
                    n_jobs=_check_int("n_jobs", n_jobs, 1) if n_jobs is not None else 2,
                    maxiter=_check_int("maxiter", maxiter, 1) if maxiter is not None
-                   else 60 * n_parameters)
+                   else 60 * n_parameters, gof_replicates=gof_replicates, alpha=alpha,
+                   max_time=max_time)
 
     def record(self, block: Any) -> dict[str, Any]:
         """The settings as the fit's ``settings`` records them (with the ``block`` length)."""
         return {"impacts": self.impacts, "drop_first": self.drop_first,
                 "bootstrap": self.bootstrap, "block": block, "confidence": self.confidence,
-                "refit": self.refit, "fd_step": self.fd_step, "seed": self.seed}
+                "refit": self.refit, "fd_step": self.fd_step, "seed": self.seed,
+                "gof_replicates": self.gof_replicates, "alpha": self.alpha,
+                "max_time": self.max_time}
 
 
 def _measure_table(conds: Mapping[str, tuple[float, Cycles]], measures: Sequence[str],
-                   d: NDArray, sigma: NDArray, est: Any, w: NDArray) -> pd.DataFrame:
+                   d: NDArray, sigma: NDArray, est: Any, w: NDArray,
+                   gof: GoodnessOfFit | None) -> pd.DataFrame:
     """One row per condition and measure: the data, their bootstrap SD, the model at the
-    estimate and the weight."""
-    at_est = est.s if est.s is not None else np.full_like(d, np.nan)
+    estimate, the weight, the goodness-of-fit replicates' mean and SD and the data's z."""
+    nan = np.full_like(d, np.nan)
+    at_est = est.s if est.s is not None else nan
+    mu, sd, z = (gof.null_mean, gof.null_sd, gof.z) if gof is not None else (nan, nan, nan)
     return pd.DataFrame([
         {"condition": k, "gravity": g, "measure": m, "unit": MEASURES[m][0], "data": d[i, j],
-         "data_bootstrap_sd": sigma[i, j], "model": at_est[i, j], "weight": w[j]}
+         "data_bootstrap_sd": sigma[i, j], "model": at_est[i, j], "weight": w[j],
+         "null_mean": mu[i, j], "null_sd": sd[i, j], "z": z[i, j]}
         for i, (k, (g, _)) in enumerate(conds.items()) for j, m in enumerate(measures)])
 
 
@@ -637,7 +635,7 @@ def _check_options(confidence: Any, refit: Any, fd_step: Any) -> None:
 
 
 def _resampled_measures(conds: Mapping[str, tuple[float, Cycles]], measures: Sequence[str],
-                        bootstrap: int, block: int | None, seed: int
+                        bootstrap: int, block: int | None, seed: int, deadline: _Deadline
                         ) -> tuple[NDArray, NDArray, dict[str, int]]:
     """The data's measures (conditions x measures), those of ``bootstrap`` moving-block
     resamples (replicate ``b`` with the Generator of ``SeedSequence(seed).spawn(...)[b + 1]``)
@@ -645,8 +643,11 @@ def _resampled_measures(conds: Mapping[str, tuple[float, Cycles]], measures: Seq
     rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(bootstrap + 1)]
     d = np.array([_measure(c, measures) for _, c in conds.values()])
     blocks = {k: _block_len(block, len(c)) for k, (_, c) in conds.items()}
-    d_boot = np.array([[_measure(c.take(_block_rows(rngs[b + 1], len(c), blocks[k])), measures)
-                        for k, (_, c) in conds.items()] for b in range(bootstrap)])
+    d_boot = np.empty((bootstrap, *d.shape))
+    for b in range(bootstrap):
+        deadline.check("the data's bootstrap resamples")
+        d_boot[b] = [_measure(c.take(_block_rows(rngs[b + 1], len(c), blocks[k])), measures)
+                     for k, (_, c) in conds.items()]
     return d, d_boot, blocks
 
 
@@ -700,9 +701,10 @@ class _Fitter:
     PENALTY = 1e6
 
     def __init__(self, model: _Model, d: NDArray, sigma: NDArray, w: NDArray, x0: NDArray,
-                 maxiter: int, show: bool) -> None:
+                 maxiter: int, show: bool, deadline: _Deadline | None = None) -> None:
         self.model, self.d, self.sigma, self.w, self.x0 = model, d, sigma, w, x0
         self.maxiter, self.show = maxiter, show
+        self.deadline = deadline or _Deadline(None)
         self.evaluations = 0
 
     def objective(self, s: NDArray, d: NDArray) -> float:
@@ -719,20 +721,32 @@ class _Fitter:
         own = bar is None
         bar = _progress.bar(None, self.show, "fit", "evaluation") if own else bar
         cache: dict[bytes, NDArray] = {}
+        best: list[Any] = [math.inf, None]  # the lowest J so far and its x
 
         def J(x: NDArray) -> float:
+            self.deadline.check("the fit")
             s = _simulate(self.model, x, stream)
             cache[np.asarray(x).tobytes()] = s
             self.evaluations += 1
             if own:
                 bar.update(1)
-            return self.objective(s, d)
+            j = self.objective(s, d)
+            if j < best[0]:
+                best[:] = [j, np.array(x)]
+            return j
 
         simplex = x0 + np.vstack([np.zeros(x0.size), 0.3 * np.eye(x0.size)])
         try:
             res = minimize(J, x0, method="Nelder-Mead",
                            options={"initial_simplex": simplex, "xatol": 1e-3, "fatol": 1e-4,
                                     "maxiter": self.maxiter})
+        except _OutOfTime as e:
+            x = best[1] if best[0] < self.PENALTY else None
+            return _Estimate(x, float(best[0]) if x is not None else float("nan"),
+                             None if x is None else cache[x.tobytes()], "time_limit",
+                             f"wall-time limit reached during {e}: the best of "
+                             f"{self.evaluations} evaluations; raise max_time, or lower "
+                             "impacts")
         finally:
             if own:
                 bar.close()
@@ -748,23 +762,19 @@ class _Fitter:
 
 
 def _bootstrap(fit: _Fitter, x: NDArray, d_boot: NDArray, refit: str, fd_step: float,
-               n_jobs: int, show: bool) -> NDArray:
+               pool: _Pool) -> NDArray:
     """The replicates' estimates (replicates x parameters, in log parameter)."""
     B, k = len(d_boot), x.size
-    pool = _Pool(min(n_jobs, B))
+    if refit == "full":
+        return _full_refits(fit, x, d_boot, pool)
+    bar = _progress.bar(2 * k + B, fit.show, "bootstrap", "simulation")
     try:
-        if refit == "full":
-            return _full_refits(fit, x, d_boot, pool, show)
-        bar = _progress.bar(2 * k + B, show, "bootstrap", "simulation")
-        try:
-            steps = [x + fd_step * e for e in np.eye(k)] + [x - fd_step * e for e in np.eye(k)]
-            tasks = [(fit.model, xs, 0) for xs in steps] + [(fit.model, x, b + 1)
-                                                            for b in range(B)]
-            sims = pool.map(_task, tasks, bar)
-        finally:
-            bar.close()
+        steps = [x + fd_step * e for e in np.eye(k)] + [x - fd_step * e for e in np.eye(k)]
+        tasks = [(fit.model, xs, 0) for xs in steps] + [(fit.model, x, b + 1)
+                                                        for b in range(B)]
+        sims = pool.map(_task, tasks, bar, fit.deadline, "the bootstrap")
     finally:
-        pool.close()
+        bar.close()
     jac = np.stack([(sims[i] - sims[k + i]) / (2 * fd_step) for i in range(k)], axis=-1)
     out = np.full((B, k), np.nan)
     scale = np.sqrt(fit.w)[None, :] / fit.sigma  # conditions x measures
@@ -780,11 +790,10 @@ def _bootstrap(fit: _Fitter, x: NDArray, d_boot: NDArray, refit: str, fd_step: f
     return out
 
 
-def _full_refits(fit: _Fitter, x: NDArray, d_boot: NDArray, pool: _Pool, show: bool
-                 ) -> NDArray:
-    bar = _progress.bar(len(d_boot), show, "bootstrap", "refit")
+def _full_refits(fit: _Fitter, x: NDArray, d_boot: NDArray, pool: _Pool) -> NDArray:
+    bar = _progress.bar(len(d_boot), fit.show, "bootstrap", "refit")
     try:
         tasks = [(fit, d_boot[b], x, b + 1) for b in range(len(d_boot))]
-        return np.array(pool.map(_refit_task, tasks, bar))
+        return np.array(pool.map(_refit_task, tasks, bar, fit.deadline, "the bootstrap"))
     finally:
         bar.close()
