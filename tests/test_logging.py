@@ -9,6 +9,7 @@ import pytest
 
 import ocbounce
 from formulations import ronsse2010
+from ocbounce.studies.fitting import fit_data
 from ocbounce.studies.reproduce import reproduce
 
 
@@ -66,3 +67,15 @@ def test_reproduce_logs_each_condition(info, tmp_path):
     assert any(ln.startswith("condition g = 9.81 m/s^2 (open-loop feedback): ")
                for ln in lines)
     assert any(ln.startswith("wrote ") and ln.endswith("rep") for ln in lines)
+
+
+def test_fit_logs_what_it_fits_and_its_outcome(info):
+    tr = ocbounce.simulate(ronsse2010.build(gravity="g7"), impacts=40, seed=3,
+                           record_series=False, progress=False)
+    res = fit_data(tr, ["n_vel"], gravity="g7", bootstrap=2, gof_replicates=0, maxiter=2,
+                   impacts=40, seed=1, n_jobs=1, progress=False)
+    lines = _lines(info)
+    assert any(ln.startswith("fitting n_vel of ronsse2010 to 1 condition(s) (g7) on ")
+               for ln in lines)
+    assert any(ln.startswith("estimate after ") for ln in lines)
+    assert any(ln.startswith(f"fit {res.status}") for ln in lines)

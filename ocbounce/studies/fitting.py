@@ -57,6 +57,7 @@ against the model's own variability (:mod:`ocbounce.studies.fit_gof`); a p-value
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -79,6 +80,8 @@ from ocbounce.studies.reproduce import pin_blas
 
 __all__ = ["MEASURES", "Cycles", "read_impacts", "cycles_of", "fit_data", "DataFit",
            "FITTABLE_ALIASES", "COLUMN_NAMES", "UNITS"]
+
+log = logging.getLogger(__name__)
 
 FITTABLE_ALIASES = {"c": "signal_noise"}
 """Short names of fittable parameters."""
@@ -431,18 +434,25 @@ def fit_data(data: pd.DataFrame | str | Path | Mapping[str, tuple[float, Cycles]
         "formulation": form.name, "parameters": list(names), "measures": list(measures),
         **o.record(None), "conditions": {k: len(c) for k, (_, c) in conds.items()},
         "build_options": build, "columns": dict(columns or {}), "units": dict(units or {})})
+    log.info("fitting %s of %s to %d condition(s) (%s) on %s", ", ".join(names), form.name,
+             len(conds), ", ".join(conds), ", ".join(measures))
     try:
         d, d_boot, f.settings["block"] = _resampled_measures(conds, measures, o.bootstrap, block,
                                                              o.seed, deadline)
     except _OutOfTime as e:
+        log.info("fit time_limit before the first simulation: %s", e)
         return f.late(str(e))
     sigma = _sigmas(d, d_boot, conds, measures)
     model = _Model(form.name, tuple(float(g) for g, _ in conds.values()), names, measures,
                    o.impacts, o.drop_first, build, o.seed)
     fit = _Fitter(model, d, sigma, f.w, x0, o.maxiter, _progress.wanted(progress), deadline)
     est = fit.run()
+    log.info("estimate after %d evaluations: %s (objective %.6g)", fit.evaluations,
+             est.status, est.fun)
     gof, boot = _after_fit(fit, est, conds, d_boot, o)
-    return f.result(d, sigma, est, boot, gof, fit.evaluations)
+    out = f.result(d, sigma, est, boot, gof, fit.evaluations)
+    log.info("fit %s%s", out.status, f": {out.message}" if out.message else "")
+    return out
 
 
 @dataclass(frozen=True)
