@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import io
 import os
 import tempfile
 from collections.abc import Mapping
@@ -129,17 +132,20 @@ def _check_with_osqp(name: str, value: Any) -> None:
     except ImportError:  # pragma: no cover - the backend is unavailable and says so
         return
     one = sp.csc_matrix(np.ones((1, 1)))
+    said_py = io.StringIO()  # OSQP prints through Python's streams or C's, by build
     with tempfile.TemporaryFile(mode="w+") as sink:
         saved = [os.dup(1), os.dup(2)]
         try:
             os.dup2(sink.fileno(), 1)
             os.dup2(sink.fileno(), 2)
-            osqp.OSQP().setup(one, np.zeros(1), one, -np.ones(1), np.ones(1), verbose=False,
-                              **{name: value})
+            with contextlib.redirect_stdout(said_py), contextlib.redirect_stderr(said_py):
+                osqp.OSQP().setup(one, np.zeros(1), one, -np.ones(1), np.ones(1),
+                                  verbose=False, **{name: value})
             refused = None
         except Exception as e:  # OSQPException, ValueError, TypeError of a bad value
             refused = e
         finally:
+            _flush_c_streams()  # OSQP's printf may sit in C's buffer of a pipe
             os.dup2(saved[0], 1)
             os.dup2(saved[1], 2)
             for fd in saved:
@@ -147,8 +153,18 @@ def _check_with_osqp(name: str, value: Any) -> None:
         if refused is None:
             return
         sink.seek(0)
-        said = [ln.split(":", 1)[-1].strip() for ln in sink.read().splitlines()
+        said = [ln.split(":", 1)[-1].strip()
+                for ln in (sink.read() + said_py.getvalue()).splitlines()
                 if "validate_settings" in ln]
     first = str(refused).strip().splitlines()[0] if str(refused).strip() else ""
     reason = said[0] if said else f"is refused by OSQP ({type(refused).__name__}: {first})"
     raise ProblemError(f"settings[{name!r}]", value, reason)
+
+
+def _flush_c_streams() -> None:
+    """``fflush(NULL)``: C's buffered standard streams written out (a no-op where the C
+    library cannot be reached)."""
+    try:
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError, TypeError):  # pragma: no cover - no C library handle
+        pass
