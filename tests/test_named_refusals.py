@@ -113,3 +113,14 @@ def test_reproduce_refuses_too_few_impacts(tmp_path):
 def test_a_parameter_with_its_own_option_is_refused_in_p():
     r = CliRunner().invoke(main, ["solve", "-p", "gravity=5"])
     assert r.exit_code == 2 and "use --gravity 5" in r.output  # was "multiple values"
+
+
+def test_an_uncertified_t_star_is_not_optimal():
+    # an extreme weight: osqp's search cannot certify its T* (cvxpy finds J = 1.4616 at
+    # T = 0.748 s on the same grid); whatever it returns must not be marked OPTIMAL
+    p = R.build(gravity="g7", signal_noise=0, w_position=1e30)
+    sol = ocbounce.solve(p, "osqp")
+    if "not certified global" in sol.message:
+        assert sol.status != "optimal"
+    else:
+        assert sol.status != "optimal" or "global over" in sol.message
