@@ -120,7 +120,5 @@ def test_an_uncertified_t_star_is_not_optimal():
     # T = 0.748 s on the same grid); whatever it returns must not be marked OPTIMAL
     p = R.build(gravity="g7", signal_noise=0, w_position=1e30)
     sol = ocbounce.solve(p, "osqp")
-    if "not certified global" in sol.message:
-        assert sol.status != "optimal"
-    else:
-        assert sol.status != "optimal" or "global over" in sol.message
+    assert "not certified global" in sol.message  # the premise: the search could not certify
+    assert sol.status == "inaccurate" and sol.success  # an answer, but not "the optimum"
