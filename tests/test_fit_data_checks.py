@@ -297,3 +297,18 @@ def test_a_trial_and_its_folder_are_read_at_their_gravity(tmp_path):
         conds = read_impacts(data)
         assert list(conds) == ["g4"] and conds["g4"][0] == 1.57
         np.testing.assert_allclose(conds["g4"][1].he, tr.impacts.height_error[:-1], rtol=1e-15)
+
+
+@pytest.mark.slow
+def test_the_fits_workers_start_fresh_where_they_cannot_fork():
+    # off Linux the pool's workers are fresh interpreters ("spawn"): they still run the
+    # simulations (here a stand-in function of the standard library, picklable by name)
+    from ocbounce.studies.fitting import _Pool
+    from ocbounce.progress import NoBar
+
+    pool = _Pool(2, "spawn")
+    try:
+        assert pool.pool is not None
+        assert pool.map(abs, [-1, -2, 3], NoBar()) == [1, 2, 3]
+    finally:
+        pool.close()

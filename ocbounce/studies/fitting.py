@@ -59,6 +59,8 @@ from __future__ import annotations
 
 import logging
 import math
+import multiprocessing as mp
+import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -196,16 +198,15 @@ def _refit_task(args: tuple[_Fitter, NDArray, NDArray, int]) -> NDArray:
 
 
 class _Pool:
-    """``map`` over simulations: here (one job) or in forked worker processes (Linux), which
-    inherit the compiled kernels loaded by the first simulation here."""
+    """``map`` over simulations: here (one job) or in worker processes: forked on Linux (they
+    inherit the compiled kernels loaded by the first simulation here), fresh interpreters
+    elsewhere (they load the kernels from the disk cache)."""
 
-    def __init__(self, n_jobs: int) -> None:
-        import multiprocessing as mp
-        import sys
-
+    def __init__(self, n_jobs: int, start_method: str | None = None) -> None:
         self.pool = None
-        if n_jobs > 1 and sys.platform.startswith("linux") and not mp.current_process().daemon:
-            self.pool = mp.get_context("fork").Pool(n_jobs, initializer=pin_blas)
+        if n_jobs > 1 and not mp.current_process().daemon:  # a daemon may have no children
+            method = start_method or ("fork" if sys.platform.startswith("linux") else "spawn")
+            self.pool = mp.get_context(method).Pool(n_jobs, initializer=pin_blas)
 
     def map(self, fn: Callable[[Any], NDArray], tasks: Sequence[Any], bar: Any,
             deadline: _Deadline | None = None, stage: str = "") -> list[NDArray]:
