@@ -303,8 +303,8 @@ def test_a_trial_and_its_folder_are_read_at_their_gravity(tmp_path):
 def test_the_fits_workers_start_fresh_where_they_cannot_fork():
     # off Linux the pool's workers are fresh interpreters ("spawn"): they still run the
     # simulations (here a stand-in function of the standard library, picklable by name)
-    from ocbounce.studies.fitting import _Pool
     from ocbounce.progress import NoBar
+    from ocbounce.studies.fitting import _Pool
 
     pool = _Pool(2, "spawn")
     try:
