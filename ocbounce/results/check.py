@@ -13,17 +13,30 @@ A solution is judged on what it reports, independently of how it was computed:
 * **target** — the impact target the solution steers to against Eq 6 at its ``T*``;
 * **admissible** — ``T*`` inside the range of impact times that was searched.
 
-How the integration is evaluated (the numbers are those of integrating stage by stage in
-numpy, to the last bit): for each phase and substep count ``m`` one CasADi function of the
-interval's start state, its ``2m + 1`` stage inputs, the substep length and the parameters
-writes out the ``m`` substeps in the plant's own operations, in the order of the formula
-(:func:`_substeps_function`); it is mapped over all the phase's intervals and called once
-through its buffer (:class:`ocbounce.numerics.nlp.BufferedCall`). The inputs are sampled once per
-stage time, a doubled substep count reusing the coarser one's. The functions are cached by
-the identity of the statement's symbols and plant (so a copy made by
-:meth:`~ocbounce.statement.problem.CycleProblem.with_parameters` shares them, its own
-parameters passed at each call) and, once mapped, by the number of intervals; an entry keeps
-those objects alive, so that their ids stay unique while it lives.
+How the integration is evaluated. When the plant is affine in the state and the input in a
+phase (its Jacobian in ``(x, u)``, taken here from the statement's expression, depends on
+neither: :func:`_affine_plant_function`) and the solution holds its input over each interval
+(its interpolant declares ``held_input``; the default one does), the classical Runge-Kutta step
+of length ``h`` is the linear map :math:`P(hM) = I + hM + (hM)^2/2 + (hM)^3/6 + (hM)^4/24` of
+``w = [x; u; 1]`` with the generator ``M = [[df/dx, df/du, f(0, 0)], [0, 0, 0]]``, and ``m``
+substeps are :math:`P(hM/m)^m` (:func:`_rk4_maps`): the same integrator, the same substep
+doubling, evaluated as the map it is, once per phase and distinct interval length
+(:func:`_affine_rk4`). It shares nothing with a grid backend's discretization (neither the
+Jacobians and augmented layout of :mod:`ocbounce.numerics.discretize`, nor its matrix
+exponential, nor its step lengths and phases), so an error there shows as a dynamics defect.
+
+Otherwise (a collocation polynomial, a plant that is not affine) the inputs are sampled at every
+stage and the numbers are those of integrating stage by stage in numpy, to the last bit: for
+each phase and substep count ``m`` one CasADi function of the interval's start state, its ``2m +
+1`` stage inputs, the substep length and the parameters writes out the ``m`` substeps in the
+plant's own operations, in the order of the formula (:func:`_substeps_function`); it is mapped
+over all the phase's intervals and called once through its buffer
+(:class:`ocbounce.numerics.nlp.BufferedCall`). The inputs are sampled once per stage time, a
+doubled substep count reusing the coarser one's. The functions are cached by the identity of the
+statement's symbols and plant (so a copy made by
+:meth:`~ocbounce.statement.problem.CycleProblem.with_parameters` shares them, its own parameters
+passed at each call) and, once mapped, by the number of intervals; an entry keeps those objects
+alive, so that their ids stay unique while it lives.
 """
 
 from __future__ import annotations
@@ -51,6 +64,7 @@ _PLANTS: StatementCache[ca.Function] = StatementCache(256)
 _SUBSTEPS: StatementCache[ca.Function] = StatementCache(256)
 _CONSTRAINTS: StatementCache[ca.Function] = StatementCache(256)
 _MAPPED: StatementCache[BufferedCall] = StatementCache(256)
+_AFFINE: StatementCache[BufferedCall | None] = StatementCache(256)
 
 
 def _plant_key(problem: CycleProblem) -> tuple[tuple, tuple]:
@@ -165,6 +179,12 @@ def _stage_inputs(sol: CycleSolution, tt: NDArray, known: tuple[NDArray, NDArray
     return np.asarray(sol.sample_inputs(tt.ravel()), float).reshape(n_rows, n)
 
 
+def _phases(problem: CycleProblem, t0: NDArray, t1: NDArray) -> tuple[tuple[str, NDArray], ...]:
+    """``(phase, indices)`` of the intervals ``[t0, t1]`` in each phase (by their midpoint)."""
+    impact = (0.5 * (t0 + t1)) < problem.impact_duration
+    return ("impact", np.flatnonzero(impact)), ("free", np.flatnonzero(~impact))
+
+
 def _rk4(problem: CycleProblem, t0: NDArray, t1: NDArray, x0: NDArray, m: int,
          u_all: NDArray) -> NDArray:
     """End states ``(n_x, n)`` of ``m`` RK4 substeps over each interval ``[t0, t1]`` from
@@ -172,10 +192,9 @@ def _rk4(problem: CycleProblem, t0: NDArray, t1: NDArray, x0: NDArray, m: int,
     (:func:`_stage_inputs`), each phase's intervals in one mapped call."""
     n = t0.size
     h = (t1 - t0) / m
-    impact = (0.5 * (t0 + t1)) < problem.impact_duration
     p = np.asarray(problem.p, float)
     out = np.empty((x0.shape[0], n))
-    for phase, idx in (("impact", np.flatnonzero(impact)), ("free", np.flatnonzero(~impact))):
+    for phase, idx in _phases(problem, t0, t1):
         if idx.size == 0:
             continue
         call = _mapped_substeps(problem, phase, m, idx.size)
@@ -183,6 +202,105 @@ def _rk4(problem: CycleProblem, t0: NDArray, t1: NDArray, x0: NDArray, m: int,
         (x,), _ = call(x0[:, idx].T, u_all[:, idx].T, h[idx], p)
         out[:, idx] = x.reshape(idx.size, -1).T
     return out
+
+
+def _affine_plant_function(problem: CycleProblem, phase: str) -> BufferedCall | None:
+    """``p -> (J, f_0)``: the Jacobian ``[df/dx, df/du]`` ``(n_x, n_x + n_u)`` of the plant in
+    ``phase`` (from the statement's expression) and its value at ``x = 0, u = 0``; ``None``
+    when the Jacobian depends on ``x`` or ``u`` (the plant is not affine in that phase)."""
+    key, owners = _plant_key(problem)
+
+    def make() -> BufferedCall | None:
+        s = problem.symbols
+        f = ca.SX(problem.dynamics(phase))
+        xu = ca.vertcat(s.x, s.u)
+        J = ca.jacobian(f, xu)
+        if ca.depends_on(J, xu):
+            return None
+        f0 = ca.substitute(f, xu, ca.SX.zeros(xu.shape))
+        return BufferedCall(ca.Function(f"affine_{phase}", [s.p],
+                                        [ca.densify(J), ca.densify(f0)]))
+
+    return _cached(_AFFINE, (*key, phase), owners, make)
+
+
+def _generator(problem: CycleProblem, phase: str) -> NDArray | None:
+    """``M = [[df/dx, df/du, f_0], [0, 0, 0]]`` ``(n_w, n_w)``, ``n_w = n_x + n_u + 1``: the
+    plant in ``phase`` as ``w' = M w`` on ``w = [x; u; 1]`` with ``u`` held (``None`` when it
+    is not affine, :func:`_affine_plant_function`)."""
+    fn = _affine_plant_function(problem, phase)
+    if fn is None:
+        return None
+    (J, f0), _ = fn(np.asarray(problem.p, float))
+    n_x = f0.size
+    n_w = J.size // n_x + 1
+    M = np.zeros((n_w, n_w))
+    M[:n_x, :-1] = J.reshape(n_w - 1, n_x).T  # column-major data
+    M[:n_x, -1] = f0
+    return M
+
+
+def _rk4_maps(M: NDArray, h: NDArray, m: int) -> NDArray:
+    r"""``(k, n_w, n_w)``: ``m`` classical Runge-Kutta substeps of ``w' = M_i w`` over ``h_i``,
+    :math:`P(Z)^m` with :math:`Z = M_i h_i / m` and the RK4 step of a linear system
+    :math:`P(Z) = I + Z + Z^2/2 + Z^3/6 + Z^4/24` (``m`` a power of 2: squared ``log2 m``
+    times)."""
+    Z = M * (h / m)[:, None, None]
+    eye = np.eye(M.shape[1])
+    P = eye + Z @ (eye + (Z / 2) @ (eye + (Z / 3) @ (eye + Z / 4)))
+    for _ in range(int(round(math.log2(m)))):
+        P = P @ P
+    return P
+
+
+def _affine_rk4(problem: CycleProblem, sol: CycleSolution, t0: NDArray, t1: NDArray,
+                x0: NDArray) -> Callable[[int], NDArray] | None:
+    """``m -> (n_x, n)``: the end states of ``m`` RK4 substeps over each interval from ``x0``
+    with the solution's held input, by the maps of :func:`_rk4_maps` (one per phase and
+    distinct interval length); ``None`` when the input is not held or the plant is not affine
+    in a phase that has intervals (see the module)."""
+    fn = sol.interpolant
+    if fn is not None and not getattr(fn, "held_input", False):
+        return None
+    n_x, n = x0.shape
+    gens, phase = [], np.empty(n, np.int64)
+    for i, (name, idx) in enumerate(_phases(problem, t0, t1)):
+        M = _generator(problem, name) if idx.size else np.zeros((0, 0))
+        if M is None:
+            return None
+        gens.append(M)
+        phase[idx] = i
+    u = np.asarray(sol.sample_inputs(0.5 * (t0 + t1)), float).reshape(-1, n)
+    w = np.concatenate([x0, u, np.ones((1, n))]).T[:, :, None]  # (n, n_w, 1)
+    if w.shape[1] != max(M.shape[0] for M in gens):
+        return None
+    h, inv_h = np.unique(t1 - t0, return_inverse=True)
+    keys, inv = np.unique(phase * h.size + inv_h.ravel(), return_inverse=True)
+    inv = inv.ravel()
+    M_keys = np.stack([gens[i] for i in keys // h.size])
+    h_keys = h[keys % h.size]
+
+    def integrate(m: int) -> NDArray:
+        P = _rk4_maps(M_keys, h_keys, m)[:, :n_x]
+        return (P[inv] @ w)[:, :, 0].T
+
+    return integrate
+
+
+def _stagewise_rk4(problem: CycleProblem, sol: CycleSolution, t0: NDArray, t1: NDArray,
+                   x0: NDArray) -> Callable[[int], NDArray]:
+    """``m -> (n_x, n)``: the end states of ``m`` RK4 substeps over each interval from ``x0``
+    with the solution's input sampled at every stage (:func:`_rk4`), a doubled substep count
+    reusing the samples of the one before."""
+    known: list[tuple[NDArray, NDArray] | None] = [None]
+
+    def integrate(m: int) -> NDArray:
+        tt = _stage_times(t0, t1, m)
+        u = _stage_inputs(sol, tt, known[0])
+        known[0] = (tt, u)
+        return _rk4(problem, t0, t1, x0, m, u)
+
+    return integrate
 
 
 def dynamics_residual(problem: CycleProblem, sol: CycleSolution, tol: float) -> float:
@@ -197,18 +315,13 @@ def dynamics_residual(problem: CycleProblem, sol: CycleSolution, tol: float) -> 
         return float("nan")
     scale = np.maximum(np.abs(X).max(axis=1), 1e-9)[:, None]
     t0, t1 = t[:-1], t[1:]
-
-    def integrate(m: int, known: tuple[NDArray, NDArray] | None
-                  ) -> tuple[NDArray, tuple[NDArray, NDArray]]:
-        tt = _stage_times(t0, t1, m)
-        u = _stage_inputs(sol, tt, known)
-        return _rk4(problem, t0, t1, X[:, :-1], m, u), (tt, u)
-
+    integrate = (_affine_rk4(problem, sol, t0, t1, X[:, :-1])
+                 or _stagewise_rk4(problem, sol, t0, t1, X[:, :-1]))
     m = 4
-    prev, known = integrate(m, None)
+    prev = integrate(m)
     while m < 256:
         m *= 2
-        cur, known = integrate(m, known)
+        cur = integrate(m)
         if np.nanmax(np.abs(cur - prev) / scale) <= 1e-3 * tol:
             prev = cur
             break

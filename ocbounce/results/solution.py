@@ -45,6 +45,11 @@ class Interpolant(Protocol):
     An interpolant holds only what the solution's own ``time``, ``states`` and ``inputs`` do
     not (so a solution changed with :func:`dataclasses.replace` stays consistent), as arrays
     (:meth:`data`), so that a saved solution samples like the original.
+
+    An interpolant whose input is constant over each step may say so with a class attribute
+    ``held_input = True``: :meth:`CycleSolution.check` then integrates an affine plant by the
+    linear map of its Runge-Kutta steps (:mod:`ocbounce.results.check`) rather than stage by
+    stage (the same integrator; without the attribute, the input is sampled at every stage).
     """
 
     kind: ClassVar[str]
@@ -74,6 +79,7 @@ class LinearInterpolant:
     """States linear between the nodes (exact at them), inputs held over each step."""
 
     kind: ClassVar[str] = "linear"
+    held_input: ClassVar[bool] = True
 
     def __call__(self, sol: CycleSolution, t: NDArray) -> tuple[NDArray, NDArray]:
         X = np.asarray(sol.states, float)
@@ -113,6 +119,7 @@ class ZOHInterpolant:
     phase: NDArray
     constant: NDArray
     kind: ClassVar[str] = "zoh"
+    held_input: ClassVar[bool] = True
 
     @classmethod
     def on_grid(cls, A: Mapping[str, NDArray], B: Mapping[str, NDArray], n_impact: int,
@@ -191,6 +198,7 @@ class CollocationInterpolant:
     points: NDArray
     input_points: NDArray
     kind: ClassVar[str] = "lagrange"
+    held_input: ClassVar[bool] = False
 
     def __call__(self, sol: CycleSolution, t: NDArray) -> tuple[NDArray, NDArray]:
         X, U = sample_collocation(self.tau, np.asarray(sol.time, float),
