@@ -261,18 +261,23 @@ class LagrangianBounds:
             if i0 >= nb:
                 break
             ss = s[:, i0:]
-            n5 = np.full(nb - i0, n5_base)
             e = ev.at(r)
             s_add = None
+            n5: NDArray | float = n5_base  # the same numbers as a full array of it
             if e.size:
+                n5 = np.full(nb - i0, n5_base)
                 np.add.at(n5, ev_b[e] - i0, 0.5 * ev_h[e, nx])
                 s_add = np.zeros((nb - i0, nx))
                 np.add.at(s_add, ev_b[e] - i0, 0.5 * ev_h[e, :nx])
             w = ss + self.Sa[r][:, None]
-            lr = (self.B5 @ w + n5) / self.H[r]
+            lr = self.B5 @ w
+            lr += n5
+            lr /= self.H[r]
             l5[r, i0:] = lr
             sig[i0:] += q55 + self.aSa[r] + 2.0 * (a @ ss) - self.H[r] * lr ** 2
-            s_new = self.M[r].T @ w - self.L1[r][:, None] * n5 + q_base[:, None]
+            s_new = self.M[r].T @ w
+            s_new -= self.L1[r][:, None] * n5
+            s_new += q_base[:, None]
             if s_add is not None:
                 s_new[:nx] += s_add.T
             s[:, i0:] = s_new
@@ -332,25 +337,42 @@ class LagrangianBounds:
                 np.add.at(lag, ev_b[e], np.einsum("ei,ie->e", ev_h[e], xu))
             z = im.A @ z + im.B * u
         A6, B6 = fr.A, fr.B
+        # rows of z that the free step leaves as they are (the target and the 1: identity rows
+        # of A, zero rows of B): only the others are stepped
+        nm = nz if not _constant_rows(A6, B6, nx) else nx
+        A6, B6 = A6[:nm], B6[:nm]
         for r in range(ev.R_max - 1, -1, -1):
             i0 = int(ev.starts[r])
             if i0 >= nb:
                 continue
             zz = z[:, i0:]
-            u = -(self.L1[r] @ zz[:one] + l5[r, i0:])
-            cost[i0:] += np.sum((Ff[:, :nz] @ zz + Ff[:, nz:] * u) ** 2, axis=0)
+            u = self.L1[r] @ zz[:one]
+            u += l5[r, i0:]
+            np.negative(u, out=u)
+            c = Ff[:, :nz] @ zz
+            c += Ff[:, nz:] * u
+            c *= c
+            cost[i0:] += c.sum(axis=0)
             e = ev.at(r)
             if e.size:
                 pos = ev_b[e] - i0
                 xu = np.vstack([zz[:nx, pos], u[pos]])
                 np.add.at(lag, ev_b[e], np.einsum("ei,ie->e", ev_h[e], xu))
-            z[:, i0:] = A6 @ zz + B6 * u
+            xn = A6 @ zz
+            xn += B6 * u
+            z[:nm, i0:] = xn
         cost += np.sum((self.F_term @ z) ** 2, axis=0)
         # impact-instant rows (k = N): linear terms on the final state
         if fin.size:
             np.add.at(lag, ev_b[fin], np.einsum("ei,ie->e", ev_h[fin, :nx],
                                                 z[:nx, ev_b[fin]]))
         return cost, lag
+
+
+def _constant_rows(A: NDArray, B: NDArray, n: int) -> bool:
+    """Whether the rows ``n:`` of ``z+ = A z + B u`` keep ``z[n:]`` exactly (identity rows of
+    ``A``, zero rows of ``B``)."""
+    return bool(np.array_equal(A[n:], np.eye(A.shape[1])[n:]) and not np.any(B[n:]))
 
 
 class _Events:
@@ -369,10 +391,10 @@ class _Events:
         self.imp = np.flatnonzero((ev_k < n_imp) & (r_ev >= 0))
         # the horizons still in their free phase at r: a suffix of the sorted Ns
         self.starts = np.searchsorted(Ns, np.arange(self.R_max) + n_imp, side="right")
+        self._cuts = np.searchsorted(self.r_sorted, np.arange(self.R_max + 1)).tolist()
 
     def at(self, r: int) -> NDArray:
         """The free-phase events with ``r`` steps remaining after their step."""
-        e0, e1 = np.searchsorted(self.r_sorted, [r, r + 1])
-        return self.order[e0:e1]
+        return self.order[self._cuts[r]:self._cuts[r + 1]]
 
 
