@@ -133,8 +133,13 @@ MUSCLE = Plant(
     units=("m", "m/s", "N", "N"))
 """The plant: the racket of Eq 8 driven through activation and force."""
 
-TASK = TaskPlant("muscle2005", MUSCLE, PARAMETERS)
-"""The paper's task with the muscle-driven racket (:func:`build`)."""
+TASK = TaskPlant("muscle2005", MUSCLE, PARAMETERS, (
+    *_paper.TASK_PARAMETERS, *MUSCLE.required, "w_position", "w_velocity", "w_energy",
+    *_paper.DERIVED, "paper_dt"))
+"""The paper's task with the muscle-driven racket (:func:`build`). Its symbols name every
+parameter a build sets (``paper_dt`` too, last, where a problem would add it), so that every
+build shares them and the functions compiled for them (a problem given a parameter its
+symbols lack extends them, a new statement)."""
 
 
 build = _paper.task_builder(TASK, """\
