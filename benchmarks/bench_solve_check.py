@@ -128,11 +128,13 @@ def package_rows(conds: list[str]) -> dict[str, Callable[[], object]]:
 
 
 def time_rows(rows: dict[str, Callable[[], object]], reps: int) -> dict[str, list[float]]:
-    """``reps`` interleaved calls of every row; the clearance row also records its
-    ``dual_values`` time (as ``"<cond> dual_values"``)."""
+    """Every row once untimed (its caches warm after the rows before it), then ``reps``
+    timed calls; the clearance row also records its ``dual_values`` time (as
+    ``"<cond> dual_values"``)."""
     out: dict[str, list[float]] = {k: [] for k in rows}
-    for _ in range(reps):
-        for k, f in rows.items():
+    for k, f in rows.items():
+        f()
+        for _ in range(reps):
             t0 = time.perf_counter()
             res = f()
             out[k].append(time.perf_counter() - t0)
@@ -231,7 +233,7 @@ def report(conds, times, before, after_answers, before_answers, args) -> None:
             line += f" {b:9.2f}"
         line += f" {a:9.2f}"
         if has_before:
-            line += f" {b / a:11.2f}x"
+            line += f" {b / a:11.2f}x" if a > 0 else f" {'-':>12s}"
         print(line)
     print("\nthe lqg solve against the numpy reference (bench_lqg.numpy_decision), and the "
           "check's share of the solve")
@@ -258,9 +260,12 @@ def report(conds, times, before, after_answers, before_answers, args) -> None:
     for c in conds:
         d, s = med(times[f"{c} dual_values"]), med(times[f"{c} osqp clearance"])
         line = f"{c}: dual_values {d * 1e3:.2f} ms = {d / s:.0%} of the clearance search"
+        o, lq = med(times[f"{c} osqp search"]), med(times[f"{c} lqg scan"])
+        line += f"; osqp search / lqg scan {o / lq:.2f}"
         if has_before:
             db, sb = med(before[f"{c} dual_values"]), med(before[f"{c} osqp clearance"])
-            line += f" (before {db * 1e3:.2f} ms = {db / sb:.0%})"
+            ob, lb = med(before[f"{c} osqp search"]), med(before[f"{c} lqg scan"])
+            line += f" (before {db * 1e3:.2f} ms = {db / sb:.0%}; {ob / lb:.2f})"
         print(line)
     if before_answers:
         same = {k: before_answers[k][:2] == after_answers[k][:2] for k in after_answers}
