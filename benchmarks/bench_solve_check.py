@@ -180,16 +180,22 @@ def numpy_rows(conds: list[str]) -> dict[str, Callable[[], object]]:
     return rows
 
 
+OPTIONS: dict[str, dict] = {
+    "--conditions": {"default": "g7,g1", "help": "gravity conditions, comma-separated"},
+    "--rounds": {"type": int, "default": 5, "help": "interleaved rounds"},
+    "--reps": {"type": int, "default": 3, "help": "timed calls of each row per round"},
+    "--before": {"default": None, "help": "another checkout to time as 'before'"},
+    "--child": {"action": "store_true", "help": argparse.SUPPRESS},
+}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--conditions", default="g7,g1")
-    ap.add_argument("--rounds", type=int, default=5)
-    ap.add_argument("--reps", type=int, default=3, help="calls of each row per round")
-    ap.add_argument("--before", default=None, help="another checkout to time as 'before'")
-    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    for flag, kw in OPTIONS.items():
+        ap.add_argument(flag, **kw)
     args = ap.parse_args()
     conds = args.conditions.split(",")
-    if args.child:
+    if args.child:  # the rows of the checkout on PYTHONPATH, as JSON
         child_main(conds, args.reps)
         return
     rows = {**package_rows(conds), **numpy_rows(conds)}
