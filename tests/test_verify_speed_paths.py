@@ -5,7 +5,10 @@ its own problem's plant and parameters.
 The reference below is the check as first written: every Runge-Kutta stage of every interval
 one CasADi call of the plant on numpy arrays, the combination of the stages in numpy. The
 fast path evaluates the same IEEE operations in the same order (an SX graph of the plant's own
-operations), so its end states are asserted equal to the last bit, not to a tolerance.
+operations), so its end states are asserted equal to the last bit, not to a tolerance. An
+affine plant with a held input is integrated by the linear map of the same RK4 steps (another
+order of the operations): its residual is asserted equal to the reference's to rounding, and the
+stage-by-stage path on the same solution to the last bit.
 """
 
 import dataclasses
@@ -20,6 +23,7 @@ import ocbounce
 from formulations import ronsse2010 as R
 from ocbounce.numerics.nlp import BufferedCall
 from ocbounce.results import check as verify
+from ocbounce.results.solution import LinearInterpolant
 from ocbounce.statement.problem import RACKET, no_early_contact, racket_dynamics
 
 
@@ -143,11 +147,25 @@ def test_the_mapped_substeps_are_the_stage_by_stage_ones_to_the_last_bit(g7, sol
         assert np.array_equal(fast, ref)
 
 
+@dataclasses.dataclass(frozen=True)
+class _Unheld(LinearInterpolant):
+    """The held input without its declaration: the check samples it at every stage."""
+
+    held_input = False
+
+
 def test_the_residuals_are_the_reference_ones_and_a_wrong_solution_fails(g7, solutions):
     for problem, sol in _cases(g7, solutions):
         tol = sol.residuals.tolerances
         chk = verify.check_solution(problem, sol, tol)
-        assert chk.dynamics == _reference_residual(problem, sol, tol.dynamics)
+        ref = _reference_residual(problem, sol, tol.dynamics)
+        if getattr(sol.interpolant, "held_input", False):
+            # an affine plant with a held input: the same RK4 evaluated as its linear map
+            # (another order of the same operations), to the rounding of the end states
+            assert abs(chk.dynamics - ref) <= 1e-14
+            sol = dataclasses.replace(sol, interpolant=_Unheld())
+            chk = verify.check_solution(problem, sol, tol)
+        assert chk.dynamics == ref
     # the premise: the perturbed states fail (a 1 mm jump of r is a defect of ~1e-3 of its
     # peak, far above the 1e-5 tolerance) and the others pass
     passed = [verify.check_solution(p, s, s.residuals.tolerances).passed
@@ -193,13 +211,14 @@ def test_another_plant_is_never_served_the_functions_of_a_previous_one(g7, solut
 
 
 def test_the_caches_are_bounded_and_keep_their_keys_objects(g7, solutions, monkeypatch):
-    for cache in (verify._PLANTS, verify._SUBSTEPS, verify._MAPPED):
+    caches = (verify._PLANTS, verify._SUBSTEPS, verify._MAPPED, verify._AFFINE)
+    for cache in caches:
         monkeypatch.setattr(cache, "maxsize", 3)
-    sol = solutions["osqp"]
     for k in range(5):
         q = g7.replace(plant=_scaled_plant(1.0 + 0.001 * k))
-        verify.check_solution(q, sol, sol.residuals.tolerances)
-    for cache in (verify._PLANTS, verify._SUBSTEPS, verify._MAPPED):
+        for sol in solutions.values():  # the affine maps (osqp), stage by stage (collocation)
+            verify.check_solution(q, sol, sol.residuals.tolerances)
+    for cache in caches:
         assert 0 < len(cache) <= 3
         for key, (_, owners) in cache._entries.items():
             ids = key[1:3] if key[0] == "constraint" else key[:2]
