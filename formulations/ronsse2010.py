@@ -525,8 +525,10 @@ def _problem(task: TaskPlant, values: dict[str, float], noise: NoiseReadings,
 
 TASK = TaskPlant("ronsse2010", RACKET, PARAMETERS, (
     *REQUIRED_PARAMETERS, "w_position", "w_velocity", "w_rest", "w_energy",
-    "energy_weight_step", "rest_weight_step"))
-"""The paper's task with its racket (Eqs 8-9): what :func:`build` builds."""
+    "energy_weight_step", "rest_weight_step", "paper_dt"))
+"""The paper's task with its racket (Eqs 8-9): what :func:`build` builds. Its symbols name
+every parameter a build sets (``paper_dt`` too, last, where a problem would add it), so that
+every build shares them and the functions compiled for them."""
 
 
 def build(
