@@ -11,7 +11,7 @@ from ocbounce.cli import main
 def test_solve_json_prints_one_object_with_the_documented_keys():
     res = CliRunner().invoke(main, ["solve", "--backend", "lqg", "--gravity", "9.81", "--json"])
     assert res.exit_code == 0, res.output
-    out = json.loads(res.output)
+    out = json.loads(res.stdout)
     assert {"backend", "status", "impact_time", "cost", "cost_terms"} <= set(out)
     assert out["backend"] == "lqg" and out["status"] == "optimal"
     assert 0.6 < out["impact_time"] < 0.8
@@ -55,7 +55,7 @@ def test_solve_with_the_collocation_backend():
                                   "-o", "ignore_noise=true", "-o",
                                   "impact_time_bounds=0.4,0.75"])
     assert r.exit_code == 0, r.output
-    out = json.loads(r.output)
+    out = json.loads(r.stdout)
     assert out["backend"] == "collocation" and out["status"] == "optimal"
     assert 0.6 < out["impact_time"] < 0.75
 
@@ -145,7 +145,7 @@ def test_a_solve_that_runs_but_fails_exits_not_successful():
     zero = ["-p", "w_energy=0", "-p", "w_rest=0", "-p", "w_position=0", "-p", "w_velocity=0"]
     res = CliRunner().invoke(main, ["solve", "--json", *zero])
     assert res.exit_code == ExitCode.NOT_SUCCESSFUL, res.output
-    assert json.loads(res.output)["success"] is False
+    assert json.loads(res.stdout)["success"] is False
     # simulate: the lqg controller refuses a statement whose input has no cost (its Riccati
     # recursion has no unique input), by name, before any impact: an invalid input
     res = CliRunner().invoke(main, ["simulate", "-n", "3", *zero])

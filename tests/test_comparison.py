@@ -339,7 +339,7 @@ def test_cli_compare(tmp_path):
     r = CliRunner().invoke(main, ["compare", "--gravity", "g7", "--backends", "lqg,osqp",
                                   "--out", str(tmp_path), "--json"])
     assert r.exit_code == 0, r.output
-    out = json.loads(r.output)
+    out = json.loads(r.stdout)
     assert out["g7"]["ok"] and out["g7"]["verdict"] == "agree"
     assert out["g7"]["pairs"][0]["pair"] == "lqg vs osqp"
     for f in ("report.md", "report.html", "report.png"):
@@ -352,7 +352,7 @@ def test_cli_compare_of_one_backend_is_not_success():
     r = CliRunner().invoke(main, ["compare", "-g", "g7", "-b", "lqg", "--json"])
     # the exit code's value belongs to ocbounce.exitcodes; that it is not 0 belongs here
     assert r.exit_code != 0
-    assert json.loads(r.output)["g7"]["verdict"] == "inconclusive"
+    assert json.loads(r.stdout)["g7"]["verdict"] == "inconclusive"
 
 
 def test_cli_compare_exits_nonzero_on_disagreement():

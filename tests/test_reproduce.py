@@ -95,7 +95,7 @@ def test_cli_simulate(tmp_path):
     r = CliRunner().invoke(main, ["simulate", "-g", "g7", "-n", "40", "--seed", "3", "--json",
                                   "--out", str(tmp_path / "t")])
     assert r.exit_code == 0, r.output
-    out = json.loads(r.output)
+    out = json.loads(r.stdout)
     assert out["status"] == "completed" and out["n_impacts"] == 34
     assert (tmp_path / "t" / "impacts.csv").is_file()
     assert (tmp_path / "t" / "metrics.json").is_file()

@@ -218,7 +218,7 @@ def test_a_backend_registered_as_a_plugin_is_a_choice():
         r = CliRunner().invoke(main, ["solve", "-b", "Renamed_LQG", "-g", "g7", "--json",
                                       "--deterministic"])
         assert r.exit_code == 0, r.output
-        assert json.loads(r.output)["backend"] == "renamed_lqg"
+        assert json.loads(r.stdout)["backend"] == "renamed_lqg"
     finally:
         base._REGISTRY.clear()
         base._REGISTRY.update(before)
@@ -228,7 +228,7 @@ def test_choices_are_case_insensitive_and_an_unknown_name_lists_the_known_ones()
     r = CliRunner().invoke(main, ["solve", "-b", "LQG", "-F", "RONSSE2010", "-g", "g7",
                                   "--json"])
     assert r.exit_code == 0, r.output
-    out = json.loads(r.output)
+    out = json.loads(r.stdout)
     assert out["backend"] == "lqg" and out["problem"].startswith("ronsse2010")
     r = CliRunner().invoke(main, ["solve", "-b", "lqgg"])
     assert r.exit_code == ExitCode.INVALID_INPUT

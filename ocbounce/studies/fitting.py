@@ -443,14 +443,22 @@ def fit_data(data: pd.DataFrame | str | Path | Mapping[str, tuple[float, Cycles]
     except _OutOfTime as e:
         log.info("fit time_limit before the first simulation: %s", e)
         return f.late(str(e))
-    sigma = _sigmas(d, d_boot, conds, measures)
     model = _Model(form.name, tuple(float(g) for g, _ in conds.values()), names, measures,
                    o.impacts, o.drop_first, build, o.seed)
-    fit = _Fitter(model, d, sigma, f.w, x0, o.maxiter, _progress.wanted(progress), deadline)
+    return _estimate(f, model, d, d_boot, x0, _progress.wanted(progress), deadline)
+
+
+def _estimate(f: _Frame, model: _Model, d: NDArray, d_boot: NDArray, x0: NDArray, show: bool,
+              deadline: _Deadline) -> DataFit:
+    """The estimate of ``model``'s parameters from the measures ``d`` (their bootstrap
+    replicates ``d_boot``), its goodness of fit and its bootstrap intervals."""
+    o = f.o
+    sigma = _sigmas(d, d_boot, f.conds, f.measures)
+    fit = _Fitter(model, d, sigma, f.w, x0, o.maxiter, show, deadline)
     est = fit.run()
     log.info("estimate after %d evaluations: %s (objective %.6g)", fit.evaluations,
              est.status, est.fun)
-    gof, boot = _after_fit(fit, est, conds, d_boot, o)
+    gof, boot = _after_fit(fit, est, f.conds, d_boot, o)
     out = f.result(d, sigma, est, boot, gof, fit.evaluations)
     log.info("fit %s%s", out.status, f": {out.message}" if out.message else "")
     return out
