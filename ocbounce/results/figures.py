@@ -25,7 +25,8 @@ from numpy.typing import NDArray
 from ocbounce.errors import ProblemError
 from ocbounce.results.plot_layout import root_figure
 
-__all__ = ["reproduction_figures", "reproduction_figure", "FIGURES"]
+__all__ = ["reproduction_figures", "reproduction_figure", "reproduction_figure_names",
+           "write_reproduction_figure", "FIGURES"]
 
 GAIN_LABELS = ["$L_1$ (r)", r"$L_2$ ($\dot r$)", "$L_3$ (f)", r"$L_4$ ($r_{des}$)",
                r"$L_5$ ($\dot r_{des}$)", "offset (1)"]
@@ -78,6 +79,42 @@ def _plt():
     return plt
 
 
+@dataclass(frozen=True)
+class _Layout:
+    """A fixed layout of a figure's panels, in inches: the margins around the grid and the
+    gaps between its panels (room for the tick labels, names and titles that
+    ``tight_layout`` would measure, without the cost of measuring them)."""
+
+    left: float = 0.85
+    right: float = 0.15
+    bottom: float = 0.72
+    top: float = 0.38
+    wgap: float = 0.9
+    hgap: float = 0.75
+
+    def apply(self, fig: Any, rows: int, cols: int) -> None:
+        """Place the ``rows x cols`` panels of ``fig``."""
+        w, h = fig.get_size_inches()
+        aw = (w - self.left - self.right - (cols - 1) * self.wgap) / cols
+        ah = (h - self.bottom - self.top - (rows - 1) * self.hgap) / rows
+        fig.subplots_adjust(left=self.left / w, right=1 - self.right / w,
+                            bottom=self.bottom / h, top=1 - self.top / h,
+                            wspace=self.wgap / aw, hspace=self.hgap / ah)
+
+
+def _new_figure(figsize: tuple[float, float], pyplot: bool) -> Any:
+    """A new figure: a pyplot one (shown by ``plt.show()``), or a bare
+    :class:`~matplotlib.figure.Figure` on an Agg canvas (to be written, without pyplot)."""
+    if pyplot:
+        return _plt().figure(figsize=figsize)
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize)
+    FigureCanvasAgg(fig)
+    return fig
+
+
 FORMATS = ("png", "svg", "pdf", "eps")
 
 
@@ -108,11 +145,16 @@ class _Figures:
     into: Any = None
     """A Figure or SubFigure to draw into (else a new pyplot figure)."""
 
-    def subplots(self, *args: Any, figsize: tuple[float, float], **kw: Any) -> tuple[Any, Any]:
-        """``(figure, axes)`` of a figure's panels: in :attr:`into`, or a new figure."""
+    def subplots(self, rows: int = 1, cols: int = 1, *, figsize: tuple[float, float],
+                 layout: _Layout = _Layout(), **kw: Any) -> tuple[Any, Any]:
+        """``(figure, axes)`` of a figure's panels: in :attr:`into`, or a new figure (a
+        pyplot one when nothing is written) with the fixed ``layout``."""
         if self.into is not None:
-            return self.into, self.into.subplots(*args, **kw)
-        return _plt().subplots(*args, figsize=figsize, **kw)
+            return self.into, self.into.subplots(rows, cols, **kw)
+        fig = _new_figure(figsize, pyplot=self.outdir is None)
+        axes = fig.subplots(rows, cols, **kw)
+        layout.apply(fig, rows, cols)
+        return fig, axes
 
     def ci(self, metric: str) -> NDArray | None:
         """``(n_conditions, 2)``: the 95 % bootstrap interval of ``metric`` per condition
@@ -123,21 +165,20 @@ class _Figures:
         return np.asarray(rows, dtype=float)
 
     def save(self, fig: Any, name: str) -> Any:
-        """Lay out, write in every format, close; the path in the first format (without an
-        :attr:`outdir`: the figure, laid out when made here)."""
+        """Write in every format; the path in the first format (without an :attr:`outdir`:
+        the figure)."""
         if self.into is not None:
             return root_figure(fig)
-        fig.tight_layout()
         if self.outdir is None:
             return fig
-        plt = _plt()
         stem = Path(name).stem
         paths = []
         for fmt in self.formats:
             p = self.outdir / f"{stem}.{fmt}"
-            fig.savefig(p, dpi=150)
+            # zlib's fastest level for PNG: the same pixels, a slightly larger file
+            fig.savefig(p, dpi=150, **({"pil_kwargs": {"compress_level": 1}}
+                                       if fmt == "png" else {}))
             paths.append(p)
-        plt.close(fig)
         return paths[0]
 
 
@@ -155,8 +196,7 @@ def reproduction_figures(conds: Sequence[tuple[str, float]], runs: Sequence[dict
     ctx = _context(conds, runs, form, Path(outdir), formats)
     if ctx is None:
         return []
-    drawers = [d for name, d in FIGURES.items() if name != "fig9_gains" or any(
-        "gains" in r for _, _, r in ctx.ok)]
+    drawers = [FIGURES[name] for name in reproduction_figure_names(conds, runs)]
     import multiprocessing
     import sys
 
@@ -164,6 +204,27 @@ def reproduction_figures(conds: Sequence[tuple[str, float]], runs: Sequence[dict
             and not multiprocessing.current_process().daemon):  # a daemon may have no children
         return _draw_in_processes(ctx, drawers, n_jobs)
     return [draw(ctx) for draw in drawers]
+
+
+def reproduction_figure_names(conds: Sequence[tuple[str, float]],
+                              runs: Sequence[dict[str, Any]]) -> list[str]:
+    """The figures of :data:`FIGURES` a reproduction's runs draw, in the report's order: none
+    when no run has measures, Fig 9 only when one has the steady cycle's gains."""
+    ok = [r for _, r in zip(conds, runs, strict=True) if "metrics" in r]
+    return [name for name in FIGURES if ok and (name != "fig9_gains" or any(
+        "gains" in r for r in ok))]
+
+
+def write_reproduction_figure(name: str, conds: Sequence[tuple[str, float]],
+                              runs: Sequence[dict[str, Any]], form: Any, outdir: Path,
+                              formats: Sequence[str] = ("png",)) -> Path:
+    """Write one figure of :func:`reproduction_figures` (``name``: one of
+    :func:`reproduction_figure_names`) into ``outdir``; the path in the first format."""
+    ctx = _context(conds, runs, form, Path(outdir), check_formats(formats))
+    if name not in FIGURES or ctx is None:
+        raise ProblemError("name", name, f"must be one of {', '.join(FIGURES)}, for runs "
+                           "with measures")
+    return FIGURES[name](ctx)
 
 
 def _context(conds: Sequence[tuple[str, float]], runs: Sequence[dict[str, Any]], form: Any,
@@ -174,7 +235,9 @@ def _context(conds: Sequence[tuple[str, float]], runs: Sequence[dict[str, Any]],
     if not ok:
         return None
     human = form.reference or {}
-    cmap = _plt().get_cmap("viridis")
+    import matplotlib
+
+    cmap = matplotlib.colormaps["viridis"]
     return _Figures(
         ok=ok, names=[c for c, _, _ in ok], g=np.array([x for _, x, _ in ok]),
         m={k: np.array([r["metrics"][k] for _, _, r in ok]) for k in ok[0][2]["metrics"]},
@@ -340,7 +403,8 @@ def _fig6(f: _Figures) -> Path:
 
 def _fig7(f: _Figures) -> Path:
     """Fig 7: time-normalized profiles."""
-    fig, (a, b) = f.subplots(2, 1, figsize=(6, 6), sharex=True)
+    fig, (a, b) = f.subplots(2, 1, figsize=(6, 6), sharex=True,
+                             layout=_Layout(left=0.95, bottom=0.6, hgap=0.25))
     for (c, gv, r), col in zip(f.ok, f.colors, strict=True):
         x = np.linspace(0, 1, r["profiles"]["position_mean"].size)
         a.plot(x, 100 * r["profiles"]["position_mean"], color=col, label=f"{c} ({gv:g})")
@@ -380,7 +444,8 @@ def _fig9(f: _Figures) -> Path:
     labels += [f"$L_{{{i + 1}}}$" for i in range(len(labels), n)]
     units = list(f.form.figure_annotations.get("gain_units", GAIN_UNITS if n == 6 else []))
     units += ["u per unit of z"] * (n - len(units))
-    fig, axes = f.subplots(rows, 3, figsize=(11, 2.75 * rows), sharex=True, squeeze=False)
+    fig, axes = f.subplots(rows, 3, figsize=(11, 2.75 * rows), sharex=True, squeeze=False,
+                           layout=_Layout(left=0.8, bottom=0.6, top=0.72, hgap=0.68))
     for (c, _gv, r, col) in with_gains:
         L = r["gains"]
         x = np.linspace(0, 1, L.shape[1])
@@ -399,7 +464,7 @@ def _fig9(f: _Figures) -> Path:
 
 def _fig10(f: _Figures) -> Path:
     """Fig 10: SD profiles."""
-    fig, ax = f.subplots(figsize=(6, 3.5))
+    fig, ax = f.subplots(figsize=(6, 3.5), layout=_Layout(bottom=0.6))
     for (c, _gv, r), col in zip(f.ok, f.colors, strict=True):
         sd = r["profiles"]["velocity_sd"]
         ax.plot(np.linspace(0, 1, sd.size), sd, color=col, label=c)

@@ -37,7 +37,7 @@ import logging
 import multiprocessing
 import queue
 import time as _time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -257,16 +257,17 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
              ", ".join(c for c, _ in conds), impacts, seed, n_jobs,
              ", with the open-loop ablation" if ablation else "")
     args = _run_args(form, conds, impacts, seed, build_options, drop_first)
-    runs, abl_runs = _run(args, ablation, n_jobs, _progress.wanted(progress), plugins)
-    wall = _time.perf_counter() - t0
-    log.info("%d trials in %.1f s", len(runs) + len(abl_runs), wall)
     with folder.write() as stage:
-        rep = _tables(conds, runs, abl_runs, form, stage.path)
+        # the figures are drawn as soon as the full model's runs are done, beside the
+        # ablation's runs that remain
+        draw = _figure_tasks(conds, form, stage.path, figure_formats) if figures else None
+        work = _run(args, ablation, n_jobs, _progress.wanted(progress), plugins, draw)
+        wall = work.runs_done - t0
+        log.info("%d trials in %.1f s", len(work.full) + len(work.ablation), wall)
+        rep = _tables(conds, work.full, work.ablation, form, stage.path)
         rep.wall_time = wall
-        rep.runs = runs + abl_runs
-        if figures:
-            rep.figures = [outdir / p.name for p in F.reproduction_figures(
-                conds, runs, form, stage.path, figure_formats, n_jobs=n_jobs)]
+        rep.runs = work.full + work.ablation
+        rep.figures = [outdir / p.name for p in work.figures]
         _report(rep, conds, form, build_options, impacts, drop_first, seed, stage.path)
     rep.out = outdir
     return rep
@@ -312,104 +313,137 @@ def _n_jobs(n_jobs: Any, n_runs: int) -> int:
     return int(min(n_jobs, n_runs))
 
 
-def _run(args: Sequence[tuple], ablation: bool, n_jobs: int, show: bool,
-         plugins: Sequence[str] = ()) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
-    """Run every condition, and its ablation once the full run has given its target.
+FigureTasks = Callable[[list[dict[str, Any]]], list[tuple[Callable[..., Path], tuple]]]
+"""The figures of the full model's runs, as ``(function, arguments)`` that write each."""
 
-    ``n_jobs`` runs go at once: one in a thread of this process, the others in
+
+@dataclass
+class _Work:
+    """What :func:`_run` did: the runs in the order of the conditions, the figures' paths in
+    the report's order, and when the last run ended (``time.perf_counter``)."""
+
+    full: list[dict[str, Any]]
+    ablation: list[dict[str, Any]]
+    figures: list[Path] = field(default_factory=list)
+    runs_done: float = 0.0
+
+
+def _run(args: Sequence[tuple], ablation: bool, n_jobs: int, show: bool,
+         plugins: Sequence[str] = (), figures: FigureTasks | None = None) -> _Work:
+    """Run every condition, and its ablation once the full run has given its target; draw
+    the figures once every full run is done.
+
+    ``n_jobs`` tasks go at once: one in a thread of this process, the others in
     ``n_jobs - 1`` worker processes (``n_jobs = 1``: all here, in turn). On Linux the workers
     are forked from this process after it has made the lightest run itself (which loads the
     compiled kernels and the imports), so they start at once with everything loaded;
-    elsewhere they are joblib's loky workers. Then the heaviest runs (lowest gravity: longest
-    cycles) go first.
-
-    Returns
-    -------
-    (runs, abl_runs)
-        The full-model runs and the ablation runs, in the order of ``args``.
+    elsewhere they are joblib's loky workers. Then the full model's runs go first, the
+    heaviest (lowest gravity: longest cycles) first; then the figures, which need them all,
+    beside the ablation's runs (the heaviest first).
     """
     if multiprocessing.current_process().daemon:  # a daemonic worker may not have children
         n_jobs = 1
     n = len(args)
-    full: list[Any] = [None] * n
-    abl: list[Any] = [None] * (n if ablation else 0)
-    # ready runs: (gravity, order, index, feedback, target); the lowest gravity first
-    ready: list[tuple[float, int, int, str, Any]] = [(a[1], i, i, "full", None)
-                                                     for i, a in enumerate(args)]
+    work = _Work([None] * n, [None] * (n if ablation else 0))  # type: ignore[list-item]
+    # ready tasks: (rank, order, key, function, arguments); the lowest rank first
+    ready: list[tuple[Any, ...]] = [((0, a[1]), i, (i, "full"), run_condition, (*a, "full"))
+                                    for i, a in enumerate(args)]
     heapq.heapify(ready)
     done: queue.Queue = queue.Queue()
     if n_jobs > 1 and _can_fork():
-        _lightest_here(ready, args, done)
+        _lightest_here(ready, done)
     workers = _Workers(n_jobs - 1, done, plugins) if n_jobs > 1 else None
     local = None
     if workers is not None:  # a thread only after the fork
         local = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ocbounce-run")
-    bar = _progress.bar(n + len(abl), show, "runs", "run")
-    busy_here, busy_there = done.qsize(), 0
+    bar = _progress.bar(n + len(work.ablation), show, "runs", "run")
+    busy = [done.qsize(), 0]  # tasks running here, in the workers
+    paths: dict[int, Path] = {}
     try:
-        while ready or busy_here or busy_there:
-            while ready and (busy_here < 1 or (workers and busy_there < n_jobs - 1)):
-                _start_next(ready, args, done, local, workers, here=busy_here < 1)
-                if busy_here < 1:
-                    busy_here += 1
-                else:
-                    busy_there += 1
-            (i, feedback), result, error, here = done.get()
-            if here:
-                busy_here -= 1
-            else:
-                busy_there -= 1
+        while ready or sum(busy):
+            while ready and (busy[0] < 1 or (workers and busy[1] < n_jobs - 1)):
+                here = busy[0] < 1
+                _start_next(ready, done, local, workers, here=here)
+                busy[0 if here else 1] += 1
+            (i, kind), result, error, here = done.get()
+            busy[0 if here else 1] -= 1
             if error is not None:
                 raise error
+            if kind == "figure":
+                paths[i] = result
+                continue
             bar.update(1)
-            _record(i, feedback, result, full, abl, ready, args, ablation)
+            work.runs_done = _time.perf_counter()
+            _record(i, kind, result, work, ready, args, ablation, figures)
     finally:
         bar.close()
         if local is not None:
             local.shutdown(wait=True, cancel_futures=True)
         if workers is not None:
             workers.close()
-    return full, abl
+    work.figures = [paths[i] for i in sorted(paths)]
+    return work
 
 
-def _record(i: int, feedback: str, result: dict[str, Any], full: list, abl: list, ready: list,
-            args: Sequence[tuple], ablation: bool) -> None:
-    """Keep a finished run; a full run makes its ablation ready (with the target it gave)."""
+def _record(i: int, feedback: str, result: dict[str, Any], work: _Work, ready: list,
+            args: Sequence[tuple], ablation: bool, figures: FigureTasks | None) -> None:
+    """Keep a finished run; a full run makes its ablation ready (with the target it gave),
+    the last one the figures."""
     log.info("condition g = %g m/s^2 (%s feedback): %s", args[i][1],
              feedback.replace("_", "-"), result.get("status", "done"))
-    if feedback == "full":
-        full[i] = result
-        if ablation:
-            heapq.heappush(ready, (args[i][1], len(args) + i, i, "open_loop",
-                                   result["ablation_target"]))
-    else:
-        abl[i] = result
+    if feedback != "full":
+        work.ablation[i] = result
+        return
+    work.full[i] = result
+    n = len(args)
+    if ablation:
+        heapq.heappush(ready, ((2, args[i][1]), n + i, (i, "open_loop"), run_condition,
+                               (*args[i], "open_loop", result["ablation_target"])))
+    if figures is not None and all(r is not None for r in work.full):
+        for j, (fn, fargs) in enumerate(figures(work.full)):
+            heapq.heappush(ready, ((1, j), 2 * n + j, (j, "figure"), fn, fargs))
 
 
-def _lightest_here(ready: list, args: Sequence[tuple], done: Any) -> None:
+def _lightest_here(ready: list, done: Any) -> None:
     """Run the lightest ready run here, first: it loads the compiled kernels and the imports,
     which the workers forked next inherit."""
     light = max(ready)
     ready.remove(light)
     heapq.heapify(ready)
-    _, _, i, feedback, target = light
-    done.put(((i, feedback), run_condition(*args[i], feedback, target), None, True))
+    _, _, key, fn, fargs = light
+    done.put((key, fn(*fargs), None, True))
 
 
-def _start_next(ready: list, args: Sequence[tuple], done: Any, local: Any, workers: Any,
-                here: bool) -> None:
-    """Start the next ready run: in this process (in turn without a thread), in its thread
+def _start_next(ready: list, done: Any, local: Any, workers: Any, here: bool) -> None:
+    """Start the next ready task: in this process (in turn without a thread), in its thread
     when ``here``, else in a worker; its result goes to ``done``."""
-    _, _, i, feedback, target = heapq.heappop(ready)
-    task, key = (*args[i], feedback, target), (i, feedback)
+    _, _, key, fn, fargs = heapq.heappop(ready)
     if local is None:
-        done.put((key, run_condition(*task), None, True))
+        done.put((key, fn(*fargs), None, True))
     elif here:
-        fut = local.submit(run_condition, *task)
+        fut = local.submit(fn, *fargs)
         fut.add_done_callback(lambda f, key=key: done.put(
             (key, None if f.exception() else f.result(), f.exception(), True)))
     else:
-        workers.submit(key, task)
+        workers.submit(key, fn, fargs)
+
+
+def _figure_tasks(conds: Sequence[tuple[str, float]], form: Formulation, outdir: Path,
+                  formats: Sequence[str]) -> FigureTasks:
+    """The figures of a reproduction, each written by :func:`_draw_figure` into ``outdir``."""
+    def tasks(full: list[dict[str, Any]]) -> list[tuple[Callable[..., Path], tuple]]:
+        return [(_draw_figure, (name, conds, full, form.name, outdir, tuple(formats)))
+                for name in F.reproduction_figure_names(conds, full)]
+
+    return tasks
+
+
+def _draw_figure(name: str, conds: Sequence[tuple[str, float]], runs: list[dict[str, Any]],
+                formulation: str, outdir: Path, formats: Sequence[str]) -> Path:
+    """Write the figure ``name`` of a reproduction (runs in a worker; see
+    :func:`ocbounce.results.figures.write_reproduction_figure`)."""
+    return F.write_reproduction_figure(name, conds, runs, get_formulation(formulation),
+                                       outdir, formats)
 
 
 class _Workers:
@@ -437,13 +471,13 @@ class _Workers:
             self.loky = get_reusable_executor(max_workers=n_jobs, initializer=_start_worker,
                                               initargs=(tuple(plugins),))
 
-    def submit(self, key: Any, task: tuple) -> None:
+    def submit(self, key: Any, fn: Callable[..., Any], task: tuple) -> None:
         if self.pool is not None:
-            self.pool.apply_async(run_condition, task,
+            self.pool.apply_async(fn, task,
                                   callback=lambda r: self.done.put((key, r, None, False)),
                                   error_callback=lambda e: self.done.put((key, None, e, False)))
             return
-        fut = self.loky.submit(run_condition, *task)  # pragma: no cover - no fork
+        fut = self.loky.submit(fn, *task)  # pragma: no cover - no fork
 
         def put(f: Any) -> None:  # pragma: no cover
             e = f.exception()
