@@ -26,7 +26,7 @@ from ocbounce.errors import ProblemError
 from ocbounce.results.plot_layout import root_figure
 
 __all__ = ["reproduction_figures", "reproduction_figure", "reproduction_figure_names",
-           "write_reproduction_figure", "FIGURES"]
+           "write_reproduction_figure", "warm_up", "FIGURES"]
 
 GAIN_LABELS = ["$L_1$ (r)", r"$L_2$ ($\dot r$)", "$L_3$ (f)", r"$L_4$ ($r_{des}$)",
                r"$L_5$ ($\dot r_{des}$)", "offset (1)"]
@@ -115,6 +115,19 @@ def _new_figure(figsize: tuple[float, float], pyplot: bool) -> Any:
     return fig
 
 
+def warm_up() -> None:
+    """Import matplotlib's Agg backend and load what its first figure loads (the font, the
+    mathtext parser): once, e.g. in a process before it forks those that draw figures."""
+    fig = _new_figure((1, 1), pyplot=False)
+    fig.text(0.5, 0.5, GRAVITY_LABEL)
+    fig.canvas.draw()
+
+
+_TITLE_AT_TOP = {"axes.titley": 1.0}
+"""Titles just above the axes, where matplotlib would place them for axes without ticks on
+top, without measuring the x axis at each draw to find out."""
+
+
 FORMATS = ("png", "svg", "pdf", "eps")
 
 
@@ -151,8 +164,11 @@ class _Figures:
         pyplot one when nothing is written) with the fixed ``layout``."""
         if self.into is not None:
             return self.into, self.into.subplots(rows, cols, **kw)
+        import matplotlib
+
         fig = _new_figure(figsize, pyplot=self.outdir is None)
-        axes = fig.subplots(rows, cols, **kw)
+        with matplotlib.rc_context(_TITLE_AT_TOP):
+            axes = fig.subplots(rows, cols, **kw)
         layout.apply(fig, rows, cols)
         return fig, axes
 

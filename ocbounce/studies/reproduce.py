@@ -89,8 +89,10 @@ def run_condition(formulation: str, gravity: float, impacts: int, seed_entropy: 
                   n_bins: int = 500, controller: str | None = None) -> dict[str, Any]:
     """Simulate one gravity condition and reduce it to plain data (runs in a worker).
 
-    Returns the metrics, the mean and SD time-normalized profiles of the racket position and
-    rescaled velocity (Figs 7, 10), the gains of the steady cycle (Fig 9), and timings. BLAS
+    Returns the metrics and timings; for the full model (``feedback="full"``) also the 95 %
+    bootstrap intervals of the measures (``"ci"``), the mean and SD time-normalized profiles
+    of the racket position and rescaled velocity (Figs 7, 10) and the gains of the steady
+    cycle (Fig 9), which the report and the figures draw from. BLAS
     runs on one thread meanwhile (the runs are the parallel units), so the numbers and the
     speed do not depend on the machine's BLAS settings. ``controller``: the backend whose
     controller plans the cycles (default: :func:`ocbounce.simulate`'s).
@@ -120,10 +122,13 @@ def _run_condition(formulation: str, gravity: float, impacts: int, seed_entropy:
             out["ablation_target"] = None
         return out
     out["metrics"] = tr.metrics(drop_first=drop_first)
+    d = tr.impacts.iloc[drop_first:]
+    out["mean_impact_height"] = float(d["ball_position"].mean())
+    if feedback != "full":  # the ablation: its measures only (ablation.csv)
+        return out
     td = M.TrialData.of(tr, drop_first)
     out["ci"] = bootstrap_intervals(td.height_errors, td.periods, np.random.SeedSequence(
         seed_entropy, spawn_key=(*tuple(spawn_key), BOOTSTRAP_KEY)))
-    d = tr.impacts.iloc[drop_first:]
     ti = d["time"].to_numpy()
     s = tr.series
     t = s["time"].to_numpy()
@@ -131,9 +136,8 @@ def _run_condition(formulation: str, gravity: float, impacts: int, seed_entropy:
     vel = M.time_normalized(t, M.rescale_velocity(s["r_dot"].to_numpy(), gravity), ti, n_bins)
     out["profiles"] = {"position_mean": pos.mean(0), "velocity_mean": vel.mean(0),
                        "position_sd": M.sd_profile(pos), "velocity_sd": M.sd_profile(vel)}
-    out["mean_impact_height"] = float(d["ball_position"].mean())
     out["steady_target"] = None
-    if feedback == "full" and out["mean_impact_height"] < problem["target_apex"]:
+    if out["mean_impact_height"] < problem["target_apex"]:
         # Fig 9: the gains of the noiseless steady cycle (the grid plan of the lqg backend,
         # as solve(steady, "lqg", refine=False) gives them), time-normalized
         steady = form.steady_problem(problem, out["mean_impact_height"], build_options)
@@ -144,8 +148,7 @@ def _run_condition(formulation: str, gravity: float, impacts: int, seed_entropy:
         tt = np.linspace(0, 1, L.shape[0])
         grid = np.linspace(0, 1, n_bins)
         out["gains"] = np.stack([np.interp(grid, tt, L[:, i]) for i in range(L.shape[1])])
-    if feedback == "full":
-        out["ablation_target"] = ablation_target(problem, out["mean_impact_height"])
+    out["ablation_target"] = ablation_target(problem, out["mean_impact_height"])
     return out
 
 
@@ -259,8 +262,11 @@ def reproduce(out: str | Path, *, gravity: Any = "all", impacts: int = 846, drop
     args = _run_args(form, conds, impacts, seed, build_options, drop_first)
     with folder.write() as stage:
         # the figures are drawn as soon as the full model's runs are done, beside the
-        # ablation's runs that remain
-        draw = _figure_tasks(conds, form, stage.path, figure_formats) if figures else None
+        # ablation's runs that remain, by processes forked after matplotlib is loaded here
+        draw = None
+        if figures:
+            F.warm_up()
+            draw = _figure_tasks(conds, form, stage.path, figure_formats)
         work = _run(args, ablation, n_jobs, _progress.wanted(progress), plugins, draw)
         wall = work.runs_done - t0
         log.info("%d trials in %.1f s", len(work.full) + len(work.ablation), wall)
