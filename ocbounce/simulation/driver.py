@@ -61,6 +61,7 @@ from ocbounce.errors import BackendNotFound, ProblemError
 from ocbounce.numerics.discretize import one_blas_thread, plant_steps
 from ocbounce.progress import progress_bar, should_show
 from ocbounce.results.trial import Trial
+from ocbounce.simulation import joint
 from ocbounce.simulation.common import (
     _estimator,
     _impact_columns,
@@ -135,6 +136,7 @@ def simulate(
     record_series: bool = True,
     progress: bool | None = None,
     controller_options: Mapping[str, Any] | None = None,
+    subject: Literal["certainty_equivalent", "optimal"] = "certainty_equivalent",
     **build_options: Any,
 ) -> Trial:
     """Simulate the two-layer controller bouncing the ball for ``impacts`` impacts.
@@ -198,6 +200,14 @@ def simulate(
         Show a progress bar (default: when the run is long and stderr is a terminal).
     controller_options
         Options of the controller's backend (e.g. ``{"dt": 0.001}``).
+    subject
+        With a sensory channel: ``"certainty_equivalent"`` (default) applies the fully
+        observed gains to the adaptive Kalman estimate; ``"optimal"`` runs in each cycle the
+        jointly optimal law and filter of Todorov's (2005) iteration for the horizon chosen by
+        their joint cost (:mod:`ocbounce.simulation.joint`; the information pattern is the
+        ``lqg`` option ``estimator``). A channel that gives the state exactly (no delay, every
+        state observed, no noise) makes both the fully observed trial. Without a channel it
+        has no effect.
 
     Returns
     -------
@@ -210,7 +220,8 @@ def simulate(
                              drop_height=drop_height, open_loop_target=open_loop_target,
                              perturbations=dict(perturbations or {}),
                              record_series=record_series,
-                             controller_options=dict(controller_options or {}))
+                             controller_options=dict(controller_options or {}),
+                             subject=subject)
     problem = _problem_from(problem_or_formulation, gravity, build_options)
     return _run_trial(problem, opts, seed, racket_pushes or {}, push_delay, on_impact, progress)
 
@@ -254,12 +265,21 @@ def _run_trial(problem: CycleProblem, opts: SimulationOptions, seed: Any,
     bar = progress_bar(opts.impacts, show, f"g={p['gravity']:g}", "impact", leave=False)
     t_wall = _time.perf_counter()
     estimator = _estimator(problem, plant, ctrl, rng)
+    subject = _optimal_subject(problem, opts, pushes, fixed_target, ctrl, plant, c_opts,
+                               estimator)
+    if subject is not None and subject is not _EXACT:
+        estimator = (subject, estimator[1])
+    elif subject is _EXACT:
+        estimator = None
     log.info("simulating %d impacts of %s with %s (feedback %s%s; seed %s)", opts.impacts,
              problem.name, opts.controller, opts.feedback,
              ", sensory channel" if estimator is not None else "",
              seed if seed is not None else f"drawn, entropy {entropy}")
     try:
-        if offers_compiled_plans(ctrl) and (estimator is None
+        if isinstance(subject, joint._Subject):
+            run = joint.run_joint(ctrl, plant, problem, opts, kicks, rng, subject, on_impact,
+                                  bar)
+        elif offers_compiled_plans(ctrl) and (estimator is None
                                             or _ESTIMATED_LOOP == "compiled"):
             extra = {} if estimator is None and not pushes.requested else dict(
                 pushes=pushes, estimator=estimator)
@@ -275,6 +295,28 @@ def _run_trial(problem: CycleProblem, opts: SimulationOptions, seed: Any,
     log.info("trial %s: %d impacts in %.2f s", trial.status, len(trial.impacts),
              _time.perf_counter() - t_wall)
     return trial
+
+
+_EXACT = object()
+"""The optimal subject of a channel that gives the state exactly: the fully observed trial."""
+
+
+def _optimal_subject(problem: CycleProblem, opts: SimulationOptions, pushes: _Pushes,
+                     fixed_target: NDArray | None, ctrl: Controller, plant: _Plant,
+                     c_opts: dict[str, Any], estimator: Any) -> Any:
+    """The optimal subject of a trial with a sensory channel (``None`` for the
+    certainty-equivalent one or without a channel; ``_EXACT`` for an exact channel)."""
+    if opts.subject != "optimal" or estimator is None:
+        return None
+    if joint.exact_channel(problem.observation):
+        return _EXACT
+    if pushes.requested or fixed_target is not None:
+        raise ProblemError("subject", opts.subject, "runs with feedback='full' and without "
+                           "racket_pushes", "use subject='certainty_equivalent'")
+    tables = joint.joint_tables(problem, plant.dt, pattern=c_opts.get("estimator", "current"))
+    return joint._Subject.of(tables, problem.observation,
+                             plant.rest_state(problem.parameters["rest_position"]),
+                             plant.n_imp, estimator[1])
 
 
 def _check_arguments(perturbations: Any, racket_pushes: Any, controller_options: Any,
@@ -353,7 +395,7 @@ def _trial(run: _Run, problem: CycleProblem, opts: SimulationOptions, plant: _Pl
                  seed=_seed_repr(seed), entropy=entropy, signal_units=dict(problem.signal_units),
                  options={**{k: getattr(opts, k) for k in (
                      "impacts", "controller", "feedback", "replan", "replan_window",
-                     "drop_height")},
+                     "drop_height", "subject")},
                           "perturbations": dict(opts.perturbations),
                           "racket_pushes": pushes.as_dict(), "push_delay": pushes.delay,
                           "racket_pushes_dropped": dropped,

@@ -31,6 +31,7 @@ class SimulationOptions:
     record_series: bool = True
     controller_options: Mapping[str, Any] = field(default_factory=dict)
     max_replans: int = 20
+    subject: Literal["certainty_equivalent", "optimal"] = "certainty_equivalent"
 
     def __post_init__(self) -> None:
         if not (_is_int(self.impacts) and self.impacts >= 1):
@@ -57,6 +58,9 @@ class SimulationOptions:
                                    "feedback='open_loop' (the full feedback plans each target)")
         if not isinstance(self.record_series, (bool, np.bool_)):
             raise ProblemError("record_series", self.record_series, "must be True or False")
+        if self.subject not in ("certainty_equivalent", "optimal"):
+            raise ProblemError("subject", self.subject,
+                               "must be 'certainty_equivalent' or 'optimal'")
         if not (_is_int(self.max_replans) and self.max_replans >= 0):
             raise ProblemError("max_replans", self.max_replans, "must be a whole number >= 0")
 
