@@ -54,9 +54,15 @@ import pandas as pd
 from numpy.typing import NDArray
 from scipy.linalg import expm
 
+from ocbounce.backends import get_backend
 from ocbounce.errors import ProblemError
 from ocbounce.numerics.cache import StatementCache
-from ocbounce.numerics.discretize import CycleGrid, cycle_grid
+from ocbounce.numerics.discretize import (
+    CycleGrid,
+    augmented_initial_state,
+    cycle_grid,
+    plant_steps,
+)
 from ocbounce.numerics.estimation import (
     backward_pass,
     cycle_system,
@@ -67,14 +73,15 @@ from ocbounce.numerics.estimation import (
 from ocbounce.numerics.jit import kernel
 from ocbounce.numerics.riccati import compiled_planner
 from ocbounce.simulation import common
-from ocbounce.simulation.cycle import plant_step
+from ocbounce.simulation.cycle import plant_step, run_cycle_on_estimates
 from ocbounce.simulation.kernels import contact, locate_contact, record_impact, state_at
+from ocbounce.simulation.sensory_loop import observe_update, sensory_loop
 from ocbounce.statement import ball as ballmod
 from ocbounce.statement.problem import CycleProblem
 from ocbounce.statement.sensing import ObservationModel
 
 __all__ = ["JointTables", "joint_tables", "joint_cycle", "run_joint", "cycle_cost",
-           "exact_channel", "SUBJECTS"]
+           "exact_channel", "SUBJECTS", "CycleMonteCarlo", "cycle_monte_carlo"]
 
 SUBJECTS = ("certainty_equivalent", "optimal")
 
@@ -577,3 +584,87 @@ def _partial(sub: _Subject, M: NDArray, s: float, u: float, x_start: NDArray, nx
     if sub.hist.shape[0]:
         sub.hist[1:] = sub.hist[:-1].copy()
         sub.hist[0] = x_start
+
+
+# --------------------------------------------------------------------------------------------
+# Monte Carlo of one simulated cycle (the check of the tables against their predicted cost)
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CycleMonteCarlo:
+    """Realized costs of one simulated cycle of ``N`` steps (the ball out of reach), from the
+    nominal initial state known exactly, for both subjects on the same motor noise.
+
+    Attributes
+    ----------
+    predicted
+        The joint optimum's expected cost of the horizon
+        (:func:`ocbounce.numerics.estimation.solve_horizon`, no initial error).
+    optimal, certainty_equivalent
+        ``(trials,)`` realized costs (the discretized Eq 7) of the optimal subject's cycle
+        (:func:`joint_cycle`) and of the certainty-equivalent one
+        (:func:`ocbounce.simulation.cycle.run_cycle_on_estimates`, the fully observed gains on
+        the adaptive Kalman estimate).
+    """
+
+    N: int
+    predicted: float
+    optimal: NDArray
+    certainty_equivalent: NDArray
+
+    @staticmethod
+    def summary(costs: NDArray) -> tuple[float, float]:
+        """Mean and two standard errors."""
+        return float(costs.mean()), float(2 * costs.std(ddof=1) / math.sqrt(costs.size))
+
+
+def cycle_monte_carlo(problem: CycleProblem, N: int, trials: int, *, dt: float = 0.002,
+                      seed: int = 0, pattern: str = "current",
+                      certainty_equivalent: bool = True) -> CycleMonteCarlo:
+    """:class:`CycleMonteCarlo` of the statement's nominal cycle of ``N`` steps after an
+    impact: the same initial state (exact estimate, the plant at rest before), the same
+    horizon and cost for the prediction and both subjects; no internal target noise (Eq 12 is
+    not in the prediction)."""
+    grid = cycle_grid(problem, dt)
+    obs = problem.observation
+    res = solve_horizon(problem, grid, N, obs, pattern=pattern)
+    sysN = cycle_system(grid, N, obs)
+    z0 = augmented_initial_state(problem, N * dt)[0]
+    X0 = sysN.initial_state(z0)
+    plant = common._Plant.of(problem, plant_steps(problem, dt))
+    AB = np.ascontiguousarray(np.stack([plant.Ai, plant.Af]))
+    BB = np.ascontiguousarray(np.stack([plant.Bi, plant.Bf]))
+    sd, sdep, esd = (np.ascontiguousarray(np.asarray(a, float)) for a in obs._sd)
+    H = np.ascontiguousarray(np.asarray(obs.H, float))
+    L, K = np.ascontiguousarray(res.L[:, 0, :]), np.ascontiguousarray(res.K)
+    nx, d, g = plant.n_x, sysN.d, float(problem.parameters["gravity"])
+    rng = np.random.default_rng(seed)
+    o1, o2 = rng.spawn(2)
+    eta = np.zeros((N, 2))
+    out_x, out_u = np.empty((N + 1, nx)), np.empty(N)
+    out_xh = np.empty((N + 1, X0.size))
+    ce_gains = ce_loop = None
+    if certainty_equivalent:
+        ctrl = get_backend("lqg").controller(problem, dt=dt)
+        ce_gains = ctrl._grid_plan(N, True, z0[nx:nx + 2]).gains
+        ce_loop = sensory_loop(obs, plant.Af, dt, x0=z0[:nx])
+    opt, ce = np.empty(trials), np.full(trials, np.nan)
+    for i in range(trials):
+        eps = rng.standard_normal(N)
+        x, xh = z0[:nx].copy(), X0.copy()
+        hist = np.tile(z0[:nx], (d, 1)).reshape(d, nx)
+        joint_cycle(o1, AB, BB, plant.n_imp, N, L, K, H, sd, sdep, esd, xh, hist, eta, eps,
+                    plant.sqrt_kappa, x, plant.ip, plant.iv, 1e9, 0.0, g, dt, out_x, out_xh,
+                    out_u, pattern == "current", True)
+        opt[i] = cycle_cost(grid, N, out_x, out_u, z0[nx:nx + 2])
+        if ce_loop is not None:
+            ce_loop.reset(z0[:nx])
+            observe_update(o2, ce_loop.est, ce_loop.chan, z0[:nx])
+            xo = np.empty((N + 1, nx))
+            run_cycle_on_estimates(o2, ce_loop.est, ce_loop.chan, plant.Ai, plant.Bi, plant.Af,
+                                   plant.Bf, plant.n_imp, ce_gains, z0[nx:nx + 2], eta, eps,
+                                   plant.sqrt_kappa, z0[:nx], plant.ip, plant.iv, 1e9, 0.0,
+                                   g, dt, xo, np.empty((N + 1, nx)), out_u)
+            ce[i] = cycle_cost(grid, N, xo, out_u, z0[nx:nx + 2])
+    return CycleMonteCarlo(N=N, predicted=res.cost, optimal=opt, certainty_equivalent=ce)
