@@ -201,13 +201,7 @@ def simulate(
     controller_options
         Options of the controller's backend (e.g. ``{"dt": 0.001}``).
     subject
-        With a sensory channel: ``"certainty_equivalent"`` (default) applies the fully
-        observed gains to the adaptive Kalman estimate; ``"optimal"`` runs in each cycle the
-        jointly optimal law and filter of Todorov's (2005) iteration for the horizon chosen by
-        their joint cost (:mod:`ocbounce.simulation.joint`; the information pattern is the
-        ``lqg`` option ``estimator``). A channel that gives the state exactly (no delay, every
-        state observed, no noise) makes both the fully observed trial. Without a channel it
-        has no effect.
+        ``"certainty_equivalent"`` (default) or ``"optimal"``: :mod:`ocbounce.simulation.joint`.
 
     Returns
     -------
@@ -216,12 +210,10 @@ def simulate(
     _check_arguments(perturbations, racket_pushes, controller_options, controller, on_impact,
                      progress)
     opts = SimulationOptions(impacts=impacts, controller=controller, feedback=feedback,
-                             replan=replan, replan_window=replan_window,
-                             drop_height=drop_height, open_loop_target=open_loop_target,
+                             replan=replan, replan_window=replan_window, drop_height=drop_height,
+                             open_loop_target=open_loop_target, record_series=record_series,
                              perturbations=dict(perturbations or {}),
-                             record_series=record_series,
-                             controller_options=dict(controller_options or {}),
-                             subject=subject)
+                             controller_options=dict(controller_options or {}), subject=subject)
     problem = _problem_from(problem_or_formulation, gravity, build_options)
     return _run_trial(problem, opts, seed, racket_pushes or {}, push_delay, on_impact, progress)
 

@@ -31,16 +31,20 @@ filter, :func:`ocbounce.numerics.estimation.backward_pass`, whose law is the one
 gives the expected cost of the cycle from any prior estimate :math:`\hat X_0`:
 :math:`\hat X_0^\top P_{xx} \hat X_0 + s_0 + \mathrm{tr}(P_{ee} \Sigma_0)`.
 
-**Discrete layer.** The impact time minimizes that joint cost over the band's horizons
-admissible for the ball (the target of each horizon from Eq 6), through the compiled planner of
-the ``lqg`` backend (:func:`ocbounce.numerics.riccati.compiled_planner`) on the joint cost folded
-into a quadratic form of ``z = [x_hat, target, 1]``.
+**Discrete layer.** After an impact, the impact time minimizes that joint cost over the
+band's horizons admissible for the ball (the target of each horizon from Eq 6), through the
+compiled planner of the ``lqg`` backend (:func:`ocbounce.numerics.riccati.compiled_planner`)
+on the joint cost folded into a quadratic form of ``z = [x_hat, target, 1]``. The drop, a
+re-plan (the plan ended before contact: the impact time within ``replan_window``, as for the
+other subject) and a ball that admits no band horizon are planned by the ``lqg`` controller on
+the estimate, and run the nearest tabulated pair matched by steps remaining (the filter by time
+after an impact); the trial's message counts these cycles.
 
 **What is approximated** (its price is measured by ``benchmarks/bench_optimal_subject.py``):
 the tables are solved at the statement's nominal initial mean and the stationary
-:math:`\Sigma_0`, not at each cycle's own; a horizon outside the band is not planned (the
-trial stops, ``ball_lost``, naming the band); a plan that ends before contact keeps its last
-gain pair until contact (``replan="hold"``); the cycle ends at the contact instead of at ``N``.
+:math:`\Sigma_0`, not at each cycle's own; the cycles outside the band (above) run a shifted
+pair; the cycle ends at the contact instead of at ``N``, and the first cycle after the drop
+and the re-plans have no tabulated pair of their own.
 """
 
 from __future__ import annotations
