@@ -56,7 +56,6 @@ from typing import Any
 import numpy as np
 import pandas as pd
 from numpy.typing import NDArray
-from scipy.linalg import expm
 
 from ocbounce.backends import get_backend
 from ocbounce.errors import ProblemError
@@ -79,7 +78,7 @@ from ocbounce.numerics.riccati import compiled_planner
 from ocbounce.simulation import common
 from ocbounce.simulation.cycle import plant_step, run_cycle_on_estimates
 from ocbounce.simulation.kernels import contact, locate_contact, record_impact, state_at
-from ocbounce.simulation.sensory_loop import observe_update, sensory_loop
+from ocbounce.simulation.sensory_loop import _expm, observe_update, sensory_loop
 from ocbounce.statement import ball as ballmod
 from ocbounce.statement.problem import CycleProblem
 from ocbounce.statement.sensing import ObservationModel
@@ -441,21 +440,24 @@ class _Subject:
         return self.S_tab
 
 
-def _pair(sub: _Subject, N: int, after: bool) -> tuple[NDArray, NDArray]:
+def _pair(sub: _Subject, N: int, after: bool, n_imp: int) -> tuple[NDArray, NDArray]:
     """The pair ``(L, K)`` of the horizon ``N``: the tabulated one, or (outside the band, or a
-    cycle without impact phase) the nearest tabulated pair, the law matched by steps remaining,
-    the filter by time after an impact (its error covariance starts at the impact's) and by
-    steps remaining otherwise (a re-plan near the contact)."""
+    cycle without impact phase) the nearest tabulated pair: the law of the impact phase by time
+    and of the free phase by steps remaining, the filter by time after an impact (its error
+    covariance starts at the impact's) and by steps remaining otherwise (a re-plan near the
+    contact)."""
     tb = sub.tables
     i = tb.index(N)
     if after and i >= 0:
         return tb.L[i, :N], tb.K[i, :N]
     sub.shifted += 1
     i = 0 if N < tb.horizons[0] else (tb.horizons.size - 1 if i < 0 else i)
-    Nb = int(tb.horizons[i])
-    remaining = np.clip(np.arange(N) + Nb - N, 0, Nb - 1)
-    by_time = remaining if not after else np.minimum(np.arange(N), Nb - 1)
-    return np.ascontiguousarray(tb.L[i, remaining]), np.ascontiguousarray(tb.K[i, by_time])
+    Nb, n0 = int(tb.horizons[i]), (n_imp if after else 0)
+    t = np.arange(N)
+    law = np.clip(t + Nb - N, n0, Nb - 1)  # the free phase by steps remaining
+    law[:n0] = t[:n0]  # the impact phase by time
+    filt = np.minimum(t, Nb - 1) if after else law
+    return np.ascontiguousarray(tb.L[i, law]), np.ascontiguousarray(tb.K[i, filt])
 
 
 def run_joint(ctrl: Any, plant: Any, problem: CycleProblem, opts: Any,
@@ -484,7 +486,7 @@ def run_joint(ctrl: Any, plant: Any, problem: CycleProblem, opts: Any,
         if N < 0:
             status, message = "ball_lost", f"after {len(rows)} impacts: {target}"
             break
-        L, K = _pair(sub, N, after)
+        L, K = _pair(sub, N, after, plant.n_imp)
         n_run, n0 = N, plant.n_imp if after else 0
         eps = rng.standard_normal(n_run)
         eta = (rng.standard_normal((n_run, 2)) * (plant.sd_pos, plant.sd_vel)
@@ -527,8 +529,8 @@ def run_joint(ctrl: Any, plant: Any, problem: CycleProblem, opts: Any,
         row[12 + nx:12 + 2 * nx] = out_xh[0, :nx]
         rows.append(row)
         bar.update(1)
-        arr = np.array(rows)
         if on_impact is not None:
+            arr = np.array(rows)
             fs = np.r_[t_hit, b_imp, v_after, t_hit, xi]
             from_common._apply_hook(on_impact, idx, arr, fs, g, apex, plant.ip)
             rows[idx] = arr[idx]
@@ -577,7 +579,7 @@ def _partial(sub: _Subject, M: NDArray, s: float, u: float, x_start: NDArray, nx
              nz: int) -> None:
     """The partial step of ``s`` seconds to the contact into the estimate (the prior) and the
     true history."""
-    E = expm(M * s)
+    E = _expm(np.ascontiguousarray(M), float(s))
     A, Bv, a = E[:nx, :nx], E[:nx, nx], E[:nx, nx + 1]
     xh = sub.xh
     new = A @ xh[:nx] + Bv * u + a
