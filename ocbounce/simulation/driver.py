@@ -30,7 +30,8 @@ With a sensory channel (the statement's ``observation``, e.g. ``sensory_delay=..
 estimate of the racket state and the plan's gains act on it (certainty equivalence), the
 estimator being the delay-compensated Kalman filter of :mod:`ocbounce.simulation.sensory_loop`;
 the same compiled loop runs it (the fully observed trial is the one whose estimate is the
-state).
+state). With ``subject="optimal"`` each cycle runs instead Todorov's (2005) jointly optimal law
+and filter of its horizon, tabulated per statement (:mod:`ocbounce.simulation.joint`).
 
 A racket push (``racket_pushes``) adds a velocity step to the true racket at a set time
 into the cycle that follows an impact, in every loop.
@@ -302,9 +303,10 @@ def _optimal_subject(problem: CycleProblem, opts: SimulationOptions, pushes: _Pu
         return None
     if joint.exact_channel(problem.observation):
         return _EXACT
-    if pushes.requested or fixed_target is not None:
-        raise ProblemError("subject", opts.subject, "runs with feedback='full' and without "
-                           "racket_pushes", "use subject='certainty_equivalent'")
+    if pushes.requested or fixed_target is not None or opts.replan == "hold":
+        raise ProblemError("subject", opts.subject, "runs with feedback='full', "
+                           "replan='horizon_end' and without racket_pushes",
+                           "use subject='certainty_equivalent'")
     tables = joint.joint_tables(problem, plant.dt, pattern=c_opts.get("estimator", "current"))
     return joint._Subject.of(tables, problem.observation,
                              plant.rest_state(problem.parameters["rest_position"]),
