@@ -85,3 +85,6 @@ def test_a_short_trial_of_the_optimal_subject_keeps_the_ball():
 def test_the_subject_is_checked():
     with pytest.raises(ProblemError, match="subject"):
         ocbounce.simulate("ronsse2010", impacts=2, seed=0, subject="bayesian")
+    with pytest.raises(ProblemError, match="subject.*horizon_end"):
+        ocbounce.simulate("ronsse2010", impacts=2, seed=0, subject="optimal", replan="hold",
+                          sensory_noise=NOISE)

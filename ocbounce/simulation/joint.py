@@ -36,14 +36,16 @@ band's horizons admissible for the ball (the target of each horizon from Eq 6), 
 compiled planner of the ``lqg`` backend (:func:`ocbounce.numerics.riccati.compiled_planner`)
 on the joint cost folded into a quadratic form of ``z = [x_hat, target, 1]``. The drop, a
 re-plan (the plan ended before contact: the impact time within ``replan_window``, as for the
-other subject) and a ball that admits no band horizon are planned by the ``lqg`` controller on
-the estimate, and run the nearest tabulated pair matched by steps remaining (the filter by time
-after an impact); the trial's message counts these cycles.
+other subject) and a cycle whose joint minimum falls on the band's edge or outside it are
+planned by the ``lqg`` controller on the estimate, and run the nearest tabulated pair: the
+law of the impact phase by time, of the free phase by steps remaining, the filter by time
+after an impact (by steps remaining otherwise); the trial's message counts these cycles.
 
 **What is approximated** (its price is measured by ``benchmarks/bench_optimal_subject.py``):
 the tables are solved at the statement's nominal initial mean and the stationary
-:math:`\Sigma_0`, not at each cycle's own; the cycles outside the band (above) run a shifted
-pair; the cycle ends at the contact instead of at ``N``, and the first cycle after the drop
+:math:`\Sigma_0`, not at each cycle's own (the adaptive filter of the other subject uses the
+motor noise of the commands actually applied); the cycles outside the band (above) run a
+shifted pair; the cycle ends at the contact instead of at ``N``, and the first cycle after the drop
 and the re-plans have no tabulated pair of their own.
 """
 
@@ -555,8 +557,9 @@ def run_joint(ctrl: Any, plant: Any, problem: CycleProblem, opts: Any,
 def _choose(ctrl: Any, sub: _Subject, b: float, v: float, after: bool, replans: int,
             opts: Any, p: Any, plant: Any, zw: NDArray, cm: Any) -> tuple[int, Any]:
     """The cycle's horizon and target: the minimum of the joint cost over the band's
-    admissible horizons after an impact; otherwise (the drop, a re-plan, or no admissible
-    band horizon) the ``lqg`` controller's choice on the estimate. ``(-1, reason)`` if none."""
+    admissible horizons after an impact, if it lies inside the band (not at an edge, where the
+    minimum may lie beyond it); otherwise (the drop, a re-plan, a minimum at the band's edge)
+    the ``lqg`` controller's choice on the estimate. ``(-1, reason)`` if none."""
     nx = plant.n_x
     xs = np.ascontiguousarray(sub.xh[:nx])
     if after:
@@ -565,7 +568,8 @@ def _choose(ctrl: Any, sub: _Subject, b: float, v: float, after: bool, replans: 
             S, S, b, v, xs, p["gravity"], p["restitution"], p["target_apex"],
             p["lowest_impact_height"], p["impact_duration"], plant.dt, plant.n_imp, True,
             math.nan, False, 0.0, 0.0, False, 0.0, 0.0, zw)
-        if status == 0 and sub.tables.index(N) >= 0:
+        i = sub.tables.index(N) if status == 0 else -1
+        if 0 < i < sub.tables.horizons.size - 1:  # inside the band, not at an edge
             return int(N), np.array([r, rd])
     try:
         plan = cm._plan(ctrl, b, v, xs, after, replans, None, opts.replan_window,
