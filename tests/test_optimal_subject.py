@@ -41,10 +41,11 @@ def test_the_optimal_cycle_costs_what_the_iteration_predicts_without_delay():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("delay", [0.022, 0.05], ids=["22 ms", "50 ms"])
-def test_the_optimal_cycle_costs_what_the_iteration_predicts_with_a_delay(delay):
+@pytest.mark.parametrize(("delay", "N"), [(0.022, 344), (0.05, 120)], ids=["22 ms", "50 ms"])
+def test_the_optimal_cycle_costs_what_the_iteration_predicts_with_a_delay(delay, N):
+    """(At 50 ms a shorter cycle, 120 steps: the augmented state has 81 entries.)"""
     problem = R.build(gravity="g7", sensory_delay=delay, sensory_noise=NOISE)
-    mc = joint.cycle_monte_carlo(problem, 344, 1500, seed=2)
+    mc = joint.cycle_monte_carlo(problem, N, 1500, seed=2)
     _agrees(mc)
     # the certainty-equivalent subject on the same motor noise costs more
     assert mc.summary(mc.certainty_equivalent)[0] > mc.summary(mc.optimal)[0]
