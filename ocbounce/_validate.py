@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import math
 import numbers
+import os
 from collections.abc import Collection, Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -261,6 +263,13 @@ def option_int(name: str, value: Any, *, minimum: int = 1, maximum: int | None =
     if maximum is not None and v > maximum:
         raise ProblemError(name, value, f"must be <= {maximum}")
     return v
+
+
+def file_path(name: str, value: Any) -> Path:
+    """A path argument: a ``str`` or ``os.PathLike`` (not empty), as a :class:`Path`."""
+    if isinstance(value, (str, os.PathLike)) and str(value) != "":
+        return Path(value)
+    raise ProblemError(name, value, "must be a file path (a str or os.PathLike)")
 
 
 def option_bool(name: str, value: Any) -> bool:

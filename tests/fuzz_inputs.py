@@ -216,6 +216,9 @@ def run_case(case: Case, seconds: float) -> Outcome:
         return Outcome(case.target, "clear_error" if ok else "leak", case.label,
                        f"TypeError: {e} [{_origin(e)}]", time.perf_counter() - t0)
     except Exception as e:  # noqa: BLE001 - every other exception is the fault counted here
+        if isinstance(e.__cause__ or e.__context__, Hang):  # the deadline, met in C code
+            return Outcome(case.target, "hang", case.label, f"{type(e).__name__} at the "
+                           "deadline", time.perf_counter() - t0)
         where = _origin(e)
         return Outcome(case.target, "leak", case.label, f"{type(e).__name__}: {e} [{where}]",
                        time.perf_counter() - t0)
@@ -863,6 +866,8 @@ def cli_case(draw: st.DrawFn) -> Case:
 
         return Case("cli sweep", names, run_sweep, _cli_judge(names, False),
                     f"{field_} = {raw}")
+    if "-p" in args and names == ("gravity",):  # click refuses it: use -g (exit 2)
+        usage_ok = True
     return Case(f"cli {command}", names, lambda: CliRunner().invoke(main, args),
                 _cli_judge(names, usage_ok), " ".join(args))
 
@@ -883,6 +888,10 @@ FAMILIES: dict[str, tuple[Callable[[], st.SearchStrategy[Case]], int, float]] = 
     "cli": (cli_case, 2, 60.0),
 }
 
+import fuzz_files  # noqa: E402 - the loader, estimation and fit families (they use the above)
+
+FAMILIES.update(fuzz_files.MORE_FAMILIES)
+
 FAST_FAMILIES = ("ball", "build", "helpers")
 """Pure computations, run in the test process; the other families run each call in a
 forked child (:func:`run_case_isolated`)."""
@@ -894,6 +903,7 @@ def warm_up() -> None:
     for b in ("lqg", "osqp", "collocation", "cvxpy"):
         ocbounce.solve(p, b)
     ocbounce.simulate("ronsse2010", gravity="g7", impacts=3, seed=0, progress=False)
+    fuzz_files.warm_up()
 
 
 def run_fuzz(n_examples: int, families: tuple[str, ...] = tuple(FAMILIES),

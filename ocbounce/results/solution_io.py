@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from ocbounce._validate import file_path, option_bool
 from ocbounce.errors import OutputError
 from ocbounce.outputs import atomic_path, write_figure
 from ocbounce.results.integrity import BYPASS, READ_ERRORS, array_sha256, read_json, read_npz
@@ -165,7 +166,8 @@ def load_solution_fields(path: str | os.PathLike, *, verify: bool = True) -> dic
         since it was written, or holds fields a solution cannot have; the message names the
         file and the array or field.
     """
-    p = Path(path)
+    p = file_path("path", path)
+    verify = option_bool("verify", verify)
     entries = read_npz(p, _WHAT)
     raw = entries.get("meta")
     if raw is None or raw.dtype != np.uint8 or raw.ndim != 1:

@@ -12,6 +12,7 @@ from typing import Any, Literal
 import numpy as np
 import pandas as pd
 
+from ocbounce._validate import file_path, option_bool
 from ocbounce.errors import OutputError, ProblemError
 from ocbounce.outputs import (
     MANIFEST,
@@ -170,7 +171,8 @@ class Trial:
             says which is this trial's (the message names the file, and how to bypass the
             hash check).
         """
-        d = Path(directory)
+        d = file_path("directory", directory)
+        verify = option_bool("verify", verify)
         if not d.is_dir():
             raise OutputError(f"{d} is not a folder: a trial is loaded from the folder "
                               "Trial.save wrote")

@@ -357,7 +357,7 @@ class _Checks:
                                 "RMS racket velocity"),
         }
         self.expected = {
-            "time": f"a flight from the ground to the {apex:g} m apex at g = {g:g} m/s^2 "
+            "time": f"a flight from the ground to the {apex:g} m apex at gravity g = {g:g} m/s^2 "
                     f"lasts {self.t0:.3g} s",
             "height_error": f"the target apex is {apex:g} m",
             "racket_velocity": f"the ball lands at about {self.v_ball:.3g} m/s",
