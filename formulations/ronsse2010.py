@@ -43,6 +43,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -50,7 +51,7 @@ from typing import Any
 import numpy as np
 
 from ocbounce import _validate as V
-from ocbounce.errors import ProblemError
+from ocbounce.errors import ProblemError, UnknownParameter
 from ocbounce.statement import ball as ballmod
 from ocbounce.statement.problem import (
     RACKET,
@@ -341,9 +342,10 @@ class TaskPlant:
             "gravity"}
         unknown = sorted(set(overrides) - known)
         if unknown:
-            raise ProblemError("overrides", unknown,
-                               f"are not parameters of {self.formulation}",
-                               f"known parameters: {', '.join(sorted(known))}")
+            others = f" (nor are {', '.join(unknown[1:])})" if unknown[1:] else ""
+            raise UnknownParameter(unknown[0], overrides[unknown[0]],
+                                   f"is not a parameter of {self.formulation}{others}",
+                                   f"known parameters: {', '.join(sorted(known))}")
         return {k: V.real(k, v) for k, v in overrides.items()}
 
     def units(self) -> dict[str, str]:
@@ -501,11 +503,30 @@ def build_task(task: TaskPlant, gravity: float | str = 9.81,
     except ProblemError as e:
         derived = not ({"ball_position", "ball_velocity"} & set(overrides)) and given_ball is None
         if e.parameter != "ball state" or not derived:
-            raise
+            raise _blamed(e, overrides) from None
         raise ProblemError(
             "gravity", gravity, f"gives a default ball state (the steady state for "
             f"default_drop={default_drop:g} m) that would {e.requirement}",
             "pass ball=(position, velocity), or values of physical size") from None
+
+
+def _blamed(e: ProblemError, overrides: Mapping[str, float]) -> ProblemError:
+    """``e`` under the name of a parameter the caller set: a check of a derived value (a
+    cost term's weight, the ball state) or of a relation (``target_apex`` above the racket)
+    whose message names one of ``overrides`` is reported as that parameter's error."""
+    param = str(e.parameter)
+    if param in overrides or not overrides:
+        return e
+    if param == "ball state" and {"ball_position", "ball_velocity"} & set(overrides):
+        return e  # the ball state is (ball_position, ball_velocity)
+    text = f"{e.requirement} {e.hint or ''}"
+    hits = [(m.start(), k) for k in overrides
+            if (m := re.search(rf"\b{re.escape(k)}=", text)) is not None]
+    if not hits:
+        return e
+    name = min(hits)[1]
+    return type(e)(name, overrides[name], f"makes {param}={e.value!r} invalid: "
+                   f"{e.requirement}", e.hint)
 
 
 def _problem(task: TaskPlant, values: dict[str, float], noise: NoiseReadings,

@@ -12,6 +12,7 @@ __all__ = [
     "OcbounceError",
     "ProblemError",
     "DataError",
+    "UnknownParameter",
     "BackendNotFound",
     "BackendUnavailable",
     "UnsupportedProblem",
@@ -58,6 +59,11 @@ class DataError(ProblemError):
     """A data table holds values the model cannot have produced (a wrong unit, swapped
     columns, a duplicated header): ``parameter`` names the column, the message says what was
     seen and what was expected, the hint what would fit (e.g. ``"looks like ms"``)."""
+
+
+class UnknownParameter(ProblemError):
+    """A keyword argument of a formulation's ``build`` that names none of its parameters
+    (``parameter`` is that keyword; the hint lists the known ones)."""
 
 
 class BackendNotFound(OcbounceError, KeyError):

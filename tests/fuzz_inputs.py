@@ -12,12 +12,13 @@ the names of the replaced parameters. Every call must end in exactly one of
 * ``finite_success``: a successful result all of whose numbers are finite;
 
 and never in one of the faults ``wrong_name`` (a library error naming none of the replaced
-parameters), ``leak`` (any other exception type, or a traceback at the command line),
-``nan_success`` (a success holding NaN/inf), ``no_message`` (a failure that does not say why)
-or ``hang`` (longer than the per-call deadline, measured in wall time; a SIGALRM interrupts
-the call at the deadline where the running code lets Python handle signals, and the calls of
-the solver, simulation, comparison, sweep and command-line families run in a forked child
-that is killed 10 s after its deadline).
+parameters), ``indirect_blame`` (a library error whose ``parameter`` is one the call did not
+set, though its message mentions a replaced one), ``leak`` (any other exception type, or a
+traceback at the command line), ``nan_success`` (a success holding NaN/inf), ``no_message``
+(a failure that does not say why) or ``hang`` (longer than the per-call deadline, measured
+in wall time; a SIGALRM interrupts the call at the deadline where the running code lets
+Python handle signals, and the calls of every family but the pure computations run in a
+forked child that is killed 10 s after its deadline).
 """
 
 from __future__ import annotations
@@ -50,7 +51,7 @@ from ocbounce.statement import ball
 from ocbounce.statement import problem as P
 
 GOOD = ("clear_error", "failed_status", "finite_success")
-FAULTS = ("wrong_name", "leak", "nan_success", "no_message", "hang")
+FAULTS = ("wrong_name", "indirect_blame", "leak", "nan_success", "no_message", "hang")
 
 # ------------------------------------------------------------------------------------------
 # Values
@@ -163,7 +164,8 @@ class Collector:
         c = self.counts()
         return (f"inputs tried {len(self.outcomes)}, clear errors {c['clear_error']}, "
                 f"failed statuses {c['failed_status']}, finite successes "
-                f"{c['finite_success']}, wrong names {c['wrong_name']}, leaks {c['leak']}, "
+                f"{c['finite_success']}, wrong names {c['wrong_name']}, indirect blames "
+                f"{c['indirect_blame']}, leaks {c['leak']}, "
                 f"NaN-as-success {c['nan_success']}, no message {c['no_message']}, "
                 f"hangs {c['hang']}")
 
@@ -194,9 +196,15 @@ class Collector:
         return "\n".join(out)
 
 
+#: an error's ``parameter`` that stands for several arguments: it names each of them
+GROUPS = {"ball state": ("ball", "ball_position", "ball_velocity")}
+
+
 def _names_in(names: tuple[str, ...], text: str, exc: BaseException | None = None) -> bool:
     param = getattr(exc, "parameter", None)
-    return any(n in text or (param is not None and n in str(param)) for n in names)
+    group = GROUPS.get(str(param), ()) + GROUPS.get(text, ())
+    return any(n in text or n in group or (param is not None and n in str(param))
+               for n in names)
 
 
 def run_case(case: Case, seconds: float) -> Outcome:
@@ -209,6 +217,9 @@ def run_case(case: Case, seconds: float) -> Outcome:
         return Outcome(case.target, "hang", case.label, str(e), time.perf_counter() - t0)
     except OcbounceError as e:
         kind = "clear_error" if _names_in(case.names, str(e), e) else "wrong_name"
+        param = getattr(e, "parameter", None)
+        if kind == "clear_error" and param is not None and not _names_in(case.names, str(param)):
+            kind = "indirect_blame"  # blames a parameter the call did not set
         return Outcome(case.target, kind, case.label, f"{type(e).__name__}: {e}",
                        time.perf_counter() - t0)
     except TypeError as e:
@@ -570,7 +581,7 @@ def helper_case(draw: st.DrawFn) -> Case:
     if which == "with_weight":
         term = draw(st.sampled_from([t.name for t in p.cost_terms] + ["nope"]))
         v = draw(values())
-        names = ("weight", "nope") if term == "nope" else ("weight", term)
+        names = ("weight", "nope", "cost term") if term == "nope" else ("weight", term)
         return Case("with_weight", names, lambda: p.with_weight(term, v), judge_problem,
                     f"{term} weight={v!r}")
     if which == "with_impact_time_bounds":

@@ -76,6 +76,7 @@ def test_the_rule_counts_what_it_must():
 
     assert case(lambda: raise_(ocbounce.ProblemError("x", 1, "bad"))) == "clear_error"
     assert case(lambda: raise_(ocbounce.ProblemError("y", 1, "bad"))) == "wrong_name"
+    assert case(lambda: raise_(ocbounce.ProblemError("y", 1, "x is bad"))) == "indirect_blame"
     assert case(lambda: raise_(ValueError("x"))) == "leak"
     assert case(lambda: raise_(TypeError("x"))) == "leak"
     assert case(lambda: raise_(TypeError("unknown x")), unknown=True) == "clear_error"

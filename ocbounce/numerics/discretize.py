@@ -574,6 +574,9 @@ def impact_steps(problem: CycleProblem, dt: float) -> int:
     ``dt``."""
     D = problem.impact_duration
     n = D / dt
+    if not math.isfinite(n):
+        raise ProblemError("dt", dt, f"is too small: impact_duration={D:g} s / dt is not a "
+                           "finite number of steps")
     k = int(round(n))
     if abs(n - k) > 1e-9 * max(1.0, n):
         lo, hi = max(int(math.floor(n)), 1), int(math.ceil(n))

@@ -189,13 +189,15 @@ def admissible_range(ball_position: float, ball_velocity: float, gravity: float,
         lo = max(lo, t_apex_target)
     if math.isnan(hi):
         hi = 0.0
-    if bounds is not None:
+    by_bounds = bounds is not None and hi > lo  # else the ball state alone leaves no time
+    if by_bounds:
         lo = max(lo, bounds[0])
         hi = min(hi, bounds[1])
     if not hi > lo:
         given = ", ".join(f"{k}={v:g}" for k, v in x.items())
         raise ProblemError(
-            "impact_time_bounds" if bounds else "ball state", bounds or (b0, v0),
+            "impact_time_bounds" if by_bounds else "ball state", bounds if by_bounds
+            else (b0, v0),
             f"leave no admissible impact time (descending branch gives [{lo:.4g}, "
             f"{hi:.4g}] s with {given})",
             "check the ball state, lowest_impact_height and impact_time_bounds",

@@ -26,7 +26,7 @@ from ocbounce import registry
 from ocbounce._validate import _is_real
 from ocbounce._version import __version__
 from ocbounce.backends.base import DEFAULT_BACKEND, get_backend
-from ocbounce.errors import BackendNotFound, ProblemError
+from ocbounce.errors import BackendNotFound, ProblemError, UnknownParameter
 from ocbounce.outputs import canonical
 from ocbounce.statement.formulation import get_formulation, trial_problem
 
@@ -330,7 +330,7 @@ def _check_value(spec: SweepSpec, form: Any, name: str, value: Any, gravity: flo
     try:
         trial_problem(form, {**dict(spec.build_options), "gravity": gravity, name: value})
     except ProblemError as e:
-        if e.parameter == "overrides":
+        if isinstance(e, UnknownParameter):
             raise ProblemError(f"parameters.{name}", value, "is not a parameter that "
                                f"{spec.formulation}.build accepts", e.hint) from None
         raise ProblemError(f"parameters.{name}", value, f"is refused by {spec.formulation}"
