@@ -126,7 +126,7 @@ def test_constraints_are_stated_symbolically():
 
 
 def test_unknown_override_is_refused():
-    with pytest.raises(ProblemError, match="not parameters of ronsse2010"):
+    with pytest.raises(ProblemError, match="gravty=9.81: is not a parameter of ronsse2010"):
         R.build(gravty=9.81)
 
 
