@@ -118,6 +118,9 @@ class Case:
     judge: Callable[[Any], tuple[str, str]]
     label: str
     unknown_keyword: bool = False
+    passed: tuple[str, ...] = ()
+    """Every argument the call sets (default: ``names``); an error blaming one of them is
+    not an indirect blame."""
 
 
 @dataclass
@@ -218,7 +221,8 @@ def run_case(case: Case, seconds: float) -> Outcome:
     except OcbounceError as e:
         kind = "clear_error" if _names_in(case.names, str(e), e) else "wrong_name"
         param = getattr(e, "parameter", None)
-        if kind == "clear_error" and param is not None and not _names_in(case.names, str(param)):
+        passed = case.passed or case.names
+        if kind == "clear_error" and param is not None and not _names_in(passed, str(param)):
             kind = "indirect_blame"  # blames a parameter the call did not set
         return Outcome(case.target, kind, case.label, f"{type(e).__name__}: {e}",
                        time.perf_counter() - t0)
@@ -491,7 +495,8 @@ def ball_case(draw: st.DrawFn) -> Case:
     if fname == "time_at_height" and not all(
             type(kw[k]) in (float, int) for k in ("position", "velocity", "g", "height")):
         judge = judge_value
-    return Case(f"ball.{fname}", names, lambda: fn(**kw), judge, _label(kw, names), unknown)
+    return Case(f"ball.{fname}", names, lambda: fn(**kw), judge, _label(kw, names), unknown,
+                tuple(kw))
 
 
 @st.composite
@@ -526,18 +531,18 @@ def helper_case(draw: st.DrawFn) -> Case:
         kw, names, u = draw(replaced(dict(sym=sym, variable="f", lower=-5.0, upper=5.0,
                                           name="fb")))
         return Case("bound", names, lambda: P.bound(**kw), judge_value_constraint,
-                    _label(kw, names), u)
+                    _label(kw, names), u, tuple(kw))
     if which == "no_early_contact":
         kw, names, u = draw(replaced(dict(sym=sym, margin=0.01, start="impact_phase",
                                           end=0.03, name="nec")))
         return Case("no_early_contact", names, lambda: P.no_early_contact(**kw),
-                    judge_value_constraint, _label(kw, names), u)
+                    judge_value_constraint, _label(kw, names), u, tuple(kw))
     if which == "admissible_range":
         kw, names, u = draw(replaced(dict(ball_position=0.2, ball_velocity=3.43, gravity=9.81,
                                           target_apex=0.8, lowest_impact_height=0.0,
                                           min_time=0.03, bounds=(0.3, 0.7))))
         return Case("admissible_range", names, lambda: P.admissible_range(**kw),
-                    judge_value, _label(kw, names), u)
+                    judge_value, _label(kw, names), u, tuple(kw))
     if which == "CostTerm":
         kw, names, u = draw(replaced(dict(name="extra", kind="running", expr=sym.f ** 2,
                                           weight=0.1, description="d")))
@@ -545,7 +550,7 @@ def helper_case(draw: st.DrawFn) -> Case:
         def call_term() -> Any:
             return p.with_cost_term(P.CostTerm(**kw))
 
-        return Case("CostTerm", names, call_term, judge_problem, _label(kw, names), u)
+        return Case("CostTerm", names, call_term, judge_problem, _label(kw, names), u, tuple(kw))
     if which == "Constraint":
         kw, names, u = draw(replaced(dict(name="c", expr=sym.f, lower=-50.0, upper=50.0,
                                           kind="path", start=0.0, end=0.0,
@@ -554,25 +559,27 @@ def helper_case(draw: st.DrawFn) -> Case:
         def call_constraint() -> Any:
             return p.with_constraint(P.Constraint(**kw))
 
-        return Case("Constraint", names, call_constraint, judge_problem, _label(kw, names), u)
+        return Case("Constraint", names, call_constraint, judge_problem, _label(kw, names), u,
+                    tuple(kw))
     if which == "NoiseReadings":
         kw, names, u = draw(replaced(dict(signal_noise_scaling="per_step",
                                           internal_noise_scale="std",
                                           internal_noise_redraw="step")))
         return Case("NoiseReadings", names, lambda: P.NoiseReadings(**kw),
-                    lambda r: ("finite_success", ""), _label(kw, names), u)
+                    lambda r: ("finite_success", ""), _label(kw, names), u, tuple(kw))
     if which == "steady_state":
         kw, names, u = draw(replaced(dict(gravity=9.81, drop=0.6, restitution=0.6,
                                           target_apex=0.8)))
         return Case("steady_state", names, lambda: R.steady_state(**kw), judge_value,
-                    _label(kw, names), u)
+                    _label(kw, names), u, tuple(kw))
     if which == "gravity_value":
         v = draw(st.one_of(values(), st.sampled_from(["g1", "g7", "g9", "G7", " g7"])))
         return Case("gravity_value", ("gravity",), lambda: R.gravity_value(v), judge_value,
                     f"gravity={v!r}")
     if which == "w_rest":
         kw, names, u = draw(replaced(dict(gravity=9.81, coefficient=0.012)))
-        return Case("w_rest", names, lambda: R.w_rest(**kw), judge_value, _label(kw, names), u)
+        return Case("w_rest", names, lambda: R.w_rest(**kw), judge_value, _label(kw, names),
+                    u, tuple(kw))
     if which == "with_parameters":
         name = draw(st.sampled_from(sorted(p.parameters)))
         v = draw(values())
@@ -604,14 +611,14 @@ def helper_case(draw: st.DrawFn) -> Case:
 
         kw, names, u = draw(replaced(dict(gravity=9.81, target_apex=0.8, n_vel=0.08)))
         return Case("trial_problem", names, lambda: trial_problem("ronsse2010", kw),
-                    judge_problem, _label(kw, names), u)
+                    judge_problem, _label(kw, names), u, tuple(kw))
     # CycleProblem itself, a field replaced
     fields = dict(symbols=p.symbols, parameters=dict(p.parameters), cost_terms=p.cost_terms,
                   constraints=(), noise=p.noise, impact_time_bounds=None, units={},
                   options={}, name="x", plant=P.racket_dynamics)
     kw, names, u = draw(replaced(fields, max_replaced=1))
     return Case("CycleProblem", names, lambda: P.CycleProblem(**kw), judge_problem,
-                _label(kw, names), u)
+                _label(kw, names), u, tuple(kw))
 
 
 def judge_value_constraint(c: Any) -> tuple[str, str]:
