@@ -503,19 +503,22 @@ def build_task(task: TaskPlant, gravity: float | str = 9.81,
     except ProblemError as e:
         derived = not ({"ball_position", "ball_velocity"} & set(overrides)) and given_ball is None
         if e.parameter != "ball state" or not derived:
-            raise _blamed(e, overrides) from None
+            passed = {*options, *(["ball"] if ball is not None else []),
+                      *(["racket"] if racket is not None else [])}
+            raise _blamed(e, overrides, passed) from None
         raise ProblemError(
             "gravity", gravity, f"gives a default ball state (the steady state for "
             f"default_drop={default_drop:g} m) that would {e.requirement}",
             "pass ball=(position, velocity), or values of physical size") from None
 
 
-def _blamed(e: ProblemError, overrides: Mapping[str, float]) -> ProblemError:
+def _blamed(e: ProblemError, overrides: Mapping[str, float], passed: set[str]) -> ProblemError:
     """``e`` under the name of a parameter the caller set: a check of a derived value (a
     cost term's weight, the ball state) or of a relation (``target_apex`` above the racket)
-    whose message names one of ``overrides`` is reported as that parameter's error."""
+    whose message names one of ``overrides`` is reported as that parameter's error (unless
+    it already blames an argument the caller ``passed``)."""
     param = str(e.parameter)
-    if param in overrides or not overrides:
+    if param in passed or param.split(".")[0].split("[")[0] in passed or not overrides:
         return e
     if param == "ball state" and {"ball_position", "ball_velocity"} & set(overrides):
         return e  # the ball state is (ball_position, ball_velocity)
