@@ -43,7 +43,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -505,31 +504,11 @@ def build_task(task: TaskPlant, gravity: float | str = 9.81,
         if e.parameter != "ball state" or not derived:
             passed = {*options, *(["ball"] if ball is not None else []),
                       *(["racket"] if racket is not None else [])}
-            raise _blamed(e, overrides, passed) from None
+            raise V.blamed(e, overrides, passed) from None
         raise ProblemError(
             "gravity", gravity, f"gives a default ball state (the steady state for "
             f"default_drop={default_drop:g} m) that would {e.requirement}",
             "pass ball=(position, velocity), or values of physical size") from None
-
-
-def _blamed(e: ProblemError, overrides: Mapping[str, float], passed: set[str]) -> ProblemError:
-    """``e`` under the name of a parameter the caller set: a check of a derived value (a
-    cost term's weight, the ball state) or of a relation (``target_apex`` above the racket)
-    whose message names one of ``overrides`` is reported as that parameter's error (unless
-    it already blames an argument the caller ``passed``)."""
-    param = str(e.parameter)
-    if param in passed or param.split(".")[0].split("[")[0] in passed or not overrides:
-        return e
-    if param == "ball state" and {"ball_position", "ball_velocity"} & set(overrides):
-        return e  # the ball state is (ball_position, ball_velocity)
-    text = f"{e.requirement} {e.hint or ''}"
-    hits = [(m.start(), k) for k in overrides
-            if (m := re.search(rf"\b{re.escape(k)}=", text)) is not None]
-    if not hits:
-        return e
-    name = min(hits)[1]
-    return type(e)(name, overrides[name], f"makes {param}={e.value!r} invalid: "
-                   f"{e.requirement}", e.hint)
 
 
 def _problem(task: TaskPlant, values: dict[str, float], noise: NoiseReadings,

@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import numbers
 import os
+import re
 from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -337,3 +338,28 @@ def option_mapping(name: str, value: Any, *, known: Collection[str] | None = Non
 # --------------------------------------------------------------------------------------------
 # Impact times
 # --------------------------------------------------------------------------------------------
+
+# --------------------------------------------------------------------------------------------
+# Blame
+# --------------------------------------------------------------------------------------------
+
+
+def blamed(e: ProblemError, overrides: Mapping[str, Any], passed: Collection[str] = ()
+            ) -> ProblemError:
+    """``e`` under the name of a parameter the caller set: a check of a derived value (a
+    cost term's weight, the ball state) or of a relation (``target_apex`` above the racket)
+    whose message names one of ``overrides`` is reported as that parameter's error (unless
+    it already blames an argument the caller ``passed``)."""
+    param = str(e.parameter)
+    if param in passed or param.split(".")[0].split("[")[0] in passed or not overrides:
+        return e
+    if param == "ball state" and {"ball_position", "ball_velocity"} & set(overrides):
+        return e  # the ball state is (ball_position, ball_velocity)
+    text = f"{e.requirement} {e.hint or ''}"
+    hits = [(m.start(), k) for k in overrides
+            if (m := re.search(rf"\b{re.escape(k)}=", text)) is not None]
+    if not hits:
+        return e
+    name = min(hits)[1]
+    return type(e)(name, overrides[name], f"makes {param}={e.value!r} invalid: "
+                   f"{e.requirement}", e.hint)

@@ -348,6 +348,9 @@ def _read_table(p: Path) -> pd.DataFrame:
     bad = [c for c in df.columns if df[c].dtype.kind not in "biuf"]
     if bad or "impact" not in df.columns:
         raise _damaged(p, f"column {(bad or ['impact'])[0]!r} is missing or not numeric")
+    inf = [c for c in df.columns if df[c].dtype.kind == "f" and np.isinf(df[c]).any()]
+    if inf:
+        raise _damaged(p, f"column {inf[0]!r} holds an infinite value")
     return df
 
 

@@ -500,7 +500,10 @@ class CycleProblem:
         The symbolic expressions are shared, so a backend that compiled the statement can
         re-solve without rebuilding.
         """
-        return self.replace(parameters={**self.parameters, **values})
+        try:
+            return self.replace(parameters={**self.parameters, **values})
+        except ProblemError as e:  # a derived check blames the parameter it cites
+            raise V.blamed(e, values) from None
 
     def with_cost_term(self, term: CostTerm, **parameters: float) -> CycleProblem:
         """A copy with ``term`` appended (``parameters`` adds the values it needs)."""

@@ -190,7 +190,9 @@ def load_spec(path: str | Path) -> SweepSpec:
         raise ProblemError("sweep config", str(path), f"is not valid TOML: {e}") from None
     unknown = set(data) - {f for f in SweepSpec.__dataclass_fields__}
     if unknown:
-        raise ProblemError("sweep config", sorted(unknown), "are not fields of a sweep",
+        first = sorted(unknown)[0]
+        raise ProblemError(first, data[first], f"{sorted(unknown)} are not fields of a "
+                           f"sweep (sweep config {path})",
                            f"fields: {', '.join(SweepSpec.__dataclass_fields__)}")
     if "parameters" not in data:
         raise ProblemError("sweep config", str(path), "has no [parameters] table")
