@@ -109,6 +109,20 @@ def _spec(**changes):
     return SweepSpec(**{**F.SPEC_ARGS, **changes})
 
 
+def _trial_with_an_infinite_impact() -> object:
+    import tempfile
+
+    import pandas as pd
+
+    tr = ocbounce.simulate("ronsse2010", gravity="g7", impacts=4, seed=0, progress=False)
+    with tempfile.TemporaryDirectory() as t:
+        d = tr.save(f"{t}/trial")
+        df = pd.read_csv(d / "impacts.csv")
+        df.loc[1, "apex"] = float("inf")
+        df.to_csv(d / "impacts.csv", index=False)
+        return ocbounce.Trial.load(d, verify=False)
+
+
 #: (label, call, names the error must mention) of leaks once found in the solver, comparison
 #: and sweep layers: the fixed ones must stay fixed; those of the simulation loop are open.
 KNOWN_LEAKS = [
@@ -156,6 +170,10 @@ KNOWN_LEAKS = [
      lambda: F.R.build(w_energy=-5.0), ("w_energy",)),
     ("build(racket_position=352) blamed on target_apex",
      lambda: F.R.build(racket_position=352.0), ("racket_position",)),
+    ("with_parameters(impact_duration=50) blamed on the ball state",
+     lambda: _problem().with_parameters(impact_duration=50.0), ("impact_duration",)),
+    ("Trial.load(verify=False) of an impact table holding inf loaded as completed",
+     _trial_with_an_infinite_impact, ("impacts.csv", "apex")),
     ("simulate with every weight zero: lqg._Singular (ArithmeticError)",
      lambda: ocbounce.simulate("ronsse2010", gravity="g7", impacts=3, w_energy=0.0,
                                w_rest=0.0, w_position=0.0, w_velocity=0.0), ("w_energy",)),
