@@ -501,7 +501,7 @@ def build_task(task: TaskPlant, gravity: float | str = 9.81,
                         opts.recorded(task.formulation, observation), observation)
     except ProblemError as e:
         derived = not ({"ball_position", "ball_velocity"} & set(overrides)) and given_ball is None
-        if e.parameter != "ball state" or not derived:
+        if e.parameter != "ball state" or not derived or V.blamed(e, overrides) is not e:
             passed = {*options, *(["ball"] if ball is not None else []),
                       *(["racket"] if racket is not None else [])}
             raise V.blamed(e, overrides, passed) from None
