@@ -50,7 +50,7 @@ from typing import Any
 import numpy as np
 
 from ocbounce import _validate as V
-from ocbounce.errors import ProblemError
+from ocbounce.errors import ProblemError, UnknownParameter
 from ocbounce.statement import ball as ballmod
 from ocbounce.statement.problem import (
     RACKET,
@@ -341,9 +341,10 @@ class TaskPlant:
             "gravity"}
         unknown = sorted(set(overrides) - known)
         if unknown:
-            raise ProblemError("overrides", unknown,
-                               f"are not parameters of {self.formulation}",
-                               f"known parameters: {', '.join(sorted(known))}")
+            others = f" (nor are {', '.join(unknown[1:])})" if unknown[1:] else ""
+            raise UnknownParameter(unknown[0], overrides[unknown[0]],
+                                   f"is not a parameter of {self.formulation}{others}",
+                                   f"known parameters: {', '.join(sorted(known))}")
         return {k: V.real(k, v) for k, v in overrides.items()}
 
     def units(self) -> dict[str, str]:
@@ -500,8 +501,10 @@ def build_task(task: TaskPlant, gravity: float | str = 9.81,
                         opts.recorded(task.formulation, observation), observation)
     except ProblemError as e:
         derived = not ({"ball_position", "ball_velocity"} & set(overrides)) and given_ball is None
-        if e.parameter != "ball state" or not derived:
-            raise
+        if e.parameter != "ball state" or not derived or V.blamed(e, overrides) is not e:
+            passed = {*options, *(["ball"] if ball is not None else []),
+                      *(["racket"] if racket is not None else [])}
+            raise V.blamed(e, overrides, passed) from None
         raise ProblemError(
             "gravity", gravity, f"gives a default ball state (the steady state for "
             f"default_drop={default_drop:g} m) that would {e.requirement}",

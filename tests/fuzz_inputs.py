@@ -12,12 +12,13 @@ the names of the replaced parameters. Every call must end in exactly one of
 * ``finite_success``: a successful result all of whose numbers are finite;
 
 and never in one of the faults ``wrong_name`` (a library error naming none of the replaced
-parameters), ``leak`` (any other exception type, or a traceback at the command line),
-``nan_success`` (a success holding NaN/inf), ``no_message`` (a failure that does not say why)
-or ``hang`` (longer than the per-call deadline, measured in wall time; a SIGALRM interrupts
-the call at the deadline where the running code lets Python handle signals, and the calls of
-the solver, simulation, comparison, sweep and command-line families run in a forked child
-that is killed 10 s after its deadline).
+parameters), ``indirect_blame`` (a library error whose ``parameter`` is one the call did not
+set, though its message mentions a replaced one), ``leak`` (any other exception type, or a
+traceback at the command line), ``nan_success`` (a success holding NaN/inf), ``no_message``
+(a failure that does not say why) or ``hang`` (longer than the per-call deadline, measured
+in wall time; a SIGALRM interrupts the call at the deadline where the running code lets
+Python handle signals, and the calls of every family but the pure computations run in a
+forked child that is killed 10 s after its deadline).
 """
 
 from __future__ import annotations
@@ -50,7 +51,7 @@ from ocbounce.statement import ball
 from ocbounce.statement import problem as P
 
 GOOD = ("clear_error", "failed_status", "finite_success")
-FAULTS = ("wrong_name", "leak", "nan_success", "no_message", "hang")
+FAULTS = ("wrong_name", "indirect_blame", "leak", "nan_success", "no_message", "hang")
 
 # ------------------------------------------------------------------------------------------
 # Values
@@ -117,6 +118,9 @@ class Case:
     judge: Callable[[Any], tuple[str, str]]
     label: str
     unknown_keyword: bool = False
+    passed: tuple[str, ...] = ()
+    """Every argument the call sets (default: ``names``); an error blaming one of them is
+    not an indirect blame."""
 
 
 @dataclass
@@ -163,7 +167,8 @@ class Collector:
         c = self.counts()
         return (f"inputs tried {len(self.outcomes)}, clear errors {c['clear_error']}, "
                 f"failed statuses {c['failed_status']}, finite successes "
-                f"{c['finite_success']}, wrong names {c['wrong_name']}, leaks {c['leak']}, "
+                f"{c['finite_success']}, wrong names {c['wrong_name']}, indirect blames "
+                f"{c['indirect_blame']}, leaks {c['leak']}, "
                 f"NaN-as-success {c['nan_success']}, no message {c['no_message']}, "
                 f"hangs {c['hang']}")
 
@@ -194,9 +199,15 @@ class Collector:
         return "\n".join(out)
 
 
+#: an error's ``parameter`` that stands for several arguments: it names each of them
+GROUPS = {"ball state": ("ball", "ball_position", "ball_velocity")}
+
+
 def _names_in(names: tuple[str, ...], text: str, exc: BaseException | None = None) -> bool:
     param = getattr(exc, "parameter", None)
-    return any(n in text or (param is not None and n in str(param)) for n in names)
+    group = GROUPS.get(str(param), ()) + GROUPS.get(text, ())
+    return any(n in text or n in group or (param is not None and n in str(param))
+               for n in names)
 
 
 def run_case(case: Case, seconds: float) -> Outcome:
@@ -209,6 +220,10 @@ def run_case(case: Case, seconds: float) -> Outcome:
         return Outcome(case.target, "hang", case.label, str(e), time.perf_counter() - t0)
     except OcbounceError as e:
         kind = "clear_error" if _names_in(case.names, str(e), e) else "wrong_name"
+        param = getattr(e, "parameter", None)
+        passed = case.passed or case.names
+        if kind == "clear_error" and param is not None and not _names_in(passed, str(param)):
+            kind = "indirect_blame"  # blames a parameter the call did not set
         return Outcome(case.target, kind, case.label, f"{type(e).__name__}: {e}",
                        time.perf_counter() - t0)
     except TypeError as e:
@@ -216,6 +231,9 @@ def run_case(case: Case, seconds: float) -> Outcome:
         return Outcome(case.target, "clear_error" if ok else "leak", case.label,
                        f"TypeError: {e} [{_origin(e)}]", time.perf_counter() - t0)
     except Exception as e:  # noqa: BLE001 - every other exception is the fault counted here
+        if isinstance(e.__cause__ or e.__context__, Hang):  # the deadline, met in C code
+            return Outcome(case.target, "hang", case.label, f"{type(e).__name__} at the "
+                           "deadline", time.perf_counter() - t0)
         where = _origin(e)
         return Outcome(case.target, "leak", case.label, f"{type(e).__name__}: {e} [{where}]",
                        time.perf_counter() - t0)
@@ -477,7 +495,8 @@ def ball_case(draw: st.DrawFn) -> Case:
     if fname == "time_at_height" and not all(
             type(kw[k]) in (float, int) for k in ("position", "velocity", "g", "height")):
         judge = judge_value
-    return Case(f"ball.{fname}", names, lambda: fn(**kw), judge, _label(kw, names), unknown)
+    return Case(f"ball.{fname}", names, lambda: fn(**kw), judge, _label(kw, names), unknown,
+                tuple(kw))
 
 
 @st.composite
@@ -512,18 +531,18 @@ def helper_case(draw: st.DrawFn) -> Case:
         kw, names, u = draw(replaced(dict(sym=sym, variable="f", lower=-5.0, upper=5.0,
                                           name="fb")))
         return Case("bound", names, lambda: P.bound(**kw), judge_value_constraint,
-                    _label(kw, names), u)
+                    _label(kw, names), u, tuple(kw))
     if which == "no_early_contact":
         kw, names, u = draw(replaced(dict(sym=sym, margin=0.01, start="impact_phase",
                                           end=0.03, name="nec")))
         return Case("no_early_contact", names, lambda: P.no_early_contact(**kw),
-                    judge_value_constraint, _label(kw, names), u)
+                    judge_value_constraint, _label(kw, names), u, tuple(kw))
     if which == "admissible_range":
         kw, names, u = draw(replaced(dict(ball_position=0.2, ball_velocity=3.43, gravity=9.81,
                                           target_apex=0.8, lowest_impact_height=0.0,
                                           min_time=0.03, bounds=(0.3, 0.7))))
         return Case("admissible_range", names, lambda: P.admissible_range(**kw),
-                    judge_value, _label(kw, names), u)
+                    judge_value, _label(kw, names), u, tuple(kw))
     if which == "CostTerm":
         kw, names, u = draw(replaced(dict(name="extra", kind="running", expr=sym.f ** 2,
                                           weight=0.1, description="d")))
@@ -531,7 +550,7 @@ def helper_case(draw: st.DrawFn) -> Case:
         def call_term() -> Any:
             return p.with_cost_term(P.CostTerm(**kw))
 
-        return Case("CostTerm", names, call_term, judge_problem, _label(kw, names), u)
+        return Case("CostTerm", names, call_term, judge_problem, _label(kw, names), u, tuple(kw))
     if which == "Constraint":
         kw, names, u = draw(replaced(dict(name="c", expr=sym.f, lower=-50.0, upper=50.0,
                                           kind="path", start=0.0, end=0.0,
@@ -540,25 +559,27 @@ def helper_case(draw: st.DrawFn) -> Case:
         def call_constraint() -> Any:
             return p.with_constraint(P.Constraint(**kw))
 
-        return Case("Constraint", names, call_constraint, judge_problem, _label(kw, names), u)
+        return Case("Constraint", names, call_constraint, judge_problem, _label(kw, names), u,
+                    tuple(kw))
     if which == "NoiseReadings":
         kw, names, u = draw(replaced(dict(signal_noise_scaling="per_step",
                                           internal_noise_scale="std",
                                           internal_noise_redraw="step")))
         return Case("NoiseReadings", names, lambda: P.NoiseReadings(**kw),
-                    lambda r: ("finite_success", ""), _label(kw, names), u)
+                    lambda r: ("finite_success", ""), _label(kw, names), u, tuple(kw))
     if which == "steady_state":
         kw, names, u = draw(replaced(dict(gravity=9.81, drop=0.6, restitution=0.6,
                                           target_apex=0.8)))
         return Case("steady_state", names, lambda: R.steady_state(**kw), judge_value,
-                    _label(kw, names), u)
+                    _label(kw, names), u, tuple(kw))
     if which == "gravity_value":
         v = draw(st.one_of(values(), st.sampled_from(["g1", "g7", "g9", "G7", " g7"])))
         return Case("gravity_value", ("gravity",), lambda: R.gravity_value(v), judge_value,
                     f"gravity={v!r}")
     if which == "w_rest":
         kw, names, u = draw(replaced(dict(gravity=9.81, coefficient=0.012)))
-        return Case("w_rest", names, lambda: R.w_rest(**kw), judge_value, _label(kw, names), u)
+        return Case("w_rest", names, lambda: R.w_rest(**kw), judge_value, _label(kw, names),
+                    u, tuple(kw))
     if which == "with_parameters":
         name = draw(st.sampled_from(sorted(p.parameters)))
         v = draw(values())
@@ -567,7 +588,7 @@ def helper_case(draw: st.DrawFn) -> Case:
     if which == "with_weight":
         term = draw(st.sampled_from([t.name for t in p.cost_terms] + ["nope"]))
         v = draw(values())
-        names = ("weight", "nope") if term == "nope" else ("weight", term)
+        names = ("weight", "nope", "cost term") if term == "nope" else ("weight", term)
         return Case("with_weight", names, lambda: p.with_weight(term, v), judge_problem,
                     f"{term} weight={v!r}")
     if which == "with_impact_time_bounds":
@@ -590,14 +611,14 @@ def helper_case(draw: st.DrawFn) -> Case:
 
         kw, names, u = draw(replaced(dict(gravity=9.81, target_apex=0.8, n_vel=0.08)))
         return Case("trial_problem", names, lambda: trial_problem("ronsse2010", kw),
-                    judge_problem, _label(kw, names), u)
+                    judge_problem, _label(kw, names), u, tuple(kw))
     # CycleProblem itself, a field replaced
     fields = dict(symbols=p.symbols, parameters=dict(p.parameters), cost_terms=p.cost_terms,
                   constraints=(), noise=p.noise, impact_time_bounds=None, units={},
                   options={}, name="x", plant=P.racket_dynamics)
     kw, names, u = draw(replaced(fields, max_replaced=1))
     return Case("CycleProblem", names, lambda: P.CycleProblem(**kw), judge_problem,
-                _label(kw, names), u)
+                _label(kw, names), u, tuple(kw))
 
 
 def judge_value_constraint(c: Any) -> tuple[str, str]:
@@ -863,6 +884,8 @@ def cli_case(draw: st.DrawFn) -> Case:
 
         return Case("cli sweep", names, run_sweep, _cli_judge(names, False),
                     f"{field_} = {raw}")
+    if "-p" in args and names == ("gravity",):  # click refuses it: use -g (exit 2)
+        usage_ok = True
     return Case(f"cli {command}", names, lambda: CliRunner().invoke(main, args),
                 _cli_judge(names, usage_ok), " ".join(args))
 
@@ -883,6 +906,10 @@ FAMILIES: dict[str, tuple[Callable[[], st.SearchStrategy[Case]], int, float]] = 
     "cli": (cli_case, 2, 60.0),
 }
 
+import fuzz_files  # noqa: E402 - the loader, estimation and fit families (they use the above)
+
+FAMILIES.update(fuzz_files.MORE_FAMILIES)
+
 FAST_FAMILIES = ("ball", "build", "helpers")
 """Pure computations, run in the test process; the other families run each call in a
 forked child (:func:`run_case_isolated`)."""
@@ -894,6 +921,7 @@ def warm_up() -> None:
     for b in ("lqg", "osqp", "collocation", "cvxpy"):
         ocbounce.solve(p, b)
     ocbounce.simulate("ronsse2010", gravity="g7", impacts=3, seed=0, progress=False)
+    fuzz_files.warm_up()
 
 
 def run_fuzz(n_examples: int, families: tuple[str, ...] = tuple(FAMILIES),

@@ -76,6 +76,7 @@ def test_the_rule_counts_what_it_must():
 
     assert case(lambda: raise_(ocbounce.ProblemError("x", 1, "bad"))) == "clear_error"
     assert case(lambda: raise_(ocbounce.ProblemError("y", 1, "bad"))) == "wrong_name"
+    assert case(lambda: raise_(ocbounce.ProblemError("y", 1, "x is bad"))) == "indirect_blame"
     assert case(lambda: raise_(ValueError("x"))) == "leak"
     assert case(lambda: raise_(TypeError("x"))) == "leak"
     assert case(lambda: raise_(TypeError("unknown x")), unknown=True) == "clear_error"
@@ -108,6 +109,20 @@ def _spec(**changes):
     return SweepSpec(**{**F.SPEC_ARGS, **changes})
 
 
+def _trial_with_an_infinite_impact() -> object:
+    import tempfile
+
+    import pandas as pd
+
+    tr = ocbounce.simulate("ronsse2010", gravity="g7", impacts=4, seed=0, progress=False)
+    with tempfile.TemporaryDirectory() as t:
+        d = tr.save(f"{t}/trial")
+        df = pd.read_csv(d / "impacts.csv")
+        df.loc[1, "apex"] = float("inf")
+        df.to_csv(d / "impacts.csv", index=False)
+        return ocbounce.Trial.load(d, verify=False)
+
+
 #: (label, call, names the error must mention) of leaks once found in the solver, comparison
 #: and sweep layers: the fixed ones must stay fixed; those of the simulation loop are open.
 KNOWN_LEAKS = [
@@ -120,7 +135,8 @@ KNOWN_LEAKS = [
      lambda: ocbounce.simulate("ronsse2010", gravity="g7", impacts=3, perturbations=-1.0),
      ("perturbations",)),
     ("solve osqp settings={'no_such_key': 1} ValueError",
-     lambda: ocbounce.solve(_problem(), "osqp", settings={"no_such_key": 1}), ("no_such_key",)),
+     lambda: ocbounce.solve(_problem(), "osqp", settings={"no_such_key": 1}),
+     ("no_such_key", "settings")),
     ("solve osqp settings=5 TypeError",
      lambda: ocbounce.solve(_problem(), "osqp", settings=5), ("settings",)),
     ("solve collocation tol='grid' casadi RuntimeError",
@@ -143,6 +159,22 @@ KNOWN_LEAKS = [
      lambda: ocbounce.solve(_problem(), "osqp", dt=1e-300), ("dt",)),
     ("solve collocation max_iter='exact' casadi RuntimeError",
      lambda: ocbounce.solve(_problem(), "collocation", max_iter="exact"), ("max_iter",)),
+    ("solve osqp dt=5e-324 OverflowError (no finite step count)",
+     lambda: ocbounce.solve(_problem(), "osqp", dt=5e-324), ("dt",)),
+    ("CycleSolution.load(path=1.5) TypeError",
+     lambda: ocbounce.CycleSolution.load(1.5), ("path",)),
+    ("Trial.load(verify=None) not naming verify",
+     lambda: ocbounce.Trial.load(".", verify=None), ("verify",)),
+    ("build(n_vell=0.1) blamed on overrides",
+     lambda: F.R.build(n_vell=0.1), ("n_vell",)),
+    ("build(w_energy=-5) blamed on the energy term's weight",
+     lambda: F.R.build(w_energy=-5.0), ("w_energy",)),
+    ("build(racket_position=352) blamed on target_apex",
+     lambda: F.R.build(racket_position=352.0), ("racket_position",)),
+    ("with_parameters(impact_duration=50) blamed on the ball state",
+     lambda: _problem().with_parameters(impact_duration=50.0), ("impact_duration",)),
+    ("Trial.load(verify=False) of an impact table holding inf loaded as completed",
+     _trial_with_an_infinite_impact, ("impacts.csv", "apex")),
     ("simulate with every weight zero: lqg._Singular (ArithmeticError)",
      lambda: ocbounce.simulate("ronsse2010", gravity="g7", impacts=3, w_energy=0.0,
                                w_rest=0.0, w_position=0.0, w_velocity=0.0), ("w_energy",)),

@@ -26,7 +26,7 @@ from ocbounce import registry
 from ocbounce._validate import _is_real
 from ocbounce._version import __version__
 from ocbounce.backends.base import DEFAULT_BACKEND, get_backend
-from ocbounce.errors import BackendNotFound, ProblemError
+from ocbounce.errors import BackendNotFound, ProblemError, UnknownParameter
 from ocbounce.outputs import canonical
 from ocbounce.statement.formulation import get_formulation, trial_problem
 
@@ -190,7 +190,9 @@ def load_spec(path: str | Path) -> SweepSpec:
         raise ProblemError("sweep config", str(path), f"is not valid TOML: {e}") from None
     unknown = set(data) - {f for f in SweepSpec.__dataclass_fields__}
     if unknown:
-        raise ProblemError("sweep config", sorted(unknown), "are not fields of a sweep",
+        first = sorted(unknown)[0]
+        raise ProblemError(first, data[first], f"{sorted(unknown)} are not fields of a "
+                           f"sweep (sweep config {path})",
                            f"fields: {', '.join(SweepSpec.__dataclass_fields__)}")
     if "parameters" not in data:
         raise ProblemError("sweep config", str(path), "has no [parameters] table")
@@ -330,7 +332,7 @@ def _check_value(spec: SweepSpec, form: Any, name: str, value: Any, gravity: flo
     try:
         trial_problem(form, {**dict(spec.build_options), "gravity": gravity, name: value})
     except ProblemError as e:
-        if e.parameter == "overrides":
+        if isinstance(e, UnknownParameter):
             raise ProblemError(f"parameters.{name}", value, "is not a parameter that "
                                f"{spec.formulation}.build accepts", e.hint) from None
         raise ProblemError(f"parameters.{name}", value, f"is refused by {spec.formulation}"
