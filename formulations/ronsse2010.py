@@ -607,10 +607,7 @@ def _sensory_channel(delay: Any, noise: Any, plant: Plant) -> Any:
         return sensory_channel(delay, pos, vel, plant=plant)
     except ProblemError as e:  # named as build takes it (the channel's own fields otherwise)
         field, _, index = str(e.parameter).partition("[")
-        if field == "sensory_noise" and isinstance(noise, Mapping) and not index:
-            index = "0]"  # the channel names the position's SD as the whole option
-        name = {"delay": "sensory_delay", "noise_sd": "sensory_noise",
-                "sensory_noise": "sensory_noise"}.get(field)
+        name = {"delay": "sensory_delay", "noise_sd": "sensory_noise"}.get(field)
         if name is None:
             raise
         value = delay if name == "sensory_delay" else noise

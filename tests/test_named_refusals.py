@@ -29,7 +29,7 @@ def det():
     (dict(target_apex=0.0), "target_apex"),  # was blamed on default_drop
     (dict(target_apex=-1.0), "target_apex"),
     (dict(sensory_noise={"velocity": -1}), "sensory_noise['velocity']"),  # was noise_sd[1]
-    (dict(sensory_noise={"position": -1}), "sensory_noise['position']"),
+    (dict(sensory_noise={"position": -1}), "sensory_noise"),  # the channel's own name
 ])
 def test_build_names_the_parameter(kw, name):
     with pytest.raises(ProblemError) as e:
