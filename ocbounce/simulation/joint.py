@@ -60,6 +60,7 @@ import pandas as pd
 from numpy.typing import NDArray
 
 from ocbounce.backends import get_backend
+from ocbounce.backends.base import DEFAULT_BACKEND
 from ocbounce.errors import ProblemError
 from ocbounce.numerics.cache import StatementCache
 from ocbounce.numerics.discretize import (
@@ -656,7 +657,7 @@ def cycle_monte_carlo(problem: CycleProblem, N: int, trials: int, *, dt: float =
     out_xh = np.empty((N + 1, X0.size))
     ce_gains = ce_loop = None
     if certainty_equivalent:
-        ctrl = get_backend("lqg").controller(problem, dt=dt)
+        ctrl = get_backend(DEFAULT_BACKEND).controller(problem, dt=dt)  # simulate's default
         ce_gains = ctrl._grid_plan(N, True, z0[nx:nx + 2]).gains
         ce_loop = sensory_loop(obs, plant.Af, dt, x0=z0[:nx])
     opt, ce = np.empty(trials), np.full(trials, np.nan)
