@@ -8,6 +8,7 @@ when one is shown).
 
 from __future__ import annotations
 
+import importlib.util
 import sys
 from typing import Any, Protocol
 
@@ -67,7 +68,10 @@ def progress_bar(total: int, show: bool, desc: str, unit: str, *, initial: int =
     ``show`` is False."""
     if not show:
         return NoBar()
-    from tqdm.auto import tqdm
+    if in_notebook() and importlib.util.find_spec("ipywidgets") is not None:
+        from tqdm.notebook import tqdm  # a widget
+    else:  # a terminal, or a notebook without ipywidgets: text (tqdm.auto would warn there)
+        from tqdm.std import tqdm
 
     return tqdm(total=total, initial=initial, desc=desc, unit=unit, leave=leave)
 

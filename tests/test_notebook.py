@@ -60,3 +60,21 @@ def test_the_shipped_notebook_has_no_outputs():
     nb = json.loads(NOTEBOOK.read_text())
     assert all(not c.get("outputs") and c.get("execution_count") is None
                for c in nb["cells"] if c["cell_type"] == "code")
+
+
+def test_the_site_shows_the_notebook(executed, tmp_path):
+    # the build hook renders the notebook's cells, and the outputs of an executed one
+    import importlib.util
+
+    import nbformat
+
+    spec = importlib.util.spec_from_file_location("notebook_page",
+                                                  ROOT / "docs" / "_ext" / "notebook_page.py")
+    hook = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(hook)
+    assert hook.render(NOTEBOOK).count("```python") >= 10  # the shipped one: its code
+    ran = tmp_path / "ran.ipynb"
+    nbformat.write(executed, ran)
+    page = hook.render(ran)
+    assert page.count("data:image/png;base64,") == 2  # the comparison and trial figures
+    assert "<table" in page and "T* = " in page  # a DataFrame and a printed result
