@@ -58,7 +58,10 @@ def test_constraints_that_constrain_nothing_are_refused(det):
 
 
 @pytest.mark.parametrize("settings, reason", [({"rho": -1}, "rho must be positive"),
-                                              ({"alpha": 5}, "alpha must be strictly")])
+                                              ({"alpha": 5}, "alpha must be strictly"),
+                                              ({"rho": math.nan}, "must be a finite number"),
+                                              ({"sigma": math.inf}, "must be a finite number"),
+                                              ({"rho": True}, "not a flag")])
 def test_osqp_settings_go_through_osqps_own_validation(settings, reason):
     with pytest.raises(ProblemError, match=reason) as e:
         OSQPOptions(settings=settings)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import io
+import math
 import os
 import tempfile
 from collections.abc import Mapping
@@ -122,6 +123,16 @@ OSQP_SETTINGS = frozenset({
 """The OSQP 1.x settings ``settings`` may name."""
 
 
+def _check_kind(name: str, value: Any, default: Any) -> None:
+    """What OSQP's own validation lets through: a NaN or infinite number (its checks compare,
+    and a NaN compares false), or a flag where OSQP holds a real number (``default``: the
+    setting as OSQP stored it)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ProblemError(f"settings[{name!r}]", value, "must be a finite number")
+    if isinstance(value, bool) and isinstance(default, float):
+        raise ProblemError(f"settings[{name!r}]", value, "must be a number, not a flag")
+
+
 def _check_with_osqp(name: str, value: Any) -> None:
     """OSQP's own validation of one setting, on a one-variable QP: a value it refuses is a
     :class:`ProblemError` naming ``settings[name]`` with OSQP's reason (which it prints)."""
@@ -139,8 +150,9 @@ def _check_with_osqp(name: str, value: Any) -> None:
             os.dup2(sink.fileno(), 1)
             os.dup2(sink.fileno(), 2)
             with contextlib.redirect_stdout(said_py), contextlib.redirect_stderr(said_py):
-                osqp.OSQP().setup(one, np.zeros(1), one, -np.ones(1), np.ones(1),
-                                  verbose=False, **{name: value})
+                solver = osqp.OSQP()
+                solver.setup(one, np.zeros(1), one, -np.ones(1), np.ones(1), verbose=False,
+                             **{name: value})
             refused = None
         except Exception as e:  # OSQPException, ValueError, TypeError of a bad value
             refused = e
@@ -151,6 +163,7 @@ def _check_with_osqp(name: str, value: Any) -> None:
             for fd in saved:
                 os.close(fd)
         if refused is None:
+            _check_kind(name, value, getattr(solver.settings, name, None))
             return
         sink.seek(0)
         said = [ln.split(":", 1)[-1].strip()
